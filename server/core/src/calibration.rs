@@ -1,0 +1,1 @@
+//! Sensor poses from a slender rod (the localization paper's section 4.2).

@@ -1,0 +1,1 @@
+//! CARMEN laser logs: `FLASER` lines parsed into scans with their poses.

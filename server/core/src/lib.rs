@@ -1,0 +1,26 @@
+//! # lidarspace-core: the algorithms, with no I/O and no clock
+//!
+//! Everything here is a pure function of the scans and their stamps, so a
+//! recording replayed at any speed gives identical results, and every random
+//! choice comes from a fixed seed.
+//!
+//! ## Layout
+//! - [`sensor`]: the laser model (beam angles, range limits, noise) and the
+//!   scan type shared by every stage; poses are `room_from_sensor` isometries.
+//! - [`pipeline`]: people localization, one module per stage, in data-flow order:
+//!   [`pipeline::beam_filter`] → [`pipeline::background`] → [`pipeline::foreground`]
+//!   → [`pipeline::cluster`] → [`pipeline::ellipse`] → [`pipeline::fusion`]
+//!   → [`pipeline::tracker`]; [`pipeline::RoomPipeline`] runs them for one room.
+//! - [`mapping`]: straight-line maps of the static surroundings (the paper's
+//!   k-means map and the default line-extraction map).
+//! - [`calibration`]: sensor poses from a slender rod.
+//! - [`carmen`]: parsing CARMEN laser logs (text in, scans out).
+//! - [`sim`]: a ray-casting simulator of rooms, sensors and walking people,
+//!   used by tests, benchmarks and the demo.
+
+pub mod calibration;
+pub mod carmen;
+pub mod mapping;
+pub mod pipeline;
+pub mod sensor;
+pub mod sim;

@@ -1,0 +1,1 @@
+//! Straight-line maps of the static surroundings.

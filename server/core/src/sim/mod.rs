@@ -1,0 +1,1 @@
+//! A ray-casting simulator of rooms, laser range finders and walking people.
