@@ -17,9 +17,12 @@
 //! - [`carmen`]: parsing CARMEN laser logs (text in, scans out).
 //! - [`sim`]: a ray-casting simulator of rooms, sensors and walking people,
 //!   used by tests, benchmarks and the demo.
+//! - [`eval`]: scoring tracks against the simulator's ground truth (mean error,
+//!   CLEAR-MOT MOTA, IDF1, identity switches).
 
 pub mod calibration;
 pub mod carmen;
+pub mod eval;
 pub mod mapping;
 pub mod pipeline;
 pub mod sensor;
