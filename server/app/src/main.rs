@@ -1,1 +1,202 @@
-fn main() {}
+//! The `lidarspace` command line.
+
+use clap::{Args, Parser, Subcommand};
+use lidarspace::config::Config;
+use tracing_subscriber::EnvFilter;
+
+#[derive(Parser)]
+#[command(
+    name = "lidarspace",
+    version,
+    about = "People positions, tracks and line maps from 2-D laser range finders"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the server.
+    Serve(ServeArgs),
+    /// Manage room-bound tokens directly in the database.
+    Token {
+        #[command(subcommand)]
+        action: TokenAction,
+    },
+}
+
+#[derive(Args, Clone)]
+struct DatabaseArg {
+    /// SQLite URL; the file is created when missing.
+    #[arg(
+        long,
+        env = "LIDARSPACE_DATABASE_URL",
+        default_value = "sqlite://lidarspace.db"
+    )]
+    database: String,
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    /// Address to listen on (port 0 picks a free port).
+    #[arg(long, env = "LIDARSPACE_BIND", default_value = "127.0.0.1:8080")]
+    bind: String,
+    #[command(flatten)]
+    database: DatabaseArg,
+    /// The admin token; when missing, one is made and printed once.
+    #[arg(long, env = "LIDARSPACE_ADMIN_TOKEN")]
+    admin_token: Option<String>,
+    /// Largest request body, bytes.
+    #[arg(long, env = "LIDARSPACE_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
+    max_body_bytes: usize,
+    /// Most scans in one batch.
+    #[arg(long, env = "LIDARSPACE_MAX_SCANS_PER_BATCH", default_value_t = 400)]
+    max_scans_per_batch: usize,
+    /// Most beams a sensor may have.
+    #[arg(long, env = "LIDARSPACE_MAX_BEAMS", default_value_t = 10_000)]
+    max_beams: usize,
+    /// Most sensors in one room.
+    #[arg(long, env = "LIDARSPACE_MAX_SENSORS_PER_ROOM", default_value_t = 64)]
+    max_sensors_per_room: usize,
+    /// Directory of the viewer's static files.
+    #[arg(long, env = "LIDARSPACE_WEB_DIR")]
+    web_dir: Option<std::path::PathBuf>,
+    /// Extra origins allowed to open WebSockets (comma-separated); the server's own origin always is.
+    #[arg(long, env = "LIDARSPACE_ALLOWED_ORIGINS", value_delimiter = ',')]
+    allowed_origins: Vec<String>,
+}
+
+#[derive(Subcommand)]
+enum TokenAction {
+    /// Make an `ingest` or `read` token for a room and print it once.
+    Create {
+        #[command(flatten)]
+        database: DatabaseArg,
+        #[arg(long, value_parser = ["ingest", "read"])]
+        scope: String,
+        #[arg(long)]
+        room: String,
+        #[arg(long, default_value = "cli")]
+        name: String,
+    },
+    /// List tokens (never their secrets).
+    List {
+        #[command(flatten)]
+        database: DatabaseArg,
+    },
+    /// Revoke a token by id.
+    Revoke {
+        #[command(flatten)]
+        database: DatabaseArg,
+        id: String,
+    },
+}
+
+#[tokio::main]
+async fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match run(Cli::parse()).await {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("lidarspace: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+async fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Serve(args) => serve(args).await,
+        Command::Token { action } => token(action).await,
+    }
+}
+
+async fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let admin_token = match args.admin_token {
+        Some(t) if !t.is_empty() => t,
+        _ => {
+            let t = lidarspace::api::auth::new_secret().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            println!("admin token (shown once): {t}");
+            t
+        }
+    };
+    let mut config = Config::new(args.database.database, admin_token);
+    config.max_body_bytes = args.max_body_bytes;
+    config.max_scans_per_batch = args.max_scans_per_batch;
+    config.max_beams = args.max_beams;
+    config.max_sensors_per_room = args.max_sensors_per_room;
+    config.allowed_origins = args.allowed_origins;
+    if let Some(dir) = args.web_dir {
+        config.web_dir = dir;
+    }
+    let listener = tokio::net::TcpListener::bind(&args.bind).await?;
+    // Tests and scripts read this line to find a port-0 server.
+    println!("listening on http://{}", listener.local_addr()?);
+    lidarspace::serve(listener, config, shutdown_signal()).await
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = terminate => {} }
+    tracing::info!("shutting down: finishing requests, then draining sessions");
+}
+
+async fn token(action: TokenAction) -> anyhow::Result<()> {
+    use lidarspace::api::auth::Scope;
+    use lidarspace::store::Store;
+    match action {
+        TokenAction::Create {
+            database,
+            scope,
+            room,
+            name,
+        } => {
+            let store = Store::open(&database.database).await?;
+            anyhow::ensure!(store.get_room(&room).await?.is_some(), "no room `{room}`");
+            let scope = Scope::parse(&scope)
+                .ok_or_else(|| anyhow::anyhow!("scope must be ingest or read"))?;
+            let created = lidarspace::api::tokens::make_token(&store, scope, &room, &name)
+                .await
+                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            println!("{}", serde_json::to_string_pretty(&created)?);
+        }
+        TokenAction::List { database } => {
+            let store = Store::open(&database.database).await?;
+            for t in store.list_tokens().await? {
+                println!(
+                    "{}\t{}\t{}\t{}\t{}",
+                    t.id,
+                    t.scope,
+                    t.room_id,
+                    t.name,
+                    t.revoked_at.as_deref().unwrap_or("active")
+                );
+            }
+        }
+        TokenAction::Revoke { database, id } => {
+            let store = Store::open(&database.database).await?;
+            anyhow::ensure!(store.revoke_token(&id).await?, "no token `{id}`");
+            println!("revoked {id}");
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,117 @@
+//! Reading request bodies: content type, size limit, and JSON with pointers to the bad field.
+
+use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
+use axum::http::{HeaderMap, StatusCode, header};
+use serde::de::DeserializeOwned;
+
+use super::error::{ApiError, FieldError};
+
+/// Whether the request declares a JSON body (`application/json` or any `+json`).
+pub fn is_json(headers: &HeaderMap) -> bool {
+    content_type(headers).is_some_and(|ct| ct == "application/json" || ct.ends_with("+json"))
+}
+
+/// The media type of the request without parameters, lower-case.
+pub fn content_type(headers: &HeaderMap) -> Option<String> {
+    let value = headers.get(header::CONTENT_TYPE)?.to_str().ok()?;
+    Some(
+        value
+            .split(';')
+            .next()
+            .unwrap_or("")
+            .trim()
+            .to_ascii_lowercase(),
+    )
+}
+
+/// The raw body, with the size limit and a stalled body turned into problems.
+pub fn bytes(body: Result<Bytes, BytesRejection>, limit: usize) -> Result<Bytes, ApiError> {
+    body.map_err(|rejection| match rejection.status() {
+        StatusCode::PAYLOAD_TOO_LARGE => ApiError::PayloadTooLarge(limit),
+        StatusCode::REQUEST_TIMEOUT => ApiError::RequestTimeout,
+        _ => ApiError::Malformed(format!(
+            "the body could not be read: {}",
+            rejection.body_text()
+        )),
+    })
+}
+
+/// Parses a JSON body. Syntax errors (including `NaN`) are 400; a well-formed body of
+/// the wrong shape is 422 with a JSON Pointer to the field.
+pub fn json<T: DeserializeOwned>(headers: &HeaderMap, body: &[u8]) -> Result<T, ApiError> {
+    if !is_json(headers) {
+        return Err(ApiError::UnsupportedMediaType(
+            "expected `Content-Type: application/json`".into(),
+        ));
+    }
+    parse_json(body)
+}
+
+pub fn parse_json<T: DeserializeOwned>(body: &[u8]) -> Result<T, ApiError> {
+    let mut deserializer = serde_json::Deserializer::from_slice(body);
+    let value = serde_path_to_error::deserialize(&mut deserializer);
+    if value.is_ok() {
+        deserializer
+            .end()
+            .map_err(|e| ApiError::Malformed(format!("the body is not valid JSON: {e}")))?;
+    }
+    value.map_err(|e| {
+        let pointer = pointer(e.path());
+        let inner = e.into_inner();
+        match inner.classify() {
+            serde_json::error::Category::Data => ApiError::Invalid(
+                "the body does not match the schema".into(),
+                vec![FieldError {
+                    pointer,
+                    detail: inner.to_string(),
+                }],
+            ),
+            _ => ApiError::Malformed(format!("the body is not valid JSON: {inner}")),
+        }
+    })
+}
+
+/// A serde path as an RFC 6901 JSON Pointer.
+fn pointer(path: &serde_path_to_error::Path) -> String {
+    use serde_path_to_error::Segment;
+    let mut out = String::new();
+    for segment in path.iter() {
+        out.push('/');
+        match segment {
+            Segment::Seq { index } => out.push_str(&index.to_string()),
+            Segment::Map { key } => out.push_str(&key.replace('~', "~0").replace('/', "~1")),
+            Segment::Enum { variant } => out.push_str(variant),
+            Segment::Unknown => out.push('?'),
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(serde::Deserialize, Debug)]
+    #[allow(dead_code)]
+    struct Batch {
+        scans: Vec<Item>,
+    }
+    #[derive(serde::Deserialize, Debug)]
+    #[allow(dead_code)]
+    struct Item {
+        ranges: Vec<Option<f32>>,
+    }
+
+    #[test]
+    fn nan_is_malformed_and_wrong_types_point_at_the_field() {
+        assert!(matches!(
+            parse_json::<Batch>(br#"{"scans":[{"ranges":[NaN]}]}"#),
+            Err(ApiError::Malformed(_))
+        ));
+        match parse_json::<Batch>(br#"{"scans":[{"ranges":[1]},{"ranges":["x"]}]}"#) {
+            Err(ApiError::Invalid(_, errors)) => assert_eq!(errors[0].pointer, "/scans/1/ranges/0"),
+            other => panic!("expected 422, got {other:?}"),
+        }
+    }
+}

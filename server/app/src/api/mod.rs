@@ -1,0 +1,172 @@
+//! The HTTP API: one router per resource, merged here, with the OpenAPI document.
+
+pub mod auth;
+pub mod body;
+pub mod error;
+pub mod results;
+pub mod rooms;
+pub mod scans;
+pub mod service;
+pub mod sessions;
+pub mod tokens;
+
+use std::ops::Deref;
+use std::sync::Arc;
+
+use axum::Router;
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
+use axum::http::StatusCode;
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use utoipa::OpenApi;
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_swagger_ui::SwaggerUi;
+
+use crate::config::Config;
+use crate::metrics::{Metrics, RequestLabels};
+use crate::session::Sessions;
+use crate::store::Store;
+use error::{ApiError, problem_response};
+
+/// Everything a handler needs; cheap to clone.
+#[derive(Clone)]
+pub struct AppState(Arc<App>);
+
+pub struct App {
+    pub store: Store,
+    pub config: Config,
+    pub sessions: Sessions,
+    pub metrics: Metrics,
+    /// SHA-256 of the admin token.
+    pub admin_hash: [u8; 32],
+}
+
+impl Deref for AppState {
+    type Target = App;
+    fn deref(&self) -> &App {
+        &self.0
+    }
+}
+
+impl AppState {
+    pub fn new(app: App) -> AppState {
+        AppState(Arc::new(app))
+    }
+}
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "lidarspace",
+        description = "People positions, tracks and line maps from fixed 2-D laser range finders. \
+            Units: metres, radians, seconds; `stamp` is seconds since the Unix epoch (scan time). \
+            Errors are RFC 9457 `application/problem+json`.",
+        license(name = "MIT")
+    ),
+    modifiers(&BearerAuth),
+    tags(
+        (name = "rooms", description = "Rooms, sensors and pipeline settings"),
+        (name = "sessions", description = "Recordings of a room"),
+        (name = "scans", description = "Scan ingest from sensor gateways"),
+        (name = "results", description = "People, tracks and maps"),
+        (name = "tokens", description = "Room-bound ingest and read tokens"),
+        (name = "service", description = "Health and metrics"),
+    )
+)]
+struct ApiDoc;
+
+struct BearerAuth;
+
+impl utoipa::Modify for BearerAuth {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+    }
+}
+
+/// Every documented route, before state is attached.
+fn documented_routes() -> OpenApiRouter<AppState> {
+    OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .merge(rooms::router())
+        .merge(sessions::router())
+        .merge(scans::router())
+        .merge(results::router())
+        .merge(tokens::router())
+        .merge(service::router())
+}
+
+/// The OpenAPI document the server serves at `/api/v1/openapi.json`.
+pub fn openapi() -> utoipa::openapi::OpenApi {
+    documented_routes().into_openapi()
+}
+
+/// The whole HTTP application.
+pub fn router(state: AppState) -> Router {
+    let (routes, openapi) = documented_routes().split_for_parts();
+    let body_limit = state.config.max_body_bytes;
+    let web = tower_http::services::ServeDir::new(&state.config.web_dir);
+    routes
+        .merge(SwaggerUi::new("/docs").url("/api/v1/openapi.json", openapi))
+        .fallback_service(web.fallback(axum::routing::any(not_found).with_state(state.clone())))
+        .layer(DefaultBodyLimit::max(body_limit))
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            count_requests,
+        ))
+        .with_state(state)
+}
+
+async fn not_found() -> Response {
+    ApiError::NotFound("no such route".into()).into_response()
+}
+
+/// Counts requests by matched route (not raw path, so ids do not explode the label set).
+async fn count_requests(State(state): State<AppState>, request: Request, next: Next) -> Response {
+    let route = request
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_string())
+        .unwrap_or_else(|| "unmatched".into());
+    let method = request.method().to_string();
+    let response = next.run(request).await;
+    let response = if response.status() == StatusCode::METHOD_NOT_ALLOWED && !is_problem(&response)
+    {
+        let mut problem = problem_response(
+            StatusCode::METHOD_NOT_ALLOWED,
+            "method-not-allowed",
+            "Method not allowed",
+            "this route does not take that method".into(),
+            Vec::new(),
+            None,
+        );
+        if let Some(allow) = response.headers().get(axum::http::header::ALLOW) {
+            problem
+                .headers_mut()
+                .insert(axum::http::header::ALLOW, allow.clone());
+        }
+        problem
+    } else {
+        response
+    };
+    state
+        .metrics
+        .requests
+        .get_or_create(&RequestLabels {
+            route,
+            method,
+            status: response.status().as_u16(),
+        })
+        .inc();
+    response
+}
+
+fn is_problem(response: &Response) -> bool {
+    response
+        .headers()
+        .get(axum::http::header::CONTENT_TYPE)
+        .is_some_and(|v| v.as_bytes().starts_with(b"application/problem+json"))
+}

@@ -1,0 +1,161 @@
+//! Sessions: open, list, read, close.
+
+use axum::Json;
+use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
+use axum::extract::{Path, State};
+use axum::http::{HeaderMap, StatusCode};
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use super::AppState;
+use super::auth::{Principal, random_hex};
+use super::body;
+use super::error::{ApiError, ApiResult, Problem};
+use super::rooms::{room_or_404, room_settings};
+use crate::store::SessionRow;
+
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(open_session, list_sessions))
+        .routes(routes!(get_session))
+        .routes(routes!(close_session))
+}
+
+/// A recording of a room: scans in, people and tracks out.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct Session {
+    pub id: String,
+    pub room_id: String,
+    /// `open` or `closed`.
+    pub state: String,
+    /// RFC 3339.
+    pub opened_at: String,
+    /// RFC 3339, once closed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub closed_at: Option<String>,
+    /// Scans journaled.
+    pub scans_accepted: i64,
+    /// Scans run through the pipeline with their results stored.
+    pub scans_processed: i64,
+    /// Scans ignored as repeats of a journaled (sensor_id, stamp).
+    pub scans_duplicate: i64,
+    /// Scans older than one already processed for their sensor, not processed.
+    pub scans_late: i64,
+}
+
+impl From<SessionRow> for Session {
+    fn from(r: SessionRow) -> Self {
+        Session {
+            id: r.id,
+            room_id: r.room_id,
+            state: r.state,
+            opened_at: r.opened_at,
+            closed_at: r.closed_at,
+            scans_accepted: r.scans_accepted,
+            scans_processed: r.scans_processed,
+            scans_duplicate: r.scans_duplicate,
+            scans_late: r.scans_late,
+        }
+    }
+}
+
+/// A room's sessions, newest first.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct SessionList {
+    pub sessions: Vec<Session>,
+}
+
+/// Options for a new session (none yet; the room's settings apply).
+#[derive(Debug, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SessionCreate {}
+
+pub fn new_session_id() -> String {
+    random_hex(10)
+        .map(|h| format!("ses_{h}"))
+        .unwrap_or_else(|_| format!("ses_{:x}", std::process::id()))
+}
+
+/// The session, or 404.
+pub async fn session_or_404(state: &AppState, session_id: &str) -> ApiResult<SessionRow> {
+    state
+        .store
+        .get_session(session_id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("no session `{session_id}`")))
+}
+
+#[utoipa::path(post, path = "/api/v1/rooms/{room_id}/sessions", tag = "sessions", security(("bearer" = [])),
+    params(("room_id" = String, Path)), request_body(content = SessionCreate, description = "`{}`"),
+    responses((status = 201, body = Session, description = "Opened; the room's previous open session was closed"),
+        (status = 400, body = Problem), (status = 401, body = Problem), (status = 403, body = Problem),
+        (status = 404, body = Problem), (status = 415, body = Problem), (status = 422, body = Problem)))]
+async fn open_session(
+    State(state): State<AppState>,
+    principal: Principal,
+    Path(room_id): Path<String>,
+    headers: HeaderMap,
+    raw: Result<Bytes, BytesRejection>,
+) -> ApiResult<(StatusCode, Json<Session>)> {
+    principal.require_ingest(&room_id)?;
+    room_or_404(&state, &room_id).await?;
+    let raw = body::bytes(raw, state.config.max_body_bytes)?;
+    // An empty body is taken as `{}`; gateways often post nothing.
+    if !raw.is_empty() {
+        let _: SessionCreate = body::json(&headers, &raw)?;
+    }
+    let settings = serde_json::to_string(&room_settings(&state, &room_id).await?)
+        .map_err(|e| ApiError::Internal(e.to_string()))?;
+    let row = state
+        .sessions
+        .open(&room_id, new_session_id(), &settings)
+        .await?;
+    Ok((StatusCode::CREATED, Json(row.into())))
+}
+
+#[utoipa::path(get, path = "/api/v1/rooms/{room_id}/sessions", tag = "sessions", security(("bearer" = [])),
+    params(("room_id" = String, Path)),
+    responses((status = 200, body = SessionList), (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem)))]
+async fn list_sessions(
+    State(state): State<AppState>,
+    principal: Principal,
+    Path(room_id): Path<String>,
+) -> ApiResult<Json<SessionList>> {
+    principal.require_read(&room_id)?;
+    room_or_404(&state, &room_id).await?;
+    let sessions = state.store.list_sessions(&room_id).await?;
+    Ok(Json(SessionList {
+        sessions: sessions.into_iter().map(Session::from).collect(),
+    }))
+}
+
+#[utoipa::path(get, path = "/api/v1/sessions/{session_id}", tag = "sessions", security(("bearer" = [])),
+    params(("session_id" = String, Path)),
+    responses((status = 200, body = Session), (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem)))]
+async fn get_session(
+    State(state): State<AppState>,
+    principal: Principal,
+    Path(session_id): Path<String>,
+) -> ApiResult<Json<Session>> {
+    let row = session_or_404(&state, &session_id).await?;
+    principal.require_read(&row.room_id)?;
+    Ok(Json(row.into()))
+}
+
+#[utoipa::path(post, path = "/api/v1/sessions/{session_id}/close", tag = "sessions", security(("bearer" = [])),
+    params(("session_id" = String, Path)),
+    responses((status = 200, body = Session, description = "Closed, once every accepted scan is processed and every result stored"),
+        (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem)))]
+async fn close_session(
+    State(state): State<AppState>,
+    principal: Principal,
+    Path(session_id): Path<String>,
+) -> ApiResult<Json<Session>> {
+    let row = session_or_404(&state, &session_id).await?;
+    principal.require_ingest(&row.room_id)?;
+    state.sessions.close(&session_id, &row.room_id).await?;
+    Ok(Json(session_or_404(&state, &session_id).await?.into()))
+}

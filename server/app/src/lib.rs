@@ -1,0 +1,72 @@
+//! # lidarspace: the service
+//!
+//! Sensor gateways upload laser scans over REST; lidarspace turns them into the
+//! positions and tracks of the people in each room and a line map of the room.
+//!
+//! ## How a scan travels
+//! 1. [`api::scans`] checks the batch against the session's sensors (beam
+//!    count, finite stamp and ranges) and answers problem+json with JSON
+//!    pointers when something is wrong.
+//! 2. [`session::writer`], the single journal writer, commits the scans of many
+//!    requests in one SQLite transaction (WAL, `synchronous=FULL`); only then
+//!    does the request get its 202. Repeated `(sensor_id, stamp)` are
+//!    duplicates; scans older than the newest processed one of their sensor are late.
+//! 3. [`session::worker`], one per open session, reads new journal rows, feeds
+//!    them in stamp order to the pure pipeline of `lidarspace-core`, and stores
+//!    the fused frames (track points) together with its journal position in one
+//!    transaction. After a crash it rebuilds the pipeline from the journal, so
+//!    every acknowledged scan is processed exactly once.
+//! 4. Readers get results from [`store`] (people, tracks) and from the live stream.
+//!
+//! ## Modules
+//! - [`api`]: one router per resource, auth, problem+json errors, the OpenAPI document.
+//! - [`session`]: the writer, the workers and the registry of open sessions.
+//! - [`store`]: every SQL query, behind one small interface.
+//! - [`metrics`]: the Prometheus registry of one server.
+//! - [`config`]: limits and settings of `lidarspace serve`.
+
+pub mod api;
+pub mod config;
+pub mod metrics;
+pub mod session;
+pub mod store;
+
+use std::future::Future;
+use std::time::Duration;
+
+use api::{App, AppState};
+use config::Config;
+use metrics::Metrics;
+use session::Sessions;
+use store::Store;
+
+/// Opens the database, resumes open sessions and builds the application.
+pub async fn build(config: Config) -> anyhow::Result<(axum::Router, AppState)> {
+    let store = Store::open(&config.database_url).await?;
+    let metrics = Metrics::new();
+    let sessions = Sessions::start(store.clone(), metrics.clone()).await?;
+    let admin_hash = api::auth::hash_token(&config.admin_token);
+    let state = AppState::new(App {
+        store,
+        config,
+        sessions,
+        metrics,
+        admin_hash,
+    });
+    Ok((api::router(state.clone()), state))
+}
+
+/// Serves on a bound listener until `shutdown` resolves, then drains every session.
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    config: Config,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    let (router, state) = build(config).await?;
+    tracing::info!(addr = %listener.local_addr()?, "lidarspace listening");
+    axum::serve(listener, router)
+        .with_graceful_shutdown(shutdown)
+        .await?;
+    state.sessions.drain(Duration::from_secs(30)).await;
+    Ok(())
+}

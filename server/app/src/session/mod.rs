@@ -1,0 +1,454 @@
+//! Sessions at run time: the journal writer and one worker per open session.
+//!
+//! Data flows one way: an ingest request is validated, handed to the single
+//! [`writer`] that group-commits many requests in one SQLite transaction
+//! (that commit is what a 202 promises), then the session's [`worker`] reads
+//! the new journal rows, runs them through the pipeline and stores the results
+//! with its journal position in one transaction. After a restart each open
+//! session's worker rebuilds its pipeline from the journal and carries on.
+
+pub mod worker;
+pub mod writer;
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::{Arc, Mutex};
+
+use lidarspace_core::pipeline::Frame;
+use tokio::sync::{Notify, broadcast, mpsc, oneshot, watch};
+
+use crate::metrics::Metrics;
+use crate::store::{JournalScan, SensorRow, SessionRow, Store, StoreError, StoreResult};
+
+/// What a live client is sent (issue "Live stream").
+#[derive(Clone, Debug)]
+pub enum LiveEvent {
+    Frame(Frame),
+    Points {
+        stamp: f64,
+        sensor_id: String,
+        foreground: Vec<f32>,
+        all: Vec<f32>,
+    },
+    Session {
+        session_id: String,
+        state: &'static str,
+    },
+}
+
+const OPEN: u8 = 0;
+const CLOSING: u8 = 1;
+const CLOSED: u8 = 2;
+
+/// A sensor as a session knows it: its index in the pipeline and its beam count.
+#[derive(Clone, Debug)]
+pub struct SensorSlot {
+    pub index: usize,
+    pub beam_count: usize,
+    pub row: SensorRow,
+}
+
+/// One open session's shared state.
+pub struct SessionHandle {
+    pub id: String,
+    pub room_id: String,
+    /// The room's sensors when the session opened, by id.
+    pub sensors: HashMap<String, SensorSlot>,
+    /// Open, closing or closed.
+    state: AtomicU8,
+    /// Newest processed stamp per sensor id: a scan older than this is late.
+    pub newest_processed: Mutex<HashMap<String, f64>>,
+    /// Wakes the worker when new journal rows are committed or the session closes.
+    pub wake: Notify,
+    /// Becomes true once the worker has drained and stored everything after close.
+    pub closed: watch::Sender<bool>,
+    /// Sensor poses changed since the worker last looked (sensor index, x, y, theta).
+    pub pose_updates: Mutex<Vec<(usize, (f64, f64, f64))>>,
+    /// Frames and other live events, newest kept; slow receivers skip ahead.
+    pub live: broadcast::Sender<Arc<LiveEvent>>,
+}
+
+impl SessionHandle {
+    pub fn is_open(&self) -> bool {
+        self.state.load(Ordering::Acquire) == OPEN
+    }
+    pub fn is_closing(&self) -> bool {
+        self.state.load(Ordering::Acquire) != OPEN
+    }
+    fn set_state(&self, state: u8) {
+        self.state.store(state, Ordering::Release);
+    }
+    pub fn newest_processed(&self, sensor_id: &str) -> Option<f64> {
+        self.newest_processed.lock().ok()?.get(sensor_id).copied()
+    }
+}
+
+/// Per-request counts of an ingest.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct IngestCounts {
+    pub accepted: usize,
+    pub duplicates: usize,
+    pub late: usize,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum IngestError {
+    #[error("the session is closed")]
+    Closed,
+    #[error("the journal writer is overloaded")]
+    Overloaded,
+    /// The database cannot take writes now (disk full, locked); retry later.
+    #[error("the database is unavailable: {0}")]
+    Unavailable(String),
+    #[error("the journal write failed: {0}")]
+    Failed(String),
+}
+
+impl IngestError {
+    pub fn from_store(e: &StoreError) -> IngestError {
+        if e.is_unavailable() {
+            IngestError::Unavailable(e.to_string())
+        } else {
+            IngestError::Failed(e.to_string())
+        }
+    }
+}
+
+/// The registry of open sessions of one server.
+#[derive(Clone)]
+pub struct Sessions {
+    inner: Arc<Inner>,
+}
+
+struct Inner {
+    store: Store,
+    metrics: Metrics,
+    writer: mpsc::Sender<writer::WriteJob>,
+    active: Mutex<HashMap<String, Arc<SessionHandle>>>,
+    /// Serialises opening and closing per room, so a room never has two open sessions.
+    room_locks: Mutex<HashMap<String, Arc<tokio::sync::Mutex<()>>>>,
+    /// Follows each room's open session, for room-level live streams.
+    room_sessions: Mutex<HashMap<String, watch::Sender<Option<Arc<SessionHandle>>>>>,
+    workers: Mutex<Vec<tokio::task::JoinHandle<()>>>,
+}
+
+impl Sessions {
+    /// Starts the writer and a worker for every session left open by a previous run.
+    pub async fn start(store: Store, metrics: Metrics) -> StoreResult<Sessions> {
+        let (tx, rx) = mpsc::channel(1024);
+        tokio::spawn(writer::run(store.clone(), metrics.clone(), rx));
+        let sessions = Sessions {
+            inner: Arc::new(Inner {
+                store: store.clone(),
+                metrics,
+                writer: tx,
+                active: Mutex::new(HashMap::new()),
+                room_locks: Mutex::new(HashMap::new()),
+                room_sessions: Mutex::new(HashMap::new()),
+                workers: Mutex::new(Vec::new()),
+            }),
+        };
+        for row in store.open_sessions().await? {
+            tracing::info!(session = %row.id, processed_seq = row.processed_seq, "resuming open session");
+            sessions.activate(row).await?;
+        }
+        Ok(sessions)
+    }
+
+    pub fn store(&self) -> &Store {
+        &self.inner.store
+    }
+
+    fn room_lock(&self, room_id: &str) -> Arc<tokio::sync::Mutex<()>> {
+        let mut locks = self
+            .inner
+            .room_locks
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        locks.entry(room_id.to_string()).or_default().clone()
+    }
+
+    /// The handle of an open session, if it is open on this server.
+    pub fn handle(&self, session_id: &str) -> Option<Arc<SessionHandle>> {
+        self.inner
+            .active
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(session_id)
+            .cloned()
+    }
+
+    /// Follows a room's open session (None while the room has none).
+    pub fn watch_room(&self, room_id: &str) -> watch::Receiver<Option<Arc<SessionHandle>>> {
+        let mut rooms = self
+            .inner
+            .room_sessions
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        rooms
+            .entry(room_id.to_string())
+            .or_insert_with(|| watch::channel(None).0)
+            .subscribe()
+    }
+
+    fn publish_room(&self, room_id: &str, handle: Option<Arc<SessionHandle>>) {
+        let mut rooms = self
+            .inner
+            .room_sessions
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        let sender = rooms
+            .entry(room_id.to_string())
+            .or_insert_with(|| watch::channel(None).0);
+        sender.send_replace(handle);
+    }
+
+    /// Builds the handle of an open session and starts its worker.
+    async fn activate(&self, row: SessionRow) -> StoreResult<Arc<SessionHandle>> {
+        let sensor_rows = self.inner.store.list_sensors(&row.room_id).await?;
+        let mut sensors = HashMap::new();
+        for (index, sensor) in sensor_rows.into_iter().enumerate() {
+            let beam_count = crate::api::rooms::sensor_model(&sensor)
+                .map(|m| m.beam_count)
+                .unwrap_or(0);
+            sensors.insert(
+                sensor.sensor_id.clone(),
+                SensorSlot {
+                    index,
+                    beam_count,
+                    row: sensor,
+                },
+            );
+        }
+        let handle = Arc::new(SessionHandle {
+            id: row.id.clone(),
+            room_id: row.room_id.clone(),
+            sensors,
+            state: AtomicU8::new(OPEN),
+            newest_processed: Mutex::new(HashMap::new()),
+            wake: Notify::new(),
+            closed: watch::channel(false).0,
+            pose_updates: Mutex::new(Vec::new()),
+            live: broadcast::channel(64).0,
+        });
+        self.inner
+            .active
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(row.id.clone(), handle.clone());
+        let task = tokio::spawn(worker::run(self.clone(), handle.clone(), row));
+        self.inner
+            .workers
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(task);
+        self.publish_room(&handle.room_id, Some(handle.clone()));
+        Ok(handle)
+    }
+
+    /// Opens a new session in a room, closing the room's open one first.
+    pub async fn open(
+        &self,
+        room_id: &str,
+        session_id: String,
+        settings_json: &str,
+    ) -> StoreResult<SessionRow> {
+        let lock = self.room_lock(room_id);
+        let _guard = lock.lock().await;
+        if let Some(previous) = self.inner.store.open_session_of(room_id).await? {
+            self.close_locked(&previous.id).await?;
+        }
+        let row = self
+            .inner
+            .store
+            .create_session(&session_id, room_id, settings_json)
+            .await?;
+        let handle = self.activate(row.clone()).await?;
+        let _ = handle.live.send(Arc::new(LiveEvent::Session {
+            session_id: row.id.clone(),
+            state: "open",
+        }));
+        Ok(row)
+    }
+
+    /// The room's open session, opening one when there is none.
+    pub async fn open_or_create(
+        &self,
+        room_id: &str,
+        new_id: impl FnOnce() -> String,
+        settings_json: &str,
+    ) -> StoreResult<Arc<SessionHandle>> {
+        if let Some(handle) = self.open_handle_of(room_id) {
+            return Ok(handle);
+        }
+        let lock = self.room_lock(room_id);
+        let _guard = lock.lock().await;
+        if let Some(handle) = self.open_handle_of(room_id) {
+            return Ok(handle);
+        }
+        let row = self
+            .inner
+            .store
+            .create_session(&new_id(), room_id, settings_json)
+            .await?;
+        self.activate(row).await
+    }
+
+    fn open_handle_of(&self, room_id: &str) -> Option<Arc<SessionHandle>> {
+        let active = self.inner.active.lock().unwrap_or_else(|e| e.into_inner());
+        active
+            .values()
+            .find(|h| h.room_id == room_id && h.is_open())
+            .cloned()
+    }
+
+    /// Closes a session: refuses new scans, waits until every accepted scan is
+    /// processed and stored, then marks it closed. Closing a closed session is a no-op.
+    pub async fn close(&self, session_id: &str, room_id: &str) -> StoreResult<()> {
+        let lock = self.room_lock(room_id);
+        let _guard = lock.lock().await;
+        self.close_locked(session_id).await
+    }
+
+    async fn close_locked(&self, session_id: &str) -> StoreResult<()> {
+        let Some(handle) = self.handle(session_id) else {
+            // Not active here: closed already (or open in a database no worker serves).
+            if let Some(row) = self.inner.store.get_session(session_id).await?
+                && row.state == "open"
+            {
+                self.inner.store.mark_session_closed(session_id).await?;
+            }
+            return Ok(());
+        };
+        handle.set_state(CLOSING);
+        // Everything queued before this barrier is committed when it answers.
+        self.barrier().await;
+        handle.wake.notify_one();
+        let mut closed = handle.closed.subscribe();
+        while !*closed.borrow_and_update() {
+            if closed.changed().await.is_err() {
+                break;
+            }
+        }
+        Ok(())
+    }
+
+    /// Called by the worker once it has stored everything of a closing session.
+    pub(crate) async fn finished(&self, handle: &SessionHandle) -> StoreResult<()> {
+        self.inner.store.mark_session_closed(&handle.id).await?;
+        handle.set_state(CLOSED);
+        self.inner
+            .active
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .remove(&handle.id);
+        let _ = handle.live.send(Arc::new(LiveEvent::Session {
+            session_id: handle.id.clone(),
+            state: "closed",
+        }));
+        self.publish_room(&handle.room_id, None);
+        handle.closed.send_replace(true);
+        Ok(())
+    }
+
+    /// Waits until every write queued before now is committed.
+    async fn barrier(&self) {
+        let (tx, rx) = oneshot::channel();
+        if self
+            .inner
+            .writer
+            .send(writer::WriteJob::Barrier(tx))
+            .await
+            .is_ok()
+        {
+            let _ = rx.await;
+        }
+    }
+
+    /// Journals scans of an open session; answers once they are durable.
+    pub async fn ingest(
+        &self,
+        handle: Arc<SessionHandle>,
+        scans: Vec<JournalScan>,
+    ) -> Result<IngestCounts, IngestError> {
+        if !handle.is_open() {
+            return Err(IngestError::Closed);
+        }
+        let (reply, answer) = oneshot::channel();
+        let job = writer::WriteJob::Scans {
+            session: handle,
+            scans,
+            reply,
+        };
+        match self.inner.writer.try_send(job) {
+            Ok(()) => {}
+            Err(mpsc::error::TrySendError::Full(_)) => return Err(IngestError::Overloaded),
+            Err(mpsc::error::TrySendError::Closed(_)) => return Err(IngestError::Overloaded),
+        }
+        match answer.await {
+            Ok(result) => result,
+            Err(_) => Err(IngestError::Overloaded),
+        }
+    }
+
+    /// A sensor's pose changed: the room's open session uses it from its next scan.
+    pub async fn sensor_pose_changed(&self, room_id: &str, sensor: &SensorRow) {
+        if let Some(handle) = self.open_handle_of(room_id)
+            && let Some(slot) = handle.sensors.get(&sensor.sensor_id)
+        {
+            if let Ok(mut updates) = handle.pose_updates.lock() {
+                updates.push((
+                    slot.index,
+                    (sensor.pose_x, sensor.pose_y, sensor.pose_theta),
+                ));
+            }
+            handle.wake.notify_one();
+        }
+    }
+
+    pub fn metrics(&self) -> &Metrics {
+        &self.inner.metrics
+    }
+
+    /// Number of sessions with a running worker.
+    pub fn active_count(&self) -> usize {
+        self.inner
+            .active
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .len()
+    }
+
+    /// Stops accepting scans and waits (up to `deadline`) until every worker has drained its journal.
+    pub async fn drain(&self, deadline: std::time::Duration) {
+        let handles: Vec<_> = self
+            .inner
+            .active
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .values()
+            .cloned()
+            .collect();
+        self.barrier().await;
+        let wait = async {
+            for handle in handles {
+                while let Ok(Some(row)) = self.inner.store.get_session(&handle.id).await {
+                    if self.journal_drained(&row).await {
+                        break;
+                    }
+                    handle.wake.notify_one();
+                    tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+                }
+            }
+        };
+        if tokio::time::timeout(deadline, wait).await.is_err() {
+            tracing::warn!(
+                "shutdown: sessions not drained before the deadline; they resume from the journal at the next start"
+            );
+        }
+    }
+
+    async fn journal_drained(&self, row: &SessionRow) -> bool {
+        matches!(self.inner.store.journal_after(&row.id, row.processed_seq, 1).await, Ok(rows) if rows.is_empty())
+    }
+}

@@ -1,0 +1,839 @@
+//! Every database query of the service, behind one small interface.
+//!
+//! Handlers and workers call [`Store`] methods and never write SQL, so a
+//! PostgreSQL backend can take this module's place without touching them.
+//! Rooms share no rows, so they could be spread over several servers.
+
+use std::str::FromStr;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+// Dynamic SQL here is only ever built from constant fragments, never from input.
+use sqlx::{AssertSqlSafe, Row, SqlitePool};
+
+use lidarspace_core::pipeline::Frame;
+
+pub type StoreResult<T> = Result<T, StoreError>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("database: {0}")]
+    Database(#[from] sqlx::Error),
+    #[error("migration: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    #[error("stored data is corrupt: {0}")]
+    Corrupt(String),
+}
+
+impl StoreError {
+    /// Whether the failure is the disk or the database being unavailable
+    /// (full, locked, read-only), which clients should retry later.
+    pub fn is_unavailable(&self) -> bool {
+        match self {
+            StoreError::Database(sqlx::Error::Database(e)) => {
+                let msg = e.message().to_ascii_lowercase();
+                msg.contains("full")
+                    || msg.contains("locked")
+                    || msg.contains("busy")
+                    || msg.contains("readonly")
+                    || msg.contains("disk i/o")
+            }
+            StoreError::Database(sqlx::Error::PoolTimedOut | sqlx::Error::Io(_)) => true,
+            _ => false,
+        }
+    }
+}
+
+/// A room as stored.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RoomRow {
+    pub id: String,
+    pub name: String,
+    pub width_m: f64,
+    pub depth_m: f64,
+    pub created_at: String,
+}
+
+/// A sensor as stored: the API's Sensor fields with the pose flattened.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SensorRow {
+    pub sensor_id: String,
+    pub model: Option<String>,
+    pub angle_min: f64,
+    pub angle_max: f64,
+    pub angle_increment: f64,
+    pub time_increment: Option<f64>,
+    pub scan_time: Option<f64>,
+    pub range_min: f64,
+    pub range_max: f64,
+    pub pose_x: f64,
+    pub pose_y: f64,
+    pub pose_theta: f64,
+}
+
+/// A session as stored.
+#[derive(Clone, Debug)]
+pub struct SessionRow {
+    pub id: String,
+    pub room_id: String,
+    pub state: String,
+    pub opened_at: String,
+    pub closed_at: Option<String>,
+    /// Pipeline settings JSON copied from the room when the session opened.
+    pub settings: String,
+    pub scans_accepted: i64,
+    pub scans_processed: i64,
+    pub scans_duplicate: i64,
+    pub scans_late: i64,
+    pub processed_seq: i64,
+    pub last_frame: Option<String>,
+}
+
+/// One scan to append to a session's journal.
+#[derive(Clone, Debug)]
+pub struct JournalScan {
+    pub sensor_id: String,
+    pub stamp: f64,
+    /// Little-endian f32 per beam.
+    pub ranges: Vec<u8>,
+    pub intensities: Option<Vec<u8>>,
+    pub pose: Option<(f64, f64, f64)>,
+}
+
+/// The scans of one ingest request, for [`Store::append_scans`].
+pub struct AppendRequest<'a> {
+    pub session_id: &'a str,
+    pub scans: &'a [JournalScan],
+    /// Scans of the request turned away as late (not journaled).
+    pub late: i64,
+    /// Scans of the request below the late line that were already in the journal.
+    pub late_duplicates: i64,
+}
+
+/// One journal row read back for processing.
+#[derive(Clone, Debug)]
+pub struct JournalRow {
+    pub seq: i64,
+    pub sensor_id: String,
+    pub stamp: f64,
+    pub ranges: Vec<u8>,
+    pub pose: Option<(f64, f64, f64)>,
+}
+
+/// What a worker stores after processing journal rows up to `processed_seq`.
+pub struct ResultsCommit<'a> {
+    pub session_id: &'a str,
+    pub processed_seq: i64,
+    pub processed: i64,
+    /// Journal rows found late (older than their sensor's newest processed scan).
+    pub late_seqs: &'a [i64],
+    pub frames: &'a [Frame],
+}
+
+/// A token as stored (never the secret).
+#[derive(Clone, Debug)]
+pub struct TokenRow {
+    pub id: String,
+    pub scope: String,
+    pub room_id: String,
+    pub name: String,
+    pub created_at: String,
+    pub revoked_at: Option<String>,
+}
+
+/// One stored track point, with the session it belongs to.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrackPointRow {
+    pub session_id: String,
+    pub track_id: i64,
+    pub t: f64,
+    pub x: f64,
+    pub y: f64,
+}
+
+/// Position in the (t, session_id, track_id) order of track points; exclusive.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrackCursor {
+    pub t: f64,
+    pub session_id: String,
+    pub track_id: i64,
+}
+
+/// Which track points to read.
+pub struct TrackQuery<'a> {
+    pub from: Option<f64>,
+    pub to: Option<f64>,
+    pub after: Option<&'a TrackCursor>,
+    pub limit: i64,
+}
+
+/// The track summary kept per session.
+#[derive(Clone, Debug)]
+pub struct TrackRow {
+    pub track_id: i64,
+    pub first_seen: f64,
+    pub last_seen: f64,
+}
+
+pub fn now_rfc3339() -> String {
+    humantime::format_rfc3339_millis(std::time::SystemTime::now()).to_string()
+}
+
+/// The SQLite database of one server.
+#[derive(Clone)]
+pub struct Store {
+    pool: SqlitePool,
+}
+
+impl Store {
+    /// Opens (creating when missing) and migrates the database at `url`.
+    pub async fn open(url: &str) -> StoreResult<Store> {
+        let options = SqliteConnectOptions::from_str(url)?
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            // FULL: a committed transaction survives power loss, which a 202 promises.
+            .synchronous(SqliteSynchronous::Full)
+            .busy_timeout(Duration::from_secs(5))
+            .foreign_keys(true);
+        let pool = SqlitePoolOptions::new()
+            .max_connections(8)
+            .acquire_timeout(Duration::from_secs(10))
+            .connect_with(options)
+            .await?;
+        sqlx::migrate!("../../migrations").run(&pool).await?;
+        Ok(Store { pool })
+    }
+
+    pub async fn ping(&self) -> StoreResult<()> {
+        sqlx::query("SELECT 1").execute(&self.pool).await?;
+        Ok(())
+    }
+
+    pub async fn integrity_check(&self) -> StoreResult<String> {
+        let row = sqlx::query("PRAGMA integrity_check")
+            .fetch_one(&self.pool)
+            .await?;
+        Ok(row.try_get::<String, _>(0)?)
+    }
+
+    // ---- rooms ----
+
+    pub async fn create_room(&self, room: &RoomRow, settings_json: &str) -> StoreResult<()> {
+        sqlx::query("INSERT INTO rooms (id, name, width_m, depth_m, created_at, settings) VALUES (?, ?, ?, ?, ?, ?)")
+            .bind(&room.id)
+            .bind(&room.name)
+            .bind(room.width_m)
+            .bind(room.depth_m)
+            .bind(&room.created_at)
+            .bind(settings_json)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    pub async fn list_rooms(&self) -> StoreResult<Vec<RoomRow>> {
+        let rows = sqlx::query(
+            "SELECT id, name, width_m, depth_m, created_at FROM rooms ORDER BY created_at, id",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(room_from_row).collect()
+    }
+
+    pub async fn get_room(&self, room_id: &str) -> StoreResult<Option<RoomRow>> {
+        let row =
+            sqlx::query("SELECT id, name, width_m, depth_m, created_at FROM rooms WHERE id = ?")
+                .bind(room_id)
+                .fetch_optional(&self.pool)
+                .await?;
+        row.as_ref().map(room_from_row).transpose()
+    }
+
+    pub async fn room_settings(&self, room_id: &str) -> StoreResult<Option<String>> {
+        let row = sqlx::query("SELECT settings FROM rooms WHERE id = ?")
+            .bind(room_id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(row.map(|r| r.try_get::<String, _>(0)).transpose()?)
+    }
+
+    pub async fn set_room_settings(&self, room_id: &str, settings_json: &str) -> StoreResult<bool> {
+        let done = sqlx::query("UPDATE rooms SET settings = ? WHERE id = ?")
+            .bind(settings_json)
+            .bind(room_id)
+            .execute(&self.pool)
+            .await?;
+        Ok(done.rows_affected() > 0)
+    }
+
+    // ---- sensors ----
+
+    /// Creates or replaces a sensor; returns true when it was created. The pose joins the history.
+    pub async fn upsert_sensor(&self, room_id: &str, sensor: &SensorRow) -> StoreResult<bool> {
+        let mut tx = self.pool.begin().await?;
+        let existed = sqlx::query("SELECT 1 FROM sensors WHERE room_id = ? AND sensor_id = ?")
+            .bind(room_id)
+            .bind(&sensor.sensor_id)
+            .fetch_optional(&mut *tx)
+            .await?
+            .is_some();
+        let now = now_rfc3339();
+        sqlx::query(
+            "INSERT INTO sensors (room_id, sensor_id, model, angle_min, angle_max, angle_increment, time_increment, \
+             scan_time, range_min, range_max, pose_x, pose_y, pose_theta, updated_at) \
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) \
+             ON CONFLICT (room_id, sensor_id) DO UPDATE SET model = excluded.model, angle_min = excluded.angle_min, \
+             angle_max = excluded.angle_max, angle_increment = excluded.angle_increment, \
+             time_increment = excluded.time_increment, scan_time = excluded.scan_time, range_min = excluded.range_min, \
+             range_max = excluded.range_max, pose_x = excluded.pose_x, pose_y = excluded.pose_y, \
+             pose_theta = excluded.pose_theta, updated_at = excluded.updated_at",
+        )
+        .bind(room_id)
+        .bind(&sensor.sensor_id)
+        .bind(&sensor.model)
+        .bind(sensor.angle_min)
+        .bind(sensor.angle_max)
+        .bind(sensor.angle_increment)
+        .bind(sensor.time_increment)
+        .bind(sensor.scan_time)
+        .bind(sensor.range_min)
+        .bind(sensor.range_max)
+        .bind(sensor.pose_x)
+        .bind(sensor.pose_y)
+        .bind(sensor.pose_theta)
+        .bind(&now)
+        .execute(&mut *tx)
+        .await?;
+        insert_pose_history(
+            &mut tx,
+            room_id,
+            &sensor.sensor_id,
+            (sensor.pose_x, sensor.pose_y, sensor.pose_theta),
+            "put",
+            &now,
+        )
+        .await?;
+        tx.commit().await?;
+        Ok(!existed)
+    }
+
+    pub async fn list_sensors(&self, room_id: &str) -> StoreResult<Vec<SensorRow>> {
+        let rows = sqlx::query(
+            "SELECT sensor_id, model, angle_min, angle_max, angle_increment, time_increment, scan_time, range_min, \
+             range_max, pose_x, pose_y, pose_theta FROM sensors WHERE room_id = ? ORDER BY sensor_id",
+        )
+        .bind(room_id)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(SensorRow {
+                    sensor_id: r.try_get(0)?,
+                    model: r.try_get(1)?,
+                    angle_min: r.try_get(2)?,
+                    angle_max: r.try_get(3)?,
+                    angle_increment: r.try_get(4)?,
+                    time_increment: r.try_get(5)?,
+                    scan_time: r.try_get(6)?,
+                    range_min: r.try_get(7)?,
+                    range_max: r.try_get(8)?,
+                    pose_x: r.try_get(9)?,
+                    pose_y: r.try_get(10)?,
+                    pose_theta: r.try_get(11)?,
+                })
+            })
+            .collect()
+    }
+
+    /// Replaces sensor poses (a calibration's result) in one transaction, keeping the old ones in history.
+    pub async fn set_sensor_poses(
+        &self,
+        room_id: &str,
+        poses: &[(String, (f64, f64, f64))],
+        source: &str,
+    ) -> StoreResult<()> {
+        let mut tx = self.pool.begin().await?;
+        let now = now_rfc3339();
+        for (sensor_id, (x, y, theta)) in poses {
+            sqlx::query("UPDATE sensors SET pose_x = ?, pose_y = ?, pose_theta = ?, updated_at = ? WHERE room_id = ? AND sensor_id = ?")
+                .bind(x)
+                .bind(y)
+                .bind(theta)
+                .bind(&now)
+                .bind(room_id)
+                .bind(sensor_id)
+                .execute(&mut *tx)
+                .await?;
+            insert_pose_history(&mut tx, room_id, sensor_id, (*x, *y, *theta), source, &now)
+                .await?;
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+
+    // ---- sessions ----
+
+    /// Opens a new session in a room. Fails on the unique index if one is already open.
+    pub async fn create_session(
+        &self,
+        id: &str,
+        room_id: &str,
+        settings_json: &str,
+    ) -> StoreResult<SessionRow> {
+        let opened_at = now_rfc3339();
+        sqlx::query(
+            "INSERT INTO sessions (id, room_id, seq, state, opened_at, settings) \
+             VALUES (?, ?, (SELECT COALESCE(MAX(seq), 0) + 1 FROM sessions), 'open', ?, ?)",
+        )
+        .bind(id)
+        .bind(room_id)
+        .bind(&opened_at)
+        .bind(settings_json)
+        .execute(&self.pool)
+        .await?;
+        self.get_session(id)
+            .await?
+            .ok_or_else(|| StoreError::Corrupt(format!("session {id} vanished")))
+    }
+
+    pub async fn get_session(&self, session_id: &str) -> StoreResult<Option<SessionRow>> {
+        let row = sqlx::query(AssertSqlSafe(format!("{SESSION_SELECT} WHERE id = ?")))
+            .bind(session_id)
+            .fetch_optional(&self.pool)
+            .await?;
+        row.as_ref().map(session_from_row).transpose()
+    }
+
+    pub async fn list_sessions(&self, room_id: &str) -> StoreResult<Vec<SessionRow>> {
+        let rows = sqlx::query(AssertSqlSafe(format!(
+            "{SESSION_SELECT} WHERE room_id = ? ORDER BY seq DESC"
+        )))
+        .bind(room_id)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(session_from_row).collect()
+    }
+
+    pub async fn open_session_of(&self, room_id: &str) -> StoreResult<Option<SessionRow>> {
+        let row = sqlx::query(AssertSqlSafe(format!(
+            "{SESSION_SELECT} WHERE room_id = ? AND state = 'open'"
+        )))
+        .bind(room_id)
+        .fetch_optional(&self.pool)
+        .await?;
+        row.as_ref().map(session_from_row).transpose()
+    }
+
+    pub async fn open_sessions(&self) -> StoreResult<Vec<SessionRow>> {
+        let rows = sqlx::query(AssertSqlSafe(format!(
+            "{SESSION_SELECT} WHERE state = 'open' ORDER BY seq"
+        )))
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(session_from_row).collect()
+    }
+
+    pub async fn mark_session_closed(&self, session_id: &str) -> StoreResult<()> {
+        sqlx::query("UPDATE sessions SET state = 'closed', closed_at = ? WHERE id = ?")
+            .bind(now_rfc3339())
+            .bind(session_id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    // ---- journal ----
+
+    /// Appends scans of several requests in one transaction (the group commit).
+    /// Returns, per request and per scan, whether the scan was new (false = duplicate).
+    pub async fn append_scans(
+        &self,
+        requests: &[AppendRequest<'_>],
+    ) -> StoreResult<Vec<Vec<bool>>> {
+        let mut tx = self.pool.begin().await?;
+        let mut outcome = Vec::with_capacity(requests.len());
+        for AppendRequest {
+            session_id,
+            scans,
+            late,
+            late_duplicates,
+        } in requests
+        {
+            let mut inserted = Vec::with_capacity(scans.len());
+            let mut accepted = 0i64;
+            for scan in scans.iter() {
+                let (px, py, pt) = match scan.pose {
+                    Some((x, y, t)) => (Some(x), Some(y), Some(t)),
+                    None => (None, None, None),
+                };
+                let done = sqlx::query(
+                    "INSERT INTO scans (session_id, sensor_id, stamp, ranges, intensities, pose_x, pose_y, pose_theta) \
+                     VALUES (?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT DO NOTHING",
+                )
+                .bind(session_id)
+                .bind(&scan.sensor_id)
+                .bind(scan.stamp)
+                .bind(&scan.ranges)
+                .bind(&scan.intensities)
+                .bind(px)
+                .bind(py)
+                .bind(pt)
+                .execute(&mut *tx)
+                .await?;
+                let new = done.rows_affected() > 0;
+                accepted += new as i64;
+                inserted.push(new);
+            }
+            let duplicates = scans.len() as i64 - accepted + late_duplicates;
+            sqlx::query(
+                "UPDATE sessions SET scans_accepted = scans_accepted + ?, scans_duplicate = scans_duplicate + ?, \
+                 scans_late = scans_late + ? WHERE id = ?",
+            )
+            .bind(accepted)
+            .bind(duplicates)
+            .bind(late)
+            .bind(session_id)
+                .execute(&mut *tx)
+                .await?;
+            outcome.push(inserted);
+        }
+        tx.commit().await?;
+        Ok(outcome)
+    }
+
+    /// Whether a scan with this key is already in the journal.
+    pub async fn scan_exists(
+        &self,
+        session_id: &str,
+        sensor_id: &str,
+        stamp: f64,
+    ) -> StoreResult<bool> {
+        let row =
+            sqlx::query("SELECT 1 FROM scans WHERE session_id = ? AND sensor_id = ? AND stamp = ?")
+                .bind(session_id)
+                .bind(sensor_id)
+                .bind(stamp)
+                .fetch_optional(&self.pool)
+                .await?;
+        Ok(row.is_some())
+    }
+
+    /// Journal rows appended after `after_seq`, in append order.
+    pub async fn journal_after(
+        &self,
+        session_id: &str,
+        after_seq: i64,
+        limit: i64,
+    ) -> StoreResult<Vec<JournalRow>> {
+        let rows = sqlx::query(
+            "SELECT seq, sensor_id, stamp, ranges, pose_x, pose_y, pose_theta FROM scans \
+             WHERE session_id = ? AND seq > ? ORDER BY seq LIMIT ?",
+        )
+        .bind(session_id)
+        .bind(after_seq)
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(journal_from_row).collect()
+    }
+
+    /// Already-processed, non-late journal rows in stamp order after `after` (stamp, seq),
+    /// for rebuilding a worker's pipeline after a restart.
+    pub async fn journal_processed_by_stamp(
+        &self,
+        session_id: &str,
+        up_to_seq: i64,
+        after: Option<(f64, i64)>,
+        limit: i64,
+    ) -> StoreResult<Vec<JournalRow>> {
+        let (stamp, seq) = after.unwrap_or((f64::NEG_INFINITY, i64::MIN));
+        let rows = sqlx::query(
+            "SELECT seq, sensor_id, stamp, ranges, pose_x, pose_y, pose_theta FROM scans \
+             WHERE session_id = ? AND seq <= ? AND late = 0 AND (stamp > ? OR (stamp = ? AND seq > ?)) \
+             ORDER BY stamp, seq LIMIT ?",
+        )
+        .bind(session_id)
+        .bind(up_to_seq)
+        .bind(stamp)
+        .bind(stamp)
+        .bind(seq)
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(journal_from_row).collect()
+    }
+
+    /// Stores a worker's results and advances the session's processed position, atomically.
+    pub async fn commit_results(&self, commit: &ResultsCommit<'_>) -> StoreResult<()> {
+        let mut tx = self.pool.begin().await?;
+        for seq in commit.late_seqs {
+            sqlx::query("UPDATE scans SET late = 1 WHERE seq = ?")
+                .bind(seq)
+                .execute(&mut *tx)
+                .await?;
+        }
+        for frame in commit.frames {
+            for person in &frame.people {
+                let track_id = person.track_id as i64;
+                sqlx::query(
+                    "INSERT INTO track_points (session_id, t, track_id, x, y, vx, vy) VALUES (?, ?, ?, ?, ?, ?, ?) \
+                     ON CONFLICT DO NOTHING",
+                )
+                .bind(commit.session_id)
+                .bind(frame.stamp)
+                .bind(track_id)
+                .bind(person.x)
+                .bind(person.y)
+                .bind(person.vx)
+                .bind(person.vy)
+                .execute(&mut *tx)
+                .await?;
+                sqlx::query(
+                    "INSERT INTO tracks (session_id, track_id, first_seen, last_seen) VALUES (?, ?, ?, ?) \
+                     ON CONFLICT (session_id, track_id) DO UPDATE SET \
+                     first_seen = MIN(first_seen, excluded.first_seen), last_seen = MAX(last_seen, excluded.last_seen)",
+                )
+                .bind(commit.session_id)
+                .bind(track_id)
+                .bind(frame.stamp)
+                .bind(frame.stamp)
+                .execute(&mut *tx)
+                .await?;
+            }
+        }
+        let last_frame = match commit.frames.last() {
+            Some(frame) => {
+                Some(serde_json::to_string(frame).map_err(|e| StoreError::Corrupt(e.to_string()))?)
+            }
+            None => None,
+        };
+        sqlx::query(
+            "UPDATE sessions SET processed_seq = MAX(processed_seq, ?), scans_processed = scans_processed + ?, \
+             scans_late = scans_late + ?, last_frame = COALESCE(?, last_frame) WHERE id = ?",
+        )
+        .bind(commit.processed_seq)
+        .bind(commit.processed)
+        .bind(commit.late_seqs.len() as i64)
+        .bind(last_frame)
+        .bind(commit.session_id)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    // ---- results ----
+
+    pub async fn session_track_summaries(&self, session_id: &str) -> StoreResult<Vec<TrackRow>> {
+        let rows = sqlx::query("SELECT track_id, first_seen, last_seen FROM tracks WHERE session_id = ? ORDER BY track_id")
+            .bind(session_id)
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(TrackRow {
+                    track_id: r.try_get(0)?,
+                    first_seen: r.try_get(1)?,
+                    last_seen: r.try_get(2)?,
+                })
+            })
+            .collect()
+    }
+
+    /// Track points of one session, or of every session of a room, in (t, session_id, track_id) order.
+    pub async fn track_points(
+        &self,
+        scope: TrackScope<'_>,
+        query: &TrackQuery<'_>,
+    ) -> StoreResult<Vec<TrackPointRow>> {
+        let (filter, key) = match scope {
+            TrackScope::Session(id) => ("p.session_id = ?", id),
+            TrackScope::Room(id) => (
+                "p.session_id IN (SELECT id FROM sessions WHERE room_id = ?)",
+                id,
+            ),
+        };
+        let (ct, cs, ctr) = match query.after {
+            Some(c) => (c.t, c.session_id.as_str(), c.track_id),
+            None => (f64::NEG_INFINITY, "", i64::MIN),
+        };
+        let sql = format!(
+            "SELECT p.session_id, p.track_id, p.t, p.x, p.y FROM track_points p WHERE {filter} \
+             AND p.t >= ? AND p.t <= ? AND (p.t, p.session_id, p.track_id) > (?, ?, ?) \
+             ORDER BY p.t, p.session_id, p.track_id LIMIT ?"
+        );
+        let rows = sqlx::query(AssertSqlSafe(sql))
+            .bind(key)
+            .bind(query.from.unwrap_or(f64::NEG_INFINITY))
+            .bind(query.to.unwrap_or(f64::INFINITY))
+            .bind(ct)
+            .bind(cs)
+            .bind(ctr)
+            .bind(query.limit)
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(TrackPointRow {
+                    session_id: r.try_get(0)?,
+                    track_id: r.try_get(1)?,
+                    t: r.try_get(2)?,
+                    x: r.try_get(3)?,
+                    y: r.try_get(4)?,
+                })
+            })
+            .collect()
+    }
+
+    // ---- tokens ----
+
+    pub async fn create_token(&self, token: &TokenRow, token_hash: &[u8]) -> StoreResult<()> {
+        sqlx::query("INSERT INTO tokens (id, scope, room_id, name, token_hash, created_at) VALUES (?, ?, ?, ?, ?, ?)")
+            .bind(&token.id)
+            .bind(&token.scope)
+            .bind(&token.room_id)
+            .bind(&token.name)
+            .bind(token_hash)
+            .bind(&token.created_at)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    pub async fn list_tokens(&self) -> StoreResult<Vec<TokenRow>> {
+        let rows = sqlx::query("SELECT id, scope, room_id, name, created_at, revoked_at FROM tokens ORDER BY created_at, id")
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter().map(token_from_row).collect()
+    }
+
+    /// Revokes a token; false when there is no such token.
+    pub async fn revoke_token(&self, id: &str) -> StoreResult<bool> {
+        let done =
+            sqlx::query("UPDATE tokens SET revoked_at = COALESCE(revoked_at, ?) WHERE id = ?")
+                .bind(now_rfc3339())
+                .bind(id)
+                .execute(&self.pool)
+                .await?;
+        Ok(done.rows_affected() > 0)
+    }
+
+    /// The live (not revoked) token with this hash, with its stored hash for a constant-time check.
+    pub async fn token_by_hash(
+        &self,
+        token_hash: &[u8],
+    ) -> StoreResult<Option<(TokenRow, Vec<u8>)>> {
+        let row = sqlx::query(
+            "SELECT id, scope, room_id, name, created_at, revoked_at, token_hash FROM tokens \
+             WHERE token_hash = ? AND revoked_at IS NULL",
+        )
+        .bind(token_hash)
+        .fetch_optional(&self.pool)
+        .await?;
+        match row {
+            Some(r) => Ok(Some((token_from_row(&r)?, r.try_get(6)?))),
+            None => Ok(None),
+        }
+    }
+}
+
+/// Whose track points to read.
+#[derive(Clone, Copy)]
+pub enum TrackScope<'a> {
+    Session(&'a str),
+    Room(&'a str),
+}
+
+const SESSION_SELECT: &str = "SELECT id, room_id, state, opened_at, closed_at, settings, scans_accepted, \
+    scans_processed, scans_duplicate, scans_late, processed_seq, last_frame FROM sessions";
+
+fn room_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<RoomRow> {
+    Ok(RoomRow {
+        id: r.try_get(0)?,
+        name: r.try_get(1)?,
+        width_m: r.try_get(2)?,
+        depth_m: r.try_get(3)?,
+        created_at: r.try_get(4)?,
+    })
+}
+
+fn session_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<SessionRow> {
+    Ok(SessionRow {
+        id: r.try_get(0)?,
+        room_id: r.try_get(1)?,
+        state: r.try_get(2)?,
+        opened_at: r.try_get(3)?,
+        closed_at: r.try_get(4)?,
+        settings: r.try_get(5)?,
+        scans_accepted: r.try_get(6)?,
+        scans_processed: r.try_get(7)?,
+        scans_duplicate: r.try_get(8)?,
+        scans_late: r.try_get(9)?,
+        processed_seq: r.try_get(10)?,
+        last_frame: r.try_get(11)?,
+    })
+}
+
+fn journal_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<JournalRow> {
+    let x: Option<f64> = r.try_get(4)?;
+    let y: Option<f64> = r.try_get(5)?;
+    let theta: Option<f64> = r.try_get(6)?;
+    Ok(JournalRow {
+        seq: r.try_get(0)?,
+        sensor_id: r.try_get(1)?,
+        stamp: r.try_get(2)?,
+        ranges: r.try_get(3)?,
+        pose: match (x, y, theta) {
+            (Some(x), Some(y), Some(theta)) => Some((x, y, theta)),
+            _ => None,
+        },
+    })
+}
+
+fn token_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<TokenRow> {
+    Ok(TokenRow {
+        id: r.try_get(0)?,
+        scope: r.try_get(1)?,
+        room_id: r.try_get(2)?,
+        name: r.try_get(3)?,
+        created_at: r.try_get(4)?,
+        revoked_at: r.try_get(5)?,
+    })
+}
+
+async fn insert_pose_history(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    room_id: &str,
+    sensor_id: &str,
+    (x, y, theta): (f64, f64, f64),
+    source: &str,
+    now: &str,
+) -> StoreResult<()> {
+    sqlx::query("INSERT INTO sensor_pose_history (room_id, sensor_id, pose_x, pose_y, pose_theta, source, changed_at) VALUES (?, ?, ?, ?, ?, ?, ?)")
+        .bind(room_id)
+        .bind(sensor_id)
+        .bind(x)
+        .bind(y)
+        .bind(theta)
+        .bind(source)
+        .bind(now)
+        .execute(&mut **tx)
+        .await?;
+    Ok(())
+}
+
+/// Encodes ranges as little-endian f32 (NaN = no return), the journal's compact form.
+pub fn encode_f32s(values: impl IntoIterator<Item = f32>) -> Vec<u8> {
+    values.into_iter().flat_map(f32::to_le_bytes).collect()
+}
+
+/// Decodes little-endian f32s; None when the length is not a multiple of 4.
+pub fn decode_f32s(bytes: &[u8]) -> Option<Vec<f32>> {
+    (bytes.len() % 4 == 0).then(|| {
+        bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
+    })
+}
