@@ -1,0 +1,138 @@
+//! Shared helpers of the end-to-end tests: the real `lidarspace` binary on a
+//! port-0 listener with its own temporary database.
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use serde_json::{Value, json};
+
+pub const ADMIN: &str = "test-admin-token";
+
+pub struct Server {
+    pub child: Child,
+    pub base: String,
+    pub db: PathBuf,
+    pub client: reqwest::Client,
+}
+
+impl Server {
+    /// Starts the binary on `db` (a file path) with extra arguments.
+    pub fn start(db: &Path, extra: &[&str]) -> Server {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_lidarspace"))
+            .arg("serve")
+            .args(["--bind", "127.0.0.1:0", "--admin-token", ADMIN])
+            .arg("--database")
+            .arg(format!("sqlite://{}", db.display()))
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("the lidarspace binary starts");
+        let stdout = child.stdout.take().expect("stdout is piped");
+        let mut lines = BufReader::new(stdout).lines();
+        let base = loop {
+            let line = lines.next().expect("the server prints its address").expect("stdout is readable");
+            if let Some(addr) = line.strip_prefix("listening on ") {
+                break addr.trim().to_string();
+            }
+        };
+        // Keep draining stdout so the child never blocks on a full pipe.
+        std::thread::spawn(move || for _ in lines {});
+        Server {
+            child,
+            base,
+            db: db.to_path_buf(),
+            client: reqwest::Client::builder().timeout(Duration::from_secs(60)).build().expect("client"),
+        }
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{}", self.base, path)
+    }
+
+    /// SIGKILL, as a crash would.
+    pub fn kill(mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    pub async fn req(&self, method: reqwest::Method, path: &str, token: Option<&str>, body: Option<Value>) -> (u16, Value) {
+        let mut rb = self.client.request(method, self.url(path));
+        if let Some(t) = token {
+            rb = rb.bearer_auth(t);
+        }
+        if let Some(b) = body {
+            rb = rb.json(&b);
+        }
+        let resp = rb.send().await.expect("request is sent");
+        let status = resp.status().as_u16();
+        let text = resp.text().await.unwrap_or_default();
+        (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+    }
+
+    pub async fn get(&self, path: &str, token: Option<&str>) -> (u16, Value) {
+        self.req(reqwest::Method::GET, path, token, None).await
+    }
+
+    pub async fn post(&self, path: &str, token: Option<&str>, body: Value) -> (u16, Value) {
+        self.req(reqwest::Method::POST, path, token, Some(body)).await
+    }
+
+    pub async fn put(&self, path: &str, token: Option<&str>, body: Value) -> (u16, Value) {
+        self.req(reqwest::Method::PUT, path, token, Some(body)).await
+    }
+
+    /// A room with the given sensors (UTM-30LX geometry), returning its id.
+    pub async fn room_with_sensors(&self, sensors: &[(&str, f64, f64, f64)]) -> String {
+        let (status, room) = self.post("/api/v1/rooms", Some(ADMIN), json!({"name": "lab", "width_m": 6.8, "depth_m": 5.2})).await;
+        assert_eq!(status, 201, "{room}");
+        let room_id = room["id"].as_str().expect("room id").to_string();
+        for (id, x, y, theta) in sensors {
+            let (status, body) = self.put(&format!("/api/v1/rooms/{room_id}/sensors/{id}"), Some(ADMIN), utm30lx(*x, *y, *theta)).await;
+            assert_eq!(status, 201, "{body}");
+        }
+        room_id
+    }
+
+    pub async fn token(&self, scope: &str, room_id: &str) -> String {
+        let (status, body) = self.post("/api/v1/tokens", Some(ADMIN), json!({"scope": scope, "room_id": room_id, "name": "t"})).await;
+        assert_eq!(status, 201, "{body}");
+        body["token"].as_str().expect("token").to_string()
+    }
+
+    /// Polls until the session has processed every accepted scan.
+    pub async fn wait_processed(&self, session_id: &str) -> Value {
+        for _ in 0..600 {
+            let (_, s) = self.get(&format!("/api/v1/sessions/{session_id}"), Some(ADMIN)).await;
+            if s["scans_processed"].as_i64().unwrap_or(-1) + s["scans_late"].as_i64().unwrap_or(0)
+                >= s["scans_accepted"].as_i64().unwrap_or(i64::MAX)
+            {
+                return s;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        panic!("session {session_id} did not finish processing");
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+pub fn utm30lx(x: f64, y: f64, theta: f64) -> Value {
+    json!({"model": "UTM-30LX", "angle_min": -2.356194490192345, "angle_max": 2.356194490192345,
+           "angle_increment": 0.004363323129985824, "time_increment": 1.736e-05, "scan_time": 0.025,
+           "range_min": 0.1, "range_max": 30.0, "pose": {"x": x, "y": y, "theta": theta}})
+}
+
+/// A scan of `n` beams all at `range`.
+pub fn flat_scan(sensor_id: &str, stamp: f64, n: usize, range: f64) -> Value {
+    json!({"sensor_id": sensor_id, "stamp": stamp, "ranges": vec![range; n]})
+}
