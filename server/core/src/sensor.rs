@@ -41,7 +41,7 @@ impl SensorModel {
     /// The beam count API.md derives from the angles: `round((max - min) / increment) + 1`.
     pub fn beam_count_for(angle_min: f64, angle_max: f64, angle_increment: f64) -> Option<usize> {
         let n = ((angle_max - angle_min) / angle_increment).round() + 1.0;
-        (n.is_finite() && n >= 1.0 && n <= 1.0e6).then_some(n as usize)
+        (n.is_finite() && (1.0..=1.0e6).contains(&n)).then_some(n as usize)
     }
 
     /// Angle of beam `i` in the sensor frame, radians.

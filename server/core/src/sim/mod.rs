@@ -1,1 +1,285 @@
 //! A ray-casting simulator of rooms, laser range finders and walking people.
+//!
+//! The world is a closed rectangular [`Room`] with furniture ([`Obstacle`]s),
+//! a few fixed [`Sensor`]s, and scripted [`Walker`]s, each a torso ellipse with
+//! two swinging arms following a [`Path`]. [`Simulator`] turns a [`Scenario`]
+//! into the scans the sensors would send, in stamp order, each with the ground
+//! truth torso centres at its stamp.
+//!
+//! Faithful to the UTM-30LX where the pipeline cares:
+//! - beam `i` of a sweep is cast at `stamp + i * time_increment`, so a walking
+//!   person is slightly sheared across a scan as on the real device;
+//! - sensors are not synchronised: each has its own phase within the 25 ms
+//!   period (drawn from the seed) and a tiny per-scan clock jitter;
+//! - range noise grows with distance ([`SensorModel::range_sigma`]), ranges are
+//!   rounded to 1 mm, beams drop out (more at grazing incidence and long range),
+//!   depth edges give mixed pixels, and anything beyond `range_max` is NaN;
+//! - people occlude each other and the furniture (first hit wins).
+//!
+//! Geometry is analytic (ray vs segment, circle, ellipse) and the static room
+//! is traced once per sensor, so a sweep costs little more than its noise.
+//!
+//! Submodules: [`geometry`] (shapes, intersections, rooms), [`people`] (paths and
+//! walkers), [`lidar`] (casting and sensor effects), [`scenarios`] (the scenario list).
+
+pub mod geometry;
+pub mod lidar;
+pub mod people;
+pub mod scenarios;
+
+use nalgebra::{Isometry2, Point2};
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+use rand_pcg::Pcg64;
+
+pub use geometry::{Hit, Obstacle, Room, ray_circle, ray_ellipse, ray_segment};
+pub use lidar::{NoiseModel, SensorCaster, apply_sensor_effects, cast_scan, cast_scan_with};
+pub use people::{Body, Path, Walker};
+
+use crate::sensor::{Scan, Sensor, SensorModel, pose};
+
+/// Scan-plane height of the sensors in the paper's room (on tables), metres; informative only.
+pub const SENSOR_HEIGHT_M: f64 = 0.95;
+
+/// Stamp of the first scan of every built-in scenario, seconds since the Unix epoch
+/// (2023-11-14 22:13:20 UTC); a realistic magnitude so f64 stamp precision is tested too.
+pub const DEFAULT_START_STAMP: f64 = 1_700_000_000.0;
+
+/// The three UTM-30LX of the paper's room, at the 0.95 m torso height on tables:
+/// - `lrf-a` in the origin corner at (0.25, 0.25), looking 45° into the room,
+/// - `lrf-b` in the other near corner at (6.55, 0.25), looking 135°,
+/// - `lrf-c` at the middle of the far wall (3.4, 4.95), looking −90° (towards −y).
+pub fn paper_sensors() -> Vec<Sensor> {
+    use std::f64::consts::FRAC_PI_4;
+    let model = SensorModel::utm30lx();
+    [
+        ("lrf-a", pose(0.25, 0.25, FRAC_PI_4)),
+        ("lrf-b", pose(6.55, 0.25, 3.0 * FRAC_PI_4)),
+        ("lrf-c", pose(3.4, 4.95, -2.0 * FRAC_PI_4)),
+    ]
+    .into_iter()
+    .map(|(id, room_from_sensor)| Sensor {
+        id: id.to_string(),
+        model: model.clone(),
+        room_from_sensor,
+    })
+    .collect()
+}
+
+/// A complete simulated session: where, who, and for how long.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scenario {
+    /// Short unique name, e.g. `line`.
+    pub name: &'static str,
+    /// One sentence on what the scenario exercises.
+    pub description: &'static str,
+    /// The static room.
+    pub room: Room,
+    /// The sensors; `Scan::sensor` indexes this list.
+    pub sensors: Vec<Sensor>,
+    /// The people; `SimScan::truth` indexes this list.
+    pub walkers: Vec<Walker>,
+    /// Nominal stamp of the session start, seconds since the Unix epoch.
+    pub start_stamp: f64,
+    /// Length of the session, seconds; scans stamped at or after `start_stamp + duration_s` are not produced.
+    pub duration_s: f64,
+    /// Seconds of empty room before the people appear (all at once, at their
+    /// paths' start); 0 = present from the first scan.
+    pub empty_lead_s: f64,
+}
+
+impl Scenario {
+    /// Stamp at which the walkers appear (walker time 0).
+    pub fn entered_stamp(&self) -> f64 {
+        self.start_stamp + self.empty_lead_s
+    }
+
+    /// Stamp after the last scan.
+    pub fn end_stamp(&self) -> f64 {
+        self.start_stamp + self.duration_s
+    }
+
+    /// Torso centres of every walker at stamp `t`, indexed like `walkers`; empty
+    /// before the walkers enter (they all enter together at [`Self::entered_stamp`]).
+    pub fn truth_at(&self, t: f64) -> Vec<Point2<f64>> {
+        let walker_time = t - self.entered_stamp();
+        if walker_time.is_nan() || walker_time < 0.0 {
+            return Vec::new();
+        }
+        self.walkers
+            .iter()
+            .map(|w| w.centre_at(walker_time))
+            .collect()
+    }
+}
+
+/// One simulated scan and the ground truth at its stamp.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SimScan {
+    /// The scan as a sensor would send it.
+    pub scan: Scan,
+    /// Torso centres of every walker at `scan.stamp` (index = walker); empty
+    /// while the room is still empty (see [`Scenario::truth_at`]).
+    pub truth: Vec<Point2<f64>>,
+}
+
+/// The clock and random streams of one simulated sensor.
+#[derive(Clone, Debug)]
+struct SensorClock {
+    /// Traces this sensor's beams.
+    caster: SensorCaster,
+    /// Offset of this sensor's scans within the scan period, seconds.
+    phase_s: f64,
+    /// Index of the next scan of this sensor.
+    next_index: u64,
+    /// Stamp of the next scan (jitter included); None once the session is over for it.
+    next_stamp: Option<f64>,
+    /// Draws range noise, dropouts and mixed pixels.
+    noise_rng: Pcg64,
+    /// Draws the clock jitter.
+    clock_rng: Pcg64,
+}
+
+/// Produces a scenario's scans of all sensors, merged in stamp order.
+#[derive(Clone, Debug)]
+pub struct Simulator {
+    /// What is simulated.
+    scenario: Scenario,
+    /// The sensor effects applied to every sweep.
+    noise: NoiseModel,
+    /// One clock per scenario sensor, same order.
+    clocks: Vec<SensorClock>,
+}
+
+impl Simulator {
+    /// A simulator with the default UTM-30LX noise; the same scenario and seed
+    /// always give identical scans.
+    pub fn new(scenario: Scenario, seed: u64) -> Self {
+        Self::with_noise(scenario, seed, NoiseModel::utm30lx())
+    }
+
+    /// A simulator with a chosen noise model (e.g. [`NoiseModel::none`]).
+    pub fn with_noise(scenario: Scenario, seed: u64, noise: NoiseModel) -> Self {
+        let mut master = Pcg64::seed_from_u64(seed);
+        let clocks = scenario
+            .sensors
+            .iter()
+            .map(|s| {
+                let caster = SensorCaster::new(&scenario.room, &s.model, &s.room_from_sensor);
+                let period = s.model.scan_time;
+                let phase_s = if period.is_finite() && period > 0.0 {
+                    master.random::<f64>() * period
+                } else {
+                    0.0
+                };
+                let mut clock = SensorClock {
+                    caster,
+                    phase_s,
+                    next_index: 0,
+                    next_stamp: None,
+                    noise_rng: Pcg64::seed_from_u64(master.random()),
+                    clock_rng: Pcg64::seed_from_u64(master.random()),
+                };
+                clock.next_stamp = Self::stamp_of(&scenario, &noise, &mut clock);
+                clock
+            })
+            .collect();
+        Simulator {
+            scenario,
+            noise,
+            clocks,
+        }
+    }
+
+    /// Stamp of a clock's next scan, or None when it is past the session end
+    /// (or the model's scan time is unusable).
+    fn stamp_of(scenario: &Scenario, noise: &NoiseModel, clock: &mut SensorClock) -> Option<f64> {
+        let period = clock.caster.model().scan_time;
+        if !(period.is_finite() && period > 0.0) {
+            return None;
+        }
+        let mut jitter = 0.0;
+        if noise.clock_jitter_s > 0.0 {
+            let z: f64 = clock.clock_rng.sample(StandardNormal);
+            jitter = (z * noise.clock_jitter_s)
+                .clamp(-4.0 * noise.clock_jitter_s, 4.0 * noise.clock_jitter_s)
+                .clamp(-0.25 * period, 0.25 * period);
+        }
+        let stamp =
+            scenario.start_stamp + clock.phase_s + clock.next_index as f64 * period + jitter;
+        (stamp.is_finite() && stamp < scenario.end_stamp()).then_some(stamp)
+    }
+
+    /// The scenario being simulated.
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+
+    /// The sensor effects in use.
+    pub fn noise(&self) -> &NoiseModel {
+        &self.noise
+    }
+
+    /// Offset of each sensor's scans within the scan period, seconds (same order as the sensors).
+    pub fn sensor_phases(&self) -> Vec<f64> {
+        self.clocks.iter().map(|c| c.phase_s).collect()
+    }
+
+    /// The caster of sensor `i` (e.g. to read its exact empty-room hits).
+    pub fn caster(&self, i: usize) -> Option<&SensorCaster> {
+        self.clocks.get(i).map(|c| &c.caster)
+    }
+
+    /// The next scan of any sensor, in stamp order (ties go to the lower sensor
+    /// index); None when every sensor has reached the end of the session.
+    pub fn next_scan(&mut self) -> Option<SimScan> {
+        let (i, stamp) = self
+            .clocks
+            .iter()
+            .enumerate()
+            .filter_map(|(i, c)| c.next_stamp.map(|s| (i, s)))
+            .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)))?;
+        let entered = self.scenario.entered_stamp();
+        let clock = &mut self.clocks[i];
+        let ranges = clock.caster.cast_walkers(
+            stamp,
+            &self.scenario.walkers,
+            entered,
+            &self.noise,
+            &mut clock.noise_rng,
+        );
+        clock.next_index += 1;
+        clock.next_stamp = Self::stamp_of(&self.scenario, &self.noise, clock);
+        Some(SimScan {
+            scan: Scan {
+                sensor: i,
+                stamp,
+                ranges,
+                room_from_sensor: None,
+            },
+            truth: self.scenario.truth_at(stamp),
+        })
+    }
+
+    /// Walkers' torso centres at stamp `t` (see [`Scenario::truth_at`]: empty
+    /// before they enter, else one per walker in order).
+    pub fn truth_at(&self, t: f64) -> Vec<Point2<f64>> {
+        self.scenario.truth_at(t)
+    }
+
+    /// Pose of sensor `i` as registered in the scenario.
+    pub fn room_from_sensor(&self, i: usize) -> Option<Isometry2<f64>> {
+        self.scenario.sensors.get(i).map(|s| s.room_from_sensor)
+    }
+}
+
+impl Iterator for Simulator {
+    type Item = SimScan;
+
+    fn next(&mut self) -> Option<SimScan> {
+        self.next_scan()
+    }
+}
+
+#[cfg(test)]
+mod tests;

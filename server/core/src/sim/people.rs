@@ -1,0 +1,471 @@
+//! Scripted walking people: a path (a deterministic function of time) and a
+//! body made of a torso ellipse and two swinging arms.
+//!
+//! Times here are *walker time*: seconds since the walker entered the room
+//! (the scenario adds its start stamp and empty lead).
+
+use std::f64::consts::{PI, TAU};
+
+use nalgebra::{Point2, Vector2};
+
+use super::geometry::{Obstacle, Shape};
+
+/// Half the time window, seconds, over which the heading is taken from the
+/// displacement, so a walker turns a corner over ~0.4 s instead of instantly.
+const HEADING_HALF_WINDOW_S: f64 = 0.2;
+
+/// A scripted path at constant speed; every variant is defined for all times.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Path {
+    /// Back and forth between `a` and `b` (starting at `a`).
+    Line {
+        a: Point2<f64>,
+        b: Point2<f64>,
+        /// Walking speed, metres per second.
+        speed: f64,
+    },
+    /// Through the points in order; `closed` loops back to the first point,
+    /// otherwise the walker turns around at the ends (back and forth).
+    Polyline {
+        points: Vec<Point2<f64>>,
+        /// Loop (true) or back and forth (false).
+        closed: bool,
+        /// Walking speed, metres per second.
+        speed: f64,
+    },
+    /// A loop around an axis-aligned rectangle, counter-clockwise from `min`
+    /// (clockwise if `clockwise`).
+    Rectangle {
+        /// Corner with the smallest x and y, metres.
+        min: Point2<f64>,
+        /// Corner with the largest x and y, metres.
+        max: Point2<f64>,
+        /// Walking speed, metres per second.
+        speed: f64,
+        /// Direction of travel.
+        clockwise: bool,
+    },
+    /// A loop around a circle, starting at `centre + radius * (cos start_angle, sin start_angle)`.
+    Circle {
+        centre: Point2<f64>,
+        /// Radius, metres.
+        radius: f64,
+        /// Walking speed, metres per second.
+        speed: f64,
+        /// Where on the circle the walker starts, radians.
+        start_angle: f64,
+        /// Direction of travel.
+        clockwise: bool,
+    },
+    /// Standing still at a point, facing `heading` (radians).
+    Stand { at: Point2<f64>, heading: f64 },
+}
+
+impl Path {
+    /// Walking speed, metres per second (0 for `Stand`; non-finite treated as 0).
+    pub fn speed(&self) -> f64 {
+        let s = match self {
+            Path::Line { speed, .. }
+            | Path::Polyline { speed, .. }
+            | Path::Rectangle { speed, .. }
+            | Path::Circle { speed, .. } => *speed,
+            Path::Stand { .. } => 0.0,
+        };
+        if s.is_finite() { s.abs() } else { 0.0 }
+    }
+
+    /// Distance walked after `t` seconds of walker time, metres.
+    pub fn distance_at(&self, t: f64) -> f64 {
+        if t.is_finite() { self.speed() * t } else { 0.0 }
+    }
+
+    /// Where the path puts the walker at walker time `t` (before any body sway).
+    pub fn position_at(&self, t: f64) -> Point2<f64> {
+        let d = self.distance_at(t);
+        match self {
+            Path::Line { a, b, .. } => along_polyline(&[*a, *b], false, d),
+            Path::Polyline { points, closed, .. } => along_polyline(points, *closed, d),
+            Path::Rectangle {
+                min,
+                max,
+                clockwise,
+                ..
+            } => {
+                let corners = if *clockwise {
+                    [
+                        *min,
+                        Point2::new(min.x, max.y),
+                        *max,
+                        Point2::new(max.x, min.y),
+                    ]
+                } else {
+                    [
+                        *min,
+                        Point2::new(max.x, min.y),
+                        *max,
+                        Point2::new(min.x, max.y),
+                    ]
+                };
+                along_polyline(&corners, true, d)
+            }
+            Path::Circle {
+                centre,
+                radius,
+                start_angle,
+                clockwise,
+                ..
+            } => {
+                let swept = if *radius > 0.0 { d / radius } else { 0.0 };
+                let angle = start_angle + if *clockwise { -swept } else { swept };
+                centre + Vector2::new(angle.cos(), angle.sin()) * *radius
+            }
+            Path::Stand { at, .. } => *at,
+        }
+    }
+
+    /// Direction the walker faces at walker time `t`, radians: the direction of
+    /// travel, smoothed over ±0.2 s so corners are turned rather than snapped.
+    pub fn heading_at(&self, t: f64) -> f64 {
+        if let Path::Stand { heading, .. } = self {
+            return *heading;
+        }
+        let h = HEADING_HALF_WINDOW_S;
+        let v = self.position_at(t + h) - self.position_at(t - h);
+        if v.norm_squared() > 1.0e-12 {
+            return v.y.atan2(v.x);
+        }
+        // Exactly at a turning point the window is symmetric: look ahead only.
+        let v = self.position_at(t + h) - self.position_at(t);
+        if v.norm_squared() > 1.0e-12 {
+            v.y.atan2(v.x)
+        } else {
+            0.0
+        }
+    }
+
+    /// Length of one pass: a loop's perimeter, or one way of a back-and-forth path, metres.
+    pub fn length(&self) -> f64 {
+        match self {
+            Path::Line { a, b, .. } => (b - a).norm(),
+            Path::Polyline { points, closed, .. } => polyline_length(points, *closed),
+            Path::Rectangle { min, max, .. } => {
+                2.0 * ((max.x - min.x).abs() + (max.y - min.y).abs())
+            }
+            Path::Circle { radius, .. } => TAU * radius.abs(),
+            Path::Stand { .. } => 0.0,
+        }
+    }
+}
+
+fn polyline_length(points: &[Point2<f64>], closed: bool) -> f64 {
+    let mut l: f64 = points.windows(2).map(|w| (w[1] - w[0]).norm()).sum();
+    if closed && points.len() > 1 {
+        l += (points[0] - points[points.len() - 1]).norm();
+    }
+    l
+}
+
+/// The point `distance` metres along a polyline, looping or bouncing at the ends.
+fn along_polyline(points: &[Point2<f64>], closed: bool, distance: f64) -> Point2<f64> {
+    let Some(first) = points.first() else {
+        return Point2::origin();
+    };
+    let total = polyline_length(points, closed);
+    if !(total > 0.0 && total.is_finite() && distance.is_finite()) {
+        return *first;
+    }
+    let mut s = if closed {
+        distance.rem_euclid(total)
+    } else {
+        // Back and forth: period 2 * total, the second half mirrored.
+        let s = distance.rem_euclid(2.0 * total);
+        if s > total { 2.0 * total - s } else { s }
+    };
+    let n = points.len();
+    let edges = if closed { n } else { n - 1 };
+    for i in 0..edges {
+        let a = points[i];
+        let b = points[(i + 1) % n];
+        let l = (b - a).norm();
+        if s <= l || i + 1 == edges {
+            let f = if l > 0.0 {
+                (s / l).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            return a + (b - a) * f;
+        }
+        s -= l;
+    }
+    *first
+}
+
+/// One simulated person: a torso ellipse facing the walking direction, two
+/// arms swinging with the gait, and a little lateral sway, on a scripted path.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Walker {
+    /// The scripted path.
+    pub path: Path,
+    /// Seconds added to walker time before evaluating the path, so walkers on
+    /// the same kind of path can start at different places along it.
+    pub path_offset_s: f64,
+    /// Full torso width across the walking direction (shoulder to shoulder), metres.
+    pub torso_width_m: f64,
+    /// Full torso depth along the walking direction (chest to back), metres.
+    pub torso_depth_m: f64,
+    /// Radius of each arm (a circle beside the torso), metres.
+    pub arm_radius_m: f64,
+    /// Forward/backward swing amplitude of each arm at walking speed, metres.
+    pub arm_swing_m: f64,
+    /// Lateral sway amplitude of the torso while walking, metres.
+    pub sway_m: f64,
+    /// Length of one gait cycle (two steps), metres; arms swing once and the torso
+    /// sways once per cycle.
+    pub gait_cycle_m: f64,
+}
+
+/// A walker's body at one instant.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Body {
+    /// Torso centre (the ground truth position), room frame, metres.
+    pub centre: Point2<f64>,
+    /// Facing direction, radians.
+    pub heading: f64,
+    /// Left and right arm centres, room frame, metres.
+    pub arms: [Point2<f64>; 2],
+}
+
+impl Walker {
+    /// A walker of average build (0.45 m wide, 0.26 m deep torso, 0.045 m arms).
+    pub fn new(path: Path) -> Walker {
+        Walker {
+            path,
+            path_offset_s: 0.0,
+            torso_width_m: 0.45,
+            torso_depth_m: 0.26,
+            arm_radius_m: 0.045,
+            arm_swing_m: 0.12,
+            sway_m: 0.02,
+            gait_cycle_m: 1.4,
+        }
+    }
+
+    /// Sets the torso size (full width across × full depth along), metres.
+    pub fn with_torso(mut self, width_m: f64, depth_m: f64) -> Walker {
+        self.torso_width_m = width_m;
+        self.torso_depth_m = depth_m;
+        self
+    }
+
+    /// Starts `offset_s` seconds further along the path.
+    pub fn with_path_offset(mut self, offset_s: f64) -> Walker {
+        self.path_offset_s = offset_s;
+        self
+    }
+
+    /// Torso centre at walker time `t` (seconds since the walker entered): the
+    /// ground truth a localizer should report. Includes the lateral sway.
+    pub fn centre_at(&self, t: f64) -> Point2<f64> {
+        self.body_at(t).centre
+    }
+
+    /// The whole body at walker time `t`.
+    pub fn body_at(&self, t: f64) -> Body {
+        let tp = t + self.path_offset_s;
+        let on_path = self.path.position_at(tp);
+        let heading = self.path.heading_at(tp);
+        let forward = Vector2::new(heading.cos(), heading.sin());
+        let left = Vector2::new(-forward.y, forward.x);
+        let phase = if self.gait_cycle_m > 0.0 {
+            TAU * self.path.distance_at(tp) / self.gait_cycle_m
+        } else {
+            0.0
+        };
+        let (sway, swing) = if self.path.speed() > 0.0 {
+            (self.sway_m * phase.sin(), self.arm_swing_m * phase.sin())
+        } else {
+            // Standing people are not perfectly still: a slow 5 mm sway (4 s period).
+            (0.005 * (PI * 0.5 * tp).sin(), 0.0)
+        };
+        let centre = on_path + left * sway;
+        let arm_side = 0.5 * self.torso_width_m + self.arm_radius_m + 0.005;
+        // The arms hang beside the shoulders and swing forward and back in opposite phase.
+        let arms = [
+            centre + left * arm_side + forward * swing,
+            centre - left * arm_side - forward * swing,
+        ];
+        Body {
+            centre,
+            heading,
+            arms,
+        }
+    }
+
+    /// Radius around the torso centre that contains the whole body, metres.
+    pub fn body_radius(&self) -> f64 {
+        let side = 0.5 * self.torso_width_m + self.arm_radius_m + 0.005;
+        let arm = (side * side + self.arm_swing_m * self.arm_swing_m).sqrt() + self.arm_radius_m;
+        arm.max(0.5 * self.torso_depth_m)
+    }
+
+    /// The body at walker time `t` as obstacles (torso ellipse, then the two arms).
+    pub fn obstacles_at(&self, t: f64) -> Vec<Obstacle> {
+        let b = self.body_at(t);
+        vec![
+            Obstacle::Ellipse {
+                centre: b.centre,
+                radius_along: 0.5 * self.torso_depth_m,
+                radius_across: 0.5 * self.torso_width_m,
+                heading: b.heading,
+            },
+            Obstacle::Circle {
+                centre: b.arms[0],
+                radius: self.arm_radius_m,
+            },
+            Obstacle::Circle {
+                centre: b.arms[1],
+                radius: self.arm_radius_m,
+            },
+        ]
+    }
+
+    /// The body at walker time `t` as primitive shapes (no allocation).
+    pub(crate) fn shapes_at(&self, t: f64) -> [Shape; 3] {
+        let b = self.body_at(t);
+        [
+            Shape::ellipse(
+                b.centre,
+                0.5 * self.torso_depth_m,
+                0.5 * self.torso_width_m,
+                b.heading,
+            ),
+            Shape::Circle {
+                centre: b.arms[0],
+                radius: self.arm_radius_m,
+            },
+            Shape::Circle {
+                centre: b.arms[1],
+                radius: self.arm_radius_m,
+            },
+        ]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn close(a: Point2<f64>, b: Point2<f64>, tol: f64) -> bool {
+        (a - b).norm() < tol
+    }
+
+    #[test]
+    fn line_goes_back_and_forth_at_its_speed() {
+        let path = Path::Line {
+            a: Point2::new(1.0, 2.0),
+            b: Point2::new(4.0, 2.0),
+            speed: 1.0,
+        };
+        assert!(close(path.position_at(0.0), Point2::new(1.0, 2.0), 1e-12));
+        assert!(close(path.position_at(1.5), Point2::new(2.5, 2.0), 1e-12));
+        assert!(close(path.position_at(3.0), Point2::new(4.0, 2.0), 1e-12));
+        assert!(close(path.position_at(4.0), Point2::new(3.0, 2.0), 1e-12));
+        assert!(close(path.position_at(6.0), Point2::new(1.0, 2.0), 1e-12));
+        assert!(path.heading_at(1.0).abs() < 1e-9);
+        assert!((path.heading_at(4.5).abs() - PI).abs() < 1e-9);
+        assert!(close(
+            path.position_at(f64::NAN),
+            Point2::new(1.0, 2.0),
+            1e-12
+        ));
+    }
+
+    #[test]
+    fn rectangle_and_circle_loop() {
+        let rect = Path::Rectangle {
+            min: Point2::new(1.0, 1.0),
+            max: Point2::new(3.0, 2.0),
+            speed: 0.5,
+            clockwise: false,
+        };
+        assert!((rect.length() - 6.0).abs() < 1e-12);
+        assert!(close(rect.position_at(4.0), Point2::new(3.0, 1.0), 1e-12));
+        assert!(close(rect.position_at(5.0), Point2::new(3.0, 1.5), 1e-12));
+        assert!(close(rect.position_at(12.0), Point2::new(1.0, 1.0), 1e-12));
+        // Heading turns smoothly through the corner: halfway (45°) right at it.
+        assert!((rect.heading_at(4.0) - PI / 4.0).abs() < 1e-9);
+        let circle = Path::Circle {
+            centre: Point2::new(3.0, 2.0),
+            radius: 1.0,
+            speed: 1.0,
+            start_angle: 0.0,
+            clockwise: false,
+        };
+        assert!(close(
+            circle.position_at(PI / 2.0),
+            Point2::new(3.0, 3.0),
+            1e-12
+        ));
+        assert!(close(circle.position_at(TAU), Point2::new(4.0, 2.0), 1e-12));
+        assert!((circle.heading_at(0.0) - PI / 2.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn walker_truth_follows_its_path_within_the_sway() {
+        let path = Path::Circle {
+            centre: Point2::new(3.0, 2.0),
+            radius: 1.2,
+            speed: 0.9,
+            start_angle: 0.0,
+            clockwise: true,
+        };
+        let w = Walker::new(path.clone());
+        let mut max_off: f64 = 0.0;
+        for k in 0..400 {
+            let t = k as f64 * 0.05;
+            let c = w.centre_at(t);
+            let off = (c - path.position_at(t)).norm();
+            max_off = max_off.max(off);
+            // The torso stays on the circle within the sway.
+            assert!(((c - Point2::new(3.0, 2.0)).norm() - 1.2).abs() <= w.sway_m + 1e-3);
+        }
+        assert!(max_off <= w.sway_m + 1e-9);
+        assert!(max_off > 0.5 * w.sway_m, "the torso sways");
+    }
+
+    #[test]
+    fn arms_swing_beside_the_torso() {
+        let w = Walker::new(Path::Line {
+            a: Point2::new(1.0, 2.0),
+            b: Point2::new(5.0, 2.0),
+            speed: 1.0,
+        });
+        let b0 = w.body_at(0.35); // a quarter gait cycle in: full swing
+        let lateral = 0.5 * w.torso_width_m + w.arm_radius_m + 0.005;
+        for arm in b0.arms {
+            assert!(((arm.y - b0.centre.y).abs() - lateral).abs() < 1e-9);
+            assert!(((arm.x - b0.centre.x).abs() - w.arm_swing_m).abs() < 1e-6);
+        }
+        // Opposite phase: one forward, one back.
+        assert!((b0.arms[0].x - b0.centre.x) * (b0.arms[1].x - b0.centre.x) < 0.0);
+        for k in 0..100 {
+            let b = w.body_at(k as f64 * 0.07);
+            for arm in b.arms {
+                assert!((arm - b.centre).norm() + w.arm_radius_m <= w.body_radius() + 1e-9);
+            }
+        }
+    }
+
+    #[test]
+    fn standing_walker_stays_put() {
+        let w = Walker::new(Path::Stand {
+            at: Point2::new(2.0, 2.0),
+            heading: 0.5,
+        });
+        for k in 0..100 {
+            let c = w.centre_at(k as f64 * 0.15);
+            assert!((c - Point2::new(2.0, 2.0)).norm() <= 0.0051);
+        }
+        assert_eq!(w.body_at(3.0).heading, 0.5);
+    }
+}
