@@ -142,6 +142,22 @@ impl Shape {
         }
     }
 
+    /// An ellipse whose own x axis points along the unit vector `forward`.
+    pub(crate) fn ellipse_facing(
+        centre: Point2<f64>,
+        radius_along: f64,
+        radius_across: f64,
+        forward: Vector2<f64>,
+    ) -> Shape {
+        Shape::Ellipse {
+            centre,
+            inv_radius_along: radius_along.recip(),
+            inv_radius_across: radius_across.recip(),
+            cos_heading: forward.x,
+            sin_heading: forward.y,
+        }
+    }
+
     pub(crate) fn intersect(&self, origin: &Point2<f64>, dir: &Vector2<f64>) -> Option<Hit> {
         match self {
             Shape::Segment { a, b } => ray_segment(origin, dir, a, b),

@@ -124,22 +124,62 @@ impl Path {
     }
 
     /// Direction the walker faces at walker time `t`, radians: the direction of
-    /// travel, smoothed over ±0.2 s so corners are turned rather than snapped.
+    /// travel (see [`Self::pose_at`]).
     pub fn heading_at(&self, t: f64) -> f64 {
-        if let Path::Stand { heading, .. } = self {
-            return *heading;
-        }
-        let h = HEADING_HALF_WINDOW_S;
-        let v = self.position_at(t + h) - self.position_at(t - h);
-        if v.norm_squared() > 1.0e-12 {
-            return v.y.atan2(v.x);
-        }
-        // Exactly at a turning point the window is symmetric: look ahead only.
-        let v = self.position_at(t + h) - self.position_at(t);
-        if v.norm_squared() > 1.0e-12 {
-            v.y.atan2(v.x)
-        } else {
-            0.0
+        let (_, forward) = self.pose_at(t);
+        forward.y.atan2(forward.x)
+    }
+
+    /// Position and unit facing direction at walker time `t`. The direction is
+    /// the direction of travel: exact on lines and circles, and on polylines and
+    /// rectangles smoothed over ±0.2 s so corners are turned rather than snapped.
+    /// At the ends of a back-and-forth path the walker turns on the spot.
+    pub fn pose_at(&self, t: f64) -> (Point2<f64>, Vector2<f64>) {
+        let fallback = Vector2::new(1.0, 0.0);
+        match self {
+            Path::Stand { at, heading } => (*at, Vector2::new(heading.cos(), heading.sin())),
+            Path::Circle {
+                centre,
+                radius,
+                start_angle,
+                clockwise,
+                ..
+            } => {
+                let d = self.distance_at(t);
+                let swept = if *radius > 0.0 { d / radius } else { 0.0 };
+                let angle = start_angle + if *clockwise { -swept } else { swept };
+                let (s, c) = angle.sin_cos();
+                let tangent = if *clockwise {
+                    Vector2::new(s, -c)
+                } else {
+                    Vector2::new(-s, c)
+                };
+                (centre + Vector2::new(c, s) * *radius, tangent)
+            }
+            Path::Line { a, b, .. } => {
+                let at = self.position_at(t);
+                let l = (b - a).norm();
+                let s = self.distance_at(t).rem_euclid(2.0 * l);
+                let e = if s <= l { b - a } else { a - b };
+                let forward = if l > 0.0 && l.is_finite() {
+                    e / l
+                } else {
+                    fallback
+                };
+                (at, forward)
+            }
+            Path::Polyline { .. } | Path::Rectangle { .. } => {
+                let at = self.position_at(t);
+                let h = HEADING_HALF_WINDOW_S;
+                let ahead = self.position_at(t + h);
+                let mut v = ahead - self.position_at(t - h);
+                if v.norm_squared() <= 1.0e-12 {
+                    // Exactly at a turning point the window is symmetric: look ahead only.
+                    v = ahead - at;
+                }
+                let n = v.norm();
+                (at, if n > 1.0e-6 { v / n } else { fallback })
+            }
         }
     }
 
@@ -229,10 +269,17 @@ pub struct Walker {
 pub struct Body {
     /// Torso centre (the ground truth position), room frame, metres.
     pub centre: Point2<f64>,
-    /// Facing direction, radians.
-    pub heading: f64,
+    /// Facing direction (unit vector, room frame).
+    pub forward: Vector2<f64>,
     /// Left and right arm centres, room frame, metres.
     pub arms: [Point2<f64>; 2],
+}
+
+impl Body {
+    /// Facing direction, radians.
+    pub fn heading(&self) -> f64 {
+        self.forward.y.atan2(self.forward.x)
+    }
 }
 
 impl Walker {
@@ -272,9 +319,7 @@ impl Walker {
     /// The whole body at walker time `t`.
     pub fn body_at(&self, t: f64) -> Body {
         let tp = t + self.path_offset_s;
-        let on_path = self.path.position_at(tp);
-        let heading = self.path.heading_at(tp);
-        let forward = Vector2::new(heading.cos(), heading.sin());
+        let (on_path, forward) = self.path.pose_at(tp);
         let left = Vector2::new(-forward.y, forward.x);
         let phase = if self.gait_cycle_m > 0.0 {
             TAU * self.path.distance_at(tp) / self.gait_cycle_m
@@ -296,7 +341,7 @@ impl Walker {
         ];
         Body {
             centre,
-            heading,
+            forward,
             arms,
         }
     }
@@ -316,7 +361,7 @@ impl Walker {
                 centre: b.centre,
                 radius_along: 0.5 * self.torso_depth_m,
                 radius_across: 0.5 * self.torso_width_m,
-                heading: b.heading,
+                heading: b.heading(),
             },
             Obstacle::Circle {
                 centre: b.arms[0],
@@ -333,11 +378,11 @@ impl Walker {
     pub(crate) fn shapes_at(&self, t: f64) -> [Shape; 3] {
         let b = self.body_at(t);
         [
-            Shape::ellipse(
+            Shape::ellipse_facing(
                 b.centre,
                 0.5 * self.torso_depth_m,
                 0.5 * self.torso_width_m,
-                b.heading,
+                b.forward,
             ),
             Shape::Circle {
                 centre: b.arms[0],
@@ -408,6 +453,19 @@ mod tests {
         ));
         assert!(close(circle.position_at(TAU), Point2::new(4.0, 2.0), 1e-12));
         assert!((circle.heading_at(0.0) - PI / 2.0).abs() < 1e-9);
+        let clockwise = Path::Circle {
+            centre: Point2::new(3.0, 2.0),
+            radius: 1.0,
+            speed: 1.0,
+            start_angle: 0.0,
+            clockwise: true,
+        };
+        assert!(close(
+            clockwise.position_at(PI / 2.0),
+            Point2::new(3.0, 1.0),
+            1e-12
+        ));
+        assert!((clockwise.heading_at(0.0) + PI / 2.0).abs() < 1e-9);
     }
 
     #[test]
@@ -466,6 +524,6 @@ mod tests {
             let c = w.centre_at(k as f64 * 0.15);
             assert!((c - Point2::new(2.0, 2.0)).norm() <= 0.0051);
         }
-        assert_eq!(w.body_at(3.0).heading, 0.5);
+        assert!((w.body_at(3.0).heading() - 0.5).abs() < 1e-12);
     }
 }
