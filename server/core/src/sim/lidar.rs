@@ -163,6 +163,19 @@ impl SensorCaster {
         &self.static_hits
     }
 
+    /// Room-frame points where each beam meets the empty room (None = no hit
+    /// within `range_max`).
+    pub fn static_points(&self) -> Vec<Option<Point2<f64>>> {
+        self.dirs
+            .iter()
+            .zip(&self.static_hits)
+            .map(|(d, h)| match h {
+                Some(h) if h.range <= self.model.range_max => Some(self.origin + d * h.range),
+                _ => None,
+            })
+            .collect()
+    }
+
     /// Exact first hits of a sweep starting at `stamp`, with `dynamic(t)` giving
     /// the extra obstacles at time `t` (called once per beam at that beam's time).
     pub fn true_hits_with(

@@ -21,6 +21,20 @@
 //!
 //! Submodules: [`geometry`] (shapes, intersections, rooms), [`people`] (paths and
 //! walkers), [`lidar`] (casting and sensor effects), [`scenarios`] (the scenario list).
+//!
+//! ```
+//! use lidarspace_core::sim::{Simulator, scenarios};
+//!
+//! let scenario = scenarios::line();
+//! let entered = scenario.entered_stamp();
+//! let mut sim = Simulator::new(scenario, 7);
+//! while let Some(s) = sim.next_scan() {
+//!     // s.scan goes to the pipeline; s.truth holds one torso centre per walker
+//!     // (empty during the empty-room lead).
+//!     assert_eq!(s.truth.is_empty(), s.scan.stamp < entered);
+//!     # if s.scan.stamp > entered + 1.0 { break; }
+//! }
+//! ```
 
 pub mod geometry;
 pub mod lidar;
@@ -64,6 +78,73 @@ pub fn paper_sensors() -> Vec<Sensor> {
         room_from_sensor,
     })
     .collect()
+}
+
+/// The part of a ground-truth straight surface that some sensor's beams reach.
+#[derive(Clone, Debug, PartialEq)]
+pub struct VisibleSurface {
+    /// One end of the visible part, room frame, metres.
+    pub a: Point2<f64>,
+    /// The other end, room frame, metres.
+    pub b: Point2<f64>,
+    /// Index of the whole surface in [`Room::wall_segments`].
+    pub source: usize,
+    /// How many beams (over all sensors, one empty-room sweep each) hit this part.
+    pub beam_hits: usize,
+}
+
+/// The parts of the room's straight surfaces ([`Room::wall_segments`]) that the
+/// sensors see in the empty room: the fair ground truth for map recall (a map
+/// cannot contain a wall hidden behind a cabinet). A surface seen with a gap of
+/// more than `max_gap_m` between neighbouring beam hits is split there; parts
+/// hit by fewer than two beams are left out.
+pub fn visible_surfaces(room: &Room, sensors: &[Sensor], max_gap_m: f64) -> Vec<VisibleSurface> {
+    let segments = room.wall_segments();
+    let mut along: Vec<Vec<f64>> = vec![Vec::new(); segments.len()];
+    for s in sensors {
+        let caster = SensorCaster::new(room, &s.model, &s.room_from_sensor);
+        for p in caster.static_points().into_iter().flatten() {
+            for (k, (a, b)) in segments.iter().enumerate() {
+                if geometry::distance_to_segment(&p, a, b) < 1.0e-6 {
+                    along[k].push((p - a).norm());
+                    break;
+                }
+            }
+        }
+    }
+    let mut out = Vec::new();
+    for (k, mut hits) in along.into_iter().enumerate() {
+        hits.sort_by(f64::total_cmp);
+        let (a, b) = segments[k];
+        let dir = (b - a).normalize();
+        let mut start = 0;
+        for i in 0..hits.len() {
+            let last = i + 1 == hits.len();
+            if last || hits[i + 1] - hits[i] > max_gap_m {
+                if i > start {
+                    out.push(VisibleSurface {
+                        a: a + dir * hits[start],
+                        b: a + dir * hits[i],
+                        source: k,
+                        beam_hits: i + 1 - start,
+                    });
+                }
+                start = i + 1;
+            }
+        }
+    }
+    out
+}
+
+/// Radius of the slender calibration rod, metres.
+pub const ROD_RADIUS_M: f64 = 0.008;
+
+/// The calibration rod standing at `at` (a thin circle), for [`cast_scan`]'s dynamic obstacles.
+pub fn rod(at: Point2<f64>) -> Obstacle {
+    Obstacle::Circle {
+        centre: at,
+        radius: ROD_RADIUS_M,
+    }
 }
 
 /// A complete simulated session: where, who, and for how long.

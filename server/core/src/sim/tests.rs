@@ -496,3 +496,62 @@ fn degenerate_inputs_do_not_panic() {
     let c = SensorCaster::new(&room, &s.model, &s.room_from_sensor);
     assert_eq!(c.true_hits_walkers(0.0, &[far], 0.0), c.static_hits());
 }
+
+#[test]
+fn visible_surfaces_cover_the_seen_walls() {
+    let room = Room::paper_room();
+    let sensors = paper_sensors();
+    let segments = room.wall_segments();
+    let visible = visible_surfaces(&room, &sensors, 0.3);
+    let length = |a: &Point2<f64>, b: &Point2<f64>| (b - a).norm();
+    for v in &visible {
+        let (a, b) = segments[v.source];
+        assert!(geometry::distance_to_segment(&v.a, &a, &b) < 1e-6);
+        assert!(geometry::distance_to_segment(&v.b, &a, &b) < 1e-6);
+        assert!(v.beam_hits >= 2);
+    }
+    let seen: f64 = visible.iter().map(|v| length(&v.a, &v.b)).sum();
+    let total: f64 = segments.iter().map(|(a, b)| length(a, b)).sum();
+    assert!(
+        seen > 0.75 * total && seen <= total + 1e-9,
+        "{seen} of {total} m seen"
+    );
+    // The wall behind the cabinet (y = 5.2, x 0.6–1.5) is hidden: the far wall is split.
+    let far_wall: Vec<_> = visible.iter().filter(|v| v.source == 2).collect();
+    assert!(far_wall.len() >= 2, "{far_wall:?}");
+    let hidden = Point2::new(1.05, 5.2);
+    assert!(
+        far_wall
+            .iter()
+            .all(|v| geometry::distance_to_segment(&hidden, &v.a, &v.b) > 0.3)
+    );
+    // Each pillar face is seen by some sensor.
+    for k in segments.len() - 4..segments.len() {
+        assert!(visible.iter().any(|v| v.source == k), "pillar face {k}");
+    }
+}
+
+#[test]
+fn a_rod_is_seen_at_its_distance() {
+    let room = Room::paper_room();
+    let s = &paper_sensors()[0];
+    let at = Point2::new(2.25, 2.25);
+    let mut rng = Pcg64::seed_from_u64(8);
+    let ranges = cast_scan(
+        &room,
+        &|_| vec![rod(at)],
+        &s.model,
+        &s.room_from_sensor,
+        0.0,
+        &mut rng,
+    );
+    // lrf-a at (0.25, 0.25) looking 45°: the rod is straight ahead (beam 540) at 2.83 m.
+    let expect = (2.0f64 * 2.0 * 2.0).sqrt() - ROD_RADIUS_M;
+    let r = ranges[540] as f64;
+    assert!((r - expect).abs() < 0.05 || r.is_nan(), "{r} vs {expect}");
+    let near = ranges[535..=545]
+        .iter()
+        .filter(|r| (**r as f64 - expect).abs() < 0.05)
+        .count();
+    assert!(near >= 1, "the rod shows up in the scan");
+}
