@@ -20,7 +20,15 @@ const SCANS_PER_SECOND: u64 = 120;
 fn bench_scenarios(c: &mut Criterion) {
     let mut group = c.benchmark_group("sim_scans");
     group.throughput(Throughput::Elements(SCANS_PER_SECOND));
+    // The empty room: only the sensor effects cost anything.
+    let empty = || {
+        let mut s = scenarios::line();
+        s.walkers.clear();
+        s.name = "empty_room";
+        s
+    };
     for make in [
+        empty,
         scenarios::line,
         scenarios::three_rectangles,
         scenarios::crowd_of_six,

@@ -232,7 +232,7 @@ impl SensorCaster {
             }
             // Everything the walker's body covers during the sweep lies within this circle.
             let centre = w.centre_at(t0.max(0.0));
-            let radius = w.body_radius() + 1.5 * w.path.speed() * sweep_s + 0.02;
+            let radius = w.body_radius() + w.max_centre_speed() * sweep_s + 0.01;
             let Some((first, last)) = self.beams_seeing_circle(&centre, radius) else {
                 continue;
             };

@@ -200,7 +200,9 @@ pub struct SimScan {
     /// The scan as a sensor would send it.
     pub scan: Scan,
     /// Torso centres of every walker at `scan.stamp` (index = walker); empty
-    /// while the room is still empty (see [`Scenario::truth_at`]).
+    /// while the room is still empty (see [`Scenario::truth_at`]). `scan.stamp`
+    /// is beam 0's time: a beam that sees a person is measured up to 27 ms later,
+    /// so use [`Scenario::truth_at`] for exact per-beam truth.
     pub truth: Vec<Point2<f64>>,
 }
 

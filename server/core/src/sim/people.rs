@@ -353,6 +353,18 @@ impl Walker {
         arm.max(0.5 * self.torso_depth_m)
     }
 
+    /// Upper bound of the torso centre's speed (walking plus sway), metres per second.
+    pub fn max_centre_speed(&self) -> f64 {
+        let v = self.path.speed();
+        let sway_rate = if self.gait_cycle_m > 0.0 {
+            TAU * self.sway_m.abs() / self.gait_cycle_m
+        } else {
+            0.0
+        };
+        // The standing sway: 5 mm at a quarter of a turn per second.
+        v * (1.0 + sway_rate) + 0.005 * PI * 0.5
+    }
+
     /// The body at walker time `t` as obstacles (torso ellipse, then the two arms).
     pub fn obstacles_at(&self, t: f64) -> Vec<Obstacle> {
         let b = self.body_at(t);
@@ -511,6 +523,35 @@ mod tests {
             for arm in b.arms {
                 assert!((arm - b.centre).norm() + w.arm_radius_m <= w.body_radius() + 1e-9);
             }
+        }
+    }
+
+    #[test]
+    fn centre_speed_stays_under_its_bound() {
+        let mut swaying = Walker::new(Path::Rectangle {
+            min: Point2::new(1.0, 1.0),
+            max: Point2::new(3.0, 2.0),
+            speed: 1.3,
+            clockwise: true,
+        });
+        swaying.sway_m = 0.2;
+        let standing = Walker::new(Path::Stand {
+            at: Point2::new(2.0, 2.0),
+            heading: 0.0,
+        });
+        for w in [swaying, standing] {
+            let dt = 1e-3;
+            let mut fastest: f64 = 0.0;
+            for k in 0..20_000 {
+                let t = k as f64 * dt;
+                fastest = fastest.max((w.centre_at(t + dt) - w.centre_at(t)).norm() / dt);
+            }
+            assert!(
+                fastest <= w.max_centre_speed(),
+                "{fastest} > {}",
+                w.max_centre_speed()
+            );
+            assert!(fastest > 0.5 * w.max_centre_speed());
         }
     }
 
