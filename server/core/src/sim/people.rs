@@ -83,8 +83,28 @@ impl Path {
     pub fn position_at(&self, t: f64) -> Point2<f64> {
         let d = self.distance_at(t);
         match self {
-            Path::Line { a, b, .. } => along_polyline(&[*a, *b], false, d),
-            Path::Polyline { points, closed, .. } => along_polyline(points, *closed, d),
+            Path::Line { .. } | Path::Polyline { .. } | Path::Rectangle { .. } => self.locate(d).at,
+            Path::Circle {
+                centre,
+                radius,
+                start_angle,
+                clockwise,
+                ..
+            } => {
+                let swept = if *radius > 0.0 { d / radius } else { 0.0 };
+                let angle = start_angle + if *clockwise { -swept } else { swept };
+                centre + Vector2::new(angle.cos(), angle.sin()) * *radius
+            }
+            Path::Stand { at, .. } => *at,
+        }
+    }
+
+    /// Where a polyline-like path (line, polyline, rectangle) is after walking `d` metres.
+    fn locate(&self, d: f64) -> Located {
+        let window = HEADING_HALF_WINDOW_S * self.speed();
+        match self {
+            Path::Line { a, b, .. } => along_polyline(&[*a, *b], false, d, window),
+            Path::Polyline { points, closed, .. } => along_polyline(points, *closed, d, window),
             Path::Rectangle {
                 min,
                 max,
@@ -106,20 +126,13 @@ impl Path {
                         Point2::new(min.x, max.y),
                     ]
                 };
-                along_polyline(&corners, true, d)
+                along_polyline(&corners, true, d, window)
             }
-            Path::Circle {
-                centre,
-                radius,
-                start_angle,
-                clockwise,
-                ..
-            } => {
-                let swept = if *radius > 0.0 { d / radius } else { 0.0 };
-                let angle = start_angle + if *clockwise { -swept } else { swept };
-                centre + Vector2::new(angle.cos(), angle.sin()) * *radius
-            }
-            Path::Stand { at, .. } => *at,
+            Path::Circle { .. } | Path::Stand { .. } => Located {
+                at: self.position_at(0.0),
+                dir: None,
+                near_corner: false,
+            },
         }
     }
 
@@ -156,20 +169,15 @@ impl Path {
                 };
                 (centre + Vector2::new(c, s) * *radius, tangent)
             }
-            Path::Line { a, b, .. } => {
-                let at = self.position_at(t);
-                let l = (b - a).norm();
-                let s = self.distance_at(t).rem_euclid(2.0 * l);
-                let e = if s <= l { b - a } else { a - b };
-                let forward = if l > 0.0 && l.is_finite() {
-                    e / l
-                } else {
-                    fallback
-                };
-                (at, forward)
-            }
-            Path::Polyline { .. } | Path::Rectangle { .. } => {
-                let at = self.position_at(t);
+            Path::Line { .. } | Path::Polyline { .. } | Path::Rectangle { .. } => {
+                let located = self.locate(self.distance_at(t));
+                let at = located.at;
+                if let (false, Some(dir)) = (located.near_corner, located.dir) {
+                    return (at, dir);
+                }
+                // Within the smoothing window of a corner: the direction of the
+                // displacement over the window (equal to the edge direction at
+                // the window's edges, so the heading is continuous).
                 let h = HEADING_HALF_WINDOW_S;
                 let ahead = self.position_at(t + h);
                 let mut v = ahead - self.position_at(t - h);
@@ -205,27 +213,57 @@ fn polyline_length(points: &[Point2<f64>], closed: bool) -> f64 {
     l
 }
 
-/// The point `distance` metres along a polyline, looping or bouncing at the ends.
-fn along_polyline(points: &[Point2<f64>], closed: bool, distance: f64) -> Point2<f64> {
+/// `x` modulo `period` into [0, period) (cheaper than `rem_euclid`'s fmod; a
+/// finite `x` and positive `period` expected).
+fn wrap(x: f64, period: f64) -> f64 {
+    let r = x - (x / period).floor() * period;
+    if r >= period || r < 0.0 { 0.0 } else { r }
+}
+
+/// A place on a polyline-like path.
+struct Located {
+    /// The point on the path.
+    at: Point2<f64>,
+    /// Unit direction of travel along the current edge (None on a degenerate path).
+    dir: Option<Vector2<f64>>,
+    /// Whether the point is within the heading-smoothing window of a corner.
+    near_corner: bool,
+}
+
+/// The point `distance` metres along a polyline, looping or bouncing at the
+/// ends; `window_m` is how near a corner counts as near.
+fn along_polyline(points: &[Point2<f64>], closed: bool, distance: f64, window_m: f64) -> Located {
     let Some(first) = points.first() else {
-        return Point2::origin();
+        return Located {
+            at: Point2::origin(),
+            dir: None,
+            near_corner: false,
+        };
     };
     let total = polyline_length(points, closed);
     if !(total > 0.0 && total.is_finite() && distance.is_finite()) {
-        return *first;
+        return Located {
+            at: *first,
+            dir: None,
+            near_corner: false,
+        };
     }
-    let mut s = if closed {
-        distance.rem_euclid(total)
+    let (mut s, backwards) = if closed {
+        (wrap(distance, total), false)
     } else {
         // Back and forth: period 2 * total, the second half mirrored.
-        let s = distance.rem_euclid(2.0 * total);
-        if s > total { 2.0 * total - s } else { s }
+        let s = wrap(distance, 2.0 * total);
+        if s > total {
+            (2.0 * total - s, true)
+        } else {
+            (s, false)
+        }
     };
     let n = points.len();
     let edges = if closed { n } else { n - 1 };
     for i in 0..edges {
         let a = points[i];
-        let b = points[(i + 1) % n];
+        let b = points[if i + 1 == n { 0 } else { i + 1 }];
         let l = (b - a).norm();
         if s <= l || i + 1 == edges {
             let f = if l > 0.0 {
@@ -233,11 +271,24 @@ fn along_polyline(points: &[Point2<f64>], closed: bool, distance: f64) -> Point2
             } else {
                 0.0
             };
-            return a + (b - a) * f;
+            let dir = (l > 0.0).then(|| if backwards { (a - b) / l } else { (b - a) / l });
+            // Every vertex of a loop is a corner; a back-and-forth path turns on
+            // the spot at its ends, so only its inner vertices are corners.
+            let near_start = s < window_m && (closed || i > 0);
+            let near_end = l - s < window_m && (closed || i + 1 < edges);
+            return Located {
+                at: a + (b - a) * f,
+                dir,
+                near_corner: near_start || near_end,
+            };
         }
         s -= l;
     }
-    *first
+    Located {
+        at: *first,
+        dir: None,
+        near_corner: false,
+    }
 }
 
 /// One simulated person: a torso ellipse facing the walking direction, two
@@ -523,6 +574,49 @@ mod tests {
             for arm in b.arms {
                 assert!((arm - b.centre).norm() + w.arm_radius_m <= w.body_radius() + 1e-9);
             }
+        }
+    }
+
+    #[test]
+    fn heading_turns_corners_smoothly() {
+        let paths = [
+            Path::Rectangle {
+                min: Point2::new(1.0, 1.0),
+                max: Point2::new(3.0, 2.0),
+                speed: 1.0,
+                clockwise: true,
+            },
+            Path::Polyline {
+                points: vec![
+                    Point2::new(1.0, 1.0),
+                    Point2::new(3.0, 1.0),
+                    Point2::new(3.0, 3.0),
+                ],
+                closed: false,
+                speed: 1.2,
+            },
+        ];
+        for path in paths {
+            let dt = 0.01;
+            let mut turned = 0.0;
+            for k in 0..2000 {
+                let t = k as f64 * dt;
+                let dh = (path.heading_at(t + dt) - path.heading_at(t) + PI).rem_euclid(TAU) - PI;
+                // A back-and-forth path turns around on the spot at its ends.
+                if dh.abs() > PI - 1e-6 {
+                    continue;
+                }
+                // 90° over the 0.4 s window is at most ~4 rad/s.
+                assert!(dh.abs() < 0.06, "{path:?} jumps {dh} at {t}");
+                turned += dh.abs();
+            }
+            assert!(turned > 1.0, "{path:?} turns");
+            // Away from corners the heading is the edge direction.
+            let (_, dir) = path.pose_at(0.5);
+            assert!(
+                (dir - Vector2::new(1.0, 0.0)).norm() < 1e-9
+                    || (dir - Vector2::new(0.0, 1.0)).norm() < 1e-9
+            );
         }
     }
 
