@@ -555,3 +555,18 @@ fn a_rod_is_seen_at_its_distance() {
         .count();
     assert!(near >= 1, "the rod shows up in the scan");
 }
+
+/// A loose speed bar so a gross regression fails CI; the real figure comes from
+/// `cargo bench --bench sim` (about 20 000 scans/s for six walkers in release).
+#[test]
+fn simulating_is_far_faster_than_real_time() {
+    let mut scenario = scenarios::crowd_of_six();
+    scenario.empty_lead_s = 0.0;
+    scenario.duration_s = 1.0;
+    let started = std::time::Instant::now();
+    let scans = Simulator::new(scenario, 1).count();
+    let elapsed = started.elapsed().as_secs_f64();
+    assert_eq!(scans, 120);
+    // One second of scan time (120 scans) in under 1.5 s even in a loaded debug build.
+    assert!(elapsed < 1.5, "1 s of six walkers took {elapsed} s");
+}
