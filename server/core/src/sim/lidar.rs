@@ -203,8 +203,8 @@ impl SensorCaster {
     }
 
     /// Exact first hits of a sweep starting at `stamp` with `walkers` in the room.
-    /// Walker time is `stamp - entered_stamp`; a walker is absent from beams
-    /// measured before it entered (walker time < 0).
+    /// A walker's time is `beam time - entered_stamp - appears_after_s`; it is
+    /// absent from beams measured while it is not present ([`Walker::is_present`]).
     pub fn true_hits_walkers(
         &self,
         stamp: f64,
@@ -222,12 +222,9 @@ impl SensorCaster {
             0.0
         };
         let sweep_s = (n as f64 * dt).abs();
-        let t0 = stamp - entered_stamp;
-        if !t0.is_finite() {
-            return hits;
-        }
         for w in walkers {
-            if t0 + sweep_s < 0.0 {
+            let t0 = stamp - entered_stamp - w.appears_after_s;
+            if !t0.is_finite() || t0 + sweep_s < 0.0 || t0 - sweep_s >= w.stays_for_s {
                 continue;
             }
             // Everything the walker's body covers during the sweep lies within this circle.
@@ -242,7 +239,7 @@ impl SensorCaster {
                 .enumerate()
             {
                 let t = t0 + (first + i) as f64 * dt;
-                if t < 0.0 {
+                if !w.is_present(t) {
                     continue;
                 }
                 *hit = w

@@ -158,14 +158,15 @@ pub struct Scenario {
     pub room: Room,
     /// The sensors; `Scan::sensor` indexes this list.
     pub sensors: Vec<Sensor>,
-    /// The people; `SimScan::truth` indexes this list.
+    /// The people; `SimScan::truth_walkers` indexes this list.
     pub walkers: Vec<Walker>,
     /// Nominal stamp of the session start, seconds since the Unix epoch.
     pub start_stamp: f64,
     /// Length of the session, seconds; scans stamped at or after `start_stamp + duration_s` are not produced.
     pub duration_s: f64,
-    /// Seconds of empty room before the people appear (all at once, at their
-    /// paths' start); 0 = present from the first scan.
+    /// Seconds of empty room before the people enter, each at its path's start
+    /// (a walker may appear later still: [`Walker::appears_after_s`]); 0 =
+    /// present from the first scan.
     pub empty_lead_s: f64,
 }
 
@@ -180,16 +181,25 @@ impl Scenario {
         self.start_stamp + self.duration_s
     }
 
-    /// Torso centres of every walker at stamp `t`, indexed like `walkers`; empty
-    /// before the walkers enter (they all enter together at [`Self::entered_stamp`]).
+    /// Torso centres of the walkers present at stamp `t`, in walker order. In
+    /// every built-in scenario except `enter_and_leave` all walkers enter
+    /// together at [`Self::entered_stamp`] and stay, so this is empty before
+    /// then and has one entry per walker (index = walker) after.
     pub fn truth_at(&self, t: f64) -> Vec<Point2<f64>> {
-        let walker_time = t - self.entered_stamp();
-        if walker_time.is_nan() || walker_time < 0.0 {
-            return Vec::new();
-        }
+        self.present_at(t).into_iter().map(|(_, c)| c).collect()
+    }
+
+    /// The walkers present at stamp `t`: (index into `walkers`, torso centre).
+    pub fn present_at(&self, t: f64) -> Vec<(usize, Point2<f64>)> {
+        let since_entry = t - self.entered_stamp();
         self.walkers
             .iter()
-            .map(|w| w.centre_at(walker_time))
+            .enumerate()
+            .filter_map(|(i, w)| {
+                let walker_time = since_entry - w.appears_after_s;
+                w.is_present(walker_time)
+                    .then(|| (i, w.centre_at(walker_time)))
+            })
             .collect()
     }
 }
@@ -204,6 +214,9 @@ pub struct SimScan {
     /// is beam 0's time: a beam that sees a person is measured up to 27 ms later,
     /// so use [`Scenario::truth_at`] for exact per-beam truth.
     pub truth: Vec<Point2<f64>>,
+    /// For each entry of `truth`, the index of its walker in `Scenario::walkers`
+    /// (a stable ground-truth identity for tracking metrics).
+    pub truth_walkers: Vec<usize>,
 }
 
 /// The clock and random streams of one simulated sensor.
@@ -332,6 +345,7 @@ impl Simulator {
             &mut clock.noise_rng,
         );
         clock.next_index += 1;
+        let (truth_walkers, truth) = self.scenario.present_at(stamp).into_iter().unzip();
         clock.next_stamp = Self::stamp_of(&self.scenario, &self.noise, clock);
         Some(SimScan {
             scan: Scan {
@@ -340,7 +354,8 @@ impl Simulator {
                 ranges,
                 room_from_sensor: None,
             },
-            truth: self.scenario.truth_at(stamp),
+            truth,
+            truth_walkers,
         })
     }
 

@@ -313,6 +313,11 @@ pub struct Walker {
     /// Length of one gait cycle (two steps), metres; arms swing once and the torso
     /// sways once per cycle.
     pub gait_cycle_m: f64,
+    /// Seconds after the scenario's people enter ([`super::Scenario::entered_stamp`])
+    /// that this walker appears, at its path's start (its walker time 0).
+    pub appears_after_s: f64,
+    /// Walker time at which this walker leaves (vanishes from the room); infinite = stays.
+    pub stays_for_s: f64,
 }
 
 /// A walker's body at one instant.
@@ -345,7 +350,21 @@ impl Walker {
             arm_swing_m: 0.12,
             sway_m: 0.02,
             gait_cycle_m: 1.4,
+            appears_after_s: 0.0,
+            stays_for_s: f64::INFINITY,
         }
+    }
+
+    /// Appears `after_s` seconds after the scenario's people enter and stays `for_s` seconds.
+    pub fn with_presence(mut self, after_s: f64, for_s: f64) -> Walker {
+        self.appears_after_s = after_s;
+        self.stays_for_s = for_s;
+        self
+    }
+
+    /// Whether the walker is in the room at walker time `t`.
+    pub fn is_present(&self, t: f64) -> bool {
+        t >= 0.0 && t < self.stays_for_s
     }
 
     /// Sets the torso size (full width across × full depth along), metres.

@@ -53,6 +53,7 @@ pub fn all() -> Vec<Scenario> {
         standing_still(),
         side_by_side(),
         present_at_start(),
+        enter_and_leave(),
     ]
 }
 
@@ -311,6 +312,45 @@ pub fn present_at_start() -> Scenario {
     )
 }
 
+/// Extra: people come and go (tracks must be born and end): A walks a line
+/// from the start and leaves after 14 s; B appears at 4 s on a rectangle and
+/// leaves after 16 s; C appears at 8 s on a circle and stays. People appear at
+/// their path's start and vanish where they are (there is no door); 2 s + 24 s.
+pub fn enter_and_leave() -> Scenario {
+    scenario(
+        "enter_and_leave",
+        "Three people appear and disappear at different times.",
+        vec![
+            Walker::new(Path::Line {
+                a: p(1.2, 1.2),
+                b: p(4.6, 1.2),
+                speed: 1.0,
+            })
+            .with_torso(0.45, 0.26)
+            .with_presence(0.0, 14.0),
+            Walker::new(Path::Rectangle {
+                min: p(0.9, 2.0),
+                max: p(2.4, 3.6),
+                speed: 0.8,
+                clockwise: true,
+            })
+            .with_torso(0.42, 0.24)
+            .with_presence(4.0, 16.0),
+            Walker::new(Path::Circle {
+                centre: p(3.7, 2.9),
+                radius: 0.6,
+                speed: 0.7,
+                start_angle: 0.0,
+                clockwise: false,
+            })
+            .with_torso(0.48, 0.28)
+            .with_presence(8.0, f64::INFINITY),
+        ],
+        PAPER_EMPTY_LEAD_S,
+        24.0,
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -318,7 +358,7 @@ mod tests {
     #[test]
     fn names_are_unique_and_found() {
         let all = all();
-        assert_eq!(all.len(), 9);
+        assert_eq!(all.len(), 10);
         for (i, s) in all.iter().enumerate() {
             assert!(all[i + 1..].iter().all(|o| o.name != s.name));
             assert_eq!(by_name(s.name).as_ref(), Some(s));
@@ -344,8 +384,9 @@ mod tests {
             let mut min_gap = f64::INFINITY;
             for k in 0..((s.duration_s - s.empty_lead_s) / 0.05) as usize {
                 let t = k as f64 * 0.05;
-                let centres: Vec<_> = s.walkers.iter().map(|w| w.centre_at(t)).collect();
-                for (w, c) in s.walkers.iter().zip(&centres) {
+                let present = s.present_at(s.entered_stamp() + t);
+                let centres: Vec<_> = present.iter().map(|(_, c)| *c).collect();
+                for (w, c) in present.iter().map(|(i, c)| (&s.walkers[*i], c)) {
                     assert!(s.room.is_free(c), "{} at {t}: {c}", s.name);
                     let clear = s.room.clearance(c);
                     assert!(

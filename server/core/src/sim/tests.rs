@@ -269,36 +269,36 @@ fn each_beam_sees_the_world_at_its_own_time() {
 
 #[test]
 fn fast_walker_casting_matches_the_generic_path() {
-    let scenario = scenarios::crowd_of_six();
-    let entered = scenario.entered_stamp();
-    for s in &scenario.sensors {
-        let caster = SensorCaster::new(&scenario.room, &s.model, &s.room_from_sensor);
-        for k in [0usize, 37, 200, 555] {
-            let stamp = entered - 0.01 + k as f64 * 0.025;
-            let fast = caster.true_hits_walkers(stamp, &scenario.walkers, entered);
-            let walkers = scenario.walkers.clone();
-            let generic = caster.true_hits_with(stamp, &move |t| {
-                if t < entered {
-                    return Vec::new();
-                }
-                walkers
-                    .iter()
-                    .flat_map(|w| w.obstacles_at(t - entered))
-                    .collect()
-            });
-            assert_eq!(fast.len(), generic.len());
-            // The generic path works in absolute stamps (f64 resolution ~0.2 µs at
-            // 1.7e9 s), the fast path in walker time: equal to far below a millimetre
-            // (grazing hits amplify the time difference).
-            for (i, (f, g)) in fast.iter().zip(&generic).enumerate() {
-                match (f, g) {
-                    (Some(f), Some(g)) => assert!(
-                        (f.range - g.range).abs() < 1e-4,
-                        "{} scan {k} beam {i}: {f:?} vs {g:?}",
-                        s.id
-                    ),
-                    (None, None) => {}
-                    _ => panic!("{} scan {k} beam {i}: {f:?} vs {g:?}", s.id),
+    for scenario in [scenarios::crowd_of_six(), scenarios::enter_and_leave()] {
+        let entered = scenario.entered_stamp();
+        for s in &scenario.sensors {
+            let caster = SensorCaster::new(&scenario.room, &s.model, &s.room_from_sensor);
+            for k in [0usize, 37, 200, 555, 640, 881] {
+                let stamp = entered - 0.01 + k as f64 * 0.025;
+                let fast = caster.true_hits_walkers(stamp, &scenario.walkers, entered);
+                let walkers = scenario.walkers.clone();
+                let generic = caster.true_hits_with(stamp, &move |t| {
+                    walkers
+                        .iter()
+                        .filter(|w| w.is_present(t - entered - w.appears_after_s))
+                        .flat_map(|w| w.obstacles_at(t - entered - w.appears_after_s))
+                        .collect()
+                });
+                assert_eq!(fast.len(), generic.len());
+                // The generic path works in absolute stamps (f64 resolution ~0.2 µs at
+                // 1.7e9 s), the fast path in walker time: equal to far below a millimetre
+                // (grazing hits amplify the time difference).
+                for (i, (f, g)) in fast.iter().zip(&generic).enumerate() {
+                    match (f, g) {
+                        (Some(f), Some(g)) => assert!(
+                            (f.range - g.range).abs() < 1e-4,
+                            "{} {} scan {k} beam {i}: {f:?} vs {g:?}",
+                            scenario.name,
+                            s.id
+                        ),
+                        (None, None) => {}
+                        _ => panic!("{} scan {k} beam {i}: {f:?} vs {g:?}", s.id),
+                    }
                 }
             }
         }
@@ -433,6 +433,22 @@ fn truth_is_empty_before_entry_then_follows_the_walkers() {
             }
         }
     }
+    // enter_and_leave: people come and go, each keeping its walker index.
+    let scenario = scenarios::enter_and_leave();
+    let entered = scenario.entered_stamp();
+    let mut seen = std::collections::BTreeSet::new();
+    for s in Simulator::new(scenario.clone(), 2) {
+        assert_eq!(s.truth.len(), s.truth_walkers.len());
+        for (k, c) in s.truth_walkers.iter().zip(&s.truth) {
+            let w = &scenario.walkers[*k];
+            let t = s.scan.stamp - entered - w.appears_after_s;
+            assert!(w.is_present(t));
+            assert_eq!(*c, w.centre_at(t));
+        }
+        seen.insert(s.truth_walkers.clone());
+    }
+    assert!(seen.contains(&vec![]) && seen.contains(&vec![0]) && seen.contains(&vec![0, 1]));
+    assert!(seen.contains(&vec![0, 1, 2]) && seen.contains(&vec![1, 2]));
     // present_at_start has people from the first scan.
     let first = Simulator::new(scenarios::present_at_start(), 1)
         .next_scan()
