@@ -371,6 +371,61 @@ impl Simulator {
     }
 }
 
+/// Scans of one sensor carried along `path` (a robot), facing its direction of
+/// travel, with `walkers` entering at `start_stamp`. Every scan carries its pose
+/// in `Scan::room_from_sensor` (as the API's per-scan `pose`); the sweep is cast
+/// from the pose at the scan's stamp (a robot moves ~1 cm during one sweep,
+/// which one pose per scan cannot express). Scans are 40 Hz from `start_stamp`
+/// for `duration_s`, with the default noise; `Scan::sensor` is 0.
+pub fn moving_sensor_scans(
+    room: &Room,
+    walkers: &[Walker],
+    model: &SensorModel,
+    path: &Path,
+    start_stamp: f64,
+    duration_s: f64,
+    seed: u64,
+) -> Vec<SimScan> {
+    let mut rng = Pcg64::seed_from_u64(seed);
+    let noise = NoiseModel::utm30lx();
+    let period = model.scan_time;
+    if !(period.is_finite() && period > 0.0 && duration_s.is_finite()) {
+        return Vec::new();
+    }
+    let count = (duration_s / period).ceil().clamp(0.0, 1.0e7) as usize;
+    let scenario = Scenario {
+        name: "moving_sensor",
+        description: "",
+        room: room.clone(),
+        sensors: Vec::new(),
+        walkers: walkers.to_vec(),
+        start_stamp,
+        duration_s,
+        empty_lead_s: 0.0,
+    };
+    (0..count)
+        .map(|k| {
+            let t = k as f64 * period;
+            let stamp = start_stamp + t;
+            let (at, forward) = path.pose_at(t);
+            let room_from_sensor = pose(at.x, at.y, forward.y.atan2(forward.x));
+            let caster = SensorCaster::new(room, model, &room_from_sensor);
+            let ranges = caster.cast_walkers(stamp, walkers, start_stamp, &noise, &mut rng);
+            let (truth_walkers, truth) = scenario.present_at(stamp).into_iter().unzip();
+            SimScan {
+                scan: Scan {
+                    sensor: 0,
+                    stamp,
+                    ranges,
+                    room_from_sensor: Some(room_from_sensor),
+                },
+                truth,
+                truth_walkers,
+            }
+        })
+        .collect()
+}
+
 impl Iterator for Simulator {
     type Item = SimScan;
 

@@ -586,3 +586,45 @@ fn simulating_is_far_faster_than_real_time() {
     // One second of scan time (120 scans) in under 1.5 s even in a loaded debug build.
     assert!(elapsed < 1.5, "1 s of six walkers took {elapsed} s");
 }
+
+#[test]
+fn a_moving_sensor_maps_the_same_walls() {
+    let room = Room::paper_room();
+    let model = SensorModel::utm30lx();
+    let path = Path::Rectangle {
+        min: Point2::new(1.0, 1.0),
+        max: Point2::new(4.0, 3.0),
+        speed: 0.5,
+        clockwise: false,
+    };
+    let scans = moving_sensor_scans(&room, &[], &model, &path, 100.0, 2.0, 3);
+    assert_eq!(scans.len(), 80);
+    let walls = room.wall_segments();
+    let mut on_surface = 0usize;
+    let mut returns = 0usize;
+    for (k, s) in scans.iter().enumerate() {
+        assert_eq!(s.scan.stamp, 100.0 + k as f64 * 0.025);
+        let room_from_sensor = s.scan.room_from_sensor.unwrap();
+        let at = room_from_sensor * Point2::origin();
+        assert!((at - path.position_at(k as f64 * 0.025)).norm() < 1e-9);
+        for (i, r) in s.scan.ranges.iter().enumerate() {
+            if !r.is_finite() {
+                continue;
+            }
+            returns += 1;
+            let p = room_from_sensor * point_in_sensor(&model, i, *r as f64);
+            if walls
+                .iter()
+                .any(|(a, b)| geometry::distance_to_segment(&p, a, b) < 0.05)
+            {
+                on_surface += 1;
+            }
+        }
+    }
+    // Every return lies on a true surface, bar the mixed pixels at depth edges.
+    assert!(
+        on_surface as f64 > 0.97 * returns as f64,
+        "{on_surface} of {returns}"
+    );
+    assert!(moving_sensor_scans(&room, &[], &model, &path, 0.0, f64::NAN, 1).is_empty());
+}
