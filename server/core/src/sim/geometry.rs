@@ -22,8 +22,13 @@ pub struct Hit {
 /// circles and polygons; people are ellipses (torso) and circles (arms).
 #[derive(Clone, Debug, PartialEq)]
 pub enum Obstacle {
-    /// A thin straight surface from `a` to `b` (both room frame, metres).
-    Segment { a: Point2<f64>, b: Point2<f64> },
+    /// A thin straight surface from `a` to `b`.
+    Segment {
+        /// One end, room frame, metres.
+        a: Point2<f64>,
+        /// The other end, room frame, metres.
+        b: Point2<f64>,
+    },
     /// A solid disc: a pillar, an arm, a calibration rod.
     Circle {
         /// Centre in the room frame, metres.
@@ -107,19 +112,31 @@ impl Obstacle {
 /// A primitive shape with everything precomputed that a ray test needs (`Copy`, no allocation).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub(crate) enum Shape {
+    /// A straight surface.
     Segment {
+        /// One end, room frame.
         a: Point2<f64>,
+        /// The other end, room frame.
         b: Point2<f64>,
     },
+    /// A solid disc.
     Circle {
+        /// Centre, room frame.
         centre: Point2<f64>,
+        /// Radius, metres.
         radius: f64,
     },
+    /// A solid ellipse, stored as the inverse of its semi-axes and its axis direction.
     Ellipse {
+        /// Centre, room frame.
         centre: Point2<f64>,
+        /// 1 / semi-axis along the ellipse's own x axis, 1/metres.
         inv_radius_along: f64,
+        /// 1 / semi-axis across, 1/metres.
         inv_radius_across: f64,
+        /// Room-frame x component of the ellipse's own x axis.
         cos_heading: f64,
+        /// Room-frame y component of the ellipse's own x axis.
         sin_heading: f64,
     },
 }

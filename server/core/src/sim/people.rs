@@ -19,7 +19,9 @@ const HEADING_HALF_WINDOW_S: f64 = 0.2;
 pub enum Path {
     /// Back and forth between `a` and `b` (starting at `a`).
     Line {
+        /// Start, room frame, metres.
         a: Point2<f64>,
+        /// Far end, room frame, metres.
         b: Point2<f64>,
         /// Walking speed, metres per second.
         speed: f64,
@@ -27,6 +29,7 @@ pub enum Path {
     /// Through the points in order; `closed` loops back to the first point,
     /// otherwise the walker turns around at the ends (back and forth).
     Polyline {
+        /// Vertices in walking order, room frame, metres.
         points: Vec<Point2<f64>>,
         /// Loop (true) or back and forth (false).
         closed: bool,
@@ -47,6 +50,7 @@ pub enum Path {
     },
     /// A loop around a circle, starting at `centre + radius * (cos start_angle, sin start_angle)`.
     Circle {
+        /// Centre, room frame, metres.
         centre: Point2<f64>,
         /// Radius, metres.
         radius: f64,
@@ -57,8 +61,13 @@ pub enum Path {
         /// Direction of travel.
         clockwise: bool,
     },
-    /// Standing still at a point, facing `heading` (radians).
-    Stand { at: Point2<f64>, heading: f64 },
+    /// Standing still.
+    Stand {
+        /// Where, room frame, metres.
+        at: Point2<f64>,
+        /// Facing direction, radians.
+        heading: f64,
+    },
 }
 
 impl Path {
