@@ -1,0 +1,372 @@
+//! Sensor poses from a slender rod (the localization paper's section 4.2).
+//!
+//! The rod (1.6 cm across) is stood at a few spots that every sensor can see;
+//! each sensor scans the empty room once (the background) and each placement a
+//! few times. [`calibrate`] finds the rod in every sensor's view of every
+//! placement ([`detect`]), then solves each sensor's `room_from_sensor` by
+//! weighted least squares over its placements ([`solve`]). Placements with a known
+//! position anchor the room frame; when none is known, placement 0 is the origin
+//! and placement 1 lies on the +x axis, and the spots are solved with the poses.
+//!
+//! A sensor that misses the rod in some placement (occluded, or the rod fell
+//! between two beams far away) is normal as long as it sees two or more; a
+//! placement that no sensor sees is an error, as is any geometry that leaves a
+//! pose undetermined.
+
+mod detect;
+mod solve;
+
+#[cfg(test)]
+mod tests;
+
+use nalgebra::{Isometry2, Point2};
+use serde::{Deserialize, Serialize};
+
+use crate::sensor::SensorModel;
+
+/// One scan from one sensor, as given to calibration.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RodScan {
+    /// Index of the sensor in the `models` slice given to [`calibrate`].
+    pub sensor: usize,
+    /// Ranges in metres, one per beam; NaN (or anything outside the model's limits) = no return.
+    pub ranges: Vec<f32>,
+}
+
+/// The rod standing at one spot, and the scans taken of it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Placement {
+    /// The rod's centre in the room frame when it was measured; `None` = solve it.
+    pub position: Option<Point2<f64>>,
+    /// Repeated scans of the rod at this spot, any number per sensor.
+    pub scans: Vec<RodScan>,
+}
+
+/// Tunables of rod detection and of the pose solve.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(default, deny_unknown_fields)]
+pub struct CalibrationSettings {
+    /// Radius of the rod, metres (the paper's rod: 0.008).
+    pub rod_radius_m: f64,
+    /// A return at least this much nearer than the background is foreground, metres.
+    pub foreground_margin_m: f64,
+    /// Fraction of a placement's scans in which a beam must be foreground.
+    pub min_foreground_fraction: f64,
+    /// Largest range step between neighbouring beams of one object, metres.
+    pub cluster_jump_m: f64,
+    /// How much wider than the rod's diameter a sighting may be (beam width, noise), metres.
+    pub width_tolerance_m: f64,
+    /// Lower bound on the standard deviation of a rod centre (model error), metres.
+    pub centre_sigma_floor_m: f64,
+    /// Candidates that recur within this distance in other placements are static clutter, metres.
+    pub clutter_radius_m: f64,
+    /// Spots closer than this count as one, metres (two distinct spots fix a 2-D pose).
+    pub min_separation_m: f64,
+    /// Largest acceptable predicted standard deviation of a sensor's angle, radians.
+    pub max_theta_sigma_rad: f64,
+    /// Largest acceptable predicted standard deviation of a sensor's position, metres.
+    pub max_position_sigma_m: f64,
+}
+
+impl Default for CalibrationSettings {
+    fn default() -> Self {
+        Self {
+            rod_radius_m: 0.008,
+            foreground_margin_m: 0.05,
+            min_foreground_fraction: 0.5,
+            cluster_jump_m: 0.05,
+            width_tolerance_m: 0.02,
+            centre_sigma_floor_m: 0.001,
+            clutter_radius_m: 0.03,
+            min_separation_m: 0.05,
+            max_theta_sigma_rad: 0.02,
+            max_position_sigma_m: 0.05,
+        }
+    }
+}
+
+impl CalibrationSettings {
+    /// Checks every field is finite and in range.
+    pub fn validate(&self) -> Result<(), CalibrationError> {
+        let checks: [(&str, f64, f64, f64); 10] = [
+            ("rod_radius_m", self.rod_radius_m, 1e-4, 0.5),
+            ("foreground_margin_m", self.foreground_margin_m, 0.0, 5.0),
+            ("min_foreground_fraction", self.min_foreground_fraction, 0.0, 1.0),
+            ("cluster_jump_m", self.cluster_jump_m, 1e-4, 5.0),
+            ("width_tolerance_m", self.width_tolerance_m, 0.0, 1.0),
+            ("centre_sigma_floor_m", self.centre_sigma_floor_m, 1e-6, 1.0),
+            ("clutter_radius_m", self.clutter_radius_m, 0.0, 1.0),
+            ("min_separation_m", self.min_separation_m, 1e-4, 10.0),
+            ("max_theta_sigma_rad", self.max_theta_sigma_rad, 1e-6, 1.0),
+            ("max_position_sigma_m", self.max_position_sigma_m, 1e-6, 10.0),
+        ];
+        for (name, value, low, high) in checks {
+            if !(value.is_finite() && value >= low && value <= high) {
+                return Err(CalibrationError::BadInput {
+                    detail: format!("setting {name} = {value} is outside [{low}, {high}]"),
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The solved pose of one sensor.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SensorCalibration {
+    /// Pose of the sensor in the room frame; `room_from_sensor * point_in_sensor` is a room point.
+    pub room_from_sensor: Isometry2<f64>,
+    /// RMS distance between the sensor's rod centres (mapped to the room) and the spots, metres.
+    pub residual_m: f64,
+    /// Number of placements in which this sensor found the rod.
+    pub placements_seen: usize,
+}
+
+/// The result of a calibration.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Calibration {
+    /// One entry per sensor, in the order of the `models` slice.
+    pub sensors: Vec<SensorCalibration>,
+    /// Rod centre per placement in the room frame (known positions are returned as given).
+    pub placements: Vec<Point2<f64>>,
+    /// RMS over every sighting of the distance between the sighting and its spot, metres.
+    pub rms_m: f64,
+}
+
+/// Why a calibration failed; every variant names what the user has to fix.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum CalibrationError {
+    /// The sensor has no scan in the background.
+    #[error("sensor {sensor} has no background scan of the empty room")]
+    NoBackground {
+        /// Index of the sensor.
+        sensor: usize,
+    },
+    /// No sensor found the rod in the placement; `sensor` is one that tried.
+    #[error("the rod was not found in placement {placement} (sensor {sensor} and every other sensor missed it)")]
+    RodNotFound {
+        /// Index of a sensor that scanned the placement (the first one).
+        sensor: usize,
+        /// Index of the placement.
+        placement: usize,
+    },
+    /// The sensor found the rod in fewer than two placements.
+    #[error("sensor {sensor} found the rod in {seen} placement(s); at least two are needed")]
+    TooFewPlacements {
+        /// Index of the sensor.
+        sensor: usize,
+        /// Placements in which it found the rod.
+        seen: usize,
+    },
+    /// The placements leave a pose or spot undetermined.
+    #[error("degenerate calibration geometry: {detail}")]
+    Degenerate {
+        /// What is undetermined, naming the sensor or placement.
+        detail: String,
+    },
+    /// Malformed input (unknown sensor, wrong beam count, non-finite position or setting).
+    #[error("bad calibration input: {detail}")]
+    BadInput {
+        /// What is wrong, naming the scan.
+        detail: String,
+    },
+}
+
+/// Finds the rod in every placement and solves every sensor's pose.
+pub fn calibrate(
+    models: &[SensorModel],
+    background: &[RodScan],
+    placements: &[Placement],
+    settings: &CalibrationSettings,
+) -> Result<Calibration, CalibrationError> {
+    validate(models, background, placements, settings)?;
+    let sensor_count = models.len();
+
+    let backgrounds = (0..sensor_count)
+        .map(|s| {
+            let scans: Vec<&[f32]> = background
+                .iter()
+                .filter(|b| b.sensor == s)
+                .map(|b| b.ranges.as_slice())
+                .collect();
+            if scans.is_empty() {
+                Err(CalibrationError::NoBackground { sensor: s })
+            } else {
+                Ok(detect::Background::from_scans(&models[s], &scans))
+            }
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+
+    // Candidates per (sensor, placement), then static clutter and ambiguity removed.
+    let mut candidates: Vec<Vec<Vec<detect::Candidate>>> = vec![Vec::new(); sensor_count];
+    for (s, per_sensor) in candidates.iter_mut().enumerate() {
+        for placement in placements {
+            let scans: Vec<&[f32]> = placement
+                .scans
+                .iter()
+                .filter(|r| r.sensor == s)
+                .map(|r| r.ranges.as_slice())
+                .collect();
+            per_sensor.push(detect::rod_candidates(
+                &models[s],
+                &backgrounds[s],
+                &scans,
+                settings,
+            ));
+        }
+    }
+    let mut observations = Vec::new();
+    for (s, per_sensor) in candidates.iter().enumerate() {
+        for (j, found) in per_sensor.iter().enumerate() {
+            if let Some(c) = pick_rod(per_sensor, j, found, settings) {
+                observations.push(solve::Observation {
+                    sensor: s,
+                    placement: j,
+                    centre_in_sensor: c.sighting.centre_in_sensor,
+                    information: c.sighting.information,
+                });
+            }
+        }
+    }
+
+    for (j, placement) in placements.iter().enumerate() {
+        if !observations.iter().any(|o| o.placement == j) {
+            let sensor = placement.scans.iter().map(|r| r.sensor).min().unwrap_or(0);
+            return Err(CalibrationError::RodNotFound {
+                sensor,
+                placement: j,
+            });
+        }
+    }
+    for s in 0..sensor_count {
+        let seen = observations.iter().filter(|o| o.sensor == s).count();
+        if seen < 2 {
+            return Err(CalibrationError::TooFewPlacements { sensor: s, seen });
+        }
+    }
+
+    let known: Vec<Option<Point2<f64>>> = placements.iter().map(|p| p.position).collect();
+    let solution = solve::solve(sensor_count, &known, &observations, settings)
+        .map_err(|detail| CalibrationError::Degenerate { detail })?;
+
+    let rms = |values: &mut dyn Iterator<Item = f64>| {
+        let (sum, count) = values.fold((0.0, 0usize), |(s, n), r| (s + r * r, n + 1));
+        if count == 0 { 0.0 } else { (sum / count as f64).sqrt() }
+    };
+    let sensors = (0..sensor_count)
+        .map(|s| {
+            let mut own = observations
+                .iter()
+                .zip(&solution.residuals)
+                .filter(|(o, _)| o.sensor == s)
+                .map(|(_, r)| *r);
+            SensorCalibration {
+                room_from_sensor: solution.poses[s],
+                residual_m: rms(&mut own),
+                placements_seen: observations.iter().filter(|o| o.sensor == s).count(),
+            }
+        })
+        .collect();
+    let rms_m = rms(&mut solution.residuals.iter().copied());
+    let placements = known
+        .iter()
+        .zip(&solution.positions)
+        .map(|(k, solved)| k.unwrap_or(*solved))
+        .collect();
+    Ok(Calibration {
+        sensors,
+        placements,
+        rms_m,
+    })
+}
+
+/// The rod among one placement's candidates: drops candidates that recur at the
+/// same spot in other placements (furniture missing from the background), and
+/// gives up (treats the rod as unseen) if more than one remains.
+fn pick_rod<'a>(
+    per_sensor: &[Vec<detect::Candidate>],
+    placement: usize,
+    found: &'a [detect::Candidate],
+    settings: &CalibrationSettings,
+) -> Option<&'a detect::Candidate> {
+    if found.len() <= 1 {
+        return found.first();
+    }
+    let recurs = |c: &detect::Candidate| {
+        per_sensor.iter().enumerate().any(|(k, others)| {
+            k != placement
+                && others.iter().any(|o| {
+                    (o.sighting.centre_in_sensor - c.sighting.centre_in_sensor).norm()
+                        <= settings.clutter_radius_m
+                })
+        })
+    };
+    let mut moving = found.iter().filter(|c| !recurs(c));
+    match (moving.next(), moving.next()) {
+        (Some(c), None) => Some(c),
+        _ => None,
+    }
+}
+
+fn validate(
+    models: &[SensorModel],
+    background: &[RodScan],
+    placements: &[Placement],
+    settings: &CalibrationSettings,
+) -> Result<(), CalibrationError> {
+    let bad = |detail: String| Err(CalibrationError::BadInput { detail });
+    settings.validate()?;
+    if models.is_empty() {
+        return bad("no sensors".into());
+    }
+    for (s, m) in models.iter().enumerate() {
+        let ok = m.angle_min.is_finite()
+            && m.angle_increment.is_finite()
+            && m.angle_increment != 0.0
+            && m.beam_count >= 3
+            && m.beam_count <= 1_000_000
+            && (m.angle_increment * m.beam_count as f64).abs() <= 2.0 * std::f64::consts::PI + 1e-6
+            && !m.range_min.is_nan()
+            && !m.range_max.is_nan()
+            && m.range_max > m.range_min;
+        if !ok {
+            return bad(format!("sensor {s} has an invalid model"));
+        }
+    }
+    let check_scan = |scan: &RodScan, place: &str| {
+        let Some(model) = models.get(scan.sensor) else {
+            return bad(format!(
+                "{place}: sensor {} is not one of the {} sensors",
+                scan.sensor,
+                models.len()
+            ));
+        };
+        if scan.ranges.len() != model.beam_count {
+            return bad(format!(
+                "{place}: sensor {} sent {} ranges, its model has {} beams",
+                scan.sensor,
+                scan.ranges.len(),
+                model.beam_count
+            ));
+        }
+        Ok(())
+    };
+    for (k, scan) in background.iter().enumerate() {
+        check_scan(scan, &format!("background scan {k}"))?;
+    }
+    for (j, placement) in placements.iter().enumerate() {
+        if let Some(p) = placement.position {
+            if !(p.x.is_finite() && p.y.is_finite() && p.coords.norm() <= 1.0e5) {
+                return bad(format!("placement {j} has a non-finite or absurd position"));
+            }
+        }
+        if placement.scans.is_empty() {
+            return bad(format!("placement {j} has no scans"));
+        }
+        for (k, scan) in placement.scans.iter().enumerate() {
+            check_scan(scan, &format!("placement {j} scan {k}"))?;
+        }
+    }
+    Ok(())
+}

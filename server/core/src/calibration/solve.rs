@@ -1,0 +1,436 @@
+//! Sensor poses (and unknown rod spots) from rod sightings: a weighted 2-D rigid
+//! fit (SVD) per sensor to start, then Gauss–Newton over every unknown at once.
+//!
+//! Each sighting says "placement j is at `z` in sensor s's frame", with an
+//! information matrix from the detector (tight along the beam, looser across it).
+//! The residual is taken in the sensor frame, `room_from_sensor⁻¹ · p_j − z`, so
+//! that information matrix applies unchanged. Known spots are held fixed; with
+//! none known, placement 0 is held at the origin and placement 1 on the +x axis.
+
+use nalgebra::{DMatrix, DVector, Isometry2, Matrix2, Point2, Vector2};
+
+use super::CalibrationSettings;
+
+/// One sighting of one placement by one sensor.
+#[derive(Clone, Debug)]
+pub(crate) struct Observation {
+    /// Index of the sensor.
+    pub sensor: usize,
+    /// Index of the placement.
+    pub placement: usize,
+    /// Rod centre in the sensor frame, metres.
+    pub centre_in_sensor: Point2<f64>,
+    /// Inverse covariance of `centre_in_sensor`, 1/m².
+    pub information: Matrix2<f64>,
+}
+
+/// Solved poses and spots, with the residual of each observation.
+#[derive(Clone, Debug)]
+pub(crate) struct Solution {
+    /// `room_from_sensor` per sensor.
+    pub poses: Vec<Isometry2<f64>>,
+    /// Rod centre per placement, room frame.
+    pub positions: Vec<Point2<f64>>,
+    /// `|room_from_sensor · z − p|` per observation, metres, in input order.
+    pub residuals: Vec<f64>,
+}
+
+/// How a placement's position enters the least squares.
+#[derive(Clone, Copy, Debug)]
+enum Slot {
+    /// Held fixed (known, or the gauge origin).
+    Fixed,
+    /// Free x only (the gauge's +x placement), at this parameter index.
+    XOnly(usize),
+    /// Free x and y, at this parameter index.
+    Free(usize),
+}
+
+/// Solves every sensor pose; the error text says which sensor or placement is undetermined.
+pub(crate) fn solve(
+    sensor_count: usize,
+    known: &[Option<Point2<f64>>],
+    observations: &[Observation],
+    settings: &CalibrationSettings,
+) -> Result<Solution, String> {
+    let placement_count = known.len();
+    let min_sep = settings.min_separation_m;
+    let known_idx: Vec<usize> = (0..placement_count).filter(|&j| known[j].is_some()).collect();
+    if known_idx.len() == 1 {
+        return Err(format!(
+            "only placement {} has a known position: one point fixes the room origin but not its \
+             rotation; give two or more known positions, or none",
+            known_idx[0]
+        ));
+    }
+    if known_idx.len() >= 2 {
+        let pts: Vec<Point2<f64>> = known.iter().flatten().copied().collect();
+        if spread(&pts) < min_sep {
+            return Err(format!(
+                "the known positions lie within {min_sep} m of each other: they fix no rotation"
+            ));
+        }
+    }
+    let by_sensor: Vec<Vec<&Observation>> = (0..sensor_count)
+        .map(|s| observations.iter().filter(|o| o.sensor == s).collect())
+        .collect();
+    for (s, obs) in by_sensor.iter().enumerate() {
+        let pts: Vec<Point2<f64>> = obs.iter().map(|o| o.centre_in_sensor).collect();
+        if spread(&pts) < min_sep {
+            let seen: Vec<usize> = obs.iter().map(|o| o.placement).collect();
+            return Err(format!(
+                "sensor {s} sees the rod at fewer than two distinct spots (placements {seen:?} \
+                 lie within {min_sep} m of each other), so its angle is undetermined"
+            ));
+        }
+    }
+
+    let (mut poses, mut positions) = initialise(sensor_count, known, &by_sensor, settings)?;
+    if known_idx.is_empty() {
+        let (Some(p0), Some(p1)) = (positions[0], positions.get(1).copied().flatten()) else {
+            return Err("placements 0 and 1 must both be seen to fix the room frame".into());
+        };
+        let axis = p1 - p0;
+        if axis.norm() < min_sep {
+            return Err(format!(
+                "placements 0 and 1 are {:.3} m apart: with no known positions they define the \
+                 +x axis, which needs at least {min_sep} m",
+                axis.norm()
+            ));
+        }
+        let gauge = Isometry2::rotation(-axis.y.atan2(axis.x)) * Isometry2::translation(-p0.x, -p0.y);
+        for pose in poses.iter_mut().flatten() {
+            *pose = gauge * *pose;
+        }
+        for p in positions.iter_mut().flatten() {
+            *p = gauge * *p;
+        }
+        if let Some(p) = positions[0].as_mut() {
+            *p = Point2::origin();
+        }
+        if let Some(p) = positions[1].as_mut() {
+            p.y = 0.0;
+        }
+    }
+    let mut poses: Vec<Isometry2<f64>> = poses.into_iter().map(|p| p.unwrap_or_else(Isometry2::identity)).collect();
+    let mut positions: Vec<Point2<f64>> = positions
+        .into_iter()
+        .map(|p| p.unwrap_or_else(Point2::origin))
+        .collect();
+
+    // Parameter layout: (x, y, θ) per sensor, then the free placement coordinates.
+    let mut slots = vec![Slot::Fixed; placement_count];
+    let mut n = 3 * sensor_count;
+    for (j, slot) in slots.iter_mut().enumerate() {
+        if known[j].is_some() || (known_idx.is_empty() && j == 0) {
+            continue;
+        }
+        if known_idx.is_empty() && j == 1 {
+            *slot = Slot::XOnly(n);
+            n += 1;
+        } else {
+            *slot = Slot::Free(n);
+            n += 2;
+        }
+    }
+
+    let mut cost = total_cost(&poses, &positions, observations);
+    let mut hessian = DMatrix::zeros(n, n);
+    for _ in 0..30 {
+        let (h, g) = normal_equations(&poses, &positions, observations, &slots, n);
+        hessian = h;
+        let Some(chol) = hessian.clone().cholesky() else {
+            return Err(singular_detail(&hessian, &slots, sensor_count));
+        };
+        let step = chol.solve(&(-g));
+        let mut scale = 1.0;
+        let mut improved = false;
+        for _ in 0..12 {
+            let (p2, q2) = apply(&poses, &positions, &slots, &step, scale);
+            let c2 = total_cost(&p2, &q2, observations);
+            if c2.is_finite() && c2 <= cost {
+                poses = p2;
+                positions = q2;
+                cost = c2;
+                improved = true;
+                break;
+            }
+            scale *= 0.5;
+        }
+        if !improved || step.amax() * scale < 1e-10 {
+            break;
+        }
+    }
+    let (h, _) = normal_equations(&poses, &positions, observations, &slots, n);
+    hessian = if h.iter().all(|v| v.is_finite()) { h } else { hessian };
+    check_conditioning(&hessian, &slots, sensor_count, settings)?;
+
+    let residuals = observations
+        .iter()
+        .map(|o| ((poses[o.sensor] * o.centre_in_sensor) - positions[o.placement]).norm())
+        .collect();
+    Ok(Solution {
+        poses,
+        positions,
+        residuals,
+    })
+}
+
+/// Starting poses and spots: place sensors one by one, each by a rigid fit to ≥ 2
+/// distinct spots already placed, until every sensor is placed.
+#[allow(clippy::type_complexity)]
+fn initialise(
+    sensor_count: usize,
+    known: &[Option<Point2<f64>>],
+    by_sensor: &[Vec<&Observation>],
+    settings: &CalibrationSettings,
+) -> Result<(Vec<Option<Isometry2<f64>>>, Vec<Option<Point2<f64>>>), String> {
+    let mut poses: Vec<Option<Isometry2<f64>>> = vec![None; sensor_count];
+    let mut positions: Vec<Option<Point2<f64>>> = known.to_vec();
+    if known.iter().all(Option::is_none) {
+        // Provisional frame: the sensor that sees placement 0 and the most others.
+        let reference = (0..sensor_count)
+            .filter(|&s| by_sensor[s].iter().any(|o| o.placement == 0))
+            .max_by_key(|&s| (by_sensor[s].len(), std::cmp::Reverse(s)));
+        let Some(reference) = reference else {
+            return Err("placement 0 is seen by no sensor".into());
+        };
+        poses[reference] = Some(Isometry2::identity());
+        for o in &by_sensor[reference] {
+            positions[o.placement] = Some(o.centre_in_sensor);
+        }
+    }
+    loop {
+        let mut progress = false;
+        for s in 0..sensor_count {
+            if poses[s].is_some() {
+                continue;
+            }
+            let pairs: Vec<(Point2<f64>, Point2<f64>, f64)> = by_sensor[s]
+                .iter()
+                .filter_map(|o| {
+                    positions[o.placement].map(|p| (o.centre_in_sensor, p, o.information.trace()))
+                })
+                .collect();
+            let placed: Vec<Point2<f64>> = pairs.iter().map(|p| p.1).collect();
+            if pairs.len() >= 2 && spread(&placed) >= settings.min_separation_m {
+                poses[s] = rigid_fit(&pairs);
+                progress |= poses[s].is_some();
+            }
+        }
+        for (s, obs) in by_sensor.iter().enumerate() {
+            let Some(pose) = poses[s] else { continue };
+            for o in obs {
+                if positions[o.placement].is_none() {
+                    positions[o.placement] = Some(pose * o.centre_in_sensor);
+                    progress = true;
+                }
+            }
+        }
+        if !progress {
+            break;
+        }
+    }
+    if let Some(s) = (0..sensor_count).find(|&s| poses[s].is_none()) {
+        let seen: Vec<usize> = by_sensor[s].iter().map(|o| o.placement).collect();
+        return Err(format!(
+            "sensor {s} sees placements {seen:?} but shares fewer than two distinct ones with the \
+             sensors and known positions that fix the room frame, so its pose is undetermined"
+        ));
+    }
+    Ok((poses, positions))
+}
+
+/// Weighted 2-D rigid fit `room ≈ T · sensor` by SVD (Kabsch), reflection excluded.
+pub(crate) fn rigid_fit(pairs: &[(Point2<f64>, Point2<f64>, f64)]) -> Option<Isometry2<f64>> {
+    let w_sum: f64 = pairs.iter().map(|p| p.2).sum();
+    if !(w_sum.is_finite() && w_sum > 0.0) {
+        return None;
+    }
+    let mean_a = pairs.iter().map(|p| p.0.coords * p.2).sum::<Vector2<f64>>() / w_sum;
+    let mean_b = pairs.iter().map(|p| p.1.coords * p.2).sum::<Vector2<f64>>() / w_sum;
+    let cross: Matrix2<f64> = pairs
+        .iter()
+        .map(|p| (p.0.coords - mean_a) * (p.1.coords - mean_b).transpose() * p.2)
+        .sum();
+    let svd = cross.try_svd(true, true, 1e-15, 100)?;
+    let (u, v_t) = (svd.u?, svd.v_t?);
+    let v = v_t.transpose();
+    let d = (v * u.transpose()).determinant().signum();
+    let rotation = v * Matrix2::new(1.0, 0.0, 0.0, d) * u.transpose();
+    let theta = rotation[(1, 0)].atan2(rotation[(0, 0)]);
+    let translation = mean_b - nalgebra::Rotation2::new(theta) * mean_a;
+    theta
+        .is_finite()
+        .then(|| Isometry2::new(translation, theta))
+        .filter(|t| t.translation.vector.iter().all(|v| v.is_finite()))
+}
+
+/// Largest distance of any point from the first, metres (0 for fewer than two points).
+fn spread(points: &[Point2<f64>]) -> f64 {
+    let Some(first) = points.first() else {
+        return 0.0;
+    };
+    points
+        .iter()
+        .map(|p| (p - first).norm())
+        .fold(0.0, f64::max)
+}
+
+/// Residual in the sensor frame: `room_from_sensor⁻¹ · p − z`.
+fn residual(pose: &Isometry2<f64>, p: &Point2<f64>, z: &Point2<f64>) -> Vector2<f64> {
+    pose.inverse_transform_point(p) - z
+}
+
+fn total_cost(poses: &[Isometry2<f64>], positions: &[Point2<f64>], obs: &[Observation]) -> f64 {
+    obs.iter()
+        .map(|o| {
+            let e = residual(&poses[o.sensor], &positions[o.placement], &o.centre_in_sensor);
+            (e.transpose() * o.information * e)[(0, 0)]
+        })
+        .sum()
+}
+
+/// Gauss–Newton normal equations `H = Jᵀ W J`, `g = Jᵀ W e`.
+fn normal_equations(
+    poses: &[Isometry2<f64>],
+    positions: &[Point2<f64>],
+    obs: &[Observation],
+    slots: &[Slot],
+    n: usize,
+) -> (DMatrix<f64>, DVector<f64>) {
+    let mut h = DMatrix::zeros(n, n);
+    let mut g = DVector::zeros(n);
+    for o in obs {
+        let pose = &poses[o.sensor];
+        let p = positions[o.placement];
+        let e = residual(pose, &p, &o.centre_in_sensor);
+        let theta = pose.rotation.angle();
+        let (s, c) = theta.sin_cos();
+        let rt = Matrix2::new(c, s, -s, c);
+        let d = p.coords - pose.translation.vector;
+        let d_rt = Matrix2::new(-s, c, -c, -s) * d;
+        // Columns of the Jacobian with their parameter indices.
+        let mut cols: Vec<(usize, Vector2<f64>)> = vec![
+            (3 * o.sensor, -rt.column(0).into_owned()),
+            (3 * o.sensor + 1, -rt.column(1).into_owned()),
+            (3 * o.sensor + 2, d_rt),
+        ];
+        match slots[o.placement] {
+            Slot::Fixed => {}
+            Slot::XOnly(k) => cols.push((k, rt.column(0).into_owned())),
+            Slot::Free(k) => {
+                cols.push((k, rt.column(0).into_owned()));
+                cols.push((k + 1, rt.column(1).into_owned()));
+            }
+        }
+        let w = &o.information;
+        for &(a, ja) in &cols {
+            let wja = w * ja;
+            g[a] += wja.dot(&e);
+            for &(b, jb) in &cols {
+                h[(a, b)] += wja.dot(&jb);
+            }
+        }
+    }
+    (h, g)
+}
+
+fn apply(
+    poses: &[Isometry2<f64>],
+    positions: &[Point2<f64>],
+    slots: &[Slot],
+    step: &DVector<f64>,
+    scale: f64,
+) -> (Vec<Isometry2<f64>>, Vec<Point2<f64>>) {
+    let poses = poses
+        .iter()
+        .enumerate()
+        .map(|(s, pose)| {
+            let t = pose.translation.vector;
+            Isometry2::new(
+                Vector2::new(t.x + scale * step[3 * s], t.y + scale * step[3 * s + 1]),
+                pose.rotation.angle() + scale * step[3 * s + 2],
+            )
+        })
+        .collect();
+    let positions = positions
+        .iter()
+        .zip(slots)
+        .map(|(p, slot)| match *slot {
+            Slot::Fixed => *p,
+            Slot::XOnly(k) => Point2::new(p.x + scale * step[k], p.y),
+            Slot::Free(k) => Point2::new(p.x + scale * step[k], p.y + scale * step[k + 1]),
+        })
+        .collect();
+    (poses, positions)
+}
+
+/// Names what a parameter index is, for error messages.
+fn describe(index: usize, slots: &[Slot], sensor_count: usize) -> String {
+    if index < 3 * sensor_count {
+        let what = ["x", "y", "angle"][index % 3];
+        return format!("the {what} of sensor {}", index / 3);
+    }
+    for (j, slot) in slots.iter().enumerate() {
+        match *slot {
+            Slot::XOnly(k) if k == index => return format!("the position of placement {j}"),
+            Slot::Free(k) if k == index || k + 1 == index => {
+                return format!("the position of placement {j}");
+            }
+            _ => {}
+        }
+    }
+    format!("parameter {index}")
+}
+
+/// Text for a singular problem: what the direction of no information moves most.
+fn singular_detail(h: &DMatrix<f64>, slots: &[Slot], sensor_count: usize) -> String {
+    let culprit = if h.iter().all(|v| v.is_finite()) {
+        let eig = h.clone().symmetric_eigen();
+        let smallest = eig.eigenvalues.imin();
+        Some(eig.eigenvectors.column(smallest).iamax())
+    } else {
+        None
+    };
+    match culprit {
+        Some(k) => format!(
+            "the placements do not determine {}: the least-squares problem is singular",
+            describe(k, slots, sensor_count)
+        ),
+        None => "the least-squares problem is singular".into(),
+    }
+}
+
+/// Rejects solutions whose predicted standard deviation is beyond the settings' bounds.
+fn check_conditioning(
+    h: &DMatrix<f64>,
+    slots: &[Slot],
+    sensor_count: usize,
+    settings: &CalibrationSettings,
+) -> Result<(), String> {
+    let Some(chol) = h.clone().cholesky() else {
+        return Err(singular_detail(h, slots, sensor_count));
+    };
+    let cov = chol.inverse();
+    for s in 0..sensor_count {
+        let sigma_theta = cov[(3 * s + 2, 3 * s + 2)].max(0.0).sqrt();
+        if !(sigma_theta <= settings.max_theta_sigma_rad) {
+            return Err(format!(
+                "the angle of sensor {s} is poorly determined (standard deviation {:.2}°, bound \
+                 {:.2}°): spread the placements wider or add more",
+                sigma_theta.to_degrees(),
+                settings.max_theta_sigma_rad.to_degrees()
+            ));
+        }
+        let sigma_xy = (cov[(3 * s, 3 * s)] + cov[(3 * s + 1, 3 * s + 1)]).max(0.0).sqrt();
+        if !(sigma_xy <= settings.max_position_sigma_m) {
+            return Err(format!(
+                "the position of sensor {s} is poorly determined (standard deviation {sigma_xy:.3} \
+                 m, bound {} m)",
+                settings.max_position_sigma_m
+            ));
+        }
+    }
+    Ok(())
+}
