@@ -16,14 +16,18 @@ use crate::sensor::SensorModel;
 /// The empty room as one sensor sees it.
 #[derive(Clone, Debug)]
 pub(crate) struct Background {
-    /// Median return per beam, metres; `+inf` where the beam never returned.
+    /// Near quantile of the returns per beam, metres; `+inf` where the beam never returned.
     ranges: Vec<f64>,
 }
 
 impl Background {
-    /// Averages repeated scans of the empty room beam by beam (median of the returns).
+    /// Summarises repeated scans of the empty room beam by beam. A beam at a depth
+    /// edge flickers between the near and the far surface (mixed pixels, dropouts),
+    /// so the reference is the near end of its returns (the 10 % quantile), not the
+    /// median: the rod must stand in front of the nearest surface the beam sees.
+    /// The result is then the minimum over each beam and its two neighbours.
     pub(crate) fn from_scans(model: &SensorModel, scans: &[&[f32]]) -> Self {
-        let ranges = (0..model.beam_count)
+        let own: Vec<f64> = (0..model.beam_count)
             .map(|i| {
                 let mut returns: Vec<f64> = scans
                     .iter()
@@ -31,7 +35,18 @@ impl Background {
                     .filter(|&r| model.is_return(r))
                     .map(f64::from)
                     .collect();
-                median(&mut returns).unwrap_or(f64::INFINITY)
+                quantile(&mut returns, 0.1).unwrap_or(f64::INFINITY)
+            })
+            .collect();
+        // The nearest of each beam and its neighbours: a beam that grazes a wall or
+        // sits on a depth edge often drops out or flickers in a short recording, and
+        // its neighbours say where the surface is.
+        let ranges = (0..own.len())
+            .map(|i| {
+                own[i.saturating_sub(1)..(i + 2).min(own.len())]
+                    .iter()
+                    .copied()
+                    .fold(f64::INFINITY, f64::min)
             })
             .collect();
         Self { ranges }
@@ -87,13 +102,7 @@ pub(crate) fn rod_candidates(
             nearest_return[i] = m;
         }
         if near.len() >= needed {
-            if let Some(m) = median(&mut near) {
-                // Mean of the returns near the median: averages the noise, drops strays.
-                let gate = 3.0 * model.range_sigma(m) + 0.01;
-                let kept: Vec<f64> = near.into_iter().filter(|r| (r - m).abs() <= gate).collect();
-                let mean = kept.iter().sum::<f64>() / kept.len().max(1) as f64;
-                foreground[i] = Some((mean, kept.len()));
-            }
+            foreground[i] = nearest_mode(&mut near, |r| 4.0 * model.range_sigma(r));
         }
     }
 
@@ -118,6 +127,17 @@ pub(crate) fn rod_candidates(
             }
         }
         i = last + 1;
+        // Beams beside the rod that return it only now and then (mixed pixels blend
+        // rod and wall) are not part of it: trim weakly supported edge beams.
+        let support = |j: usize| foreground[j].map_or(0, |f| f.1);
+        let strongest = (first..=last).map(support).max().unwrap_or(0);
+        let (mut first, mut last) = (first, last);
+        while first < last && 2 * support(first) < strongest {
+            first += 1;
+        }
+        while last > first && 2 * support(last) < strongest {
+            last -= 1;
+        }
         if let Some(c) = candidate(model, &foreground, &nearest_return, first, last, settings) {
             out.push(c);
         }
@@ -158,39 +178,33 @@ fn candidate(
 
     let bearing = 0.5 * (a_first + a_last);
     let u = Vector2::new(bearing.cos(), bearing.sin());
-    // Each hit h lies on the rod's near side: |h - d u| = R gives d in closed form.
-    let mut weight_sum = 0.0;
-    let mut d_sum = 0.0;
-    let mut samples = 0usize;
-    for &(a, r, k) in &hits {
-        let delta = a - bearing;
-        let lateral = r * delta.sin();
-        let d = r * delta.cos() + (radius * radius - lateral * lateral).max(0.0).sqrt();
-        let w = k as f64;
-        d_sum += w * d;
-        weight_sum += w;
-        samples += k;
-    }
-    if weight_sum <= 0.0 {
-        return None;
-    }
-    let d = d_sum / weight_sum;
-    if !(d.is_finite() && d > radius) {
-        return None;
-    }
+    let samples: usize = hits.iter().map(|h| h.2).sum();
+    let d_mid = range_to_centre(&hits, bearing, radius)?;
 
     // The true bearing is uniform over the interval consistent with which beams hit.
     let increment = model.angle_increment.abs();
-    let alpha = (radius / d).min(1.0).asin();
+    let alpha = (radius / d_mid).min(1.0).asin();
     let half_span = 0.5 * (a_last - a_first).abs();
     let mut interval = 2.0 * (alpha - half_span).min(half_span + increment - alpha);
     if !(interval > 0.0 && interval <= increment) {
         interval = increment;
     }
+    // How far behind a hit the centre lies depends on where across the rod the beam
+    // struck; average the closed form over the bearing interval instead of assuming
+    // a central hit (which would put the centre up to ~3 mm too far at 4 m).
+    const STEPS: usize = 9;
+    let mut d_sum = 0.0;
+    for k in 0..STEPS {
+        let offset = interval * ((k as f64 + 0.5) / STEPS as f64 - 0.5);
+        d_sum += range_to_centre(&hits, bearing + offset, radius)?;
+    }
+    let d = d_sum / STEPS as f64;
+    if !(d.is_finite() && d > radius) {
+        return None;
+    }
     let floor = settings.centre_sigma_floor_m;
     let sigma_across = ((d * interval).powi(2) / 12.0 + floor * floor).sqrt();
-    let sigma_along =
-        (model.range_sigma(d).powi(2) / samples.max(1) as f64 + floor * floor).sqrt();
+    let sigma_along = (model.range_sigma(d).powi(2) / samples.max(1) as f64 + floor * floor).sqrt();
     let across = Vector2::new(-u.y, u.x);
     let information = u * u.transpose() / (sigma_along * sigma_along)
         + across * across.transpose() / (sigma_across * sigma_across);
@@ -201,6 +215,52 @@ fn candidate(
             beams: hits.len(),
         },
     })
+}
+
+/// The densest group of returns within `width(r)` (ties: the nearer group), as its
+/// mean and size. A beam that grazes the thin rod returns the rod in some scans and
+/// a blend of rod and background in others (mixed pixels, always farther than the
+/// rod), so neither the mean nor the median of all returns is the rod's range.
+fn nearest_mode(values: &mut [f64], width: impl Fn(f64) -> f64) -> Option<(f64, usize)> {
+    values.sort_by(f64::total_cmp);
+    let mut best: Option<(usize, usize)> = None;
+    for start in 0..values.len() {
+        let end = values[start] + width(values[start]);
+        let count = values[start..].iter().take_while(|&&v| v <= end).count();
+        if best.is_none_or(|(_, c)| count > c) {
+            best = Some((start, count));
+        }
+    }
+    let (start, count) = best?;
+    let group = &values[start..start + count];
+    let mean = group.iter().sum::<f64>() / count as f64;
+    mean.is_finite().then_some((mean, count))
+}
+
+/// Range of the rod centre at `bearing` from hits `(angle, range, weight)`: each hit
+/// `h` lies on the near side of the rod, so `|h − d·u| = R` gives `d` in closed form.
+fn range_to_centre(hits: &[(f64, f64, usize)], bearing: f64, radius: f64) -> Option<f64> {
+    let mut weight_sum = 0.0;
+    let mut d_sum = 0.0;
+    for &(a, r, k) in hits {
+        let delta = a - bearing;
+        let lateral = r * delta.sin();
+        let d = r * delta.cos() + (radius * radius - lateral * lateral).max(0.0).sqrt();
+        d_sum += k as f64 * d;
+        weight_sum += k as f64;
+    }
+    let d = d_sum / weight_sum;
+    (weight_sum > 0.0 && d.is_finite() && d > radius).then_some(d)
+}
+
+/// The `q` quantile (nearest rank below) of finite values (sorts in place); `None` when empty.
+fn quantile(values: &mut [f64], q: f64) -> Option<f64> {
+    if values.is_empty() {
+        return None;
+    }
+    values.sort_by(f64::total_cmp);
+    let k = ((values.len() - 1) as f64 * q).floor() as usize;
+    values.get(k).copied()
 }
 
 /// Median of finite values (sorts in place); `None` when empty.
@@ -255,7 +315,10 @@ mod tests {
             let err = (s.centre_in_sensor.coords - centre).norm();
             // Lateral error is bounded by half a beam spacing at that range; the
             // range error by the f32 storage, not by the rod radius.
-            assert!(err < 0.5 * d * model.angle_increment + 1e-4, "range {d}: {err}");
+            assert!(
+                err < 0.5 * d * model.angle_increment + 1e-4,
+                "range {d}: {err}"
+            );
             let along = (s.centre_in_sensor.coords.norm() - d).abs();
             assert!(along < 1e-3, "range {d}: along-beam error {along}");
         }

@@ -67,6 +67,8 @@ pub struct CalibrationSettings {
     pub max_theta_sigma_rad: f64,
     /// Largest acceptable predicted standard deviation of a sensor's position, metres.
     pub max_position_sigma_m: f64,
+    /// A sighting this far from its solved spot is dropped as a misdetection, metres.
+    pub outlier_residual_m: f64,
 }
 
 impl Default for CalibrationSettings {
@@ -82,6 +84,7 @@ impl Default for CalibrationSettings {
             min_separation_m: 0.05,
             max_theta_sigma_rad: 0.02,
             max_position_sigma_m: 0.05,
+            outlier_residual_m: 0.05,
         }
     }
 }
@@ -89,17 +92,28 @@ impl Default for CalibrationSettings {
 impl CalibrationSettings {
     /// Checks every field is finite and in range.
     pub fn validate(&self) -> Result<(), CalibrationError> {
-        let checks: [(&str, f64, f64, f64); 10] = [
+        let checks: [(&str, f64, f64, f64); 11] = [
             ("rod_radius_m", self.rod_radius_m, 1e-4, 0.5),
             ("foreground_margin_m", self.foreground_margin_m, 0.0, 5.0),
-            ("min_foreground_fraction", self.min_foreground_fraction, 0.0, 1.0),
+            (
+                "min_foreground_fraction",
+                self.min_foreground_fraction,
+                0.0,
+                1.0,
+            ),
             ("cluster_jump_m", self.cluster_jump_m, 1e-4, 5.0),
             ("width_tolerance_m", self.width_tolerance_m, 0.0, 1.0),
             ("centre_sigma_floor_m", self.centre_sigma_floor_m, 1e-6, 1.0),
             ("clutter_radius_m", self.clutter_radius_m, 0.0, 1.0),
             ("min_separation_m", self.min_separation_m, 1e-4, 10.0),
             ("max_theta_sigma_rad", self.max_theta_sigma_rad, 1e-6, 1.0),
-            ("max_position_sigma_m", self.max_position_sigma_m, 1e-6, 10.0),
+            (
+                "max_position_sigma_m",
+                self.max_position_sigma_m,
+                1e-6,
+                10.0,
+            ),
+            ("outlier_residual_m", self.outlier_residual_m, 1e-3, 100.0),
         ];
         for (name, value, low, high) in checks {
             if !(value.is_finite() && value >= low && value <= high) {
@@ -144,7 +158,9 @@ pub enum CalibrationError {
         sensor: usize,
     },
     /// No sensor found the rod in the placement; `sensor` is one that tried.
-    #[error("the rod was not found in placement {placement} (sensor {sensor} and every other sensor missed it)")]
+    #[error(
+        "the rod was not found in placement {placement} (sensor {sensor} and every other sensor missed it)"
+    )]
     RodNotFound {
         /// Index of a sensor that scanned the placement (the first one).
         sensor: usize,
@@ -247,12 +263,48 @@ pub fn calibrate(
     }
 
     let known: Vec<Option<Point2<f64>>> = placements.iter().map(|p| p.position).collect();
-    let solution = solve::solve(sensor_count, &known, &observations, settings)
+    let mut solution = solve::solve(sensor_count, &known, &observations, settings)
         .map_err(|detail| CalibrationError::Degenerate { detail })?;
+    // A wrong sighting (clutter taken for the rod) shows as one large residual: drop
+    // the worst one and solve again, while every sensor keeps two placements and
+    // every placement a sensor.
+    while let Some((worst, &residual)) = solution
+        .residuals
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+    {
+        if !(residual > settings.outlier_residual_m) {
+            break;
+        }
+        let o = &observations[worst];
+        let sensor_keeps = observations.iter().filter(|x| x.sensor == o.sensor).count() > 2;
+        let placement_keeps = observations
+            .iter()
+            .filter(|x| x.placement == o.placement)
+            .count()
+            > 1;
+        if !(sensor_keeps && placement_keeps) {
+            break;
+        }
+        let mut fewer = observations.clone();
+        fewer.remove(worst);
+        match solve::solve(sensor_count, &known, &fewer, settings) {
+            Ok(s) => {
+                observations = fewer;
+                solution = s;
+            }
+            Err(_) => break,
+        }
+    }
 
     let rms = |values: &mut dyn Iterator<Item = f64>| {
         let (sum, count) = values.fold((0.0, 0usize), |(s, n), r| (s + r * r, n + 1));
-        if count == 0 { 0.0 } else { (sum / count as f64).sqrt() }
+        if count == 0 {
+            0.0
+        } else {
+            (sum / count as f64).sqrt()
+        }
     };
     let sensors = (0..sensor_count)
         .map(|s| {
@@ -281,28 +333,29 @@ pub fn calibrate(
     })
 }
 
-/// The rod among one placement's candidates: drops candidates that recur at the
-/// same spot in other placements (furniture missing from the background), and
-/// gives up (treats the rod as unseen) if more than one remains.
+/// The rod among one placement's candidates. Furniture that was not there when
+/// the background was taken shows up at the same spot in every placement; a
+/// candidate is taken for such clutter when it recurs in another placement that
+/// also holds a different candidate (the rod, elsewhere). If more than one
+/// candidate remains, the view is ambiguous and the rod counts as unseen.
 fn pick_rod<'a>(
     per_sensor: &[Vec<detect::Candidate>],
     placement: usize,
     found: &'a [detect::Candidate],
     settings: &CalibrationSettings,
 ) -> Option<&'a detect::Candidate> {
-    if found.len() <= 1 {
-        return found.first();
-    }
-    let recurs = |c: &detect::Candidate| {
+    let near = |a: &detect::Candidate, b: &detect::Candidate| {
+        (a.sighting.centre_in_sensor - b.sighting.centre_in_sensor).norm()
+            <= settings.clutter_radius_m
+    };
+    let is_clutter = |c: &detect::Candidate| {
         per_sensor.iter().enumerate().any(|(k, others)| {
             k != placement
-                && others.iter().any(|o| {
-                    (o.sighting.centre_in_sensor - c.sighting.centre_in_sensor).norm()
-                        <= settings.clutter_radius_m
-                })
+                && others.iter().any(|o| near(o, c))
+                && others.iter().any(|o| !near(o, c))
         })
     };
-    let mut moving = found.iter().filter(|c| !recurs(c));
+    let mut moving = found.iter().filter(|c| !is_clutter(c));
     match (moving.next(), moving.next()) {
         (Some(c), None) => Some(c),
         _ => None,

@@ -55,7 +55,9 @@ pub(crate) fn solve(
 ) -> Result<Solution, String> {
     let placement_count = known.len();
     let min_sep = settings.min_separation_m;
-    let known_idx: Vec<usize> = (0..placement_count).filter(|&j| known[j].is_some()).collect();
+    let known_idx: Vec<usize> = (0..placement_count)
+        .filter(|&j| known[j].is_some())
+        .collect();
     if known_idx.len() == 1 {
         return Err(format!(
             "only placement {} has a known position: one point fixes the room origin but not its \
@@ -98,7 +100,8 @@ pub(crate) fn solve(
                 axis.norm()
             ));
         }
-        let gauge = Isometry2::rotation(-axis.y.atan2(axis.x)) * Isometry2::translation(-p0.x, -p0.y);
+        let gauge =
+            Isometry2::rotation(-axis.y.atan2(axis.x)) * Isometry2::translation(-p0.x, -p0.y);
         for pose in poses.iter_mut().flatten() {
             *pose = gauge * *pose;
         }
@@ -112,7 +115,10 @@ pub(crate) fn solve(
             p.y = 0.0;
         }
     }
-    let mut poses: Vec<Isometry2<f64>> = poses.into_iter().map(|p| p.unwrap_or_else(Isometry2::identity)).collect();
+    let mut poses: Vec<Isometry2<f64>> = poses
+        .into_iter()
+        .map(|p| p.unwrap_or_else(Isometry2::identity))
+        .collect();
     let mut positions: Vec<Point2<f64>> = positions
         .into_iter()
         .map(|p| p.unwrap_or_else(Point2::origin))
@@ -162,7 +168,11 @@ pub(crate) fn solve(
         }
     }
     let (h, _) = normal_equations(&poses, &positions, observations, &slots, n);
-    hessian = if h.iter().all(|v| v.is_finite()) { h } else { hessian };
+    hessian = if h.iter().all(|v| v.is_finite()) {
+        h
+    } else {
+        hessian
+    };
     check_conditioning(&hessian, &slots, sensor_count, settings)?;
 
     let residuals = observations
@@ -285,7 +295,11 @@ fn residual(pose: &Isometry2<f64>, p: &Point2<f64>, z: &Point2<f64>) -> Vector2<
 fn total_cost(poses: &[Isometry2<f64>], positions: &[Point2<f64>], obs: &[Observation]) -> f64 {
     obs.iter()
         .map(|o| {
-            let e = residual(&poses[o.sensor], &positions[o.placement], &o.centre_in_sensor);
+            let e = residual(
+                &poses[o.sensor],
+                &positions[o.placement],
+                &o.centre_in_sensor,
+            );
             (e.transpose() * o.information * e)[(0, 0)]
         })
         .sum()
@@ -423,7 +437,9 @@ fn check_conditioning(
                 settings.max_theta_sigma_rad.to_degrees()
             ));
         }
-        let sigma_xy = (cov[(3 * s, 3 * s)] + cov[(3 * s + 1, 3 * s + 1)]).max(0.0).sqrt();
+        let sigma_xy = (cov[(3 * s, 3 * s)] + cov[(3 * s + 1, 3 * s + 1)])
+            .max(0.0)
+            .sqrt();
         if !(sigma_xy <= settings.max_position_sigma_m) {
             return Err(format!(
                 "the position of sensor {s} is poorly determined (standard deviation {sigma_xy:.3} \
