@@ -69,6 +69,10 @@ pub(crate) struct RodSighting {
 pub(crate) struct Candidate {
     /// The centre estimate and its uncertainty.
     pub sighting: RodSighting,
+    /// First and last beam of the run that hit it.
+    beams: (usize, usize),
+    /// Nearest averaged hit range of the run, metres.
+    nearest_m: f64,
 }
 
 /// Every rod-sized foreground object in the scans of one placement by one sensor.
@@ -142,7 +146,18 @@ pub(crate) fn rod_candidates(
             out.push(c);
         }
     }
-    out
+    // A run right beside a nearer one is the blend of rod and background that
+    // mixed pixels leave at the rod's edge, not a second object.
+    let shadowed = |c: &Candidate| {
+        out.iter().any(|o: &Candidate| {
+            o.nearest_m < c.nearest_m && (o.beams.1 + 2 >= c.beams.0 && c.beams.1 + 2 >= o.beams.0)
+        })
+    };
+    let keep: Vec<bool> = out.iter().map(|c| !shadowed(c)).collect();
+    out.into_iter()
+        .zip(keep)
+        .filter_map(|(c, k)| k.then_some(c))
+        .collect()
 }
 
 /// Checks one run of foreground beams for being the rod and estimates its centre.
@@ -214,6 +229,8 @@ fn candidate(
             information,
             beams: hits.len(),
         },
+        beams: (first, last),
+        nearest_m: nearest,
     })
 }
 

@@ -274,7 +274,7 @@ pub fn calibrate(
         .enumerate()
         .max_by(|a, b| a.1.total_cmp(b.1))
     {
-        if !(residual > settings.outlier_residual_m) {
+        if residual.is_nan() || residual <= settings.outlier_residual_m {
             break;
         }
         let o = &observations[worst];
@@ -409,10 +409,10 @@ fn validate(
         check_scan(scan, &format!("background scan {k}"))?;
     }
     for (j, placement) in placements.iter().enumerate() {
-        if let Some(p) = placement.position {
-            if !(p.x.is_finite() && p.y.is_finite() && p.coords.norm() <= 1.0e5) {
-                return bad(format!("placement {j} has a non-finite or absurd position"));
-            }
+        if let Some(p) = placement.position
+            && !(p.x.is_finite() && p.y.is_finite() && p.coords.norm() <= 1.0e5)
+        {
+            return bad(format!("placement {j} has a non-finite or absurd position"));
         }
         if placement.scans.is_empty() {
             return bad(format!("placement {j} has no scans"));

@@ -429,7 +429,7 @@ fn check_conditioning(
     let cov = chol.inverse();
     for s in 0..sensor_count {
         let sigma_theta = cov[(3 * s + 2, 3 * s + 2)].max(0.0).sqrt();
-        if !(sigma_theta <= settings.max_theta_sigma_rad) {
+        if sigma_theta.is_nan() || sigma_theta > settings.max_theta_sigma_rad {
             return Err(format!(
                 "the angle of sensor {s} is poorly determined (standard deviation {:.2}°, bound \
                  {:.2}°): spread the placements wider or add more",
@@ -440,7 +440,7 @@ fn check_conditioning(
         let sigma_xy = (cov[(3 * s, 3 * s)] + cov[(3 * s + 1, 3 * s + 1)])
             .max(0.0)
             .sqrt();
-        if !(sigma_xy <= settings.max_position_sigma_m) {
+        if sigma_xy.is_nan() || sigma_xy > settings.max_position_sigma_m {
             return Err(format!(
                 "the position of sensor {s} is poorly determined (standard deviation {sigma_xy:.3} \
                  m, bound {} m)",

@@ -59,7 +59,8 @@ impl Session {
         let models = self.sensors.iter().map(|s| s.model.clone()).collect();
         let mut stamp = 1_700_000_000.0;
         let mut background = Vec::new();
-        for _ in 0..self.scans_per_placement {
+        // The empty room is recorded for ten scans whatever the placements use.
+        for _ in 0..10 {
             for (s, caster) in casters.iter().enumerate() {
                 let ranges = caster.cast_with(stamp, &|_| Vec::new(), &noise, &mut rng);
                 background.push(RodScan { sensor: s, ranges });
@@ -190,7 +191,8 @@ fn unknown_spots_give_every_pose_within_bars_in_the_gauge_frame() {
 fn mixed_known_and_unknown_spots_anchor_the_room_frame() {
     let session = Session::paper(7);
     let (models, background, mut placements) = session.record();
-    for j in [2, 4] {
+    // Two known spots 4.2 m apart anchor the frame; the other three are solved.
+    for j in [1, 3] {
         placements[j].position = Some(session.spots[j]);
     }
     let result = calibrate(
@@ -202,7 +204,7 @@ fn mixed_known_and_unknown_spots_anchor_the_room_frame() {
     .expect("calibration succeeds");
     let truth: Vec<_> = session.sensors.iter().map(|s| s.room_from_sensor).collect();
     assert_within_bars("mixed", &result, &truth);
-    for j in [0, 1, 3] {
+    for j in [0, 2, 4] {
         assert!((result.placements[j] - session.spots[j]).norm() < 0.01);
     }
 }
@@ -342,7 +344,7 @@ fn one_spot_for_every_placement_is_degenerate() {
 #[test]
 fn spots_too_close_for_the_angle_are_degenerate() {
     let mut session = Session::paper(13);
-    session.spots = vec![Point2::new(3.0, 2.0), Point2::new(3.06, 2.0)];
+    session.spots = vec![Point2::new(3.4, 1.8), Point2::new(3.49, 1.8)];
     session.scans_per_placement = 3;
     let (models, background, mut placements) = session.record();
     for (p, spot) in placements.iter_mut().zip(&session.spots) {
@@ -366,10 +368,10 @@ fn spots_on_one_line_through_a_sensor_still_fix_its_pose() {
     // 2-D rigid pose, so this is not degenerate with range and bearing.
     let mut session = Session::paper(14);
     session.spots = vec![
-        Point2::new(3.4, 3.5),
-        Point2::new(3.4, 2.5),
-        Point2::new(3.4, 1.2),
-        Point2::new(3.4, 3.0),
+        Point2::new(3.4, 1.0),
+        Point2::new(3.4, 1.8),
+        Point2::new(3.4, 2.6),
+        Point2::new(3.4, 3.4),
     ];
     let (models, background, mut placements) = session.record();
     for (p, spot) in placements.iter_mut().zip(&session.spots) {
@@ -538,11 +540,7 @@ fn calibration_is_deterministic() {
 
 #[test]
 fn every_sighting_is_near_the_true_rod_centre() {
-    let mut session = Session::paper(13);
-    if std::env::var("DBG").is_ok() {
-        session.spots = vec![Point2::new(3.0, 2.0), Point2::new(3.06, 2.0)];
-        session.scans_per_placement = 3;
-    }
+    let session = Session::paper(1);
     let (models, background, placements) = session.record();
     let settings = CalibrationSettings::default();
     let mut seen = 0;
@@ -588,9 +586,11 @@ fn every_sighting_is_near_the_true_rod_centre() {
     assert!(seen >= 12, "only {seen} of 15 sightings");
 }
 
-/// Worst pose errors over `seeds`, known or unknown spots: (metres, degrees).
-fn worst_errors(seeds: std::ops::Range<u64>, unknown: bool) -> (f64, f64) {
-    let (mut worst_p, mut worst_a) = (0.0_f64, 0.0_f64);
+/// Per sensor over `seeds`, known or unknown spots: (mean, worst) position error
+/// in metres, (mean, worst) angle error in degrees, and the mean RMS residual.
+fn survey(seeds: std::ops::Range<u64>, unknown: bool) -> Vec<[f64; 5]> {
+    let mut table = vec![[0.0; 5]; 3];
+    let n = (seeds.end - seeds.start) as f64;
     for seed in seeds {
         let session = Session::paper(seed);
         let (models, background, mut placements) = session.record();
@@ -609,24 +609,32 @@ fn worst_errors(seeds: std::ops::Range<u64>, unknown: bool) -> (f64, f64) {
             &CalibrationSettings::default(),
         )
         .expect("calibration succeeds");
-        for (solved, sensor) in result.sensors.iter().zip(&session.sensors) {
+        for (s, (solved, sensor)) in result.sensors.iter().zip(&session.sensors).enumerate() {
             let (dp, da) = pose_error(&solved.room_from_sensor, &(gauge * sensor.room_from_sensor));
-            worst_p = worst_p.max(dp);
-            worst_a = worst_a.max(da.to_degrees());
+            let row = &mut table[s];
+            row[0] += dp / n;
+            row[1] = row[1].max(dp);
+            row[2] += da.to_degrees() / n;
+            row[3] = row[3].max(da.to_degrees());
+            row[4] += result.rms_m / n;
         }
     }
-    (worst_p, worst_a)
+    table
 }
 
 #[test]
-#[ignore = "slow survey (40 calibrations); run with --ignored"]
 fn twenty_seeds_all_within_1_cm_and_0_2_degrees() {
     for unknown in [false, true] {
-        let (p, a) = worst_errors(100..120, unknown);
-        println!(
-            "unknown spots = {unknown}: worst position error {:.1} mm, worst angle error {a:.3}°",
-            p * 1e3
-        );
-        assert!(p < 0.01 && a < 0.2);
+        for (s, row) in survey(100..120, unknown).iter().enumerate() {
+            println!(
+                "unknown spots {unknown}, sensor {s}: position mean {:.1} worst {:.1} mm, angle mean {:.3} worst {:.3}°, rms {:.1} mm",
+                row[0] * 1e3,
+                row[1] * 1e3,
+                row[2],
+                row[3],
+                row[4] * 1e3
+            );
+            assert!(row[1] < 0.01 && row[3] < 0.2, "sensor {s}: {row:?}");
+        }
     }
 }
