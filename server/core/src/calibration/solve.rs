@@ -450,3 +450,103 @@ fn check_conditioning(
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sensor::pose;
+
+    fn exact_observations(poses: &[Isometry2<f64>], spots: &[Point2<f64>]) -> Vec<Observation> {
+        let mut obs = Vec::new();
+        for (s, p) in poses.iter().enumerate() {
+            for (j, spot) in spots.iter().enumerate() {
+                obs.push(Observation {
+                    sensor: s,
+                    placement: j,
+                    centre_in_sensor: p.inverse_transform_point(spot),
+                    information: Matrix2::new(1.0e5, 0.0, 0.0, 2.0e5),
+                });
+            }
+        }
+        obs
+    }
+
+    fn truth() -> (Vec<Isometry2<f64>>, Vec<Point2<f64>>) {
+        let poses = vec![
+            pose(0.3, 0.2, 0.7),
+            pose(6.0, 0.5, 2.4),
+            pose(3.0, 5.0, -1.6),
+        ];
+        let spots = vec![
+            Point2::new(1.0, 1.0),
+            Point2::new(4.0, 1.5),
+            Point2::new(3.0, 3.0),
+            Point2::new(1.5, 3.5),
+        ];
+        (poses, spots)
+    }
+
+    #[test]
+    fn exact_sightings_give_exact_poses_with_known_spots() {
+        let (poses, spots) = truth();
+        let known: Vec<_> = spots.iter().copied().map(Some).collect();
+        let solution = solve(
+            3,
+            &known,
+            &exact_observations(&poses, &spots),
+            &Default::default(),
+        )
+        .expect("solves");
+        for (solved, truth) in solution.poses.iter().zip(&poses) {
+            assert!((solved.translation.vector - truth.translation.vector).norm() < 1e-9);
+            assert!((solved.rotation.angle() - truth.rotation.angle()).abs() < 1e-9);
+        }
+        assert!(solution.residuals.iter().all(|r| *r < 1e-9));
+    }
+
+    #[test]
+    fn exact_sightings_give_exact_poses_in_the_gauge_frame() {
+        let (poses, spots) = truth();
+        let axis = spots[1] - spots[0];
+        let gauge = Isometry2::rotation(-axis.y.atan2(axis.x))
+            * Isometry2::translation(-spots[0].x, -spots[0].y);
+        let solution = solve(
+            3,
+            &[None; 4],
+            &exact_observations(&poses, &spots),
+            &Default::default(),
+        )
+        .expect("solves");
+        for (solved, truth) in solution.poses.iter().zip(&poses) {
+            let truth = gauge * truth;
+            assert!((solved.translation.vector - truth.translation.vector).norm() < 1e-9);
+            assert!(
+                (solved.rotation.angle() - truth.rotation.angle())
+                    .sin()
+                    .abs()
+                    < 1e-9
+            );
+        }
+        for (solved, spot) in solution.positions.iter().zip(&spots) {
+            assert!((solved - gauge * spot).norm() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn rigid_fit_recovers_a_rotation_beyond_90_degrees_and_rejects_no_weight() {
+        let t = pose(-1.0, 2.0, 2.9);
+        let pairs: Vec<_> = [
+            Point2::new(1.0, 0.0),
+            Point2::new(0.0, 2.0),
+            Point2::new(3.0, 1.0),
+        ]
+        .into_iter()
+        .map(|a| (a, t * a, 1.0))
+        .collect();
+        let fit = rigid_fit(&pairs).expect("fits");
+        assert!((fit.rotation.angle() - 2.9).abs() < 1e-12);
+        assert!((fit.translation.vector - t.translation.vector).norm() < 1e-12);
+        let weightless: Vec<_> = pairs.iter().map(|p| (p.0, p.1, 0.0)).collect();
+        assert!(rigid_fit(&weightless).is_none());
+    }
+}

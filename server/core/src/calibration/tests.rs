@@ -115,6 +115,17 @@ fn gauge_from_room(p0: Point2<f64>, p1: Point2<f64>) -> Isometry2<f64> {
 }
 
 fn assert_within_bars(label: &str, result: &Calibration, truth: &[Isometry2<f64>]) {
+    assert_within(label, result, truth, 0.01, 0.2);
+}
+
+/// Every pose within `max_m` and `max_deg` of the truth, and small residuals.
+fn assert_within(
+    label: &str,
+    result: &Calibration,
+    truth: &[Isometry2<f64>],
+    max_m: f64,
+    max_deg: f64,
+) {
     for (s, (solved, truth)) in result.sensors.iter().zip(truth).enumerate() {
         let (dp, da) = pose_error(&solved.room_from_sensor, truth);
         println!(
@@ -124,9 +135,9 @@ fn assert_within_bars(label: &str, result: &Calibration, truth: &[Isometry2<f64>
             solved.residual_m * 1e3,
             solved.placements_seen
         );
-        assert!(dp < 0.01, "{label}: sensor {s} position error {dp} m");
+        assert!(dp < max_m, "{label}: sensor {s} position error {dp} m");
         assert!(
-            da.to_degrees() < 0.2,
+            da.to_degrees() < max_deg,
             "{label}: sensor {s} angle error {}°",
             da.to_degrees()
         );
@@ -369,9 +380,9 @@ fn spots_on_one_line_through_a_sensor_still_fix_its_pose() {
     let mut session = Session::paper(14);
     session.spots = vec![
         Point2::new(3.4, 1.0),
-        Point2::new(3.4, 1.8),
-        Point2::new(3.4, 2.6),
         Point2::new(3.4, 3.4),
+        Point2::new(3.4, 2.6),
+        Point2::new(3.4, 1.8),
     ];
     let (models, background, mut placements) = session.record();
     for (p, spot) in placements.iter_mut().zip(&session.spots) {
@@ -385,7 +396,24 @@ fn spots_on_one_line_through_a_sensor_still_fix_its_pose() {
     )
     .expect("collinear spots calibrate");
     let truth: Vec<_> = session.sensors.iter().map(|s| s.room_from_sensor).collect();
-    assert_within_bars("collinear", &result, &truth);
+    // Spots on one line fix the angles less well than spread ones (the across-beam
+    // quantisation is not averaged over a second direction): looser bars.
+    assert_within("collinear", &result, &truth, 0.025, 0.4);
+
+    // The same with the spots unknown: still determined, in the gauge frame.
+    for p in placements.iter_mut() {
+        p.position = None;
+    }
+    let result = calibrate(
+        &models,
+        &background,
+        &placements,
+        &CalibrationSettings::default(),
+    )
+    .expect("collinear unknown spots calibrate");
+    let gauge = gauge_from_room(session.spots[0], session.spots[1]);
+    let truth: Vec<_> = truth.iter().map(|t| gauge * t).collect();
+    assert_within("collinear, unknown", &result, &truth, 0.025, 0.4);
 }
 
 #[test]
