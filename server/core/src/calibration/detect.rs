@@ -241,14 +241,21 @@ fn candidate(
 fn nearest_mode(values: &mut [f64], width: impl Fn(f64) -> f64) -> Option<(f64, usize)> {
     values.sort_by(f64::total_cmp);
     let mut best: Option<(usize, usize)> = None;
+    // Two pointers: the window's end only moves forward as its start does
+    // (`width` grows with range), so this is linear after the sort.
+    let mut end = 0;
     for start in 0..values.len() {
-        let end = values[start] + width(values[start]);
-        let count = values[start..].iter().take_while(|&&v| v <= end).count();
+        let limit = values[start] + width(values[start]);
+        end = end.max(start);
+        while end < values.len() && values[end] <= limit {
+            end += 1;
+        }
+        let count = end - start;
         if best.is_none_or(|(_, c)| count > c) {
             best = Some((start, count));
         }
     }
-    let (start, count) = best?;
+    let (start, count) = best.filter(|b| b.1 > 0)?;
     let group = &values[start..start + count];
     let mean = group.iter().sum::<f64>() / count as f64;
     mean.is_finite().then_some((mean, count))
@@ -395,6 +402,16 @@ mod tests {
             .collect();
         let found = rod_candidates(&model, &background, &[&scan], &settings);
         assert_eq!(found.len(), 1);
+    }
+
+    #[test]
+    fn the_rod_range_is_the_dense_near_group_not_the_median_of_blends() {
+        // Four returns on the rod near 6.10 m, five mixed pixels spread towards the wall.
+        let mut values = vec![6.1, 6.12, 6.09, 6.11, 6.5, 6.8, 7.1, 6.3, 7.3];
+        let (mean, count) = nearest_mode(&mut values, |r| 4.0 * (0.004 + 0.002 * r)).unwrap();
+        assert_eq!(count, 4);
+        assert!((mean - 6.105).abs() < 1e-9);
+        assert_eq!(nearest_mode(&mut [], |_| 0.1), None);
     }
 
     fn scan_with_rod_radius(model: &SensorModel, centre: Vector2<f64>, radius: f64) -> Vec<f32> {

@@ -9,9 +9,23 @@
 //! and placement 1 lies on the +x axis, and the spots are solved with the poses.
 //!
 //! A sensor that misses the rod in some placement (occluded, or the rod fell
-//! between two beams far away) is normal as long as it sees two or more; a
-//! placement that no sensor sees is an error, as is any geometry that leaves a
-//! pose undetermined.
+//! between two beams far away) is normal as long as it sees two or more. Errors:
+//! - [`CalibrationError::RodNotFound`]: no sensor found the rod in a placement;
+//! - [`CalibrationError::TooFewPlacements`]: a sensor found it in fewer than two;
+//! - [`CalibrationError::Degenerate`]: a sensor's sightings are all at one spot;
+//!   one known position only (fixes no rotation) or known positions that coincide;
+//!   with no known position, placements 0 and 1 at one spot (no +x axis); a sensor
+//!   sharing fewer than two distinct spots with the sensors already located (the
+//!   unknown-spot problem is underdetermined); or a predicted standard deviation of
+//!   a sensor's angle or position beyond the settings' bounds (spots too close).
+//!   Spots on one line, even through a sensor, are not degenerate: two distinct
+//!   points with range and bearing fix a 2-D pose.
+//! - [`CalibrationError::BadInput`] and [`CalibrationError::NoBackground`] for input
+//!   that cannot be used (unknown sensor, beam count, non-finite values).
+//!
+//! A sighting that ends up more than `outlier_residual_m` from its solved spot is
+//! taken for a misdetection, dropped, and the solve repeated (while every sensor
+//! keeps two placements).
 
 mod detect;
 mod solve;

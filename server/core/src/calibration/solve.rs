@@ -89,7 +89,10 @@ pub(crate) fn solve(
 
     let (mut poses, mut positions) = initialise(sensor_count, known, &by_sensor, settings)?;
     if known_idx.is_empty() {
-        let (Some(p0), Some(p1)) = (positions[0], positions.get(1).copied().flatten()) else {
+        let (Some(p0), Some(p1)) = (
+            positions.first().copied().flatten(),
+            positions.get(1).copied().flatten(),
+        ) else {
             return Err("placements 0 and 1 must both be seen to fix the room frame".into());
         };
         let axis = p1 - p0;
@@ -108,10 +111,10 @@ pub(crate) fn solve(
         for p in positions.iter_mut().flatten() {
             *p = gauge * *p;
         }
-        if let Some(p) = positions[0].as_mut() {
+        if let Some(Some(p)) = positions.get_mut(0) {
             *p = Point2::origin();
         }
-        if let Some(p) = positions[1].as_mut() {
+        if let Some(Some(p)) = positions.get_mut(1) {
             p.y = 0.0;
         }
     }
