@@ -21,6 +21,20 @@
 //!
 //! Submodules: [`geometry`] (shapes, intersections, rooms), [`people`] (paths and
 //! walkers), [`lidar`] (casting and sensor effects), [`scenarios`] (the scenario list).
+//!
+//! ```
+//! use lidarspace_core::sim::{Simulator, scenarios};
+//!
+//! let scenario = scenarios::line();
+//! let entered = scenario.entered_stamp();
+//! let mut sim = Simulator::new(scenario, 7);
+//! while let Some(s) = sim.next_scan() {
+//!     // s.scan goes to the pipeline; s.truth holds one torso centre per walker
+//!     // (empty during the empty-room lead).
+//!     assert_eq!(s.truth.is_empty(), s.scan.stamp < entered);
+//!     # if s.scan.stamp > entered + 1.0 { break; }
+//! }
+//! ```
 
 pub mod geometry;
 pub mod lidar;
@@ -66,6 +80,73 @@ pub fn paper_sensors() -> Vec<Sensor> {
     .collect()
 }
 
+/// The part of a ground-truth straight surface that some sensor's beams reach.
+#[derive(Clone, Debug, PartialEq)]
+pub struct VisibleSurface {
+    /// One end of the visible part, room frame, metres.
+    pub a: Point2<f64>,
+    /// The other end, room frame, metres.
+    pub b: Point2<f64>,
+    /// Index of the whole surface in [`Room::wall_segments`].
+    pub source: usize,
+    /// How many beams (over all sensors, one empty-room sweep each) hit this part.
+    pub beam_hits: usize,
+}
+
+/// The parts of the room's straight surfaces ([`Room::wall_segments`]) that the
+/// sensors see in the empty room: the fair ground truth for map recall (a map
+/// cannot contain a wall hidden behind a cabinet). A surface seen with a gap of
+/// more than `max_gap_m` between neighbouring beam hits is split there; parts
+/// hit by fewer than two beams are left out.
+pub fn visible_surfaces(room: &Room, sensors: &[Sensor], max_gap_m: f64) -> Vec<VisibleSurface> {
+    let segments = room.wall_segments();
+    let mut along: Vec<Vec<f64>> = vec![Vec::new(); segments.len()];
+    for s in sensors {
+        let caster = SensorCaster::new(room, &s.model, &s.room_from_sensor);
+        for p in caster.static_points().into_iter().flatten() {
+            for (k, (a, b)) in segments.iter().enumerate() {
+                if geometry::distance_to_segment(&p, a, b) < 1.0e-6 {
+                    along[k].push((p - a).norm());
+                    break;
+                }
+            }
+        }
+    }
+    let mut out = Vec::new();
+    for (k, mut hits) in along.into_iter().enumerate() {
+        hits.sort_by(f64::total_cmp);
+        let (a, b) = segments[k];
+        let dir = (b - a).normalize();
+        let mut start = 0;
+        for i in 0..hits.len() {
+            let last = i + 1 == hits.len();
+            if last || hits[i + 1] - hits[i] > max_gap_m {
+                if i > start {
+                    out.push(VisibleSurface {
+                        a: a + dir * hits[start],
+                        b: a + dir * hits[i],
+                        source: k,
+                        beam_hits: i + 1 - start,
+                    });
+                }
+                start = i + 1;
+            }
+        }
+    }
+    out
+}
+
+/// Radius of the slender calibration rod, metres.
+pub const ROD_RADIUS_M: f64 = 0.008;
+
+/// The calibration rod standing at `at` (a thin circle), for [`cast_scan`]'s dynamic obstacles.
+pub fn rod(at: Point2<f64>) -> Obstacle {
+    Obstacle::Circle {
+        centre: at,
+        radius: ROD_RADIUS_M,
+    }
+}
+
 /// A complete simulated session: where, who, and for how long.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Scenario {
@@ -77,14 +158,15 @@ pub struct Scenario {
     pub room: Room,
     /// The sensors; `Scan::sensor` indexes this list.
     pub sensors: Vec<Sensor>,
-    /// The people; `SimScan::truth` indexes this list.
+    /// The people; `SimScan::truth_walkers` indexes this list.
     pub walkers: Vec<Walker>,
     /// Nominal stamp of the session start, seconds since the Unix epoch.
     pub start_stamp: f64,
     /// Length of the session, seconds; scans stamped at or after `start_stamp + duration_s` are not produced.
     pub duration_s: f64,
-    /// Seconds of empty room before the people appear (all at once, at their
-    /// paths' start); 0 = present from the first scan.
+    /// Seconds of empty room before the people enter, each at its path's start
+    /// (a walker may appear later still: [`Walker::appears_after_s`]); 0 =
+    /// present from the first scan.
     pub empty_lead_s: f64,
 }
 
@@ -99,16 +181,25 @@ impl Scenario {
         self.start_stamp + self.duration_s
     }
 
-    /// Torso centres of every walker at stamp `t`, indexed like `walkers`; empty
-    /// before the walkers enter (they all enter together at [`Self::entered_stamp`]).
+    /// Torso centres of the walkers present at stamp `t`, in walker order. In
+    /// every built-in scenario except `enter_and_leave` all walkers enter
+    /// together at [`Self::entered_stamp`] and stay, so this is empty before
+    /// then and has one entry per walker (index = walker) after.
     pub fn truth_at(&self, t: f64) -> Vec<Point2<f64>> {
-        let walker_time = t - self.entered_stamp();
-        if walker_time.is_nan() || walker_time < 0.0 {
-            return Vec::new();
-        }
+        self.present_at(t).into_iter().map(|(_, c)| c).collect()
+    }
+
+    /// The walkers present at stamp `t`: (index into `walkers`, torso centre).
+    pub fn present_at(&self, t: f64) -> Vec<(usize, Point2<f64>)> {
+        let since_entry = t - self.entered_stamp();
         self.walkers
             .iter()
-            .map(|w| w.centre_at(walker_time))
+            .enumerate()
+            .filter_map(|(i, w)| {
+                let walker_time = since_entry - w.appears_after_s;
+                w.is_present(walker_time)
+                    .then(|| (i, w.centre_at(walker_time)))
+            })
             .collect()
     }
 }
@@ -119,8 +210,13 @@ pub struct SimScan {
     /// The scan as a sensor would send it.
     pub scan: Scan,
     /// Torso centres of every walker at `scan.stamp` (index = walker); empty
-    /// while the room is still empty (see [`Scenario::truth_at`]).
+    /// while the room is still empty (see [`Scenario::truth_at`]). `scan.stamp`
+    /// is beam 0's time: a beam that sees a person is measured up to 27 ms later,
+    /// so use [`Scenario::truth_at`] for exact per-beam truth.
     pub truth: Vec<Point2<f64>>,
+    /// For each entry of `truth`, the index of its walker in `Scenario::walkers`
+    /// (a stable ground-truth identity for tracking metrics).
+    pub truth_walkers: Vec<usize>,
 }
 
 /// The clock and random streams of one simulated sensor.
@@ -249,6 +345,7 @@ impl Simulator {
             &mut clock.noise_rng,
         );
         clock.next_index += 1;
+        let (truth_walkers, truth) = self.scenario.present_at(stamp).into_iter().unzip();
         clock.next_stamp = Self::stamp_of(&self.scenario, &self.noise, clock);
         Some(SimScan {
             scan: Scan {
@@ -257,7 +354,8 @@ impl Simulator {
                 ranges,
                 room_from_sensor: None,
             },
-            truth: self.scenario.truth_at(stamp),
+            truth,
+            truth_walkers,
         })
     }
 
@@ -271,6 +369,61 @@ impl Simulator {
     pub fn room_from_sensor(&self, i: usize) -> Option<Isometry2<f64>> {
         self.scenario.sensors.get(i).map(|s| s.room_from_sensor)
     }
+}
+
+/// Scans of one sensor carried along `path` (a robot), facing its direction of
+/// travel, with `walkers` entering at `start_stamp`. Every scan carries its pose
+/// in `Scan::room_from_sensor` (as the API's per-scan `pose`); the sweep is cast
+/// from the pose at the scan's stamp (a robot moves ~1 cm during one sweep,
+/// which one pose per scan cannot express). Scans are 40 Hz from `start_stamp`
+/// for `duration_s`, with the default noise; `Scan::sensor` is 0.
+pub fn moving_sensor_scans(
+    room: &Room,
+    walkers: &[Walker],
+    model: &SensorModel,
+    path: &Path,
+    start_stamp: f64,
+    duration_s: f64,
+    seed: u64,
+) -> Vec<SimScan> {
+    let mut rng = Pcg64::seed_from_u64(seed);
+    let noise = NoiseModel::utm30lx();
+    let period = model.scan_time;
+    if !(period.is_finite() && period > 0.0 && duration_s.is_finite()) {
+        return Vec::new();
+    }
+    let count = (duration_s / period).ceil().clamp(0.0, 1.0e7) as usize;
+    let scenario = Scenario {
+        name: "moving_sensor",
+        description: "",
+        room: room.clone(),
+        sensors: Vec::new(),
+        walkers: walkers.to_vec(),
+        start_stamp,
+        duration_s,
+        empty_lead_s: 0.0,
+    };
+    (0..count)
+        .map(|k| {
+            let t = k as f64 * period;
+            let stamp = start_stamp + t;
+            let (at, forward) = path.pose_at(t);
+            let room_from_sensor = pose(at.x, at.y, forward.y.atan2(forward.x));
+            let caster = SensorCaster::new(room, model, &room_from_sensor);
+            let ranges = caster.cast_walkers(stamp, walkers, start_stamp, &noise, &mut rng);
+            let (truth_walkers, truth) = scenario.present_at(stamp).into_iter().unzip();
+            SimScan {
+                scan: Scan {
+                    sensor: 0,
+                    stamp,
+                    ranges,
+                    room_from_sensor: Some(room_from_sensor),
+                },
+                truth,
+                truth_walkers,
+            }
+        })
+        .collect()
 }
 
 impl Iterator for Simulator {

@@ -269,36 +269,36 @@ fn each_beam_sees_the_world_at_its_own_time() {
 
 #[test]
 fn fast_walker_casting_matches_the_generic_path() {
-    let scenario = scenarios::crowd_of_six();
-    let entered = scenario.entered_stamp();
-    for s in &scenario.sensors {
-        let caster = SensorCaster::new(&scenario.room, &s.model, &s.room_from_sensor);
-        for k in [0usize, 37, 200, 555] {
-            let stamp = entered - 0.01 + k as f64 * 0.025;
-            let fast = caster.true_hits_walkers(stamp, &scenario.walkers, entered);
-            let walkers = scenario.walkers.clone();
-            let generic = caster.true_hits_with(stamp, &move |t| {
-                if t < entered {
-                    return Vec::new();
-                }
-                walkers
-                    .iter()
-                    .flat_map(|w| w.obstacles_at(t - entered))
-                    .collect()
-            });
-            assert_eq!(fast.len(), generic.len());
-            // The generic path works in absolute stamps (f64 resolution ~0.2 µs at
-            // 1.7e9 s), the fast path in walker time: equal to far below a millimetre
-            // (grazing hits amplify the time difference).
-            for (i, (f, g)) in fast.iter().zip(&generic).enumerate() {
-                match (f, g) {
-                    (Some(f), Some(g)) => assert!(
-                        (f.range - g.range).abs() < 1e-4,
-                        "{} scan {k} beam {i}: {f:?} vs {g:?}",
-                        s.id
-                    ),
-                    (None, None) => {}
-                    _ => panic!("{} scan {k} beam {i}: {f:?} vs {g:?}", s.id),
+    for scenario in [scenarios::crowd_of_six(), scenarios::enter_and_leave()] {
+        let entered = scenario.entered_stamp();
+        for s in &scenario.sensors {
+            let caster = SensorCaster::new(&scenario.room, &s.model, &s.room_from_sensor);
+            for k in [0usize, 37, 200, 555, 640, 881] {
+                let stamp = entered - 0.01 + k as f64 * 0.025;
+                let fast = caster.true_hits_walkers(stamp, &scenario.walkers, entered);
+                let walkers = scenario.walkers.clone();
+                let generic = caster.true_hits_with(stamp, &move |t| {
+                    walkers
+                        .iter()
+                        .filter(|w| w.is_present(t - entered - w.appears_after_s))
+                        .flat_map(|w| w.obstacles_at(t - entered - w.appears_after_s))
+                        .collect()
+                });
+                assert_eq!(fast.len(), generic.len());
+                // The generic path works in absolute stamps (f64 resolution ~0.2 µs at
+                // 1.7e9 s), the fast path in walker time: equal to far below a millimetre
+                // (grazing hits amplify the time difference).
+                for (i, (f, g)) in fast.iter().zip(&generic).enumerate() {
+                    match (f, g) {
+                        (Some(f), Some(g)) => assert!(
+                            (f.range - g.range).abs() < 1e-4,
+                            "{} {} scan {k} beam {i}: {f:?} vs {g:?}",
+                            scenario.name,
+                            s.id
+                        ),
+                        (None, None) => {}
+                        _ => panic!("{} scan {k} beam {i}: {f:?} vs {g:?}", s.id),
+                    }
                 }
             }
         }
@@ -433,6 +433,22 @@ fn truth_is_empty_before_entry_then_follows_the_walkers() {
             }
         }
     }
+    // enter_and_leave: people come and go, each keeping its walker index.
+    let scenario = scenarios::enter_and_leave();
+    let entered = scenario.entered_stamp();
+    let mut seen = std::collections::BTreeSet::new();
+    for s in Simulator::new(scenario.clone(), 2) {
+        assert_eq!(s.truth.len(), s.truth_walkers.len());
+        for (k, c) in s.truth_walkers.iter().zip(&s.truth) {
+            let w = &scenario.walkers[*k];
+            let t = s.scan.stamp - entered - w.appears_after_s;
+            assert!(w.is_present(t));
+            assert_eq!(*c, w.centre_at(t));
+        }
+        seen.insert(s.truth_walkers.clone());
+    }
+    assert!(seen.contains(&vec![]) && seen.contains(&vec![0]) && seen.contains(&vec![0, 1]));
+    assert!(seen.contains(&vec![0, 1, 2]) && seen.contains(&vec![1, 2]));
     // present_at_start has people from the first scan.
     let first = Simulator::new(scenarios::present_at_start(), 1)
         .next_scan()
@@ -495,4 +511,120 @@ fn degenerate_inputs_do_not_panic() {
     let s = &paper_sensors()[0];
     let c = SensorCaster::new(&room, &s.model, &s.room_from_sensor);
     assert_eq!(c.true_hits_walkers(0.0, &[far], 0.0), c.static_hits());
+}
+
+#[test]
+fn visible_surfaces_cover_the_seen_walls() {
+    let room = Room::paper_room();
+    let sensors = paper_sensors();
+    let segments = room.wall_segments();
+    let visible = visible_surfaces(&room, &sensors, 0.3);
+    let length = |a: &Point2<f64>, b: &Point2<f64>| (b - a).norm();
+    for v in &visible {
+        let (a, b) = segments[v.source];
+        assert!(geometry::distance_to_segment(&v.a, &a, &b) < 1e-6);
+        assert!(geometry::distance_to_segment(&v.b, &a, &b) < 1e-6);
+        assert!(v.beam_hits >= 2);
+    }
+    let seen: f64 = visible.iter().map(|v| length(&v.a, &v.b)).sum();
+    let total: f64 = segments.iter().map(|(a, b)| length(a, b)).sum();
+    assert!(
+        seen > 0.75 * total && seen <= total + 1e-9,
+        "{seen} of {total} m seen"
+    );
+    // The wall behind the cabinet (y = 5.2, x 0.6–1.5) is hidden: the far wall is split.
+    let far_wall: Vec<_> = visible.iter().filter(|v| v.source == 2).collect();
+    assert!(far_wall.len() >= 2, "{far_wall:?}");
+    let hidden = Point2::new(1.05, 5.2);
+    assert!(
+        far_wall
+            .iter()
+            .all(|v| geometry::distance_to_segment(&hidden, &v.a, &v.b) > 0.3)
+    );
+    // Each pillar face is seen by some sensor.
+    for k in segments.len() - 4..segments.len() {
+        assert!(visible.iter().any(|v| v.source == k), "pillar face {k}");
+    }
+}
+
+#[test]
+fn a_rod_is_seen_at_its_distance() {
+    let room = Room::paper_room();
+    let s = &paper_sensors()[0];
+    let at = Point2::new(2.25, 2.25);
+    let mut rng = Pcg64::seed_from_u64(8);
+    let ranges = cast_scan(
+        &room,
+        &|_| vec![rod(at)],
+        &s.model,
+        &s.room_from_sensor,
+        0.0,
+        &mut rng,
+    );
+    // lrf-a at (0.25, 0.25) looking 45°: the rod is straight ahead (beam 540) at 2.83 m.
+    let expect = (2.0f64 * 2.0 * 2.0).sqrt() - ROD_RADIUS_M;
+    let r = ranges[540] as f64;
+    assert!((r - expect).abs() < 0.05 || r.is_nan(), "{r} vs {expect}");
+    let near = ranges[535..=545]
+        .iter()
+        .filter(|r| (**r as f64 - expect).abs() < 0.05)
+        .count();
+    assert!(near >= 1, "the rod shows up in the scan");
+}
+
+/// A loose speed bar so a gross regression fails CI; the real figure comes from
+/// `cargo bench --bench sim` (about 20 000 scans/s for six walkers in release).
+#[test]
+fn simulating_is_far_faster_than_real_time() {
+    let mut scenario = scenarios::crowd_of_six();
+    scenario.empty_lead_s = 0.0;
+    scenario.duration_s = 1.0;
+    let started = std::time::Instant::now();
+    let scans = Simulator::new(scenario, 1).count();
+    let elapsed = started.elapsed().as_secs_f64();
+    assert_eq!(scans, 120);
+    // One second of scan time (120 scans) in under 1.5 s even in a loaded debug build.
+    assert!(elapsed < 1.5, "1 s of six walkers took {elapsed} s");
+}
+
+#[test]
+fn a_moving_sensor_maps_the_same_walls() {
+    let room = Room::paper_room();
+    let model = SensorModel::utm30lx();
+    let path = Path::Rectangle {
+        min: Point2::new(1.0, 1.0),
+        max: Point2::new(4.0, 3.0),
+        speed: 0.5,
+        clockwise: false,
+    };
+    let scans = moving_sensor_scans(&room, &[], &model, &path, 100.0, 2.0, 3);
+    assert_eq!(scans.len(), 80);
+    let walls = room.wall_segments();
+    let mut on_surface = 0usize;
+    let mut returns = 0usize;
+    for (k, s) in scans.iter().enumerate() {
+        assert_eq!(s.scan.stamp, 100.0 + k as f64 * 0.025);
+        let room_from_sensor = s.scan.room_from_sensor.unwrap();
+        let at = room_from_sensor * Point2::origin();
+        assert!((at - path.position_at(k as f64 * 0.025)).norm() < 1e-9);
+        for (i, r) in s.scan.ranges.iter().enumerate() {
+            if !r.is_finite() {
+                continue;
+            }
+            returns += 1;
+            let p = room_from_sensor * point_in_sensor(&model, i, *r as f64);
+            if walls
+                .iter()
+                .any(|(a, b)| geometry::distance_to_segment(&p, a, b) < 0.05)
+            {
+                on_surface += 1;
+            }
+        }
+    }
+    // Every return lies on a true surface, bar the mixed pixels at depth edges.
+    assert!(
+        on_surface as f64 > 0.97 * returns as f64,
+        "{on_surface} of {returns}"
+    );
+    assert!(moving_sensor_scans(&room, &[], &model, &path, 0.0, f64::NAN, 1).is_empty());
 }
