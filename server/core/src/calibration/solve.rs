@@ -552,4 +552,53 @@ mod tests {
         let weightless: Vec<_> = pairs.iter().map(|p| (p.0, p.1, 0.0)).collect();
         assert!(rigid_fit(&weightless).is_none());
     }
+
+    mod random_geometry {
+        use super::*;
+        use proptest::prelude::*;
+
+        proptest! {
+            #![proptest_config(ProptestConfig::with_cases(300))]
+            /// Exact sightings of spots on a coarse grid (so spots coincide now and
+            /// then) with random visibility and random known spots: the solver
+            /// either errs or recovers the truth exactly; it never panics.
+            #[test]
+            fn exact_data_is_solved_exactly_or_refused(
+                poses in prop::collection::vec((-3.0..3.0, -3.0..3.0, -3.2..3.2), 1..4),
+                spots in prop::collection::vec((0..4i32, 0..4i32), 2..6),
+                seen in prop::collection::vec(prop::bool::weighted(0.85), 24),
+                known in prop::collection::vec(any::<bool>(), 6),
+            ) {
+                let poses: Vec<_> = poses.iter().map(|&(x, y, t)| pose(x, y, t)).collect();
+                let spots: Vec<_> = spots
+                    .iter()
+                    .map(|&(i, j)| Point2::new(i as f64 * 0.7, j as f64 * 0.7))
+                    .collect();
+                let obs: Vec<Observation> = exact_observations(&poses, &spots)
+                    .into_iter()
+                    .filter(|o| seen[(o.sensor * 6 + o.placement) % 24])
+                    .collect();
+                let known: Vec<_> = spots
+                    .iter()
+                    .enumerate()
+                    .map(|(j, p)| known[j].then_some(*p))
+                    .collect();
+                let settings = CalibrationSettings::default();
+                if let Ok(solution) = solve(poses.len(), &known, &obs, &settings) {
+                    let frame = if known.iter().all(Option::is_none) {
+                        let axis = spots[1] - spots[0];
+                        Isometry2::rotation(-axis.y.atan2(axis.x))
+                            * Isometry2::translation(-spots[0].x, -spots[0].y)
+                    } else {
+                        Isometry2::identity()
+                    };
+                    for (solved, truth) in solution.poses.iter().zip(&poses) {
+                        let truth = frame * truth;
+                        prop_assert!((solved.translation.vector - truth.translation.vector).norm() < 1e-6);
+                        prop_assert!((solved.rotation.angle() - truth.rotation.angle()).sin().abs() < 1e-6);
+                    }
+                }
+            }
+        }
+    }
 }

@@ -666,3 +666,67 @@ fn twenty_seeds_all_within_1_cm_and_0_2_degrees() {
         }
     }
 }
+
+mod no_panics {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn range() -> impl Strategy<Value = f32> {
+        prop_oneof![
+            Just(f32::NAN),
+            Just(f32::INFINITY),
+            Just(f32::NEG_INFINITY),
+            Just(0.0_f32),
+            Just(f32::MAX),
+            -1.0_f32..40.0,
+            1.0_f32..1.2,
+        ]
+    }
+
+    fn small_model() -> SensorModel {
+        SensorModel {
+            beam_count: 12,
+            angle_increment: 0.01,
+            ..SensorModel::utm30lx()
+        }
+    }
+
+    fn scans(sensors: usize) -> impl Strategy<Value = Vec<RodScan>> {
+        prop::collection::vec(
+            (0..sensors + 1, prop::collection::vec(range(), 11..14)),
+            0..6,
+        )
+        .prop_map(|v| {
+            v.into_iter()
+                .map(|(sensor, ranges)| RodScan { sensor, ranges })
+                .collect()
+        })
+    }
+
+    fn position() -> impl Strategy<Value = Option<Point2<f64>>> {
+        prop_oneof![
+            Just(None),
+            (-5.0..5.0, -5.0..5.0).prop_map(|(x, y)| Some(Point2::new(x, y))),
+            Just(Some(Point2::new(f64::NAN, f64::INFINITY))),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(200))]
+        #[test]
+        fn arbitrary_input_gives_a_result_or_an_error(
+            background in scans(2),
+            placements in prop::collection::vec((position(), scans(2)), 0..5),
+        ) {
+            let models = vec![small_model(), small_model()];
+            let placements: Vec<Placement> = placements
+                .into_iter()
+                .map(|(position, scans)| Placement { position, scans })
+                .collect();
+            if let Ok(result) = calibrate(&models, &background, &placements, &CalibrationSettings::default()) {
+                prop_assert_eq!(result.sensors.len(), 2);
+                prop_assert!(result.rms_m.is_finite());
+            }
+        }
+    }
+}
