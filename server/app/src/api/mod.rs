@@ -3,6 +3,7 @@
 pub mod auth;
 pub mod body;
 pub mod error;
+pub mod live;
 pub mod results;
 pub mod rooms;
 pub mod scans;
@@ -71,6 +72,7 @@ impl AppState {
         (name = "scans", description = "Scan ingest from sensor gateways"),
         (name = "results", description = "People, tracks and maps"),
         (name = "tokens", description = "Room-bound ingest and read tokens"),
+        (name = "live", description = "WebSocket live stream and its tickets"),
         (name = "service", description = "Health and metrics"),
     )
 )]
@@ -96,6 +98,7 @@ fn documented_routes() -> OpenApiRouter<AppState> {
         .merge(scans::router())
         .merge(results::router())
         .merge(tokens::router())
+        .merge(live::router())
         .merge(service::router())
 }
 

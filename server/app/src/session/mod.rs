@@ -30,6 +30,8 @@ pub enum LiveEvent {
         foreground: Vec<f32>,
         all: Vec<f32>,
     },
+    /// The line map changed (segments as the API's JSON).
+    Map { stamp: f64, segments: Arc<serde_json::Value> },
     Session {
         session_id: String,
         state: &'static str,

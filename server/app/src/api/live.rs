@@ -1,0 +1,320 @@
+//! The live stream: WebSockets per session and per room, and single-use tickets for browsers.
+//!
+//! Each client has its own task reading from the session's broadcast channel.
+//! A client that falls behind skips to the newest events (the channel is
+//! bounded and lagging receivers jump ahead), and a client that does not take
+//! a message within the send deadline is closed: no client can slow the
+//! pipeline or another client.
+
+use std::sync::Arc;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use axum::Json;
+use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
+use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
+use axum::extract::{FromRequestParts, Path, Query, State};
+use axum::http::request::Parts;
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+use tokio::sync::broadcast;
+use utoipa::{IntoParams, ToSchema};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use super::AppState;
+use super::auth::{Principal, authenticate, bearer, hash_token, random_hex};
+use super::body;
+use super::error::{ApiError, ApiResult, Problem};
+use super::rooms::{Sensor, room_or_404};
+use super::sessions::session_or_404;
+use crate::session::{LiveEvent, SessionHandle};
+
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(create_ticket))
+        .routes(routes!(session_live))
+        .routes(routes!(room_live))
+}
+
+/// How long a client may take to accept one message before it is dropped.
+const SEND_DEADLINE: Duration = Duration::from_secs(2);
+/// How long a ticket stays valid.
+const TICKET_TTL_S: f64 = 60.0;
+
+/// A ticket request.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TicketCreate {
+    pub room_id: String,
+}
+
+/// A single-use ticket for `?ticket=` on a live WebSocket.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct Ticket {
+    pub ticket: String,
+    /// RFC 3339; valid for 60 s and for one connection.
+    pub expires_at: String,
+}
+
+fn unix_now() -> f64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
+}
+
+#[utoipa::path(post, path = "/api/v1/live-tickets", tag = "live", security(("bearer" = [])), request_body = TicketCreate,
+    responses((status = 201, body = Ticket), (status = 400, body = Problem), (status = 401, body = Problem),
+        (status = 403, body = Problem), (status = 404, body = Problem), (status = 415, body = Problem), (status = 422, body = Problem)))]
+async fn create_ticket(
+    State(state): State<AppState>,
+    principal: Principal,
+    headers: HeaderMap,
+    raw: Result<Bytes, BytesRejection>,
+) -> ApiResult<(StatusCode, Json<Ticket>)> {
+    let create: TicketCreate = body::json(&headers, &body::bytes(raw, state.config.max_body_bytes)?)?;
+    principal.require_read(&create.room_id)?;
+    room_or_404(&state, &create.room_id).await?;
+    let ticket = format!("ltk_{}", random_hex(24)?);
+    let expires = unix_now() + TICKET_TTL_S;
+    state.store.create_ticket(&hash_token(&ticket), &create.room_id, expires).await?;
+    let expires_at = humantime::format_rfc3339_millis(UNIX_EPOCH + Duration::from_secs_f64(expires)).to_string();
+    Ok((StatusCode::CREATED, Json(Ticket { ticket, expires_at })))
+}
+
+/// Query of a live connection.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct LiveParams {
+    /// A ticket from `POST /api/v1/live-tickets`, for browsers (which cannot set headers).
+    pub ticket: Option<String>,
+    /// `foreground` or `all` to also receive `points` messages.
+    pub points: Option<String>,
+}
+
+#[derive(Clone, Copy, PartialEq)]
+enum PointsMode {
+    None,
+    Foreground,
+    All,
+}
+
+/// Who may watch which room: from the bearer header, or from a ticket.
+enum Viewer {
+    Principal(Principal),
+    Ticket { room_id: String },
+}
+
+impl Viewer {
+    fn require_read(&self, room_id: &str) -> ApiResult<()> {
+        match self {
+            Viewer::Principal(p) => p.require_read(room_id),
+            Viewer::Ticket { room_id: r } if r == room_id => Ok(()),
+            Viewer::Ticket { .. } => Err(ApiError::Forbidden("the ticket belongs to another room".into())),
+        }
+    }
+}
+
+async fn viewer(state: &AppState, parts: &Parts, params: &LiveParams) -> ApiResult<Viewer> {
+    if let Some(secret) = bearer(parts)? {
+        return Ok(Viewer::Principal(authenticate(state, secret).await?));
+    }
+    match &params.ticket {
+        Some(ticket) => match state.store.redeem_ticket(&hash_token(ticket), unix_now()).await? {
+            Some(room_id) => Ok(Viewer::Ticket { room_id }),
+            None => Err(ApiError::Unauthorized("the ticket is unknown, used or expired".into())),
+        },
+        None => Err(ApiError::Unauthorized("needs `Authorization: Bearer <token>` or `?ticket=`".into())),
+    }
+}
+
+/// A browser's `Origin` must be the server's own or on the allow-list; no `Origin` means not a browser.
+fn check_origin(state: &AppState, headers: &HeaderMap) -> ApiResult<()> {
+    let Some(origin) = headers.get(header::ORIGIN) else { return Ok(()) };
+    let origin = origin.to_str().unwrap_or("");
+    let host = headers.get(header::HOST).and_then(|h| h.to_str().ok()).unwrap_or("");
+    let own = [format!("http://{host}"), format!("https://{host}")];
+    if own.iter().any(|o| o == origin) || state.config.allowed_origins.iter().any(|o| o == origin) {
+        Ok(())
+    } else {
+        Err(ApiError::Forbidden(format!("origin `{origin}` is not allowed")))
+    }
+}
+
+fn points_mode(params: &LiveParams) -> ApiResult<PointsMode> {
+    match params.points.as_deref() {
+        None => Ok(PointsMode::None),
+        Some("foreground") => Ok(PointsMode::Foreground),
+        Some("all") => Ok(PointsMode::All),
+        Some(_) => Err(ApiError::invalid("/points", "must be `foreground` or `all`")),
+    }
+}
+
+/// The request's parts, for authenticating before the upgrade.
+struct RequestParts(Parts);
+
+impl<S: Send + Sync> FromRequestParts<S> for RequestParts {
+    type Rejection = std::convert::Infallible;
+    async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Self::Rejection> {
+        Ok(RequestParts(parts.clone()))
+    }
+}
+
+fn upgrade_or_problem(upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>) -> ApiResult<WebSocketUpgrade> {
+    upgrade.map_err(|r| ApiError::Malformed(format!("expected a WebSocket upgrade: {}", r.body_text())))
+}
+
+#[utoipa::path(get, path = "/api/v1/sessions/{session_id}/live", tag = "live", security(("bearer" = [])),
+    params(("session_id" = String, Path), LiveParams),
+    description = "WebSocket. Text frames of JSON, each with `type`: `hello` first, then `frame` per fused frame, \
+        `points` when asked with `?points=`, `session` when the session closes.",
+    responses((status = 101, description = "Switching to the WebSocket protocol"), (status = 400, body = Problem),
+        (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem), (status = 422, body = Problem)))]
+async fn session_live(
+    State(state): State<AppState>,
+    Path(session_id): Path<String>,
+    Query(params): Query<LiveParams>,
+    RequestParts(parts): RequestParts,
+    upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+) -> ApiResult<Response> {
+    check_origin(&state, &parts.headers)?;
+    let mode = points_mode(&params)?;
+    let row = session_or_404(&state, &session_id).await?;
+    viewer(&state, &parts, &params).await?.require_read(&row.room_id)?;
+    let upgrade = upgrade_or_problem(upgrade)?;
+    let hello = hello(&state, &row.room_id, Some(&row.id)).await?;
+    let handle = state.sessions.handle(&session_id);
+    Ok(upgrade.on_upgrade(move |socket| async move {
+        let mut socket = socket;
+        if send(&mut socket, hello).await.is_err() {
+            return;
+        }
+        match handle {
+            Some(handle) => {
+                let _ = stream_session(&mut socket, &handle, mode).await;
+            }
+            None => {
+                let _ = send(&mut socket, json!({"type": "session", "session_id": row.id, "state": row.state}).to_string()).await;
+            }
+        }
+        let _ = socket.send(Message::Close(None)).await;
+    }))
+}
+
+#[utoipa::path(get, path = "/api/v1/rooms/{room_id}/live", tag = "live", security(("bearer" = [])),
+    params(("room_id" = String, Path), LiveParams),
+    description = "WebSocket following the room's open session from session to session; messages as for a session, \
+        with a `session` message whenever a session opens or closes.",
+    responses((status = 101, description = "Switching to the WebSocket protocol"), (status = 400, body = Problem),
+        (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem), (status = 422, body = Problem)))]
+async fn room_live(
+    State(state): State<AppState>,
+    Path(room_id): Path<String>,
+    Query(params): Query<LiveParams>,
+    RequestParts(parts): RequestParts,
+    upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+) -> ApiResult<Response> {
+    check_origin(&state, &parts.headers)?;
+    let mode = points_mode(&params)?;
+    room_or_404(&state, &room_id).await?;
+    viewer(&state, &parts, &params).await?.require_read(&room_id)?;
+    let upgrade = upgrade_or_problem(upgrade)?;
+    let mut current = state.sessions.watch_room(&room_id);
+    let open = state.store.open_session_of(&room_id).await?;
+    let hello = hello(&state, &room_id, open.as_ref().map(|s| s.id.as_str())).await?;
+    Ok(upgrade.on_upgrade(move |socket| async move {
+        let mut socket = socket;
+        if send(&mut socket, hello).await.is_err() {
+            return;
+        }
+        loop {
+            let handle = current.borrow_and_update().clone();
+            match handle {
+                Some(handle) => {
+                    let opened = json!({"type": "session", "session_id": handle.id, "state": "open"}).to_string();
+                    if send(&mut socket, opened).await.is_err() || stream_session(&mut socket, &handle, mode).await.is_err() {
+                        return;
+                    }
+                }
+                None => {
+                    // Wait for the next session, but notice a client that has gone away.
+                    tokio::select! {
+                        changed = current.changed() => if changed.is_err() { return },
+                        msg = socket.recv() => match msg {
+                            Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
+                            _ => {}
+                        },
+                    }
+                }
+            }
+        }
+    }))
+}
+
+async fn hello(state: &AppState, room_id: &str, session_id: Option<&str>) -> ApiResult<String> {
+    let room = room_or_404(state, room_id).await?;
+    let sensors: Vec<Sensor> = state.store.list_sensors(room_id).await?.into_iter().map(Sensor::from_row).collect();
+    Ok(json!({"type": "hello", "session_id": session_id, "room": super::rooms::Room::from(room), "sensors": sensors}).to_string())
+}
+
+struct Gone;
+
+async fn send(socket: &mut WebSocket, text: String) -> Result<(), Gone> {
+    match tokio::time::timeout(SEND_DEADLINE, socket.send(Message::Text(text.into()))).await {
+        Ok(Ok(())) => Ok(()),
+        _ => Err(Gone),
+    }
+}
+
+/// Forwards a session's events until it closes (Ok) or the client goes (Err).
+async fn stream_session(socket: &mut WebSocket, handle: &Arc<SessionHandle>, mode: PointsMode) -> Result<(), Gone> {
+    let mut events = handle.live.subscribe();
+    if handle.is_closing() && *handle.closed.borrow() {
+        return send(socket, json!({"type": "session", "session_id": handle.id, "state": "closed"}).to_string()).await;
+    }
+    loop {
+        let event = tokio::select! {
+            event = events.recv() => event,
+            msg = socket.recv() => match msg {
+                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return Err(Gone),
+                _ => continue,
+            },
+        };
+        match event {
+            Ok(event) => {
+                if let Some(text) = render(&event, mode) {
+                    send(socket, text).await?;
+                }
+                if let LiveEvent::Session { state: "closed", .. } = *event {
+                    return Ok(());
+                }
+            }
+            // Too slow: skip to the newest events rather than queue.
+            Err(broadcast::error::RecvError::Lagged(_)) => continue,
+            Err(broadcast::error::RecvError::Closed) => return Ok(()),
+        }
+    }
+}
+
+fn render(event: &LiveEvent, mode: PointsMode) -> Option<String> {
+    match event {
+        LiveEvent::Frame(frame) => Some(json!({"type": "frame", "stamp": frame.stamp, "people": frame.people}).to_string()),
+        LiveEvent::Points { stamp, sensor_id, foreground, all } => {
+            let xy = match mode {
+                PointsMode::None => return None,
+                PointsMode::Foreground => foreground,
+                PointsMode::All => all,
+            };
+            Some(json!({"type": "points", "stamp": stamp, "sensor_id": sensor_id, "xy": xy}).to_string())
+        }
+        LiveEvent::Map { stamp, segments } => Some(json!({"type": "map", "stamp": stamp, "segments": segments}).to_string()),
+        LiveEvent::Session { session_id, state } => Some(json!({"type": "session", "session_id": session_id, "state": state}).to_string()),
+    }
+}
+
+impl IntoResponse for Gone {
+    fn into_response(self) -> Response {
+        StatusCode::GONE.into_response()
+    }
+}
