@@ -1,44 +1,298 @@
 //! People localization for one room: scans in, fused frames of tracked people out.
 //!
-//! Interim: until the stages land, the pipeline only puts each scan's returns
-//! into the room frame and emits no people.
+//! The stages, in data-flow order, each in its own module:
+//! 1. [`beam_filter`]: per-beam Kalman filter with the abrupt-change reset;
+//! 2. [`background`]: per-beam static background (farthest stable range),
+//!    absorbing only untracked static objects;
+//! 3. [`foreground`]: foreground returns into the room frame, each with its beam time;
+//! 4. [`cluster`]: area-divided grid (default) or mean shift representatives,
+//!    segmented into person candidates;
+//! 5. [`ellipse`]: torso centre by incomplete-ellipse fit;
+//! 6. [`fusion`]: scans of all sensors gathered into frames on a grid of scan time;
+//! 7. [`tracker`]: constant-velocity Kalman tracks with Hungarian assignment
+//!    ([`assignment`]).
+//!
+//! Stages 1–3 run per sensor as each scan arrives; 4, 5 and 7 run per fused
+//! frame. The only feedback, tracked people protecting their beams from the
+//! background, is read from the frame at least `fusion_lag_s + frame_interval_s`
+//! older than the scan, which every feeding order has emitted by then: so
+//! the frames depend on the scans and their stamps only, not on how the scans
+//! of different sensors interleave (as long as no sensor lags the newest scan
+//! by more than `fusion_lag_s`).
+//!
+//! Reported people: confirmed tracks; a confirmed track that is momentarily
+//! unseen is reported at its predicted position for `track_report_coast_s`,
+//! and keeps its id for `track_delete_s`.
 
-use nalgebra::Point2;
+pub mod assignment;
+pub mod background;
+pub mod beam_filter;
+pub mod cluster;
+pub mod ellipse;
+pub mod foreground;
+pub mod fusion;
+pub mod tracker;
+
+use std::collections::VecDeque;
+
+use nalgebra::{Isometry2, Point2};
 use serde::{Deserialize, Serialize};
 
 use crate::sensor::{Scan, Sensor, point_in_sensor};
+use background::{Background, BackgroundParams};
+use beam_filter::{BeamFilter, BeamFilterParams};
+use cluster::Representative;
+use cluster::grid::GridClusterer;
+use cluster::segment::{Segment, Segmenter};
+use ellipse::TorsoModel;
+use foreground::{BeamDirections, ForegroundPoint};
+use fusion::{Fusion, PendingFrame};
+use tracker::{Detection, TrackStatus, Tracker, TrackerParams};
+
+/// How foreground points become representatives.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum ClusterMethod {
+    /// The paper's area-divided mode: one representative per grid cell across all sensors.
+    #[default]
+    Grid,
+    /// The paper's Table 1 mean shift (bandwidth and ε from the settings); slower.
+    MeanShift,
+}
 
 /// Every tunable of the pipeline, with defaults for UTM-30LX rooms. Stored per room.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]
 pub struct Settings {
+    /// How foreground points are clustered: `grid` (default) or `mean_shift`.
+    pub cluster_method: ClusterMethod,
+    /// Process noise of the per-beam Kalman filter per scan, metres (Q = σ²).
+    pub beam_process_sigma_m: f64,
+    /// Fixed part of the beam filter's reset threshold (eq. 4), metres: a larger change resets the estimate to the measurement.
+    pub beam_reset_threshold_m: f64,
+    /// Range-dependent part of the reset threshold, in measurement standard deviations (`SensorModel::range_sigma`).
+    pub beam_reset_sigmas: f64,
+    /// Scan time after a sensor's first scan until its background counts as learned, seconds.
+    pub background_learn_s: f64,
+    /// How long a farther range must hold before it replaces the background (a person present from the start stepping away), seconds.
+    pub background_stable_s: f64,
+    /// Time constant of the slow background update where the range is within the margin, seconds.
+    pub background_tau_s: f64,
+    /// A return closer than the background by more than this is foreground, metres.
+    pub background_margin_m: f64,
+    /// Two ranges of one beam within this count as the same surface (background stability tests), metres.
+    pub background_same_surface_m: f64,
+    /// A static object not on a confirmed track for this long becomes background (moved furniture), seconds.
+    pub furniture_absorb_s: f64,
+    /// Returns within this of a confirmed track are never absorbed into the background, metres.
+    pub track_protect_radius_m: f64,
+    /// Side of the square cells of the area-divided clustering, metres (the paper's 10 cm).
+    pub grid_cell_m: f64,
+    /// Radius of the flat kernel of mean shift clustering, metres.
+    pub mean_shift_bandwidth_m: f64,
+    /// Mean shift stops when a shift is shorter than this (the paper's ε), metres.
+    pub mean_shift_epsilon_m: f64,
+    /// Representatives closer than this belong to the same new person candidate, metres.
+    pub segment_gap_m: f64,
+    /// A tracked person claims the representatives within this of their predicted centre, metres.
+    pub segment_claim_radius_m: f64,
+    /// A person candidate needs at least this many foreground points.
+    pub segment_min_points: usize,
+    /// Typical torso half-width (half the shoulder width), metres.
+    pub torso_half_width_m: f64,
+    /// Typical torso half-depth (chest to back), metres.
+    pub torso_half_depth_m: f64,
+    /// Standard deviation of the torso size prior, metres.
+    pub torso_size_sigma_m: f64,
+    /// Smallest torso half-width the fit accepts, metres.
+    pub torso_half_width_min_m: f64,
+    /// Largest torso half-width the fit accepts, metres.
+    pub torso_half_width_max_m: f64,
+    /// Smallest torso half-depth the fit accepts, metres.
+    pub torso_half_depth_min_m: f64,
+    /// Largest torso half-depth the fit accepts, metres.
+    pub torso_half_depth_max_m: f64,
+    /// Standard deviation of a representative's distance to the torso outline, metres.
+    pub fit_point_sigma_m: f64,
+    /// Scale of the fit's Cauchy loss, metres: points farther off the outline (arms) lose weight.
+    pub fit_robust_m: f64,
+    /// Gauss-Newton iterations of the torso fit.
+    pub fit_iterations: usize,
     /// Longest a frame waits for a silent sensor, seconds of scan time.
     pub fusion_lag_s: f64,
+    /// Spacing of the fused frames on the grid of scan time, seconds.
+    pub frame_interval_s: f64,
+    /// Assignment gate around a freshly updated track, metres.
+    pub track_gate_m: f64,
+    /// The gate of a coasting track grows by this speed times its time unseen (up to 3 × the gate), metres per second.
+    pub track_reacquire_speed_mps: f64,
+    /// Standard deviation of the white-noise acceleration of the constant-velocity model, m/s².
+    pub track_accel_sigma_mps2: f64,
+    /// Standard deviation of a torso fit seen by several sensors, metres (doubled for one sensor).
+    pub track_measurement_sigma_m: f64,
+    /// Detections needed to confirm a track (and give it an id).
+    pub track_confirm_hits: u32,
+    /// A tentative track unseen for longer is deleted, seconds.
+    pub track_tentative_miss_s: f64,
+    /// A confirmed track unseen for longer is deleted, seconds (its id survives shorter occlusions).
+    pub track_delete_s: f64,
+    /// An unseen confirmed track is still reported, at its predicted position, for this long, seconds.
+    pub track_report_coast_s: f64,
+    /// A tentative track this close to another track is a duplicate and is dropped, metres.
+    pub track_merge_m: f64,
+    /// Learning rate of a person's torso size from multi-sensor fits (0 to 1).
+    pub track_shape_rate: f64,
 }
 
 impl Default for Settings {
     fn default() -> Self {
-        Self { fusion_lag_s: 0.25 }
+        Self {
+            cluster_method: ClusterMethod::Grid,
+            beam_process_sigma_m: 0.003,
+            beam_reset_threshold_m: 0.03,
+            beam_reset_sigmas: 2.0,
+            background_learn_s: 2.0,
+            background_stable_s: 0.25,
+            background_tau_s: 60.0,
+            background_margin_m: 0.10,
+            background_same_surface_m: 0.05,
+            furniture_absorb_s: 30.0,
+            track_protect_radius_m: 0.5,
+            grid_cell_m: 0.10,
+            mean_shift_bandwidth_m: 0.10,
+            mean_shift_epsilon_m: 0.001,
+            segment_gap_m: 0.20,
+            segment_claim_radius_m: 0.45,
+            segment_min_points: 4,
+            torso_half_width_m: 0.20,
+            torso_half_depth_m: 0.12,
+            torso_size_sigma_m: 0.03,
+            torso_half_width_min_m: 0.12,
+            torso_half_width_max_m: 0.32,
+            torso_half_depth_min_m: 0.06,
+            torso_half_depth_max_m: 0.22,
+            fit_point_sigma_m: 0.01,
+            fit_robust_m: 0.03,
+            fit_iterations: 12,
+            fusion_lag_s: 0.25,
+            frame_interval_s: 0.025,
+            track_gate_m: 0.5,
+            track_reacquire_speed_mps: 0.7,
+            track_accel_sigma_mps2: 2.0,
+            track_measurement_sigma_m: 0.02,
+            track_confirm_hits: 4,
+            track_tentative_miss_s: 0.1,
+            track_delete_s: 2.0,
+            track_report_coast_s: 0.5,
+            track_merge_m: 0.25,
+            track_shape_rate: 0.05,
+        }
     }
 }
 
 /// A setting that is out of range: the field's name and why.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SettingError {
+    /// Name of the offending field.
     pub field: &'static str,
+    /// What is wrong with it.
     pub detail: String,
+}
+
+fn check_f64(errors: &mut Vec<SettingError>, field: &'static str, value: f64, lo: f64, hi: f64) {
+    if !(value.is_finite() && value >= lo && value <= hi) {
+        errors.push(SettingError {
+            field,
+            detail: format!("must be a finite number in [{lo}, {hi}], got {value}"),
+        });
+    }
+}
+
+fn check_int(errors: &mut Vec<SettingError>, field: &'static str, value: f64, lo: f64, hi: f64) {
+    if !(value >= lo && value <= hi) {
+        errors.push(SettingError {
+            field,
+            detail: format!("must be an integer in [{lo}, {hi}], got {value}"),
+        });
+    }
 }
 
 impl Settings {
     /// Checks every field; returns all problems at once.
     pub fn validate(&self) -> Result<(), Vec<SettingError>> {
         let mut errors = Vec::new();
-        if !(self.fusion_lag_s.is_finite() && self.fusion_lag_s > 0.0 && self.fusion_lag_s <= 10.0)
-        {
+        check_f64(&mut errors, "beam_process_sigma_m", self.beam_process_sigma_m, 0.0, 1.0);
+        check_f64(&mut errors, "beam_reset_threshold_m", self.beam_reset_threshold_m, 0.0, 10.0);
+        check_f64(&mut errors, "beam_reset_sigmas", self.beam_reset_sigmas, 0.0, 100.0);
+        check_f64(&mut errors, "background_learn_s", self.background_learn_s, 0.0, 3600.0);
+        check_f64(&mut errors, "background_stable_s", self.background_stable_s, 0.0, 60.0);
+        check_f64(&mut errors, "background_tau_s", self.background_tau_s, 0.1, 1.0e6);
+        check_f64(&mut errors, "background_margin_m", self.background_margin_m, 0.0, 5.0);
+        check_f64(&mut errors, "background_same_surface_m", self.background_same_surface_m, 0.001, 5.0);
+        check_f64(&mut errors, "furniture_absorb_s", self.furniture_absorb_s, 0.1, 1.0e6);
+        check_f64(&mut errors, "track_protect_radius_m", self.track_protect_radius_m, 0.0, 5.0);
+        check_f64(&mut errors, "grid_cell_m", self.grid_cell_m, 0.005, 1.0);
+        check_f64(&mut errors, "mean_shift_bandwidth_m", self.mean_shift_bandwidth_m, 0.005, 1.0);
+        check_f64(&mut errors, "mean_shift_epsilon_m", self.mean_shift_epsilon_m, 1.0e-7, 0.5);
+        check_f64(&mut errors, "segment_gap_m", self.segment_gap_m, 0.01, 2.0);
+        check_f64(&mut errors, "segment_claim_radius_m", self.segment_claim_radius_m, 0.05, 2.0);
+        check_int(&mut errors, "segment_min_points", self.segment_min_points as f64, 1.0, 1.0e6);
+        check_f64(&mut errors, "torso_half_width_m", self.torso_half_width_m, 0.05, 1.0);
+        check_f64(&mut errors, "torso_half_depth_m", self.torso_half_depth_m, 0.03, 1.0);
+        check_f64(&mut errors, "torso_size_sigma_m", self.torso_size_sigma_m, 0.001, 1.0);
+        check_f64(&mut errors, "torso_half_width_min_m", self.torso_half_width_min_m, 0.01, 1.0);
+        check_f64(&mut errors, "torso_half_width_max_m", self.torso_half_width_max_m, 0.01, 2.0);
+        check_f64(&mut errors, "torso_half_depth_min_m", self.torso_half_depth_min_m, 0.01, 1.0);
+        check_f64(&mut errors, "torso_half_depth_max_m", self.torso_half_depth_max_m, 0.01, 2.0);
+        check_f64(&mut errors, "fit_point_sigma_m", self.fit_point_sigma_m, 1.0e-4, 1.0);
+        check_f64(&mut errors, "fit_robust_m", self.fit_robust_m, 1.0e-4, 1.0);
+        check_int(&mut errors, "fit_iterations", self.fit_iterations as f64, 1.0, 200.0);
+        check_f64(&mut errors, "fusion_lag_s", self.fusion_lag_s, 0.0, 10.0);
+        check_f64(&mut errors, "frame_interval_s", self.frame_interval_s, 0.001, 1.0);
+        check_f64(&mut errors, "track_gate_m", self.track_gate_m, 0.01, 5.0);
+        check_f64(&mut errors, "track_reacquire_speed_mps", self.track_reacquire_speed_mps, 0.0, 10.0);
+        check_f64(&mut errors, "track_accel_sigma_mps2", self.track_accel_sigma_mps2, 0.001, 100.0);
+        check_f64(&mut errors, "track_measurement_sigma_m", self.track_measurement_sigma_m, 1.0e-4, 1.0);
+        check_int(&mut errors, "track_confirm_hits", self.track_confirm_hits as f64, 1.0, 1000.0);
+        check_f64(&mut errors, "track_tentative_miss_s", self.track_tentative_miss_s, 0.0, 10.0);
+        check_f64(&mut errors, "track_delete_s", self.track_delete_s, 0.0, 600.0);
+        check_f64(&mut errors, "track_report_coast_s", self.track_report_coast_s, 0.0, 600.0);
+        check_f64(&mut errors, "track_merge_m", self.track_merge_m, 0.0, 5.0);
+        check_f64(&mut errors, "track_shape_rate", self.track_shape_rate, 0.0, 1.0);
+        if !(self.fusion_lag_s > 0.0) {
             errors.push(SettingError {
                 field: "fusion_lag_s",
-                detail: "must be in (0, 10] seconds".into(),
+                detail: "must be positive".into(),
+            });
+        }
+        if self.torso_half_width_min_m > self.torso_half_width_max_m {
+            errors.push(SettingError {
+                field: "torso_half_width_min_m",
+                detail: "must not exceed torso_half_width_max_m".into(),
+            });
+        }
+        if self.torso_half_depth_min_m > self.torso_half_depth_max_m {
+            errors.push(SettingError {
+                field: "torso_half_depth_min_m",
+                detail: "must not exceed torso_half_depth_max_m".into(),
+            });
+        }
+        if !(self.torso_half_width_m >= self.torso_half_width_min_m
+            && self.torso_half_width_m <= self.torso_half_width_max_m)
+        {
+            errors.push(SettingError {
+                field: "torso_half_width_m",
+                detail: "must lie within [torso_half_width_min_m, torso_half_width_max_m]".into(),
+            });
+        }
+        if !(self.torso_half_depth_m >= self.torso_half_depth_min_m
+            && self.torso_half_depth_m <= self.torso_half_depth_max_m)
+        {
+            errors.push(SettingError {
+                field: "torso_half_depth_m",
+                detail: "must lie within [torso_half_depth_min_m, torso_half_depth_max_m]".into(),
             });
         }
         if errors.is_empty() {
@@ -47,23 +301,79 @@ impl Settings {
             Err(errors)
         }
     }
+
+    fn beam_filter_params(&self) -> BeamFilterParams {
+        BeamFilterParams {
+            process_sigma_m: self.beam_process_sigma_m,
+            reset_threshold_m: self.beam_reset_threshold_m,
+            reset_sigmas: self.beam_reset_sigmas,
+        }
+    }
+
+    fn background_params(&self) -> BackgroundParams {
+        BackgroundParams {
+            learn_s: self.background_learn_s,
+            stable_s: self.background_stable_s,
+            absorb_s: self.furniture_absorb_s,
+            tau_s: self.background_tau_s,
+            margin_m: self.background_margin_m,
+            same_surface_m: self.background_same_surface_m,
+        }
+    }
+
+    fn torso_model(&self) -> TorsoModel {
+        TorsoModel {
+            half_width_m: self.torso_half_width_m,
+            half_depth_m: self.torso_half_depth_m,
+            size_sigma_m: self.torso_size_sigma_m,
+            half_width_range_m: (self.torso_half_width_min_m, self.torso_half_width_max_m),
+            half_depth_range_m: (self.torso_half_depth_min_m, self.torso_half_depth_max_m),
+            point_sigma_m: self.fit_point_sigma_m,
+            robust_m: self.fit_robust_m,
+            iterations: self.fit_iterations,
+        }
+    }
+
+    fn tracker_params(&self) -> TrackerParams {
+        TrackerParams {
+            gate_m: self.track_gate_m,
+            reacquire_speed_mps: self.track_reacquire_speed_mps,
+            accel_sigma_mps2: self.track_accel_sigma_mps2,
+            measurement_sigma_m: self.track_measurement_sigma_m,
+            confirm_hits: self.track_confirm_hits,
+            tentative_miss_s: self.track_tentative_miss_s,
+            delete_s: self.track_delete_s,
+            report_coast_s: self.track_report_coast_s,
+            merge_m: self.track_merge_m,
+            shape_rate: self.track_shape_rate,
+            torso_half_width_m: self.torso_half_width_m,
+            torso_half_depth_m: self.torso_half_depth_m,
+            torso_size_sigma_m: self.torso_size_sigma_m,
+        }
+    }
 }
 
 /// One tracked person in a fused frame (room frame, metres and metres per second).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Person {
+    /// Stable id of the track, from 1.
     pub track_id: u64,
+    /// Torso centre x, metres.
     pub x: f64,
+    /// Torso centre y, metres.
     pub y: f64,
+    /// Velocity x, metres per second.
     pub vx: f64,
+    /// Velocity y, metres per second.
     pub vy: f64,
 }
 
 /// The people of the room at one instant of scan time.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Frame {
-    /// Scan time of the frame, seconds since the Unix epoch.
+    /// Scan time of the frame, seconds since the Unix epoch (a multiple of `frame_interval_s`).
     pub stamp: f64,
+    /// The people, ordered by track id.
     pub people: Vec<Person>,
 }
 
@@ -76,15 +386,89 @@ pub struct ScanOutput {
     pub foreground: Vec<Point2<f64>>,
 }
 
+/// Per-sensor state of stages 1–3.
+struct SensorState {
+    /// Stage 1.
+    filter: BeamFilter,
+    /// Stage 2.
+    background: Background,
+    /// Beam direction tables for stage 3.
+    directions: BeamDirections,
+    /// The current scan's foreground points (reused buffer).
+    foreground: Vec<ForegroundPoint>,
+}
+
+/// Positions of the reported tracks at one frame, for background protection.
+struct TrackSnapshot {
+    /// Frame stamp, seconds.
+    stamp: f64,
+    /// Track centres (x, y), metres.
+    centres: Vec<(f64, f64)>,
+}
+
+/// Reusable buffers of the per-frame stages.
+#[derive(Default)]
+struct FrameScratch {
+    /// Motion-compensated points (x, y, ray x, ray y, sensor).
+    points: Vec<(f64, f64, f64, f64, usize)>,
+    /// Representatives of the frame.
+    reps: Vec<Representative>,
+    /// Segment members.
+    members: Vec<usize>,
+    /// Person candidates.
+    segments: Vec<Segment>,
+    /// Predicted track centres.
+    predicted: Vec<(f64, f64)>,
+    /// Torso detections.
+    detections: Vec<Detection>,
+    /// Grid clustering buffers.
+    grid: GridClusterer,
+    /// Segmentation buffers.
+    segmenter: Segmenter,
+}
+
 /// The whole pipeline of one room.
 pub struct RoomPipeline {
+    /// The room's sensors, indexed by `Scan::sensor`.
     sensors: Vec<Sensor>,
+    /// The tunables.
     settings: Settings,
+    /// Stages 1–3 per sensor.
+    states: Vec<SensorState>,
+    /// Stage 6.
+    fusion: Fusion,
+    /// Stage 7.
+    tracker: Tracker,
+    /// Reported track positions of recent frames, oldest first.
+    snapshots: VecDeque<TrackSnapshot>,
+    /// Per-frame buffers.
+    scratch: FrameScratch,
 }
 
 impl RoomPipeline {
+    /// A pipeline for a room's sensors. Settings that fail `validate` are
+    /// replaced by the defaults.
     pub fn new(sensors: Vec<Sensor>, settings: Settings) -> Self {
-        Self { sensors, settings }
+        let settings = sanitize(settings);
+        let states = sensors
+            .iter()
+            .map(|s| SensorState {
+                filter: BeamFilter::new(s.model.beam_count),
+                background: Background::new(s.model.beam_count),
+                directions: BeamDirections::new(&s.model),
+                foreground: Vec::with_capacity(s.model.beam_count),
+            })
+            .collect();
+        let fusion = Fusion::new(sensors.len(), settings.frame_interval_s, settings.fusion_lag_s);
+        Self {
+            sensors,
+            settings,
+            states,
+            fusion,
+            tracker: Tracker::new(),
+            snapshots: VecDeque::new(),
+            scratch: FrameScratch::default(),
+        }
     }
 
     pub fn sensors(&self) -> &[Sensor] {
@@ -96,27 +480,108 @@ impl RoomPipeline {
     }
 
     /// Replaces a sensor's registered pose (after a calibration); used from its next scan.
-    pub fn set_room_from_sensor(
-        &mut self,
-        sensor: usize,
-        room_from_sensor: nalgebra::Isometry2<f64>,
-    ) {
+    pub fn set_room_from_sensor(&mut self, sensor: usize, room_from_sensor: Isometry2<f64>) {
         if let Some(s) = self.sensors.get_mut(sensor) {
             s.room_from_sensor = room_from_sensor;
         }
     }
 
-    /// Feeds one scan; each sensor's scans must come in stamp order.
+    /// The learned static background ranges of a sensor, metres per beam (NaN
+    /// where no return has been seen); None for an unknown sensor or until
+    /// `background_learn_s` of its scans have passed.
+    pub fn background(&self, sensor: usize) -> Option<Vec<f32>> {
+        let state = self.states.get(sensor)?;
+        let params = self.settings.background_params();
+        state
+            .background
+            .is_learned(&params)
+            .then(|| state.background.ranges().to_vec())
+    }
+
+    /// Feeds one scan; each sensor's scans must come in stamp order (an older
+    /// or repeated stamp, a wrong beam count, an unknown sensor or a
+    /// non-finite stamp make the scan ignored).
     pub fn process(&mut self, scan: &Scan) -> ScanOutput {
-        ScanOutput {
-            frames: Vec::new(),
-            foreground: self.points_in_room(scan),
+        let mut out = ScanOutput::default();
+        let s = scan.sensor;
+        let Some(sensor) = self.sensors.get(s) else {
+            return out;
+        };
+        let stamp = scan.stamp;
+        let last = self.fusion.last_stamp(s);
+        if !stamp.is_finite()
+            || scan.ranges.len() != sensor.model.beam_count
+            || self.fusion.slot_of(stamp).is_none()
+            || stamp <= last
+        {
+            return out;
         }
+        let model = sensor.model.clone();
+        let room_from_sensor = match scan.room_from_sensor {
+            Some(p)
+                if p.translation.vector.iter().all(|x| x.is_finite())
+                    && p.rotation.angle().is_finite() =>
+            {
+                p
+            }
+            _ => sensor.room_from_sensor,
+        };
+        self.fusion.note_scan(s, stamp);
+        self.emit_ready(false, &mut out.frames);
+
+        // Stages 1–3 for this sensor.
+        let limit = stamp - self.settings.fusion_lag_s - self.settings.frame_interval_s;
+        let protect = self
+            .snapshots
+            .iter()
+            .rev()
+            .find(|snap| snap.stamp <= limit)
+            .map(|snap| snap.centres.as_slice());
+        let protect2 = self.settings.track_protect_radius_m.powi(2);
+        let bg_params = self.settings.background_params();
+        let filter_params = self.settings.beam_filter_params();
+        let Some(state) = self.states.get_mut(s) else {
+            return out;
+        };
+        state.filter.update(&model, &scan.ranges, &filter_params);
+        let directions = &state.directions;
+        state
+            .background
+            .update(stamp, state.filter.estimate(), &bg_params, |i, range| {
+                protect.is_some_and(|centres| {
+                    directions
+                        .point(&room_from_sensor, i, range as f64)
+                        .is_some_and(|(x, y, _, _)| {
+                            centres
+                                .iter()
+                                .any(|c| (c.0 - x).powi(2) + (c.1 - y).powi(2) < protect2)
+                        })
+                })
+            });
+        state.foreground.clear();
+        let background = &state.background;
+        foreground::extract(
+            &model,
+            &state.directions,
+            &room_from_sensor,
+            s,
+            stamp,
+            state.filter.estimate(),
+            |i, r| background.is_foreground(i, r, &bg_params),
+            &mut state.foreground,
+        );
+        out.foreground
+            .extend(state.foreground.iter().map(|p| Point2::new(p.x, p.y)));
+        self.fusion.add(stamp, &state.foreground);
+        self.emit_ready(false, &mut out.frames);
+        out
     }
 
     /// Emits every frame still waiting (at session close).
     pub fn finish(&mut self) -> Vec<Frame> {
-        Vec::new()
+        let mut frames = Vec::new();
+        self.emit_ready(true, &mut frames);
+        frames
     }
 
     /// All returns of a scan in the room frame.
@@ -128,8 +593,122 @@ impl RoomPipeline {
         scan.ranges
             .iter()
             .enumerate()
+            .take(sensor.model.beam_count)
             .filter(|(_, r)| sensor.model.is_return(**r))
             .map(|(i, r)| room_from_sensor * point_in_sensor(&sensor.model, i, *r as f64))
             .collect()
+    }
+
+    fn emit_ready(&mut self, flush: bool, frames: &mut Vec<Frame>) {
+        while let Some(pending) = self.fusion.pop_ready(flush) {
+            let frame = self.process_frame(&pending);
+            self.fusion.recycle(pending);
+            frames.push(frame);
+        }
+    }
+
+    /// Stages 4, 5 and 7 on one fused frame.
+    fn process_frame(&mut self, pending: &PendingFrame) -> Frame {
+        let stamp = self.fusion.frame_stamp(pending.slot);
+        let settings = &self.settings;
+        let params = settings.tracker_params();
+        self.tracker.predict(stamp, &params);
+        let scratch = &mut self.scratch;
+        scratch.predicted.clear();
+        scratch.predicted.extend(
+            self.tracker
+                .tracks()
+                .iter()
+                .map(|t| (t.state[0], t.state[1])),
+        );
+        // Motion compensation: each point moves with its nearest track to the frame time.
+        let claim2 = settings.segment_claim_radius_m.powi(2);
+        scratch.points.clear();
+        for p in &pending.points {
+            let mut best: Option<(usize, f64)> = None;
+            for (k, c) in scratch.predicted.iter().enumerate() {
+                let d2 = (p.x - c.0).powi(2) + (p.y - c.1).powi(2);
+                if d2 < claim2 && best.is_none_or(|b| d2 < b.1) {
+                    best = Some((k, d2));
+                }
+            }
+            let (mut x, mut y) = (p.x, p.y);
+            if let Some((k, _)) = best {
+                let t = &self.tracker.tracks()[k];
+                let dt = (stamp - p.t).clamp(-0.2, 0.2);
+                x += t.state[2] * dt;
+                y += t.state[3] * dt;
+            }
+            scratch.points.push((x, y, p.ray_x, p.ray_y, p.sensor));
+        }
+        match settings.cluster_method {
+            ClusterMethod::Grid => {
+                scratch
+                    .grid
+                    .cluster(&scratch.points, settings.grid_cell_m, &mut scratch.reps)
+            }
+            ClusterMethod::MeanShift => cluster::mean_shift::cluster(
+                &scratch.points,
+                settings.mean_shift_bandwidth_m,
+                settings.mean_shift_epsilon_m,
+                &mut scratch.reps,
+            ),
+        }
+        scratch.segmenter.segment(
+            &scratch.reps,
+            &scratch.predicted,
+            settings.segment_claim_radius_m,
+            settings.segment_gap_m,
+            settings.segment_min_points as f64,
+            &mut scratch.members,
+            &mut scratch.segments,
+        );
+        let torso = settings.torso_model();
+        scratch.detections.clear();
+        for seg in &scratch.segments {
+            let hint = seg
+                .track
+                .and_then(|k| self.tracker.tracks().get(k))
+                .map(|t| t.shape_hint(&params));
+            if let Some(fit) = ellipse::fit(
+                &scratch.reps,
+                &scratch.members[seg.start..seg.end],
+                &torso,
+                hint.as_ref(),
+            ) {
+                scratch.detections.push(Detection { fit });
+            }
+        }
+        self.tracker.update(stamp, &scratch.detections, &params);
+        let mut people = Vec::new();
+        self.tracker.people(stamp, &params, &mut people);
+        // Remember where reported people are, for background protection.
+        let keep_after = self.fusion.newest() - 2.0 * settings.fusion_lag_s - 2.0;
+        let mut centres = Vec::new();
+        while self.snapshots.len() > 1 && self.snapshots[1].stamp <= keep_after {
+            if let Some(old) = self.snapshots.pop_front() {
+                centres = old.centres;
+            }
+        }
+        centres.clear();
+        centres.extend(
+            self.tracker
+                .tracks()
+                .iter()
+                .filter(|t| t.status != TrackStatus::Tentative)
+                .map(|t| (t.state[0], t.state[1])),
+        );
+        self.snapshots.push_back(TrackSnapshot { stamp, centres });
+        Frame { stamp, people }
+    }
+}
+
+/// A pipeline never runs on nonsense: settings that fail `validate` are
+/// replaced by the defaults as a whole (the service validates before storing).
+fn sanitize(settings: Settings) -> Settings {
+    if settings.validate().is_ok() {
+        settings
+    } else {
+        Settings::default()
     }
 }
