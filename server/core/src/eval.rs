@@ -1,1 +1,297 @@
 //! Scoring tracked people against ground truth: mean error, CLEAR-MOT MOTA, IDF1, identity switches.
+//!
+//! Pure functions over the pipeline's frames and the truth at each frame's
+//! stamp. Per frame, tracks are matched to true people CLEAR-MOT style: a
+//! match of the previous frame is kept while it stays within the gate, the rest
+//! are assigned globally (Hungarian) within the gate; a true person matched to
+//! a different track than last time is an identity switch. IDF1 matches whole
+//! trajectories: one global assignment of track ids to people that maximises
+//! the frames where they are within the gate of each other.
+
+use std::collections::BTreeMap;
+
+use nalgebra::Point2;
+
+use crate::pipeline::Frame;
+use crate::pipeline::assignment::Assigner;
+
+/// The scores of one run.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Evaluation {
+    /// Mean distance of each true person to their matched track, centimetres
+    /// (None if never matched); index = person.
+    pub mean_error_cm: Vec<Option<f64>>,
+    /// Frames in which each true person was present; index = person.
+    pub present_frames: Vec<usize>,
+    /// Frames in which each true person was matched; index = person.
+    pub matched_frames: Vec<usize>,
+    /// Multiple object tracking accuracy: 1 − (misses + false positives + switches) / truths.
+    pub mota: f64,
+    /// Mean distance of all matches, centimetres.
+    pub motp_cm: f64,
+    /// Identity F1 score (0–1).
+    pub idf1: f64,
+    /// Identity switches.
+    pub id_switches: usize,
+    /// True people not matched, summed over frames.
+    pub misses: usize,
+    /// Reported people not matched, summed over frames.
+    pub false_positives: usize,
+    /// True people, summed over frames.
+    pub truths: usize,
+    /// Frames scored.
+    pub frames: usize,
+}
+
+/// Scores `frames` against `truth`, where `truth[k]` holds the true centres at
+/// `frames[k].stamp` (index = person; the same person keeps its index). Frames
+/// without truth (beyond `truth.len()`) are not scored. `gate_m` is the match
+/// distance (0.3 m for the usual CLEAR-MOT setting).
+pub fn evaluate(frames: &[Frame], truth: &[Vec<Point2<f64>>], gate_m: f64) -> Evaluation {
+    let people = truth.iter().map(|t| t.len()).max().unwrap_or(0);
+    let mut sum_error = vec![0.0; people];
+    let mut matched_frames = vec![0usize; people];
+    let mut present_frames = vec![0usize; people];
+    // Last track id matched to each person (for switches), and the current match.
+    let mut last_id: Vec<Option<u64>> = vec![None; people];
+    let mut current: Vec<Option<u64>> = vec![None; people];
+    let (mut misses, mut false_positives, mut switches, mut truths) = (0, 0, 0, 0);
+    let (mut total_error, mut matches) = (0.0, 0usize);
+    let mut predictions = 0usize;
+    // Frames where person p and track id are within the gate, for IDF1.
+    let mut together: BTreeMap<(usize, u64), usize> = BTreeMap::new();
+    let mut assigner = Assigner::default();
+    let mut assigned = Vec::new();
+    let mut scored = 0;
+    for (frame, true_centres) in frames.iter().zip(truth) {
+        scored += 1;
+        truths += true_centres.len();
+        predictions += frame.people.len();
+        let distance = |p: usize, k: usize| {
+            let (t, r) = (&true_centres[p], &frame.people[k]);
+            ((t.x - r.x).powi(2) + (t.y - r.y).powi(2)).sqrt()
+        };
+        for p in 0..true_centres.len() {
+            present_frames[p] += 1;
+            for k in 0..frame.people.len() {
+                let d = distance(p, k);
+                if d.is_finite() && d < gate_m {
+                    *together.entry((p, frame.people[k].track_id)).or_insert(0) += 1;
+                }
+            }
+        }
+        let mut track_used = vec![false; frame.people.len()];
+        let mut person_match: Vec<Option<usize>> = vec![None; true_centres.len()];
+        // Keep last frame's matches that are still within the gate.
+        for p in 0..true_centres.len() {
+            let Some(id) = current.get(p).copied().flatten() else {
+                continue;
+            };
+            if let Some(k) = frame.people.iter().position(|r| r.track_id == id)
+                && !track_used[k]
+                && distance(p, k) < gate_m
+            {
+                track_used[k] = true;
+                person_match[p] = Some(k);
+            }
+        }
+        let free_people: Vec<usize> = (0..true_centres.len())
+            .filter(|&p| person_match[p].is_none())
+            .collect();
+        let free_tracks: Vec<usize> = (0..frame.people.len())
+            .filter(|&k| !track_used[k])
+            .collect();
+        assigner.assign(
+            free_people.len(),
+            free_tracks.len(),
+            gate_m,
+            |r, c| distance(free_people[r], free_tracks[c]),
+            &mut assigned,
+        );
+        for (r, c) in assigned.iter().enumerate() {
+            if let Some(c) = c {
+                person_match[free_people[r]] = Some(free_tracks[*c]);
+                track_used[free_tracks[*c]] = true;
+            }
+        }
+        for p in 0..people {
+            current[p] = None;
+        }
+        for (p, m) in person_match.iter().enumerate() {
+            match m {
+                Some(k) => {
+                    let id = frame.people[*k].track_id;
+                    if last_id[p].is_some_and(|l| l != id) {
+                        switches += 1;
+                    }
+                    last_id[p] = Some(id);
+                    current[p] = Some(id);
+                    let d = distance(p, *k);
+                    sum_error[p] += d;
+                    matched_frames[p] += 1;
+                    total_error += d;
+                    matches += 1;
+                }
+                None => misses += 1,
+            }
+        }
+        false_positives += track_used.iter().filter(|u| !**u).count();
+    }
+    // IDF1: best one-to-one assignment of track ids to people.
+    let ids: Vec<u64> = {
+        let mut ids: Vec<u64> = together.keys().map(|(_, id)| *id).collect();
+        ids.sort_unstable();
+        ids.dedup();
+        ids
+    };
+    let most = together.values().copied().max().unwrap_or(0) as f64 + 1.0;
+    assigner.assign(
+        people,
+        ids.len(),
+        most,
+        |p, c| {
+            let n = together.get(&(p, ids[c])).copied().unwrap_or(0);
+            if n > 0 {
+                most - n as f64
+            } else {
+                f64::INFINITY
+            }
+        },
+        &mut assigned,
+    );
+    let idtp: usize = assigned
+        .iter()
+        .enumerate()
+        .filter_map(|(p, c)| c.and_then(|c| together.get(&(p, ids[c])).copied()))
+        .sum();
+    let denominator = (truths + predictions) as f64;
+    Evaluation {
+        mean_error_cm: sum_error
+            .iter()
+            .zip(&matched_frames)
+            .map(|(s, n)| (*n > 0).then(|| 100.0 * s / *n as f64))
+            .collect(),
+        present_frames,
+        matched_frames,
+        mota: if truths > 0 {
+            1.0 - (misses + false_positives + switches) as f64 / truths as f64
+        } else if false_positives == 0 {
+            1.0
+        } else {
+            f64::NEG_INFINITY
+        },
+        motp_cm: if matches > 0 {
+            100.0 * total_error / matches as f64
+        } else {
+            0.0
+        },
+        idf1: if denominator > 0.0 {
+            2.0 * idtp as f64 / denominator
+        } else {
+            1.0
+        },
+        id_switches: switches,
+        misses,
+        false_positives,
+        truths,
+        frames: scored,
+    }
+}
+
+/// Runs a simulated scenario through a room pipeline: the frames, and the
+/// truth at each frame's stamp (for [`evaluate`]). Deterministic in `seed`.
+pub fn run_scenario(
+    scenario: &crate::sim::Scenario,
+    seed: u64,
+    settings: &crate::pipeline::Settings,
+) -> (Vec<Frame>, Vec<Vec<Point2<f64>>>) {
+    let mut pipeline =
+        crate::pipeline::RoomPipeline::new(scenario.sensors.clone(), settings.clone());
+    let mut frames = Vec::new();
+    for sim_scan in crate::sim::Simulator::new(scenario.clone(), seed) {
+        frames.extend(pipeline.process(&sim_scan.scan).frames);
+    }
+    frames.extend(pipeline.finish());
+    let truth = frames.iter().map(|f| scenario.truth_at(f.stamp)).collect();
+    (frames, truth)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::Person;
+
+    fn person(id: u64, x: f64, y: f64) -> Person {
+        Person {
+            track_id: id,
+            x,
+            y,
+            vx: 0.0,
+            vy: 0.0,
+        }
+    }
+
+    #[test]
+    fn perfect_tracks_score_perfectly_with_their_error() {
+        let frames: Vec<Frame> = (1..11)
+            .map(|k| Frame {
+                stamp: k as f64,
+                people: vec![person(1, k as f64 + 0.01, 0.0), person(2, 0.0, k as f64)],
+            })
+            .collect();
+        let truth: Vec<_> = (1..11)
+            .map(|k| {
+                vec![
+                    Point2::new(k as f64, 0.0),
+                    Point2::new(0.0, k as f64 + 0.02),
+                ]
+            })
+            .collect();
+        let e = evaluate(&frames, &truth, 0.3);
+        assert_eq!(e.mota, 1.0);
+        assert_eq!(e.idf1, 1.0);
+        assert_eq!(e.id_switches, 0);
+        assert!((e.mean_error_cm[0].unwrap() - 1.0).abs() < 1e-9);
+        assert!((e.mean_error_cm[1].unwrap() - 2.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_swap_counts_a_switch_for_each_person_and_lowers_idf1() {
+        let truth: Vec<_> = (0..10)
+            .map(|_| vec![Point2::new(0.0, 0.0), Point2::new(1.0, 0.0)])
+            .collect();
+        let frames: Vec<Frame> = (0..10)
+            .map(|k| {
+                let (a, b) = if k < 5 { (1, 2) } else { (2, 1) };
+                Frame {
+                    stamp: k as f64,
+                    people: vec![person(a, 0.0, 0.0), person(b, 1.0, 0.0)],
+                }
+            })
+            .collect();
+        let e = evaluate(&frames, &truth, 0.3);
+        assert_eq!(e.id_switches, 2);
+        assert!((e.mota - (1.0 - 2.0 / 20.0)).abs() < 1e-12);
+        assert!((e.idf1 - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn misses_and_false_positives() {
+        let truth = vec![vec![Point2::new(0.0, 0.0)], vec![Point2::new(0.0, 0.0)]];
+        let frames = vec![
+            Frame {
+                stamp: 0.0,
+                people: vec![],
+            },
+            Frame {
+                stamp: 1.0,
+                people: vec![person(1, 2.0, 0.0)],
+            },
+        ];
+        let e = evaluate(&frames, &truth, 0.3);
+        assert_eq!((e.misses, e.false_positives), (2, 1));
+        assert!((e.mota - (1.0 - 3.0 / 2.0)).abs() < 1e-12);
+        assert_eq!(e.mean_error_cm, vec![None]);
+        assert_eq!(e.idf1, 0.0);
+    }
+}

@@ -40,7 +40,11 @@ impl Assigner {
         // A cost for "not a pair" that no sum of real pairs can beat.
         let big = gate.max(1.0) * (rows + cols + 1) as f64 * 4.0;
         let transpose = rows > cols;
-        let (n, m) = if transpose { (cols, rows) } else { (rows, cols) };
+        let (n, m) = if transpose {
+            (cols, rows)
+        } else {
+            (rows, cols)
+        };
         self.cost.clear();
         for i in 0..n {
             for j in 0..m {
@@ -113,7 +117,11 @@ impl Assigner {
             if i == 0 || self.cost[(i - 1) * m + (j - 1)] >= big {
                 continue;
             }
-            let (r, c) = if transpose { (j - 1, i - 1) } else { (i - 1, j - 1) };
+            let (r, c) = if transpose {
+                (j - 1, i - 1)
+            } else {
+                (i - 1, j - 1)
+            };
             out[r] = Some(c);
         }
     }

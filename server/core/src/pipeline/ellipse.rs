@@ -100,7 +100,11 @@ struct Problem<'a> {
 
 impl Problem<'_> {
     /// Returns (cost, JᵀWJ, JᵀWe, sum of squared outline distances).
-    fn linearise(&self, p: &Vector5<f64>, with_jacobian: bool) -> (f64, Matrix5<f64>, Vector5<f64>, f64) {
+    fn linearise(
+        &self,
+        p: &Vector5<f64>,
+        with_jacobian: bool,
+    ) -> (f64, Matrix5<f64>, Vector5<f64>, f64) {
         let (cx, cy, theta, a, b) = (p[0], p[1], p[2], p[3], p[4]);
         let (s, c) = theta.sin_cos();
         let inv_sigma = 1.0 / self.model.point_sigma_m;
@@ -129,8 +133,9 @@ impl Problem<'_> {
             cost += robust2 * (1.0 + e * e / robust2).ln() * inv_sigma * inv_sigma;
             // A laser sees the near side only: penalise points beyond the centre.
             // (Points near the silhouette may lie a little beyond it: slack.)
+            // Far-off points (arms, mixed pixels) are left to the robust loss.
             let beyond = dx * r.ray_x + dy * r.ray_y - self.model.half_depth_range_m.0;
-            if beyond > 0.0 {
+            if beyond > 0.0 && e.abs() < 2.0 * self.model.robust_m {
                 let res = beyond * inv_sigma;
                 cost += res * res;
                 if with_jacobian {
@@ -396,7 +401,10 @@ mod tests {
         let err = ((f.x - centre.0).powi(2) + (f.y - centre.1).powi(2)).sqrt();
         assert!(err < 0.01, "error {err} fit {f:?}");
         let unhinted = fit(&reps, &members, &model(), None).unwrap();
-        assert!(unhinted.y > 2.0 - 0.03, "centre behind the arc: {unhinted:?}");
+        assert!(
+            unhinted.y > 2.0 - 0.03,
+            "centre behind the arc: {unhinted:?}"
+        );
     }
 
     #[test]

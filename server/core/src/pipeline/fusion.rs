@@ -192,7 +192,10 @@ mod tests {
         }
         assert!(!out.is_empty());
         let last = out.last().unwrap().0 as f64 * 0.025;
-        assert!(last <= 0.5 - 0.25 + 1e-9 && last > 0.5 - 0.25 - 0.05, "{last}");
+        assert!(
+            last <= 0.5 - 0.25 + 1e-9 && last > 0.5 - 0.25 - 0.05,
+            "{last}"
+        );
         // A scan for an emitted frame is late.
         assert!(!f.add(0.002, &[point(1, 0.002)]));
     }

@@ -100,6 +100,8 @@ pub struct Settings {
     pub segment_claim_radius_m: f64,
     /// A person candidate needs at least this many foreground points.
     pub segment_min_points: usize,
+    /// A candidate longer than this along its main axis is split in two (people side by side), metres.
+    pub segment_split_m: f64,
     /// Typical torso half-width (half the shoulder width), metres.
     pub torso_half_width_m: f64,
     /// Typical torso half-depth (chest to back), metres.
@@ -166,13 +168,14 @@ impl Default for Settings {
             segment_gap_m: 0.20,
             segment_claim_radius_m: 0.45,
             segment_min_points: 4,
-            torso_half_width_m: 0.20,
-            torso_half_depth_m: 0.12,
+            segment_split_m: 0.85,
+            torso_half_width_m: 0.225,
+            torso_half_depth_m: 0.13,
             torso_size_sigma_m: 0.03,
-            torso_half_width_min_m: 0.12,
+            torso_half_width_min_m: 0.15,
             torso_half_width_max_m: 0.32,
-            torso_half_depth_min_m: 0.06,
-            torso_half_depth_max_m: 0.22,
+            torso_half_depth_min_m: 0.08,
+            torso_half_depth_max_m: 0.2,
             fit_point_sigma_m: 0.01,
             fit_robust_m: 0.03,
             fit_iterations: 12,
@@ -223,44 +226,243 @@ impl Settings {
     /// Checks every field; returns all problems at once.
     pub fn validate(&self) -> Result<(), Vec<SettingError>> {
         let mut errors = Vec::new();
-        check_f64(&mut errors, "beam_process_sigma_m", self.beam_process_sigma_m, 0.0, 1.0);
-        check_f64(&mut errors, "beam_reset_threshold_m", self.beam_reset_threshold_m, 0.0, 10.0);
-        check_f64(&mut errors, "beam_reset_sigmas", self.beam_reset_sigmas, 0.0, 100.0);
-        check_f64(&mut errors, "background_learn_s", self.background_learn_s, 0.0, 3600.0);
-        check_f64(&mut errors, "background_stable_s", self.background_stable_s, 0.0, 60.0);
-        check_f64(&mut errors, "background_tau_s", self.background_tau_s, 0.1, 1.0e6);
-        check_f64(&mut errors, "background_margin_m", self.background_margin_m, 0.0, 5.0);
-        check_f64(&mut errors, "background_same_surface_m", self.background_same_surface_m, 0.001, 5.0);
-        check_f64(&mut errors, "furniture_absorb_s", self.furniture_absorb_s, 0.1, 1.0e6);
-        check_f64(&mut errors, "track_protect_radius_m", self.track_protect_radius_m, 0.0, 5.0);
+        check_f64(
+            &mut errors,
+            "beam_process_sigma_m",
+            self.beam_process_sigma_m,
+            0.0,
+            1.0,
+        );
+        check_f64(
+            &mut errors,
+            "beam_reset_threshold_m",
+            self.beam_reset_threshold_m,
+            0.0,
+            10.0,
+        );
+        check_f64(
+            &mut errors,
+            "beam_reset_sigmas",
+            self.beam_reset_sigmas,
+            0.0,
+            100.0,
+        );
+        check_f64(
+            &mut errors,
+            "background_learn_s",
+            self.background_learn_s,
+            0.0,
+            3600.0,
+        );
+        check_f64(
+            &mut errors,
+            "background_stable_s",
+            self.background_stable_s,
+            0.0,
+            60.0,
+        );
+        check_f64(
+            &mut errors,
+            "background_tau_s",
+            self.background_tau_s,
+            0.1,
+            1.0e6,
+        );
+        check_f64(
+            &mut errors,
+            "background_margin_m",
+            self.background_margin_m,
+            0.0,
+            5.0,
+        );
+        check_f64(
+            &mut errors,
+            "background_same_surface_m",
+            self.background_same_surface_m,
+            0.001,
+            5.0,
+        );
+        check_f64(
+            &mut errors,
+            "furniture_absorb_s",
+            self.furniture_absorb_s,
+            0.1,
+            1.0e6,
+        );
+        check_f64(
+            &mut errors,
+            "track_protect_radius_m",
+            self.track_protect_radius_m,
+            0.0,
+            5.0,
+        );
         check_f64(&mut errors, "grid_cell_m", self.grid_cell_m, 0.005, 1.0);
-        check_f64(&mut errors, "mean_shift_bandwidth_m", self.mean_shift_bandwidth_m, 0.005, 1.0);
-        check_f64(&mut errors, "mean_shift_epsilon_m", self.mean_shift_epsilon_m, 1.0e-7, 0.5);
+        check_f64(
+            &mut errors,
+            "mean_shift_bandwidth_m",
+            self.mean_shift_bandwidth_m,
+            0.005,
+            1.0,
+        );
+        check_f64(
+            &mut errors,
+            "mean_shift_epsilon_m",
+            self.mean_shift_epsilon_m,
+            1.0e-7,
+            0.5,
+        );
         check_f64(&mut errors, "segment_gap_m", self.segment_gap_m, 0.01, 2.0);
-        check_f64(&mut errors, "segment_claim_radius_m", self.segment_claim_radius_m, 0.05, 2.0);
-        check_int(&mut errors, "segment_min_points", self.segment_min_points as f64, 1.0, 1.0e6);
-        check_f64(&mut errors, "torso_half_width_m", self.torso_half_width_m, 0.05, 1.0);
-        check_f64(&mut errors, "torso_half_depth_m", self.torso_half_depth_m, 0.03, 1.0);
-        check_f64(&mut errors, "torso_size_sigma_m", self.torso_size_sigma_m, 0.001, 1.0);
-        check_f64(&mut errors, "torso_half_width_min_m", self.torso_half_width_min_m, 0.01, 1.0);
-        check_f64(&mut errors, "torso_half_width_max_m", self.torso_half_width_max_m, 0.01, 2.0);
-        check_f64(&mut errors, "torso_half_depth_min_m", self.torso_half_depth_min_m, 0.01, 1.0);
-        check_f64(&mut errors, "torso_half_depth_max_m", self.torso_half_depth_max_m, 0.01, 2.0);
-        check_f64(&mut errors, "fit_point_sigma_m", self.fit_point_sigma_m, 1.0e-4, 1.0);
+        check_f64(
+            &mut errors,
+            "segment_claim_radius_m",
+            self.segment_claim_radius_m,
+            0.05,
+            2.0,
+        );
+        check_int(
+            &mut errors,
+            "segment_min_points",
+            self.segment_min_points as f64,
+            1.0,
+            1.0e6,
+        );
+        check_f64(
+            &mut errors,
+            "segment_split_m",
+            self.segment_split_m,
+            0.1,
+            10.0,
+        );
+        check_f64(
+            &mut errors,
+            "torso_half_width_m",
+            self.torso_half_width_m,
+            0.05,
+            1.0,
+        );
+        check_f64(
+            &mut errors,
+            "torso_half_depth_m",
+            self.torso_half_depth_m,
+            0.03,
+            1.0,
+        );
+        check_f64(
+            &mut errors,
+            "torso_size_sigma_m",
+            self.torso_size_sigma_m,
+            0.001,
+            1.0,
+        );
+        check_f64(
+            &mut errors,
+            "torso_half_width_min_m",
+            self.torso_half_width_min_m,
+            0.01,
+            1.0,
+        );
+        check_f64(
+            &mut errors,
+            "torso_half_width_max_m",
+            self.torso_half_width_max_m,
+            0.01,
+            2.0,
+        );
+        check_f64(
+            &mut errors,
+            "torso_half_depth_min_m",
+            self.torso_half_depth_min_m,
+            0.01,
+            1.0,
+        );
+        check_f64(
+            &mut errors,
+            "torso_half_depth_max_m",
+            self.torso_half_depth_max_m,
+            0.01,
+            2.0,
+        );
+        check_f64(
+            &mut errors,
+            "fit_point_sigma_m",
+            self.fit_point_sigma_m,
+            1.0e-4,
+            1.0,
+        );
         check_f64(&mut errors, "fit_robust_m", self.fit_robust_m, 1.0e-4, 1.0);
-        check_int(&mut errors, "fit_iterations", self.fit_iterations as f64, 1.0, 200.0);
+        check_int(
+            &mut errors,
+            "fit_iterations",
+            self.fit_iterations as f64,
+            1.0,
+            200.0,
+        );
         check_f64(&mut errors, "fusion_lag_s", self.fusion_lag_s, 0.0, 10.0);
-        check_f64(&mut errors, "frame_interval_s", self.frame_interval_s, 0.001, 1.0);
+        check_f64(
+            &mut errors,
+            "frame_interval_s",
+            self.frame_interval_s,
+            0.001,
+            1.0,
+        );
         check_f64(&mut errors, "track_gate_m", self.track_gate_m, 0.01, 5.0);
-        check_f64(&mut errors, "track_reacquire_speed_mps", self.track_reacquire_speed_mps, 0.0, 10.0);
-        check_f64(&mut errors, "track_accel_sigma_mps2", self.track_accel_sigma_mps2, 0.001, 100.0);
-        check_f64(&mut errors, "track_measurement_sigma_m", self.track_measurement_sigma_m, 1.0e-4, 1.0);
-        check_int(&mut errors, "track_confirm_hits", self.track_confirm_hits as f64, 1.0, 1000.0);
-        check_f64(&mut errors, "track_tentative_miss_s", self.track_tentative_miss_s, 0.0, 10.0);
-        check_f64(&mut errors, "track_delete_s", self.track_delete_s, 0.0, 600.0);
-        check_f64(&mut errors, "track_report_coast_s", self.track_report_coast_s, 0.0, 600.0);
+        check_f64(
+            &mut errors,
+            "track_reacquire_speed_mps",
+            self.track_reacquire_speed_mps,
+            0.0,
+            10.0,
+        );
+        check_f64(
+            &mut errors,
+            "track_accel_sigma_mps2",
+            self.track_accel_sigma_mps2,
+            0.001,
+            100.0,
+        );
+        check_f64(
+            &mut errors,
+            "track_measurement_sigma_m",
+            self.track_measurement_sigma_m,
+            1.0e-4,
+            1.0,
+        );
+        check_int(
+            &mut errors,
+            "track_confirm_hits",
+            self.track_confirm_hits as f64,
+            1.0,
+            1000.0,
+        );
+        check_f64(
+            &mut errors,
+            "track_tentative_miss_s",
+            self.track_tentative_miss_s,
+            0.0,
+            10.0,
+        );
+        check_f64(
+            &mut errors,
+            "track_delete_s",
+            self.track_delete_s,
+            0.0,
+            600.0,
+        );
+        check_f64(
+            &mut errors,
+            "track_report_coast_s",
+            self.track_report_coast_s,
+            0.0,
+            600.0,
+        );
         check_f64(&mut errors, "track_merge_m", self.track_merge_m, 0.0, 5.0);
-        check_f64(&mut errors, "track_shape_rate", self.track_shape_rate, 0.0, 1.0);
+        check_f64(
+            &mut errors,
+            "track_shape_rate",
+            self.track_shape_rate,
+            0.0,
+            1.0,
+        );
         if !(self.fusion_lag_s > 0.0) {
             errors.push(SettingError {
                 field: "fusion_lag_s",
@@ -459,7 +661,11 @@ impl RoomPipeline {
                 foreground: Vec::with_capacity(s.model.beam_count),
             })
             .collect();
-        let fusion = Fusion::new(sensors.len(), settings.frame_interval_s, settings.fusion_lag_s);
+        let fusion = Fusion::new(
+            sensors.len(),
+            settings.frame_interval_s,
+            settings.fusion_lag_s,
+        );
         Self {
             sensors,
             settings,
@@ -660,6 +866,7 @@ impl RoomPipeline {
             settings.segment_claim_radius_m,
             settings.segment_gap_m,
             settings.segment_min_points as f64,
+            settings.segment_split_m,
             &mut scratch.members,
             &mut scratch.segments,
         );

@@ -18,8 +18,7 @@ pub fn cluster(
     out: &mut Vec<Representative>,
 ) {
     out.clear();
-    if !(bandwidth_m.is_finite() && bandwidth_m > 0.0 && epsilon_m.is_finite() && epsilon_m > 0.0)
-    {
+    if !(bandwidth_m.is_finite() && bandwidth_m > 0.0 && epsilon_m.is_finite() && epsilon_m > 0.0) {
         return;
     }
     let h2 = bandwidth_m * bandwidth_m;
@@ -100,7 +99,12 @@ mod tests {
         let (mut wide, mut narrow) = (Vec::new(), Vec::new());
         cluster(&points, 0.2, 1e-4, &mut wide);
         cluster(&points, 0.03, 1e-4, &mut narrow);
-        assert!(narrow.len() > wide.len(), "{} vs {}", narrow.len(), wide.len());
+        assert!(
+            narrow.len() > wide.len(),
+            "{} vs {}",
+            narrow.len(),
+            wide.len()
+        );
         let total: f64 = narrow.iter().map(|r| r.weight).sum();
         assert_eq!(total, 40.0);
     }

@@ -5,7 +5,10 @@
 //! face to face, whose outlines nearly touch, stay two candidates. What no
 //! track claims is grouped by single linkage (gap below `gap_m`); a group that
 //! touches a claimed one joins it (an arm reaching out), the rest are new
-//! candidates.
+//! candidates. A candidate longer than one person (`split_m` along its main
+//! axis; two people entering side by side) is split in two where the split
+//! leaves the least spread, repeatedly; a claimed candidate's track keeps the
+//! part nearest to it.
 
 use super::Representative;
 
@@ -54,6 +57,7 @@ impl Segmenter {
         claim_radius_m: f64,
         gap_m: f64,
         min_weight: f64,
+        split_m: f64,
         members: &mut Vec<usize>,
         out: &mut Vec<Segment>,
     ) {
@@ -153,7 +157,104 @@ impl Segmenter {
             }
             start = end;
         }
+        // Split candidates longer than one person (a few rounds at most).
+        let mut k = 0;
+        let mut splits = 0;
+        while k < out.len() && splits < 16 {
+            match split(reps, members, &out[k], split_m) {
+                Some(mid) => {
+                    splits += 1;
+                    let s = out[k];
+                    let weight_of = |a: usize, b: usize| -> f64 {
+                        members[a..b].iter().map(|&i| reps[i].weight).sum()
+                    };
+                    let mut first = Segment {
+                        track: None,
+                        start: s.start,
+                        end: mid,
+                        weight: weight_of(s.start, mid),
+                    };
+                    let mut second = Segment {
+                        track: None,
+                        start: mid,
+                        end: s.end,
+                        weight: weight_of(mid, s.end),
+                    };
+                    if let Some(t) = s.track.and_then(|t| tracks.get(t).map(|c| (t, c))) {
+                        let d = |seg: &Segment| {
+                            let (sx, sy) = centroid(reps, &members[seg.start..seg.end]);
+                            (sx - t.1.0).powi(2) + (sy - t.1.1).powi(2)
+                        };
+                        if d(&first) <= d(&second) {
+                            first.track = Some(t.0);
+                        } else {
+                            second.track = Some(t.0);
+                        }
+                    }
+                    out[k] = first;
+                    out.push(second);
+                }
+                None => k += 1,
+            }
+        }
+        out.retain(|s| s.weight >= min_weight);
     }
+}
+
+fn centroid(reps: &[Representative], members: &[usize]) -> (f64, f64) {
+    let (mut x, mut y, mut w) = (0.0, 0.0, 0.0);
+    for &i in members {
+        x += reps[i].x * reps[i].weight;
+        y += reps[i].y * reps[i].weight;
+        w += reps[i].weight;
+    }
+    if w > 0.0 { (x / w, y / w) } else { (0.0, 0.0) }
+}
+
+/// If the segment is longer than `split_m` along its main axis, sorts its
+/// members along that axis and returns where to cut (least total spread).
+fn split(
+    reps: &[Representative],
+    members: &mut [usize],
+    seg: &Segment,
+    split_m: f64,
+) -> Option<usize> {
+    let slice = members.get_mut(seg.start..seg.end)?;
+    if slice.len() < 4 {
+        return None;
+    }
+    let (cx, cy) = centroid(reps, slice);
+    let (mut sxx, mut sxy, mut syy) = (0.0, 0.0, 0.0);
+    for &i in slice.iter() {
+        let (dx, dy) = (reps[i].x - cx, reps[i].y - cy);
+        sxx += dx * dx;
+        sxy += dx * dy;
+        syy += dy * dy;
+    }
+    let angle = 0.5 * (2.0 * sxy).atan2(sxx - syy);
+    let (ax, ay) = (angle.cos(), angle.sin());
+    let project = |i: usize| (reps[i].x - cx) * ax + (reps[i].y - cy) * ay;
+    slice.sort_by(|&a, &b| project(a).total_cmp(&project(b)).then(a.cmp(&b)));
+    let first = project(*slice.first()?);
+    let last = project(*slice.last()?);
+    if !(last - first > split_m) {
+        return None;
+    }
+    // Cut minimising the summed squared spread of the two halves (1-D 2-means).
+    let n = slice.len();
+    let (mut best, mut best_cost) = (None, f64::INFINITY);
+    for cut in 2..=n.saturating_sub(2) {
+        let cost = |part: &[usize]| {
+            let m = part.iter().map(|&i| project(i)).sum::<f64>() / part.len() as f64;
+            part.iter().map(|&i| (project(i) - m).powi(2)).sum::<f64>()
+        };
+        let c = cost(&slice[..cut]) + cost(&slice[cut..]);
+        if c < best_cost {
+            best_cost = c;
+            best = Some(cut);
+        }
+    }
+    best.map(|cut| seg.start + cut)
 }
 
 #[cfg(test)]
@@ -187,8 +288,8 @@ mod tests {
         let reps = two_people(0.5);
         let (mut members, mut out) = (Vec::new(), Vec::new());
         let mut segmenter = Segmenter::default();
-        // Without tracks the outlines 0.1 m apart merge.
-        segmenter.segment(&reps, &[], 0.45, 0.2, 3.0, &mut members, &mut out);
+        // Without tracks (and no splitting) the outlines 0.1 m apart merge.
+        segmenter.segment(&reps, &[], 0.45, 0.2, 3.0, 10.0, &mut members, &mut out);
         assert_eq!(out.len(), 1);
         segmenter.segment(
             &reps,
@@ -196,6 +297,7 @@ mod tests {
             0.45,
             0.2,
             3.0,
+            0.85,
             &mut members,
             &mut out,
         );
@@ -209,12 +311,36 @@ mod tests {
     }
 
     #[test]
+    fn people_entering_side_by_side_are_split() {
+        let reps = two_people(0.5);
+        let (mut members, mut out) = (Vec::new(), Vec::new());
+        let mut segmenter = Segmenter::default();
+        segmenter.segment(&reps, &[], 0.45, 0.2, 3.0, 0.85, &mut members, &mut out);
+        assert_eq!(out.len(), 2);
+        for s in &out {
+            let xs: Vec<f64> = members[s.start..s.end].iter().map(|&i| reps[i].x).collect();
+            let all_left = xs.iter().all(|x| *x <= 0.2 + 1e-9);
+            let all_right = xs.iter().all(|x| *x >= 0.3 - 1e-9);
+            assert!(all_left || all_right, "{xs:?}");
+        }
+    }
+
+    #[test]
     fn unclaimed_groups_become_new_candidates_and_small_ones_are_dropped() {
         let mut reps = two_people(2.0);
         reps.push(rep(5.0, 5.0));
         let (mut members, mut out) = (Vec::new(), Vec::new());
         let mut segmenter = Segmenter::default();
-        segmenter.segment(&reps, &[(0.0, 0.0)], 0.45, 0.2, 3.0, &mut members, &mut out);
+        segmenter.segment(
+            &reps,
+            &[(0.0, 0.0)],
+            0.45,
+            0.2,
+            3.0,
+            0.85,
+            &mut members,
+            &mut out,
+        );
         assert_eq!(out.len(), 2);
         assert_eq!(out[0].track, Some(0));
         assert_eq!(out[1].track, None);
@@ -228,7 +354,16 @@ mod tests {
         reps.push(rep(0.5, 0.0));
         let (mut members, mut out) = (Vec::new(), Vec::new());
         let mut segmenter = Segmenter::default();
-        segmenter.segment(&reps, &[(0.0, 0.0)], 0.45, 0.2, 3.0, &mut members, &mut out);
+        segmenter.segment(
+            &reps,
+            &[(0.0, 0.0)],
+            0.45,
+            0.2,
+            3.0,
+            0.85,
+            &mut members,
+            &mut out,
+        );
         assert_eq!(out.len(), 2);
         assert_eq!(out[0].end - out[0].start, 10);
     }

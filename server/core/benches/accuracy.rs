@@ -1,0 +1,154 @@
+//! Accuracy of the pipeline on the simulated scenarios, next to the paper's Table 2.
+//!
+//! `cargo bench -p lidarspace-core --bench accuracy` (harness = false). Runs
+//! every built-in scenario of the simulator (the paper's 6.8 × 5.2 m room, three
+//! UTM-30LX) through `RoomPipeline` with default settings and prints, per
+//! person, the mean error of the matched track (cm), then MOTA (0.3 m gate),
+//! IDF1 and identity switches, and whether each bar is met:
+//! every person ≤ 2.0 cm on the paper's five scenarios, ≤ 3.5 cm on the others;
+//! MOTA ≥ 0.98 everywhere; no identity switch on the paper's five.
+//! Exits with status 1 when a bar is missed. `-- <name>` runs one scenario;
+//! `LIDARSPACE_SETTINGS='{...}'` (JSON) overrides settings, for tuning.
+
+use lidarspace_core::eval::{evaluate, run_scenario};
+use lidarspace_core::pipeline::Settings;
+use lidarspace_core::sim::scenarios;
+
+/// The paper's Table 2 (distributed LRF system), cm, per scenario and person.
+fn paper_error_cm(name: &str) -> &'static [f64] {
+    match name {
+        "line" => &[5.328],
+        "rectangle" => &[6.613],
+        "circle" => &[12.376],
+        "face_to_face" => &[5.469, 5.717],
+        "three_rectangles" => &[7.721, 8.286, 9.134],
+        _ => &[],
+    }
+}
+
+fn main() {
+    let only: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with('-'));
+    // Tuning aid: LIDARSPACE_SETTINGS='{"track_gate_m": 0.6}' overrides defaults.
+    let settings: Settings = match std::env::var("LIDARSPACE_SETTINGS") {
+        Ok(json) => match serde_json::from_str(&json) {
+            Ok(s) => s,
+            Err(e) => {
+                eprintln!("LIDARSPACE_SETTINGS: {e}");
+                std::process::exit(2);
+            }
+        },
+        Err(_) => Settings::default(),
+    };
+    if let Err(errors) = settings.validate() {
+        eprintln!("invalid settings: {errors:?}");
+        std::process::exit(2);
+    }
+    let paper_five = [
+        "line",
+        "rectangle",
+        "circle",
+        "face_to_face",
+        "three_rectangles",
+    ];
+    let mut all_ok = true;
+    println!(
+        "{:<18} {:>6} {:>12} {:>10} {:>7} {:>7} {:>5} {:>6}",
+        "scenario", "person", "error_cm", "paper_cm", "MOTA", "IDF1", "IDSW", "bars"
+    );
+    for scenario in scenarios::all() {
+        if only.as_deref().is_some_and(|o| o != scenario.name) {
+            continue;
+        }
+        let (frames, truth) = run_scenario(&scenario, 1, &settings);
+        let e = evaluate(&frames, &truth, 0.3);
+        if std::env::var("LIDARSPACE_DIAG").is_ok() {
+            diagnose(&frames, &truth);
+        }
+        let is_paper = paper_five.contains(&scenario.name);
+        let error_bar = if is_paper { 2.0 } else { 3.5 };
+        let paper = paper_error_cm(scenario.name);
+        let errors_ok = e
+            .mean_error_cm
+            .iter()
+            .all(|m| m.is_some_and(|m| m <= error_bar));
+        let ok = errors_ok && e.mota >= 0.98 && (!is_paper || e.id_switches == 0);
+        all_ok &= ok;
+        for (p, m) in e.mean_error_cm.iter().enumerate() {
+            let paper_cm = paper
+                .get(p)
+                .map(|v| format!("{v:.3}"))
+                .unwrap_or_else(|| "-".into());
+            let error = m
+                .map(|m| format!("{m:.3}"))
+                .unwrap_or_else(|| "never".into());
+            if p == 0 {
+                println!(
+                    "{:<18} {:>6} {:>12} {:>10} {:>7.4} {:>7.4} {:>5} {:>6}",
+                    scenario.name,
+                    format!("P{}", p + 1),
+                    error,
+                    paper_cm,
+                    e.mota,
+                    e.idf1,
+                    e.id_switches,
+                    if ok { "met" } else { "MISSED" }
+                );
+            } else {
+                println!(
+                    "{:<18} {:>6} {:>12} {:>10}",
+                    "",
+                    format!("P{}", p + 1),
+                    error,
+                    paper_cm
+                );
+            }
+        }
+        println!(
+            "{:<18} misses {} false positives {} of {} truths over {} frames, MOTP {:.3} cm",
+            "", e.misses, e.false_positives, e.truths, e.frames, e.motp_cm
+        );
+    }
+    if !all_ok {
+        println!("some bars were missed");
+        std::process::exit(1);
+    }
+    println!("all bars met");
+}
+
+/// Mean signed error along and across each person's velocity (tuning aid).
+fn diagnose(frames: &[lidarspace_core::pipeline::Frame], truth: &[Vec<nalgebra::Point2<f64>>]) {
+    let (mut along, mut across, mut along_abs, mut across_abs, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for (f, t) in frames.iter().zip(truth) {
+        for p in &f.people {
+            let Some(q) = t.iter().min_by(|a, b| {
+                let da = (a.x - p.x).powi(2) + (a.y - p.y).powi(2);
+                let db = (b.x - p.x).powi(2) + (b.y - p.y).powi(2);
+                da.total_cmp(&db)
+            }) else {
+                continue;
+            };
+            let speed = (p.vx * p.vx + p.vy * p.vy).sqrt();
+            if speed < 0.3 {
+                continue;
+            }
+            let (ux, uy) = (p.vx / speed, p.vy / speed);
+            let (dx, dy) = (p.x - q.x, p.y - q.y);
+            let a = dx * ux + dy * uy;
+            let c = -dx * uy + dy * ux;
+            along += a;
+            across += c;
+            along_abs += a.abs();
+            across_abs += c.abs();
+            n += 1.0;
+        }
+    }
+    if n > 0.0 {
+        println!(
+            "  diag: along {:+.2} cm (|{:.2}|), across {:+.2} cm (|{:.2}|)",
+            100.0 * along / n,
+            100.0 * along_abs / n,
+            100.0 * across / n,
+            100.0 * across_abs / n
+        );
+    }
+}

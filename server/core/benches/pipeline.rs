@@ -1,0 +1,40 @@
+//! Pipeline throughput in scans per second (criterion).
+//!
+//! `cargo bench -p lidarspace-core --bench pipeline`; "elem/s" = scans/s. The
+//! scans (3 sensors, 3 people on rectangles, 1081 beams, UTM-30LX noise) are
+//! simulated once up front; each iteration feeds all of them to a fresh
+//! `RoomPipeline`, so the figure covers every stage: beam filter, background,
+//! foreground, grid clustering, segmentation, torso fits, fusion and tracking.
+
+use std::hint::black_box;
+
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use lidarspace_core::pipeline::{RoomPipeline, Settings};
+use lidarspace_core::sim::{Simulator, scenarios};
+
+fn bench_pipeline(c: &mut Criterion) {
+    let mut scenario = scenarios::three_rectangles();
+    // 2 s of empty room for the background, then 4 s with three walkers.
+    scenario.duration_s = scenario.empty_lead_s + 4.0;
+    let sensors = scenario.sensors.clone();
+    let scans: Vec<_> = Simulator::new(scenario, 1).map(|s| s.scan).collect();
+    let mut group = c.benchmark_group("pipeline");
+    group.throughput(Throughput::Elements(scans.len() as u64));
+    group.sample_size(20);
+    group.bench_function("three_rectangles_scans", |b| {
+        b.iter(|| {
+            let mut pipeline = RoomPipeline::new(sensors.clone(), Settings::default());
+            let mut people = 0usize;
+            for scan in &scans {
+                let out = pipeline.process(black_box(scan));
+                people += out.frames.iter().map(|f| f.people.len()).sum::<usize>();
+            }
+            people += pipeline.finish().len();
+            black_box(people)
+        })
+    });
+    group.finish();
+}
+
+criterion_group!(benches, bench_pipeline);
+criterion_main!(benches);

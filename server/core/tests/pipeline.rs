@@ -1,0 +1,198 @@
+//! RoomPipeline end to end on simulated scenarios: order invariance, hostile
+//! input, the background accessor, and looser versions of the accuracy bars
+//! of `benches/accuracy.rs` (shortened scenarios, so this runs in CI in debug).
+
+use lidarspace_core::eval::{evaluate, run_scenario};
+use lidarspace_core::pipeline::{Frame, RoomPipeline, Settings};
+use lidarspace_core::sensor::Scan;
+use lidarspace_core::sim::{Scenario, Simulator, scenarios};
+
+fn shortened(mut scenario: Scenario, walking_s: f64) -> Scenario {
+    scenario.duration_s = scenario.empty_lead_s + walking_s;
+    scenario
+}
+
+fn run(sensors: &[lidarspace_core::sensor::Sensor], scans: &[&Scan]) -> Vec<Frame> {
+    let mut pipeline = RoomPipeline::new(sensors.to_vec(), Settings::default());
+    let mut frames = Vec::new();
+    for scan in scans {
+        frames.extend(pipeline.process(scan).frames);
+    }
+    frames.extend(pipeline.finish());
+    frames
+}
+
+#[test]
+fn frames_do_not_depend_on_how_sensors_interleave() {
+    let scenario = shortened(scenarios::three_rectangles(), 3.0);
+    let sensors = scenario.sensors.clone();
+    let scans: Vec<Scan> = Simulator::new(scenario, 3).map(|s| s.scan).collect();
+    let in_order: Vec<&Scan> = scans.iter().collect();
+    // The service's batches: sensor A's 4 scans, then B's, then C's, and so on.
+    let mut per_sensor: Vec<Vec<&Scan>> = vec![Vec::new(); sensors.len()];
+    for s in &scans {
+        per_sensor[s.sensor].push(s);
+    }
+    let mut chunked = Vec::new();
+    let longest = per_sensor.iter().map(|v| v.len()).max().unwrap_or(0);
+    for start in (0..longest).step_by(4) {
+        for list in &per_sensor {
+            chunked.extend(list.iter().skip(start).take(4));
+        }
+    }
+    assert_eq!(chunked.len(), scans.len());
+    let a = run(&sensors, &in_order);
+    let b = run(&sensors, &chunked);
+    assert!(a.len() > 100);
+    assert!(a.iter().any(|f| f.people.len() == 3), "people are tracked");
+    assert_eq!(a, b);
+    // Stamps strictly increase; ids start at 1.
+    assert!(a.windows(2).all(|w| w[0].stamp < w[1].stamp));
+    let min_id = a.iter().flat_map(|f| &f.people).map(|p| p.track_id).min();
+    assert_eq!(min_id, Some(1));
+}
+
+#[test]
+fn hostile_scans_are_ignored_without_panicking() {
+    let scenario = shortened(scenarios::line(), 0.5);
+    let sensors = scenario.sensors.clone();
+    let mut pipeline = RoomPipeline::new(sensors.clone(), Settings::default());
+    let good: Vec<Scan> = Simulator::new(scenario, 1)
+        .map(|s| s.scan)
+        .take(30)
+        .collect();
+    let n = sensors[0].model.beam_count;
+    let base = good[0].stamp;
+    let hostile = [
+        Scan {
+            sensor: 0,
+            stamp: base,
+            ranges: vec![1.0; 10],
+            room_from_sensor: None,
+        },
+        Scan {
+            sensor: 7,
+            stamp: base,
+            ranges: vec![1.0; n],
+            room_from_sensor: None,
+        },
+        Scan {
+            sensor: 0,
+            stamp: f64::NAN,
+            ranges: vec![1.0; n],
+            room_from_sensor: None,
+        },
+        Scan {
+            sensor: 0,
+            stamp: f64::INFINITY,
+            ranges: vec![1.0; n],
+            room_from_sensor: None,
+        },
+        Scan {
+            sensor: 0,
+            stamp: 1e300,
+            ranges: vec![1.0; n],
+            room_from_sensor: None,
+        },
+        Scan {
+            sensor: 1,
+            stamp: base,
+            ranges: vec![f32::NAN; n],
+            room_from_sensor: None,
+        },
+        Scan {
+            sensor: 2,
+            stamp: base + 0.001,
+            ranges: vec![f32::INFINITY; n],
+            room_from_sensor: Some(lidarspace_core::sensor::pose(f64::NAN, 0.0, 0.0)),
+        },
+        Scan {
+            sensor: 2,
+            stamp: base + 0.002,
+            ranges: (0..n)
+                .map(|i| if i % 2 == 0 { f32::NEG_INFINITY } else { 1e30 })
+                .collect(),
+            room_from_sensor: None,
+        },
+    ];
+    for scan in &hostile {
+        let _ = pipeline.process(scan);
+    }
+    for scan in &good {
+        let _ = pipeline.process(scan);
+    }
+    // A repeated (older) stamp is ignored too.
+    let out = pipeline.process(&good[0]);
+    assert!(out.frames.is_empty() && out.foreground.is_empty());
+    let _ = pipeline.finish();
+}
+
+#[test]
+fn background_is_available_once_learned() {
+    let scenario = shortened(scenarios::line(), 0.5);
+    let sensors = scenario.sensors.clone();
+    let learn_s = Settings::default().background_learn_s;
+    let mut pipeline = RoomPipeline::new(sensors.clone(), Settings::default());
+    let start = scenario.start_stamp;
+    let mut seen_none = false;
+    for sim in Simulator::new(scenario, 1) {
+        let _ = pipeline.process(&sim.scan);
+        if sim.scan.sensor == 0 && sim.scan.stamp < start + learn_s - 0.1 {
+            seen_none |= pipeline.background(0).is_none();
+        }
+    }
+    assert!(seen_none);
+    let background = pipeline
+        .background(0)
+        .expect("learned after the learning time");
+    assert_eq!(background.len(), sensors[0].model.beam_count);
+    // The paper room is closed: nearly every beam of the empty room has a wall.
+    let finite = background.iter().filter(|r| r.is_finite()).count();
+    assert!(finite > background.len() * 9 / 10);
+    assert!(pipeline.background(9).is_none());
+}
+
+/// Looser bars than the accuracy bench, on shortened scenarios.
+fn check(scenario: Scenario, walking_s: f64, error_bar_cm: f64, no_switches: bool) {
+    let scenario = shortened(scenario, walking_s);
+    let (frames, truth) = run_scenario(&scenario, 5, &Settings::default());
+    let e = evaluate(&frames, &truth, 0.3);
+    for (p, m) in e.mean_error_cm.iter().enumerate() {
+        let m = m.unwrap_or(f64::INFINITY);
+        assert!(
+            m <= error_bar_cm,
+            "{} P{}: {m:.2} cm ({e:?})",
+            scenario.name,
+            p + 1
+        );
+    }
+    assert!(e.mota >= 0.95, "{}: MOTA {} ({e:?})", scenario.name, e.mota);
+    if no_switches {
+        assert_eq!(e.id_switches, 0, "{}: {e:?}", scenario.name);
+    }
+}
+
+#[test]
+fn accuracy_one_person_on_a_rectangle() {
+    check(scenarios::rectangle(), 6.0, 3.0, true);
+}
+
+#[test]
+fn accuracy_two_people_face_to_face() {
+    check(scenarios::face_to_face(), 6.0, 3.0, true);
+}
+
+#[test]
+fn accuracy_three_people_on_rectangles() {
+    check(scenarios::three_rectangles(), 6.0, 3.0, true);
+}
+
+#[test]
+fn accuracy_two_people_side_by_side() {
+    check(scenarios::side_by_side(), 6.0, 5.0, false);
+}
+
+#[test]
+fn accuracy_people_present_before_the_background() {
+    check(scenarios::present_at_start(), 6.0, 5.0, false);
+}
