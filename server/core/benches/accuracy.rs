@@ -142,6 +142,64 @@ fn diagnose(frames: &[lidarspace_core::pipeline::Frame], truth: &[Vec<nalgebra::
             n += 1.0;
         }
     }
+    // Per person: spans where the nearest report is more than 5 cm off.
+    let t0 = frames.first().map(|f| f.stamp).unwrap_or(0.0);
+    for p in 0..truth.iter().map(|t| t.len()).max().unwrap_or(0) {
+        let mut spans: Vec<(f64, f64, f64)> = Vec::new();
+        for (f, t) in frames.iter().zip(truth) {
+            let Some(q) = t.get(p) else { continue };
+            let d = f
+                .people
+                .iter()
+                .map(|r| ((r.x - q.x).powi(2) + (r.y - q.y).powi(2)).sqrt())
+                .fold(f64::INFINITY, f64::min);
+            if d > 0.05 {
+                match spans.last_mut() {
+                    Some(s) if f.stamp - s.1 < 0.1 => {
+                        s.1 = f.stamp;
+                        s.2 = s.2.max(d);
+                    }
+                    _ => spans.push((f.stamp, f.stamp, d)),
+                }
+            }
+        }
+        let text: Vec<String> = spans
+            .iter()
+            .take(8)
+            .map(|s| {
+                format!(
+                    "{:.2}-{:.2}s max {:.0}cm",
+                    s.0 - t0,
+                    s.1 - t0,
+                    100.0 * s.2.min(9.99)
+                )
+            })
+            .collect();
+        println!("  P{} off >5cm: {}", p + 1, text.join(", "));
+    }
+    // Tracks never near any truth (ghosts): where and when.
+    let mut ghosts: std::collections::BTreeMap<u64, (usize, f64, f64, f64)> = Default::default();
+    for (f, t) in frames.iter().zip(truth) {
+        for p in &f.people {
+            let near = t
+                .iter()
+                .any(|q| (q.x - p.x).powi(2) + (q.y - p.y).powi(2) < 0.09);
+            if !near {
+                let g = ghosts.entry(p.track_id).or_insert((0, 0.0, 0.0, f.stamp));
+                g.0 += 1;
+                g.1 += p.x;
+                g.2 += p.y;
+            }
+        }
+    }
+    for (id, (count, x, y, first)) in ghosts {
+        println!(
+            "  ghost track {id}: {count} frames around ({:.2}, {:.2}) from t={:.2}",
+            x / count as f64,
+            y / count as f64,
+            first - frames.first().map(|f| f.stamp).unwrap_or(0.0)
+        );
+    }
     if n > 0.0 {
         println!(
             "  diag: along {:+.2} cm (|{:.2}|), across {:+.2} cm (|{:.2}|)",

@@ -71,19 +71,23 @@ pub fn evaluate(frames: &[Frame], truth: &[Vec<Point2<f64>>], gate_m: f64) -> Ev
             let (t, r) = (&true_centres[p], &frame.people[k]);
             ((t.x - r.x).powi(2) + (t.y - r.y).powi(2)).sqrt()
         };
-        for p in 0..true_centres.len() {
-            present_frames[p] += 1;
-            for k in 0..frame.people.len() {
+        for (p, present) in present_frames
+            .iter_mut()
+            .enumerate()
+            .take(true_centres.len())
+        {
+            *present += 1;
+            for (k, reported) in frame.people.iter().enumerate() {
                 let d = distance(p, k);
                 if d.is_finite() && d < gate_m {
-                    *together.entry((p, frame.people[k].track_id)).or_insert(0) += 1;
+                    *together.entry((p, reported.track_id)).or_insert(0) += 1;
                 }
             }
         }
         let mut track_used = vec![false; frame.people.len()];
         let mut person_match: Vec<Option<usize>> = vec![None; true_centres.len()];
         // Keep last frame's matches that are still within the gate.
-        for p in 0..true_centres.len() {
+        for (p, matched) in person_match.iter_mut().enumerate() {
             let Some(id) = current.get(p).copied().flatten() else {
                 continue;
             };
@@ -92,7 +96,7 @@ pub fn evaluate(frames: &[Frame], truth: &[Vec<Point2<f64>>], gate_m: f64) -> Ev
                 && distance(p, k) < gate_m
             {
                 track_used[k] = true;
-                person_match[p] = Some(k);
+                *matched = Some(k);
             }
         }
         let free_people: Vec<usize> = (0..true_centres.len())
@@ -114,9 +118,7 @@ pub fn evaluate(frames: &[Frame], truth: &[Vec<Point2<f64>>], gate_m: f64) -> Ev
                 track_used[free_tracks[*c]] = true;
             }
         }
-        for p in 0..people {
-            current[p] = None;
-        }
+        current.iter_mut().for_each(|c| *c = None);
         for (p, m) in person_match.iter().enumerate() {
             match m {
                 Some(k) => {

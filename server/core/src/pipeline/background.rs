@@ -130,7 +130,8 @@ impl Background {
                 }
             } else if z < bg - margin {
                 self.far_candidate[i] = f32::NAN;
-                if is_tracked(i, z) || !((z - self.near_candidate[i]).abs() <= same) {
+                let same_candidate = (z - self.near_candidate[i]).abs() <= same;
+                if is_tracked(i, z) || !same_candidate {
                     // A person (or something new or moving): restart the clock.
                     self.near_candidate[i] = z;
                     self.near_since[i] = stamp;

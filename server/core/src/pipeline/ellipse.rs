@@ -301,9 +301,27 @@ pub fn fit(
             best = Some((p, cost));
         }
     }
-    let (p, _) = best?;
+    let (mut p, _) = best?;
     if !p.iter().all(|x| x.is_finite()) {
         return None;
+    }
+    // A centre farther from every representative than a torso is wide is a
+    // failed fit: fall back to the sensor-facing-arc estimate.
+    let nearest = members
+        .iter()
+        .filter_map(|&i| reps.get(i))
+        .map(|r| ((r.x - p[0]).powi(2) + (r.y - p[1]).powi(2)).sqrt())
+        .fold(f64::INFINITY, f64::min);
+    let plausible = nearest <= model.half_width_range_m.1 + model.robust_m;
+    if !plausible {
+        let depth = if ray_norm > 1e-6 { b0 } else { 0.0 };
+        p = Vector5::new(
+            mx + depth * rx / ray_norm.max(1e-6),
+            my + depth * ry / ray_norm.max(1e-6),
+            p[2],
+            a0,
+            b0,
+        );
     }
     let (_, _, _, sq) = problem.linearise(&p, false);
     Some(EllipseFit {

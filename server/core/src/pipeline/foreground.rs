@@ -70,6 +70,17 @@ impl BeamDirections {
     }
 }
 
+/// Whether beam `i` has a neighbouring beam whose range differs by at most
+/// `within_m`: a lone return (a mixed pixel at a depth edge) has none.
+#[inline]
+pub fn has_close_neighbour(ranges: &[f32], i: usize, within_m: f32) -> bool {
+    let Some(&r) = ranges.get(i) else {
+        return false;
+    };
+    let close = |j: usize| ranges.get(j).is_some_and(|&n| (n - r).abs() <= within_m);
+    (i > 0 && close(i - 1)) || close(i + 1)
+}
+
 /// Appends the foreground beams (`is_foreground(i, range)`) of one scan to `out`.
 #[allow(clippy::too_many_arguments)]
 pub fn extract(
@@ -102,6 +113,16 @@ pub fn extract(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn lone_returns_have_no_close_neighbour() {
+        let ranges = [4.0, 2.0, 2.01, 4.0, 3.0, 4.0, f32::NAN];
+        assert!(has_close_neighbour(&ranges, 1, 0.05));
+        assert!(has_close_neighbour(&ranges, 2, 0.05));
+        assert!(!has_close_neighbour(&ranges, 4, 0.05));
+        assert!(!has_close_neighbour(&ranges, 6, 0.05));
+        assert!(!has_close_neighbour(&ranges, 9, 0.05));
+    }
     use crate::sensor::{point_in_sensor, pose};
 
     #[test]

@@ -98,6 +98,9 @@ pub struct Settings {
     pub segment_gap_m: f64,
     /// A tracked person claims the representatives within this of their predicted centre, metres.
     pub segment_claim_radius_m: f64,
+    /// A foreground return needs a neighbouring beam within this range difference, metres
+    /// (drops lone returns: mixed pixels at depth edges, dust).
+    pub foreground_neighbour_m: f64,
     /// A person candidate needs at least this many foreground points.
     pub segment_min_points: usize,
     /// A candidate longer than this along its main axis is split in two (people side by side), metres.
@@ -142,7 +145,7 @@ pub struct Settings {
     pub track_delete_s: f64,
     /// An unseen confirmed track is still reported, at its predicted position, for this long, seconds.
     pub track_report_coast_s: f64,
-    /// A tentative track this close to another track is a duplicate and is dropped, metres.
+    /// A tentative track this close to another track is a duplicate and is dropped, metres; of two reported tracks closer than 0.75 × this, the one seen less recently is dropped.
     pub track_merge_m: f64,
     /// Learning rate of a person's torso size from multi-sensor fits (0 to 1).
     pub track_shape_rate: f64,
@@ -152,7 +155,7 @@ impl Default for Settings {
     fn default() -> Self {
         Self {
             cluster_method: ClusterMethod::Grid,
-            beam_process_sigma_m: 0.003,
+            beam_process_sigma_m: 0.05,
             beam_reset_threshold_m: 0.03,
             beam_reset_sigmas: 2.0,
             background_learn_s: 2.0,
@@ -167,11 +170,12 @@ impl Default for Settings {
             mean_shift_epsilon_m: 0.001,
             segment_gap_m: 0.20,
             segment_claim_radius_m: 0.45,
-            segment_min_points: 4,
+            foreground_neighbour_m: 0.05,
+            segment_min_points: 6,
             segment_split_m: 0.85,
             torso_half_width_m: 0.225,
             torso_half_depth_m: 0.13,
-            torso_size_sigma_m: 0.03,
+            torso_size_sigma_m: 0.02,
             torso_half_width_min_m: 0.15,
             torso_half_width_max_m: 0.32,
             torso_half_depth_min_m: 0.08,
@@ -183,14 +187,14 @@ impl Default for Settings {
             frame_interval_s: 0.025,
             track_gate_m: 0.5,
             track_reacquire_speed_mps: 0.7,
-            track_accel_sigma_mps2: 2.0,
-            track_measurement_sigma_m: 0.02,
+            track_accel_sigma_mps2: 4.0,
+            track_measurement_sigma_m: 0.01,
             track_confirm_hits: 4,
             track_tentative_miss_s: 0.1,
             track_delete_s: 2.0,
             track_report_coast_s: 0.5,
-            track_merge_m: 0.25,
-            track_shape_rate: 0.05,
+            track_merge_m: 0.4,
+            track_shape_rate: 0.02,
         }
     }
 }
@@ -463,7 +467,7 @@ impl Settings {
             0.0,
             1.0,
         );
-        if !(self.fusion_lag_s > 0.0) {
+        if self.fusion_lag_s.is_nan() || self.fusion_lag_s <= 0.0 {
             errors.push(SettingError {
                 field: "fusion_lag_s",
                 detail: "must be positive".into(),
@@ -766,14 +770,19 @@ impl RoomPipeline {
             });
         state.foreground.clear();
         let background = &state.background;
+        let estimate = state.filter.estimate();
+        let neighbour_m = self.settings.foreground_neighbour_m as f32;
         foreground::extract(
             &model,
             &state.directions,
             &room_from_sensor,
             s,
             stamp,
-            state.filter.estimate(),
-            |i, r| background.is_foreground(i, r, &bg_params),
+            estimate,
+            |i, r| {
+                background.is_foreground(i, r, &bg_params)
+                    && foreground::has_close_neighbour(estimate, i, neighbour_m)
+            },
             &mut state.foreground,
         );
         out.foreground

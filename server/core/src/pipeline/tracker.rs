@@ -146,7 +146,7 @@ impl Tracker {
         let q = params.accel_sigma_mps2 * params.accel_sigma_mps2;
         for t in &mut self.tracks {
             let dt = stamp - t.stamp;
-            if !(dt > 0.0) {
+            if dt.is_nan() || dt <= 0.0 {
                 continue;
             }
             let dt = dt.min(5.0);
@@ -250,6 +250,26 @@ impl Tracker {
                     .iter()
                     .any(|c| (c.0 - t.state[0]).powi(2) + (c.1 - t.state[1]).powi(2) < merge2)
         });
+        // Two reported tracks on one person: the one seen less often goes.
+        let duplicate2 = 0.5625 * merge2;
+        let mut k = 0;
+        while k < self.tracks.len() {
+            let t = &self.tracks[k];
+            let dominated = t.status != TrackStatus::Tentative
+                && self.tracks.iter().enumerate().any(|(j, o)| {
+                    j != k
+                        && o.status != TrackStatus::Tentative
+                        && (o.state[0] - t.state[0]).powi(2) + (o.state[1] - t.state[1]).powi(2)
+                            < duplicate2
+                        && (o.last_update > t.last_update
+                            || (o.last_update == t.last_update && (o.hits, j) > (t.hits, k)))
+                });
+            if dominated {
+                self.tracks.remove(k);
+            } else {
+                k += 1;
+            }
+        }
         // Unused detections start tentative tracks.
         for (c, d) in detections.iter().enumerate() {
             if self.used[c] {

@@ -237,7 +237,8 @@ fn split(
     slice.sort_by(|&a, &b| project(a).total_cmp(&project(b)).then(a.cmp(&b)));
     let first = project(*slice.first()?);
     let last = project(*slice.last()?);
-    if !(last - first > split_m) {
+    let long = last - first > split_m;
+    if !long {
         return None;
     }
     // Cut minimising the summed squared spread of the two halves (1-D 2-means).
@@ -254,7 +255,11 @@ fn split(
             best = Some(cut);
         }
     }
-    best.map(|cut| seg.start + cut)
+    // Both parts must look like people, not an arm or a stray cell.
+    let best = best?;
+    let weight = |part: &[usize]| part.iter().map(|&i| reps[i].weight).sum::<f64>();
+    let (a, b) = (weight(&slice[..best]), weight(&slice[best..]));
+    (a.min(b) >= 0.25 * (a + b)).then_some(seg.start + best)
 }
 
 #[cfg(test)]
