@@ -59,6 +59,17 @@ fn main() {
         if only.as_deref().is_some_and(|o| o != scenario.name) {
             continue;
         }
+        let mut scenario = scenario;
+        // Tuning aids: remove the walkers' sway or arms to see what they cost.
+        for w in &mut scenario.walkers {
+            if std::env::var("LIDARSPACE_NO_SWAY").is_ok() {
+                w.sway_m = 0.0;
+            }
+            if std::env::var("LIDARSPACE_NO_ARMS").is_ok() {
+                w.arm_radius_m = 0.001;
+                w.arm_swing_m = 0.0;
+            }
+        }
         let (frames, truth) = run_scenario(&scenario, 1, &settings);
         let e = evaluate(&frames, &truth, 0.3);
         if std::env::var("LIDARSPACE_DIAG").is_ok() {

@@ -205,7 +205,8 @@ impl Problem<'_> {
             self.clamp(&mut candidate);
             let (new_cost, new_h, new_g, _) = self.linearise(&candidate, true);
             if new_cost <= cost {
-                let small = step.fixed_rows::<2>(0).norm() < 1e-5;
+                // Converged when the centre moves less than 0.1 mm.
+                let small = step.fixed_rows::<2>(0).norm() < 1e-4;
                 p = candidate;
                 cost = new_cost;
                 h = new_h;

@@ -49,6 +49,9 @@ use foreground::{BeamDirections, ForegroundPoint};
 use fusion::{Fusion, PendingFrame};
 use tracker::{Detection, TrackStatus, Tracker, TrackerParams};
 
+/// How far beyond the torso outline an arm reaches, metres.
+const ARM_REACH_M: f64 = 0.1;
+
 /// How foreground points become representatives.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -121,6 +124,9 @@ pub struct Settings {
     pub torso_half_depth_max_m: f64,
     /// Standard deviation of a representative's distance to the torso outline, metres.
     pub fit_point_sigma_m: f64,
+    /// Points of a tracked person farther than this outside the predicted torso outline,
+    /// beside the shoulders, are taken for arms and dropped before the fit, metres (0 = keep).
+    pub arm_reject_margin_m: f64,
     /// Scale of the fit's Cauchy loss, metres: points farther off the outline (arms) lose weight.
     pub fit_robust_m: f64,
     /// Gauss-Newton iterations of the torso fit.
@@ -182,7 +188,8 @@ impl Default for Settings {
             torso_half_depth_max_m: 0.2,
             fit_point_sigma_m: 0.01,
             fit_robust_m: 0.03,
-            fit_iterations: 12,
+            fit_iterations: 8,
+            arm_reject_margin_m: 0.01,
             fusion_lag_s: 0.25,
             frame_interval_s: 0.025,
             track_gate_m: 0.5,
@@ -329,6 +336,13 @@ impl Settings {
             self.segment_min_points as f64,
             1.0,
             1.0e6,
+        );
+        check_f64(
+            &mut errors,
+            "arm_reject_margin_m",
+            self.arm_reject_margin_m,
+            0.0,
+            1.0,
         );
         check_f64(
             &mut errors,
@@ -625,6 +639,8 @@ struct FrameScratch {
     segments: Vec<Segment>,
     /// Predicted track centres.
     predicted: Vec<(f64, f64)>,
+    /// Per track: cos and sin of the shoulder line, half-width, half-depth, established.
+    shapes: Vec<(f64, f64, f64, f64, bool)>,
     /// Torso detections.
     detections: Vec<Detection>,
     /// Grid clustering buffers.
@@ -836,8 +852,22 @@ impl RoomPipeline {
                 .iter()
                 .map(|t| (t.state[0], t.state[1])),
         );
-        // Motion compensation: each point moves with its nearest track to the frame time.
+        // Motion compensation: each point moves with its nearest track to the
+        // frame time; points beside a tracked torso's shoulders are arms, dropped.
         let claim2 = settings.segment_claim_radius_m.powi(2);
+        scratch.shapes.clear();
+        scratch.shapes.extend(self.tracker.tracks().iter().map(|t| {
+            let hint = t.shape_hint(&params);
+            let (s, c) = hint.theta.sin_cos();
+            (
+                c,
+                s,
+                hint.half_width_m,
+                hint.half_depth_m,
+                t.hits >= params.confirm_hits,
+            )
+        }));
+        let arm_margin = settings.arm_reject_margin_m;
         scratch.points.clear();
         for p in &pending.points {
             let mut best: Option<(usize, f64)> = None;
@@ -853,6 +883,31 @@ impl RoomPipeline {
                 let dt = (stamp - p.t).clamp(-0.2, 0.2);
                 x += t.state[2] * dt;
                 y += t.state[3] * dt;
+                if arm_margin > 0.0 {
+                    let tracks = self.tracker.tracks();
+                    // (|u| along the shoulders, distance outside the outline) to track j.
+                    let outside_of = |j: usize| {
+                        let (c, s, a, b, _) = scratch.shapes[j];
+                        let (dx, dy) = (x - tracks[j].state[0], y - tracks[j].state[1]);
+                        let (u, v) = (c * dx + s * dy, -s * dx + c * dy);
+                        let rho = (u * u + v * v).sqrt();
+                        let q = (u * u / (a * a) + v * v / (b * b)).sqrt();
+                        let outside = if q > 0.0 { rho * (1.0 - 1.0 / q) } else { 0.0 };
+                        (u.abs() / a, outside)
+                    };
+                    let (along, outside) = outside_of(k);
+                    // An arm hangs beside the shoulder, at most ~0.1 m out.
+                    let arm = scratch.shapes[k].4
+                        && along > 0.6
+                        && outside > arm_margin
+                        && outside < arm_margin + ARM_REACH_M;
+                    // ... unless the point is on another person's torso.
+                    let on_other =
+                        arm && (0..tracks.len()).any(|j| j != k && outside_of(j).1 < arm_margin);
+                    if arm && !on_other {
+                        continue;
+                    }
+                }
             }
             scratch.points.push((x, y, p.ray_x, p.ray_y, p.sensor));
         }
