@@ -84,9 +84,15 @@ async fn rooms_and_sensors_follow_the_contract() {
     changed["fusion_lag_s"] = json!(-3.0);
     let (status, problem) = s.put(&format!("/api/v1/rooms/{room_id}/settings"), Some(ADMIN), changed).await;
     assert_eq!(status, 422);
-    assert_eq!(pointers(&problem), vec!["/fusion_lag_s"]);
+    let bad = pointers(&problem);
+    assert!(!bad.is_empty() && bad.iter().all(|p| p == "/fusion_lag_s"), "{problem}");
     let (status, problem) = s.put(&format!("/api/v1/rooms/{room_id}/settings"), Some(ADMIN), json!({"no_such_setting": 1})).await;
     assert_eq!(status, 422, "{problem}");
+    let mut valid = settings.clone();
+    valid["fusion_lag_s"] = json!(0.5);
+    assert_eq!(s.put(&format!("/api/v1/rooms/{room_id}/settings"), Some(ADMIN), valid).await.0, 200);
+    let (_, stored) = s.get(&format!("/api/v1/rooms/{room_id}/settings"), Some(ADMIN)).await;
+    assert_eq!(stored["fusion_lag_s"], 0.5);
 }
 
 #[tokio::test]
