@@ -19,6 +19,8 @@ struct Cli {
 enum Command {
     /// Run the server.
     Serve(ServeArgs),
+    /// The server plus a simulated room of walkers streaming through the REST API; prints the viewer URL.
+    Demo(DemoArgs),
     /// Manage room-bound tokens directly in the database.
     Token {
         #[command(subcommand)]
@@ -65,6 +67,24 @@ struct ServeArgs {
     /// Extra origins allowed to open WebSockets (comma-separated); the server's own origin always is.
     #[arg(long, env = "LIDARSPACE_ALLOWED_ORIGINS", value_delimiter = ',')]
     allowed_origins: Vec<String>,
+}
+
+#[derive(Args)]
+struct DemoArgs {
+    /// Address to listen on (port 0 picks a free port).
+    #[arg(long, env = "LIDARSPACE_BIND", default_value = "127.0.0.1:8080")]
+    bind: String,
+    #[command(flatten)]
+    database: DatabaseArg,
+    /// Simulated scenario (crowd_of_six, three_rectangles, face_to_face, side_by_side, ...).
+    #[arg(long, default_value = "crowd_of_six")]
+    scenario: String,
+    /// Sessions to record, one scenario run each (0 = forever).
+    #[arg(long, default_value_t = 0)]
+    sessions: usize,
+    /// Playback speed of the simulated gateway (1 = real time).
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
 }
 
 #[derive(Subcommand)]
@@ -114,6 +134,16 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(args) => serve(args).await,
         Command::Token { action } => token(action).await,
+        Command::Demo(args) => {
+            lidarspace::demo::run(lidarspace::demo::DemoOptions {
+                bind: args.bind,
+                database_url: args.database.database,
+                scenario: args.scenario,
+                sessions: args.sessions,
+                speed: args.speed,
+            })
+            .await
+        }
     }
 }
 
