@@ -3,7 +3,9 @@
 
 #[test]
 fn checked_in_openapi_document_is_current() {
-    let generated = serde_json::to_string_pretty(&lidarspace::api::openapi()).expect("the document serialises") + "\n";
+    let generated = serde_json::to_string_pretty(&lidarspace::api::openapi())
+        .expect("the document serialises")
+        + "\n";
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../openapi/openapi.json");
     if std::env::var_os("UPDATE_OPENAPI").is_some() {
         std::fs::write(path, &generated).expect("openapi/openapi.json is writable");

@@ -15,10 +15,22 @@ fn temp_db() -> (tempfile::TempDir, std::path::PathBuf) {
 }
 
 async fn room_for(s: &Server, scenario: &lidarspace_core::sim::Scenario) -> String {
-    let (_, room) = s.post("/api/v1/rooms", Some(ADMIN), json!({"name": scenario.name, "width_m": 6.8, "depth_m": 5.2})).await;
+    let (_, room) = s
+        .post(
+            "/api/v1/rooms",
+            Some(ADMIN),
+            json!({"name": scenario.name, "width_m": 6.8, "depth_m": 5.2}),
+        )
+        .await;
     let room_id = room["id"].as_str().expect("room").to_string();
     for sensor in &scenario.sensors {
-        let (status, _) = s.put(&format!("/api/v1/rooms/{room_id}/sensors/{}", sensor.id), Some(ADMIN), gateway::sensor_body(sensor)).await;
+        let (status, _) = s
+            .put(
+                &format!("/api/v1/rooms/{room_id}/sensors/{}", sensor.id),
+                Some(ADMIN),
+                gateway::sensor_body(sensor),
+            )
+            .await;
         assert_eq!(status, 201);
     }
     room_id
@@ -38,7 +50,12 @@ async fn all_points(s: &Server, session_id: &str, limit: usize) -> Vec<(u64, f64
         for track in page["tracks"].as_array().expect("tracks") {
             let id = track["track_id"].as_u64().expect("id");
             for p in track["points"].as_array().expect("points") {
-                points.push((id, p["t"].as_f64().unwrap_or(f64::NAN), p["x"].as_f64().unwrap_or(f64::NAN), p["y"].as_f64().unwrap_or(f64::NAN)));
+                points.push((
+                    id,
+                    p["t"].as_f64().unwrap_or(f64::NAN),
+                    p["x"].as_f64().unwrap_or(f64::NAN),
+                    p["y"].as_f64().unwrap_or(f64::NAN),
+                ));
             }
         }
         match page["next_cursor"].as_str() {
@@ -52,7 +69,13 @@ async fn all_points(s: &Server, session_id: &str, limit: usize) -> Vec<(u64, f64
 
 async fn post_all(s: &Server, session_id: &str, batches: &[gateway::Batch]) {
     for b in batches {
-        let (status, ack) = s.post(&format!("/api/v1/sessions/{session_id}/scans"), Some(ADMIN), b.body.clone()).await;
+        let (status, ack) = s
+            .post(
+                &format!("/api/v1/sessions/{session_id}/scans"),
+                Some(ADMIN),
+                b.body.clone(),
+            )
+            .await;
         assert_eq!(status, 202, "{ack}");
     }
 }
@@ -64,10 +87,27 @@ async fn one_walker_is_tracked_within_centimetres() {
     let mut scenario = scenarios::line();
     scenario.duration_s = 8.0;
     let room_id = room_for(&s, &scenario).await;
-    let (_, session) = s.post(&format!("/api/v1/rooms/{room_id}/sessions"), Some(ADMIN), json!({})).await;
+    let (_, session) = s
+        .post(
+            &format!("/api/v1/rooms/{room_id}/sessions"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
     let session_id = session["id"].as_str().expect("session").to_string();
-    post_all(&s, &session_id, &gateway::batches(scenario.clone(), 7, 4, 0.0)).await;
-    let (status, closed) = s.post(&format!("/api/v1/sessions/{session_id}/close"), Some(ADMIN), json!({})).await;
+    post_all(
+        &s,
+        &session_id,
+        &gateway::batches(scenario.clone(), 7, 4, 0.0),
+    )
+    .await;
+    let (status, closed) = s
+        .post(
+            &format!("/api/v1/sessions/{session_id}/close"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
     assert_eq!(status, 200);
     assert_eq!(closed["scans_processed"], closed["scans_accepted"]);
 
@@ -78,16 +118,38 @@ async fn one_walker_is_tracked_within_centimetres() {
     let sim = Simulator::new(scenario, 7);
     let errors: Vec<f64> = points
         .iter()
-        .filter_map(|(_, t, x, y)| sim.truth_at(*t).first().map(|c| ((c.x - x).powi(2) + (c.y - y).powi(2)).sqrt()))
+        .filter_map(|(_, t, x, y)| {
+            sim.truth_at(*t)
+                .first()
+                .map(|c| ((c.x - x).powi(2) + (c.y - y).powi(2)).sqrt())
+        })
         .collect();
     let mean = errors.iter().sum::<f64>() / errors.len() as f64;
     assert!(mean < 0.04, "mean error {:.1} cm", mean * 100.0);
 
-    let (_, people) = s.get(&format!("/api/v1/sessions/{session_id}/people"), Some(ADMIN)).await;
-    assert_eq!(people["people"].as_array().map(Vec::len), Some(1), "{people}");
+    let (_, people) = s
+        .get(
+            &format!("/api/v1/sessions/{session_id}/people"),
+            Some(ADMIN),
+        )
+        .await;
+    assert_eq!(
+        people["people"].as_array().map(Vec::len),
+        Some(1),
+        "{people}"
+    );
     // CSV export has the same points.
-    let csv = s.client.get(s.url(&format!("/api/v1/sessions/{session_id}/tracks"))).bearer_auth(ADMIN)
-        .header("accept", "text/csv").send().await.expect("csv").text().await.expect("text");
+    let csv = s
+        .client
+        .get(s.url(&format!("/api/v1/sessions/{session_id}/tracks")))
+        .bearer_auth(ADMIN)
+        .header("accept", "text/csv")
+        .send()
+        .await
+        .expect("csv")
+        .text()
+        .await
+        .expect("text");
     assert_eq!(csv.lines().next(), Some("track_id,t,x,y"));
     assert_eq!(csv.lines().count(), points.len() + 1);
 }
@@ -102,10 +164,21 @@ async fn a_crash_mid_session_changes_nothing_in_the_results() {
     let (_dir_a, db_a) = temp_db();
     let a = Server::start(&db_a, &[]);
     let room_a = room_for(&a, &scenario).await;
-    let (_, sa) = a.post(&format!("/api/v1/rooms/{room_a}/sessions"), Some(ADMIN), json!({})).await;
+    let (_, sa) = a
+        .post(
+            &format!("/api/v1/rooms/{room_a}/sessions"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
     let sa = sa["id"].as_str().expect("id").to_string();
     post_all(&a, &sa, &batches).await;
-    a.post(&format!("/api/v1/sessions/{sa}/close"), Some(ADMIN), json!({})).await;
+    a.post(
+        &format!("/api/v1/sessions/{sa}/close"),
+        Some(ADMIN),
+        json!({}),
+    )
+    .await;
     let expected = all_points(&a, &sa, 10_000).await;
     assert!(!expected.is_empty());
 
@@ -113,7 +186,13 @@ async fn a_crash_mid_session_changes_nothing_in_the_results() {
     let (_dir_b, db_b) = temp_db();
     let mut b = Server::start(&db_b, &[]);
     let room_b = room_for(&b, &scenario).await;
-    let (_, sb) = b.post(&format!("/api/v1/rooms/{room_b}/sessions"), Some(ADMIN), json!({})).await;
+    let (_, sb) = b
+        .post(
+            &format!("/api/v1/rooms/{room_b}/sessions"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
     let sb = sb["id"].as_str().expect("id").to_string();
     let kills = [batches.len() / 3, 2 * batches.len() / 3];
     for (i, batch) in batches.iter().enumerate() {
@@ -122,20 +201,46 @@ async fn a_crash_mid_session_changes_nothing_in_the_results() {
             b = Server::start(&db_b, &[]);
             // Resend the two batches before the crash too: duplicates, not double-processing.
             for earlier in &batches[i.saturating_sub(2)..i] {
-                let (status, _) = b.post(&format!("/api/v1/sessions/{sb}/scans"), Some(ADMIN), earlier.body.clone()).await;
+                let (status, _) = b
+                    .post(
+                        &format!("/api/v1/sessions/{sb}/scans"),
+                        Some(ADMIN),
+                        earlier.body.clone(),
+                    )
+                    .await;
                 assert_eq!(status, 202);
             }
         }
-        let (status, ack) = b.post(&format!("/api/v1/sessions/{sb}/scans"), Some(ADMIN), batch.body.clone()).await;
+        let (status, ack) = b
+            .post(
+                &format!("/api/v1/sessions/{sb}/scans"),
+                Some(ADMIN),
+                batch.body.clone(),
+            )
+            .await;
         assert_eq!(status, 202, "{ack}");
     }
-    let (_, closed) = b.post(&format!("/api/v1/sessions/{sb}/close"), Some(ADMIN), json!({})).await;
-    let total: usize = batches.iter().map(|b| b.body["scans"].as_array().map_or(0, Vec::len)).sum();
+    let (_, closed) = b
+        .post(
+            &format!("/api/v1/sessions/{sb}/close"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    let total: usize = batches
+        .iter()
+        .map(|b| b.body["scans"].as_array().map_or(0, Vec::len))
+        .sum();
     assert_eq!(closed["scans_processed"], json!(total), "{closed}");
     let got = all_points(&b, &sb, 10_000).await;
     assert_eq!(got.len(), expected.len());
     assert!(got == expected, "tracks differ after crashes");
     b.kill();
-    let store = lidarspace::store::Store::open(&format!("sqlite://{}", db_b.display())).await.expect("the database opens");
-    assert_eq!(store.integrity_check().await.expect("integrity check runs"), "ok");
+    let store = lidarspace::store::Store::open(&format!("sqlite://{}", db_b.display()))
+        .await
+        .expect("the database opens");
+    assert_eq!(
+        store.integrity_check().await.expect("integrity check runs"),
+        "ok"
+    );
 }

@@ -35,7 +35,10 @@ impl Server {
         let stdout = child.stdout.take().expect("stdout is piped");
         let mut lines = BufReader::new(stdout).lines();
         let base = loop {
-            let line = lines.next().expect("the server prints its address").expect("stdout is readable");
+            let line = lines
+                .next()
+                .expect("the server prints its address")
+                .expect("stdout is readable");
             if let Some(addr) = line.strip_prefix("listening on ") {
                 break addr.trim().to_string();
             }
@@ -46,7 +49,10 @@ impl Server {
             child,
             base,
             db: db.to_path_buf(),
-            client: reqwest::Client::builder().timeout(Duration::from_secs(60)).build().expect("client"),
+            client: reqwest::Client::builder()
+                .timeout(Duration::from_secs(60))
+                .build()
+                .expect("client"),
         }
     }
 
@@ -60,7 +66,13 @@ impl Server {
         let _ = self.child.wait();
     }
 
-    pub async fn req(&self, method: reqwest::Method, path: &str, token: Option<&str>, body: Option<Value>) -> (u16, Value) {
+    pub async fn req(
+        &self,
+        method: reqwest::Method,
+        path: &str,
+        token: Option<&str>,
+        body: Option<Value>,
+    ) -> (u16, Value) {
         let mut rb = self.client.request(method, self.url(path));
         if let Some(t) = token {
             rb = rb.bearer_auth(t);
@@ -71,7 +83,10 @@ impl Server {
         let resp = rb.send().await.expect("request is sent");
         let status = resp.status().as_u16();
         let text = resp.text().await.unwrap_or_default();
-        (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+        (
+            status,
+            serde_json::from_str(&text).unwrap_or(Value::String(text)),
+        )
     }
 
     pub async fn get(&self, path: &str, token: Option<&str>) -> (u16, Value) {
@@ -79,27 +94,47 @@ impl Server {
     }
 
     pub async fn post(&self, path: &str, token: Option<&str>, body: Value) -> (u16, Value) {
-        self.req(reqwest::Method::POST, path, token, Some(body)).await
+        self.req(reqwest::Method::POST, path, token, Some(body))
+            .await
     }
 
     pub async fn put(&self, path: &str, token: Option<&str>, body: Value) -> (u16, Value) {
-        self.req(reqwest::Method::PUT, path, token, Some(body)).await
+        self.req(reqwest::Method::PUT, path, token, Some(body))
+            .await
     }
 
     /// A room with the given sensors (UTM-30LX geometry), returning its id.
     pub async fn room_with_sensors(&self, sensors: &[(&str, f64, f64, f64)]) -> String {
-        let (status, room) = self.post("/api/v1/rooms", Some(ADMIN), json!({"name": "lab", "width_m": 6.8, "depth_m": 5.2})).await;
+        let (status, room) = self
+            .post(
+                "/api/v1/rooms",
+                Some(ADMIN),
+                json!({"name": "lab", "width_m": 6.8, "depth_m": 5.2}),
+            )
+            .await;
         assert_eq!(status, 201, "{room}");
         let room_id = room["id"].as_str().expect("room id").to_string();
         for (id, x, y, theta) in sensors {
-            let (status, body) = self.put(&format!("/api/v1/rooms/{room_id}/sensors/{id}"), Some(ADMIN), utm30lx(*x, *y, *theta)).await;
+            let (status, body) = self
+                .put(
+                    &format!("/api/v1/rooms/{room_id}/sensors/{id}"),
+                    Some(ADMIN),
+                    utm30lx(*x, *y, *theta),
+                )
+                .await;
             assert_eq!(status, 201, "{body}");
         }
         room_id
     }
 
     pub async fn token(&self, scope: &str, room_id: &str) -> String {
-        let (status, body) = self.post("/api/v1/tokens", Some(ADMIN), json!({"scope": scope, "room_id": room_id, "name": "t"})).await;
+        let (status, body) = self
+            .post(
+                "/api/v1/tokens",
+                Some(ADMIN),
+                json!({"scope": scope, "room_id": room_id, "name": "t"}),
+            )
+            .await;
         assert_eq!(status, 201, "{body}");
         body["token"].as_str().expect("token").to_string()
     }
@@ -107,7 +142,9 @@ impl Server {
     /// Polls until the session has processed every accepted scan.
     pub async fn wait_processed(&self, session_id: &str) -> Value {
         for _ in 0..600 {
-            let (_, s) = self.get(&format!("/api/v1/sessions/{session_id}"), Some(ADMIN)).await;
+            let (_, s) = self
+                .get(&format!("/api/v1/sessions/{session_id}"), Some(ADMIN))
+                .await;
             if s["scans_processed"].as_i64().unwrap_or(-1) + s["scans_late"].as_i64().unwrap_or(0)
                 >= s["scans_accepted"].as_i64().unwrap_or(i64::MAX)
             {

@@ -20,9 +20,16 @@ pub struct DemoOptions {
 }
 
 pub async fn run(options: DemoOptions) -> anyhow::Result<()> {
-    let scenario = scenarios::by_name(&options.scenario)
-        .with_context(|| format!("no scenario `{}`; try crowd_of_six, three_rectangles, face_to_face", options.scenario))?;
-    ensure!(options.speed.is_finite() && options.speed > 0.0, "--speed must be positive");
+    let scenario = scenarios::by_name(&options.scenario).with_context(|| {
+        format!(
+            "no scenario `{}`; try crowd_of_six, three_rectangles, face_to_face",
+            options.scenario
+        )
+    })?;
+    ensure!(
+        options.speed.is_finite() && options.speed > 0.0,
+        "--speed must be positive"
+    );
     let admin = crate::api::auth::random_hex(16).map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let listener = tokio::net::TcpListener::bind(&options.bind).await?;
     let addr = listener.local_addr()?;
@@ -34,7 +41,9 @@ pub async fn run(options: DemoOptions) -> anyhow::Result<()> {
 
     let client = reqwest::Client::new();
     let call = |method: reqwest::Method, path: String, body: Option<Value>| {
-        let mut rb = client.request(method, format!("{base}{path}")).bearer_auth(&admin);
+        let mut rb = client
+            .request(method, format!("{base}{path}"))
+            .bearer_auth(&admin);
         if let Some(b) = body {
             rb = rb.json(&b);
         }
@@ -49,11 +58,28 @@ pub async fn run(options: DemoOptions) -> anyhow::Result<()> {
     let room = call(reqwest::Method::POST, "/api/v1/rooms".into(), Some(json!({"name": "demo lab", "width_m": scenario.room.width_m, "depth_m": scenario.room.depth_m}))).await?;
     let room_id = room["id"].as_str().context("room id")?.to_string();
     for sensor in &scenario.sensors {
-        call(reqwest::Method::PUT, format!("/api/v1/rooms/{room_id}/sensors/{}", sensor.id), Some(gateway::sensor_body(sensor))).await?;
+        call(
+            reqwest::Method::PUT,
+            format!("/api/v1/rooms/{room_id}/sensors/{}", sensor.id),
+            Some(gateway::sensor_body(sensor)),
+        )
+        .await?;
     }
-    let token = |scope: &'static str| call(reqwest::Method::POST, "/api/v1/tokens".into(), Some(json!({"scope": scope, "room_id": room_id, "name": "demo"})));
-    let read = token("read").await?["token"].as_str().context("token")?.to_string();
-    let ingest = token("ingest").await?["token"].as_str().context("token")?.to_string();
+    let token = |scope: &'static str| {
+        call(
+            reqwest::Method::POST,
+            "/api/v1/tokens".into(),
+            Some(json!({"scope": scope, "room_id": room_id, "name": "demo"})),
+        )
+    };
+    let read = token("read").await?["token"]
+        .as_str()
+        .context("token")?
+        .to_string();
+    let ingest = token("ingest").await?["token"]
+        .as_str()
+        .context("token")?
+        .to_string();
     println!("listening on {base}");
     println!("viewer: {base}/#token={read}&room={room_id}");
     println!("admin token: {admin}");
@@ -61,10 +87,17 @@ pub async fn run(options: DemoOptions) -> anyhow::Result<()> {
     let mut cycle = 0usize;
     loop {
         cycle += 1;
-        let session = call(reqwest::Method::POST, format!("/api/v1/rooms/{room_id}/sessions"), Some(json!({}))).await?;
+        let session = call(
+            reqwest::Method::POST,
+            format!("/api/v1/rooms/{room_id}/sessions"),
+            Some(json!({})),
+        )
+        .await?;
         let session_id = session["id"].as_str().context("session id")?.to_string();
         // Stamps start now: the pipeline runs on scan time; the clock only paces the gateway.
-        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_secs_f64();
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)?
+            .as_secs_f64();
         let offset = now - scenario.start_stamp;
         let batches = gateway::batches(scenario.clone(), cycle as u64, 4, offset);
         let started = Instant::now();
@@ -81,7 +114,12 @@ pub async fn run(options: DemoOptions) -> anyhow::Result<()> {
                 tracing::warn!(status = %resp.status(), "the demo gateway's batch was refused");
             }
         }
-        call(reqwest::Method::POST, format!("/api/v1/sessions/{session_id}/close"), Some(json!({}))).await?;
+        call(
+            reqwest::Method::POST,
+            format!("/api/v1/sessions/{session_id}/close"),
+            Some(json!({})),
+        )
+        .await?;
         println!("session {session_id} recorded and closed");
         if options.sessions != 0 && cycle >= options.sessions {
             break;

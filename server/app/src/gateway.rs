@@ -34,19 +34,32 @@ pub fn batches(scenario: Scenario, seed: u64, per_batch: usize, stamp_offset: f6
     let mut last = vec![0.0; sensors.len()];
     for sim_scan in Simulator::new(scenario, seed) {
         let scan = sim_scan.scan;
-        let Some(sensor) = sensors.get(scan.sensor) else { continue };
+        let Some(sensor) = sensors.get(scan.sensor) else {
+            continue;
+        };
         let stamp = scan.stamp + stamp_offset;
-        let ranges: Vec<Option<f32>> = scan.ranges.iter().map(|r| r.is_finite().then_some(*r)).collect();
-        pending[scan.sensor].push(json!({"sensor_id": sensor.id, "stamp": stamp, "ranges": ranges}));
+        let ranges: Vec<Option<f32>> = scan
+            .ranges
+            .iter()
+            .map(|r| r.is_finite().then_some(*r))
+            .collect();
+        pending[scan.sensor]
+            .push(json!({"sensor_id": sensor.id, "stamp": stamp, "ranges": ranges}));
         last[scan.sensor] = stamp;
         if pending[scan.sensor].len() >= per_batch {
             let scans = std::mem::take(&mut pending[scan.sensor]);
-            out.push(Batch { last_stamp: stamp, body: json!({"scans": scans}) });
+            out.push(Batch {
+                last_stamp: stamp,
+                body: json!({"scans": scans}),
+            });
         }
     }
     for (i, scans) in pending.into_iter().enumerate() {
         if !scans.is_empty() {
-            out.push(Batch { last_stamp: last[i], body: json!({"scans": scans}) });
+            out.push(Batch {
+                last_stamp: last[i],
+                body: json!({"scans": scans}),
+            });
         }
     }
     out

@@ -688,8 +688,16 @@ impl Store {
 
     // ---- live tickets ----
 
-    pub async fn create_ticket(&self, ticket_hash: &[u8], room_id: &str, expires_at: f64) -> StoreResult<()> {
-        sqlx::query("DELETE FROM live_tickets WHERE expires_at < ?").bind(expires_at - 120.0).execute(&self.pool).await?;
+    pub async fn create_ticket(
+        &self,
+        ticket_hash: &[u8],
+        room_id: &str,
+        expires_at: f64,
+    ) -> StoreResult<()> {
+        sqlx::query("DELETE FROM live_tickets WHERE expires_at < ?")
+            .bind(expires_at - 120.0)
+            .execute(&self.pool)
+            .await?;
         sqlx::query("INSERT INTO live_tickets (ticket_hash, room_id, expires_at) VALUES (?, ?, ?)")
             .bind(ticket_hash)
             .bind(room_id)
@@ -701,10 +709,12 @@ impl Store {
 
     /// Redeems a ticket once: returns its room when it exists and has not expired, and deletes it.
     pub async fn redeem_ticket(&self, ticket_hash: &[u8], now: f64) -> StoreResult<Option<String>> {
-        let row = sqlx::query("DELETE FROM live_tickets WHERE ticket_hash = ? RETURNING room_id, expires_at")
-            .bind(ticket_hash)
-            .fetch_optional(&self.pool)
-            .await?;
+        let row = sqlx::query(
+            "DELETE FROM live_tickets WHERE ticket_hash = ? RETURNING room_id, expires_at",
+        )
+        .bind(ticket_hash)
+        .fetch_optional(&self.pool)
+        .await?;
         match row {
             Some(r) => {
                 let expires_at: f64 = r.try_get(1)?;

@@ -61,7 +61,10 @@ pub struct Ticket {
 }
 
 fn unix_now() -> f64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_secs_f64())
+        .unwrap_or(0.0)
 }
 
 #[utoipa::path(post, path = "/api/v1/live-tickets", tag = "live", security(("bearer" = [])), request_body = TicketCreate,
@@ -73,13 +76,18 @@ async fn create_ticket(
     headers: HeaderMap,
     raw: Result<Bytes, BytesRejection>,
 ) -> ApiResult<(StatusCode, Json<Ticket>)> {
-    let create: TicketCreate = body::json(&headers, &body::bytes(raw, state.config.max_body_bytes)?)?;
+    let create: TicketCreate =
+        body::json(&headers, &body::bytes(raw, state.config.max_body_bytes)?)?;
     principal.require_read(&create.room_id)?;
     room_or_404(&state, &create.room_id).await?;
     let ticket = format!("ltk_{}", random_hex(24)?);
     let expires = unix_now() + TICKET_TTL_S;
-    state.store.create_ticket(&hash_token(&ticket), &create.room_id, expires).await?;
-    let expires_at = humantime::format_rfc3339_millis(UNIX_EPOCH + Duration::from_secs_f64(expires)).to_string();
+    state
+        .store
+        .create_ticket(&hash_token(&ticket), &create.room_id, expires)
+        .await?;
+    let expires_at =
+        humantime::format_rfc3339_millis(UNIX_EPOCH + Duration::from_secs_f64(expires)).to_string();
     Ok((StatusCode::CREATED, Json(Ticket { ticket, expires_at })))
 }
 
@@ -111,7 +119,9 @@ impl Viewer {
         match self {
             Viewer::Principal(p) => p.require_read(room_id),
             Viewer::Ticket { room_id: r } if r == room_id => Ok(()),
-            Viewer::Ticket { .. } => Err(ApiError::Forbidden("the ticket belongs to another room".into())),
+            Viewer::Ticket { .. } => Err(ApiError::Forbidden(
+                "the ticket belongs to another room".into(),
+            )),
         }
     }
 }
@@ -121,24 +131,39 @@ async fn viewer(state: &AppState, parts: &Parts, params: &LiveParams) -> ApiResu
         return Ok(Viewer::Principal(authenticate(state, secret).await?));
     }
     match &params.ticket {
-        Some(ticket) => match state.store.redeem_ticket(&hash_token(ticket), unix_now()).await? {
+        Some(ticket) => match state
+            .store
+            .redeem_ticket(&hash_token(ticket), unix_now())
+            .await?
+        {
             Some(room_id) => Ok(Viewer::Ticket { room_id }),
-            None => Err(ApiError::Unauthorized("the ticket is unknown, used or expired".into())),
+            None => Err(ApiError::Unauthorized(
+                "the ticket is unknown, used or expired".into(),
+            )),
         },
-        None => Err(ApiError::Unauthorized("needs `Authorization: Bearer <token>` or `?ticket=`".into())),
+        None => Err(ApiError::Unauthorized(
+            "needs `Authorization: Bearer <token>` or `?ticket=`".into(),
+        )),
     }
 }
 
 /// A browser's `Origin` must be the server's own or on the allow-list; no `Origin` means not a browser.
 fn check_origin(state: &AppState, headers: &HeaderMap) -> ApiResult<()> {
-    let Some(origin) = headers.get(header::ORIGIN) else { return Ok(()) };
+    let Some(origin) = headers.get(header::ORIGIN) else {
+        return Ok(());
+    };
     let origin = origin.to_str().unwrap_or("");
-    let host = headers.get(header::HOST).and_then(|h| h.to_str().ok()).unwrap_or("");
+    let host = headers
+        .get(header::HOST)
+        .and_then(|h| h.to_str().ok())
+        .unwrap_or("");
     let own = [format!("http://{host}"), format!("https://{host}")];
     if own.iter().any(|o| o == origin) || state.config.allowed_origins.iter().any(|o| o == origin) {
         Ok(())
     } else {
-        Err(ApiError::Forbidden(format!("origin `{origin}` is not allowed")))
+        Err(ApiError::Forbidden(format!(
+            "origin `{origin}` is not allowed"
+        )))
     }
 }
 
@@ -147,7 +172,10 @@ fn points_mode(params: &LiveParams) -> ApiResult<PointsMode> {
         None => Ok(PointsMode::None),
         Some("foreground") => Ok(PointsMode::Foreground),
         Some("all") => Ok(PointsMode::All),
-        Some(_) => Err(ApiError::invalid("/points", "must be `foreground` or `all`")),
+        Some(_) => Err(ApiError::invalid(
+            "/points",
+            "must be `foreground` or `all`",
+        )),
     }
 }
 
@@ -161,8 +189,12 @@ impl<S: Send + Sync> FromRequestParts<S> for RequestParts {
     }
 }
 
-fn upgrade_or_problem(upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>) -> ApiResult<WebSocketUpgrade> {
-    upgrade.map_err(|r| ApiError::Malformed(format!("expected a WebSocket upgrade: {}", r.body_text())))
+fn upgrade_or_problem(
+    upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+) -> ApiResult<WebSocketUpgrade> {
+    upgrade.map_err(|r| {
+        ApiError::Malformed(format!("expected a WebSocket upgrade: {}", r.body_text()))
+    })
 }
 
 #[utoipa::path(get, path = "/api/v1/sessions/{session_id}/live", tag = "live", security(("bearer" = [])),
@@ -181,7 +213,9 @@ async fn session_live(
     check_origin(&state, &parts.headers)?;
     let mode = points_mode(&params)?;
     let row = session_or_404(&state, &session_id).await?;
-    viewer(&state, &parts, &params).await?.require_read(&row.room_id)?;
+    viewer(&state, &parts, &params)
+        .await?
+        .require_read(&row.room_id)?;
     let upgrade = upgrade_or_problem(upgrade)?;
     let hello = hello(&state, &row.room_id, Some(&row.id)).await?;
     let handle = state.sessions.handle(&session_id);
@@ -195,7 +229,12 @@ async fn session_live(
                 let _ = stream_session(&mut socket, &handle, mode).await;
             }
             None => {
-                let _ = send(&mut socket, json!({"type": "session", "session_id": row.id, "state": row.state}).to_string()).await;
+                let _ = send(
+                    &mut socket,
+                    json!({"type": "session", "session_id": row.id, "state": row.state})
+                        .to_string(),
+                )
+                .await;
             }
         }
         let _ = socket.send(Message::Close(None)).await;
@@ -218,7 +257,9 @@ async fn room_live(
     check_origin(&state, &parts.headers)?;
     let mode = points_mode(&params)?;
     room_or_404(&state, &room_id).await?;
-    viewer(&state, &parts, &params).await?.require_read(&room_id)?;
+    viewer(&state, &parts, &params)
+        .await?
+        .require_read(&room_id)?;
     let upgrade = upgrade_or_problem(upgrade)?;
     let mut current = state.sessions.watch_room(&room_id);
     let open = state.store.open_session_of(&room_id).await?;
@@ -232,8 +273,12 @@ async fn room_live(
             let handle = current.borrow_and_update().clone();
             match handle {
                 Some(handle) => {
-                    let opened = json!({"type": "session", "session_id": handle.id, "state": "open"}).to_string();
-                    if send(&mut socket, opened).await.is_err() || stream_session(&mut socket, &handle, mode).await.is_err() {
+                    let opened =
+                        json!({"type": "session", "session_id": handle.id, "state": "open"})
+                            .to_string();
+                    if send(&mut socket, opened).await.is_err()
+                        || stream_session(&mut socket, &handle, mode).await.is_err()
+                    {
                         return;
                     }
                 }
@@ -254,7 +299,13 @@ async fn room_live(
 
 async fn hello(state: &AppState, room_id: &str, session_id: Option<&str>) -> ApiResult<String> {
     let room = room_or_404(state, room_id).await?;
-    let sensors: Vec<Sensor> = state.store.list_sensors(room_id).await?.into_iter().map(Sensor::from_row).collect();
+    let sensors: Vec<Sensor> = state
+        .store
+        .list_sensors(room_id)
+        .await?
+        .into_iter()
+        .map(Sensor::from_row)
+        .collect();
     Ok(json!({"type": "hello", "session_id": session_id, "room": super::rooms::Room::from(room), "sensors": sensors}).to_string())
 }
 
@@ -268,10 +319,18 @@ async fn send(socket: &mut WebSocket, text: String) -> Result<(), Gone> {
 }
 
 /// Forwards a session's events until it closes (Ok) or the client goes (Err).
-async fn stream_session(socket: &mut WebSocket, handle: &Arc<SessionHandle>, mode: PointsMode) -> Result<(), Gone> {
+async fn stream_session(
+    socket: &mut WebSocket,
+    handle: &Arc<SessionHandle>,
+    mode: PointsMode,
+) -> Result<(), Gone> {
     let mut events = handle.live.subscribe();
     if handle.is_closing() && *handle.closed.borrow() {
-        return send(socket, json!({"type": "session", "session_id": handle.id, "state": "closed"}).to_string()).await;
+        return send(
+            socket,
+            json!({"type": "session", "session_id": handle.id, "state": "closed"}).to_string(),
+        )
+        .await;
     }
     loop {
         let event = tokio::select! {
@@ -286,7 +345,10 @@ async fn stream_session(socket: &mut WebSocket, handle: &Arc<SessionHandle>, mod
                 if let Some(text) = render(&event, mode) {
                     send(socket, text).await?;
                 }
-                if let LiveEvent::Session { state: "closed", .. } = *event {
+                if let LiveEvent::Session {
+                    state: "closed", ..
+                } = *event
+                {
                     return Ok(());
                 }
             }
@@ -299,17 +361,31 @@ async fn stream_session(socket: &mut WebSocket, handle: &Arc<SessionHandle>, mod
 
 fn render(event: &LiveEvent, mode: PointsMode) -> Option<String> {
     match event {
-        LiveEvent::Frame(frame) => Some(json!({"type": "frame", "stamp": frame.stamp, "people": frame.people}).to_string()),
-        LiveEvent::Points { stamp, sensor_id, foreground, all } => {
+        LiveEvent::Frame(frame) => {
+            Some(json!({"type": "frame", "stamp": frame.stamp, "people": frame.people}).to_string())
+        }
+        LiveEvent::Points {
+            stamp,
+            sensor_id,
+            foreground,
+            all,
+        } => {
             let xy = match mode {
                 PointsMode::None => return None,
                 PointsMode::Foreground => foreground,
                 PointsMode::All => all,
             };
-            Some(json!({"type": "points", "stamp": stamp, "sensor_id": sensor_id, "xy": xy}).to_string())
+            Some(
+                json!({"type": "points", "stamp": stamp, "sensor_id": sensor_id, "xy": xy})
+                    .to_string(),
+            )
         }
-        LiveEvent::Map { stamp, segments } => Some(json!({"type": "map", "stamp": stamp, "segments": segments}).to_string()),
-        LiveEvent::Session { session_id, state } => Some(json!({"type": "session", "session_id": session_id, "state": state}).to_string()),
+        LiveEvent::Map { stamp, segments } => {
+            Some(json!({"type": "map", "stamp": stamp, "segments": segments}).to_string())
+        }
+        LiveEvent::Session { session_id, state } => {
+            Some(json!({"type": "session", "session_id": session_id, "state": state}).to_string())
+        }
     }
 }
 

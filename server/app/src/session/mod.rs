@@ -31,7 +31,10 @@ pub enum LiveEvent {
         all: Vec<f32>,
     },
     /// The line map changed (segments as the API's JSON).
-    Map { stamp: f64, segments: Arc<serde_json::Value> },
+    Map {
+        stamp: f64,
+        segments: Arc<serde_json::Value>,
+    },
     Session {
         session_id: String,
         state: &'static str,
