@@ -18,6 +18,9 @@ use super::lines::{LineFit, Moments};
 /// Side of the candidate-search grid, metres (larger than every merge distance).
 const INDEX_CELL_M: f64 = 0.5;
 
+/// Lines shorter than this are tested for see-through as blobs, metres.
+const SHORT_LINE_M: f64 = 0.3;
+
 /// Merge gates (a part of [`super::MapSettings`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct MergeParams {
@@ -48,7 +51,8 @@ pub struct FusedLine {
     pub last_stamp: f64,
     /// From a fixed sensor's background: static by construction.
     pub fixed: bool,
-    /// Distinct later scans with a beam that crossed the line (not grazing) and returned well beyond it.
+    /// Distinct scans whose beams crossed the line (not grazing) and returned well
+    /// beyond it: evidence that it is gone.
     pub pass_scans: u32,
     /// Id of the last scan counted in `pass_scans`.
     pub last_pass_scan: u32,
@@ -299,7 +303,8 @@ impl LineStore {
     /// Counts a beam of scan `scan_id` from `origin` to its return `end` as
     /// seeing through every line it crosses at more than `min_sin` (sine of the
     /// angle between beam and line), more than `margin` before its return and
-    /// more than `margin / 3` inside the line's ends. Each scan counts once per line.
+    /// more than `margin / 3` (at most a fifth of the line) inside its ends. Each scan counts once per line.
+    /// The crossing points are pushed to `crossings`.
     pub fn count_pass_through(
         &mut self,
         origin: &Point2<f64>,
@@ -307,6 +312,7 @@ impl LineStore {
         scan_id: u32,
         margin: f64,
         min_sin: f64,
+        crossings: &mut Vec<Point2<f64>>,
     ) {
         let d = end - origin;
         let range = d.norm();
@@ -340,6 +346,18 @@ impl LineStore {
                 }
                 let e = line.p2 - line.p1;
                 let len = e.norm();
+                if len < SHORT_LINE_M {
+                    // A short line's direction says little (a person's flank seen edge-on):
+                    // any beam passing close by its middle sees through it.
+                    let mid = line.p1 + e * 0.5;
+                    let t = (mid - origin).dot(&dir);
+                    if t > 0.0 && t < reach && (mid - origin).perp(&dir).abs() < 0.25 * len {
+                        crossings.push(origin + dir * t);
+                        line.last_pass_scan = scan_id;
+                        line.pass_scans = line.pass_scans.saturating_add(1);
+                    }
+                    continue;
+                }
                 let denom = dir.perp(&e);
                 if len <= 0.0 || denom.abs() < min_sin * len {
                     continue;
@@ -348,8 +366,10 @@ impl LineStore {
                 let w = line.p1 - origin;
                 let t = w.perp(&e) / denom;
                 let u = w.perp(&dir) / denom;
-                let inset = margin / 3.0 / len;
+                // Stay clear of the ends (corners, pose error): 5 cm, at most a fifth.
+                let inset = (margin / 3.0 / len).min(0.2);
                 if t > 0.0 && t < reach && u > inset && u < 1.0 - inset {
+                    crossings.push(origin + dir * t);
                     line.last_pass_scan = scan_id;
                     line.pass_scans = line.pass_scans.saturating_add(1);
                 }

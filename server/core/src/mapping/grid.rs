@@ -1,8 +1,10 @@
 //! Hit evidence of moving sensors on a sparse square grid.
 //!
-//! Each cell counts the distinct scans whose returns fell into it and keeps
-//! the mean of its returns: how many scans support a line is read from the
-//! cells along it, and the cell means are the thinned static points. The grid
+//! Each cell counts the distinct scans whose returns fell into it, when it was
+//! first and last hit, how many scans saw through a mapped line there, and the
+//! mean of its returns. Whether a line is static is read from the cells along
+//! it (several scans over some time, rarely seen through: a person's path is
+//! seen through again and again), and the cell means are the thinned static points. The grid
 //! is stored in chunks created on first touch, so memory grows with the area
 //! seen, not with time. Counts saturate.
 
@@ -20,6 +22,14 @@ pub struct Cell {
     pub hit_scans: u32,
     /// Scan id of the last hit, to count each scan once.
     last_hit: u32,
+    /// Distinct scans whose beams saw through a mapped line here.
+    pub through_scans: u32,
+    /// Scan id of the last see-through.
+    last_through: u32,
+    /// Stamp of the first hit, seconds.
+    pub first_hit_stamp: f64,
+    /// Stamp of the latest hit, seconds.
+    pub last_hit_stamp: f64,
     /// Returns in the cell (halved with the sums when large, so the mean stays exact enough).
     returns: u32,
     /// Sum of the returns' x offsets from the cell corner, metres.
@@ -95,14 +105,18 @@ impl EvidenceGrid {
     }
 
     /// Records a return of scan `scan_id` at `p`.
-    pub fn add_hit(&mut self, p: &Point2<f64>, scan_id: u32) {
+    pub fn add_hit(&mut self, p: &Point2<f64>, scan_id: u32, stamp: f64) {
         let (ix, iy) = self.key(p);
         let (c, local) = Self::chunk_of(ix, iy);
         let ci = self.chunk_mut(c);
         let corner = (ix as f64 * self.cell, iy as f64 * self.cell);
         let cell = &mut self.chunks[ci].1[local];
         if cell.last_hit != scan_id {
+            if cell.hit_scans == 0 {
+                cell.first_hit_stamp = stamp;
+            }
             cell.last_hit = scan_id;
+            cell.last_hit_stamp = stamp;
             cell.hit_scans = cell.hit_scans.saturating_add(1);
         }
         if cell.returns >= 1 << 16 {
@@ -115,32 +129,33 @@ impl EvidenceGrid {
         cell.sum_dy += (p.y - corner.1) as f32;
     }
 
-    /// The most hit scans of one cell among the 3 × 3 cells around `p`.
-    pub fn max_hit_scans_near(&self, p: &Point2<f64>) -> u32 {
+    /// Records that a beam of scan `scan_id` saw through a mapped line at `p`.
+    pub fn add_through(&mut self, p: &Point2<f64>, scan_id: u32) {
+        let (ix, iy) = self.key(p);
+        let (c, local) = Self::chunk_of(ix, iy);
+        let ci = self.chunk_mut(c);
+        let cell = &mut self.chunks[ci].1[local];
+        if cell.last_through != scan_id {
+            cell.last_through = scan_id;
+            cell.through_scans = cell.through_scans.saturating_add(1);
+        }
+    }
+
+    /// Whether any of the 3 × 3 cells around `p` satisfies `test`.
+    pub fn any_near(&self, p: &Point2<f64>, test: impl Fn(&Cell) -> bool) -> bool {
         let (cx, cy) = self.key(p);
         let (lx, ly) = (cx.rem_euclid(CHUNK), cy.rem_euclid(CHUNK));
-        let mut best = 0;
         if (1..CHUNK - 1).contains(&lx) && (1..CHUNK - 1).contains(&ly) {
             // All nine cells in one chunk: one lookup.
             let (c, _) = Self::chunk_of(cx, cy);
-            if let Some(i) = self.index.get(&c) {
-                let cells = &self.chunks[*i].1;
-                for y in ly - 1..=ly + 1 {
-                    for x in lx - 1..=lx + 1 {
-                        best = best.max(cells[(y * CHUNK + x) as usize].hit_scans);
-                    }
-                }
-            }
-            return best;
+            let Some(i) = self.index.get(&c) else {
+                return false;
+            };
+            let cells = &self.chunks[*i].1;
+            return (ly - 1..=ly + 1)
+                .any(|y| (lx - 1..=lx + 1).any(|x| test(&cells[(y * CHUNK + x) as usize])));
         }
-        for ix in cx - 1..=cx + 1 {
-            for iy in cy - 1..=cy + 1 {
-                if let Some(c) = self.get(ix, iy) {
-                    best = best.max(c.hit_scans);
-                }
-            }
-        }
-        best
+        (cx - 1..=cx + 1).any(|ix| (cy - 1..=cy + 1).any(|iy| self.get(ix, iy).is_some_and(&test)))
     }
 
     /// Each cell with returns: its mean return and its evidence, in a deterministic order.
@@ -172,18 +187,22 @@ mod tests {
     #[test]
     fn hits_count_each_scan_once_and_average() {
         let mut g = EvidenceGrid::new(0.1);
-        g.add_hit(&Point2::new(0.31, 0.52), 3);
-        g.add_hit(&Point2::new(0.33, 0.54), 3);
-        g.add_hit(&Point2::new(-6.41, 0.52), 4);
-        g.add_hit(&Point2::new(-6.41, 0.52), 5);
+        g.add_hit(&Point2::new(0.31, 0.52), 3, 10.0);
+        g.add_hit(&Point2::new(0.33, 0.54), 3, 10.0);
+        g.add_hit(&Point2::new(-6.41, 0.52), 4, 11.0);
+        g.add_hit(&Point2::new(-6.41, 0.52), 5, 12.5);
+        g.add_through(&Point2::new(-6.41, 0.52), 6);
+        g.add_through(&Point2::new(-6.41, 0.52), 6);
         let occ: Vec<_> = g.occupied().collect();
         assert_eq!(occ.len(), 2);
         assert!((occ[0].0 - Point2::new(0.32, 0.53)).norm() < 1e-6);
         assert_eq!(occ[0].1.hit_scans, 1);
-        assert_eq!(occ[1].1.hit_scans, 2);
-        assert_eq!(g.max_hit_scans_near(&Point2::new(0.25, 0.45)), 1);
+        let c = occ[1].1;
+        assert_eq!((c.hit_scans, c.through_scans), (2, 1));
+        assert_eq!((c.first_hit_stamp, c.last_hit_stamp), (11.0, 12.5));
+        assert!(g.any_near(&Point2::new(0.25, 0.45), |c| c.hit_scans == 1));
         // Across a chunk border (cells -64 and -65).
-        assert_eq!(g.max_hit_scans_near(&Point2::new(-6.35, 0.55)), 2);
-        assert_eq!(g.max_hit_scans_near(&Point2::new(3.0, 3.0)), 0);
+        assert!(g.any_near(&Point2::new(-6.35, 0.55), |c| c.hit_scans == 2));
+        assert!(!g.any_near(&Point2::new(3.0, 3.0), |c| c.hit_scans > 0));
     }
 }

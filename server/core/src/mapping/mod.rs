@@ -121,9 +121,12 @@ pub struct MapSettings {
     /// A beam crossing a line counts as seeing through it only when it returns more
     /// than this far beyond it, metres.
     pub free_margin_m: f64,
-    /// A moving sensor's line is gone (a person who walked on, a door opened) when the
-    /// scans whose beams crossed it exceed `see_through_ratio` × its supporting scans + 1.
+    /// A moving sensor's line is gone (a person who walked on, a door opened) once the
+    /// scans whose beams crossed it exceed `see_through_ratio` × the scans that observed it, + 2.
     pub see_through_ratio: f64,
+    /// A moving sensor's returns in a grid cell count as static only once they span
+    /// this long (a person walking by is in view for less, a wall for longer), seconds.
+    pub min_age_s: f64,
     /// Beams closer than this to parallel with a line never count as crossing it, degrees.
     pub min_crossing_angle_deg: f64,
 }
@@ -143,11 +146,12 @@ impl Default for MapSettings {
             merge_gap_m: 0.15,
             merge_rms_m: 0.015,
             min_scans: 2,
-            transient_timeout_s: 30.0,
+            transient_timeout_s: 10.0,
             grid_cell_m: 0.05,
-            free_margin_m: 0.15,
-            see_through_ratio: 1.0,
-            min_crossing_angle_deg: 15.0,
+            free_margin_m: 0.3,
+            see_through_ratio: 2.0,
+            min_age_s: 1.0,
+            min_crossing_angle_deg: 30.0,
         }
     }
 }
@@ -262,8 +266,14 @@ impl MapSettings {
         check(
             &mut e,
             "see_through_ratio",
-            within(self.see_through_ratio, 0.0, 100.0),
-            "must be in (0, 100]",
+            within(self.see_through_ratio, 0.0, 1000.0),
+            "must be in (0, 1000]",
+        );
+        check(
+            &mut e,
+            "min_age_s",
+            self.min_age_s.is_finite() && (0.0..=3600.0).contains(&self.min_age_s),
+            "must be in [0, 3600] s",
         );
         check(
             &mut e,
@@ -331,6 +341,8 @@ pub struct MapBuilder {
     returns: Vec<ScanPoint>,
     /// Scratch: one scan's lines.
     extracted: Vec<ExtractedLine>,
+    /// Scratch: where one scan's beams saw through mapped lines.
+    crossings: Vec<Point2<f64>>,
 }
 
 impl MapBuilder {
@@ -354,6 +366,7 @@ impl MapBuilder {
             version: 0,
             returns: Vec::new(),
             extracted: Vec::new(),
+            crossings: Vec::new(),
         }
     }
 
@@ -407,6 +420,7 @@ impl MapBuilder {
         self.collect_returns(model, room_from_sensor, ranges);
         let origin = Point2::from(room_from_sensor.translation.vector);
         let min_sin = self.settings.min_crossing_angle_deg.to_radians().sin();
+        self.crossings.clear();
         for ret in &self.returns {
             self.store.count_pass_through(
                 &origin,
@@ -414,8 +428,12 @@ impl MapBuilder {
                 scan_id,
                 self.settings.free_margin_m,
                 min_sin,
+                &mut self.crossings,
             );
-            self.grid.add_hit(&ret.point, scan_id);
+            self.grid.add_hit(&ret.point, scan_id, stamp);
+        }
+        for p in &self.crossings {
+            self.grid.add_through(p, scan_id);
         }
         self.extracted.clear();
         extract_lines(
@@ -444,15 +462,17 @@ impl MapBuilder {
         self.version += 1;
     }
 
-    /// Forgets moving-sensor lines that never gathered enough scans in time, or
-    /// that later beams saw through, so memory stays bounded over long sessions.
+    /// Forgets moving-sensor lines that later beams saw through (gone), and those
+    /// that never became static in time, so memory stays bounded over long sessions.
     fn prune(&mut self) {
         let now = self.latest_stamp;
         let timeout = self.settings.transient_timeout_s;
         let doomed: Vec<usize> = self
             .store
             .iter()
-            .filter(|(_, l)| now - l.last_stamp > timeout && !self.is_static(l))
+            .filter(|(_, l)| {
+                self.is_gone(l) || (now - l.last_stamp > timeout && !self.is_static(l))
+            })
             .map(|(id, _)| id)
             .collect();
         for id in doomed {
@@ -460,30 +480,38 @@ impl MapBuilder {
         }
     }
 
-    /// Distinct scans supporting a line: the median along it of the most scans
-    /// that hit one grid cell near it. Counting cells, not merged lines, lets
-    /// slightly offset views of one wall support each other.
-    fn support_scans(&self, line: &FusedLine) -> u32 {
-        let steps = ((line.length() / self.grid.cell_size()).ceil() as usize).clamp(1, 100_000);
-        let mut hits: Vec<u32> = (0..=steps)
-            .map(|s| {
-                let p = line.p1 + (line.p2 - line.p1) * (s as f64 / steps as f64);
-                self.grid.max_hit_scans_near(&p)
-            })
-            .collect();
-        let mid = hits.len() / 2;
-        *hits.select_nth_unstable(mid).1
+    /// Whether a grid cell's returns are static: hit by `min_scans` scans at
+    /// least `min_age_s` apart, and seen through by at most half as many.
+    fn cell_is_static(&self, c: &grid::Cell) -> bool {
+        c.hit_scans >= self.settings.min_scans
+            && c.last_hit_stamp - c.first_hit_stamp >= self.settings.min_age_s
+            && 2 * c.through_scans <= c.hit_scans
     }
 
-    /// Whether a moving sensor's line belongs in the map: supported by enough
-    /// scans and not seen through by more.
+    /// Share of a line's length with a static grid cell next to it. Reading
+    /// the cells, not the merged lines, lets slightly offset views of one wall
+    /// support each other, and remembers a person's path after their lines are gone.
+    fn static_share(&self, line: &FusedLine) -> f64 {
+        let steps = ((line.length() / self.grid.cell_size()).ceil() as usize).clamp(1, 100_000);
+        let supported = (0..=steps)
+            .filter(|s| {
+                let p = line.p1 + (line.p2 - line.p1) * (*s as f64 / steps as f64);
+                self.grid.any_near(&p, |c| self.cell_is_static(c))
+            })
+            .count();
+        supported as f64 / (steps + 1) as f64
+    }
+
+    /// Whether a moving sensor's line belongs in the map: not gone, and mostly on
+    /// static grid cells.
     fn is_static(&self, line: &FusedLine) -> bool {
-        if line.fixed {
-            return true;
-        }
-        let support = self.support_scans(line);
-        support >= self.settings.min_scans
-            && (line.pass_scans as f64) <= self.settings.see_through_ratio * support as f64 + 1.0
+        line.fixed || (!self.is_gone(line) && self.static_share(line) >= 0.5)
+    }
+
+    /// Whether later beams saw through a moving sensor's line more often than it was observed.
+    fn is_gone(&self, line: &FusedLine) -> bool {
+        !line.fixed
+            && line.pass_scans as f64 > self.settings.see_through_ratio * line.scans as f64 + 2.0
     }
 
     /// A fixed sensor's learned static background (replaces what that sensor contributed before).
@@ -574,7 +602,7 @@ impl MapBuilder {
     }
 
     /// The static points the k-means map clusters, thinned to one per grid cell:
-    /// the moving sensors' cells hit by at least `min_scans` scans that lie on a
+    /// the moving sensors' static cells (see [`MapSettings::min_age_s`]) that lie on a
     /// line of the map (so people and clutter the map rejected are left out),
     /// plus the fixed sensors' background points.
     pub fn static_points(&self) -> Vec<Point2<f64>> {
@@ -584,7 +612,7 @@ impl MapBuilder {
             .grid
             .occupied()
             .filter(|(p, c)| {
-                c.hit_scans >= self.settings.min_scans
+                self.cell_is_static(c)
                     && self.store.lines_near(p, near).iter().any(|id| {
                         *verdict.entry(*id).or_insert_with(|| {
                             self.store.get(*id).is_some_and(|l| self.is_static(l))
