@@ -237,3 +237,157 @@ fn settings_defaults_validate_and_bad_values_are_named() {
     assert_eq!(parsed.min_points, 5);
     assert_eq!(parsed.merge_gap_m, MapSettings::default().merge_gap_m);
 }
+
+mod simulated {
+    use super::*;
+    use crate::sim::{self, Path, Room, Walker};
+
+    fn as_segments(pairs: &[(Point2<f64>, Point2<f64>)]) -> Vec<Segment> {
+        pairs
+            .iter()
+            .map(|(a, b)| Segment {
+                x1: a.x,
+                y1: a.y,
+                x2: b.x,
+                y2: b.y,
+                support: 0.0,
+            })
+            .collect()
+    }
+
+    /// The static background a people pipeline would learn: the per-beam median
+    /// of empty-room sweeps.
+    fn background(room: &Room, s: &crate::sensor::Sensor, rng: &mut Pcg64) -> Vec<f32> {
+        let sweeps: Vec<Vec<f32>> = (0..9)
+            .map(|k| {
+                sim::cast_scan(
+                    room,
+                    &|_| Vec::new(),
+                    &s.model,
+                    &s.room_from_sensor,
+                    k as f64 * 0.025,
+                    rng,
+                )
+            })
+            .collect();
+        (0..s.model.beam_count)
+            .map(|i| {
+                let mut r: Vec<f32> = sweeps
+                    .iter()
+                    .map(|w| w[i])
+                    .filter(|r| r.is_finite())
+                    .collect();
+                r.sort_by(f32::total_cmp);
+                r.get(r.len() / 2).copied().unwrap_or(f32::NAN)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn paper_room_walls_from_the_three_fixed_sensors() {
+        let room = Room::paper_room();
+        let sensors = sim::paper_sensors();
+        let mut rng = Pcg64::seed_from_u64(9);
+        let mut map = MapBuilder::new(MapSettings::default());
+        for (i, s) in sensors.iter().enumerate() {
+            let ranges = background(&room, s, &mut rng);
+            map.set_background(i, &s.model, &s.room_from_sensor, &ranges);
+        }
+        let segments = map.segments();
+        let visible: Vec<_> = sim::visible_surfaces(&room, &sensors, 0.3)
+            .iter()
+            .map(|v| (v.a, v.b))
+            .collect();
+        let truth = as_segments(&room.wall_segments());
+        let (recall, _) = quality::match_segments(&segments, &as_segments(&visible), 0.03);
+        let (_, precision) = quality::match_segments(&segments, &truth, 0.03);
+        eprintln!(
+            "paper room, default map: {} segments, recall {:.2} %, precision {:.2} %",
+            segments.len(),
+            100.0 * recall,
+            100.0 * precision
+        );
+        assert!(recall >= 0.97, "recall {recall}");
+        assert!(precision >= 0.97, "precision {precision}");
+
+        // The paper's k-means map of the same static points.
+        let points = map.static_points();
+        let kmeans = kmeans_map(&points, 30, 1);
+        let (k_recall, _) = quality::match_segments(&kmeans, &as_segments(&visible), 0.1);
+        let (_, k_precision) = quality::match_segments(&kmeans, &truth, 0.1);
+        eprintln!(
+            "paper room, k-means map (k = 30): {} segments, recall {:.2} %, precision {:.2} % at 10 cm",
+            kmeans.len(),
+            100.0 * k_recall,
+            100.0 * k_precision
+        );
+        assert!(kmeans.len() >= 20, "{}", kmeans.len());
+        assert!(
+            k_recall > 0.7 && k_precision > 0.7,
+            "{k_recall} {k_precision}"
+        );
+    }
+
+    #[test]
+    fn paper_room_from_a_robot_with_a_walker_who_leaves() {
+        let room = Room::paper_room();
+        let model = SensorModel::utm30lx();
+        // The robot loops around the free middle; a person walks the rectangle for 12 s.
+        let robot = Path::Rectangle {
+            min: Point2::new(1.0, 0.8),
+            max: Point2::new(4.0, 3.2),
+            speed: 0.6,
+            clockwise: false,
+        };
+        let walker = Walker::new(Path::Rectangle {
+            min: Point2::new(1.6, 1.3),
+            max: Point2::new(3.6, 2.8),
+            speed: 0.8,
+            clockwise: true,
+        })
+        .with_presence(0.0, 12.0);
+        let scans = sim::moving_sensor_scans(
+            &room,
+            std::slice::from_ref(&walker),
+            &model,
+            &robot,
+            100.0,
+            18.0,
+            4,
+        );
+        let mut map = MapBuilder::new(MapSettings::default());
+        for (k, s) in scans.iter().enumerate() {
+            // 10 Hz is plenty for a map.
+            if k % 4 == 0
+                && let Some(room_from_sensor) = s.scan.room_from_sensor
+            {
+                map.add_scan(&model, &room_from_sensor, s.scan.stamp, &s.scan.ranges);
+            }
+        }
+        let segments = map.segments();
+        let truth = as_segments(&room.wall_segments());
+        let (recall, precision) = quality::match_segments(&segments, &truth, 0.03);
+        eprintln!(
+            "paper room from a robot: {} segments, recall {:.2} % (of all surfaces), precision {:.2} %",
+            segments.len(),
+            100.0 * recall,
+            100.0 * precision
+        );
+        // No line where the person walked (their rectangle, ± their body).
+        let path = as_segments(&[
+            (Point2::new(1.6, 1.3), Point2::new(3.6, 1.3)),
+            (Point2::new(3.6, 1.3), Point2::new(3.6, 2.8)),
+            (Point2::new(3.6, 2.8), Point2::new(1.6, 2.8)),
+            (Point2::new(1.6, 2.8), Point2::new(1.6, 1.3)),
+        ]);
+        for s in &segments {
+            let mid = Point2::new(0.5 * (s.x1 + s.x2), 0.5 * (s.y1 + s.y2));
+            assert!(
+                distance_to_walls(&mid, &path) > 0.4 || distance_to_walls(&mid, &truth) < 0.05,
+                "a line left by the walker: {s:?}"
+            );
+        }
+        assert!(precision >= 0.9, "precision {precision}");
+        assert!(recall >= 0.8, "recall {recall}");
+    }
+}
