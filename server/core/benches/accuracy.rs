@@ -8,7 +8,9 @@
 //! every person ≤ 2.0 cm on the paper's five scenarios, ≤ 3.5 cm on the others;
 //! MOTA ≥ 0.98 everywhere; no identity switch on the paper's five.
 //! Exits with status 1 when a bar is missed. `-- <name>` runs one scenario;
-//! `LIDARSPACE_SETTINGS='{...}'` (JSON) overrides settings, for tuning.
+//! `LIDARSPACE_SETTINGS='{...}'` (JSON) overrides settings and `LIDARSPACE_SEED=n`
+//! the simulator seed (default 1), for tuning; `LIDARSPACE_DIAG=1` prints where
+//! errors come from, `LIDARSPACE_NO_ARMS=1` / `LIDARSPACE_NO_SWAY=1` simplify the walkers.
 
 use lidarspace_core::eval::{evaluate, run_scenario};
 use lidarspace_core::pipeline::Settings;
@@ -70,7 +72,11 @@ fn main() {
                 w.arm_swing_m = 0.0;
             }
         }
-        let (frames, truth) = run_scenario(&scenario, 1, &settings);
+        let seed = std::env::var("LIDARSPACE_SEED")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(1);
+        let (frames, truth) = run_scenario(&scenario, seed, &settings);
         let e = evaluate(&frames, &truth, 0.3);
         if std::env::var("LIDARSPACE_DIAG").is_ok() {
             diagnose(&frames, &truth);

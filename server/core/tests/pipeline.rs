@@ -173,8 +173,18 @@ fn check(scenario: Scenario, walking_s: f64, error_bar_cm: f64, no_switches: boo
 }
 
 #[test]
+fn accuracy_one_person_on_a_line() {
+    check(scenarios::line(), 6.0, 3.0, true);
+}
+
+#[test]
 fn accuracy_one_person_on_a_rectangle() {
     check(scenarios::rectangle(), 6.0, 3.0, true);
+}
+
+#[test]
+fn accuracy_one_person_on_a_circle() {
+    check(scenarios::circle(), 6.0, 3.0, true);
 }
 
 #[test]
@@ -185,6 +195,16 @@ fn accuracy_two_people_face_to_face() {
 #[test]
 fn accuracy_three_people_on_rectangles() {
     check(scenarios::three_rectangles(), 6.0, 3.0, true);
+}
+
+#[test]
+fn accuracy_crowd_of_six() {
+    check(scenarios::crowd_of_six(), 6.0, 5.0, false);
+}
+
+#[test]
+fn accuracy_one_person_standing_still() {
+    check(scenarios::standing_still(), 6.0, 5.0, false);
 }
 
 #[test]

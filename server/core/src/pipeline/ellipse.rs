@@ -382,6 +382,7 @@ mod tests {
                     ray_x: rx / len,
                     ray_y: ry / len,
                     sensors: 1 << sensor_index,
+                    track: None,
                 });
             }
         }
@@ -442,6 +443,7 @@ mod tests {
                 ray_x: 0.0,
                 ray_y: 1.0,
                 sensors: 1,
+                track: None,
             });
         }
         let members: Vec<usize> = (0..reps.len()).collect();
@@ -459,6 +461,7 @@ mod tests {
             ray_x: 0.0,
             ray_y: 0.0,
             sensors: 1,
+            track: None,
         }];
         assert!(fit(&reps, &[0], &model(), None).is_none());
         assert!(fit(&reps, &[], &model(), None).is_none());
@@ -470,6 +473,7 @@ mod tests {
             ray_x: 1.0,
             ray_y: 0.0,
             sensors: 1,
+            track: None,
         }];
         let f = fit(&one, &[0], &model(), None).unwrap();
         assert!(f.x > 1.0);

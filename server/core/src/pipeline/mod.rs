@@ -41,16 +41,13 @@ use serde::{Deserialize, Serialize};
 use crate::sensor::{Scan, Sensor, point_in_sensor};
 use background::{Background, BackgroundParams};
 use beam_filter::{BeamFilter, BeamFilterParams};
-use cluster::Representative;
 use cluster::grid::GridClusterer;
 use cluster::segment::{Segment, Segmenter};
+use cluster::{ClusterPoint, Representative};
 use ellipse::TorsoModel;
 use foreground::{BeamDirections, ForegroundPoint};
 use fusion::{Fusion, PendingFrame};
 use tracker::{Detection, TrackStatus, Tracker, TrackerParams};
-
-/// How far beyond the torso outline an arm reaches, metres.
-const ARM_REACH_M: f64 = 0.1;
 
 /// How foreground points become representatives.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -127,6 +124,8 @@ pub struct Settings {
     /// Points of a tracked person farther than this outside the predicted torso outline,
     /// beside the shoulders, are taken for arms and dropped before the fit, metres (0 = keep).
     pub arm_reject_margin_m: f64,
+    /// How far beyond the torso outline an arm (swinging forward or back) reaches, metres.
+    pub arm_reach_m: f64,
     /// Scale of the fit's Cauchy loss, metres: points farther off the outline (arms) lose weight.
     pub fit_robust_m: f64,
     /// Gauss-Newton iterations of the torso fit.
@@ -190,6 +189,7 @@ impl Default for Settings {
             fit_robust_m: 0.03,
             fit_iterations: 8,
             arm_reject_margin_m: 0.01,
+            arm_reach_m: 0.16,
             fusion_lag_s: 0.25,
             frame_interval_s: 0.025,
             track_gate_m: 0.5,
@@ -629,8 +629,8 @@ struct TrackSnapshot {
 /// Reusable buffers of the per-frame stages.
 #[derive(Default)]
 struct FrameScratch {
-    /// Motion-compensated points (x, y, ray x, ray y, sensor).
-    points: Vec<(f64, f64, f64, f64, usize)>,
+    /// Motion-compensated, claimed points.
+    points: Vec<ClusterPoint>,
     /// Representatives of the frame.
     reps: Vec<Representative>,
     /// Segment members.
@@ -868,48 +868,55 @@ impl RoomPipeline {
             )
         }));
         let arm_margin = settings.arm_reject_margin_m;
+        let arm_reach = settings.arm_reach_m;
+        let tracks = self.tracker.tracks();
+        // (|u| / half-width along the shoulders, distance outside the outline) to track j.
+        let outline = |j: usize, x: f64, y: f64| {
+            let (c, s, a, b, _) = scratch.shapes[j];
+            let (dx, dy) = (x - tracks[j].state[0], y - tracks[j].state[1]);
+            let (u, v) = (c * dx + s * dy, -s * dx + c * dy);
+            let rho = (u * u + v * v).sqrt();
+            let q = (u * u / (a * a) + v * v / (b * b)).sqrt();
+            let outside = if q > 0.0 { rho * (1.0 - 1.0 / q) } else { 0.0 };
+            (u.abs() / a, outside)
+        };
         scratch.points.clear();
         for p in &pending.points {
+            // Claimed by the track whose predicted outline is nearest (centre within the radius).
             let mut best: Option<(usize, f64)> = None;
             for (k, c) in scratch.predicted.iter().enumerate() {
                 let d2 = (p.x - c.0).powi(2) + (p.y - c.1).powi(2);
-                if d2 < claim2 && best.is_none_or(|b| d2 < b.1) {
-                    best = Some((k, d2));
+                if d2 < claim2 {
+                    let outside = outline(k, p.x, p.y).1;
+                    if best.is_none_or(|b| outside < b.1) {
+                        best = Some((k, outside));
+                    }
                 }
             }
-            let (mut x, mut y) = (p.x, p.y);
+            let mut point = ClusterPoint::new(p.x, p.y, p.ray_x, p.ray_y, p.sensor);
             if let Some((k, _)) = best {
-                let t = &self.tracker.tracks()[k];
+                let t = &tracks[k];
                 let dt = (stamp - p.t).clamp(-0.2, 0.2);
-                x += t.state[2] * dt;
-                y += t.state[3] * dt;
+                point.x += t.state[2] * dt;
+                point.y += t.state[3] * dt;
+                point.track = Some(k);
                 if arm_margin > 0.0 {
-                    let tracks = self.tracker.tracks();
-                    // (|u| along the shoulders, distance outside the outline) to track j.
-                    let outside_of = |j: usize| {
-                        let (c, s, a, b, _) = scratch.shapes[j];
-                        let (dx, dy) = (x - tracks[j].state[0], y - tracks[j].state[1]);
-                        let (u, v) = (c * dx + s * dy, -s * dx + c * dy);
-                        let rho = (u * u + v * v).sqrt();
-                        let q = (u * u / (a * a) + v * v / (b * b)).sqrt();
-                        let outside = if q > 0.0 { rho * (1.0 - 1.0 / q) } else { 0.0 };
-                        (u.abs() / a, outside)
-                    };
-                    let (along, outside) = outside_of(k);
-                    // An arm hangs beside the shoulder, at most ~0.1 m out.
+                    let (along, outside) = outline(k, point.x, point.y);
+                    // An arm hangs beside the shoulder, at most ~0.1 m out ...
                     let arm = scratch.shapes[k].4
                         && along > 0.6
                         && outside > arm_margin
-                        && outside < arm_margin + ARM_REACH_M;
+                        && outside < arm_margin + arm_reach;
                     // ... unless the point is on another person's torso.
-                    let on_other =
-                        arm && (0..tracks.len()).any(|j| j != k && outside_of(j).1 < arm_margin);
+                    let on_other = arm
+                        && (0..tracks.len())
+                            .any(|j| j != k && outline(j, point.x, point.y).1 < arm_margin);
                     if arm && !on_other {
                         continue;
                     }
                 }
             }
-            scratch.points.push((x, y, p.ray_x, p.ray_y, p.sensor));
+            scratch.points.push(point);
         }
         match settings.cluster_method {
             ClusterMethod::Grid => {

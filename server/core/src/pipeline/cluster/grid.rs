@@ -3,45 +3,41 @@
 //! representative at their mean. The number of representatives of a person
 //! then depends on their size, not on their distance to the sensors.
 
-use super::{Accumulator, Representative};
+use super::{Accumulator, ClusterPoint, Representative};
 
 /// Reusable buffers of the grid clustering (no allocation once warmed up).
 #[derive(Clone, Debug, Default)]
 pub struct GridClusterer {
-    /// (cell x, cell y, point index) per point, sorted.
-    keys: Vec<(i64, i64, u32)>,
+    /// (claiming track, cell x, cell y, point index) per point, sorted.
+    keys: Vec<(u64, i64, i64, u32)>,
 }
 
 impl GridClusterer {
-    /// Clusters `points` (x, y, ray x, ray y, sensor) into `out`, ordered by cell.
-    pub fn cluster(
-        &mut self,
-        points: &[(f64, f64, f64, f64, usize)],
-        cell_m: f64,
-        out: &mut Vec<Representative>,
-    ) {
+    /// Clusters `points` into `out`, ordered by claiming track and cell; points
+    /// claimed by different tracks never share a representative.
+    pub fn cluster(&mut self, points: &[ClusterPoint], cell_m: f64, out: &mut Vec<Representative>) {
         out.clear();
         self.keys.clear();
         if !(cell_m.is_finite() && cell_m > 0.0) {
             return;
         }
         for (k, p) in points.iter().enumerate() {
-            let (cx, cy) = ((p.0 / cell_m).floor(), (p.1 / cell_m).floor());
+            let (cx, cy) = ((p.x / cell_m).floor(), (p.y / cell_m).floor());
             if cx.is_finite() && cy.is_finite() && cx.abs() < 1e12 && cy.abs() < 1e12 {
-                self.keys.push((cx as i64, cy as i64, k as u32));
+                let track = p.track.map_or(u64::MAX, |t| t as u64);
+                self.keys.push((track, cx as i64, cy as i64, k as u32));
             }
         }
         self.keys.sort_unstable();
         let mut acc = Accumulator::default();
-        let mut current: Option<(i64, i64)> = None;
-        for &(cx, cy, k) in &self.keys {
-            if current != Some((cx, cy)) {
+        let mut current: Option<(u64, i64, i64)> = None;
+        for &(track, cx, cy, k) in &self.keys {
+            if current != Some((track, cx, cy)) {
                 out.extend(acc.representative());
                 acc = Accumulator::default();
-                current = Some((cx, cy));
+                current = Some((track, cx, cy));
             }
-            let p = points[k as usize];
-            acc.add(p.0, p.1, p.2, p.3, p.4);
+            acc.add(&points[k as usize]);
         }
         out.extend(acc.representative());
     }
@@ -54,10 +50,10 @@ mod tests {
     #[test]
     fn one_representative_per_cell_across_sensors() {
         let points = [
-            (0.01, 0.01, 1.0, 0.0, 0),
-            (0.03, 0.05, 1.0, 0.0, 1),
-            (0.15, 0.05, 0.0, 1.0, 0),
-            (-0.05, 0.05, 0.0, 1.0, 2),
+            ClusterPoint::new(0.01, 0.01, 1.0, 0.0, 0),
+            ClusterPoint::new(0.03, 0.05, 1.0, 0.0, 1),
+            ClusterPoint::new(0.15, 0.05, 0.0, 1.0, 0),
+            ClusterPoint::new(-0.05, 0.05, 0.0, 1.0, 2),
         ];
         let mut clusterer = GridClusterer::default();
         let mut out = Vec::new();
@@ -71,12 +67,31 @@ mod tests {
 
     #[test]
     fn ignores_non_finite_points_and_bad_cells() {
-        let points = [(f64::NAN, 0.0, 1.0, 0.0, 0), (1e300, 0.0, 1.0, 0.0, 0)];
+        let points = [
+            ClusterPoint::new(f64::NAN, 0.0, 1.0, 0.0, 0),
+            ClusterPoint::new(1e300, 0.0, 1.0, 0.0, 0),
+        ];
         let mut clusterer = GridClusterer::default();
         let mut out = Vec::new();
         clusterer.cluster(&points, 0.1, &mut out);
         assert!(out.is_empty());
-        clusterer.cluster(&[(0.0, 0.0, 1.0, 0.0, 0)], f64::NAN, &mut out);
+        clusterer.cluster(
+            &[ClusterPoint::new(0.0, 0.0, 1.0, 0.0, 0)],
+            f64::NAN,
+            &mut out,
+        );
         assert!(out.is_empty());
+    }
+
+    #[test]
+    fn points_of_different_tracks_never_share_a_cell() {
+        let mut a = ClusterPoint::new(0.01, 0.01, 1.0, 0.0, 0);
+        let mut b = ClusterPoint::new(0.02, 0.02, 1.0, 0.0, 0);
+        a.track = Some(0);
+        b.track = Some(1);
+        let mut out = Vec::new();
+        GridClusterer::default().cluster(&[a, b], 0.1, &mut out);
+        assert_eq!(out.len(), 2);
+        assert_eq!((out[0].track, out[1].track), (Some(0), Some(1)));
     }
 }

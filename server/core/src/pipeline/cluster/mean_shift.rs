@@ -5,14 +5,15 @@
 //! is the mode; its weight the number of votes. Quadratic in the number of
 //! points, so it is an option; the grid is the default.
 
-use super::{Accumulator, Representative};
+use super::{Accumulator, ClusterPoint, Representative};
 
 /// Most shifts from one seed before giving up on convergence.
 const MAX_SHIFTS: usize = 100;
 
-/// Mean shift clustering of `points` (x, y, ray x, ray y, sensor) into `out`.
+/// Mean shift clustering of `points` into `out` (a mode takes the track claim
+/// of the first point that votes for it).
 pub fn cluster(
-    points: &[(f64, f64, f64, f64, usize)],
+    points: &[ClusterPoint],
     bandwidth_m: f64,
     epsilon_m: f64,
     out: &mut Vec<Representative>,
@@ -25,17 +26,17 @@ pub fn cluster(
     // Mode and votes of each cluster.
     let mut modes: Vec<(f64, f64, Accumulator)> = Vec::new();
     for p in points {
-        if !(p.0.is_finite() && p.1.is_finite()) {
+        if !(p.x.is_finite() && p.y.is_finite()) {
             continue;
         }
-        let (mut x, mut y) = (p.0, p.1);
+        let (mut x, mut y) = (p.x, p.y);
         for _ in 0..MAX_SHIFTS {
             let (mut sx, mut sy, mut n) = (0.0, 0.0, 0.0);
             for q in points {
-                let (dx, dy) = (q.0 - x, q.1 - y);
+                let (dx, dy) = (q.x - x, q.y - y);
                 if dx * dx + dy * dy <= h2 {
-                    sx += q.0;
-                    sy += q.1;
+                    sx += q.x;
+                    sy += q.y;
                     n += 1.0;
                 }
             }
@@ -54,10 +55,10 @@ pub fn cluster(
             .iter_mut()
             .find(|(cx, cy, _)| (cx - x).powi(2) + (cy - y).powi(2) < 0.25 * h2);
         match similar {
-            Some((_, _, votes)) => votes.add(p.0, p.1, p.2, p.3, p.4),
+            Some((_, _, votes)) => votes.add(p),
             None => {
                 let mut votes = Accumulator::default();
-                votes.add(p.0, p.1, p.2, p.3, p.4);
+                votes.add(p);
                 modes.push((x, y, votes));
             }
         }
@@ -80,8 +81,8 @@ mod tests {
         let mut points = Vec::new();
         for k in 0..10 {
             let d = k as f64 * 0.005;
-            points.push((d, 0.0, 1.0, 0.0, 0));
-            points.push((1.0 + d, 1.0, 0.0, 1.0, 1));
+            points.push(ClusterPoint::new(d, 0.0, 1.0, 0.0, 0));
+            points.push(ClusterPoint::new(1.0 + d, 1.0, 0.0, 1.0, 1));
         }
         let mut out = Vec::new();
         cluster(&points, 0.1, 1e-4, &mut out);
@@ -94,7 +95,7 @@ mod tests {
     #[test]
     fn smaller_bandwidth_gives_more_clusters() {
         let points: Vec<_> = (0..40)
-            .map(|k| (k as f64 * 0.01, 0.0, 1.0, 0.0, 0))
+            .map(|k| ClusterPoint::new(k as f64 * 0.01, 0.0, 1.0, 0.0, 0))
             .collect();
         let (mut wide, mut narrow) = (Vec::new(), Vec::new());
         cluster(&points, 0.2, 1e-4, &mut wide);

@@ -1,7 +1,8 @@
 //! Segmentation of representatives into person candidates.
 //!
 //! Tracked people claim the representatives nearest to their predicted centre
-//! (within the claim radius), so two people walking side by side or passing
+//! (within the claim radius; a representative already claimed, see
+//! [`super::ClusterPoint::track`], keeps its claim), so two people walking side by side or passing
 //! face to face, whose outlines nearly touch, stay two candidates. What no
 //! track claims is grouped by single linkage (gap below `gap_m`); a group that
 //! touches a claimed one joins it (an arm reaching out), the rest are new
@@ -68,6 +69,10 @@ impl Segmenter {
         self.label.clear();
         let claim2 = claim_radius_m * claim_radius_m;
         for r in reps {
+            if let Some(k) = r.track.filter(|&k| k < tracks.len()) {
+                self.label.push(k);
+                continue;
+            }
             let mut best = (unclaimed, claim2);
             for (k, t) in tracks.iter().enumerate() {
                 let d2 = (r.x - t.0).powi(2) + (r.y - t.1).powi(2);
@@ -274,6 +279,7 @@ mod tests {
             ray_x: 1.0,
             ray_y: 0.0,
             sensors: 1,
+            track: None,
         }
     }
 
