@@ -152,7 +152,9 @@ fn background_is_available_once_learned() {
     assert!(pipeline.background(9).is_none());
 }
 
-/// Looser bars than the accuracy bench, on shortened scenarios.
+/// Looser bars than the accuracy bench, on shortened scenarios (6 s of walking,
+/// so torso sizes are still being learned): ≤ 1.5 cm on the paper's five,
+/// ≤ 5 cm on the others, MOTA ≥ 0.95, no identity switch on the paper's five.
 fn check(scenario: Scenario, walking_s: f64, error_bar_cm: f64, no_switches: bool) {
     let scenario = shortened(scenario, walking_s);
     let (frames, truth) = run_scenario(&scenario, 5, &Settings::default());
@@ -174,27 +176,27 @@ fn check(scenario: Scenario, walking_s: f64, error_bar_cm: f64, no_switches: boo
 
 #[test]
 fn accuracy_one_person_on_a_line() {
-    check(scenarios::line(), 6.0, 3.0, true);
+    check(scenarios::line(), 6.0, 1.5, true);
 }
 
 #[test]
 fn accuracy_one_person_on_a_rectangle() {
-    check(scenarios::rectangle(), 6.0, 3.0, true);
+    check(scenarios::rectangle(), 6.0, 1.5, true);
 }
 
 #[test]
 fn accuracy_one_person_on_a_circle() {
-    check(scenarios::circle(), 6.0, 3.0, true);
+    check(scenarios::circle(), 6.0, 1.5, true);
 }
 
 #[test]
 fn accuracy_two_people_face_to_face() {
-    check(scenarios::face_to_face(), 6.0, 3.0, true);
+    check(scenarios::face_to_face(), 6.0, 1.5, true);
 }
 
 #[test]
 fn accuracy_three_people_on_rectangles() {
-    check(scenarios::three_rectangles(), 6.0, 3.0, true);
+    check(scenarios::three_rectangles(), 6.0, 1.5, true);
 }
 
 #[test]

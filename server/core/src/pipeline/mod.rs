@@ -339,6 +339,14 @@ impl Settings {
         );
         check_f64(
             &mut errors,
+            "foreground_neighbour_m",
+            self.foreground_neighbour_m,
+            0.001,
+            10.0,
+        );
+        check_f64(&mut errors, "arm_reach_m", self.arm_reach_m, 0.0, 1.0);
+        check_f64(
+            &mut errors,
             "arm_reject_margin_m",
             self.arm_reject_margin_m,
             0.0,
@@ -988,5 +996,61 @@ fn sanitize(settings: Settings) -> Settings {
         settings
     } else {
         Settings::default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_every_bad_field_is_reported() {
+        assert_eq!(Settings::default().validate(), Ok(()));
+        let bad = Settings {
+            fusion_lag_s: f64::NAN,
+            grid_cell_m: -1.0,
+            track_confirm_hits: 0,
+            torso_half_width_min_m: 0.3,
+            torso_half_width_max_m: 0.2,
+            ..Settings::default()
+        };
+        let errors = bad.validate().unwrap_err();
+        let fields: Vec<&str> = errors.iter().map(|e| e.field).collect();
+        for f in [
+            "fusion_lag_s",
+            "grid_cell_m",
+            "track_confirm_hits",
+            "torso_half_width_min_m",
+            "torso_half_width_m",
+        ] {
+            assert!(fields.contains(&f), "{f} missing from {fields:?}");
+        }
+        // An invalid configuration falls back to the defaults.
+        let pipeline = RoomPipeline::new(Vec::new(), bad);
+        assert_eq!(pipeline.settings(), &Settings::default());
+    }
+
+    #[test]
+    fn settings_serde_defaults_unknown_fields_and_cluster_method() {
+        let s: Settings = serde_json::from_str(r#"{"cluster_method": "mean_shift"}"#).unwrap();
+        assert_eq!(s.cluster_method, ClusterMethod::MeanShift);
+        assert_eq!(s.fusion_lag_s, Settings::default().fusion_lag_s);
+        assert!(serde_json::from_str::<Settings>(r#"{"no_such_field": 1}"#).is_err());
+        let json = serde_json::to_value(Settings::default()).unwrap();
+        assert_eq!(json["cluster_method"], "grid");
+    }
+
+    #[test]
+    fn mean_shift_clustering_also_tracks_a_person() {
+        let mut scenario = crate::sim::scenarios::line();
+        scenario.duration_s = scenario.empty_lead_s + 3.0;
+        let settings = Settings {
+            cluster_method: ClusterMethod::MeanShift,
+            ..Settings::default()
+        };
+        let (frames, truth) = crate::eval::run_scenario(&scenario, 2, &settings);
+        let e = crate::eval::evaluate(&frames, &truth, 0.3);
+        assert!(e.mota > 0.9, "{e:?}");
+        assert!(e.mean_error_cm[0].is_some_and(|m| m < 5.0), "{e:?}");
     }
 }
