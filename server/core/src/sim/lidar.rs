@@ -163,6 +163,19 @@ impl SensorCaster {
         &self.static_hits
     }
 
+    /// Room-frame points where each beam meets the empty room (None = no hit
+    /// within `range_max`).
+    pub fn static_points(&self) -> Vec<Option<Point2<f64>>> {
+        self.dirs
+            .iter()
+            .zip(&self.static_hits)
+            .map(|(d, h)| match h {
+                Some(h) if h.range <= self.model.range_max => Some(self.origin + d * h.range),
+                _ => None,
+            })
+            .collect()
+    }
+
     /// Exact first hits of a sweep starting at `stamp`, with `dynamic(t)` giving
     /// the extra obstacles at time `t` (called once per beam at that beam's time).
     pub fn true_hits_with(
@@ -190,8 +203,8 @@ impl SensorCaster {
     }
 
     /// Exact first hits of a sweep starting at `stamp` with `walkers` in the room.
-    /// Walker time is `stamp - entered_stamp`; a walker is absent from beams
-    /// measured before it entered (walker time < 0).
+    /// A walker's time is `beam time - entered_stamp - appears_after_s`; it is
+    /// absent from beams measured while it is not present ([`Walker::is_present`]).
     pub fn true_hits_walkers(
         &self,
         stamp: f64,
@@ -209,17 +222,14 @@ impl SensorCaster {
             0.0
         };
         let sweep_s = (n as f64 * dt).abs();
-        let t0 = stamp - entered_stamp;
-        if !t0.is_finite() {
-            return hits;
-        }
         for w in walkers {
-            if t0 + sweep_s < 0.0 {
+            let t0 = stamp - entered_stamp - w.appears_after_s;
+            if !t0.is_finite() || t0 + sweep_s < 0.0 || t0 - sweep_s >= w.stays_for_s {
                 continue;
             }
             // Everything the walker's body covers during the sweep lies within this circle.
             let centre = w.centre_at(t0.max(0.0));
-            let radius = w.body_radius() + 1.5 * w.path.speed() * sweep_s + 0.02;
+            let radius = w.body_radius() + w.max_centre_speed() * sweep_s + 0.01;
             let Some((first, last)) = self.beams_seeing_circle(&centre, radius) else {
                 continue;
             };
@@ -229,7 +239,7 @@ impl SensorCaster {
                 .enumerate()
             {
                 let t = t0 + (first + i) as f64 * dt;
-                if t < 0.0 {
+                if !w.is_present(t) {
                     continue;
                 }
                 *hit = w

@@ -19,7 +19,9 @@ const HEADING_HALF_WINDOW_S: f64 = 0.2;
 pub enum Path {
     /// Back and forth between `a` and `b` (starting at `a`).
     Line {
+        /// Start, room frame, metres.
         a: Point2<f64>,
+        /// Far end, room frame, metres.
         b: Point2<f64>,
         /// Walking speed, metres per second.
         speed: f64,
@@ -27,6 +29,7 @@ pub enum Path {
     /// Through the points in order; `closed` loops back to the first point,
     /// otherwise the walker turns around at the ends (back and forth).
     Polyline {
+        /// Vertices in walking order, room frame, metres.
         points: Vec<Point2<f64>>,
         /// Loop (true) or back and forth (false).
         closed: bool,
@@ -47,6 +50,7 @@ pub enum Path {
     },
     /// A loop around a circle, starting at `centre + radius * (cos start_angle, sin start_angle)`.
     Circle {
+        /// Centre, room frame, metres.
         centre: Point2<f64>,
         /// Radius, metres.
         radius: f64,
@@ -57,8 +61,13 @@ pub enum Path {
         /// Direction of travel.
         clockwise: bool,
     },
-    /// Standing still at a point, facing `heading` (radians).
-    Stand { at: Point2<f64>, heading: f64 },
+    /// Standing still.
+    Stand {
+        /// Where, room frame, metres.
+        at: Point2<f64>,
+        /// Facing direction, radians.
+        heading: f64,
+    },
 }
 
 impl Path {
@@ -83,8 +92,28 @@ impl Path {
     pub fn position_at(&self, t: f64) -> Point2<f64> {
         let d = self.distance_at(t);
         match self {
-            Path::Line { a, b, .. } => along_polyline(&[*a, *b], false, d),
-            Path::Polyline { points, closed, .. } => along_polyline(points, *closed, d),
+            Path::Line { .. } | Path::Polyline { .. } | Path::Rectangle { .. } => self.locate(d).at,
+            Path::Circle {
+                centre,
+                radius,
+                start_angle,
+                clockwise,
+                ..
+            } => {
+                let swept = if *radius > 0.0 { d / radius } else { 0.0 };
+                let angle = start_angle + if *clockwise { -swept } else { swept };
+                centre + Vector2::new(angle.cos(), angle.sin()) * *radius
+            }
+            Path::Stand { at, .. } => *at,
+        }
+    }
+
+    /// Where a polyline-like path (line, polyline, rectangle) is after walking `d` metres.
+    fn locate(&self, d: f64) -> Located {
+        let window = HEADING_HALF_WINDOW_S * self.speed();
+        match self {
+            Path::Line { a, b, .. } => along_polyline(&[*a, *b], false, d, window),
+            Path::Polyline { points, closed, .. } => along_polyline(points, *closed, d, window),
             Path::Rectangle {
                 min,
                 max,
@@ -106,8 +135,31 @@ impl Path {
                         Point2::new(min.x, max.y),
                     ]
                 };
-                along_polyline(&corners, true, d)
+                along_polyline(&corners, true, d, window)
             }
+            Path::Circle { .. } | Path::Stand { .. } => Located {
+                at: self.position_at(0.0),
+                dir: None,
+                near_corner: false,
+            },
+        }
+    }
+
+    /// Direction the walker faces at walker time `t`, radians: the direction of
+    /// travel (see [`Self::pose_at`]).
+    pub fn heading_at(&self, t: f64) -> f64 {
+        let (_, forward) = self.pose_at(t);
+        forward.y.atan2(forward.x)
+    }
+
+    /// Position and unit facing direction at walker time `t`. The direction is
+    /// the direction of travel: exact on lines and circles, and on polylines and
+    /// rectangles smoothed over ±0.2 s so corners are turned rather than snapped.
+    /// At the ends of a back-and-forth path the walker turns on the spot.
+    pub fn pose_at(&self, t: f64) -> (Point2<f64>, Vector2<f64>) {
+        let fallback = Vector2::new(1.0, 0.0);
+        match self {
+            Path::Stand { at, heading } => (*at, Vector2::new(heading.cos(), heading.sin())),
             Path::Circle {
                 centre,
                 radius,
@@ -115,31 +167,36 @@ impl Path {
                 clockwise,
                 ..
             } => {
+                let d = self.distance_at(t);
                 let swept = if *radius > 0.0 { d / radius } else { 0.0 };
                 let angle = start_angle + if *clockwise { -swept } else { swept };
-                centre + Vector2::new(angle.cos(), angle.sin()) * *radius
+                let (s, c) = angle.sin_cos();
+                let tangent = if *clockwise {
+                    Vector2::new(s, -c)
+                } else {
+                    Vector2::new(-s, c)
+                };
+                (centre + Vector2::new(c, s) * *radius, tangent)
             }
-            Path::Stand { at, .. } => *at,
-        }
-    }
-
-    /// Direction the walker faces at walker time `t`, radians: the direction of
-    /// travel, smoothed over ±0.2 s so corners are turned rather than snapped.
-    pub fn heading_at(&self, t: f64) -> f64 {
-        if let Path::Stand { heading, .. } = self {
-            return *heading;
-        }
-        let h = HEADING_HALF_WINDOW_S;
-        let v = self.position_at(t + h) - self.position_at(t - h);
-        if v.norm_squared() > 1.0e-12 {
-            return v.y.atan2(v.x);
-        }
-        // Exactly at a turning point the window is symmetric: look ahead only.
-        let v = self.position_at(t + h) - self.position_at(t);
-        if v.norm_squared() > 1.0e-12 {
-            v.y.atan2(v.x)
-        } else {
-            0.0
+            Path::Line { .. } | Path::Polyline { .. } | Path::Rectangle { .. } => {
+                let located = self.locate(self.distance_at(t));
+                let at = located.at;
+                if let (false, Some(dir)) = (located.near_corner, located.dir) {
+                    return (at, dir);
+                }
+                // Within the smoothing window of a corner: the direction of the
+                // displacement over the window (equal to the edge direction at
+                // the window's edges, so the heading is continuous).
+                let h = HEADING_HALF_WINDOW_S;
+                let ahead = self.position_at(t + h);
+                let mut v = ahead - self.position_at(t - h);
+                if v.norm_squared() <= 1.0e-12 {
+                    // Exactly at a turning point the window is symmetric: look ahead only.
+                    v = ahead - at;
+                }
+                let n = v.norm();
+                (at, if n > 1.0e-6 { v / n } else { fallback })
+            }
         }
     }
 
@@ -165,27 +222,57 @@ fn polyline_length(points: &[Point2<f64>], closed: bool) -> f64 {
     l
 }
 
-/// The point `distance` metres along a polyline, looping or bouncing at the ends.
-fn along_polyline(points: &[Point2<f64>], closed: bool, distance: f64) -> Point2<f64> {
+/// `x` modulo `period` into [0, period) (cheaper than `rem_euclid`'s fmod; a
+/// finite `x` and positive `period` expected).
+fn wrap(x: f64, period: f64) -> f64 {
+    let r = x - (x / period).floor() * period;
+    if r >= period || r < 0.0 { 0.0 } else { r }
+}
+
+/// A place on a polyline-like path.
+struct Located {
+    /// The point on the path.
+    at: Point2<f64>,
+    /// Unit direction of travel along the current edge (None on a degenerate path).
+    dir: Option<Vector2<f64>>,
+    /// Whether the point is within the heading-smoothing window of a corner.
+    near_corner: bool,
+}
+
+/// The point `distance` metres along a polyline, looping or bouncing at the
+/// ends; `window_m` is how near a corner counts as near.
+fn along_polyline(points: &[Point2<f64>], closed: bool, distance: f64, window_m: f64) -> Located {
     let Some(first) = points.first() else {
-        return Point2::origin();
+        return Located {
+            at: Point2::origin(),
+            dir: None,
+            near_corner: false,
+        };
     };
     let total = polyline_length(points, closed);
     if !(total > 0.0 && total.is_finite() && distance.is_finite()) {
-        return *first;
+        return Located {
+            at: *first,
+            dir: None,
+            near_corner: false,
+        };
     }
-    let mut s = if closed {
-        distance.rem_euclid(total)
+    let (mut s, backwards) = if closed {
+        (wrap(distance, total), false)
     } else {
         // Back and forth: period 2 * total, the second half mirrored.
-        let s = distance.rem_euclid(2.0 * total);
-        if s > total { 2.0 * total - s } else { s }
+        let s = wrap(distance, 2.0 * total);
+        if s > total {
+            (2.0 * total - s, true)
+        } else {
+            (s, false)
+        }
     };
     let n = points.len();
     let edges = if closed { n } else { n - 1 };
     for i in 0..edges {
         let a = points[i];
-        let b = points[(i + 1) % n];
+        let b = points[if i + 1 == n { 0 } else { i + 1 }];
         let l = (b - a).norm();
         if s <= l || i + 1 == edges {
             let f = if l > 0.0 {
@@ -193,11 +280,24 @@ fn along_polyline(points: &[Point2<f64>], closed: bool, distance: f64) -> Point2
             } else {
                 0.0
             };
-            return a + (b - a) * f;
+            let dir = (l > 0.0).then(|| if backwards { (a - b) / l } else { (b - a) / l });
+            // Every vertex of a loop is a corner; a back-and-forth path turns on
+            // the spot at its ends, so only its inner vertices are corners.
+            let near_start = s < window_m && (closed || i > 0);
+            let near_end = l - s < window_m && (closed || i + 1 < edges);
+            return Located {
+                at: a + (b - a) * f,
+                dir,
+                near_corner: near_start || near_end,
+            };
         }
         s -= l;
     }
-    *first
+    Located {
+        at: *first,
+        dir: None,
+        near_corner: false,
+    }
 }
 
 /// One simulated person: a torso ellipse facing the walking direction, two
@@ -222,6 +322,11 @@ pub struct Walker {
     /// Length of one gait cycle (two steps), metres; arms swing once and the torso
     /// sways once per cycle.
     pub gait_cycle_m: f64,
+    /// Seconds after the scenario's people enter ([`super::Scenario::entered_stamp`])
+    /// that this walker appears, at its path's start (its walker time 0).
+    pub appears_after_s: f64,
+    /// Walker time at which this walker leaves (vanishes from the room); infinite = stays.
+    pub stays_for_s: f64,
 }
 
 /// A walker's body at one instant.
@@ -229,10 +334,17 @@ pub struct Walker {
 pub struct Body {
     /// Torso centre (the ground truth position), room frame, metres.
     pub centre: Point2<f64>,
-    /// Facing direction, radians.
-    pub heading: f64,
+    /// Facing direction (unit vector, room frame).
+    pub forward: Vector2<f64>,
     /// Left and right arm centres, room frame, metres.
     pub arms: [Point2<f64>; 2],
+}
+
+impl Body {
+    /// Facing direction, radians.
+    pub fn heading(&self) -> f64 {
+        self.forward.y.atan2(self.forward.x)
+    }
 }
 
 impl Walker {
@@ -247,7 +359,21 @@ impl Walker {
             arm_swing_m: 0.12,
             sway_m: 0.02,
             gait_cycle_m: 1.4,
+            appears_after_s: 0.0,
+            stays_for_s: f64::INFINITY,
         }
+    }
+
+    /// Appears `after_s` seconds after the scenario's people enter and stays `for_s` seconds.
+    pub fn with_presence(mut self, after_s: f64, for_s: f64) -> Walker {
+        self.appears_after_s = after_s;
+        self.stays_for_s = for_s;
+        self
+    }
+
+    /// Whether the walker is in the room at walker time `t`.
+    pub fn is_present(&self, t: f64) -> bool {
+        t >= 0.0 && t < self.stays_for_s
     }
 
     /// Sets the torso size (full width across × full depth along), metres.
@@ -272,9 +398,7 @@ impl Walker {
     /// The whole body at walker time `t`.
     pub fn body_at(&self, t: f64) -> Body {
         let tp = t + self.path_offset_s;
-        let on_path = self.path.position_at(tp);
-        let heading = self.path.heading_at(tp);
-        let forward = Vector2::new(heading.cos(), heading.sin());
+        let (on_path, forward) = self.path.pose_at(tp);
         let left = Vector2::new(-forward.y, forward.x);
         let phase = if self.gait_cycle_m > 0.0 {
             TAU * self.path.distance_at(tp) / self.gait_cycle_m
@@ -296,7 +420,7 @@ impl Walker {
         ];
         Body {
             centre,
-            heading,
+            forward,
             arms,
         }
     }
@@ -308,6 +432,18 @@ impl Walker {
         arm.max(0.5 * self.torso_depth_m)
     }
 
+    /// Upper bound of the torso centre's speed (walking plus sway), metres per second.
+    pub fn max_centre_speed(&self) -> f64 {
+        let v = self.path.speed();
+        let sway_rate = if self.gait_cycle_m > 0.0 {
+            TAU * self.sway_m.abs() / self.gait_cycle_m
+        } else {
+            0.0
+        };
+        // The standing sway: 5 mm at a quarter of a turn per second.
+        v * (1.0 + sway_rate) + 0.005 * PI * 0.5
+    }
+
     /// The body at walker time `t` as obstacles (torso ellipse, then the two arms).
     pub fn obstacles_at(&self, t: f64) -> Vec<Obstacle> {
         let b = self.body_at(t);
@@ -316,7 +452,7 @@ impl Walker {
                 centre: b.centre,
                 radius_along: 0.5 * self.torso_depth_m,
                 radius_across: 0.5 * self.torso_width_m,
-                heading: b.heading,
+                heading: b.heading(),
             },
             Obstacle::Circle {
                 centre: b.arms[0],
@@ -333,11 +469,11 @@ impl Walker {
     pub(crate) fn shapes_at(&self, t: f64) -> [Shape; 3] {
         let b = self.body_at(t);
         [
-            Shape::ellipse(
+            Shape::ellipse_facing(
                 b.centre,
                 0.5 * self.torso_depth_m,
                 0.5 * self.torso_width_m,
-                b.heading,
+                b.forward,
             ),
             Shape::Circle {
                 centre: b.arms[0],
@@ -408,6 +544,19 @@ mod tests {
         ));
         assert!(close(circle.position_at(TAU), Point2::new(4.0, 2.0), 1e-12));
         assert!((circle.heading_at(0.0) - PI / 2.0).abs() < 1e-9);
+        let clockwise = Path::Circle {
+            centre: Point2::new(3.0, 2.0),
+            radius: 1.0,
+            speed: 1.0,
+            start_angle: 0.0,
+            clockwise: true,
+        };
+        assert!(close(
+            clockwise.position_at(PI / 2.0),
+            Point2::new(3.0, 1.0),
+            1e-12
+        ));
+        assert!((clockwise.heading_at(0.0) + PI / 2.0).abs() < 1e-9);
     }
 
     #[test]
@@ -457,6 +606,78 @@ mod tests {
     }
 
     #[test]
+    fn heading_turns_corners_smoothly() {
+        let paths = [
+            Path::Rectangle {
+                min: Point2::new(1.0, 1.0),
+                max: Point2::new(3.0, 2.0),
+                speed: 1.0,
+                clockwise: true,
+            },
+            Path::Polyline {
+                points: vec![
+                    Point2::new(1.0, 1.0),
+                    Point2::new(3.0, 1.0),
+                    Point2::new(3.0, 3.0),
+                ],
+                closed: false,
+                speed: 1.2,
+            },
+        ];
+        for path in paths {
+            let dt = 0.01;
+            let mut turned = 0.0;
+            for k in 0..2000 {
+                let t = k as f64 * dt;
+                let dh = (path.heading_at(t + dt) - path.heading_at(t) + PI).rem_euclid(TAU) - PI;
+                // A back-and-forth path turns around on the spot at its ends.
+                if dh.abs() > PI - 1e-6 {
+                    continue;
+                }
+                // 90° over the 0.4 s window is at most ~4 rad/s.
+                assert!(dh.abs() < 0.06, "{path:?} jumps {dh} at {t}");
+                turned += dh.abs();
+            }
+            assert!(turned > 1.0, "{path:?} turns");
+            // Away from corners the heading is the edge direction.
+            let (_, dir) = path.pose_at(0.5);
+            assert!(
+                (dir - Vector2::new(1.0, 0.0)).norm() < 1e-9
+                    || (dir - Vector2::new(0.0, 1.0)).norm() < 1e-9
+            );
+        }
+    }
+
+    #[test]
+    fn centre_speed_stays_under_its_bound() {
+        let mut swaying = Walker::new(Path::Rectangle {
+            min: Point2::new(1.0, 1.0),
+            max: Point2::new(3.0, 2.0),
+            speed: 1.3,
+            clockwise: true,
+        });
+        swaying.sway_m = 0.2;
+        let standing = Walker::new(Path::Stand {
+            at: Point2::new(2.0, 2.0),
+            heading: 0.0,
+        });
+        for w in [swaying, standing] {
+            let dt = 1e-3;
+            let mut fastest: f64 = 0.0;
+            for k in 0..20_000 {
+                let t = k as f64 * dt;
+                fastest = fastest.max((w.centre_at(t + dt) - w.centre_at(t)).norm() / dt);
+            }
+            assert!(
+                fastest <= w.max_centre_speed(),
+                "{fastest} > {}",
+                w.max_centre_speed()
+            );
+            assert!(fastest > 0.5 * w.max_centre_speed());
+        }
+    }
+
+    #[test]
     fn standing_walker_stays_put() {
         let w = Walker::new(Path::Stand {
             at: Point2::new(2.0, 2.0),
@@ -466,6 +687,6 @@ mod tests {
             let c = w.centre_at(k as f64 * 0.15);
             assert!((c - Point2::new(2.0, 2.0)).norm() <= 0.0051);
         }
-        assert_eq!(w.body_at(3.0).heading, 0.5);
+        assert!((w.body_at(3.0).heading() - 0.5).abs() < 1e-12);
     }
 }
