@@ -133,11 +133,11 @@ fn main() {
 }
 
 /// Mean signed error along and across each person's velocity (tuning aid).
-fn diagnose(frames: &[lidarspace_core::pipeline::Frame], truth: &[Vec<nalgebra::Point2<f64>>]) {
+fn diagnose(frames: &[lidarspace_core::pipeline::Frame], truth: &[lidarspace_core::eval::Truth]) {
     let (mut along, mut across, mut along_abs, mut across_abs, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0);
     for (f, t) in frames.iter().zip(truth) {
         for p in &f.people {
-            let Some(q) = t.iter().min_by(|a, b| {
+            let Some(q) = t.iter().map(|(_, q)| q).min_by(|a, b| {
                 let da = (a.x - p.x).powi(2) + (a.y - p.y).powi(2);
                 let db = (b.x - p.x).powi(2) + (b.y - p.y).powi(2);
                 da.total_cmp(&db)
@@ -161,10 +161,17 @@ fn diagnose(frames: &[lidarspace_core::pipeline::Frame], truth: &[Vec<nalgebra::
     }
     // Per person: spans where the nearest report is more than 5 cm off.
     let t0 = frames.first().map(|f| f.stamp).unwrap_or(0.0);
-    for p in 0..truth.iter().map(|t| t.len()).max().unwrap_or(0) {
+    for p in 0..truth
+        .iter()
+        .flat_map(|t| t.iter().map(|(id, _)| id + 1))
+        .max()
+        .unwrap_or(0)
+    {
         let mut spans: Vec<(f64, f64, f64)> = Vec::new();
         for (f, t) in frames.iter().zip(truth) {
-            let Some(q) = t.get(p) else { continue };
+            let Some((_, q)) = t.iter().find(|(id, _)| *id == p) else {
+                continue;
+            };
             let d = f
                 .people
                 .iter()
@@ -200,7 +207,7 @@ fn diagnose(frames: &[lidarspace_core::pipeline::Frame], truth: &[Vec<nalgebra::
         for p in &f.people {
             let near = t
                 .iter()
-                .any(|q| (q.x - p.x).powi(2) + (q.y - p.y).powi(2) < 0.09);
+                .any(|(_, q)| (q.x - p.x).powi(2) + (q.y - p.y).powi(2) < 0.09);
             if !near {
                 let g = ghosts.entry(p.track_id).or_insert((0, 0.0, 0.0, f.stamp));
                 g.0 += 1;

@@ -43,12 +43,20 @@ pub struct Evaluation {
     pub frames: usize,
 }
 
-/// Scores `frames` against `truth`, where `truth[k]` holds the true centres at
-/// `frames[k].stamp` (index = person; the same person keeps its index). Frames
-/// without truth (beyond `truth.len()`) are not scored. `gate_m` is the match
-/// distance (0.3 m for the usual CLEAR-MOT setting).
-pub fn evaluate(frames: &[Frame], truth: &[Vec<Point2<f64>>], gate_m: f64) -> Evaluation {
-    let people = truth.iter().map(|t| t.len()).max().unwrap_or(0);
+/// The true people at one instant: (person id, torso centre); ids are small
+/// integers that identify a person for the whole run (people may come and go).
+pub type Truth = Vec<(usize, Point2<f64>)>;
+
+/// Scores `frames` against `truth`, where `truth[k]` holds the people present
+/// at `frames[k].stamp`. Frames without truth (beyond `truth.len()`) are not
+/// scored. `gate_m` is the match distance (0.3 m for the usual CLEAR-MOT setting).
+pub fn evaluate(frames: &[Frame], truth: &[Truth], gate_m: f64) -> Evaluation {
+    let people = truth
+        .iter()
+        .flat_map(|t| t.iter().map(|(id, _)| id + 1))
+        .max()
+        .unwrap_or(0)
+        .min(1 << 20);
     let mut sum_error = vec![0.0; people];
     let mut matched_frames = vec![0usize; people];
     let mut present_frames = vec![0usize; people];
@@ -67,20 +75,18 @@ pub fn evaluate(frames: &[Frame], truth: &[Vec<Point2<f64>>], gate_m: f64) -> Ev
         scored += 1;
         truths += true_centres.len();
         predictions += frame.people.len();
+        // Index p runs over the people present; pid[p] is their id.
+        let pid = |p: usize| true_centres[p].0.min(people.saturating_sub(1));
         let distance = |p: usize, k: usize| {
-            let (t, r) = (&true_centres[p], &frame.people[k]);
+            let (t, r) = (&true_centres[p].1, &frame.people[k]);
             ((t.x - r.x).powi(2) + (t.y - r.y).powi(2)).sqrt()
         };
-        for (p, present) in present_frames
-            .iter_mut()
-            .enumerate()
-            .take(true_centres.len())
-        {
-            *present += 1;
+        for p in 0..true_centres.len() {
+            present_frames[pid(p)] += 1;
             for (k, reported) in frame.people.iter().enumerate() {
                 let d = distance(p, k);
                 if d.is_finite() && d < gate_m {
-                    *together.entry((p, reported.track_id)).or_insert(0) += 1;
+                    *together.entry((pid(p), reported.track_id)).or_insert(0) += 1;
                 }
             }
         }
@@ -88,7 +94,7 @@ pub fn evaluate(frames: &[Frame], truth: &[Vec<Point2<f64>>], gate_m: f64) -> Ev
         let mut person_match: Vec<Option<usize>> = vec![None; true_centres.len()];
         // Keep last frame's matches that are still within the gate.
         for (p, matched) in person_match.iter_mut().enumerate() {
-            let Some(id) = current.get(p).copied().flatten() else {
+            let Some(id) = current.get(pid(p)).copied().flatten() else {
                 continue;
             };
             if let Some(k) = frame.people.iter().position(|r| r.track_id == id)
@@ -123,14 +129,15 @@ pub fn evaluate(frames: &[Frame], truth: &[Vec<Point2<f64>>], gate_m: f64) -> Ev
             match m {
                 Some(k) => {
                     let id = frame.people[*k].track_id;
-                    if last_id[p].is_some_and(|l| l != id) {
+                    let q = pid(p);
+                    if last_id[q].is_some_and(|l| l != id) {
                         switches += 1;
                     }
-                    last_id[p] = Some(id);
-                    current[p] = Some(id);
+                    last_id[q] = Some(id);
+                    current[q] = Some(id);
                     let d = distance(p, *k);
-                    sum_error[p] += d;
-                    matched_frames[p] += 1;
+                    sum_error[q] += d;
+                    matched_frames[q] += 1;
                     total_error += d;
                     matches += 1;
                 }
@@ -201,12 +208,13 @@ pub fn evaluate(frames: &[Frame], truth: &[Vec<Point2<f64>>], gate_m: f64) -> Ev
 }
 
 /// Runs a simulated scenario through a room pipeline: the frames, and the
-/// truth at each frame's stamp (for [`evaluate`]). Deterministic in `seed`.
+/// truth at each frame's stamp (person id = walker index; for [`evaluate`]).
+/// Deterministic in `seed`.
 pub fn run_scenario(
     scenario: &crate::sim::Scenario,
     seed: u64,
     settings: &crate::pipeline::Settings,
-) -> (Vec<Frame>, Vec<Vec<Point2<f64>>>) {
+) -> (Vec<Frame>, Vec<Truth>) {
     let mut pipeline =
         crate::pipeline::RoomPipeline::new(scenario.sensors.clone(), settings.clone());
     let mut frames = Vec::new();
@@ -214,7 +222,10 @@ pub fn run_scenario(
         frames.extend(pipeline.process(&sim_scan.scan).frames);
     }
     frames.extend(pipeline.finish());
-    let truth = frames.iter().map(|f| scenario.truth_at(f.stamp)).collect();
+    let truth = frames
+        .iter()
+        .map(|f| scenario.present_at(f.stamp))
+        .collect();
     (frames, truth)
 }
 
@@ -244,8 +255,8 @@ mod tests {
         let truth: Vec<_> = (1..11)
             .map(|k| {
                 vec![
-                    Point2::new(k as f64, 0.0),
-                    Point2::new(0.0, k as f64 + 0.02),
+                    (0, Point2::new(k as f64, 0.0)),
+                    (1, Point2::new(0.0, k as f64 + 0.02)),
                 ]
             })
             .collect();
@@ -260,7 +271,7 @@ mod tests {
     #[test]
     fn a_swap_counts_a_switch_for_each_person_and_lowers_idf1() {
         let truth: Vec<_> = (0..10)
-            .map(|_| vec![Point2::new(0.0, 0.0), Point2::new(1.0, 0.0)])
+            .map(|_| vec![(0, Point2::new(0.0, 0.0)), (1, Point2::new(1.0, 0.0))])
             .collect();
         let frames: Vec<Frame> = (0..10)
             .map(|k| {
@@ -279,7 +290,10 @@ mod tests {
 
     #[test]
     fn misses_and_false_positives() {
-        let truth = vec![vec![Point2::new(0.0, 0.0)], vec![Point2::new(0.0, 0.0)]];
+        let truth = vec![
+            vec![(0, Point2::new(0.0, 0.0))],
+            vec![(0, Point2::new(0.0, 0.0))],
+        ];
         let frames = vec![
             Frame {
                 stamp: 0.0,
@@ -295,5 +309,32 @@ mod tests {
         assert!((e.mota - (1.0 - 3.0 / 2.0)).abs() < 1e-12);
         assert_eq!(e.mean_error_cm, vec![None]);
         assert_eq!(e.idf1, 0.0);
+    }
+
+    #[test]
+    fn people_who_come_and_go_keep_their_ids() {
+        // Person 1 is present only in the second half; person 0 throughout.
+        let truth: Vec<Truth> = (0..10)
+            .map(|k| {
+                let mut t = vec![(0, Point2::new(0.0, 0.0))];
+                if k >= 5 {
+                    t.push((1, Point2::new(2.0, 0.0)));
+                }
+                t
+            })
+            .collect();
+        let frames: Vec<Frame> = (0..10)
+            .map(|k| Frame {
+                stamp: k as f64,
+                people: if k >= 5 {
+                    vec![person(1, 0.0, 0.0), person(2, 2.0, 0.0)]
+                } else {
+                    vec![person(1, 0.0, 0.0)]
+                },
+            })
+            .collect();
+        let e = evaluate(&frames, &truth, 0.3);
+        assert_eq!(e.present_frames, vec![10, 5]);
+        assert_eq!((e.mota, e.idf1, e.id_switches), (1.0, 1.0, 0));
     }
 }
