@@ -218,3 +218,8 @@ fn accuracy_two_people_side_by_side() {
 fn accuracy_people_present_before_the_background() {
     check(scenarios::present_at_start(), 6.0, 5.0, false);
 }
+
+#[test]
+fn accuracy_people_entering_and_leaving() {
+    check(scenarios::enter_and_leave(), 12.0, 5.0, false);
+}

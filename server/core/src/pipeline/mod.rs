@@ -199,7 +199,7 @@ impl Default for Settings {
             track_confirm_hits: 4,
             track_tentative_miss_s: 0.1,
             track_delete_s: 2.0,
-            track_report_coast_s: 0.5,
+            track_report_coast_s: 0.2,
             track_merge_m: 0.4,
             track_shape_rate: 0.02,
         }

@@ -368,7 +368,7 @@ mod tests {
             confirm_hits: 4,
             tentative_miss_s: 0.1,
             delete_s: 2.0,
-            report_coast_s: 0.5,
+            report_coast_s: 0.2,
             merge_m: 0.25,
             shape_rate: 0.05,
             torso_half_width_m: 0.2,
