@@ -27,19 +27,26 @@ pub struct BackgroundParams {
     pub same_surface_m: f64,
 }
 
+/// The change candidates of one beam.
+#[derive(Clone, Copy, Debug)]
+struct Candidates {
+    /// Candidate farther range, metres (NaN = none).
+    far: f32,
+    /// Candidate closer range, metres (NaN = none).
+    near: f32,
+    /// Stamp when the farther candidate was first seen, seconds.
+    far_since: f64,
+    /// Stamp since when the closer candidate has been static and untracked, seconds.
+    near_since: f64,
+}
+
 /// The background state of every beam of one sensor.
 #[derive(Clone, Debug)]
 pub struct Background {
     /// Background range per beam, metres; NaN = no return seen yet (anything is foreground).
     range: Vec<f32>,
-    /// Candidate farther range per beam, metres (NaN = none).
-    far_candidate: Vec<f32>,
-    /// Stamp when the farther candidate was first seen, seconds.
-    far_since: Vec<f64>,
-    /// Candidate closer range per beam, metres (NaN = none).
-    near_candidate: Vec<f32>,
-    /// Stamp since when the closer candidate has been static and untracked, seconds.
-    near_since: Vec<f64>,
+    /// Change candidates per beam.
+    candidates: Vec<Candidates>,
     /// Stamp of the first scan, seconds (NaN before it).
     first_stamp: f64,
     /// Stamp of the last scan, seconds.
@@ -51,10 +58,15 @@ impl Background {
     pub fn new(beam_count: usize) -> Self {
         Self {
             range: vec![f32::NAN; beam_count],
-            far_candidate: vec![f32::NAN; beam_count],
-            far_since: vec![0.0; beam_count],
-            near_candidate: vec![f32::NAN; beam_count],
-            near_since: vec![0.0; beam_count],
+            candidates: vec![
+                Candidates {
+                    far: f32::NAN,
+                    near: f32::NAN,
+                    far_since: 0.0,
+                    near_since: 0.0,
+                };
+                beam_count
+            ],
             first_stamp: f64::NAN,
             last_stamp: f64::NAN,
         }
@@ -105,44 +117,48 @@ impl Background {
         let alpha = (dt / params.tau_s.max(1e-6)).min(1.0) as f32;
         let margin = params.margin_m as f32;
         let same = params.same_surface_m as f32;
-        for (i, &z) in ranges.iter().enumerate().take(self.range.len()) {
+        let beams = self
+            .range
+            .iter_mut()
+            .zip(self.candidates.iter_mut())
+            .zip(ranges.iter());
+        for (i, ((bg, c), &z)) in beams.enumerate() {
             if !z.is_finite() {
                 continue;
             }
-            let bg = self.range[i];
             if !bg.is_finite() {
-                self.range[i] = z;
-                self.far_candidate[i] = f32::NAN;
-                self.near_candidate[i] = f32::NAN;
+                *bg = z;
+                c.far = f32::NAN;
+                c.near = f32::NAN;
                 continue;
             }
-            if z > bg + margin {
+            if z > *bg + margin {
                 // Farther than the background: what stood there has moved away.
-                if (z - self.far_candidate[i]).abs() <= same {
-                    if stamp - self.far_since[i] >= params.stable_s {
-                        self.range[i] = z;
-                        self.far_candidate[i] = f32::NAN;
-                        self.near_candidate[i] = f32::NAN;
+                if (z - c.far).abs() <= same {
+                    if stamp - c.far_since >= params.stable_s {
+                        *bg = z;
+                        c.far = f32::NAN;
+                        c.near = f32::NAN;
                     }
                 } else {
-                    self.far_candidate[i] = z;
-                    self.far_since[i] = stamp;
+                    c.far = z;
+                    c.far_since = stamp;
                 }
-            } else if z < bg - margin {
-                self.far_candidate[i] = f32::NAN;
-                let same_candidate = (z - self.near_candidate[i]).abs() <= same;
-                if is_tracked(i, z) || !same_candidate {
+            } else if z < *bg - margin {
+                c.far = f32::NAN;
+                let same_candidate = (z - c.near).abs() <= same;
+                if !same_candidate || is_tracked(i, z) {
                     // A person (or something new or moving): restart the clock.
-                    self.near_candidate[i] = z;
-                    self.near_since[i] = stamp;
-                } else if stamp - self.near_since[i] >= params.absorb_s {
-                    self.range[i] = z;
-                    self.near_candidate[i] = f32::NAN;
+                    c.near = z;
+                    c.near_since = stamp;
+                } else if stamp - c.near_since >= params.absorb_s {
+                    *bg = z;
+                    c.near = f32::NAN;
                 }
             } else {
-                self.far_candidate[i] = f32::NAN;
-                self.near_candidate[i] = f32::NAN;
-                self.range[i] = bg + alpha * (z - bg);
+                c.far = f32::NAN;
+                c.near = f32::NAN;
+                *bg += alpha * (z - *bg);
             }
         }
     }

@@ -126,13 +126,9 @@ impl Fusion {
         }
         let mut frame = self.pending.pop_front()?;
         self.last_emitted = Some(frame.slot);
-        frame.points.sort_by(|a, b| {
-            a.sensor
-                .cmp(&b.sensor)
-                .then(a.t.total_cmp(&b.t))
-                .then(a.x.total_cmp(&b.x))
-                .then(a.y.total_cmp(&b.y))
-        });
+        // Each sensor's points already come in time order (its scans arrive in
+        // stamp order, beams in order): a stable sort by sensor is enough.
+        frame.points.sort_by_key(|p| p.sensor);
         Some(frame)
     }
 

@@ -705,10 +705,12 @@ impl RoomPipeline {
         }
     }
 
+    /// The room's sensors (with their current registered poses).
     pub fn sensors(&self) -> &[Sensor] {
         &self.sensors
     }
 
+    /// The settings in use (the defaults if the given ones were invalid).
     pub fn settings(&self) -> &Settings {
         &self.settings
     }

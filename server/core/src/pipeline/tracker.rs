@@ -39,8 +39,9 @@ pub struct TrackerParams {
     pub merge_m: f64,
     /// Learning rate of the torso size from multi-sensor fits (0–1).
     pub shape_rate: f64,
-    /// Typical torso half-width and half-depth, metres (the starting shape).
+    /// Typical torso half-width, metres (a new track's shape).
     pub torso_half_width_m: f64,
+    /// Typical torso half-depth, metres (a new track's shape).
     pub torso_half_depth_m: f64,
     /// Standard deviation of the typical torso size, metres.
     pub torso_size_sigma_m: f64,
@@ -129,6 +130,7 @@ pub struct Tracker {
 }
 
 impl Tracker {
+    /// No tracks; the first confirmed track gets id 1.
     pub fn new() -> Self {
         Self {
             next_id: 1,

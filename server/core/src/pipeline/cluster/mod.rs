@@ -66,12 +66,19 @@ pub struct Representative {
 /// Running sums that become a [`Representative`].
 #[derive(Clone, Copy, Debug, Default)]
 pub(crate) struct Accumulator {
+    /// Sum of x, metres.
     pub x: f64,
+    /// Sum of y, metres.
     pub y: f64,
+    /// Sum of ray x.
     pub ray_x: f64,
+    /// Sum of ray y.
     pub ray_y: f64,
+    /// Number of points.
     pub n: f64,
+    /// Bit set of the sensors seen.
     pub sensors: u64,
+    /// Track claim of the first point.
     pub track: Option<usize>,
 }
 
