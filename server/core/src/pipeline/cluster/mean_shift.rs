@@ -10,8 +10,8 @@ use super::{Accumulator, ClusterPoint, Representative};
 /// Most shifts from one seed before giving up on convergence.
 const MAX_SHIFTS: usize = 100;
 
-/// Mean shift clustering of `points` into `out` (a mode takes the track claim
-/// of the first point that votes for it).
+/// Mean shift clustering of `points` into `out`; points claimed by different
+/// tracks are clustered apart.
 pub fn cluster(
     points: &[ClusterPoint],
     bandwidth_m: f64,
@@ -32,7 +32,8 @@ pub fn cluster(
         let (mut x, mut y) = (p.x, p.y);
         for _ in 0..MAX_SHIFTS {
             let (mut sx, mut sy, mut n) = (0.0, 0.0, 0.0);
-            for q in points {
+            // Points claimed by different tracks never pull each other.
+            for q in points.iter().filter(|q| q.track == p.track) {
                 let (dx, dy) = (q.x - x, q.y - y);
                 if dx * dx + dy * dy <= h2 {
                     sx += q.x;
@@ -51,9 +52,9 @@ pub fn cluster(
                 break;
             }
         }
-        let similar = modes
-            .iter_mut()
-            .find(|(cx, cy, _)| (cx - x).powi(2) + (cy - y).powi(2) < 0.25 * h2);
+        let similar = modes.iter_mut().find(|(cx, cy, votes)| {
+            votes.track == p.track && (cx - x).powi(2) + (cy - y).powi(2) < 0.25 * h2
+        });
         match similar {
             Some((_, _, votes)) => votes.add(p),
             None => {
