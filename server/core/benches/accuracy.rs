@@ -30,6 +30,9 @@ fn paper_error_cm(name: &str) -> &'static [f64] {
 
 fn main() {
     let only: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with('-'));
+    // `cargo bench` passes --bench; `cargo test --all-targets` does not: then
+    // this is a smoke run (one short scenario, no bars), as criterion does.
+    let smoke = !std::env::args().any(|a| a == "--bench");
     // Tuning aid: LIDARSPACE_SETTINGS='{"track_gate_m": 0.6}' overrides defaults.
     let settings: Settings = match std::env::var("LIDARSPACE_SETTINGS") {
         Ok(json) => match serde_json::from_str(&json) {
@@ -57,11 +60,16 @@ fn main() {
         "{:<18} {:>6} {:>12} {:>10} {:>7} {:>7} {:>5} {:>6}",
         "scenario", "person", "error_cm", "paper_cm", "MOTA", "IDF1", "IDSW", "bars"
     );
-    for scenario in scenarios::all() {
+    for mut scenario in scenarios::all() {
         if only.as_deref().is_some_and(|o| o != scenario.name) {
             continue;
         }
-        let mut scenario = scenario;
+        if smoke {
+            if scenario.name != "line" {
+                continue;
+            }
+            scenario.duration_s = scenario.empty_lead_s + 3.0;
+        }
         // Tuning aids: remove the walkers' sway or arms to see what they cost.
         for w in &mut scenario.walkers {
             if std::env::var("LIDARSPACE_NO_SWAY").is_ok() {
@@ -124,6 +132,10 @@ fn main() {
             "{:<18} misses {} false positives {} of {} truths over {} frames, MOTP {:.3} cm",
             "", e.misses, e.false_positives, e.truths, e.frames, e.motp_cm
         );
+    }
+    if smoke {
+        println!("smoke run (no --bench): bars not checked");
+        return;
     }
     if !all_ok {
         println!("some bars were missed");
