@@ -223,3 +223,30 @@ fn accuracy_people_present_before_the_background() {
 fn accuracy_people_entering_and_leaving() {
     check(scenarios::enter_and_leave(), 12.0, 5.0, false);
 }
+
+#[test]
+fn a_person_standing_still_outlasts_the_furniture_absorb_time() {
+    // Absorb untracked static objects after 3 s: the person standing for
+    // 15 s must stay tracked (their beams are protected), never background.
+    let scenario = scenarios::standing_still();
+    let settings = Settings {
+        furniture_absorb_s: 3.0,
+        ..Settings::default()
+    };
+    let (frames, truth) = run_scenario(&scenario, 2, &settings);
+    let late: Vec<usize> = frames
+        .iter()
+        .enumerate()
+        .filter(|(_, f)| f.stamp > scenario.end_stamp() - 3.0)
+        .map(|(k, _)| k)
+        .collect();
+    assert!(late.len() > 50);
+    let first = late[0];
+    let e = evaluate(&frames[first..], &truth[first..], 0.3);
+    assert_eq!(e.present_frames.first(), Some(&late.len()));
+    assert!(
+        e.matched_frames[0] as f64 >= 0.95 * late.len() as f64,
+        "the standing person dissolved: {e:?}"
+    );
+    assert!(e.mean_error_cm[0].is_some_and(|m| m < 2.0), "{e:?}");
+}
