@@ -225,28 +225,84 @@ fn accuracy_people_entering_and_leaving() {
 }
 
 #[test]
-fn a_person_standing_still_outlasts_the_furniture_absorb_time() {
-    // Absorb untracked static objects after 3 s: the person standing for
-    // 15 s must stay tracked (their beams are protected), never background.
-    let scenario = scenarios::standing_still();
+fn a_person_who_walked_in_and_stands_still_outlasts_the_absorb_time() {
+    use lidarspace_core::sim::{Path, Walker};
+    // Walks for 5 s, then stands (a second walker takes over at the same spot)
+    // for 15 s; untracked static objects are absorbed after 3 s.
+    let mut scenario = scenarios::standing_still();
+    let walk = Path::Line {
+        a: nalgebra::Point2::new(1.5, 2.0),
+        b: nalgebra::Point2::new(4.5, 2.0),
+        speed: 1.0,
+    };
+    let walker = Walker::new(walk.clone())
+        .with_torso(0.46, 0.27)
+        .with_presence(0.0, 5.0);
+    let stop = walker.centre_at(5.0);
+    let stander = Walker::new(Path::Stand {
+        at: stop,
+        heading: 0.0,
+    })
+    .with_torso(0.46, 0.27)
+    .with_presence(5.0, f64::INFINITY);
+    scenario.walkers = vec![walker, stander];
+    scenario.duration_s = scenario.empty_lead_s + 20.0;
     let settings = Settings {
         furniture_absorb_s: 3.0,
         ..Settings::default()
     };
     let (frames, truth) = run_scenario(&scenario, 2, &settings);
-    let late: Vec<usize> = frames
+    let first = frames
         .iter()
-        .enumerate()
-        .filter(|(_, f)| f.stamp > scenario.end_stamp() - 3.0)
-        .map(|(k, _)| k)
-        .collect();
-    assert!(late.len() > 50);
-    let first = late[0];
+        .position(|f| f.stamp > scenario.end_stamp() - 3.0)
+        .unwrap();
+    let late = frames.len() - first;
+    assert!(late > 50);
     let e = evaluate(&frames[first..], &truth[first..], 0.3);
-    assert_eq!(e.present_frames.first(), Some(&late.len()));
+    assert_eq!(e.present_frames.get(1), Some(&late));
     assert!(
-        e.matched_frames[0] as f64 >= 0.95 * late.len() as f64,
+        e.matched_frames[1] as f64 >= 0.95 * late as f64,
         "the standing person dissolved: {e:?}"
     );
-    assert!(e.mean_error_cm[0].is_some_and(|m| m < 2.0), "{e:?}");
+    assert!(e.mean_error_cm[1].is_some_and(|m| m < 2.0), "{e:?}");
+    // One identity from walking to standing.
+    let ids: std::collections::BTreeSet<u64> = frames
+        .iter()
+        .flat_map(|f| f.people.iter().map(|p| p.track_id))
+        .collect();
+    assert_eq!(ids.len(), 1, "{ids:?}");
+}
+
+#[test]
+fn furniture_put_down_becomes_background() {
+    // An empty room; from 3 s on, sensor 0 sees a new static object at 2 m.
+    let mut scenario = scenarios::line();
+    scenario.walkers.clear();
+    scenario.duration_s = 14.0;
+    let sensors = scenario.sensors.clone();
+    let start = scenario.start_stamp;
+    let settings = Settings {
+        furniture_absorb_s: 2.0,
+        ..Settings::default()
+    };
+    let mut pipeline = RoomPipeline::new(sensors, settings);
+    let mut frames = Vec::new();
+    let mut seen_object = false;
+    for sim in Simulator::new(scenario, 4) {
+        let mut scan = sim.scan;
+        if scan.sensor == 0 && scan.stamp > start + 3.0 {
+            for r in &mut scan.ranges[500..=530] {
+                *r = 2.0;
+            }
+        }
+        let out = pipeline.process(&scan);
+        seen_object |= scan.sensor == 0 && out.foreground.len() > 20;
+        frames.extend(out.frames);
+    }
+    frames.extend(pipeline.finish());
+    assert!(seen_object, "the new object was foreground at first");
+    let end = start + 14.0;
+    let late: Vec<&Frame> = frames.iter().filter(|f| f.stamp > end - 2.0).collect();
+    assert!(late.len() > 50);
+    assert!(late.iter().all(|f| f.people.is_empty()), "still a person");
 }

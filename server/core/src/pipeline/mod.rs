@@ -20,6 +20,14 @@
 //! of different sensors interleave (as long as no sensor lags the newest scan
 //! by more than `fusion_lag_s`).
 //!
+//! Furniture: a static object not on a protecting track for `furniture_absorb_s`
+//! becomes background. A track protects its returns while it is young or once it
+//! has moved (a person who walked in, then stands for minutes, stays a person);
+//! a track that never moved more than `furniture_still_m` (an object put down and
+//! left) stops protecting at `furniture_absorb_s` of age. So a person who appears
+//! in place and never moves at all is taken for furniture after about twice
+//! `furniture_absorb_s`.
+//!
 //! Reported people: confirmed tracks; a confirmed track that is momentarily
 //! unseen is reported at its predicted position for `track_report_coast_s`,
 //! and keeps its id for `track_delete_s`.
@@ -86,6 +94,11 @@ pub struct Settings {
     pub background_same_surface_m: f64,
     /// A static object not on a confirmed track for this long becomes background (moved furniture), seconds.
     pub furniture_absorb_s: f64,
+    /// A track that never moved farther than this from where it appeared (an object put down
+    /// and left, not a person who walked in) stops protecting its returns once it is
+    /// `furniture_absorb_s` old, so such an object becomes background after at most twice
+    /// `furniture_absorb_s`, metres.
+    pub furniture_still_m: f64,
     /// Returns within this of a confirmed track are never absorbed into the background, metres.
     pub track_protect_radius_m: f64,
     /// Side of the square cells of the area-divided clustering, metres (the paper's 10 cm).
@@ -169,6 +182,7 @@ impl Default for Settings {
             background_margin_m: 0.10,
             background_same_surface_m: 0.05,
             furniture_absorb_s: 30.0,
+            furniture_still_m: 0.3,
             track_protect_radius_m: 0.5,
             grid_cell_m: 0.10,
             mean_shift_bandwidth_m: 0.10,
@@ -292,6 +306,13 @@ impl Settings {
             self.background_same_surface_m,
             0.001,
             5.0,
+        );
+        check_f64(
+            &mut errors,
+            "furniture_still_m",
+            self.furniture_still_m,
+            0.0,
+            10.0,
         );
         check_f64(
             &mut errors,
@@ -577,6 +598,7 @@ impl Settings {
             torso_half_width_m: self.torso_half_width_m,
             torso_half_depth_m: self.torso_half_depth_m,
             torso_size_sigma_m: self.torso_size_sigma_m,
+            still_m: self.furniture_still_m,
         }
     }
 }
@@ -979,11 +1001,14 @@ impl RoomPipeline {
             }
         }
         centres.clear();
+        // Tracks that never moved stop protecting after the absorb time (furniture).
+        let absorb_s = settings.furniture_absorb_s;
         centres.extend(
             self.tracker
                 .tracks()
                 .iter()
                 .filter(|t| t.status != TrackStatus::Tentative)
+                .filter(|t| t.travelled || stamp - t.born < absorb_s)
                 .map(|t| (t.state[0], t.state[1])),
         );
         self.snapshots.push_back(TrackSnapshot { stamp, centres });

@@ -39,6 +39,8 @@ pub struct TrackerParams {
     pub merge_m: f64,
     /// Learning rate of the torso size from multi-sensor fits (0–1).
     pub shape_rate: f64,
+    /// A track that never moved farther than this from where it appeared counts as still, metres.
+    pub still_m: f64,
     /// Typical torso half-width, metres (a new track's shape).
     pub torso_half_width_m: f64,
     /// Typical torso half-depth, metres (a new track's shape).
@@ -83,6 +85,13 @@ pub struct Track {
     pub theta: f64,
     /// Number of multi-sensor fits that taught the shape.
     pub shape_views: u32,
+    /// Time the track was created, seconds.
+    pub born: f64,
+    /// Where the track was created (x, y), metres.
+    pub birth: (f64, f64),
+    /// Whether it ever moved farther than `still_m` from its birth place (a
+    /// person walking; an object put down and left has not).
+    pub travelled: bool,
 }
 
 impl Track {
@@ -204,6 +213,9 @@ impl Tracker {
                 2.0 * params.measurement_sigma_m
             };
             kalman_update(track, fit.x, fit.y, sigma);
+            let moved =
+                (track.state[0] - track.birth.0).powi(2) + (track.state[1] - track.birth.1).powi(2);
+            track.travelled |= moved > params.still_m * params.still_m;
             track.last_update = stamp;
             track.hits += 1;
             if fit.sensor_count >= 2 {
@@ -306,6 +318,9 @@ impl Tracker {
                 half_depth_m: params.torso_half_depth_m,
                 theta: f.theta,
                 shape_views: 0,
+                born: stamp,
+                birth: (f.x, f.y),
+                travelled: false,
             };
             if params.confirm_hits <= 1 {
                 track.status = TrackStatus::Confirmed;
@@ -376,6 +391,7 @@ mod tests {
             torso_half_width_m: 0.2,
             torso_half_depth_m: 0.12,
             torso_size_sigma_m: 0.03,
+            still_m: 0.3,
         }
     }
 
