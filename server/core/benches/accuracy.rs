@@ -8,7 +8,9 @@
 //! every person ≤ 2.0 cm on the paper's five scenarios, ≤ 3.5 cm on the others;
 //! MOTA ≥ 0.98 everywhere; no identity switch on the paper's five.
 //! Exits with status 1 when a bar is missed. `-- <name>` runs one scenario;
-//! `LIDARSPACE_SETTINGS='{...}'` (JSON) overrides settings, for tuning.
+//! `LIDARSPACE_SETTINGS='{...}'` (JSON) overrides settings and `LIDARSPACE_SEED=n`
+//! the simulator seed (default 1), for tuning; `LIDARSPACE_DIAG=1` prints where
+//! errors come from, `LIDARSPACE_NO_ARMS=1` / `LIDARSPACE_NO_SWAY=1` simplify the walkers.
 
 use lidarspace_core::eval::{evaluate, run_scenario};
 use lidarspace_core::pipeline::Settings;
@@ -28,6 +30,9 @@ fn paper_error_cm(name: &str) -> &'static [f64] {
 
 fn main() {
     let only: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with('-'));
+    // `cargo bench` passes --bench; `cargo test --all-targets` does not: then
+    // this is a smoke run (one short scenario, no bars), as criterion does.
+    let smoke = !std::env::args().any(|a| a == "--bench");
     // Tuning aid: LIDARSPACE_SETTINGS='{"track_gate_m": 0.6}' overrides defaults.
     let settings: Settings = match std::env::var("LIDARSPACE_SETTINGS") {
         Ok(json) => match serde_json::from_str(&json) {
@@ -55,11 +60,16 @@ fn main() {
         "{:<18} {:>6} {:>12} {:>10} {:>7} {:>7} {:>5} {:>6}",
         "scenario", "person", "error_cm", "paper_cm", "MOTA", "IDF1", "IDSW", "bars"
     );
-    for scenario in scenarios::all() {
+    for mut scenario in scenarios::all() {
         if only.as_deref().is_some_and(|o| o != scenario.name) {
             continue;
         }
-        let mut scenario = scenario;
+        if smoke {
+            if scenario.name != "line" {
+                continue;
+            }
+            scenario.duration_s = scenario.empty_lead_s + 3.0;
+        }
         // Tuning aids: remove the walkers' sway or arms to see what they cost.
         for w in &mut scenario.walkers {
             if std::env::var("LIDARSPACE_NO_SWAY").is_ok() {
@@ -70,7 +80,11 @@ fn main() {
                 w.arm_swing_m = 0.0;
             }
         }
-        let (frames, truth) = run_scenario(&scenario, 1, &settings);
+        let seed = std::env::var("LIDARSPACE_SEED")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(1);
+        let (frames, truth) = run_scenario(&scenario, seed, &settings);
         let e = evaluate(&frames, &truth, 0.3);
         if std::env::var("LIDARSPACE_DIAG").is_ok() {
             diagnose(&frames, &truth);
@@ -119,6 +133,10 @@ fn main() {
             "", e.misses, e.false_positives, e.truths, e.frames, e.motp_cm
         );
     }
+    if smoke {
+        println!("smoke run (no --bench): bars not checked");
+        return;
+    }
     if !all_ok {
         println!("some bars were missed");
         std::process::exit(1);
@@ -127,11 +145,11 @@ fn main() {
 }
 
 /// Mean signed error along and across each person's velocity (tuning aid).
-fn diagnose(frames: &[lidarspace_core::pipeline::Frame], truth: &[Vec<nalgebra::Point2<f64>>]) {
+fn diagnose(frames: &[lidarspace_core::pipeline::Frame], truth: &[lidarspace_core::eval::Truth]) {
     let (mut along, mut across, mut along_abs, mut across_abs, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0);
     for (f, t) in frames.iter().zip(truth) {
         for p in &f.people {
-            let Some(q) = t.iter().min_by(|a, b| {
+            let Some(q) = t.iter().map(|(_, q)| q).min_by(|a, b| {
                 let da = (a.x - p.x).powi(2) + (a.y - p.y).powi(2);
                 let db = (b.x - p.x).powi(2) + (b.y - p.y).powi(2);
                 da.total_cmp(&db)
@@ -155,10 +173,17 @@ fn diagnose(frames: &[lidarspace_core::pipeline::Frame], truth: &[Vec<nalgebra::
     }
     // Per person: spans where the nearest report is more than 5 cm off.
     let t0 = frames.first().map(|f| f.stamp).unwrap_or(0.0);
-    for p in 0..truth.iter().map(|t| t.len()).max().unwrap_or(0) {
+    for p in 0..truth
+        .iter()
+        .flat_map(|t| t.iter().map(|(id, _)| id + 1))
+        .max()
+        .unwrap_or(0)
+    {
         let mut spans: Vec<(f64, f64, f64)> = Vec::new();
         for (f, t) in frames.iter().zip(truth) {
-            let Some(q) = t.get(p) else { continue };
+            let Some((_, q)) = t.iter().find(|(id, _)| *id == p) else {
+                continue;
+            };
             let d = f
                 .people
                 .iter()
@@ -194,7 +219,7 @@ fn diagnose(frames: &[lidarspace_core::pipeline::Frame], truth: &[Vec<nalgebra::
         for p in &f.people {
             let near = t
                 .iter()
-                .any(|q| (q.x - p.x).powi(2) + (q.y - p.y).powi(2) < 0.09);
+                .any(|(_, q)| (q.x - p.x).powi(2) + (q.y - p.y).powi(2) < 0.09);
             if !near {
                 let g = ghosts.entry(p.track_id).or_insert((0, 0.0, 0.0, f.stamp));
                 g.0 += 1;
