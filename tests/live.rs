@@ -5,7 +5,7 @@ mod common;
 use std::time::Duration;
 
 use common::{ADMIN, Server};
-use futures_util::{SinkExt, StreamExt};
+use futures_util::StreamExt;
 use lidarspace::gateway;
 use lidarspace_core::sim::scenarios;
 use serde_json::{Value, json};

@@ -686,6 +686,44 @@ impl Store {
             .collect()
     }
 
+    // ---- maps ----
+
+    /// Stores the newest map of a session (replacing the previous one).
+    pub async fn save_map(
+        &self,
+        session_id: &str,
+        stamp: f64,
+        segments_json: &str,
+        static_points: &[u8],
+    ) -> StoreResult<()> {
+        sqlx::query(
+            "INSERT INTO session_maps (session_id, stamp, segments, static_points) VALUES (?, ?, ?, ?) \
+             ON CONFLICT (session_id) DO UPDATE SET stamp = excluded.stamp, segments = excluded.segments, \
+             static_points = excluded.static_points",
+        )
+        .bind(session_id)
+        .bind(stamp)
+        .bind(segments_json)
+        .bind(static_points)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// The stored map of a session: (stamp, segments JSON, static points).
+    pub async fn load_map(&self, session_id: &str) -> StoreResult<Option<(f64, String, Vec<u8>)>> {
+        let row = sqlx::query(
+            "SELECT stamp, segments, static_points FROM session_maps WHERE session_id = ?",
+        )
+        .bind(session_id)
+        .fetch_optional(&self.pool)
+        .await?;
+        match row {
+            Some(r) => Ok(Some((r.try_get(0)?, r.try_get(1)?, r.try_get(2)?))),
+            None => Ok(None),
+        }
+    }
+
     // ---- live tickets ----
 
     pub async fn create_ticket(
@@ -868,7 +906,7 @@ pub fn encode_f32s(values: impl IntoIterator<Item = f32>) -> Vec<u8> {
 
 /// Decodes little-endian f32s; None when the length is not a multiple of 4.
 pub fn decode_f32s(bytes: &[u8]) -> Option<Vec<f32>> {
-    (bytes.len() % 4 == 0).then(|| {
+    bytes.len().is_multiple_of(4).then(|| {
         bytes
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))

@@ -4,6 +4,7 @@ pub mod auth;
 pub mod body;
 pub mod error;
 pub mod live;
+pub mod maps;
 pub mod results;
 pub mod rooms;
 pub mod scans;
@@ -99,6 +100,7 @@ fn documented_routes() -> OpenApiRouter<AppState> {
         .merge(results::router())
         .merge(tokens::router())
         .merge(live::router())
+        .merge(maps::router())
         .merge(service::router())
 }
 

@@ -53,6 +53,9 @@ pub struct SensorSlot {
     pub row: SensorRow,
 }
 
+/// A sensor's new pose: its index, and x, y (metres), theta (radians).
+pub type PoseUpdate = (usize, (f64, f64, f64));
+
 /// One open session's shared state.
 pub struct SessionHandle {
     pub id: String,
@@ -68,9 +71,19 @@ pub struct SessionHandle {
     /// Becomes true once the worker has drained and stored everything after close.
     pub closed: watch::Sender<bool>,
     /// Sensor poses changed since the worker last looked (sensor index, x, y, theta).
-    pub pose_updates: Mutex<Vec<(usize, (f64, f64, f64))>>,
+    pub pose_updates: Mutex<Vec<PoseUpdate>>,
     /// Frames and other live events, newest kept; slow receivers skip ahead.
     pub live: broadcast::Sender<Arc<LiveEvent>>,
+    /// The newest line map while the session is open.
+    pub map: Mutex<Option<Arc<MapSnapshot>>>,
+}
+
+/// A line map at one instant, with the static points it came from.
+#[derive(Debug)]
+pub struct MapSnapshot {
+    pub stamp: f64,
+    pub segments: Vec<lidarspace_core::mapping::Segment>,
+    pub static_points: Vec<nalgebra::Point2<f64>>,
 }
 
 impl SessionHandle {
@@ -235,6 +248,7 @@ impl Sessions {
             closed: watch::channel(false).0,
             pose_updates: Mutex::new(Vec::new()),
             live: broadcast::channel(64).0,
+            map: Mutex::new(None),
         });
         self.inner
             .active

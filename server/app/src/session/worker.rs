@@ -4,10 +4,11 @@ use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Duration;
 
+use lidarspace_core::mapping::{MapBuilder, MapSettings};
 use lidarspace_core::pipeline::{Frame, RoomPipeline, Settings};
 use lidarspace_core::sensor::{Scan, Sensor, SensorModel, pose};
 
-use super::{LiveEvent, SessionHandle, Sessions};
+use super::{LiveEvent, MapSnapshot, SessionHandle, Sessions};
 use crate::store::{JournalRow, ResultsCommit, SessionRow, Store, decode_f32s};
 
 /// Journal rows read and processed per step.
@@ -20,7 +21,14 @@ struct ChunkOutput {
     late_seqs: Vec<i64>,
     processed: i64,
     points: Vec<LiveEvent>,
+    /// The map, when it changed and is due to be published.
+    map: Option<MapSnapshot>,
 }
+
+/// Scan time between a fixed sensor's background updates of the map, seconds.
+const BACKGROUND_TO_MAP_S: f64 = 1.0;
+/// Scan time between published map versions, seconds.
+const MAP_PUBLISH_S: f64 = 2.0;
 
 /// The pipeline and what the worker must remember between chunks.
 struct Pipeline {
@@ -29,6 +37,12 @@ struct Pipeline {
     index: HashMap<String, usize>,
     /// Newest processed stamp per sensor index.
     newest: Vec<f64>,
+    /// The line map of the static surroundings.
+    map: MapBuilder,
+    /// When each fixed sensor's background last went into the map (scan time).
+    background_sent: Vec<f64>,
+    /// Map version and scan time of the last published map.
+    map_published: (u64, f64),
 }
 
 impl Pipeline {
@@ -52,6 +66,9 @@ impl Pipeline {
                 .map(|s| (s.row.sensor_id.clone(), s.index))
                 .collect(),
             newest: vec![f64::NEG_INFINITY; sensors.len()],
+            background_sent: vec![f64::NEG_INFINITY; sensors.len()],
+            map: MapBuilder::new(MapSettings::default()),
+            map_published: (0, f64::NEG_INFINITY),
             pipeline: RoomPipeline::new(sensors, settings),
         }
     }
@@ -79,6 +96,7 @@ impl Pipeline {
                 room_from_sensor: row.pose.map(|(x, y, theta)| pose(x, y, theta)),
             };
             let result = self.pipeline.process(&scan);
+            self.feed_map(&scan);
             out.processed += 1;
             out.frames.extend(result.frames);
             if want_points {
@@ -96,7 +114,48 @@ impl Pipeline {
                 });
             }
         }
+        out.map = self.map_if_due(false);
         out
+    }
+
+    /// Moving sensors map every scan at its own pose; fixed ones contribute their learned background.
+    fn feed_map(&mut self, scan: &Scan) {
+        let Some(sensor) = self.pipeline.sensors().get(scan.sensor) else {
+            return;
+        };
+        match &scan.room_from_sensor {
+            Some(pose) => self
+                .map
+                .add_scan(&sensor.model, pose, scan.stamp, &scan.ranges),
+            None if scan.stamp - self.background_sent[scan.sensor] >= BACKGROUND_TO_MAP_S => {
+                if let Some(background) = self.pipeline.background(scan.sensor) {
+                    let (model, pose) = (sensor.model.clone(), sensor.room_from_sensor);
+                    self.map
+                        .set_background(scan.sensor, &model, &pose, &background);
+                    self.background_sent[scan.sensor] = scan.stamp;
+                }
+            }
+            None => {}
+        }
+    }
+
+    /// The map when it changed and (unless `force`) enough scan time has passed since the last one.
+    fn map_if_due(&mut self, force: bool) -> Option<MapSnapshot> {
+        let stamp = self
+            .newest
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max);
+        let (version, at) = self.map_published;
+        if self.map.version() == version || !(force || stamp - at >= MAP_PUBLISH_S) {
+            return None;
+        }
+        self.map_published = (self.map.version(), stamp);
+        Some(MapSnapshot {
+            stamp,
+            segments: self.map.segments(),
+            static_points: self.map.static_points(),
+        })
     }
 
     fn newest_by_id(&self) -> HashMap<String, f64> {
@@ -169,13 +228,19 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
         for event in out.points {
             let _ = handle.live.send(Arc::new(event));
         }
+        if let Some(map) = out.map {
+            publish_map(&store, &handle, map).await;
+        }
         for frame in out.frames {
             let _ = handle.live.send(Arc::new(LiveEvent::Frame(frame)));
         }
     }
 
-    // Closing and drained: flush the frames still waiting in fusion.
+    // Closing and drained: flush the frames still waiting in fusion, store the final map.
     let frames = pipeline.pipeline.finish();
+    if let Some(map) = pipeline.map_if_due(true) {
+        publish_map(&store, &handle, map).await;
+    }
     let commit = ResultsCommit {
         session_id: &handle.id,
         processed_seq: cursor,
@@ -252,6 +317,33 @@ async fn rebuild(
     }
     tracing::info!(session = %handle.id, replayed, "pipeline rebuilt from the journal");
     pipeline
+}
+
+/// Stores the map, keeps it for readers of the open session and tells live clients.
+async fn publish_map(store: &Store, handle: &SessionHandle, map: MapSnapshot) {
+    let segments = serde_json::to_value(&map.segments).unwrap_or_default();
+    let points = crate::store::encode_f32s(
+        map.static_points
+            .iter()
+            .flat_map(|p| [p.x as f32, p.y as f32]),
+    );
+    let mut backoff = Duration::from_millis(50);
+    while let Err(e) = store
+        .save_map(&handle.id, map.stamp, &segments.to_string(), &points)
+        .await
+    {
+        tracing::warn!(session = %handle.id, error = %e, "storing the map failed; retrying");
+        tokio::time::sleep(backoff).await;
+        backoff = (backoff * 2).min(Duration::from_secs(5));
+    }
+    let stamp = map.stamp;
+    if let Ok(mut current) = handle.map.lock() {
+        *current = Some(Arc::new(map));
+    }
+    let _ = handle.live.send(Arc::new(LiveEvent::Map {
+        stamp,
+        segments: Arc::new(segments),
+    }));
 }
 
 fn publish_newest(handle: &SessionHandle, pipeline: &Pipeline) {
