@@ -133,12 +133,12 @@ async fn rooms_and_sensors_follow_the_contract() {
     // Sensors: 201 created, 200 replaced, 422 invalid, 404 unknown room, list.
     let path = format!("/api/v1/rooms/{room_id}/sensors/lrf-a");
     let (status, sensor) = s
-        .put(&path, Some(ADMIN), utm30lx(0.25, 0.25, 0.785398))
+        .put(&path, Some(ADMIN), utm30lx(0.25, 0.25, 0.8))
         .await;
     assert_eq!(status, 201, "{sensor}");
-    assert_eq!(sensor["pose"]["theta"], 0.785398);
+    assert_eq!(sensor["pose"]["theta"], 0.8);
     assert_eq!(
-        s.put(&path, Some(ADMIN), utm30lx(0.3, 0.25, 0.785398))
+        s.put(&path, Some(ADMIN), utm30lx(0.3, 0.25, 0.8))
             .await
             .0,
         200
@@ -227,7 +227,7 @@ async fn sessions_open_close_and_refuse_scans_when_closed() {
     let (_dir, db) = temp_db();
     let s = Server::start(&db, &[]);
     let room_id = s
-        .room_with_sensors(&[("lrf-a", 0.25, 0.25, 0.785398)])
+        .room_with_sensors(&[("lrf-a", 0.25, 0.25, 0.8)])
         .await;
     let (status, first) = s
         .post(
@@ -338,7 +338,7 @@ async fn scans_are_validated_deduplicated_and_late_ones_counted() {
         &["--max-body-bytes", "50000", "--max-scans-per-batch", "8"],
     );
     let room_id = s
-        .room_with_sensors(&[("lrf-a", 0.25, 0.25, 0.785398), ("lrf-b", 6.5, 0.3, 2.3)])
+        .room_with_sensors(&[("lrf-a", 0.25, 0.25, 0.8), ("lrf-b", 6.5, 0.3, 2.3)])
         .await;
     let t0 = 1765000000.0;
     let batch: Vec<Value> = (0..4)
@@ -609,7 +609,7 @@ async fn everything_survives_a_crash_and_open_sessions_resume() {
     let (_dir, db) = temp_db();
     let s = Server::start(&db, &[]);
     let room_id = s
-        .room_with_sensors(&[("lrf-a", 0.25, 0.25, 0.785398)])
+        .room_with_sensors(&[("lrf-a", 0.25, 0.25, 0.8)])
         .await;
     let read = s.token("read", &room_id).await;
     let t0 = 1765000000.0;
