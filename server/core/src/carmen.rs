@@ -59,10 +59,20 @@ impl CarmenScan {
 pub enum CarmenError {
     /// The line could not be parsed; `line` is 1-based.
     #[error("line {line}: {detail}")]
-    Malformed { line: usize, detail: String },
+    Malformed {
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong.
+        detail: String,
+    },
     /// Reading the input failed (only from a `BufRead`).
     #[error("line {line}: read error: {detail}")]
-    Io { line: usize, detail: String },
+    Io {
+        /// 1-based number of the line being read.
+        line: usize,
+        /// The reader's error.
+        detail: String,
+    },
 }
 
 /// The sensor model CARMEN assumes for an `n`-beam FLASER scan: a SICK LMS
@@ -163,9 +173,13 @@ pub fn parse_line(line_number: usize, line: &str) -> Result<Option<CarmenScan>, 
 
 /// Streams the `FLASER` scans of a log from a reader, line by line.
 pub struct Scans<R> {
+    /// The log text.
     reader: R,
+    /// 1-based number of the line last read.
     line_number: usize,
+    /// The line being parsed (reused).
     buffer: String,
+    /// End of input or a read error was reached.
     done: bool,
 }
 

@@ -47,8 +47,11 @@ impl KMeansResult {
 
 /// The finite points as SoA, and their original indices.
 struct Soa {
+    /// x of each finite point, metres.
     xs: Vec<f64>,
+    /// y of each finite point, metres.
     ys: Vec<f64>,
+    /// Index of each finite point in the caller's slice.
     index: Vec<usize>,
 }
 
@@ -95,7 +98,6 @@ fn seeds(xs: &[f64], ys: &[f64], k: usize, seed: u64) -> (Vec<f64>, Vec<f64>) {
         .zip(ys)
         .map(|(x, y)| (x - xs[first]).powi(2) + (y - ys[first]).powi(2))
         .collect();
-    let mut potential: f64 = closest.iter().sum();
     let trials = 2 + (k as f64).ln().floor() as usize;
     let mut cumulative = vec![0.0; n];
     let mut candidate_best = vec![0.0; n];
@@ -128,9 +130,7 @@ fn seeds(xs: &[f64], ys: &[f64], k: usize, seed: u64) -> (Vec<f64>, Vec<f64>) {
         cx.push(xs[best_index]);
         cy.push(ys[best_index]);
         std::mem::swap(&mut closest, &mut candidate_best);
-        potential = best_potential;
     }
-    let _ = potential;
     (cx, cy)
 }
 

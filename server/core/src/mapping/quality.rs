@@ -82,7 +82,9 @@ pub fn point_coverage(points: &[Point2<f64>], segments: &[Segment], tolerance: f
 
 /// A point grid for "is any point within r of q" queries.
 struct PointGrid {
+    /// Cell side, metres.
     cell: f64,
+    /// Points by cell.
     cells: HashMap<(i64, i64), Vec<Point2<f64>>>,
 }
 
