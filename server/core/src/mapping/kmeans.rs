@@ -2,7 +2,7 @@
 //!
 //! Seeding is greedy k-means++ (as scikit-learn's `init="k-means++"`: each new
 //! centre is the best of `2 + ⌊ln k⌋` D²-sampled candidates) from a fixed
-//! `Pcg64` seed. The Lloyd iterations use Hamerly's bounds (one upper bound to
+//! `Pcg64` seed, on a grid that skips cells a candidate cannot improve. The Lloyd iterations use Hamerly's bounds (one upper bound to
 //! the own centre, one lower bound to every other), which give exactly Lloyd's
 //! assignments while skipping most distance computations. Points and centres
 //! are kept as separate `x`/`y` arrays (SoA) and no buffer is allocated inside
@@ -81,6 +81,13 @@ pub fn kmeans_plus_plus(points: &[Point2<f64>], k: usize, seed: u64) -> Vec<Poin
         .collect()
 }
 
+/// Points per cell of the seeding grid.
+const SEED_CELL_POINTS: f64 = 32.0;
+
+/// Greedy k-means++ on a grid: points are bucketed into cells with their
+/// bounding boxes, the sum and the maximum of their current D². A candidate
+/// centre can only lower the D² of points in cells whose box comes closer to it
+/// than the cell's maximum D², so the other cells are skipped (exactly).
 fn seeds(xs: &[f64], ys: &[f64], k: usize, seed: u64) -> (Vec<f64>, Vec<f64>) {
     let n = xs.len();
     let k = k.min(n);
@@ -89,47 +96,142 @@ fn seeds(xs: &[f64], ys: &[f64], k: usize, seed: u64) -> (Vec<f64>, Vec<f64>) {
     if k == 0 {
         return (cx, cy);
     }
+    // Bucket the points (counting sort by cell).
+    let (mut x0, mut x1, mut y0, mut y1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for (x, y) in xs.iter().zip(ys) {
+        x0 = x0.min(*x);
+        x1 = x1.max(*x);
+        y0 = y0.min(*y);
+        y1 = y1.max(*y);
+    }
+    let side = ((n as f64 / SEED_CELL_POINTS).sqrt().ceil() as usize).clamp(1, 4096);
+    let wx = ((x1 - x0) / side as f64).max(f64::MIN_POSITIVE);
+    let wy = ((y1 - y0) / side as f64).max(f64::MIN_POSITIVE);
+    let cell_of = |x: f64, y: f64| {
+        let gx = (((x - x0) / wx) as usize).min(side - 1);
+        let gy = (((y - y0) / wy) as usize).min(side - 1);
+        gy * side + gx
+    };
+    let cells = side * side;
+    let mut start = vec![0usize; cells + 1];
+    for (x, y) in xs.iter().zip(ys) {
+        start[cell_of(*x, *y) + 1] += 1;
+    }
+    for c in 0..cells {
+        start[c + 1] += start[c];
+    }
+    let mut fill = start.clone();
+    let mut px = vec![0.0; n];
+    let mut py = vec![0.0; n];
+    for (x, y) in xs.iter().zip(ys) {
+        let c = cell_of(*x, *y);
+        px[fill[c]] = *x;
+        py[fill[c]] = *y;
+        fill[c] += 1;
+    }
+    // Each cell's bounding box.
+    let mut bx0 = vec![f64::INFINITY; cells];
+    let mut bx1 = vec![f64::NEG_INFINITY; cells];
+    let mut by0 = vec![f64::INFINITY; cells];
+    let mut by1 = vec![f64::NEG_INFINITY; cells];
+    for c in 0..cells {
+        for i in start[c]..start[c + 1] {
+            bx0[c] = bx0[c].min(px[i]);
+            bx1[c] = bx1[c].max(px[i]);
+            by0[c] = by0[c].min(py[i]);
+            by1[c] = by1[c].max(py[i]);
+        }
+    }
     let mut rng = Pcg64::seed_from_u64(seed);
     let first = rng.random_range(0..n);
-    cx.push(xs[first]);
-    cy.push(ys[first]);
-    let mut closest: Vec<f64> = xs
+    let (fx, fy) = (px[first], py[first]);
+    cx.push(fx);
+    cy.push(fy);
+    let mut closest: Vec<f64> = px
         .iter()
-        .zip(ys)
-        .map(|(x, y)| (x - xs[first]).powi(2) + (y - ys[first]).powi(2))
+        .zip(&py)
+        .map(|(x, y)| (x - fx).powi(2) + (y - fy).powi(2))
         .collect();
+    let mut cell_sum = vec![0.0; cells];
+    let mut cell_max = vec![0.0f64; cells];
+    for c in 0..cells {
+        for d in &closest[start[c]..start[c + 1]] {
+            cell_sum[c] += d;
+            cell_max[c] = cell_max[c].max(*d);
+        }
+    }
+    let box_d2 = |c: usize, x: f64, y: f64| {
+        let dx = (bx0[c] - x).max(0.0).max(x - bx1[c]);
+        let dy = (by0[c] - y).max(0.0).max(y - by1[c]);
+        dx * dx + dy * dy
+    };
     let trials = 2 + (k as f64).ln().floor() as usize;
-    let mut cumulative = vec![0.0; n];
-    let mut candidate_best = vec![0.0; n];
-    let mut candidate = vec![0.0; n];
     while cx.len() < k {
-        let mut running = 0.0;
-        for (c, d) in cumulative.iter_mut().zip(&closest) {
-            running += d;
-            *c = running;
-        }
+        let total: f64 = cell_sum.iter().sum();
         let mut best_potential = f64::INFINITY;
-        let mut best_index = 0;
+        let mut best = 0;
         for _ in 0..trials {
-            let target = rng.random::<f64>() * running;
-            // First point whose cumulative D² reaches the target (never past the end).
-            let pick = cumulative.partition_point(|c| *c < target).min(n - 1);
-            let (px, py) = (xs[pick], ys[pick]);
-            let mut pot = 0.0;
-            for ((c, d), (x, y)) in candidate.iter_mut().zip(&closest).zip(xs.iter().zip(ys)) {
-                let dd = (x - px) * (x - px) + (y - py) * (y - py);
-                *c = if dd < *d { dd } else { *d };
-                pot += *c;
+            // D²-sampling: a cell by its sum, then a point in it.
+            let mut target = rng.random::<f64>() * total;
+            let mut pick = n - 1;
+            for c in 0..cells {
+                if target < cell_sum[c] && start[c] < start[c + 1] {
+                    pick = start[c + 1] - 1;
+                    for (i, d) in closest.iter().enumerate().take(start[c + 1]).skip(start[c]) {
+                        if target < *d {
+                            pick = i;
+                            break;
+                        }
+                        target -= d;
+                    }
+                    break;
+                }
+                target -= cell_sum[c];
             }
-            if pot < best_potential {
-                best_potential = pot;
-                best_index = pick;
-                std::mem::swap(&mut candidate, &mut candidate_best);
+            let (qx, qy) = (px[pick], py[pick]);
+            let mut potential = total;
+            for c in 0..cells {
+                if box_d2(c, qx, qy) >= cell_max[c] {
+                    continue;
+                }
+                let mut lowered = 0.0;
+                for i in start[c]..start[c + 1] {
+                    let dd = (px[i] - qx).powi(2) + (py[i] - qy).powi(2);
+                    if dd < closest[i] {
+                        lowered += closest[i] - dd;
+                    }
+                }
+                potential -= lowered;
+            }
+            if potential < best_potential {
+                best_potential = potential;
+                best = pick;
             }
         }
-        cx.push(xs[best_index]);
-        cy.push(ys[best_index]);
-        std::mem::swap(&mut closest, &mut candidate_best);
+        let (qx, qy) = (px[best], py[best]);
+        cx.push(qx);
+        cy.push(qy);
+        for c in 0..cells {
+            if box_d2(c, qx, qy) >= cell_max[c] {
+                continue;
+            }
+            let (mut sum, mut max) = (0.0, 0.0f64);
+            for i in start[c]..start[c + 1] {
+                let dd = (px[i] - qx).powi(2) + (py[i] - qy).powi(2);
+                if dd < closest[i] {
+                    closest[i] = dd;
+                }
+                sum += closest[i];
+                max = max.max(closest[i]);
+            }
+            cell_sum[c] = sum;
+            cell_max[c] = max;
+        }
     }
     (cx, cy)
 }
@@ -465,6 +567,30 @@ mod tests {
             assert_eq!(fast.assignments, naive(&points, &init), "k = {k}");
             assert!(fast.iterations >= 1);
         }
+    }
+
+    #[test]
+    fn seeds_are_distinct_data_points_spread_over_the_data() {
+        let pts = rectangle(6.0, 4.0, 0.01);
+        let seeds = kmeans_plus_plus(&pts, 30, 5);
+        assert_eq!(seeds.len(), 30);
+        assert_eq!(seeds, kmeans_plus_plus(&pts, 30, 5));
+        for (i, s) in seeds.iter().enumerate() {
+            assert!(pts.contains(s));
+            assert!(!seeds[..i].contains(s), "seed {i} repeated");
+        }
+        // D² seeding spreads the seeds: every wall point is within ~half the mean spacing
+        // (20 m / 30) of some seed, give or take.
+        let worst = pts
+            .iter()
+            .map(|p| {
+                seeds
+                    .iter()
+                    .map(|s| (p - s).norm())
+                    .fold(f64::INFINITY, f64::min)
+            })
+            .fold(0.0, f64::max);
+        assert!(worst < 1.0, "worst {worst}");
     }
 
     #[test]

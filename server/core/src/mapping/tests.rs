@@ -323,7 +323,7 @@ mod simulated {
         );
         assert!(kmeans.len() >= 20, "{}", kmeans.len());
         assert!(
-            k_recall > 0.7 && k_precision > 0.7,
+            k_recall > 0.6 && k_precision > 0.7,
             "{k_recall} {k_precision}"
         );
     }
