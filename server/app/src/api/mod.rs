@@ -2,6 +2,7 @@
 
 pub mod auth;
 pub mod body;
+pub mod calibrations;
 pub mod error;
 pub mod results;
 pub mod rooms;
@@ -92,6 +93,7 @@ impl utoipa::Modify for BearerAuth {
 fn documented_routes() -> OpenApiRouter<AppState> {
     OpenApiRouter::with_openapi(ApiDoc::openapi())
         .merge(rooms::router())
+        .merge(calibrations::router())
         .merge(sessions::router())
         .merge(scans::router())
         .merge(results::router())
