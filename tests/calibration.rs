@@ -164,7 +164,9 @@ async fn rod_calibration_finds_the_true_poses_applies_them_and_is_listed() {
     let known: Vec<Option<Point2<f64>>> = spots.iter().copied().map(Some).collect();
 
     // Known positions anchor the room frame; apply replaces the registered poses.
-    let (status, applied) = s.post(&path, Some(ADMIN), body(&recording, &known, true)).await;
+    let (status, applied) = s
+        .post(&path, Some(ADMIN), body(&recording, &known, true))
+        .await;
     assert_eq!(status, 201, "{applied}");
     for field in ["id", "created_at", "rms_m", "poses", "placements", "inputs"] {
         assert!(applied.get(field).is_some(), "no {field}: {applied}");
@@ -238,7 +240,10 @@ async fn rod_calibration_finds_the_true_poses_applies_them_and_is_listed() {
         inputs["placements"][2]["position"],
         json!({"x": spots[2].x, "y": spots[2].y})
     );
-    assert_eq!(calibrations[0]["inputs"]["placements"][2]["position"], Value::Null);
+    assert_eq!(
+        calibrations[0]["inputs"]["placements"][2]["position"],
+        Value::Null
+    );
 
     // The applied poses and the list survive a restart (they are in SQLite).
     s.kill();
@@ -401,13 +406,19 @@ async fn calibration_needs_the_admin_token_and_an_existing_room() {
         .await;
     let other_id = other["id"].as_str().expect("id");
     assert_eq!(
-        s.get(&format!("/api/v1/rooms/{other_id}/calibrations"), Some(&read))
-            .await
-            .0,
+        s.get(
+            &format!("/api/v1/rooms/{other_id}/calibrations"),
+            Some(&read)
+        )
+        .await
+        .0,
         403
     );
     let missing = "/api/v1/rooms/room_missing/calibrations";
     assert_eq!(s.post(missing, Some(ADMIN), small).await.0, 404);
     assert_eq!(s.get(missing, Some(ADMIN)).await.0, 404);
-    assert_eq!(s.get(&path, Some(&read)).await.1, json!({"calibrations": []}));
+    assert_eq!(
+        s.get(&path, Some(&read)).await.1,
+        json!({"calibrations": []})
+    );
 }

@@ -298,10 +298,16 @@ fn prepare(create: CalibrationCreate, sensors: &[SensorRow]) -> ApiResult<Prepar
         errors.push(settings_pointer(&e, &settings), e.to_string());
     }
     if create.background.is_empty() {
-        errors.push("/background", "must hold at least one scan of the empty room");
+        errors.push(
+            "/background",
+            "must hold at least one scan of the empty room",
+        );
     }
     if create.placements.len() < 2 {
-        errors.push("/placements", "must hold at least two placements of the rod");
+        errors.push(
+            "/placements",
+            "must hold at least two placements of the rod",
+        );
     } else if create.placements.len() > MAX_PLACEMENTS {
         errors.push(
             "/placements",
@@ -348,7 +354,10 @@ fn prepare(create: CalibrationCreate, sensors: &[SensorRow]) -> ApiResult<Prepar
             .iter()
             .position(|r| r.is_some_and(|r| !r.is_finite()))
         {
-            errors.push(format!("{at}/ranges/{j}"), "must be a finite number or null");
+            errors.push(
+                format!("{at}/ranges/{j}"),
+                "must be a finite number or null",
+            );
             return None;
         }
         used[*i] = true;
@@ -356,7 +365,7 @@ fn prepare(create: CalibrationCreate, sensors: &[SensorRow]) -> ApiResult<Prepar
     };
 
     // Room indices first; they become solver indices once the used sensors are known.
-    let background: Vec<(usize, Vec<f32>)> = create
+    let background: Vec<Indexed> = create
         .background
         .into_iter()
         .enumerate()
@@ -365,7 +374,7 @@ fn prepare(create: CalibrationCreate, sensors: &[SensorRow]) -> ApiResult<Prepar
             Some((i, ranges_of(scan)))
         })
         .collect();
-    let mut placements: Vec<(Option<Point2<f64>>, Vec<(usize, Vec<f32>)>)> = Vec::new();
+    let mut placements: Vec<(Option<Point2<f64>>, Vec<Indexed>)> = Vec::new();
     let mut summary = Vec::new();
     for (j, placement) in create.placements.into_iter().enumerate() {
         if let Some(p) = placement.position {
@@ -454,6 +463,9 @@ fn prepare(create: CalibrationCreate, sensors: &[SensorRow]) -> ApiResult<Prepar
         },
     })
 }
+
+/// A checked scan: the room index of its sensor and its ranges (NaN = no return).
+type Indexed = (usize, Vec<f32>);
 
 fn ranges_of(scan: RawScan) -> Vec<f32> {
     scan.ranges
@@ -566,10 +578,7 @@ fn solver_problem(error: CalibrationError, ids: &[String], scanned: &Scanned) ->
             format!("bad calibration input: {}", name_sensors(detail, ids)),
         ),
     };
-    ApiError::Invalid(
-        detail.clone(),
-        vec![FieldError { pointer, detail }],
-    )
+    ApiError::Invalid(detail.clone(), vec![FieldError { pointer, detail }])
 }
 
 /// Replaces the solver's `sensor <index>` with `sensor <id>` in a message.
@@ -581,7 +590,11 @@ fn name_sensors(text: &str, ids: &[String]) -> String {
         let (before, after) = rest.split_at(at + WORD.len());
         out.push_str(before);
         let digits = after.bytes().take_while(u8::is_ascii_digit).count();
-        match after[..digits].parse::<usize>().ok().and_then(|s| ids.get(s)) {
+        match after[..digits]
+            .parse::<usize>()
+            .ok()
+            .and_then(|s| ids.get(s))
+        {
             Some(id) => out.push_str(id),
             None => out.push_str(&after[..digits]),
         }
@@ -649,7 +662,10 @@ mod tests {
     fn solver_indices_become_sensor_ids() {
         let ids = vec!["lrf-a".to_string(), "lrf-b".to_string()];
         assert_eq!(
-            name_sensors("sensor 1 sees placements [0] but sensor 0 and the sensors do not; sensor 7", &ids),
+            name_sensors(
+                "sensor 1 sees placements [0] but sensor 0 and the sensors do not; sensor 7",
+                &ids
+            ),
             "sensor lrf-b sees placements [0] but sensor lrf-a and the sensors do not; sensor 7"
         );
         assert_eq!(name_sensors("sensor ", &ids), "sensor ");
@@ -662,6 +678,9 @@ mod tests {
             ..CalibrationSettings::default()
         };
         let error = settings.validate().expect_err("NaN radius is refused");
-        assert_eq!(settings_pointer(&error, &settings), "/settings/rod_radius_m");
+        assert_eq!(
+            settings_pointer(&error, &settings),
+            "/settings/rod_radius_m"
+        );
     }
 }
