@@ -56,7 +56,9 @@ pub struct RawScan {
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, ToSchema, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct Point {
+    /// Metres along +x.
     pub x: f64,
+    /// Metres along +y.
     pub y: f64,
 }
 
@@ -94,6 +96,7 @@ pub struct CalibrationCreate {
 pub struct CalibratedPose {
     /// Metres, in the frame named by the calibration's `inputs.frame`.
     pub x: f64,
+    /// Metres, same frame.
     pub y: f64,
     /// Radians counter-clockwise from +x, in (−π, π].
     pub theta: f64,
@@ -129,7 +132,9 @@ pub struct CalibrationInputs {
 /// A stored calibration: its inputs' summary and its result.
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema, PartialEq)]
 pub struct Calibration {
+    /// `cal_` and 20 hex digits.
     pub id: String,
+    /// The room whose sensors were calibrated.
     pub room_id: String,
     /// RFC 3339.
     pub created_at: String,
@@ -141,6 +146,7 @@ pub struct Calibration {
     pub poses: BTreeMap<String, CalibratedPose>,
     /// The rod centre per placement, in request order (known positions as given).
     pub placements: Vec<Point>,
+    /// What the calibration was computed from.
     pub inputs: CalibrationInputs,
     /// The settings used.
     pub settings: CalibrationSettings,
@@ -149,6 +155,7 @@ pub struct Calibration {
 /// A room's calibrations, newest first.
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
 pub struct CalibrationList {
+    /// Newest first.
     pub calibrations: Vec<Calibration>,
 }
 
@@ -274,10 +281,15 @@ async fn list_calibrations(
 struct Prepared {
     /// Sensor id per solver index, in the room's sensor order.
     ids: Vec<String>,
+    /// Beam geometry per solver index.
     models: Vec<SensorModel>,
+    /// Scans of the empty room.
     background: Vec<RodScan>,
+    /// The rod placements, in request order.
     placements: Vec<Placement>,
+    /// The request's settings or the defaults.
     settings: CalibrationSettings,
+    /// Which sensors scanned what, for messages and the summary.
     scanned_by: Scanned,
 }
 
@@ -285,7 +297,9 @@ struct Prepared {
 struct Scanned {
     /// Per placement, the solver indices of the sensors with scans in it (ascending).
     sensors: Vec<Vec<usize>>,
+    /// Scans of the empty room.
     background_scans: usize,
+    /// Per placement, as stored and listed.
     summary: Vec<PlacementSummary>,
 }
 
@@ -477,7 +491,9 @@ fn ranges_of(scan: RawScan) -> Vec<f32> {
 /// Field errors collected while checking a request, at most [`MAX_FIELD_ERRORS`].
 #[derive(Default)]
 struct Errors {
+    /// The first problems found.
     list: Vec<FieldError>,
+    /// Every problem found, listed or not.
     total: usize,
 }
 
