@@ -1,0 +1,274 @@
+// End-to-end test of the viewer: the real `lidarspace demo` (server plus a
+// simulated gateway streaming walkers through the public API), Debian's
+// chromium driven by playwright-core, and the URL the demo prints.
+//
+//   cargo build -p lidarspace && (cd tests/browser && npm ci) && node --test tests/browser/
+//
+// LIDARSPACE_BIN overrides the binary (default target/debug/lidarspace);
+// CHROMIUM overrides the browser (default /usr/bin/chromium).
+
+import { after, before, describe, it } from 'node:test';
+import assert from 'node:assert/strict';
+import { spawn } from 'node:child_process';
+import fs from 'node:fs';
+import os from 'node:os';
+import path from 'node:path';
+import { fileURLToPath } from 'node:url';
+import { chromium } from 'playwright-core';
+
+const repoRoot = path.resolve(path.dirname(fileURLToPath(import.meta.url)), '../..');
+const serverBin = process.env.LIDARSPACE_BIN || path.join(repoRoot, 'target/debug/lidarspace');
+const chromiumBin = process.env.CHROMIUM || '/usr/bin/chromium';
+const screenshotDir = path.join(repoRoot, 'target');
+
+/** How long the demo may take to print its URL, milliseconds. */
+const STARTUP_TIMEOUT_MS = 60_000;
+
+let server = null;
+let serverLog = '';
+let context = null;
+let page = null;
+let workDir = null;
+let viewerUrl = null;
+/** Console errors and uncaught page errors seen during the whole test. */
+const consoleErrors = [];
+
+/** Starts the demo and resolves with the viewer URL it prints (the one with the token in the fragment). */
+function startDemo() {
+  return new Promise((resolve, reject) => {
+    if (!fs.existsSync(serverBin)) {
+      reject(new Error(`no server binary at ${serverBin}: run \`cargo build -p lidarspace\` or set LIDARSPACE_BIN`));
+      return;
+    }
+    const db = path.join(workDir, 'demo.db');
+    server = spawn(serverBin, ['demo', '--bind', '127.0.0.1:0', '--database', `sqlite://${db}`], {
+      cwd: workDir,
+      env: { ...process.env, RUST_LOG: process.env.RUST_LOG || 'info', NO_COLOR: '1' },
+      stdio: ['ignore', 'pipe', 'pipe'],
+    });
+    const timer = setTimeout(() => reject(new Error(`the demo printed no viewer URL within ${STARTUP_TIMEOUT_MS} ms:\n${serverLog}`)), STARTUP_TIMEOUT_MS);
+    const scan = (chunk) => {
+      serverLog += chunk.toString();
+      // The viewer URL carries the read token in the fragment.
+      const match = serverLog.match(/https?:\/\/[^\s"'<>]+#[^\s"'<>]*token=[^\s"'<>]+/);
+      if (match) {
+        clearTimeout(timer);
+        resolve(match[0]);
+      }
+    };
+    server.stdout.on('data', scan);
+    server.stderr.on('data', scan);
+    server.on('error', (err) => {
+      clearTimeout(timer);
+      reject(err);
+    });
+    server.on('exit', (code, signal) => {
+      clearTimeout(timer);
+      reject(new Error(`the demo exited early (code ${code}, signal ${signal}):\n${serverLog}`));
+    });
+  });
+}
+
+async function stopDemo() {
+  if (!server || server.exitCode !== null || server.signalCode !== null) return;
+  const exited = new Promise((resolve) => server.once('exit', resolve));
+  server.kill('SIGTERM');
+  const timeout = new Promise((resolve) => setTimeout(() => resolve('timeout'), 10_000));
+  if ((await Promise.race([exited, timeout])) === 'timeout') {
+    server.kill('SIGKILL');
+    await exited;
+  }
+}
+
+/** The viewer's state, as the page exposes it. */
+function viewerState() {
+  return page.evaluate(() => JSON.parse(JSON.stringify(window.lidarspace)));
+}
+
+describe('lidarspace viewer against the real demo', () => {
+  before(async () => {
+    workDir = fs.mkdtempSync(path.join(os.tmpdir(), 'lidarspace-viewer-'));
+    viewerUrl = await startDemo();
+    const profile = path.join(workDir, 'chromium-profile');
+    fs.mkdirSync(profile);
+    context = await chromium.launchPersistentContext(profile, {
+      executablePath: chromiumBin,
+      headless: true,
+      viewport: { width: 1280, height: 800 },
+      args: [
+        '--headless',
+        '--no-sandbox',
+        '--disable-gpu',
+        '--disable-quic',
+        '--no-first-run',
+        '--disable-background-networking',
+        '--disable-component-update',
+        '--disable-sync',
+      ],
+    });
+    page = context.pages()[0] || (await context.newPage());
+    page.on('console', (msg) => {
+      if (msg.type() === 'error') consoleErrors.push(`console: ${msg.text()} @ ${JSON.stringify(msg.location())}`);
+    });
+    page.on('pageerror', (err) => consoleErrors.push(`pageerror: ${err.message}`));
+    await page.goto(viewerUrl);
+  });
+
+  after(async () => {
+    try {
+      if (page) {
+        fs.mkdirSync(screenshotDir, { recursive: true });
+        await page.screenshot({ path: path.join(screenshotDir, 'viewer-last.png') });
+      }
+    } finally {
+      if (context) await context.close();
+      await stopDemo();
+      if (workDir) fs.rmSync(workDir, { recursive: true, force: true });
+    }
+  });
+
+  it('keeps the token out of the address bar and in sessionStorage', async () => {
+    const where = await page.evaluate(() => ({ hash: location.hash, stored: sessionStorage.getItem('lidarspace.token') }));
+    const printed = new URL(viewerUrl).hash.match(/token=([^&]+)/)[1];
+    assert.equal(where.stored, decodeURIComponent(printed));
+    assert.ok(!where.hash.includes('token='), `token still in the URL: ${where.hash}`);
+  });
+
+  it('connects to the live stream and shows the room with its sensors', async () => {
+    await page.waitForFunction(() => window.lidarspace.connected, null, { timeout: 20_000 });
+    await page.waitForFunction(() => window.lidarspace.sensors.length > 0, null, { timeout: 10_000 });
+    const s = await viewerState();
+    assert.ok(s.room && s.room.width_m > 0 && s.room.depth_m > 0, `room: ${JSON.stringify(s.room)}`);
+    assert.equal(await page.getAttribute('#status', 'data-status'), 'live');
+    assert.ok(s.live_session, 'the live stream names its session');
+  });
+
+  it('shows live people whose positions change', async () => {
+    await page.waitForFunction(() => window.lidarspace.people.length > 0, null, { timeout: 30_000 });
+    const first = await viewerState();
+    const framesBefore = first.frames_received;
+    // Walkers move: some track seen in both samples must have moved by more than 5 cm.
+    await page.waitForFunction(
+      ([before]) => {
+        const now = window.lidarspace.people;
+        return now.some((p) => {
+          const q = before.find((b) => b.track_id === p.track_id);
+          return q && Math.hypot(p.x - q.x, p.y - q.y) > 0.05;
+        });
+      },
+      [first.people],
+      { timeout: 15_000 },
+    );
+    const later = await viewerState();
+    assert.ok(later.frames_received > framesBefore, 'frames keep coming');
+    for (const p of later.people) {
+      assert.ok(Number.isFinite(p.x) && Number.isFinite(p.y), `person ${JSON.stringify(p)}`);
+      assert.ok(p.x > -1 && p.x < later.room.width_m + 1 && p.y > -1 && p.y < later.room.depth_m + 1, `person outside the room: ${JSON.stringify(p)}`);
+    }
+    // Trails build up behind people.
+    await page.waitForFunction(() => window.lidarspace.people.some((p) => p.trail > 3), null, { timeout: 10_000 });
+    assert.equal(await page.getAttribute('#view', 'data-people'), String((await viewerState()).people.length));
+  });
+
+  it('draws the line map', async () => {
+    await page.waitForFunction(() => window.lidarspace.map_segments > 0, null, { timeout: 60_000 });
+    const segments = Number(await page.getAttribute('#view', 'data-segments'));
+    assert.ok(segments > 0);
+    fs.mkdirSync(screenshotDir, { recursive: true });
+    await page.screenshot({ path: path.join(screenshotDir, 'viewer.png') });
+  });
+
+  it('shows foreground points when asked, over a new stream', async () => {
+    const before = await viewerState();
+    assert.equal(before.points_received, 0, 'no points unless asked for');
+    await page.check('#layer-points');
+    await page.waitForFunction(() => window.lidarspace.connected && window.lidarspace.points_received > 0, null, { timeout: 20_000 });
+    await page.screenshot({ path: path.join(screenshotDir, 'viewer-points.png') });
+    await page.uncheck('#layer-points');
+    await page.waitForFunction(() => window.lidarspace.connected, null, { timeout: 20_000 });
+  });
+
+  it('pans with a drag and zooms with the wheel', async () => {
+    const box = await page.locator('#view').boundingBox();
+    const cx = box.x + box.width / 2;
+    const cy = box.y + box.height / 2;
+    const before = (await viewerState()).camera;
+    await page.mouse.move(cx, cy);
+    await page.mouse.down();
+    await page.mouse.move(cx + 100, cy + 50, { steps: 5 });
+    await page.mouse.up();
+    const panned = (await viewerState()).camera;
+    // Dragging right moves the view left in x; dragging down moves it up in y (y goes up on screen).
+    assert.ok(Math.abs(panned.cx - (before.cx - 100 / before.scale)) < 1e-6, `cx ${before.cx} → ${panned.cx}`);
+    assert.ok(Math.abs(panned.cy - (before.cy + 50 / before.scale)) < 1e-6, `cy ${before.cy} → ${panned.cy}`);
+    await page.mouse.wheel(0, -300);
+    await page.waitForFunction((s) => window.lidarspace.camera.scale > s, before.scale, { timeout: 5_000 });
+    await page.dblclick('#view');
+    const fitted = (await viewerState()).camera;
+    assert.ok(Math.abs(fitted.scale - before.scale) < 1e-6, 'double-click fits the room again');
+  });
+
+  it('plays back a closed session with its tracks', async () => {
+    // The demo closes sessions as it goes; wait until the picker lists a closed one.
+    await page.waitForFunction(() => window.lidarspace.sessions.some((s) => s.state === 'closed'), null, { timeout: 90_000 });
+    const { sessions } = await viewerState();
+    const opened = sessions.map((s) => Date.parse(s.opened_at));
+    for (let i = 1; i < opened.length; i++) assert.ok(opened[i - 1] >= opened[i], 'sessions newest first');
+    const closed = sessions.find((s) => s.state === 'closed');
+    await page.selectOption('#session-select', String(closed.id));
+    await page.waitForFunction(
+      (id) => window.lidarspace.mode === 'playback' && window.lidarspace.session === id && !window.lidarspace.playback.loading,
+      String(closed.id),
+      { timeout: 30_000 },
+    );
+    const loaded = (await viewerState()).playback;
+    assert.ok(loaded.tracks > 0, `session ${closed.id} has tracks`);
+    assert.ok(loaded.t1 > loaded.t0, 'the session spans some time');
+    await page.selectOption('#speed', '8');
+    await page.click('#play');
+    await page.waitForFunction(() => window.lidarspace.playback.playing, null, { timeout: 5_000 });
+    await page.waitForFunction(
+      (t0) => window.lidarspace.playback.t > t0 + 1 && window.lidarspace.people.length > 0,
+      loaded.t0,
+      { timeout: 30_000 },
+    );
+    const playing = await viewerState();
+    assert.equal(playing.mode, 'playback');
+    assert.ok(playing.map_segments >= 0);
+    // The scrubber follows playback time.
+    const scrub = Number(await page.inputValue('#scrubber'));
+    assert.ok(scrub > 0, `scrubber at ${scrub}`);
+    await page.screenshot({ path: path.join(screenshotDir, 'viewer-playback.png') });
+
+    // Pause, then seek with the scrubber.
+    await page.click('#play');
+    await page.waitForFunction(() => !window.lidarspace.playback.playing, null, { timeout: 5_000 });
+    await page.locator('#scrubber').evaluate((el) => {
+      el.value = el.max;
+      el.dispatchEvent(new Event('input', { bubbles: true }));
+    });
+    const end = (await viewerState()).playback;
+    assert.ok(Math.abs(end.t - end.t1) < 0.02, `seeked to the end: ${end.t} vs ${end.t1}`);
+  });
+
+  it('draws the occupancy heatmap of the session', async () => {
+    await page.check('#layer-heatmap');
+    await page.waitForFunction(() => window.lidarspace.heatmap && window.lidarspace.heatmap.occupied_cells > 0, null, { timeout: 30_000 });
+    const h = (await viewerState()).heatmap;
+    assert.equal(h.cell_m, 0.1);
+    assert.ok(h.total_s > 0 && h.max_s > 0 && h.max_s <= h.total_s);
+    await page.screenshot({ path: path.join(screenshotDir, 'viewer-heatmap.png') });
+    await page.uncheck('#layer-heatmap');
+  });
+
+  it('goes back to live', async () => {
+    await page.selectOption('#session-select', '');
+    await page.waitForFunction(() => window.lidarspace.mode === 'live' && window.lidarspace.people.length > 0, null, { timeout: 20_000 });
+  });
+
+  it('logged no console errors and no viewer errors', async () => {
+    const s = await viewerState();
+    assert.deepEqual(s.errors, []);
+    assert.deepEqual(consoleErrors, []);
+  });
+});
