@@ -50,6 +50,17 @@ describe('playback', () => {
     assert.ok(near(r.x, 1) && near(r.vx, 0));
   });
 
+  it('measures velocity over a window, so one jumpy last step gives no long arrow', () => {
+    const points = [];
+    for (let i = 0; i <= 20; i++) points.push({ t: i * 0.05, x: i * 0.05, y: 0 });
+    points.push({ t: 1.001, x: 1.05, y: 0 });
+    const { tracks } = prepareTracks([{ track_id: 1, points }]);
+    const [p] = peopleAt(tracks, 1.001, 5);
+    assert.ok(p.vx > 0.9 && p.vx < 1.3, `vx ${p.vx}`);
+    const [q] = peopleAt(tracks, 0.5, 5);
+    assert.ok(near(q.vx, 1, 1e-6) && near(q.vy, 0), `vx ${q.vx}`);
+  });
+
   it('shows nobody before a track starts, after it ends, or inside a long gap', () => {
     const { tracks } = prepareTracks([{ track_id: 1, points: [{ t: 10, x: 0, y: 0 }, { t: 11, x: 1, y: 0 }, { t: 20, x: 2, y: 0 }] }]);
     assert.equal(peopleAt(tracks, 9.99, 5).length, 0);

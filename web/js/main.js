@@ -326,7 +326,9 @@ async function start() {
   }
 
   live.start(state.roomId, { points: state.options.points });
-  await Promise.all([loadSensors(generation), refreshSessions(), loadCalibration(generation)]);
+  // Calibrations are read when the calibration layer is on, not on every start.
+  const calibration = state.options.calibration ? loadCalibration(generation) : Promise.resolve();
+  await Promise.all([loadSensors(generation), refreshSessions(), calibration]);
 }
 
 async function loadSensors(generation) {
@@ -606,6 +608,10 @@ async function loadHeatmap() {
 function updateCalibrationInfo() {
   const info = $('calibration-info');
   const c = state.calibration;
+  if (!state.options.calibration) {
+    info.textContent = '';
+    return;
+  }
   if (!c) {
     info.textContent = 'no calibration yet';
     return;
@@ -794,7 +800,8 @@ function bindControls() {
   });
   layer('layer-heatmap', 'heatmap', loadHeatmap);
   layer('layer-calibration', 'calibration', () => {
-    if (state.options.calibration && state.roomId) loadCalibration(roomGeneration);
+    if (state.options.calibration && state.roomId && state.token) loadCalibration(roomGeneration);
+    else updateCalibrationInfo();
   });
 
   // Pan by dragging, zoom with the wheel around the cursor, double-click to fit.

@@ -54,8 +54,24 @@ function lastAtOrBefore(points, t) {
   return lo;
 }
 
+/** Half-width of the time window a playback velocity is measured over, seconds (steadier than one step). */
+const VELOCITY_HALF_WINDOW_S = 0.25;
+
+/** Position on the track at time t (linear between points, t clamped to the track). */
+function positionAt(points, t) {
+  const n = points.length;
+  if (t <= points[0].t) return points[0];
+  if (t >= points[n - 1].t) return points[n - 1];
+  const i = lastAtOrBefore(points, t);
+  const a = points[i];
+  const b = points[i + 1];
+  const f = b.t > a.t ? (t - a.t) / (b.t - a.t) : 0;
+  return { t, x: a.x + f * (b.x - a.x), y: a.y + f * (b.y - a.y) };
+}
+
 /**
  * The people at scan time t: position (linear between stored points), velocity
+ * (over a short window around t, so one noisy step does not make a long arrow)
  * and the trail of the last `trailSeconds`.
  * @returns {{track_id, x, y, vx, vy, trail: {t,x,y}[]}[]}
  */
@@ -67,32 +83,25 @@ export function peopleAt(tracks, t, trailSeconds) {
     if (n === 0 || t < pts[0].t || t > pts[n - 1].t) continue;
     const i = lastAtOrBefore(pts, t);
     if (i < 0) continue;
-    const a = pts[i];
-    const b = i + 1 < n ? pts[i + 1] : null;
-    let x = a.x;
-    let y = a.y;
+    // Inside a gap of the track nobody was seen there.
+    if (i + 1 < n && pts[i + 1].t - pts[i].t > MAX_STEP_S) continue;
+    const here = positionAt(pts, t);
+    const ta = Math.max(pts[0].t, t - VELOCITY_HALF_WINDOW_S);
+    const tb = Math.min(pts[n - 1].t, t + VELOCITY_HALF_WINDOW_S);
     let vx = 0;
     let vy = 0;
-    if (b && b.t > a.t && b.t - a.t <= MAX_STEP_S) {
-      const f = (t - a.t) / (b.t - a.t);
-      x = a.x + f * (b.x - a.x);
-      y = a.y + f * (b.y - a.y);
-      vx = (b.x - a.x) / (b.t - a.t);
-      vy = (b.y - a.y) / (b.t - a.t);
-    } else if (b && b.t - a.t > MAX_STEP_S) {
-      // Inside a gap of the track: nobody was seen there.
-      continue;
-    } else if (i > 0 && a.t > pts[i - 1].t && a.t - pts[i - 1].t <= MAX_STEP_S) {
-      const p = pts[i - 1];
-      vx = (a.x - p.x) / (a.t - p.t);
-      vy = (a.y - p.y) / (a.t - p.t);
+    if (tb - ta > 1e-3) {
+      const a = positionAt(pts, ta);
+      const b = positionAt(pts, tb);
+      vx = (b.x - a.x) / (tb - ta);
+      vy = (b.y - a.y) / (tb - ta);
     }
     const trail = [];
     const from = t - trailSeconds;
     for (let j = i; j >= 0 && pts[j].t >= from; j--) trail.push(pts[j]);
     trail.reverse();
-    trail.push({ t, x, y });
-    people.push({ track_id: track.track_id, x, y, vx, vy, trail });
+    trail.push({ t, x: here.x, y: here.y });
+    people.push({ track_id: track.track_id, x: here.x, y: here.y, vx, vy, trail });
   }
   return people;
 }

@@ -7,7 +7,7 @@ const PERSON_RADIUS_M = 0.22;
 /** A velocity arrow shows where the person would be after this long, seconds. */
 const ARROW_SECONDS = 1.0;
 /** Radius of the bright near part of a sensor's field-of-view wedge, metres. */
-const FOV_NEAR_M = 0.6;
+const FOV_NEAR_M = 0.4;
 
 const SENSOR_COLOURS = ['#4fc3f7', '#ffb74d', '#aed581', '#f06292', '#ba68c8', '#4db6ac', '#fff176', '#90a4ae'];
 
@@ -148,14 +148,26 @@ function drawSensorFov(ctx, cam, sensor, colour, roomW, roomD) {
     ctx.rect(x0, y0, roomW * cam.scale, roomD * cam.scale);
     ctx.clip();
   }
-  ctx.globalAlpha = 0.07;
+  ctx.globalAlpha = 0.045;
   ctx.fillStyle = colour;
   wedge(ctx, sx, sy, far * cam.scale, a0, a1);
   ctx.fill();
+  // The edges of the field of view, out to where the room ends.
+  ctx.globalAlpha = 0.45;
+  ctx.strokeStyle = colour;
+  ctx.lineWidth = 1;
+  ctx.setLineDash([6, 5]);
+  ctx.beginPath();
+  for (const a of [a0, a1]) {
+    ctx.moveTo(sx, sy);
+    ctx.lineTo(sx + Math.cos(a) * far * cam.scale, sy + Math.sin(a) * far * cam.scale);
+  }
+  ctx.stroke();
+  ctx.setLineDash([]);
   ctx.restore();
 
   ctx.save();
-  ctx.globalAlpha = 0.35;
+  ctx.globalAlpha = 0.3;
   ctx.fillStyle = colour;
   wedge(ctx, sx, sy, FOV_NEAR_M * cam.scale, a0, a1);
   ctx.fill();
