@@ -169,6 +169,12 @@ function onSessionMessage(msg) {
     state.liveSessionId = msg.session_id;
     resetLive();
     loadLiveMap(msg.session_id);
+  } else if (msg.state === 'closed' && msg.session_id === state.liveSessionId) {
+    // Nobody is live until the next session opens; its map stays on screen meanwhile.
+    state.livePeople = [];
+    state.liveTrails.clear();
+    state.points.clear();
+    dirty = true;
   }
   refreshSessions();
   updateSessionInfo();
