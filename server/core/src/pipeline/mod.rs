@@ -20,6 +20,14 @@
 //! of different sensors interleave (as long as no sensor lags the newest scan
 //! by more than `fusion_lag_s`).
 //!
+//! Furniture: a static object not on a protecting track for `furniture_absorb_s`
+//! becomes background. A track protects its returns while it is young or once it
+//! has moved (a person who walked in, then stands for minutes, stays a person);
+//! a track that never moved more than `furniture_still_m` (an object put down and
+//! left) stops protecting at `furniture_absorb_s` of age. So a person who appears
+//! in place and never moves at all is taken for furniture after about twice
+//! `furniture_absorb_s`.
+//!
 //! Reported people: confirmed tracks; a confirmed track that is momentarily
 //! unseen is reported at its predicted position for `track_report_coast_s`,
 //! and keeps its id for `track_delete_s`.
@@ -41,16 +49,13 @@ use serde::{Deserialize, Serialize};
 use crate::sensor::{Scan, Sensor, point_in_sensor};
 use background::{Background, BackgroundParams};
 use beam_filter::{BeamFilter, BeamFilterParams};
-use cluster::Representative;
 use cluster::grid::GridClusterer;
 use cluster::segment::{Segment, Segmenter};
+use cluster::{ClusterPoint, Representative};
 use ellipse::TorsoModel;
 use foreground::{BeamDirections, ForegroundPoint};
 use fusion::{Fusion, PendingFrame};
 use tracker::{Detection, TrackStatus, Tracker, TrackerParams};
-
-/// How far beyond the torso outline an arm reaches, metres.
-const ARM_REACH_M: f64 = 0.1;
 
 /// How foreground points become representatives.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -89,6 +94,11 @@ pub struct Settings {
     pub background_same_surface_m: f64,
     /// A static object not on a confirmed track for this long becomes background (moved furniture), seconds.
     pub furniture_absorb_s: f64,
+    /// A track that never moved farther than this from where it appeared (an object put down
+    /// and left, not a person who walked in) stops protecting its returns once it is
+    /// `furniture_absorb_s` old, so such an object becomes background after at most twice
+    /// `furniture_absorb_s`, metres.
+    pub furniture_still_m: f64,
     /// Returns within this of a confirmed track are never absorbed into the background, metres.
     pub track_protect_radius_m: f64,
     /// Side of the square cells of the area-divided clustering, metres (the paper's 10 cm).
@@ -127,6 +137,8 @@ pub struct Settings {
     /// Points of a tracked person farther than this outside the predicted torso outline,
     /// beside the shoulders, are taken for arms and dropped before the fit, metres (0 = keep).
     pub arm_reject_margin_m: f64,
+    /// How far beyond the torso outline an arm (swinging forward or back) reaches, metres.
+    pub arm_reach_m: f64,
     /// Scale of the fit's Cauchy loss, metres: points farther off the outline (arms) lose weight.
     pub fit_robust_m: f64,
     /// Gauss-Newton iterations of the torso fit.
@@ -170,6 +182,7 @@ impl Default for Settings {
             background_margin_m: 0.10,
             background_same_surface_m: 0.05,
             furniture_absorb_s: 30.0,
+            furniture_still_m: 0.3,
             track_protect_radius_m: 0.5,
             grid_cell_m: 0.10,
             mean_shift_bandwidth_m: 0.10,
@@ -190,6 +203,7 @@ impl Default for Settings {
             fit_robust_m: 0.03,
             fit_iterations: 8,
             arm_reject_margin_m: 0.01,
+            arm_reach_m: 0.16,
             fusion_lag_s: 0.25,
             frame_interval_s: 0.025,
             track_gate_m: 0.5,
@@ -199,7 +213,7 @@ impl Default for Settings {
             track_confirm_hits: 4,
             track_tentative_miss_s: 0.1,
             track_delete_s: 2.0,
-            track_report_coast_s: 0.5,
+            track_report_coast_s: 0.2,
             track_merge_m: 0.4,
             track_shape_rate: 0.02,
         }
@@ -295,6 +309,13 @@ impl Settings {
         );
         check_f64(
             &mut errors,
+            "furniture_still_m",
+            self.furniture_still_m,
+            0.0,
+            10.0,
+        );
+        check_f64(
+            &mut errors,
             "furniture_absorb_s",
             self.furniture_absorb_s,
             0.1,
@@ -337,6 +358,14 @@ impl Settings {
             1.0,
             1.0e6,
         );
+        check_f64(
+            &mut errors,
+            "foreground_neighbour_m",
+            self.foreground_neighbour_m,
+            0.001,
+            10.0,
+        );
+        check_f64(&mut errors, "arm_reach_m", self.arm_reach_m, 0.0, 1.0);
         check_f64(
             &mut errors,
             "arm_reject_margin_m",
@@ -569,6 +598,7 @@ impl Settings {
             torso_half_width_m: self.torso_half_width_m,
             torso_half_depth_m: self.torso_half_depth_m,
             torso_size_sigma_m: self.torso_size_sigma_m,
+            still_m: self.furniture_still_m,
         }
     }
 }
@@ -629,8 +659,8 @@ struct TrackSnapshot {
 /// Reusable buffers of the per-frame stages.
 #[derive(Default)]
 struct FrameScratch {
-    /// Motion-compensated points (x, y, ray x, ray y, sensor).
-    points: Vec<(f64, f64, f64, f64, usize)>,
+    /// Motion-compensated, claimed points.
+    points: Vec<ClusterPoint>,
     /// Representatives of the frame.
     reps: Vec<Representative>,
     /// Segment members.
@@ -697,10 +727,12 @@ impl RoomPipeline {
         }
     }
 
+    /// The room's sensors (with their current registered poses).
     pub fn sensors(&self) -> &[Sensor] {
         &self.sensors
     }
 
+    /// The settings in use (the defaults if the given ones were invalid).
     pub fn settings(&self) -> &Settings {
         &self.settings
     }
@@ -868,48 +900,55 @@ impl RoomPipeline {
             )
         }));
         let arm_margin = settings.arm_reject_margin_m;
+        let arm_reach = settings.arm_reach_m;
+        let tracks = self.tracker.tracks();
+        // (|u| / half-width along the shoulders, distance outside the outline) to track j.
+        let outline = |j: usize, x: f64, y: f64| {
+            let (c, s, a, b, _) = scratch.shapes[j];
+            let (dx, dy) = (x - tracks[j].state[0], y - tracks[j].state[1]);
+            let (u, v) = (c * dx + s * dy, -s * dx + c * dy);
+            let rho = (u * u + v * v).sqrt();
+            let q = (u * u / (a * a) + v * v / (b * b)).sqrt();
+            let outside = if q > 0.0 { rho * (1.0 - 1.0 / q) } else { 0.0 };
+            (u.abs() / a, outside)
+        };
         scratch.points.clear();
         for p in &pending.points {
+            // Claimed by the track whose predicted outline is nearest (centre within the radius).
             let mut best: Option<(usize, f64)> = None;
             for (k, c) in scratch.predicted.iter().enumerate() {
                 let d2 = (p.x - c.0).powi(2) + (p.y - c.1).powi(2);
-                if d2 < claim2 && best.is_none_or(|b| d2 < b.1) {
-                    best = Some((k, d2));
+                if d2 < claim2 {
+                    let outside = outline(k, p.x, p.y).1;
+                    if best.is_none_or(|b| outside < b.1) {
+                        best = Some((k, outside));
+                    }
                 }
             }
-            let (mut x, mut y) = (p.x, p.y);
+            let mut point = ClusterPoint::new(p.x, p.y, p.ray_x, p.ray_y, p.sensor);
             if let Some((k, _)) = best {
-                let t = &self.tracker.tracks()[k];
+                let t = &tracks[k];
                 let dt = (stamp - p.t).clamp(-0.2, 0.2);
-                x += t.state[2] * dt;
-                y += t.state[3] * dt;
+                point.x += t.state[2] * dt;
+                point.y += t.state[3] * dt;
+                point.track = Some(k);
                 if arm_margin > 0.0 {
-                    let tracks = self.tracker.tracks();
-                    // (|u| along the shoulders, distance outside the outline) to track j.
-                    let outside_of = |j: usize| {
-                        let (c, s, a, b, _) = scratch.shapes[j];
-                        let (dx, dy) = (x - tracks[j].state[0], y - tracks[j].state[1]);
-                        let (u, v) = (c * dx + s * dy, -s * dx + c * dy);
-                        let rho = (u * u + v * v).sqrt();
-                        let q = (u * u / (a * a) + v * v / (b * b)).sqrt();
-                        let outside = if q > 0.0 { rho * (1.0 - 1.0 / q) } else { 0.0 };
-                        (u.abs() / a, outside)
-                    };
-                    let (along, outside) = outside_of(k);
-                    // An arm hangs beside the shoulder, at most ~0.1 m out.
+                    let (along, outside) = outline(k, point.x, point.y);
+                    // An arm hangs beside the shoulder, at most ~0.1 m out ...
                     let arm = scratch.shapes[k].4
                         && along > 0.6
                         && outside > arm_margin
-                        && outside < arm_margin + ARM_REACH_M;
+                        && outside < arm_margin + arm_reach;
                     // ... unless the point is on another person's torso.
-                    let on_other =
-                        arm && (0..tracks.len()).any(|j| j != k && outside_of(j).1 < arm_margin);
+                    let on_other = arm
+                        && (0..tracks.len())
+                            .any(|j| j != k && outline(j, point.x, point.y).1 < arm_margin);
                     if arm && !on_other {
                         continue;
                     }
                 }
             }
-            scratch.points.push((x, y, p.ray_x, p.ray_y, p.sensor));
+            scratch.points.push(point);
         }
         match settings.cluster_method {
             ClusterMethod::Grid => {
@@ -962,11 +1001,14 @@ impl RoomPipeline {
             }
         }
         centres.clear();
+        // Tracks that never moved stop protecting after the absorb time (furniture).
+        let absorb_s = settings.furniture_absorb_s;
         centres.extend(
             self.tracker
                 .tracks()
                 .iter()
                 .filter(|t| t.status != TrackStatus::Tentative)
+                .filter(|t| t.travelled || stamp - t.born < absorb_s)
                 .map(|t| (t.state[0], t.state[1])),
         );
         self.snapshots.push_back(TrackSnapshot { stamp, centres });
@@ -981,5 +1023,61 @@ fn sanitize(settings: Settings) -> Settings {
         settings
     } else {
         Settings::default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_every_bad_field_is_reported() {
+        assert_eq!(Settings::default().validate(), Ok(()));
+        let bad = Settings {
+            fusion_lag_s: f64::NAN,
+            grid_cell_m: -1.0,
+            track_confirm_hits: 0,
+            torso_half_width_min_m: 0.3,
+            torso_half_width_max_m: 0.2,
+            ..Settings::default()
+        };
+        let errors = bad.validate().unwrap_err();
+        let fields: Vec<&str> = errors.iter().map(|e| e.field).collect();
+        for f in [
+            "fusion_lag_s",
+            "grid_cell_m",
+            "track_confirm_hits",
+            "torso_half_width_min_m",
+            "torso_half_width_m",
+        ] {
+            assert!(fields.contains(&f), "{f} missing from {fields:?}");
+        }
+        // An invalid configuration falls back to the defaults.
+        let pipeline = RoomPipeline::new(Vec::new(), bad);
+        assert_eq!(pipeline.settings(), &Settings::default());
+    }
+
+    #[test]
+    fn settings_serde_defaults_unknown_fields_and_cluster_method() {
+        let s: Settings = serde_json::from_str(r#"{"cluster_method": "mean_shift"}"#).unwrap();
+        assert_eq!(s.cluster_method, ClusterMethod::MeanShift);
+        assert_eq!(s.fusion_lag_s, Settings::default().fusion_lag_s);
+        assert!(serde_json::from_str::<Settings>(r#"{"no_such_field": 1}"#).is_err());
+        let json = serde_json::to_value(Settings::default()).unwrap();
+        assert_eq!(json["cluster_method"], "grid");
+    }
+
+    #[test]
+    fn mean_shift_clustering_also_tracks_a_person() {
+        let mut scenario = crate::sim::scenarios::line();
+        scenario.duration_s = scenario.empty_lead_s + 3.0;
+        let settings = Settings {
+            cluster_method: ClusterMethod::MeanShift,
+            ..Settings::default()
+        };
+        let (frames, truth) = crate::eval::run_scenario(&scenario, 2, &settings);
+        let e = crate::eval::evaluate(&frames, &truth, 0.3);
+        assert!(e.mota > 0.9, "{e:?}");
+        assert!(e.mean_error_cm[0].is_some_and(|m| m < 5.0), "{e:?}");
     }
 }
