@@ -52,8 +52,9 @@ export function drawScene(ctx, cam, scene) {
 
   if (roomW > 0 && roomD > 0) {
     const [x0, y0] = cam.toScreen(0, roomD);
-    ctx.strokeStyle = '#c8d0dc';
-    ctx.lineWidth = 2;
+    // Dimmer than the line map, so measured walls stand out from the declared room.
+    ctx.strokeStyle = '#6b7788';
+    ctx.lineWidth = 1.5;
     ctx.strokeRect(x0, y0, roomW * cam.scale, roomD * cam.scale);
   }
   drawAxes(ctx, cam);
