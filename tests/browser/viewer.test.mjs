@@ -269,6 +269,27 @@ describe('lidarspace viewer against the real demo', () => {
     await page.waitForFunction(() => window.lidarspace.mode === 'live' && window.lidarspace.people.length > 0, null, { timeout: 20_000 });
   });
 
+  it('connects with a token pasted into the field', async () => {
+    // A new tab has its own sessionStorage: no token until one is pasted.
+    const tab = await context.newPage();
+    tab.on('console', (msg) => {
+      if (msg.type() === 'error') consoleErrors.push(`tab console: ${msg.text()}`);
+    });
+    tab.on('pageerror', (err) => consoleErrors.push(`tab pageerror: ${err.message}`));
+    const url = new URL(viewerUrl);
+    await tab.goto(`${url.origin}/`);
+    await tab.waitForFunction(() => window.lidarspace && window.lidarspace.status === 'error', null, { timeout: 10_000 });
+    assert.match((await tab.evaluate(() => window.lidarspace.errors)).join('\n'), /no read token/);
+    const token = decodeURIComponent(url.hash.match(/token=([^&]+)/)[1]);
+    await tab.fill('#token', token);
+    await tab.click('#connect');
+    await tab.waitForFunction(() => window.lidarspace.connected && window.lidarspace.people.length > 0, null, { timeout: 20_000 });
+    const s = await tab.evaluate(() => ({ errors: window.lidarspace.errors, room: window.lidarspace.room }));
+    assert.deepEqual(s.errors, [], 'connecting clears the earlier error');
+    assert.ok(s.room && s.room.id, 'the only room the token reads is picked');
+    await tab.close();
+  });
+
   it('logged no console errors and no viewer errors', async () => {
     const s = await viewerState();
     assert.deepEqual(s.errors, []);
