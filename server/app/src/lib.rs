@@ -24,12 +24,14 @@
 //! - [`store`]: every SQL query, behind one small interface.
 //! - [`metrics`]: the Prometheus registry of one server.
 //! - [`config`]: limits and settings of `lidarspace serve`.
-//! - [`gateway`]: a simulated sensor gateway; [`demo`]: `lidarspace demo`.
+//! - [`gateway`]: a simulated sensor gateway; [`demo`]: `lidarspace demo`;
+//!   [`import`]: `lidarspace import carmen`.
 
 pub mod api;
 pub mod config;
 pub mod demo;
 pub mod gateway;
+pub mod import;
 pub mod metrics;
 pub mod session;
 pub mod store;

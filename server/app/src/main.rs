@@ -21,6 +21,11 @@ enum Command {
     Serve(ServeArgs),
     /// The server plus a simulated room of walkers streaming through the REST API; prints the viewer URL.
     Demo(DemoArgs),
+    /// Import a recording into a new session through the REST API.
+    Import {
+        #[command(subcommand)]
+        format: ImportFormat,
+    },
     /// Manage room-bound tokens directly in the database.
     Token {
         #[command(subcommand)]
@@ -88,6 +93,29 @@ struct DemoArgs {
 }
 
 #[derive(Subcommand)]
+enum ImportFormat {
+    /// A CARMEN log (`FLASER` lines with their poses), e.g. the Intel Research Lab log.
+    Carmen {
+        file: std::path::PathBuf,
+        /// Base URL of the server.
+        #[arg(long, default_value = "http://127.0.0.1:8080")]
+        server: String,
+        /// Bearer token (admin, to make the room and register the sensor).
+        #[arg(long, env = "LIDARSPACE_TOKEN")]
+        token: String,
+        /// An existing room to import into (default: a new room named after the file).
+        #[arg(long)]
+        room: Option<String>,
+        /// Scans per request.
+        #[arg(long, default_value_t = 50)]
+        batch: usize,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+}
+
+#[derive(Subcommand)]
 enum TokenAction {
     /// Make an `ingest` or `read` token for a room and print it once.
     Create {
@@ -134,6 +162,37 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(args) => serve(args).await,
         Command::Token { action } => token(action).await,
+        Command::Import {
+            format:
+                ImportFormat::Carmen {
+                    file,
+                    server,
+                    token,
+                    room,
+                    batch,
+                    quiet,
+                },
+        } => {
+            let summary = lidarspace::import::carmen(lidarspace::import::ImportOptions {
+                file,
+                server,
+                token,
+                room,
+                batch,
+                quiet,
+            })
+            .await?;
+            println!(
+                "imported {} scans ({} accepted, {} late) into room {} session {}; map: {} segments",
+                summary.scans,
+                summary.accepted,
+                summary.late,
+                summary.room_id,
+                summary.session_id,
+                summary.segments
+            );
+            Ok(())
+        }
         Command::Demo(args) => {
             lidarspace::demo::run(lidarspace::demo::DemoOptions {
                 bind: args.bind,
