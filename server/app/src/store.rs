@@ -346,32 +346,6 @@ impl Store {
             .collect()
     }
 
-    /// Replaces sensor poses (a calibration's result) in one transaction, keeping the old ones in history.
-    pub async fn set_sensor_poses(
-        &self,
-        room_id: &str,
-        poses: &[(String, (f64, f64, f64))],
-        source: &str,
-    ) -> StoreResult<()> {
-        let mut tx = self.pool.begin().await?;
-        let now = now_rfc3339();
-        for (sensor_id, (x, y, theta)) in poses {
-            sqlx::query("UPDATE sensors SET pose_x = ?, pose_y = ?, pose_theta = ?, updated_at = ? WHERE room_id = ? AND sensor_id = ?")
-                .bind(x)
-                .bind(y)
-                .bind(theta)
-                .bind(&now)
-                .bind(room_id)
-                .bind(sensor_id)
-                .execute(&mut *tx)
-                .await?;
-            insert_pose_history(&mut tx, room_id, sensor_id, (*x, *y, *theta), source, &now)
-                .await?;
-        }
-        tx.commit().await?;
-        Ok(())
-    }
-
     // ---- sessions ----
 
     /// Opens a new session in a room. Fails on the unique index if one is already open.

@@ -17,7 +17,7 @@ use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{FromRequestParts, Path, Query, State};
 use axum::http::request::Parts;
 use axum::http::{HeaderMap, StatusCode, header};
-use axum::response::{IntoResponse, Response};
+use axum::response::Response;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use tokio::sync::broadcast;
@@ -386,11 +386,5 @@ fn render(event: &LiveEvent, mode: PointsMode) -> Option<String> {
         LiveEvent::Session { session_id, state } => {
             Some(json!({"type": "session", "session_id": session_id, "state": state}).to_string())
         }
-    }
-}
-
-impl IntoResponse for Gone {
-    fn into_response(self) -> Response {
-        StatusCode::GONE.into_response()
     }
 }
