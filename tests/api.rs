@@ -2,26 +2,9 @@
 
 mod common;
 
-use common::{ADMIN, Server, flat_scan, utm30lx};
+use common::{ADMIN, Server, flat_scan, pointers, temp_db, utm30lx};
 use reqwest::Method;
 use serde_json::{Value, json};
-
-fn temp_db() -> (tempfile::TempDir, std::path::PathBuf) {
-    let dir = tempfile::tempdir().expect("temp dir");
-    let db = dir.path().join("lidarspace.db");
-    (dir, db)
-}
-
-fn pointers(problem: &Value) -> Vec<String> {
-    problem["errors"]
-        .as_array()
-        .map(|e| {
-            e.iter()
-                .filter_map(|x| x["pointer"].as_str().map(String::from))
-                .collect()
-        })
-        .unwrap_or_default()
-}
 
 #[tokio::test]
 async fn service_routes_answer() {

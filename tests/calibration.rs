@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{ADMIN, Server};
+use common::{ADMIN, Server, pointers, temp_db};
 use lidarspace_core::sim::{NoiseModel, Obstacle, Room, SensorCaster, paper_sensors, rod};
 use nalgebra::{Isometry2, Point2};
 use rand::SeedableRng;
@@ -86,23 +86,6 @@ fn body(recording: &Recording, positions: &[Option<Point2<f64>>], apply: bool) -
         })
         .collect();
     json!({"background": recording.background, "placements": placements, "apply": apply})
-}
-
-fn temp_db() -> (tempfile::TempDir, std::path::PathBuf) {
-    let dir = tempfile::tempdir().expect("temp dir");
-    let db = dir.path().join("lidarspace.db");
-    (dir, db)
-}
-
-fn pointers(problem: &Value) -> Vec<String> {
-    problem["errors"]
-        .as_array()
-        .map(|e| {
-            e.iter()
-                .filter_map(|x| x["pointer"].as_str().map(String::from))
-                .collect()
-        })
-        .unwrap_or_default()
 }
 
 fn number(v: &Value) -> f64 {

@@ -4,19 +4,13 @@ mod common;
 
 use std::time::Duration;
 
-use common::{ADMIN, Server};
+use common::{ADMIN, Server, temp_db};
 use futures_util::StreamExt;
 use lidarspace::gateway;
 use lidarspace_core::sim::scenarios;
 use serde_json::{Value, json};
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
-
-fn temp_db() -> (tempfile::TempDir, std::path::PathBuf) {
-    let dir = tempfile::tempdir().expect("temp dir");
-    let db = dir.path().join("lidarspace.db");
-    (dir, db)
-}
 
 async fn setup(s: &Server) -> (String, String, Vec<gateway::Batch>) {
     let mut scenario = scenarios::line();

@@ -3,16 +3,10 @@
 
 mod common;
 
-use common::{ADMIN, Server};
+use common::{ADMIN, Server, temp_db};
 use lidarspace::gateway;
 use lidarspace_core::sim::{Simulator, scenarios};
 use serde_json::json;
-
-fn temp_db() -> (tempfile::TempDir, std::path::PathBuf) {
-    let dir = tempfile::tempdir().expect("temp dir");
-    let db = dir.path().join("lidarspace.db");
-    (dir, db)
-}
 
 async fn room_for(s: &Server, scenario: &lidarspace_core::sim::Scenario) -> String {
     let (_, room) = s

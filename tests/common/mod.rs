@@ -173,3 +173,22 @@ pub fn utm30lx(x: f64, y: f64, theta: f64) -> Value {
 pub fn flat_scan(sensor_id: &str, stamp: f64, n: usize, range: f64) -> Value {
     json!({"sensor_id": sensor_id, "stamp": stamp, "ranges": vec![range; n]})
 }
+
+/// A database path in a fresh temporary directory (kept alive by the returned guard).
+pub fn temp_db() -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let db = dir.path().join("lidarspace.db");
+    (dir, db)
+}
+
+/// The JSON pointers of a problem+json body's `errors`.
+pub fn pointers(problem: &Value) -> Vec<String> {
+    problem["errors"]
+        .as_array()
+        .map(|e| {
+            e.iter()
+                .filter_map(|x| x["pointer"].as_str().map(String::from))
+                .collect()
+        })
+        .unwrap_or_default()
+}
