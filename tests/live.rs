@@ -208,20 +208,79 @@ async fn tickets_are_single_use_and_foreign_origins_refused() {
     let _ = ws.close(None).await;
 }
 
+/// Resident memory of a process, bytes (VmRSS of /proc/<pid>/status).
+fn resident_bytes(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).expect("proc status");
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+        .expect("VmRSS")
+        * 1024
+}
+
+/// Opens a session in the room, posts every batch, closes it; seconds taken.
+async fn ingest_session(s: &Server, room_id: &str, batches: &[gateway::Batch]) -> (String, f64) {
+    let (status, session) = s
+        .post(
+            &format!("/api/v1/rooms/{room_id}/sessions"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    assert_eq!(status, 201);
+    let session_id = session["id"].as_str().expect("session id").to_string();
+    let started = std::time::Instant::now();
+    for b in batches {
+        let (status, _) = s
+            .post(
+                &format!("/api/v1/sessions/{session_id}/scans"),
+                Some(ADMIN),
+                b.body.clone(),
+            )
+            .await;
+        assert_eq!(status, 202);
+    }
+    let (status, closed) = s
+        .post(
+            &format!("/api/v1/sessions/{session_id}/close"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    assert_eq!(status, 200);
+    assert_eq!(closed["scans_processed"], closed["scans_accepted"]);
+    (session_id, started.elapsed().as_secs_f64())
+}
+
 #[tokio::test]
 async fn clients_that_never_read_do_not_hold_up_ingest() {
     let (_dir, db) = temp_db();
     let s = Server::start(&db, &[]);
-    let (_room_id, session_id, batches) = setup(&s).await;
-    // Five clients ask for every point and never read a byte.
+    let (room_id, first_session, _) = setup(&s).await;
+    let mut scenario = scenarios::three_rectangles();
+    scenario.duration_s = 8.0;
+    let batches = gateway::batches(scenario, 7, 4, 0.0);
+    // Warm up (and close the session `setup` opened) so both timed runs start alike.
+    let (status, _) = s
+        .post(
+            &format!("/api/v1/sessions/{first_session}/close"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    assert_eq!(status, 200);
+    let (_, alone_s) = ingest_session(&s, &room_id, &batches).await;
+    let rss_before = resident_bytes(s.child.id());
+
+    // Five clients follow the room asking for every point of every scan, and never
+    // read a byte: unless the server drops what they cannot take, it queues about
+    // 1081 × 2 coordinates per scan per client (tens of MB over this recording).
     let mut idle = Vec::new();
     for _ in 0..5 {
-        let mut request = ws_url(
-            &s,
-            &format!("/api/v1/sessions/{session_id}/live?points=all"),
-        )
-        .into_client_request()
-        .expect("request");
+        let mut request = ws_url(&s, &format!("/api/v1/rooms/{room_id}/live?points=all"))
+            .into_client_request()
+            .expect("request");
         request.headers_mut().insert(
             "authorization",
             format!("Bearer {ADMIN}").parse().expect("header"),
@@ -233,28 +292,55 @@ async fn clients_that_never_read_do_not_hold_up_ingest() {
                 .0,
         );
     }
-    let started = std::time::Instant::now();
-    for b in &batches {
-        assert_eq!(
-            s.post(
-                &format!("/api/v1/sessions/{session_id}/scans"),
-                Some(ADMIN),
-                b.body.clone()
-            )
-            .await
-            .0,
-            202
-        );
-    }
-    let (status, closed) = s
+    let (_, watched_s) = ingest_session(&s, &room_id, &batches).await;
+    let rss_after = resident_bytes(s.child.id());
+    let growth_mb = (rss_after.saturating_sub(rss_before)) as f64 / 1.0e6;
+    eprintln!(
+        "ingest of {} batches: {alone_s:.2} s alone, {watched_s:.2} s with 5 idle clients; \
+         resident memory grew {growth_mb:.1} MB",
+        batches.len()
+    );
+    assert!(
+        watched_s <= 2.0 * alone_s + 2.0,
+        "idle clients slowed ingest: {watched_s:.2} s vs {alone_s:.2} s"
+    );
+    assert!(
+        growth_mb < 24.0,
+        "memory grew {growth_mb:.1} MB with 5 idle clients"
+    );
+
+    // Keep data flowing for longer than the 2 s send deadline: the server gives up on
+    // clients whose socket stays full, so after what the buffers held each stream ends.
+    let (status, session) = s
         .post(
-            &format!("/api/v1/sessions/{session_id}/close"),
+            &format!("/api/v1/rooms/{room_id}/sessions"),
             Some(ADMIN),
             json!({}),
         )
         .await;
-    assert_eq!(status, 200);
-    assert_eq!(closed["scans_processed"], closed["scans_accepted"]);
-    assert!(started.elapsed() < Duration::from_secs(60));
-    drop(idle);
+    assert_eq!(status, 201);
+    let session_id = session["id"].as_str().expect("session id");
+    for b in batches.iter().take(200) {
+        let (status, _) = s
+            .post(
+                &format!("/api/v1/sessions/{session_id}/scans"),
+                Some(ADMIN),
+                b.body.clone(),
+            )
+            .await;
+        assert_eq!(status, 202);
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    for ws in &mut idle {
+        let ended = tokio::time::timeout(Duration::from_secs(30), async {
+            loop {
+                match ws.next().await {
+                    Some(Ok(Message::Close(_))) | Some(Err(_)) | None => return,
+                    Some(Ok(_)) => {}
+                }
+            }
+        })
+        .await;
+        assert!(ended.is_ok(), "an idle client was never closed");
+    }
 }
