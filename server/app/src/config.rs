@@ -1,6 +1,7 @@
 //! Server configuration: where to listen, which database, and the limits.
 
 use std::path::PathBuf;
+use std::time::Duration;
 
 /// Everything `lidarspace serve` can be told.
 #[derive(Clone, Debug)]
@@ -21,6 +22,24 @@ pub struct Config {
     pub web_dir: PathBuf,
     /// Origins allowed to open WebSockets besides the server's own.
     pub allowed_origins: Vec<String>,
+    /// How long a client may take to send a whole request body (408 after).
+    pub body_timeout: Duration,
+    /// Requests per second each token may make on average (0 = no limit).
+    pub rate_limit_per_s: f64,
+    /// Requests a token may make at once above its average rate.
+    pub rate_limit_burst: u32,
+    /// Requests of one token being served at the same time (0 = no limit).
+    pub max_concurrent_per_token: usize,
+    /// Whether the admin token is rate- and concurrency-limited like room tokens.
+    pub limit_admin: bool,
+    /// Tokens whose limiter state is kept; idle ones are evicted first.
+    pub limiter_capacity: usize,
+    /// Ingest requests being served at the same time by the whole server (0 = no limit); 503 above.
+    pub max_concurrent_ingest: usize,
+    /// Accepted but not yet processed scans of the whole server above which ingest answers 503 (0 = no limit).
+    pub max_ingest_backlog: usize,
+    /// Largest WebSocket message (and frame) a live client may send, bytes; larger closes with 1009.
+    pub ws_max_message_bytes: usize,
 }
 
 impl Config {
@@ -35,6 +54,15 @@ impl Config {
             max_sensors_per_room: 64,
             web_dir: PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../web")),
             allowed_origins: Vec::new(),
+            body_timeout: Duration::from_secs(10),
+            rate_limit_per_s: 200.0,
+            rate_limit_burst: 400,
+            max_concurrent_per_token: 32,
+            limit_admin: false,
+            limiter_capacity: 10_000,
+            max_concurrent_ingest: 64,
+            max_ingest_backlog: 200_000,
+            ws_max_message_bytes: 64 * 1024,
         }
     }
 }

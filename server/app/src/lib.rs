@@ -57,6 +57,7 @@ pub async fn build(config: Config) -> anyhow::Result<(axum::Router, AppState)> {
         sessions,
         metrics,
         admin_hash,
+        limits: api::limits::Limits::new(),
     });
     Ok((api::router(state.clone()), state))
 }

@@ -72,6 +72,34 @@ struct ServeArgs {
     /// Extra origins allowed to open WebSockets (comma-separated); the server's own origin always is.
     #[arg(long, env = "LIDARSPACE_ALLOWED_ORIGINS", value_delimiter = ',')]
     allowed_origins: Vec<String>,
+    /// Time a client has to send a whole request body (e.g. 10s); 408 after.
+    #[arg(long, env = "LIDARSPACE_BODY_TIMEOUT", default_value = "10s", value_parser = humantime::parse_duration)]
+    body_timeout: std::time::Duration,
+    /// Average requests per second per token (0 = unlimited); 429 above.
+    #[arg(long, env = "LIDARSPACE_RATE_LIMIT", default_value_t = 200.0)]
+    rate_limit: f64,
+    /// Requests a token may make in a burst above its average rate.
+    #[arg(long, env = "LIDARSPACE_RATE_BURST", default_value_t = 400)]
+    rate_burst: u32,
+    /// Requests of one token served at the same time (0 = unlimited); 429 above.
+    #[arg(
+        long,
+        env = "LIDARSPACE_MAX_CONCURRENT_PER_TOKEN",
+        default_value_t = 32
+    )]
+    max_concurrent_per_token: usize,
+    /// Limit the admin token like room tokens (by default it is exempt).
+    #[arg(long, env = "LIDARSPACE_LIMIT_ADMIN")]
+    limit_admin: bool,
+    /// Ingest requests served at the same time by the server (0 = unlimited); 503 above.
+    #[arg(long, env = "LIDARSPACE_MAX_CONCURRENT_INGEST", default_value_t = 64)]
+    max_concurrent_ingest: usize,
+    /// Accepted scans waiting for the pipeline above which ingest answers 503 (0 = unlimited).
+    #[arg(long, env = "LIDARSPACE_MAX_INGEST_BACKLOG", default_value_t = 200_000)]
+    max_ingest_backlog: usize,
+    /// Largest WebSocket message a live client may send, bytes; larger ones close the socket with 1009.
+    #[arg(long, env = "LIDARSPACE_WS_MAX_MESSAGE_BYTES", default_value_t = 64 * 1024)]
+    ws_max_message_bytes: usize,
 }
 
 #[derive(Args)]
@@ -221,6 +249,18 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     config.max_beams = args.max_beams;
     config.max_sensors_per_room = args.max_sensors_per_room;
     config.allowed_origins = args.allowed_origins;
+    config.body_timeout = args.body_timeout;
+    anyhow::ensure!(
+        args.rate_limit.is_finite() && args.rate_limit >= 0.0,
+        "--rate-limit must be a non-negative number"
+    );
+    config.rate_limit_per_s = args.rate_limit;
+    config.rate_limit_burst = args.rate_burst;
+    config.max_concurrent_per_token = args.max_concurrent_per_token;
+    config.limit_admin = args.limit_admin;
+    config.max_concurrent_ingest = args.max_concurrent_ingest;
+    config.max_ingest_backlog = args.max_ingest_backlog;
+    config.ws_max_message_bytes = args.ws_max_message_bytes;
     if let Some(dir) = args.web_dir {
         config.web_dir = dir;
     }

@@ -30,11 +30,24 @@ pub fn bytes(body: Result<Bytes, BytesRejection>, limit: usize) -> Result<Bytes,
     body.map_err(|rejection| match rejection.status() {
         StatusCode::PAYLOAD_TOO_LARGE => ApiError::PayloadTooLarge(limit),
         StatusCode::REQUEST_TIMEOUT => ApiError::RequestTimeout,
+        _ if timed_out(&rejection) => ApiError::RequestTimeout,
         _ => ApiError::Malformed(format!(
             "the body could not be read: {}",
             rejection.body_text()
         )),
     })
+}
+
+/// Whether the body failed because its deadline passed (axum reports that as an unknown body error).
+fn timed_out(rejection: &BytesRejection) -> bool {
+    let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(rejection);
+    while let Some(e) = cause {
+        if e.is::<tower_http::timeout::TimeoutError>() {
+            return true;
+        }
+        cause = e.source();
+    }
+    false
 }
 
 /// Parses a JSON body. Syntax errors (including `NaN`) are 400; a well-formed body of

@@ -189,12 +189,31 @@ impl<S: Send + Sync> FromRequestParts<S> for RequestParts {
     }
 }
 
+/// The upgrade, with the incoming message size limited to `max_bytes`.
 fn upgrade_or_problem(
     upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+    max_bytes: usize,
 ) -> ApiResult<WebSocketUpgrade> {
-    upgrade.map_err(|r| {
-        ApiError::Malformed(format!("expected a WebSocket upgrade: {}", r.body_text()))
-    })
+    upgrade
+        .map(|u| u.max_message_size(max_bytes).max_frame_size(max_bytes))
+        .map_err(|r| {
+            ApiError::Malformed(format!("expected a WebSocket upgrade: {}", r.body_text()))
+        })
+}
+
+/// A client sent a message over the size limit: tell it so (1009) before hanging up.
+async fn close_if_too_big(socket: &mut WebSocket, error: &axum::Error) {
+    use tokio_tungstenite::tungstenite::Error as WsError;
+    let too_big = std::error::Error::source(error)
+        .and_then(|e| e.downcast_ref::<WsError>())
+        .is_some_and(|e| matches!(e, WsError::Capacity(_)));
+    if too_big {
+        let frame = axum::extract::ws::CloseFrame {
+            code: axum::extract::ws::close_code::SIZE,
+            reason: "message too big".into(),
+        };
+        let _ = tokio::time::timeout(SEND_DEADLINE, socket.send(Message::Close(Some(frame)))).await;
+    }
 }
 
 #[utoipa::path(get, path = "/api/v1/sessions/{session_id}/live", tag = "live", security(("bearer" = [])),
@@ -216,7 +235,7 @@ async fn session_live(
     viewer(&state, &parts, &params)
         .await?
         .require_read(&row.room_id)?;
-    let upgrade = upgrade_or_problem(upgrade)?;
+    let upgrade = upgrade_or_problem(upgrade, state.config.ws_max_message_bytes)?;
     let hello = hello(&state, &row.room_id, Some(&row.id)).await?;
     let handle = state.sessions.handle(&session_id);
     Ok(upgrade.on_upgrade(move |socket| async move {
@@ -260,7 +279,7 @@ async fn room_live(
     viewer(&state, &parts, &params)
         .await?
         .require_read(&room_id)?;
-    let upgrade = upgrade_or_problem(upgrade)?;
+    let upgrade = upgrade_or_problem(upgrade, state.config.ws_max_message_bytes)?;
     let mut current = state.sessions.watch_room(&room_id);
     let open = state.store.open_session_of(&room_id).await?;
     let hello = hello(&state, &room_id, open.as_ref().map(|s| s.id.as_str())).await?;
@@ -287,7 +306,8 @@ async fn room_live(
                     tokio::select! {
                         changed = current.changed() => if changed.is_err() { return },
                         msg = socket.recv() => match msg {
-                            Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
+                            Some(Err(e)) => return close_if_too_big(&mut socket, &e).await,
+                            Some(Ok(Message::Close(_))) | None => return,
                             _ => {}
                         },
                     }
@@ -336,7 +356,11 @@ async fn stream_session(
         let event = tokio::select! {
             event = events.recv() => event,
             msg = socket.recv() => match msg {
-                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return Err(Gone),
+                Some(Err(e)) => {
+                    close_if_too_big(socket, &e).await;
+                    return Err(Gone);
+                }
+                Some(Ok(Message::Close(_))) | None => return Err(Gone),
                 _ => continue,
             },
         };

@@ -4,6 +4,7 @@ pub mod auth;
 pub mod body;
 pub mod calibrations;
 pub mod error;
+pub mod limits;
 pub mod live;
 pub mod maps;
 pub mod results;
@@ -43,6 +44,8 @@ pub struct App {
     pub metrics: Metrics,
     /// SHA-256 of the admin token.
     pub admin_hash: [u8; 32],
+    /// Per-token and server-wide request limits.
+    pub limits: limits::Limits,
 }
 
 impl Deref for AppState {
@@ -120,6 +123,17 @@ pub fn router(state: AppState) -> Router {
         .merge(SwaggerUi::new("/docs").url("/api/v1/openapi.json", openapi))
         .fallback_service(web.fallback(axum::routing::any(not_found).with_state(state.clone())))
         .layer(DefaultBodyLimit::max(body_limit))
+        .layer(tower_http::timeout::RequestBodyDeadlineLayer::new(
+            state.config.body_timeout,
+        ))
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            limits::shed_ingest,
+        ))
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            limits::per_token,
+        ))
         .layer(middleware::from_fn_with_state(
             state.clone(),
             count_requests,
