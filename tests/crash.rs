@@ -1,0 +1,272 @@
+//! Crash durability: a simulated gateway streams a recording while the server
+//! is killed with SIGKILL at random moments (seeded) and restarted on the same
+//! database. The gateway keeps a journal of what was acknowledged and resends
+//! whatever was not (dedupe makes that safe). In the end every acknowledged
+//! scan is processed exactly once: the counts add up, the tracks equal an
+//! uninterrupted run's bit for bit, and the database passes its integrity check.
+
+mod common;
+
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use common::{ADMIN, Server, temp_db};
+use lidarspace::gateway;
+use lidarspace_core::sim::{Scenario, scenarios};
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
+use serde_json::{Value, json};
+use tokio::sync::watch;
+
+const SEED: u64 = 20_261_213;
+const KILLS: usize = 30;
+
+async fn room_for(s: &Server, scenario: &Scenario) -> String {
+    let (_, room) = s
+        .post(
+            "/api/v1/rooms",
+            Some(ADMIN),
+            json!({"name": scenario.name, "width_m": 6.8, "depth_m": 5.2}),
+        )
+        .await;
+    let room_id = room["id"].as_str().expect("room").to_string();
+    for sensor in &scenario.sensors {
+        let (status, _) = s
+            .put(
+                &format!("/api/v1/rooms/{room_id}/sensors/{}", sensor.id),
+                Some(ADMIN),
+                gateway::sensor_body(sensor),
+            )
+            .await;
+        assert_eq!(status, 201);
+    }
+    room_id
+}
+
+async fn open_session(s: &Server, room_id: &str) -> String {
+    let (status, session) = s
+        .post(
+            &format!("/api/v1/rooms/{room_id}/sessions"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    assert_eq!(status, 201);
+    session["id"].as_str().expect("session").to_string()
+}
+
+/// Every stored track point of a session as (track_id, t, x, y), in order.
+async fn all_points(s: &Server, session_id: &str) -> Vec<(u64, f64, f64, f64)> {
+    let mut points = Vec::new();
+    let mut cursor: Option<String> = None;
+    loop {
+        let mut path = format!("/api/v1/sessions/{session_id}/tracks?limit=10000");
+        if let Some(c) = &cursor {
+            path.push_str(&format!("&cursor={c}"));
+        }
+        let (status, page) = s.get(&path, Some(ADMIN)).await;
+        assert_eq!(status, 200, "{page}");
+        for track in page["tracks"].as_array().expect("tracks") {
+            let id = track["track_id"].as_u64().expect("id");
+            for p in track["points"].as_array().expect("points") {
+                points.push((
+                    id,
+                    p["t"].as_f64().unwrap_or(f64::NAN),
+                    p["x"].as_f64().unwrap_or(f64::NAN),
+                    p["y"].as_f64().unwrap_or(f64::NAN),
+                ));
+            }
+        }
+        match page["next_cursor"].as_str() {
+            Some(c) => cursor = Some(c.to_string()),
+            None => break,
+        }
+    }
+    points.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+    points
+}
+
+/// What the gateway was told about one batch.
+#[derive(Clone, Copy, Debug)]
+struct Ack {
+    accepted: u64,
+    duplicates: u64,
+    late: u64,
+    /// Attempts until the 202 (1 = no retry).
+    attempts: u32,
+}
+
+/// Posts every batch in order, each until it is acknowledged, following the
+/// server to its current address.
+async fn gateway_run(
+    batches: Arc<Vec<Value>>,
+    session_id: String,
+    mut base: watch::Receiver<String>,
+    journal: Arc<Mutex<Vec<Option<Ack>>>>,
+) {
+    let client = reqwest::Client::builder()
+        .timeout(Duration::from_secs(10))
+        .build()
+        .expect("client");
+    for (i, body) in batches.iter().enumerate() {
+        let mut attempts = 0;
+        loop {
+            attempts += 1;
+            let url = format!(
+                "{}/api/v1/sessions/{session_id}/scans",
+                base.borrow_and_update().as_str()
+            );
+            match client.post(url).bearer_auth(ADMIN).json(body).send().await {
+                Ok(resp) if resp.status() == 202 => {
+                    let ack: Value = match resp.json().await {
+                        Ok(ack) => ack,
+                        // Killed between the status line and the body: not known acknowledged.
+                        Err(_) => continue,
+                    };
+                    let count = |k: &str| ack[k].as_u64().expect("count");
+                    journal.lock().expect("journal")[i] = Some(Ack {
+                        accepted: count("accepted"),
+                        duplicates: count("duplicates"),
+                        late: count("late"),
+                        attempts,
+                    });
+                    break;
+                }
+                Ok(resp) if resp.status() == 503 => {
+                    tokio::time::sleep(Duration::from_millis(20)).await;
+                }
+                Ok(resp) => panic!(
+                    "batch {i}: {} {}",
+                    resp.status(),
+                    resp.text().await.unwrap_or_default()
+                ),
+                // The server is gone: wait for the next one (or retry the same address shortly).
+                Err(_) => {
+                    let _ = tokio::time::timeout(Duration::from_millis(20), base.changed()).await;
+                }
+            }
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
+    let started = Instant::now();
+    let mut scenario = scenarios::face_to_face();
+    scenario.duration_s = 12.0;
+    let batches: Vec<Value> = gateway::batches(scenario.clone(), 11, 3, 0.0)
+        .into_iter()
+        .map(|b| b.body)
+        .collect();
+    let total: u64 = batches
+        .iter()
+        .map(|b| b["scans"].as_array().map_or(0, Vec::len) as u64)
+        .sum();
+    assert_eq!(scenario.sensors.len(), 3);
+
+    // The uninterrupted run.
+    let (_dir_a, db_a) = temp_db();
+    let a = Server::start(&db_a, &[]);
+    let room_a = room_for(&a, &scenario).await;
+    let session_a = open_session(&a, &room_a).await;
+    for body in &batches {
+        let (status, ack) = a
+            .post(
+                &format!("/api/v1/sessions/{session_a}/scans"),
+                Some(ADMIN),
+                body.clone(),
+            )
+            .await;
+        assert_eq!(status, 202, "{ack}");
+    }
+    let (_, closed_a) = a
+        .post(
+            &format!("/api/v1/sessions/{session_a}/close"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    assert_eq!(closed_a["scans_processed"], json!(total));
+    let expected = all_points(&a, &session_a).await;
+    assert!(!expected.is_empty());
+    drop(a);
+    let reference_s = started.elapsed().as_secs_f64();
+
+    // The same recording, killed again and again.
+    let (_dir_b, db_b) = temp_db();
+    let mut server = Server::start(&db_b, &[]);
+    let room_b = room_for(&server, &scenario).await;
+    let session_b = open_session(&server, &room_b).await;
+    let (base_tx, base_rx) = watch::channel(server.base.clone());
+    let journal = Arc::new(Mutex::new(vec![None; batches.len()]));
+    let generator = tokio::spawn(gateway_run(
+        Arc::new(batches.clone()),
+        session_b.clone(),
+        base_rx,
+        journal.clone(),
+    ));
+    let mut rng = Pcg64::seed_from_u64(SEED);
+    let mut kills = 0;
+    let mut acked_at_kill = Vec::new();
+    while kills < KILLS && !generator.is_finished() {
+        let uptime = Duration::from_millis(rng.random_range(10..100));
+        tokio::time::sleep(uptime).await;
+        if generator.is_finished() {
+            break;
+        }
+        acked_at_kill.push(journal.lock().expect("journal").iter().flatten().count());
+        server.kill();
+        kills += 1;
+        server = Server::start(&db_b, &[]);
+        base_tx.send_replace(server.base.clone());
+    }
+    tokio::time::timeout(Duration::from_secs(120), generator)
+        .await
+        .expect("the gateway finishes")
+        .expect("the gateway does not panic");
+    assert!(
+        kills >= 20,
+        "only {kills} kills before the recording ended; acked at each kill: {acked_at_kill:?}"
+    );
+
+    let journal: Vec<Ack> = journal
+        .lock()
+        .expect("journal")
+        .iter()
+        .map(|a| a.expect("every batch acknowledged"))
+        .collect();
+    for (ack, body) in journal.iter().zip(&batches) {
+        let size = body["scans"].as_array().map_or(0, Vec::len) as u64;
+        assert_eq!(ack.accepted + ack.duplicates, size, "{ack:?}");
+        assert_eq!(ack.late, 0, "{ack:?}");
+    }
+    let retried = journal.iter().filter(|a| a.attempts > 1).count();
+    let acked_twice: u64 = journal.iter().map(|a| a.duplicates).sum();
+
+    let (status, closed) = server
+        .post(
+            &format!("/api/v1/sessions/{session_b}/close"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    assert_eq!(status, 200, "{closed}");
+    assert_eq!(closed["scans_accepted"], json!(total), "{closed}");
+    assert_eq!(closed["scans_processed"], json!(total), "{closed}");
+    assert_eq!(closed["scans_late"], json!(0), "{closed}");
+    let got = all_points(&server, &session_b).await;
+    assert_eq!(got.len(), expected.len());
+    assert!(got == expected, "tracks differ after {kills} kills");
+    server.kill();
+    let store = lidarspace::store::Store::open(&format!("sqlite://{}", db_b.display()))
+        .await
+        .expect("the database opens");
+    assert_eq!(store.integrity_check().await.expect("runs"), "ok");
+    eprintln!(
+        "crash: {kills} SIGKILLs survived; {} batches ({total} scans), {retried} resent, \
+         {acked_twice} scans acknowledged as duplicates of a lost ack; acked at each kill {acked_at_kill:?}; \
+         reference run {reference_s:.1} s, whole test {:.1} s",
+        batches.len(),
+        started.elapsed().as_secs_f64()
+    );
+}
