@@ -1,0 +1,229 @@
+//! Disk trouble: the database on a tiny tmpfs. Once the disk is full, new
+//! scans get 503 problem+json with `Retry-After` (never a 202 for a scan that
+//! was not stored), reads keep working, and when the tmpfs is made bigger the
+//! server takes scans again and processes every acknowledged one.
+//!
+//! Needs root for `mount` (CI runs as root); without it the test fails saying so.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use common::{ADMIN, Server};
+use lidarspace::gateway;
+use lidarspace_core::sim::scenarios;
+use serde_json::{Value, json};
+
+/// A tmpfs mounted on a fresh directory, unmounted on drop.
+struct Tmpfs {
+    _dir: tempfile::TempDir,
+    path: PathBuf,
+}
+
+fn is_root() -> bool {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines().find_map(|l| {
+                l.strip_prefix("Uid:")
+                    .map(|r| r.split_whitespace().next() == Some("0"))
+            })
+        })
+        .unwrap_or(false)
+}
+
+fn run(cmd: &mut Command) {
+    let out = cmd.output().expect("the command runs");
+    assert!(
+        out.status.success(),
+        "{cmd:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+impl Tmpfs {
+    fn mount(size: &str) -> Tmpfs {
+        assert!(
+            is_root(),
+            "tests/disk.rs mounts a tmpfs and must run as root (CI does); run it with sudo"
+        );
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("fs");
+        std::fs::create_dir(&path).expect("mount point");
+        run(Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(&path));
+        Tmpfs { _dir: dir, path }
+    }
+
+    fn resize(&self, size: &str) {
+        run(Command::new("mount")
+            .args(["-o", &format!("remount,size={size}")])
+            .arg(&self.path));
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg("-l").arg(&self.path).status();
+    }
+}
+
+fn db_in(dir: &Path) -> PathBuf {
+    dir.join("lidarspace.db")
+}
+
+async fn scans_stored(db: &Path, session_id: &str) -> i64 {
+    let store = lidarspace::store::Store::open(&format!("sqlite://{}", db.display()))
+        .await
+        .expect("the database opens");
+    assert_eq!(store.integrity_check().await.expect("runs"), "ok");
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", db.display()))
+        .await
+        .expect("pool");
+    sqlx::query_scalar("SELECT COUNT(*) FROM scans WHERE session_id = ?")
+        .bind(session_id)
+        .fetch_one(&pool)
+        .await
+        .expect("count")
+}
+
+#[tokio::test]
+async fn a_full_disk_gives_503_and_ingest_recovers_when_space_returns() {
+    let started = Instant::now();
+    let fs = Tmpfs::mount("1536k");
+    let db = db_in(&fs.path);
+    let s = Server::start(&db, &[]);
+    let mut scenario = scenarios::line();
+    scenario.duration_s = 30.0;
+    let (_, room) = s
+        .post(
+            "/api/v1/rooms",
+            Some(ADMIN),
+            json!({"name": "full", "width_m": 6.8, "depth_m": 5.2}),
+        )
+        .await;
+    let room_id = room["id"].as_str().expect("room").to_string();
+    for sensor in &scenario.sensors {
+        let (status, _) = s
+            .put(
+                &format!("/api/v1/rooms/{room_id}/sensors/{}", sensor.id),
+                Some(ADMIN),
+                gateway::sensor_body(sensor),
+            )
+            .await;
+        assert_eq!(status, 201);
+    }
+    let (_, session) = s
+        .post(
+            &format!("/api/v1/rooms/{room_id}/sessions"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    let session_id = session["id"].as_str().expect("session").to_string();
+    let path = format!("/api/v1/sessions/{session_id}/scans");
+    let batches: Vec<Value> = gateway::batches(scenario, 1, 4, 0.0)
+        .into_iter()
+        .map(|b| b.body)
+        .collect();
+
+    // Fill the disk: ingest until the first 503.
+    let mut acked = 0u64;
+    let mut next = 0;
+    let mut refusals = 0;
+    let mut latencies = Vec::new();
+    while next < batches.len() && refusals < 5 {
+        let t = Instant::now();
+        let resp = s
+            .client
+            .post(s.url(&path))
+            .bearer_auth(ADMIN)
+            .json(&batches[next])
+            .send()
+            .await
+            .expect("sent");
+        let latency = t.elapsed();
+        match resp.status().as_u16() {
+            202 => {
+                let ack: Value = resp.json().await.expect("ack");
+                acked += ack["accepted"].as_u64().expect("accepted");
+                next += 1;
+            }
+            503 => {
+                latencies.push(latency);
+                assert_eq!(resp.headers()["content-type"], "application/problem+json");
+                let retry: u64 = resp.headers()["retry-after"]
+                    .to_str()
+                    .expect("text")
+                    .parse()
+                    .expect("integer seconds");
+                assert!(retry >= 1);
+                let problem: Value = resp.json().await.expect("problem");
+                assert_eq!(problem["status"], 503);
+                refusals += 1;
+            }
+            other => panic!(
+                "batch {next}: {other} {}",
+                resp.text().await.unwrap_or_default()
+            ),
+        }
+    }
+    assert_eq!(refusals, 5, "the disk never filled ({next} batches taken)");
+    assert!(acked > 0);
+    let full_after = next;
+    // Reads still work on a full disk.
+    let (status, _) = s
+        .get(&format!("/api/v1/rooms/{room_id}"), Some(ADMIN))
+        .await;
+    assert_eq!(status, 200);
+    let (status, _) = s
+        .get(
+            &format!("/api/v1/sessions/{session_id}/people"),
+            Some(ADMIN),
+        )
+        .await;
+    assert_eq!(status, 200);
+    assert_eq!(s.get("/healthz", None).await.0, 200);
+
+    // Space returns: the same batch is taken again (after a retry or two while the
+    // writer notices), and the rest of the recording follows.
+    fs.resize("64m");
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while next < batches.len() {
+        let (status, ack) = s.post(&path, Some(ADMIN), batches[next].clone()).await;
+        match status {
+            202 => {
+                acked += ack["accepted"].as_u64().expect("accepted");
+                next += 1;
+            }
+            503 => {
+                assert!(Instant::now() < deadline, "ingest did not recover: {ack}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            other => panic!("{other} {ack}"),
+        }
+    }
+    let (status, closed) = s
+        .post(
+            &format!("/api/v1/sessions/{session_id}/close"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    assert_eq!(status, 200, "{closed}");
+    assert_eq!(closed["scans_accepted"], json!(acked), "{closed}");
+    assert_eq!(closed["scans_processed"], json!(acked), "{closed}");
+    s.kill();
+    // Every acknowledged scan is in the journal; none more.
+    assert_eq!(scans_stored(&db, &session_id).await, acked as i64);
+    let max = latencies.iter().max().copied().unwrap_or_default();
+    eprintln!(
+        "disk: full after {full_after} batches of {}; 503 answered in at most {max:?}; \
+         {acked} scans acknowledged and processed; test {:.1} s",
+        batches.len(),
+        started.elapsed().as_secs_f64()
+    );
+}
