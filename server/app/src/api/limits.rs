@@ -22,13 +22,13 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 use axum::extract::{MatchedPath, Request, State};
-use axum::http::{Method, header};
+use axum::http::{Method, StatusCode, header};
 use axum::middleware::Next;
-use axum::response::{IntoResponse, Response};
+use axum::response::Response;
 
 use super::AppState;
 use super::auth::hash_token;
-use super::error::ApiError;
+use super::error::problem_response;
 use crate::config::Config;
 
 /// A key not seen for this long may be evicted even when its bucket is not full.
@@ -190,12 +190,28 @@ pub async fn per_token(State(state): State<AppState>, request: Request, next: Ne
             };
             next.run(request).await
         }
-        Err(Refusal::TooMany(after)) => ApiError::TooManyRequests(after).into_response(),
-        Err(Refusal::Busy) => {
-            ApiError::Unavailable("the per-token limiter is full of busy tokens".into(), 1)
-                .into_response()
-        }
+        Err(Refusal::TooMany(after)) => refuse(
+            StatusCode::TOO_MANY_REQUESTS,
+            "too many requests from this token; retry later".into(),
+            after,
+        ),
+        Err(Refusal::Busy) => refuse(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "the per-token limiter is full of busy tokens; retry later".into(),
+            1,
+        ),
     }
+}
+
+/// A refusal as problem+json with `Retry-After`. Not logged: under a flood that
+/// would cost more than the refusal; the request counter has them by status.
+fn refuse(status: StatusCode, detail: String, retry_after_s: u64) -> Response {
+    let (kind, title) = if status == StatusCode::TOO_MANY_REQUESTS {
+        ("too-many-requests", "Too many requests")
+    } else {
+        ("unavailable", "Service unavailable")
+    };
+    problem_response(status, kind, title, detail, Vec::new(), Some(retry_after_s))
 }
 
 /// Whether a request posts scans.
@@ -225,20 +241,20 @@ pub async fn shed_ingest(State(state): State<AppState>, request: Request, next: 
     if state.config.max_ingest_backlog > 0
         && usize::try_from(backlog).unwrap_or(0) >= state.config.max_ingest_backlog
     {
-        return ApiError::Unavailable(
-            format!("{backlog} scans wait for the pipeline; not taking more now"),
+        return refuse(
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!("{backlog} scans wait for the pipeline; retry later"),
             1,
-        )
-        .into_response();
+        );
     }
     let in_flight = state.limits.ingest_in_flight.fetch_add(1, Ordering::AcqRel);
     let _guard = IngestGuard(&state.limits.ingest_in_flight);
     if state.config.max_concurrent_ingest > 0 && in_flight >= state.config.max_concurrent_ingest {
-        return ApiError::Unavailable(
-            format!("{in_flight} ingest requests are being served; not taking more now"),
+        return refuse(
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!("{in_flight} ingest requests are being served; retry later"),
             1,
-        )
-        .into_response();
+        );
     }
     next.run(request).await
 }
