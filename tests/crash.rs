@@ -270,3 +270,158 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
         started.elapsed().as_secs_f64()
     );
 }
+
+/// Session counters as stored: (state, accepted, processed, processed_seq, newest journal seq).
+async fn stored_session(db: &std::path::Path, session_id: &str) -> (String, i64, i64, i64, i64) {
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", db.display()))
+        .await
+        .expect("pool");
+    let row: (String, i64, i64, i64) = sqlx::query_as(
+        "SELECT state, scans_accepted, scans_processed, processed_seq FROM sessions WHERE id = ?",
+    )
+    .bind(session_id)
+    .fetch_one(&pool)
+    .await
+    .expect("session row");
+    let newest: i64 =
+        sqlx::query_scalar("SELECT COALESCE(MAX(seq), 0) FROM scans WHERE session_id = ?")
+            .bind(session_id)
+            .fetch_one(&pool)
+            .await
+            .expect("newest seq");
+    pool.close().await;
+    (row.0, row.1, row.2, row.3, newest)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_drains_every_session_before_exit_and_sessions_resume() {
+    let started = Instant::now();
+    let (_dir, db) = temp_db();
+    let mut s = Server::start(&db, &[]);
+    let mut scenario = scenarios::line();
+    scenario.duration_s = 20.0;
+    let batches: Vec<Value> = gateway::batches(scenario.clone(), 5, 20, 0.0)
+        .into_iter()
+        .map(|b| b.body)
+        .collect();
+    let mut sessions = Vec::new();
+    for _ in 0..2 {
+        let room_id = room_for(&s, &scenario).await;
+        sessions.push((room_id.clone(), open_session(&s, &room_id).await));
+    }
+    // A live viewer stays connected through the shutdown; it must not hold it up.
+    let url = format!(
+        "{}/api/v1/rooms/{}/live",
+        s.base.replacen("http", "ws", 1),
+        sessions[0].0
+    );
+    let mut request =
+        tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(url)
+            .expect("request");
+    request.headers_mut().insert(
+        "authorization",
+        format!("Bearer {ADMIN}").parse().expect("header"),
+    );
+    let (ws, _) = tokio_tungstenite::connect_async(request)
+        .await
+        .expect("connects");
+    // Both sessions get the recording at once, as fast as the server takes it; SIGTERM
+    // comes in the middle. The gateways stop at the first failed request.
+    let mut posters = Vec::new();
+    for (_, session_id) in &sessions {
+        let (client, url) = (
+            s.client.clone(),
+            s.url(&format!("/api/v1/sessions/{session_id}/scans")),
+        );
+        let batches = batches.clone();
+        posters.push(tokio::spawn(async move {
+            let mut acked = 0;
+            for body in &batches {
+                match client.post(&url).bearer_auth(ADMIN).json(body).send().await {
+                    Ok(resp) if resp.status() == 202 => match resp.json::<Value>().await {
+                        Ok(ack) => acked += ack["accepted"].as_i64().expect("accepted"),
+                        Err(_) => break,
+                    },
+                    Ok(resp) => panic!("{}", resp.status()),
+                    Err(_) => break,
+                }
+            }
+            acked
+        }));
+    }
+    tokio::time::sleep(Duration::from_millis(250)).await;
+    let mut backlog = 0;
+    for (_, session_id) in &sessions {
+        let (_, row) = s
+            .get(&format!("/api/v1/sessions/{session_id}"), Some(ADMIN))
+            .await;
+        backlog += row["scans_accepted"].as_i64().unwrap_or(0)
+            - row["scans_processed"].as_i64().unwrap_or(0);
+    }
+    let term_at = Instant::now();
+    let pid = s.child.id().to_string();
+    let status = std::process::Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .expect("kill runs");
+    assert!(status.success());
+    let exit = loop {
+        if let Some(exit) = s.child.try_wait().expect("wait") {
+            break exit;
+        }
+        assert!(
+            term_at.elapsed() < Duration::from_secs(30),
+            "the server did not exit within 30 s of SIGTERM"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    };
+    let drain_s = term_at.elapsed().as_secs_f64();
+    assert!(exit.success(), "exit after SIGTERM: {exit:?}");
+    let mut accepted = 0;
+    for poster in posters {
+        accepted += poster.await.expect("poster");
+    }
+    let total = 2 * batches
+        .iter()
+        .map(|b| b["scans"].as_array().map_or(0, Vec::len) as i64)
+        .sum::<i64>();
+    assert!(accepted < total, "SIGTERM came after the whole recording");
+    drop(ws);
+    // Everything acknowledged was processed and stored before exit; the sessions stay open.
+    let mut stored_accepted = 0;
+    for (_, session_id) in &sessions {
+        let (state, acc, processed, processed_seq, newest) = stored_session(&db, session_id).await;
+        assert_eq!(state, "open");
+        assert_eq!(processed, acc, "session {session_id} not drained");
+        assert_eq!(processed_seq, newest, "session {session_id} not drained");
+        stored_accepted += acc;
+    }
+    // Requests in flight at SIGTERM were finished and answered: stored is exactly what was acknowledged.
+    assert_eq!(stored_accepted, accepted);
+    // After a restart they resume: they take more scans and close with everything processed.
+    s = Server::start(&db, &[]);
+    for (room_id, session_id) in &sessions {
+        let (status, ack) = s
+            .post(
+                &format!("/api/v1/rooms/{room_id}/scans"),
+                Some(ADMIN),
+                json!({"scans": [{"sensor_id": scenario.sensors[0].id, "stamp": 1.0e10, "ranges": vec![3.0; scenario.sensors[0].model.beam_count]}]}),
+            )
+            .await;
+        assert_eq!(status, 202, "{ack}");
+        assert_eq!(ack["session_id"], session_id.as_str());
+        let (_, closed) = s
+            .post(
+                &format!("/api/v1/sessions/{session_id}/close"),
+                Some(ADMIN),
+                json!({}),
+            )
+            .await;
+        assert_eq!(closed["scans_processed"], closed["scans_accepted"]);
+    }
+    eprintln!(
+        "sigterm: {accepted} of {total} scans acknowledged in 2 sessions, {backlog} unprocessed at SIGTERM, \
+         drained and exited {drain_s:.2} s after it; test {:.1} s",
+        started.elapsed().as_secs_f64()
+    );
+}
