@@ -254,6 +254,25 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
     assert_eq!(closed["scans_accepted"], json!(total), "{closed}");
     assert_eq!(closed["scans_processed"], json!(total), "{closed}");
     assert_eq!(closed["scans_late"], json!(0), "{closed}");
+    // The journal depth counts what each restart left unprocessed, so it ends at zero.
+    let metrics = server
+        .client
+        .get(server.url("/metrics"))
+        .send()
+        .await
+        .expect("metrics")
+        .text()
+        .await
+        .expect("text");
+    assert!(
+        metrics.lines().any(|l| l == "lidarspace_journal_depth 0"),
+        "{}",
+        metrics
+            .lines()
+            .filter(|l| l.contains("journal_depth"))
+            .collect::<Vec<_>>()
+            .join("\n")
+    );
     let got = all_points(&server, &session_b).await;
     assert_eq!(got.len(), expected.len());
     assert!(got == expected, "tracks differ after {kills} kills");

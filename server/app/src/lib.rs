@@ -49,6 +49,8 @@ use store::Store;
 pub async fn build(config: Config) -> anyhow::Result<(axum::Router, AppState)> {
     let store = Store::open(&config.database_url).await?;
     let metrics = Metrics::new();
+    // The workers about to resume count down from what the last run left unprocessed.
+    metrics.journal_depth.set(store.journal_backlog().await?);
     let sessions = Sessions::start(store.clone(), metrics.clone()).await?;
     let admin_hash = api::auth::hash_token(&config.admin_token);
     let state = AppState::new(App {

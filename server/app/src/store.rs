@@ -408,6 +408,17 @@ impl Store {
         rows.iter().map(session_from_row).collect()
     }
 
+    /// Journal rows of open sessions not yet handed to the pipeline (the journal depth at start).
+    pub async fn journal_backlog(&self) -> StoreResult<i64> {
+        let row = sqlx::query(
+            "SELECT COUNT(*) FROM scans JOIN sessions ON scans.session_id = sessions.id \
+             WHERE sessions.state = 'open' AND scans.seq > sessions.processed_seq",
+        )
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(row.try_get::<i64, _>(0)?)
+    }
+
     pub async fn mark_session_closed(&self, session_id: &str) -> StoreResult<()> {
         sqlx::query("UPDATE sessions SET state = 'closed', closed_at = ? WHERE id = ?")
             .bind(now_rfc3339())
