@@ -21,6 +21,10 @@ pub struct Config {
     pub web_dir: PathBuf,
     /// Origins allowed to open WebSockets besides the server's own.
     pub allowed_origins: Vec<String>,
+    /// How long processed raw scans of closed sessions are kept (wall clock); tracks are kept.
+    pub journal_retention: std::time::Duration,
+    /// How often the retention task looks for journal rows to prune.
+    pub journal_prune_interval: std::time::Duration,
 }
 
 impl Config {
@@ -35,6 +39,8 @@ impl Config {
             max_sensors_per_room: 64,
             web_dir: PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../web")),
             allowed_origins: Vec::new(),
+            journal_retention: std::time::Duration::from_secs(24 * 3600),
+            journal_prune_interval: std::time::Duration::from_secs(60),
         }
     }
 }

@@ -1,11 +1,15 @@
 //! `lidarspace import carmen FILE`: a CARMEN log into a new session, through the public REST API.
-
-use std::time::Duration;
+//!
+//! A thin wrapper of [`crate::replay`]: it makes the room (unless given) and the
+//! laser, opens a session, replays the log into it at full speed, closes it and
+//! reports the line map. `lidarspace replay FILE --format carmen --room R` does
+//! the upload alone, into a room's open session.
 
 use anyhow::{Context, ensure};
-use indicatif::{ProgressBar, ProgressStyle};
 use lidarspace_core::carmen;
-use serde_json::{Value, json};
+use serde_json::json;
+
+use crate::replay::{self, Api, Encoding, Format, ReplayOptions, Speed, Target};
 
 pub struct ImportOptions {
     pub file: std::path::PathBuf,
@@ -30,7 +34,7 @@ pub struct ImportSummary {
 }
 
 /// The sensor id CARMEN scans are registered under (the front laser).
-pub const SENSOR_ID: &str = "carmen-front";
+pub const SENSOR_ID: &str = replay::CARMEN_SENSOR_ID;
 
 pub async fn carmen(options: ImportOptions) -> anyhow::Result<ImportSummary> {
     ensure!(options.batch >= 1, "--batch must be at least 1");
@@ -42,24 +46,7 @@ pub async fn carmen(options: ImportOptions) -> anyhow::Result<ImportSummary> {
         "{} has no FLASER scans",
         options.file.display()
     );
-    let base = options.server.trim_end_matches('/').to_string();
-    let client = reqwest::Client::builder()
-        .timeout(Duration::from_secs(120))
-        .build()?;
-    let call = |method: reqwest::Method, path: String, body: Value| {
-        let rb = client
-            .request(method, format!("{base}{path}"))
-            .bearer_auth(&options.token)
-            .json(&body);
-        async move {
-            let resp = rb.send().await?;
-            let status = resp.status();
-            let body: Value = resp.json().await.unwrap_or(Value::Null);
-            ensure!(status.is_success(), "{status}: {body}");
-            anyhow::Ok(body)
-        }
-    };
-
+    let api = Api::new(&options.server, &options.token)?;
     let room_id = match &options.room {
         Some(room) => room.clone(),
         None => {
@@ -80,68 +67,55 @@ pub async fn carmen(options: ImportOptions) -> anyhow::Result<ImportSummary> {
                 .file_name()
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_else(|| "carmen".into());
-            let room = call(reqwest::Method::POST, "/api/v1/rooms".into(),
-                json!({"name": name, "width_m": (max_x - min_x).max(1.0), "depth_m": (max_y - min_y).max(1.0)})).await?;
+            let room = api
+                .call(reqwest::Method::POST, "/api/v1/rooms",
+                    Some(json!({"name": name, "width_m": (max_x - min_x).max(1.0), "depth_m": (max_y - min_y).max(1.0)})))
+                .await?;
             room["id"].as_str().context("room id")?.to_string()
         }
     };
-    let m = &log.model;
-    let angle_max = m.angle_min + (m.beam_count.saturating_sub(1)) as f64 * m.angle_increment;
-    call(reqwest::Method::PUT, format!("/api/v1/rooms/{room_id}/sensors/{SENSOR_ID}"), json!({
-        "model": "SICK LMS (CARMEN)", "angle_min": m.angle_min, "angle_max": angle_max, "angle_increment": m.angle_increment,
-        "time_increment": m.time_increment, "scan_time": m.scan_time, "range_min": m.range_min, "range_max": m.range_max,
-        "pose": {"x": 0.0, "y": 0.0, "theta": 0.0}})).await?;
-    let session = call(
-        reqwest::Method::POST,
-        format!("/api/v1/rooms/{room_id}/sessions"),
-        json!({}),
-    )
-    .await?;
-    let session_id = session["id"].as_str().context("session id")?.to_string();
-
-    let bar = if options.quiet {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(log.scans.len() as u64)
-    };
-    bar.set_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} scans  {per_sec}  eta {eta}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    for chunk in log.scans.chunks(options.batch) {
-        let scans: Vec<Value> = chunk
-            .iter()
-            .map(|s| {
-                json!({"sensor_id": SENSOR_ID, "stamp": s.stamp,
-                "ranges": s.ranges.iter().map(|r| r.is_finite().then_some(*r)).collect::<Vec<_>>(),
-                "pose": {"x": s.x, "y": s.y, "theta": s.theta}})
-            })
-            .collect();
-        call(
+    // The laser before the session: a session knows the sensors registered when it opened.
+    replay::ensure_carmen_sensor(&api, &room_id, &log.model).await?;
+    let session = api
+        .call(
             reqwest::Method::POST,
-            format!("/api/v1/sessions/{session_id}/scans"),
-            json!({"scans": scans}),
+            &format!("/api/v1/rooms/{room_id}/sessions"),
+            Some(json!({})),
         )
         .await?;
-        bar.inc(chunk.len() as u64);
-    }
-    bar.finish_and_clear();
-    let closed = call(
-        reqwest::Method::POST,
-        format!("/api/v1/sessions/{session_id}/close"),
-        json!({}),
-    )
+    let session_id = session["id"].as_str().context("session id")?.to_string();
+    drop(text);
+    let replayed = replay::run(ReplayOptions {
+        file: options.file.clone(),
+        server: options.server.clone(),
+        token: options.token.clone(),
+        target: Target::Session(session_id.clone()),
+        speed: Speed::Max,
+        format: Format::Carmen,
+        batch: options.batch,
+        encoding: Encoding::Json,
+        max_retries: 8,
+        quiet: options.quiet,
+    })
     .await?;
-    let map = call(
-        reqwest::Method::GET,
-        format!("/api/v1/sessions/{session_id}/map"),
-        Value::Null,
-    )
-    .await?;
+    let closed = api
+        .call(
+            reqwest::Method::POST,
+            &format!("/api/v1/sessions/{session_id}/close"),
+            Some(json!({})),
+        )
+        .await?;
+    let map = api
+        .call(
+            reqwest::Method::GET,
+            &format!("/api/v1/sessions/{session_id}/map"),
+            None,
+        )
+        .await?;
     Ok(ImportSummary {
         room_id,
         session_id,
-        scans: log.scans.len(),
+        scans: replayed.scans as usize,
         accepted: closed["scans_accepted"].as_i64().unwrap_or(0),
         late: closed["scans_late"].as_i64().unwrap_or(0),
         segments: map["segments"].as_array().map_or(0, Vec::len),

@@ -25,7 +25,7 @@
 //! - [`metrics`]: the Prometheus registry of one server.
 //! - [`config`]: limits and settings of `lidarspace serve`.
 //! - [`gateway`]: a simulated sensor gateway; [`demo`]: `lidarspace demo`;
-//!   [`import`]: `lidarspace import carmen`.
+//!   [`import`]: `lidarspace import carmen`; [`replay`]: `lidarspace replay`.
 
 pub mod api;
 pub mod config;
@@ -33,6 +33,7 @@ pub mod demo;
 pub mod gateway;
 pub mod import;
 pub mod metrics;
+pub mod replay;
 pub mod session;
 pub mod store;
 
@@ -50,6 +51,13 @@ pub async fn build(config: Config) -> anyhow::Result<(axum::Router, AppState)> {
     let store = Store::open(&config.database_url).await?;
     let metrics = Metrics::new();
     let sessions = Sessions::start(store.clone(), metrics.clone()).await?;
+    session::retention::spawn(
+        store.clone(),
+        session::retention::Retention {
+            keep: config.journal_retention,
+            interval: config.journal_prune_interval,
+        },
+    );
     let admin_hash = api::auth::hash_token(&config.admin_token);
     let state = AppState::new(App {
         store,

@@ -21,6 +21,8 @@ enum Command {
     Serve(ServeArgs),
     /// The server plus a simulated room of walkers streaming through the REST API; prints the viewer URL.
     Demo(DemoArgs),
+    /// Upload a recording (NDJSON from GET .../scans, or a CARMEN log) through the REST API like a gateway.
+    Replay(ReplayArgs),
     /// Import a recording into a new session through the REST API.
     Import {
         #[command(subcommand)]
@@ -72,6 +74,12 @@ struct ServeArgs {
     /// Extra origins allowed to open WebSockets (comma-separated); the server's own origin always is.
     #[arg(long, env = "LIDARSPACE_ALLOWED_ORIGINS", value_delimiter = ',')]
     allowed_origins: Vec<String>,
+    /// How long raw scans of closed sessions are kept after processing (e.g. 24h, 7d); tracks are kept.
+    #[arg(long, env = "LIDARSPACE_JOURNAL_RETENTION", default_value = "24h", value_parser = humantime::parse_duration)]
+    journal_retention: std::time::Duration,
+    /// How often to look for journal rows past the retention (tests use a short one).
+    #[arg(long, env = "LIDARSPACE_JOURNAL_PRUNE_INTERVAL", default_value = "60s", value_parser = humantime::parse_duration, hide = true)]
+    journal_prune_interval: std::time::Duration,
 }
 
 #[derive(Args)]
@@ -90,6 +98,38 @@ struct DemoArgs {
     /// Playback speed of the simulated gateway (1 = real time).
     #[arg(long, default_value_t = 1.0)]
     speed: f64,
+}
+
+#[derive(Args)]
+struct ReplayArgs {
+    /// The recording: NDJSON (one scan batch per line) or a CARMEN log.
+    file: std::path::PathBuf,
+    /// Base URL of the server.
+    #[arg(long, default_value = "http://127.0.0.1:8080")]
+    server: String,
+    /// Bearer token (ingest token of the room, or admin; CARMEN needs admin to register the laser).
+    #[arg(long, env = "LIDARSPACE_TOKEN")]
+    token: String,
+    /// Post into this room's open session (opened if none).
+    #[arg(long, conflicts_with = "session", required_unless_present = "session")]
+    room: Option<String>,
+    /// Post into this open session.
+    #[arg(long)]
+    session: Option<String>,
+    /// 1 = real time, N = N times faster, max = as fast as the server accepts.
+    #[arg(long, default_value = "1")]
+    speed: lidarspace::replay::Speed,
+    #[arg(long, value_enum, default_value_t = lidarspace::replay::Format::Auto)]
+    format: lidarspace::replay::Format,
+    /// Scans per request (one sensor's scans per request).
+    #[arg(long, default_value_t = 4)]
+    batch: usize,
+    /// Retries of one request (connection errors, 5xx, 429) before giving up.
+    #[arg(long, default_value_t = 8)]
+    max_retries: u32,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
 }
 
 #[derive(Subcommand)]
@@ -162,6 +202,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(args) => serve(args).await,
         Command::Token { action } => token(action).await,
+        Command::Replay(args) => replay(args).await,
         Command::Import {
             format:
                 ImportFormat::Carmen {
@@ -221,6 +262,12 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     config.max_beams = args.max_beams;
     config.max_sensors_per_room = args.max_sensors_per_room;
     config.allowed_origins = args.allowed_origins;
+    config.journal_retention = args.journal_retention;
+    anyhow::ensure!(
+        !args.journal_prune_interval.is_zero(),
+        "--journal-prune-interval must be positive"
+    );
+    config.journal_prune_interval = args.journal_prune_interval;
     if let Some(dir) = args.web_dir {
         config.web_dir = dir;
     }
@@ -228,6 +275,42 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     // Tests and scripts read this line to find a port-0 server.
     println!("listening on http://{}", listener.local_addr()?);
     lidarspace::serve(listener, config, shutdown_signal()).await
+}
+
+async fn replay(args: ReplayArgs) -> anyhow::Result<()> {
+    use lidarspace::replay::{Encoding, ReplayOptions, Target};
+    let target = match (args.room, args.session) {
+        (_, Some(session)) => Target::Session(session),
+        (Some(room), None) => Target::Room(room),
+        (None, None) => anyhow::bail!("give --room or --session"),
+    };
+    let summary = lidarspace::replay::run(ReplayOptions {
+        file: args.file,
+        server: args.server,
+        token: args.token,
+        target,
+        speed: args.speed,
+        format: args.format,
+        batch: args.batch,
+        encoding: Encoding::Json,
+        max_retries: args.max_retries,
+        quiet: args.quiet,
+    })
+    .await?;
+    let seconds = summary.elapsed.as_secs_f64();
+    println!(
+        "replayed {} scans in {} requests ({} retried) into session {}: {} accepted, {} duplicates, {} late; {:.2} s, {:.0} scans/s",
+        summary.scans,
+        summary.requests,
+        summary.retries,
+        summary.session_id.as_deref().unwrap_or("-"),
+        summary.accepted,
+        summary.duplicates,
+        summary.late,
+        seconds,
+        summary.scans as f64 / seconds.max(1e-9)
+    );
+    Ok(())
 }
 
 async fn shutdown_signal() {

@@ -985,3 +985,130 @@ pub fn decode_f32s(bytes: &[u8]) -> Option<Vec<f32>> {
             .collect()
     })
 }
+
+// ---- recordings and retention (GET .../scans, session::retention) ----
+
+/// One journaled scan as a recording gives it back.
+#[derive(Clone, Debug)]
+pub struct RecordedScan {
+    pub seq: i64,
+    pub sensor_id: String,
+    pub stamp: f64,
+    /// Little-endian f32 per beam, NaN = no return.
+    pub ranges: Vec<u8>,
+    pub intensities: Option<Vec<u8>>,
+    pub pose: Option<(f64, f64, f64)>,
+}
+
+impl Store {
+    /// The newest journal seq of a session (0 when it has none): a recording stops
+    /// there, so scans arriving while it streams cannot slip in behind its position.
+    pub async fn journal_last_seq(&self, session_id: &str) -> StoreResult<i64> {
+        let row = sqlx::query("SELECT COALESCE(MAX(seq), 0) FROM scans WHERE session_id = ?")
+            .bind(session_id)
+            .fetch_one(&self.pool)
+            .await?;
+        Ok(row.try_get(0)?)
+    }
+
+    /// Journal rows of a session with seq <= `up_to_seq`, not found late, in
+    /// (stamp, seq) order after `after`: one page of a recording.
+    pub async fn recorded_scans(
+        &self,
+        session_id: &str,
+        up_to_seq: i64,
+        after: Option<(f64, i64)>,
+        limit: i64,
+    ) -> StoreResult<Vec<RecordedScan>> {
+        let (stamp, seq) = after.unwrap_or((f64::NEG_INFINITY, i64::MIN));
+        let rows = sqlx::query(
+            "SELECT seq, sensor_id, stamp, ranges, intensities, pose_x, pose_y, pose_theta FROM scans \
+             WHERE session_id = ? AND seq <= ? AND late = 0 AND (stamp > ? OR (stamp = ? AND seq > ?)) \
+             ORDER BY stamp, seq LIMIT ?",
+        )
+        .bind(session_id)
+        .bind(up_to_seq)
+        .bind(stamp)
+        .bind(stamp)
+        .bind(seq)
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                let x: Option<f64> = r.try_get(5)?;
+                let y: Option<f64> = r.try_get(6)?;
+                let theta: Option<f64> = r.try_get(7)?;
+                Ok(RecordedScan {
+                    seq: r.try_get(0)?,
+                    sensor_id: r.try_get(1)?,
+                    stamp: r.try_get(2)?,
+                    ranges: r.try_get(3)?,
+                    intensities: r.try_get(4)?,
+                    pose: match (x, y, theta) {
+                        (Some(x), Some(y), Some(theta)) => Some((x, y, theta)),
+                        _ => None,
+                    },
+                })
+            })
+            .collect()
+    }
+
+    /// When pruning of the session's journal began (RFC 3339), if it has.
+    pub async fn journal_pruned_at(&self, session_id: &str) -> StoreResult<Option<String>> {
+        let row = sqlx::query("SELECT journal_pruned_at FROM sessions WHERE id = ?")
+            .bind(session_id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(row
+            .map(|r| r.try_get::<Option<String>, _>(0))
+            .transpose()?
+            .flatten())
+    }
+
+    /// Closed sessions, closed before `closed_before` (RFC 3339, the format of
+    /// `closed_at`), that still have journal rows.
+    pub async fn sessions_to_prune(
+        &self,
+        closed_before: &str,
+        limit: i64,
+    ) -> StoreResult<Vec<String>> {
+        let rows = sqlx::query(
+            "SELECT s.id FROM sessions s WHERE s.state = 'closed' AND s.closed_at < ? \
+             AND EXISTS (SELECT 1 FROM scans j WHERE j.session_id = s.id) ORDER BY s.seq LIMIT ?",
+        )
+        .bind(closed_before)
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| Ok(r.try_get::<String, _>(0)?))
+            .collect()
+    }
+
+    /// Deletes up to `limit` processed journal rows of a closed session in one short
+    /// transaction, marking the session pruned first; returns how many went.
+    /// Rows past the session's processed position are never deleted.
+    pub async fn prune_journal_batch(&self, session_id: &str, limit: i64) -> StoreResult<u64> {
+        let mut tx = self.pool.begin().await?;
+        sqlx::query(
+            "UPDATE sessions SET journal_pruned_at = COALESCE(journal_pruned_at, ?) \
+             WHERE id = ? AND state = 'closed'",
+        )
+        .bind(now_rfc3339())
+        .bind(session_id)
+        .execute(&mut *tx)
+        .await?;
+        let done = sqlx::query(
+            "DELETE FROM scans WHERE seq IN (SELECT seq FROM scans WHERE session_id = ? \
+             AND seq <= (SELECT processed_seq FROM sessions WHERE id = ? AND state = 'closed') LIMIT ?)",
+        )
+        .bind(session_id)
+        .bind(session_id)
+        .bind(limit)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(done.rows_affected())
+    }
+}

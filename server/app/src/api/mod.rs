@@ -6,11 +6,13 @@ pub mod calibrations;
 pub mod error;
 pub mod live;
 pub mod maps;
+pub mod recordings;
 pub mod results;
 pub mod rooms;
 pub mod scans;
 pub mod service;
 pub mod sessions;
+pub mod summary;
 pub mod tokens;
 
 use std::ops::Deref;
@@ -104,6 +106,8 @@ fn documented_routes() -> OpenApiRouter<AppState> {
         .merge(live::router())
         .merge(maps::router())
         .merge(service::router())
+        .merge(recordings::router())
+        .merge(summary::router())
 }
 
 /// The OpenAPI document the server serves at `/api/v1/openapi.json`.

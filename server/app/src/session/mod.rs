@@ -7,6 +7,7 @@
 //! with its journal position in one transaction. After a restart each open
 //! session's worker rebuilds its pipeline from the journal and carries on.
 
+pub mod retention;
 pub mod worker;
 pub mod writer;
 

@@ -1,0 +1,74 @@
+//! Retention of the raw-scan journal: processed scans of closed sessions are
+//! deleted once they are older than the retention; tracks, points and maps stay.
+//!
+//! Why only closed sessions: after a restart the worker of an open session
+//! rebuilds its pipeline by replaying every processed journal row of it. With
+//! part of that journal gone the rebuilt tracker would start afresh and hand out
+//! track ids the session has already used, mixing two people under one id. A
+//! closed session is never rebuilt, so its journal can go safely. Installations
+//! that record around the clock should close (or open a new) session
+//! periodically, e.g. daily, so the journal stays bounded.
+//!
+//! Age is a wall-clock matter (an operational policy, unlike the pipeline's scan
+//! time): every row of a closed session was processed by the time it closed, so
+//! a session's rows go once `closed_at` is older than the retention — never
+//! earlier than the retention after their processing.
+//!
+//! Pruning never blocks ingest: each batch is one short transaction of a few
+//! hundred deletes, and the task yields between batches so the journal writer's
+//! group commits interleave.
+
+use std::time::{Duration, SystemTime};
+
+use crate::store::Store;
+
+/// Journal rows deleted per transaction.
+const BATCH_ROWS: i64 = 500;
+/// Sessions looked at per pass.
+const SESSIONS_PER_PASS: i64 = 64;
+/// Pause between two delete transactions, so writers get the database in between.
+const BETWEEN_BATCHES: Duration = Duration::from_millis(5);
+
+/// How long processed journal rows are kept, and how often to look for old ones.
+#[derive(Clone, Copy, Debug)]
+pub struct Retention {
+    pub keep: Duration,
+    pub interval: Duration,
+}
+
+/// Starts the pruning task of one server; it runs until the runtime stops.
+pub fn spawn(store: Store, retention: Retention) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(retention.interval);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tick.tick().await;
+            match prune_once(&store, retention.keep).await {
+                Ok(0) => {}
+                Ok(deleted) => tracing::info!(deleted, "pruned old journal rows"),
+                Err(e) => tracing::warn!(error = %e, "journal pruning failed; trying again later"),
+            }
+        }
+    })
+}
+
+/// One pass: deletes the processed journal rows of every session closed longer
+/// than `keep` ago, batch by batch. Returns the number of rows deleted.
+pub async fn prune_once(store: &Store, keep: Duration) -> crate::store::StoreResult<u64> {
+    let Some(cutoff) = SystemTime::now().checked_sub(keep) else {
+        return Ok(0);
+    };
+    let cutoff = humantime::format_rfc3339_millis(cutoff).to_string();
+    let mut deleted = 0;
+    for session_id in store.sessions_to_prune(&cutoff, SESSIONS_PER_PASS).await? {
+        loop {
+            let n = store.prune_journal_batch(&session_id, BATCH_ROWS).await?;
+            deleted += n;
+            if n < BATCH_ROWS as u64 {
+                break;
+            }
+            tokio::time::sleep(BETWEEN_BATCHES).await;
+        }
+    }
+    Ok(deleted)
+}

@@ -1,0 +1,404 @@
+//! History queries: room track cursors stay correct while a gateway keeps
+//! posting, a CSV export of a million points streams with flat server memory,
+//! and the per-session summary adds up.
+
+mod common;
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use common::{ADMIN, Server, temp_db};
+use lidarspace::gateway;
+use lidarspace_core::sim::scenarios;
+use serde_json::{Value, json};
+
+async fn room_for(s: &Server, scenario: &lidarspace_core::sim::Scenario) -> String {
+    let (status, room) = s
+        .post(
+            "/api/v1/rooms",
+            Some(ADMIN),
+            json!({"name": scenario.name, "width_m": 6.8, "depth_m": 5.2}),
+        )
+        .await;
+    assert_eq!(status, 201, "{room}");
+    let room_id = room["id"].as_str().expect("room").to_string();
+    for sensor in &scenario.sensors {
+        let (status, _) = s
+            .put(
+                &format!("/api/v1/rooms/{room_id}/sensors/{}", sensor.id),
+                Some(ADMIN),
+                gateway::sensor_body(sensor),
+            )
+            .await;
+        assert_eq!(status, 201);
+    }
+    room_id
+}
+
+/// A point as (t, session_id, track_id, x, y) with the floats as bits, in the API's order.
+type Key = (u64, String, u64, u64, u64);
+
+fn page_points(page: &Value) -> Vec<Key> {
+    let mut out = Vec::new();
+    for track in page["tracks"].as_array().expect("tracks") {
+        let id = track["track_id"].as_u64().expect("id");
+        let session = track["session_id"].as_str().expect("session").to_string();
+        for p in track["points"].as_array().expect("points") {
+            let f = |k: &str| p[k].as_f64().expect("number").to_bits();
+            out.push((f("t"), session.clone(), id, f("x"), f("y")));
+        }
+    }
+    out
+}
+
+fn sort_points(points: &mut [Key]) {
+    points.sort_by(|a, b| {
+        f64::from_bits(a.0)
+            .total_cmp(&f64::from_bits(b.0))
+            .then(a.1.cmp(&b.1))
+            .then(a.2.cmp(&b.2))
+    });
+}
+
+/// One pass over the room's tracks with small pages, following the cursor until it is null.
+async fn pass(s: &Server, room_id: &str, token: &str, limit: usize) -> (Vec<Key>, usize) {
+    let mut points = Vec::new();
+    let mut cursor: Option<String> = None;
+    let mut pages = 0;
+    loop {
+        let mut path = format!("/api/v1/rooms/{room_id}/tracks?limit={limit}");
+        if let Some(c) = &cursor {
+            path.push_str(&format!("&cursor={c}"));
+        }
+        let (status, page) = s.get(&path, Some(token)).await;
+        assert_eq!(status, 200, "{page}");
+        pages += 1;
+        points.extend(page_points(&page));
+        match page["next_cursor"].as_str() {
+            Some(c) => cursor = Some(c.to_string()),
+            None => break,
+        }
+    }
+    (points, pages)
+}
+
+#[tokio::test]
+async fn room_track_cursor_misses_and_repeats_nothing_under_concurrent_ingest() {
+    let (_dir, db) = temp_db();
+    let s = Arc::new(Server::start(&db, &[]));
+    let mut scenario = scenarios::three_rectangles();
+    scenario.duration_s = 7.0;
+    let room_id = room_for(&s, &scenario).await;
+    let ingest = s.token("ingest", &room_id).await;
+    let read = s.token("read", &room_id).await;
+    let batches = gateway::batches(scenario, 9, 4, 0.0);
+
+    let done = Arc::new(AtomicBool::new(false));
+    let gateway_task = {
+        let (s, done, room_id) = (s.clone(), done.clone(), room_id.clone());
+        tokio::spawn(async move {
+            let mut session_id = String::new();
+            for b in &batches {
+                let (status, ack) = s
+                    .post(
+                        &format!("/api/v1/rooms/{room_id}/scans"),
+                        Some(&ingest),
+                        b.body.clone(),
+                    )
+                    .await;
+                assert_eq!(status, 202, "{ack}");
+                session_id = ack["session_id"].as_str().expect("session").to_string();
+                // A gateway's pace, a few times faster than real time.
+                tokio::time::sleep(Duration::from_millis(8)).await;
+            }
+            s.wait_processed(&session_id).await;
+            done.store(true, Ordering::Release);
+            session_id
+        })
+    };
+
+    // Passes while points keep arriving; each must be exactly a prefix of the final history.
+    let mut passes = Vec::new();
+    let mut pages_total = 0;
+    while !done.load(Ordering::Acquire) {
+        let (points, pages) = pass(&s, &room_id, &read, 7).await;
+        pages_total += pages;
+        passes.push(points);
+    }
+    let session_id = gateway_task.await.expect("the gateway finishes");
+    s.post(
+        &format!("/api/v1/sessions/{session_id}/close"),
+        Some(ADMIN),
+        json!({}),
+    )
+    .await;
+    let (mut full, _) = pass(&s, &room_id, &read, 100_000).await;
+    let unsorted = full.clone();
+    sort_points(&mut full);
+    assert!(
+        unsorted == full,
+        "a full read is in (t, session, track) order"
+    );
+    assert!(full.len() > 500, "only {} points", full.len());
+    let growing = passes.iter().filter(|p| !p.is_empty()).count();
+    assert!(
+        growing >= 3 && pages_total > 50,
+        "the passes did not overlap the ingest ({growing} non-empty passes, {pages_total} pages)"
+    );
+    for (i, points) in passes.iter().enumerate() {
+        let mut sorted = points.clone();
+        sort_points(&mut sorted);
+        assert!(sorted == *points, "pass {i} came out of order");
+        sorted.dedup();
+        assert_eq!(sorted.len(), points.len(), "pass {i} repeated points");
+        assert!(
+            full[..points.len()] == points[..],
+            "pass {i} ({} points) is not a prefix of the final history: a point was missed",
+            points.len()
+        );
+    }
+    let longest = passes.iter().map(Vec::len).max().unwrap_or(0);
+    println!(
+        "{} passes, {pages_total} pages of 7 during ingest; longest pass {longest} of {} points",
+        passes.len(),
+        full.len()
+    );
+}
+
+fn vm_rss_kib(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    status
+        .lines()
+        .find(|l| l.starts_with("VmRSS:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()
+}
+
+#[tokio::test]
+async fn a_csv_export_of_a_million_points_streams_with_flat_memory() {
+    const POINTS: i64 = 1_000_000;
+    const TRACKS: i64 = 4;
+    let (_dir, db) = temp_db();
+    let s = Server::start(&db, &[]);
+    let room_id = s.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
+    let (_, session) = s
+        .post(
+            &format!("/api/v1/rooms/{room_id}/sessions"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    let session_id = session["id"].as_str().expect("session").to_string();
+    s.post(
+        &format!("/api/v1/sessions/{session_id}/close"),
+        Some(ADMIN),
+        json!({}),
+    )
+    .await;
+
+    // Fixture: a 2.9-hour session of four people at 25 Hz, written with SQL.
+    let seeded = Instant::now();
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", db.display()))
+        .await
+        .expect("the test opens the database");
+    sqlx::query(
+        "INSERT INTO track_points (session_id, t, track_id, x, y, vx, vy) \
+         WITH RECURSIVE n(i) AS (SELECT 0 UNION ALL SELECT i + 1 FROM n WHERE i < ? - 1) \
+         SELECT ?, 1700000000.0 + (i / ?) * 0.04, i % ?, 1.0 + (i % 977) * 0.005, 2.0 + (i % 613) * 0.007, 0, 0 FROM n",
+    )
+    .bind(POINTS)
+    .bind(&session_id)
+    .bind(TRACKS)
+    .bind(TRACKS)
+    .execute(&pool)
+    .await
+    .expect("points are seeded");
+    for track in 0..TRACKS {
+        sqlx::query(
+            "INSERT INTO tracks (session_id, track_id, first_seen, last_seen) VALUES (?, ?, ?, ?)",
+        )
+        .bind(&session_id)
+        .bind(track)
+        .bind(1700000000.0)
+        .bind(1700000000.0 + (POINTS / TRACKS) as f64 * 0.04)
+        .execute(&pool)
+        .await
+        .expect("tracks are seeded");
+    }
+    pool.close().await;
+    let seeded = seeded.elapsed();
+
+    let pid = s.child.id();
+    let before = vm_rss_kib(pid).expect("the server's VmRSS is readable");
+    let peak = Arc::new(AtomicU64::new(before));
+    let sampling = Arc::new(AtomicBool::new(true));
+    let sampler = {
+        let (peak, sampling) = (peak.clone(), sampling.clone());
+        std::thread::spawn(move || {
+            while sampling.load(Ordering::Acquire) {
+                if let Some(rss) = vm_rss_kib(pid) {
+                    peak.fetch_max(rss, Ordering::AcqRel);
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        })
+    };
+    let started = Instant::now();
+    let mut resp = s
+        .client
+        .get(s.url(&format!("/api/v1/sessions/{session_id}/tracks")))
+        .bearer_auth(ADMIN)
+        .header("accept", "text/csv")
+        .timeout(Duration::from_secs(300))
+        .send()
+        .await
+        .expect("the export starts");
+    assert_eq!(resp.status(), 200);
+    let (mut lines, mut bytes, mut first) = (0u64, 0u64, Vec::new());
+    while let Some(chunk) = resp.chunk().await.expect("the export streams") {
+        if first.len() < 64 {
+            first.extend_from_slice(&chunk[..chunk.len().min(64)]);
+        }
+        lines += chunk.iter().filter(|b| **b == b'\n').count() as u64;
+        bytes += chunk.len() as u64;
+    }
+    let took = started.elapsed();
+    sampling.store(false, Ordering::Release);
+    sampler.join().expect("the sampler stops");
+    let growth_mib = (peak.load(Ordering::Acquire).saturating_sub(before)) as f64 / 1024.0;
+    println!(
+        "CSV export of {POINTS} points: {bytes} bytes in {took:?} (seeded in {seeded:?}); \
+         server VmRSS {:.1} MiB before, peak growth {growth_mib:.1} MiB",
+        before as f64 / 1024.0
+    );
+    assert!(String::from_utf8_lossy(&first).starts_with("track_id,t,x,y\n"));
+    assert_eq!(lines, POINTS as u64 + 1, "header plus one row per point");
+    assert!(growth_mib < 32.0, "server memory grew {growth_mib:.1} MiB");
+}
+
+#[tokio::test]
+async fn the_session_summary_counts_people_and_their_walk() {
+    let (_dir, db) = temp_db();
+    let s = Server::start(&db, &[]);
+    let mut scenario = scenarios::face_to_face();
+    scenario.duration_s = 6.0;
+    let room_id = room_for(&s, &scenario).await;
+    let (_, session) = s
+        .post(
+            &format!("/api/v1/rooms/{room_id}/sessions"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    let session_id = session["id"].as_str().expect("session").to_string();
+    for b in gateway::batches(scenario, 4, 4, 0.0) {
+        let (status, _) = s
+            .post(
+                &format!("/api/v1/sessions/{session_id}/scans"),
+                Some(ADMIN),
+                b.body,
+            )
+            .await;
+        assert_eq!(status, 202);
+    }
+    s.post(
+        &format!("/api/v1/sessions/{session_id}/close"),
+        Some(ADMIN),
+        json!({}),
+    )
+    .await;
+    let (status, summary) = s
+        .get(
+            &format!("/api/v1/sessions/{session_id}/summary"),
+            Some(ADMIN),
+        )
+        .await;
+    assert_eq!(status, 200, "{summary}");
+    let (_, page) = s
+        .get(
+            &format!("/api/v1/sessions/{session_id}/tracks?limit=100000"),
+            Some(ADMIN),
+        )
+        .await;
+
+    // Distance and time per track agree with the stored points.
+    let mut by_track: HashMap<u64, Vec<(f64, f64, f64)>> = HashMap::new();
+    for track in page["tracks"].as_array().expect("tracks") {
+        let id = track["track_id"].as_u64().expect("id");
+        for p in track["points"].as_array().expect("points") {
+            let f = |k: &str| p[k].as_f64().expect("number");
+            by_track
+                .entry(id)
+                .or_default()
+                .push((f("t"), f("x"), f("y")));
+        }
+    }
+    let tracks = summary["tracks"].as_array().expect("tracks");
+    assert_eq!(tracks.len(), by_track.len());
+    assert_eq!(summary["tracks_total"], json!(by_track.len()));
+    assert!(by_track.len() >= 2, "two people walk: {summary}");
+    let mut total = 0.0;
+    for t in tracks {
+        let id = t["track_id"].as_u64().expect("id");
+        let points = &by_track[&id];
+        let walked: f64 = points
+            .windows(2)
+            .map(|w| (w[1].1 - w[0].1).hypot(w[1].2 - w[0].2))
+            .sum();
+        let f = |k: &str| t[k].as_f64().expect("number");
+        assert!((f("distance_m") - walked).abs() < 1e-9, "{t} vs {walked}");
+        assert_eq!(t["points"], json!(points.len()));
+        assert_eq!(f("first_seen"), points[0].0);
+        assert_eq!(f("last_seen"), points[points.len() - 1].0);
+        assert!((f("time_in_room_s") - (f("last_seen") - f("first_seen"))).abs() < 1e-9);
+        total += walked;
+    }
+    assert!((summary["distance_m"].as_f64().expect("distance") - total).abs() < 1e-6);
+
+    // Both walkers move at 1 m/s: the longest track walked about its time in the room.
+    let longest = tracks
+        .iter()
+        .max_by(|a, b| {
+            a["time_in_room_s"]
+                .as_f64()
+                .total_cmp(&b["time_in_room_s"].as_f64())
+        })
+        .expect("a track");
+    let (time, distance) = (
+        longest["time_in_room_s"].as_f64().expect("time"),
+        longest["distance_m"].as_f64().expect("distance"),
+    );
+    assert!(time > 3.0, "{longest}");
+    assert!(
+        distance > 0.85 * time && distance < 1.4 * time,
+        "walked {distance:.2} m in {time:.2} s at 1 m/s"
+    );
+
+    // The count over time: steps up and down between 0 and the peak, ending at 0.
+    let series = summary["people_count"].as_array().expect("series");
+    assert!(!series.is_empty());
+    assert_eq!(series.last().map(|c| c["count"].clone()), Some(json!(0)));
+    assert_eq!(summary["peak_count"], json!(2), "{summary}");
+    let times: Vec<f64> = series.iter().map(|c| c["t"].as_f64().expect("t")).collect();
+    assert!(times.windows(2).all(|w| w[0] < w[1]), "{times:?}");
+    assert_eq!(times[0], summary["first_seen"].as_f64().expect("first"));
+    assert_eq!(
+        times[times.len() - 1],
+        summary["last_seen"].as_f64().expect("last")
+    );
+
+    // A read token of another room may not read it.
+    let other = s.room_with_sensors(&[]).await;
+    let token = s.token("read", &other).await;
+    let (status, _) = s
+        .get(
+            &format!("/api/v1/sessions/{session_id}/summary"),
+            Some(&token),
+        )
+        .await;
+    assert_eq!(status, 403);
+}

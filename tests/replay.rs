@@ -1,0 +1,390 @@
+//! Record → replay: a session's journal streamed as NDJSON and uploaded again
+//! with `lidarspace replay` (the real binary) gives identical tracks; the
+//! retention task prunes old raw scans of closed sessions and nothing else.
+
+mod common;
+
+use std::time::{Duration, Instant};
+
+use common::{ADMIN, Server, temp_db};
+use lidarspace::gateway;
+use lidarspace_core::sim::scenarios;
+use serde_json::{Value, json};
+
+async fn room_for(s: &Server, scenario: &lidarspace_core::sim::Scenario) -> String {
+    let (status, room) = s
+        .post(
+            "/api/v1/rooms",
+            Some(ADMIN),
+            json!({"name": scenario.name, "width_m": 6.8, "depth_m": 5.2}),
+        )
+        .await;
+    assert_eq!(status, 201, "{room}");
+    let room_id = room["id"].as_str().expect("room").to_string();
+    for sensor in &scenario.sensors {
+        let (status, _) = s
+            .put(
+                &format!("/api/v1/rooms/{room_id}/sensors/{}", sensor.id),
+                Some(ADMIN),
+                gateway::sensor_body(sensor),
+            )
+            .await;
+        assert_eq!(status, 201);
+    }
+    room_id
+}
+
+/// Every stored point of a session as (track_id, t, x, y) bit patterns, in (t, track_id) order.
+async fn points_bits(s: &Server, session_id: &str) -> Vec<(u64, u64, u64, u64)> {
+    let mut out = Vec::new();
+    let mut cursor: Option<String> = None;
+    loop {
+        let mut path = format!("/api/v1/sessions/{session_id}/tracks?limit=5000");
+        if let Some(c) = &cursor {
+            path.push_str(&format!("&cursor={c}"));
+        }
+        let (status, page) = s.get(&path, Some(ADMIN)).await;
+        assert_eq!(status, 200, "{page}");
+        for track in page["tracks"].as_array().expect("tracks") {
+            let id = track["track_id"].as_u64().expect("id");
+            for p in track["points"].as_array().expect("points") {
+                let f = |k: &str| p[k].as_f64().expect("number").to_bits();
+                out.push((id, f("t"), f("x"), f("y")));
+            }
+        }
+        match page["next_cursor"].as_str() {
+            Some(c) => cursor = Some(c.to_string()),
+            None => break,
+        }
+    }
+    out.sort_by(|a, b| {
+        f64::from_bits(a.1)
+            .total_cmp(&f64::from_bits(b.1))
+            .then(a.0.cmp(&b.0))
+    });
+    out
+}
+
+async fn recording(s: &Server, session_id: &str) -> (u16, String) {
+    let resp = s
+        .client
+        .get(s.url(&format!("/api/v1/sessions/{session_id}/scans")))
+        .bearer_auth(ADMIN)
+        .send()
+        .await
+        .expect("GET scans");
+    let status = resp.status().as_u16();
+    if status == 200 {
+        assert_eq!(
+            resp.headers()
+                .get("content-type")
+                .and_then(|v| v.to_str().ok()),
+            Some("application/x-ndjson")
+        );
+    }
+    (status, resp.text().await.expect("body"))
+}
+
+/// Runs `lidarspace replay` and returns the session id it printed and its stdout.
+fn replay(s: &Server, file: &std::path::Path, args: &[&str]) -> (String, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_lidarspace"))
+        .arg("replay")
+        .arg(file)
+        .args(["--server", &s.base, "--token", ADMIN, "--quiet"])
+        .args(args)
+        .output()
+        .expect("the replay runs");
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let session_id = stdout
+        .split_whitespace()
+        .skip_while(|w| *w != "session")
+        .nth(1)
+        .expect("session id")
+        .trim_end_matches(':')
+        .to_string();
+    (session_id, stdout)
+}
+
+async fn close(s: &Server, session_id: &str) -> Value {
+    let (status, closed) = s
+        .post(
+            &format!("/api/v1/sessions/{session_id}/close"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    assert_eq!(status, 200, "{closed}");
+    closed
+}
+
+#[tokio::test]
+async fn a_recorded_session_replays_to_identical_tracks() {
+    let (dir, db) = temp_db();
+    let s = Server::start(&db, &[]);
+    let mut scenario = scenarios::face_to_face();
+    scenario.duration_s = 5.0;
+    assert_eq!(scenario.sensors.len(), 3);
+    let batches = gateway::batches(scenario.clone(), 11, 4, 0.0);
+    let room_a = room_for(&s, &scenario).await;
+    let (_, session) = s
+        .post(
+            &format!("/api/v1/rooms/{room_a}/sessions"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    let original = session["id"].as_str().expect("session").to_string();
+    for b in &batches {
+        let (status, ack) = s
+            .post(
+                &format!("/api/v1/sessions/{original}/scans"),
+                Some(ADMIN),
+                b.body.clone(),
+            )
+            .await;
+        assert_eq!(status, 202, "{ack}");
+    }
+    let closed = close(&s, &original).await;
+    let expected = points_bits(&s, &original).await;
+    assert!(expected.len() > 100, "only {} points", expected.len());
+
+    // The recording: every accepted scan once, ranges exactly the f32 the gateway sent.
+    let (status, text) = recording(&s, &original).await;
+    assert_eq!(status, 200, "{text}");
+    let mut recorded = std::collections::HashMap::new();
+    let mut lines = 0;
+    for line in text.lines() {
+        lines += 1;
+        let batch: lidarspace::api::recordings::RecordedBatch =
+            serde_json::from_str(line).expect("each line is a scan batch");
+        for scan in batch.scans {
+            recorded.insert((scan.sensor_id.clone(), scan.stamp.to_bits()), scan.ranges);
+        }
+    }
+    assert_eq!(
+        recorded.len() as i64,
+        closed["scans_accepted"].as_i64().expect("count")
+    );
+    assert!(lines > 1, "the recording comes in several lines");
+    for b in &batches {
+        for scan in b.body["scans"].as_array().expect("scans") {
+            let key = (
+                scan["sensor_id"].as_str().expect("id").to_string(),
+                scan["stamp"].as_f64().expect("stamp").to_bits(),
+            );
+            let sent: Vec<Option<f32>> =
+                serde_json::from_value(scan["ranges"].clone()).expect("ranges");
+            let got = recorded.get(&key);
+            assert!(
+                got == Some(&sent),
+                "scan {key:?} differs: recorded {:?}, stamp {}",
+                got.map(|r| &r[..3]),
+                scan["stamp"]
+            );
+        }
+    }
+    let file = dir.path().join("session.ndjson");
+    std::fs::write(&file, &text).expect("the recording is written");
+
+    // Replayed as fast as possible into a fresh room with the same sensors.
+    let room_b = room_for(&s, &scenario).await;
+    let (replayed, stdout) = replay(&s, &file, &["--room", &room_b, "--speed", "max"]);
+    assert!(
+        stdout.contains(&format!("{} accepted", recorded.len())),
+        "{stdout}"
+    );
+    close(&s, &replayed).await;
+    let got = points_bits(&s, &replayed).await;
+    assert_eq!(got.len(), expected.len());
+    assert!(got == expected, "replayed tracks differ from the original");
+
+    // Replaying the same file again into that (now closed) session's room opens a new
+    // session; replaying into the same open session only gives duplicates.
+    let room_c = room_for(&s, &scenario).await;
+    let started = Instant::now();
+    let (paced, _) = replay(
+        &s,
+        &file,
+        &["--room", &room_c, "--speed", "4", "--batch", "8"],
+    );
+    let took = started.elapsed();
+    let span = scenario_span(&text);
+    assert!(
+        took.as_secs_f64() >= span / 4.0 * 0.9,
+        "--speed 4 took {took:?} for {span:.2} s of scans"
+    );
+    let (_, again) = replay(&s, &file, &["--session", &paced, "--speed", "max"]);
+    assert!(again.contains(" 0 accepted"), "{again}");
+    assert!(
+        again.contains(&format!("{} duplicates", recorded.len())),
+        "{again}"
+    );
+    close(&s, &paced).await;
+    assert!(
+        points_bits(&s, &paced).await == expected,
+        "tracks differ at --speed 4"
+    );
+}
+
+/// Scan time covered by a recording, seconds.
+fn scenario_span(text: &str) -> f64 {
+    let stamps: Vec<f64> = text
+        .lines()
+        .flat_map(|l| {
+            let v: Value = serde_json::from_str(l).expect("json");
+            v["scans"]
+                .as_array()
+                .expect("scans")
+                .iter()
+                .map(|s| s["stamp"].as_f64().expect("stamp"))
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let lo = stamps.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = stamps.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    hi - lo
+}
+
+#[tokio::test]
+async fn replay_aborts_on_a_bad_batch_with_the_problem_detail() {
+    let (dir, db) = temp_db();
+    let s = Server::start(&db, &[]);
+    let room = s.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
+    let file = dir.path().join("bad.ndjson");
+    std::fs::write(
+        &file,
+        "{\"scans\":[{\"sensor_id\":\"lrf-a\",\"stamp\":1.0,\"ranges\":[1.0,2.0]}]}\n",
+    )
+    .expect("written");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_lidarspace"))
+        .arg("replay")
+        .arg(&file)
+        .args([
+            "--server", &s.base, "--token", ADMIN, "--quiet", "--room", &room,
+        ])
+        .output()
+        .expect("runs");
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("422"), "{stderr}");
+    assert!(stderr.contains("/scans/0/ranges"), "{stderr}");
+    assert!(stderr.contains("1081 beams"), "{stderr}");
+}
+
+#[tokio::test]
+async fn retention_prunes_raw_scans_of_closed_sessions_only() {
+    let (_dir, db) = temp_db();
+    let s = Server::start(
+        &db,
+        &[
+            "--journal-retention",
+            "1s",
+            "--journal-prune-interval",
+            "100ms",
+        ],
+    );
+    let mut scenario = scenarios::line();
+    scenario.duration_s = 5.0;
+    let batches = gateway::batches(scenario.clone(), 5, 4, 0.0);
+    let half = batches.len() / 2;
+    let room_closed = room_for(&s, &scenario).await;
+    let room_open = room_for(&s, &scenario).await;
+    let mut sessions = Vec::new();
+    for room in [&room_closed, &room_open] {
+        let (_, session) = s
+            .post(
+                &format!("/api/v1/rooms/{room}/sessions"),
+                Some(ADMIN),
+                json!({}),
+            )
+            .await;
+        let id = session["id"].as_str().expect("session").to_string();
+        for b in &batches[..half] {
+            let (status, _) = s
+                .post(
+                    &format!("/api/v1/sessions/{id}/scans"),
+                    Some(ADMIN),
+                    b.body.clone(),
+                )
+                .await;
+            assert_eq!(status, 202);
+        }
+        sessions.push(id);
+    }
+    let (closed, open) = (&sessions[0], &sessions[1]);
+    close(&s, closed).await;
+    s.wait_processed(open).await;
+    let points_before = points_bits(&s, closed).await;
+    assert!(!points_before.is_empty());
+
+    // Within a few prune intervals of the retention passing, the closed session's scans are gone.
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let gone = loop {
+        let (status, body) = recording(&s, closed).await;
+        if status == 410 {
+            break body;
+        }
+        assert_eq!(status, 200);
+        assert!(
+            Instant::now() < deadline,
+            "the closed session was never pruned"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let problem: Value = serde_json::from_str(&gone).expect("problem json");
+    assert_eq!(problem["status"], 410);
+    assert!(
+        problem["detail"]
+            .as_str()
+            .is_some_and(|d| d.contains("pruned"))
+    );
+    let store = lidarspace::store::Store::open(&format!("sqlite://{}", db.display()))
+        .await
+        .expect("db");
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while store.journal_last_seq(closed).await.expect("query") != 0 {
+        assert!(
+            Instant::now() < deadline,
+            "rows of the closed session remain"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // Tracks are kept; the open session keeps its whole journal and takes more scans.
+    assert!(points_bits(&s, closed).await == points_before);
+    tokio::time::sleep(Duration::from_millis(1300)).await;
+    let (status, text) = recording(&s, open).await;
+    assert_eq!(status, 200);
+    let kept: usize = text
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<Value>(l).expect("json")["scans"]
+                .as_array()
+                .map_or(0, Vec::len)
+        })
+        .sum();
+    let sent: usize = batches[..half]
+        .iter()
+        .map(|b| b.body["scans"].as_array().map_or(0, Vec::len))
+        .sum();
+    assert_eq!(kept, sent);
+    for b in &batches[half..] {
+        let (status, _) = s
+            .post(
+                &format!("/api/v1/sessions/{open}/scans"),
+                Some(ADMIN),
+                b.body.clone(),
+            )
+            .await;
+        assert_eq!(status, 202);
+    }
+    let closed_open = close(&s, open).await;
+    assert_eq!(
+        closed_open["scans_processed"],
+        closed_open["scans_accepted"]
+    );
+}
