@@ -639,7 +639,9 @@ impl Store {
         );
         let rows = sqlx::query(AssertSqlSafe(sql))
             .bind(key)
-            .bind(query.from.unwrap_or(f64::NEG_INFINITY))
+            // The cursor's time as the lower bound too: SQLite then seeks the index to
+            // it instead of scanning from `from` (a row-value bound alone is no range).
+            .bind(query.from.unwrap_or(f64::NEG_INFINITY).max(ct))
             .bind(query.to.unwrap_or(f64::INFINITY))
             .bind(ct)
             .bind(cs)
