@@ -1,4 +1,5 @@
-//! The Intel Research Lab log imported through the CLI and the REST API gives an accurate line map.
+//! The Intel Research Lab log replayed through the CLI and the REST API gives an accurate line map;
+//! `lidarspace import carmen` (replay into a new room and session) still works.
 
 mod common;
 
@@ -7,6 +8,7 @@ use lidarspace_core::carmen;
 use lidarspace_core::mapping::Segment;
 use lidarspace_core::mapping::quality::{length_coverage, point_coverage};
 use lidarspace_core::sensor::point_in_sensor;
+use serde_json::json;
 
 const INTEL: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
@@ -14,16 +16,26 @@ const INTEL: &str = concat!(
 );
 
 #[tokio::test]
-async fn intel_log_imports_and_maps_within_5_cm() {
+async fn intel_log_replays_and_maps_within_5_cm() {
     let dir = tempfile::tempdir().expect("temp dir");
     let s = Server::start(&dir.path().join("db.sqlite"), &[]);
+    let (status, room) = s
+        .post(
+            "/api/v1/rooms",
+            Some(ADMIN),
+            json!({"name": "intel", "width_m": 40.0, "depth_m": 40.0}),
+        )
+        .await;
+    assert_eq!(status, 201, "{room}");
+    let room_id = room["id"].as_str().expect("room id");
+    // `replay` registers the CARMEN laser in the room and posts into the room's open session.
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_lidarspace"))
         .args([
-            "import", "carmen", INTEL, "--quiet", "--batch", "40", "--server", &s.base, "--token",
-            ADMIN,
+            "replay", INTEL, "--quiet", "--speed", "max", "--batch", "40", "--server", &s.base,
+            "--token", ADMIN, "--room", room_id,
         ])
         .output()
-        .expect("the importer runs");
+        .expect("the replay runs");
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),
@@ -35,8 +47,20 @@ async fn intel_log_imports_and_maps_within_5_cm() {
         .skip_while(|w| *w != "session")
         .nth(1)
         .expect("session id")
-        .trim_end_matches(';')
+        .trim_end_matches(':')
         .to_string();
+    let (status, closed) = s
+        .post(
+            &format!("/api/v1/sessions/{session_id}/close"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    assert_eq!(status, 200, "{closed}");
+    assert!(
+        stdout.contains(&format!("{} accepted", closed["scans_accepted"])),
+        "{stdout}"
+    );
 
     let (status, map) = s
         .get(&format!("/api/v1/sessions/{session_id}/map"), Some(ADMIN))
@@ -76,4 +100,47 @@ async fn intel_log_imports_and_maps_within_5_cm() {
         )
         .await;
     assert!(kmeans["segments"].as_array().is_some_and(|g| g.len() > 100));
+}
+
+#[tokio::test]
+async fn import_carmen_makes_a_room_and_a_closed_session() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let s = Server::start(&dir.path().join("db.sqlite"), &[]);
+    // The first 300 lines of the log keep this quick.
+    let text = std::fs::read_to_string(INTEL).expect("the Intel log is in ../shared/datasets");
+    let head: String = text.lines().take(300).flat_map(|l| [l, "\n"]).collect();
+    let log = dir.path().join("intel-head.log");
+    std::fs::write(&log, &head).expect("written");
+    let expected = carmen::parse_str(&head).expect("parses").scans.len();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_lidarspace"))
+        .args(["import", "carmen"])
+        .arg(&log)
+        .args(["--quiet", "--server", &s.base, "--token", ADMIN])
+        .output()
+        .expect("the importer runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.starts_with(&format!(
+            "imported {expected} scans ({expected} accepted, 0 late)"
+        )),
+        "{stdout}"
+    );
+    let session_id = stdout
+        .split_whitespace()
+        .skip_while(|w| *w != "session")
+        .nth(1)
+        .expect("session id")
+        .trim_end_matches(';')
+        .to_string();
+    let (status, session) = s
+        .get(&format!("/api/v1/sessions/{session_id}"), Some(ADMIN))
+        .await;
+    assert_eq!(status, 200);
+    assert_eq!(session["state"], "closed");
+    assert_eq!(session["scans_processed"], json!(expected));
 }

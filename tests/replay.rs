@@ -388,3 +388,106 @@ async fn retention_prunes_raw_scans_of_closed_sessions_only() {
         closed_open["scans_accepted"]
     );
 }
+
+/// Reads one HTTP request (head and Content-Length body) from a socket.
+async fn read_request(socket: &mut tokio::net::TcpStream) {
+    use tokio::io::AsyncReadExt;
+    let mut buf = Vec::new();
+    let mut chunk = [0u8; 8192];
+    loop {
+        let n = socket.read(&mut chunk).await.unwrap_or(0);
+        if n == 0 {
+            return;
+        }
+        buf.extend_from_slice(&chunk[..n]);
+        if let Some(end) = buf.windows(4).position(|w| w == b"\r\n\r\n") {
+            let head = String::from_utf8_lossy(&buf[..end]).to_ascii_lowercase();
+            let length: usize = head
+                .lines()
+                .find_map(|l| l.strip_prefix("content-length:"))
+                .and_then(|v| v.trim().parse().ok())
+                .unwrap_or(0);
+            if buf.len() >= end + 4 + length {
+                return;
+            }
+        }
+    }
+}
+
+#[tokio::test]
+async fn replay_retries_through_503_and_dropped_connections() {
+    use tokio::io::AsyncWriteExt;
+    let (dir, db) = temp_db();
+    let s = Server::start(&db, &[]);
+    let room = s.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
+    let file = dir.path().join("two.ndjson");
+    let scan =
+        |stamp: f64| json!({"sensor_id": "lrf-a", "stamp": stamp, "ranges": vec![2.5; 1081]});
+    std::fs::write(
+        &file,
+        format!(
+            "{}\n{}\n",
+            json!({"scans": [scan(1.0), scan(1.025)]}),
+            json!({"scans": [scan(1.05)]})
+        ),
+    )
+    .expect("written");
+
+    // A flaky hop in front of the real server: the first connection gets a 503 with
+    // Retry-After, the second is dropped unanswered, later ones are passed through.
+    let proxy = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
+    let proxy_url = format!("http://{}", proxy.local_addr().expect("addr"));
+    let upstream = s.base.trim_start_matches("http://").to_string();
+    tokio::spawn(async move {
+        let mut n = 0;
+        while let Ok((mut socket, _)) = proxy.accept().await {
+            n += 1;
+            let upstream = upstream.clone();
+            tokio::spawn(async move {
+                match n {
+                    1 => {
+                        read_request(&mut socket).await;
+                        let body = r#"{"type":"about:blank","title":"Service unavailable","status":503,"detail":"busy"}"#;
+                        let answer = format!(
+                            "HTTP/1.1 503 Service Unavailable\r\nretry-after: 1\r\ncontent-type: application/problem+json\r\n\
+                             content-length: {}\r\nconnection: close\r\n\r\n{body}",
+                            body.len()
+                        );
+                        let _ = socket.write_all(answer.as_bytes()).await;
+                    }
+                    2 => read_request(&mut socket).await,
+                    _ => {
+                        if let Ok(mut server) = tokio::net::TcpStream::connect(&upstream).await {
+                            let _ = tokio::io::copy_bidirectional(&mut socket, &mut server).await;
+                        }
+                    }
+                }
+            });
+        }
+    });
+    let started = Instant::now();
+    let out = tokio::process::Command::new(env!("CARGO_BIN_EXE_lidarspace"))
+        .arg("replay")
+        .arg(&file)
+        .args([
+            "--server", &proxy_url, "--token", ADMIN, "--quiet", "--room", &room,
+        ])
+        .args(["--speed", "max", "--batch", "2"])
+        .output()
+        .await
+        .expect("the replay runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("in 2 requests (2 retried)"), "{stdout}");
+    assert!(stdout.contains("3 accepted, 0 duplicates"), "{stdout}");
+    assert!(
+        started.elapsed() >= Duration::from_secs(1),
+        "Retry-After: 1 was not honoured"
+    );
+}
