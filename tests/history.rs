@@ -227,6 +227,58 @@ async fn a_csv_export_of_a_million_points_streams_with_flat_memory() {
     pool.close().await;
     let seeded = seeded.elapsed();
 
+    let csv = export_with_rss(
+        &s,
+        &format!("/api/v1/sessions/{session_id}/tracks"),
+        "text/csv",
+    )
+    .await;
+    println!(
+        "CSV export of {POINTS} points (session): {} bytes in {:?} (seeded in {seeded:?}); \
+         server VmRSS {:.1} MiB before, peak growth {:.1} MiB",
+        csv.bytes, csv.took, csv.before_mib, csv.growth_mib
+    );
+    assert!(String::from_utf8_lossy(&csv.first).starts_with("track_id,t,x,y\n"));
+    assert_eq!(
+        csv.lines,
+        POINTS as u64 + 1,
+        "header plus one row per point"
+    );
+    assert!(
+        csv.growth_mib < 32.0,
+        "server memory grew {:.1} MiB",
+        csv.growth_mib
+    );
+    let ndjson = export_with_rss(
+        &s,
+        &format!("/api/v1/rooms/{room_id}/tracks"),
+        "application/x-ndjson",
+    )
+    .await;
+    println!(
+        "NDJSON export of {POINTS} points (room): {} bytes in {:?}; peak growth {:.1} MiB",
+        ndjson.bytes, ndjson.took, ndjson.growth_mib
+    );
+    assert!(String::from_utf8_lossy(&ndjson.first).starts_with("{\"track_id\":0,"));
+    assert_eq!(ndjson.lines, POINTS as u64, "one line per point");
+    assert!(
+        ndjson.growth_mib < 32.0,
+        "server memory grew {:.1} MiB",
+        ndjson.growth_mib
+    );
+}
+
+struct Export {
+    lines: u64,
+    bytes: u64,
+    first: Vec<u8>,
+    took: Duration,
+    before_mib: f64,
+    growth_mib: f64,
+}
+
+/// Downloads an export chunk by chunk while sampling the server's VmRSS every 5 ms.
+async fn export_with_rss(s: &Server, path: &str, accept: &str) -> Export {
     let pid = s.child.id();
     let before = vm_rss_kib(pid).expect("the server's VmRSS is readable");
     let peak = Arc::new(AtomicU64::new(before));
@@ -245,9 +297,9 @@ async fn a_csv_export_of_a_million_points_streams_with_flat_memory() {
     let started = Instant::now();
     let mut resp = s
         .client
-        .get(s.url(&format!("/api/v1/sessions/{session_id}/tracks")))
+        .get(s.url(path))
         .bearer_auth(ADMIN)
-        .header("accept", "text/csv")
+        .header("accept", accept)
         .timeout(Duration::from_secs(300))
         .send()
         .await
@@ -264,15 +316,14 @@ async fn a_csv_export_of_a_million_points_streams_with_flat_memory() {
     let took = started.elapsed();
     sampling.store(false, Ordering::Release);
     sampler.join().expect("the sampler stops");
-    let growth_mib = (peak.load(Ordering::Acquire).saturating_sub(before)) as f64 / 1024.0;
-    println!(
-        "CSV export of {POINTS} points: {bytes} bytes in {took:?} (seeded in {seeded:?}); \
-         server VmRSS {:.1} MiB before, peak growth {growth_mib:.1} MiB",
-        before as f64 / 1024.0
-    );
-    assert!(String::from_utf8_lossy(&first).starts_with("track_id,t,x,y\n"));
-    assert_eq!(lines, POINTS as u64 + 1, "header plus one row per point");
-    assert!(growth_mib < 32.0, "server memory grew {growth_mib:.1} MiB");
+    Export {
+        lines,
+        bytes,
+        first,
+        took,
+        before_mib: before as f64 / 1024.0,
+        growth_mib: (peak.load(Ordering::Acquire).saturating_sub(before)) as f64 / 1024.0,
+    }
 }
 
 #[tokio::test]

@@ -279,7 +279,7 @@ async fn replay_aborts_on_a_bad_batch_with_the_problem_detail() {
 #[tokio::test]
 async fn retention_prunes_raw_scans_of_closed_sessions_only() {
     let (_dir, db) = temp_db();
-    let s = Server::start(
+    let mut s = Server::start(
         &db,
         &[
             "--journal-retention",
@@ -372,6 +372,19 @@ async fn retention_prunes_raw_scans_of_closed_sessions_only() {
         .map(|b| b.body["scans"].as_array().map_or(0, Vec::len))
         .sum();
     assert_eq!(kept, sent);
+    // A restart after pruning: the closed session is not rebuilt, the open one resumes
+    // from its whole journal.
+    s.kill();
+    s = Server::start(
+        &db,
+        &[
+            "--journal-retention",
+            "1s",
+            "--journal-prune-interval",
+            "100ms",
+        ],
+    );
+    assert!(points_bits(&s, closed).await == points_before);
     for b in &batches[half..] {
         let (status, _) = s
             .post(

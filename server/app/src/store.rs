@@ -1024,11 +1024,13 @@ impl Store {
     ) -> StoreResult<Vec<RecordedScan>> {
         let (stamp, seq) = after.unwrap_or((f64::NEG_INFINITY, i64::MIN));
         let rows = sqlx::query(
+            // `stamp >= ?` lets SQLite seek `scans_by_stamp` to the page start; the OR alone is no range.
             "SELECT seq, sensor_id, stamp, ranges, intensities, pose_x, pose_y, pose_theta FROM scans \
-             WHERE session_id = ? AND seq <= ? AND late = 0 AND (stamp > ? OR (stamp = ? AND seq > ?)) \
+             WHERE session_id = ? AND stamp >= ? AND seq <= ? AND late = 0 AND (stamp > ? OR (stamp = ? AND seq > ?)) \
              ORDER BY stamp, seq LIMIT ?",
         )
         .bind(session_id)
+        .bind(stamp)
         .bind(up_to_seq)
         .bind(stamp)
         .bind(stamp)
