@@ -40,6 +40,10 @@ pub struct Config {
     pub max_ingest_backlog: usize,
     /// Largest WebSocket message (and frame) a live client may send, bytes; larger closes with 1009.
     pub ws_max_message_bytes: usize,
+    /// How long processed raw scans of closed sessions are kept (wall clock); tracks are kept.
+    pub journal_retention: std::time::Duration,
+    /// How often the retention task looks for journal rows to prune.
+    pub journal_prune_interval: std::time::Duration,
 }
 
 impl Config {
@@ -63,6 +67,8 @@ impl Config {
             max_concurrent_ingest: 64,
             max_ingest_backlog: 200_000,
             ws_max_message_bytes: 64 * 1024,
+            journal_retention: std::time::Duration::from_secs(24 * 3600),
+            journal_prune_interval: std::time::Duration::from_secs(60),
         }
     }
 }
