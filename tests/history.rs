@@ -87,7 +87,8 @@ async fn pass(s: &Server, room_id: &str, token: &str, limit: usize) -> (Vec<Key>
 #[tokio::test]
 async fn room_track_cursor_misses_and_repeats_nothing_under_concurrent_ingest() {
     let (_dir, db) = temp_db();
-    let s = Arc::new(Server::start(&db, &[]));
+    // The pager makes hundreds of requests a second: no per-token rate limit here.
+    let s = Arc::new(Server::start(&db, &["--rate-limit", "0"]));
     let mut scenario = scenarios::three_rectangles();
     scenario.duration_s = 7.0;
     let room_id = room_for(&s, &scenario).await;
