@@ -179,7 +179,12 @@ pub async fn per_token(State(state): State<AppState>, request: Request, next: Ne
         Some(secret) => hash_token(secret),
         None => return next.run(request).await,
     };
-    if key == state.admin_hash && !state.config.limit_admin {
+    // Constant-time, like every comparison of a token hash (see `auth`).
+    let is_admin = bool::from(subtle::ConstantTimeEq::ct_eq(
+        &key[..],
+        &state.admin_hash[..],
+    ));
+    if is_admin && !state.config.limit_admin {
         return next.run(request).await;
     }
     match state.limits.acquire(&state.config, key, Instant::now()) {
