@@ -78,10 +78,10 @@ struct ServeArgs {
     #[arg(long, env = "LIDARSPACE_BODY_TIMEOUT", default_value = "10s", value_parser = humantime::parse_duration)]
     body_timeout: std::time::Duration,
     /// Average requests per second per token (0 = unlimited); 429 above.
-    #[arg(long, env = "LIDARSPACE_RATE_LIMIT", default_value_t = 200.0)]
+    #[arg(long, env = "LIDARSPACE_RATE_LIMIT", default_value_t = 1000.0)]
     rate_limit: f64,
     /// Requests a token may make in a burst above its average rate.
-    #[arg(long, env = "LIDARSPACE_RATE_BURST", default_value_t = 400)]
+    #[arg(long, env = "LIDARSPACE_RATE_BURST", default_value_t = 2000)]
     rate_burst: u32,
     /// Requests of one token served at the same time (0 = unlimited); 429 above.
     #[arg(
