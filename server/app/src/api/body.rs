@@ -59,7 +59,18 @@ pub fn parse_json<T: DeserializeOwned>(body: &[u8]) -> Result<T, ApiError> {
     value.map_err(|e| {
         let pointer = pointer(e.path());
         let inner = e.into_inner();
+        // With exact float parsing (`float_roundtrip`) a number too large for its
+        // field (1e39 as an f32) is a syntax error to serde_json; to the client it is
+        // a bad value at that field, like any other.
+        let out_of_range = inner.to_string().starts_with("number out of range");
         match inner.classify() {
+            serde_json::error::Category::Syntax if out_of_range => ApiError::Invalid(
+                "the body does not match the schema".into(),
+                vec![FieldError {
+                    pointer,
+                    detail: "must be a finite number or null".into(),
+                }],
+            ),
             serde_json::error::Category::Data => ApiError::Invalid(
                 "the body does not match the schema".into(),
                 vec![FieldError {
