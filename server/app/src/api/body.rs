@@ -99,6 +99,44 @@ fn pointer(path: &serde_path_to_error::Path) -> String {
     out
 }
 
+/// Beam values read as `f64` and narrowed to `f32`: a number beyond `f32` becomes
+/// infinite, which validation then reports at its pointer together with every other
+/// problem of the body. (Read as `f32` directly, exact float parsing would stop the
+/// whole body at the first such number.)
+pub fn beams_f32<'de, D>(deserializer: D) -> Result<Vec<Option<f32>>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+{
+    struct Beams;
+    impl<'de> serde::de::Visitor<'de> for Beams {
+        type Value = Vec<Option<f32>>;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("an array of numbers or nulls")
+        }
+        fn visit_seq<A: serde::de::SeqAccess<'de>>(
+            self,
+            mut seq: A,
+        ) -> Result<Self::Value, A::Error> {
+            let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(1 << 16));
+            while let Some(v) = seq.next_element::<Option<f64>>()? {
+                out.push(v.map(|v| v as f32));
+            }
+            Ok(out)
+        }
+    }
+    deserializer.deserialize_seq(Beams)
+}
+
+/// [`beams_f32`] for an optional array.
+pub fn optional_beams_f32<'de, D>(deserializer: D) -> Result<Option<Vec<Option<f32>>>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+{
+    #[derive(serde::Deserialize)]
+    struct Wrapped(#[serde(deserialize_with = "beams_f32")] Vec<Option<f32>>);
+    Ok(<Option<Wrapped> as serde::Deserialize>::deserialize(deserializer)?.map(|w| w.0))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -49,6 +49,7 @@ pub struct RawScan {
     /// A sensor registered in the room.
     pub sensor_id: String,
     /// Metres, one per beam; `null`, 0 and values outside `[range_min, range_max]` mean no return.
+    #[serde(deserialize_with = "super::body::beams_f32")]
     pub ranges: Vec<Option<f32>>,
 }
 

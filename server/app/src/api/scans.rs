@@ -42,9 +42,10 @@ pub struct ScanIn {
     /// Time of beam 0, seconds since the Unix epoch.
     pub stamp: f64,
     /// Metres, one per beam; `null`, 0 and values outside `[range_min, range_max]` mean no return.
+    #[serde(deserialize_with = "super::body::beams_f32")]
     pub ranges: Vec<Option<f32>>,
     /// Optional, one per beam.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "super::body::optional_beams_f32")]
     pub intensities: Option<Vec<Option<f32>>>,
     /// The sensor's pose at this scan (a moving sensor); overrides the registered pose.
     #[serde(default)]
