@@ -72,7 +72,18 @@ pub fn parse_json<T: DeserializeOwned>(body: &[u8]) -> Result<T, ApiError> {
     value.map_err(|e| {
         let pointer = pointer(e.path());
         let inner = e.into_inner();
+        // With exact float parsing (`float_roundtrip`) a number too large for its
+        // field (1e39 as an f32) is a syntax error to serde_json; to the client it is
+        // a bad value at that field, like any other.
+        let out_of_range = inner.to_string().starts_with("number out of range");
         match inner.classify() {
+            serde_json::error::Category::Syntax if out_of_range => ApiError::Invalid(
+                "the body does not match the schema".into(),
+                vec![FieldError {
+                    pointer,
+                    detail: "must be a finite number or null".into(),
+                }],
+            ),
             serde_json::error::Category::Data => ApiError::Invalid(
                 "the body does not match the schema".into(),
                 vec![FieldError {
@@ -99,6 +110,44 @@ fn pointer(path: &serde_path_to_error::Path) -> String {
         }
     }
     out
+}
+
+/// Beam values read as `f64` and narrowed to `f32`: a number beyond `f32` becomes
+/// infinite, which validation then reports at its pointer together with every other
+/// problem of the body. (Read as `f32` directly, exact float parsing would stop the
+/// whole body at the first such number.)
+pub fn beams_f32<'de, D>(deserializer: D) -> Result<Vec<Option<f32>>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+{
+    struct Beams;
+    impl<'de> serde::de::Visitor<'de> for Beams {
+        type Value = Vec<Option<f32>>;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("an array of numbers or nulls")
+        }
+        fn visit_seq<A: serde::de::SeqAccess<'de>>(
+            self,
+            mut seq: A,
+        ) -> Result<Self::Value, A::Error> {
+            let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(1 << 16));
+            while let Some(v) = seq.next_element::<Option<f64>>()? {
+                out.push(v.map(|v| v as f32));
+            }
+            Ok(out)
+        }
+    }
+    deserializer.deserialize_seq(Beams)
+}
+
+/// [`beams_f32`] for an optional array.
+pub fn optional_beams_f32<'de, D>(deserializer: D) -> Result<Option<Vec<Option<f32>>>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+{
+    #[derive(serde::Deserialize)]
+    struct Wrapped(#[serde(deserialize_with = "beams_f32")] Vec<Option<f32>>);
+    Ok(<Option<Wrapped> as serde::Deserialize>::deserialize(deserializer)?.map(|w| w.0))
 }
 
 #[cfg(test)]
