@@ -1,6 +1,7 @@
 //! Server configuration: where to listen, which database, and the limits.
 
 use std::path::PathBuf;
+use std::time::Duration;
 
 /// Everything `lidarspace serve` can be told.
 #[derive(Clone, Debug)]
@@ -21,6 +22,8 @@ pub struct Config {
     pub web_dir: PathBuf,
     /// Origins allowed to open WebSockets besides the server's own.
     pub allowed_origins: Vec<String>,
+    /// How long a live ticket stays valid.
+    pub ticket_ttl: Duration,
 }
 
 impl Config {
@@ -35,6 +38,7 @@ impl Config {
             max_sensors_per_room: 64,
             web_dir: PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../web")),
             allowed_origins: Vec::new(),
+            ticket_ttl: Duration::from_secs(60),
         }
     }
 }

@@ -72,6 +72,17 @@ struct ServeArgs {
     /// Extra origins allowed to open WebSockets (comma-separated); the server's own origin always is.
     #[arg(long, env = "LIDARSPACE_ALLOWED_ORIGINS", value_delimiter = ',')]
     allowed_origins: Vec<String>,
+    /// How long a live ticket stays valid, e.g. `60s` or `2m`.
+    #[arg(long, env = "LIDARSPACE_TICKET_TTL", default_value = "60s", value_parser = parse_ticket_ttl)]
+    ticket_ttl: std::time::Duration,
+}
+
+fn parse_ticket_ttl(s: &str) -> Result<std::time::Duration, String> {
+    let ttl = humantime::parse_duration(s).map_err(|e| e.to_string())?;
+    if ttl.is_zero() || ttl > std::time::Duration::from_secs(24 * 3600) {
+        return Err("must be more than 0 s and at most 24 h".into());
+    }
+    Ok(ttl)
 }
 
 #[derive(Args)]
@@ -221,6 +232,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     config.max_beams = args.max_beams;
     config.max_sensors_per_room = args.max_sensors_per_room;
     config.allowed_origins = args.allowed_origins;
+    config.ticket_ttl = args.ticket_ttl;
     if let Some(dir) = args.web_dir {
         config.web_dir = dir;
     }

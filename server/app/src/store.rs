@@ -271,7 +271,9 @@ impl Store {
 
     /// Creates or replaces a sensor; returns true when it was created. The pose joins the history.
     pub async fn upsert_sensor(&self, room_id: &str, sensor: &SensorRow) -> StoreResult<bool> {
-        let mut tx = self.pool.begin().await?;
+        // IMMEDIATE: this transaction reads before it writes, and a deferred one would fail
+        // with SQLITE_BUSY (no busy wait) when the journal writer commits in between.
+        let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
         let existed = sqlx::query("SELECT 1 FROM sensors WHERE room_id = ? AND sensor_id = ?")
             .bind(room_id)
             .bind(&sensor.sensor_id)

@@ -23,6 +23,8 @@
 pub mod calibration;
 pub mod carmen;
 pub mod eval;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod mapping;
 pub mod pipeline;
 pub mod sensor;

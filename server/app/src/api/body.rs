@@ -60,6 +60,13 @@ pub fn parse_json<T: DeserializeOwned>(body: &[u8]) -> Result<T, ApiError> {
         let pointer = pointer(e.path());
         let inner = e.into_inner();
         match inner.classify() {
+            // A shape error can come before a syntax error further on: a body that is not
+            // JSON at all is 400, whatever its start looked like (found by fuzzing).
+            serde_json::error::Category::Data
+                if serde_json::from_slice::<serde::de::IgnoredAny>(body).is_err() =>
+            {
+                ApiError::Malformed("the body is not valid JSON".into())
+            }
             serde_json::error::Category::Data => ApiError::Invalid(
                 "the body does not match the schema".into(),
                 vec![FieldError {

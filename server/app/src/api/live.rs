@@ -42,8 +42,6 @@ pub fn router() -> OpenApiRouter<AppState> {
 
 /// How long a client may take to accept one message before it is dropped.
 const SEND_DEADLINE: Duration = Duration::from_secs(2);
-/// How long a ticket stays valid.
-const TICKET_TTL_S: f64 = 60.0;
 
 /// A ticket request.
 #[derive(Debug, Deserialize, ToSchema)]
@@ -56,7 +54,7 @@ pub struct TicketCreate {
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
 pub struct Ticket {
     pub ticket: String,
-    /// RFC 3339; valid for 60 s and for one connection.
+    /// RFC 3339; valid for one connection until then (60 s by default, `--ticket-ttl`).
     pub expires_at: String,
 }
 
@@ -81,7 +79,7 @@ async fn create_ticket(
     principal.require_read(&create.room_id)?;
     room_or_404(&state, &create.room_id).await?;
     let ticket = format!("ltk_{}", random_hex(24)?);
-    let expires = unix_now() + TICKET_TTL_S;
+    let expires = unix_now() + state.config.ticket_ttl.as_secs_f64();
     state
         .store
         .create_ticket(&hash_token(&ticket), &create.room_id, expires)

@@ -3,6 +3,7 @@
 pub mod auth;
 pub mod body;
 pub mod calibrations;
+pub mod decode;
 pub mod error;
 pub mod live;
 pub mod maps;
@@ -108,12 +109,50 @@ fn documented_routes() -> OpenApiRouter<AppState> {
 
 /// The OpenAPI document the server serves at `/api/v1/openapi.json`.
 pub fn openapi() -> utoipa::openapi::OpenApi {
-    documented_routes().into_openapi()
+    problem_media_type(documented_routes().into_openapi())
+}
+
+/// Problems are served as `application/problem+json` (RFC 9457); utoipa documents every
+/// `body = Problem` as `application/json`, so the document is corrected here, in one place.
+fn problem_media_type(openapi: utoipa::openapi::OpenApi) -> utoipa::openapi::OpenApi {
+    let Ok(mut doc) = serde_json::to_value(&openapi) else {
+        return openapi;
+    };
+    let problem = serde_json::json!({"$ref": "#/components/schemas/Problem"});
+    let operations = doc
+        .get_mut("paths")
+        .and_then(|p| p.as_object_mut())
+        .into_iter()
+        .flat_map(|paths| paths.values_mut())
+        .filter_map(|item| item.as_object_mut())
+        .flat_map(|item| item.values_mut());
+    for operation in operations {
+        let responses = operation
+            .get_mut("responses")
+            .and_then(|r| r.as_object_mut())
+            .into_iter()
+            .flat_map(|r| r.values_mut());
+        for response in responses {
+            let Some(content) = response.get_mut("content").and_then(|c| c.as_object_mut()) else {
+                continue;
+            };
+            if content
+                .get("application/json")
+                .and_then(|c| c.get("schema"))
+                == Some(&problem)
+                && let Some(json) = content.remove("application/json")
+            {
+                content.insert("application/problem+json".into(), json);
+            }
+        }
+    }
+    serde_json::from_value(doc).unwrap_or(openapi)
 }
 
 /// The whole HTTP application.
 pub fn router(state: AppState) -> Router {
     let (routes, openapi) = documented_routes().split_for_parts();
+    let openapi = problem_media_type(openapi);
     let body_limit = state.config.max_body_bytes;
     let web = tower_http::services::ServeDir::new(&state.config.web_dir);
     routes

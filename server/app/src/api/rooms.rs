@@ -82,7 +82,8 @@ pub struct Pose {
 #[serde(deny_unknown_fields)]
 pub struct Sensor {
     /// The sensor's id (set from the path; ignored in a request body).
-    #[serde(default, skip_deserializing)]
+    #[serde(default)]
+    #[schema(read_only)]
     pub sensor_id: String,
     /// Model name, e.g. `UTM-30LX`.
     #[serde(default)]

@@ -15,11 +15,11 @@ use utoipa_axum::routes;
 use super::AppState;
 use super::auth::Principal;
 use super::body;
-use super::error::{ApiError, ApiResult, FieldError, Problem};
+use super::decode;
+use super::error::{ApiError, ApiResult, Problem};
 use super::rooms::{Pose, room_or_404, room_settings};
 use super::sessions::{new_session_id, session_or_404};
 use crate::session::{IngestError, SessionHandle};
-use crate::store::{JournalScan, encode_f32s};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -120,7 +120,11 @@ async fn ingest(
     handle: Arc<SessionHandle>,
     batch: ScanBatch,
 ) -> ApiResult<(StatusCode, Json<IngestResult>)> {
-    let scans = validate(&handle, batch, state.config.max_scans_per_batch)?;
+    let scans = decode::validate(
+        batch,
+        |id| handle.sensors.get(id).map(|slot| slot.beam_count),
+        state.config.max_scans_per_batch,
+    )?;
     let session_id = handle.id.clone();
     match state.sessions.ingest(handle, scans).await {
         Ok(counts) => Ok((
@@ -141,117 +145,5 @@ async fn ingest(
         )),
         Err(IngestError::Unavailable(cause)) => Err(ApiError::Unavailable(cause, 5)),
         Err(IngestError::Failed(cause)) => Err(ApiError::Internal(cause)),
-    }
-}
-
-/// Checks every scan against the session's sensors; all problems are reported at once
-/// and nothing of a batch with a problem is journaled.
-fn validate(
-    handle: &SessionHandle,
-    batch: ScanBatch,
-    max_scans: usize,
-) -> ApiResult<Vec<JournalScan>> {
-    if batch.scans.is_empty() {
-        return Err(ApiError::invalid("/scans", "must hold at least one scan"));
-    }
-    if batch.scans.len() > max_scans {
-        return Err(ApiError::invalid(
-            "/scans",
-            format!("at most {max_scans} scans per batch"),
-        ));
-    }
-    let mut errors = Vec::new();
-    let mut out = Vec::with_capacity(batch.scans.len());
-    for (i, scan) in batch.scans.into_iter().enumerate() {
-        let at = |field: &str| format!("/scans/{i}/{field}");
-        let before = errors.len();
-        let Some(slot) = handle.sensors.get(&scan.sensor_id) else {
-            errors.push(FieldError {
-                pointer: at("sensor_id"),
-                detail: format!(
-                    "sensor `{}` is not registered in the room (as of the session's opening)",
-                    scan.sensor_id
-                ),
-            });
-            continue;
-        };
-        if !(scan.stamp.is_finite() && scan.stamp >= 0.0) {
-            errors.push(FieldError {
-                pointer: at("stamp"),
-                detail: "must be a finite, non-negative number of seconds".into(),
-            });
-        }
-        if scan.ranges.len() != slot.beam_count {
-            errors.push(FieldError {
-                pointer: at("ranges"),
-                detail: format!(
-                    "has {} values; sensor `{}` has {} beams",
-                    scan.ranges.len(),
-                    scan.sensor_id,
-                    slot.beam_count
-                ),
-            });
-        } else if let Some(j) = scan
-            .ranges
-            .iter()
-            .position(|r| r.is_some_and(|r| !r.is_finite()))
-        {
-            errors.push(FieldError {
-                pointer: format!("/scans/{i}/ranges/{j}"),
-                detail: "must be a finite number or null".into(),
-            });
-        }
-        if let Some(intensities) = &scan.intensities {
-            if intensities.len() != slot.beam_count {
-                errors.push(FieldError {
-                    pointer: at("intensities"),
-                    detail: format!(
-                        "has {} values; the sensor has {} beams",
-                        intensities.len(),
-                        slot.beam_count
-                    ),
-                });
-            } else if let Some(j) = intensities
-                .iter()
-                .position(|v| v.is_some_and(|v| !v.is_finite()))
-            {
-                errors.push(FieldError {
-                    pointer: format!("/scans/{i}/intensities/{j}"),
-                    detail: "must be a finite number or null".into(),
-                });
-            }
-        }
-        if let Some(pose) = &scan.pose {
-            for (name, v) in [("x", pose.x), ("y", pose.y), ("theta", pose.theta)] {
-                if !(v.is_finite() && v.abs() <= 1.0e5) {
-                    errors.push(FieldError {
-                        pointer: format!("/scans/{i}/pose/{name}"),
-                        detail: "must be a finite number".into(),
-                    });
-                }
-            }
-        }
-        if errors.len() == before {
-            out.push(JournalScan {
-                sensor_id: scan.sensor_id,
-                stamp: scan.stamp,
-                ranges: encode_f32s(scan.ranges.iter().map(|r| r.unwrap_or(f32::NAN))),
-                intensities: scan
-                    .intensities
-                    .map(|v| encode_f32s(v.iter().map(|x| x.unwrap_or(f32::NAN)))),
-                pose: scan.pose.map(|p| (p.x, p.y, p.theta)),
-            });
-        }
-    }
-    if errors.is_empty() {
-        Ok(out)
-    } else {
-        Err(ApiError::Invalid(
-            format!(
-                "{} problem(s) in the batch; nothing was journaled",
-                errors.len()
-            ),
-            errors,
-        ))
     }
 }

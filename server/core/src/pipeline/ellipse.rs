@@ -325,6 +325,11 @@ pub fn fit(
         );
     }
     let (_, _, _, sq) = problem.linearise(&p, false);
+    let rms_m = (sq / members.len().max(1) as f64).sqrt();
+    // Points far beyond any room (found by fuzzing) overflow the residuals: no fit.
+    if !(rms_m.is_finite() && p.iter().all(|x| x.is_finite())) {
+        return None;
+    }
     Some(EllipseFit {
         x: p[0],
         y: p[1],
@@ -332,7 +337,7 @@ pub fn fit(
         half_width_m: p[3],
         half_depth_m: p[4],
         sensor_count: sensors.count_ones(),
-        rms_m: (sq / members.len().max(1) as f64).sqrt(),
+        rms_m,
     })
 }
 

@@ -570,7 +570,8 @@ impl Settings {
         }
     }
 
-    fn torso_model(&self) -> TorsoModel {
+    /// The torso fit's parameters from these settings.
+    pub fn torso_model(&self) -> TorsoModel {
         TorsoModel {
             half_width_m: self.torso_half_width_m,
             half_depth_m: self.torso_half_depth_m,

@@ -1,0 +1,3 @@
+//! The JSON scan-batch decoder on arbitrary bytes (see `lidarspace::api::decode::fuzz_scan_json`).
+#![no_main]
+libfuzzer_sys::fuzz_target!(|data: &[u8]| lidarspace::api::decode::fuzz_scan_json(data));

@@ -1,0 +1,176 @@
+//! Decoding a JSON scan batch and checking it against a session's sensors: the pure part
+//! of `POST .../scans` that untrusted bytes reach first, kept free of state so that it can
+//! be fuzzed (`fuzz/fuzz_targets/scan_json.rs`) and its corpus run as a test.
+
+use super::body::parse_json;
+use super::error::{ApiError, ApiResult, FieldError};
+use super::scans::ScanBatch;
+use crate::store::{JournalScan, decode_f32s, encode_f32s};
+
+/// Parses a JSON body into scans ready for the journal; `beam_count` gives the beams of
+/// each sensor of the session (None: not registered).
+pub fn decode_json_batch(
+    body: &[u8],
+    beam_count: impl Fn(&str) -> Option<usize>,
+    max_scans: usize,
+) -> ApiResult<Vec<JournalScan>> {
+    validate(parse_json(body)?, beam_count, max_scans)
+}
+
+/// Checks every scan against the session's sensors; all problems are reported at once
+/// and nothing of a batch with a problem is journaled.
+pub fn validate(
+    batch: ScanBatch,
+    beam_count: impl Fn(&str) -> Option<usize>,
+    max_scans: usize,
+) -> ApiResult<Vec<JournalScan>> {
+    if batch.scans.is_empty() {
+        return Err(ApiError::invalid("/scans", "must hold at least one scan"));
+    }
+    if batch.scans.len() > max_scans {
+        return Err(ApiError::invalid(
+            "/scans",
+            format!("at most {max_scans} scans per batch"),
+        ));
+    }
+    let mut errors = Vec::new();
+    let mut out = Vec::with_capacity(batch.scans.len());
+    for (i, scan) in batch.scans.into_iter().enumerate() {
+        let at = |field: &str| format!("/scans/{i}/{field}");
+        let before = errors.len();
+        let Some(beams) = beam_count(&scan.sensor_id) else {
+            errors.push(FieldError {
+                pointer: at("sensor_id"),
+                detail: format!(
+                    "sensor `{}` is not registered in the room (as of the session's opening)",
+                    scan.sensor_id
+                ),
+            });
+            continue;
+        };
+        if !(scan.stamp.is_finite() && scan.stamp >= 0.0) {
+            errors.push(FieldError {
+                pointer: at("stamp"),
+                detail: "must be a finite, non-negative number of seconds".into(),
+            });
+        }
+        if scan.ranges.len() != beams {
+            errors.push(FieldError {
+                pointer: at("ranges"),
+                detail: format!(
+                    "has {} values; sensor `{}` has {} beams",
+                    scan.ranges.len(),
+                    scan.sensor_id,
+                    beams
+                ),
+            });
+        } else if let Some(j) = scan
+            .ranges
+            .iter()
+            .position(|r| r.is_some_and(|r| !r.is_finite()))
+        {
+            errors.push(FieldError {
+                pointer: format!("/scans/{i}/ranges/{j}"),
+                detail: "must be a finite number or null".into(),
+            });
+        }
+        if let Some(intensities) = &scan.intensities {
+            if intensities.len() != beams {
+                errors.push(FieldError {
+                    pointer: at("intensities"),
+                    detail: format!(
+                        "has {} values; the sensor has {} beams",
+                        intensities.len(),
+                        beams
+                    ),
+                });
+            } else if let Some(j) = intensities
+                .iter()
+                .position(|v| v.is_some_and(|v| !v.is_finite()))
+            {
+                errors.push(FieldError {
+                    pointer: format!("/scans/{i}/intensities/{j}"),
+                    detail: "must be a finite number or null".into(),
+                });
+            }
+        }
+        if let Some(pose) = &scan.pose {
+            for (name, v) in [("x", pose.x), ("y", pose.y), ("theta", pose.theta)] {
+                if !(v.is_finite() && v.abs() <= 1.0e5) {
+                    errors.push(FieldError {
+                        pointer: format!("/scans/{i}/pose/{name}"),
+                        detail: "must be a finite number".into(),
+                    });
+                }
+            }
+        }
+        if errors.len() == before {
+            out.push(JournalScan {
+                sensor_id: scan.sensor_id,
+                stamp: scan.stamp,
+                ranges: encode_f32s(scan.ranges.iter().map(|r| r.unwrap_or(f32::NAN))),
+                intensities: scan
+                    .intensities
+                    .map(|v| encode_f32s(v.iter().map(|x| x.unwrap_or(f32::NAN)))),
+                pose: scan.pose.map(|p| (p.x, p.y, p.theta)),
+            });
+        }
+    }
+    if errors.is_empty() {
+        Ok(out)
+    } else {
+        Err(ApiError::Invalid(
+            format!(
+                "{} problem(s) in the batch; nothing was journaled",
+                errors.len()
+            ),
+            errors,
+        ))
+    }
+}
+
+/// The sensors the fuzz target decodes against.
+const FUZZ_SENSORS: [(&str, usize); 3] = [("a", 1081), ("b", 3), ("", 1)];
+/// The batch limit of the fuzz target (small, so that the limit is reached).
+const FUZZ_MAX_SCANS: usize = 8;
+
+/// `scan_json`: arbitrary bytes are either scans that match their sensors, or a 400/422
+/// whose pointers name places in the body; never a panic.
+#[doc(hidden)]
+pub fn fuzz_scan_json(data: &[u8]) {
+    let beam_count = |id: &str| FUZZ_SENSORS.iter().find(|(s, _)| *s == id).map(|(_, n)| *n);
+    match decode_json_batch(data, beam_count, FUZZ_MAX_SCANS) {
+        Ok(scans) => {
+            assert!(!scans.is_empty() && scans.len() <= FUZZ_MAX_SCANS);
+            for scan in &scans {
+                let beams = beam_count(&scan.sensor_id).expect("a known sensor");
+                assert!(scan.stamp.is_finite() && scan.stamp >= 0.0);
+                let ranges = decode_f32s(&scan.ranges).expect("whole f32s");
+                assert_eq!(ranges.len(), beams);
+                assert!(ranges.iter().all(|r| r.is_finite() || r.is_nan()));
+                if let Some(intensities) = &scan.intensities {
+                    assert_eq!(decode_f32s(intensities).map(|v| v.len()), Some(beams));
+                }
+                if let Some((x, y, theta)) = scan.pose {
+                    assert!([x, y, theta].iter().all(|v| v.is_finite()));
+                }
+            }
+        }
+        Err(ApiError::Malformed(detail)) => assert!(!detail.is_empty()),
+        Err(ApiError::Invalid(detail, errors)) => {
+            assert!(!detail.is_empty() && !errors.is_empty());
+            // Well-formed JSON, so every pointer must lead somewhere in it.
+            let value: serde_json::Value =
+                serde_json::from_slice(data).expect("a 422 body is JSON");
+            for e in &errors {
+                assert!(
+                    value.pointer(&e.pointer).is_some(),
+                    "pointer {} is not in the body: {}",
+                    e.pointer,
+                    e.detail
+                );
+            }
+        }
+        Err(other) => panic!("a scan body can only be 400 or 422, got {other:?}"),
+    }
+}
