@@ -60,10 +60,11 @@ pub fn parse_json<T: DeserializeOwned>(body: &[u8]) -> Result<T, ApiError> {
         let pointer = pointer(e.path());
         let inner = e.into_inner();
         match inner.classify() {
-            // A shape error can come before a syntax error further on: a body that is not
-            // JSON at all is 400, whatever its start looked like (found by fuzzing).
+            // A shape error can come before a syntax error (or invalid UTF-8, which skipping
+            // does not check) further on: a body that is not JSON at all is 400, whatever its
+            // start looked like (found by fuzzing). Only on this error path.
             serde_json::error::Category::Data
-                if serde_json::from_slice::<serde::de::IgnoredAny>(body).is_err() =>
+                if serde_json::from_slice::<serde_json::Value>(body).is_err() =>
             {
                 ApiError::Malformed("the body is not valid JSON".into())
             }

@@ -1,6 +1,7 @@
 //! The line map of a session's static surroundings.
 
 use axum::Json;
+use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
 use lidarspace_core::mapping::{Segment, kmeans_map};
 use nalgebra::Point2;
@@ -62,8 +63,15 @@ async fn get_map(
     State(state): State<AppState>,
     principal: Principal,
     Path(session_id): Path<String>,
-    Query(params): Query<MapParams>,
+    params: Result<Query<MapParams>, QueryRejection>,
 ) -> ApiResult<Json<LineMap>> {
+    // `k` is the only parameter that can fail to parse (found by schemathesis: was a plain 400).
+    let Query(params) = params.map_err(|e| {
+        ApiError::invalid(
+            "/k",
+            format!("must be a whole number 1 to 1000 ({})", e.body_text()),
+        )
+    })?;
     let row = session_or_404(&state, &session_id).await?;
     principal.require_read(&row.room_id)?;
     let method = params.method.unwrap_or_else(|| "lines".into());

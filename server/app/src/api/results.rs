@@ -4,6 +4,7 @@ use std::collections::HashMap;
 
 use axum::Json;
 use axum::body::Body;
+use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, HeaderValue, header};
 use axum::response::{IntoResponse, Response};
@@ -135,38 +136,52 @@ pub struct TrackPage {
 
 #[utoipa::path(get, path = "/api/v1/sessions/{session_id}/tracks", tag = "results", security(("bearer" = [])),
     params(("session_id" = String, Path), TrackParams),
-    responses((status = 200, body = TrackPage, content_type = "application/json"),
-        (status = 200, description = "With `Accept: text/csv`: rows `track_id,t,x,y`", content_type = "text/csv"),
-        (status = 200, description = "With `Accept: application/x-ndjson`: one point per line", content_type = "application/x-ndjson"),
+    responses((status = 200, description = "A page of track points; with `Accept: text/csv`: rows `track_id,t,x,y`; \
+            with `Accept: application/x-ndjson`: one point per line",
+            content((TrackPage = "application/json"), (String = "text/csv"), (String = "application/x-ndjson"))),
         (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem), (status = 422, body = Problem)))]
 async fn session_tracks(
     State(state): State<AppState>,
     principal: Principal,
     Path(session_id): Path<String>,
-    Query(params): Query<TrackParams>,
+    params: Result<Query<TrackParams>, QueryRejection>,
     headers: HeaderMap,
 ) -> ApiResult<Response> {
     let row = session_or_404(&state, &session_id).await?;
     principal.require_read(&row.room_id)?;
+    let params = track_params(params)?;
     tracks(state, TrackOwner::Session(session_id), params, &headers).await
 }
 
 #[utoipa::path(get, path = "/api/v1/rooms/{room_id}/tracks", tag = "results", security(("bearer" = [])),
     params(("room_id" = String, Path), TrackParams),
-    responses((status = 200, body = TrackPage, content_type = "application/json"),
-        (status = 200, description = "With `Accept: text/csv`: rows `track_id,t,x,y,session_id`", content_type = "text/csv"),
-        (status = 200, description = "With `Accept: application/x-ndjson`: one point per line", content_type = "application/x-ndjson"),
+    responses((status = 200, description = "A page of track points; with `Accept: text/csv`: rows `track_id,t,x,y,session_id`; \
+            with `Accept: application/x-ndjson`: one point per line",
+            content((TrackPage = "application/json"), (String = "text/csv"), (String = "application/x-ndjson"))),
         (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem), (status = 422, body = Problem)))]
 async fn room_tracks(
     State(state): State<AppState>,
     principal: Principal,
     Path(room_id): Path<String>,
-    Query(params): Query<TrackParams>,
+    params: Result<Query<TrackParams>, QueryRejection>,
     headers: HeaderMap,
 ) -> ApiResult<Response> {
     principal.require_read(&room_id)?;
     room_or_404(&state, &room_id).await?;
+    let params = track_params(params)?;
     tracks(state, TrackOwner::Room(room_id), params, &headers).await
+}
+
+/// A query string that does not parse is a 422 problem naming the parameter when the
+/// parser does (found by schemathesis: it was a plain-text 400).
+fn track_params(query: Result<Query<TrackParams>, QueryRejection>) -> ApiResult<TrackParams> {
+    query.map(|Query(params)| params).map_err(|e| {
+        let text = e.body_text();
+        let field = ["from", "to", "limit", "cursor"]
+            .into_iter()
+            .find(|f| text.contains(&format!("`{f}`")));
+        ApiError::invalid(field.map_or(String::new(), |f| format!("/{f}")), text)
+    })
 }
 
 #[derive(Clone)]

@@ -42,7 +42,7 @@ async fn readyz(State(state): State<AppState>) -> Result<axum::Json<Status>, Api
 }
 
 #[utoipa::path(get, path = "/metrics", tag = "service",
-    responses((status = 200, description = "Prometheus text exposition", content_type = "text/plain")))]
+    responses((status = 200, description = "Prometheus text exposition", content_type = "application/openmetrics-text")))]
 async fn metrics(State(state): State<AppState>) -> Response {
     let mut response = (StatusCode::OK, state.metrics.render()).into_response();
     response.headers_mut().insert(

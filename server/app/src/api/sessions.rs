@@ -89,7 +89,7 @@ pub async fn session_or_404(state: &AppState, session_id: &str) -> ApiResult<Ses
 }
 
 #[utoipa::path(post, path = "/api/v1/rooms/{room_id}/sessions", tag = "sessions", security(("bearer" = [])),
-    params(("room_id" = String, Path)), request_body(content = SessionCreate, description = "`{}`"),
+    params(("room_id" = String, Path)), request_body(content = Option<SessionCreate>, description = "`{}`, or no body at all"),
     responses((status = 201, body = Session, description = "Opened; the room's previous open session was closed"),
         (status = 400, body = Problem), (status = 401, body = Problem), (status = 403, body = Problem),
         (status = 404, body = Problem), (status = 415, body = Problem), (status = 422, body = Problem)))]
