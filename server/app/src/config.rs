@@ -44,6 +44,8 @@ pub struct Config {
     pub journal_retention: std::time::Duration,
     /// How often the retention task looks for journal rows to prune.
     pub journal_prune_interval: std::time::Duration,
+    /// How long a live ticket stays valid.
+    pub ticket_ttl: Duration,
 }
 
 impl Config {
@@ -69,6 +71,7 @@ impl Config {
             ws_max_message_bytes: 64 * 1024,
             journal_retention: std::time::Duration::from_secs(24 * 3600),
             journal_prune_interval: std::time::Duration::from_secs(60),
+            ticket_ttl: Duration::from_secs(60),
         }
     }
 }

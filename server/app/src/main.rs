@@ -108,6 +108,17 @@ struct ServeArgs {
     /// How often to look for journal rows past the retention (tests use a short one).
     #[arg(long, env = "LIDARSPACE_JOURNAL_PRUNE_INTERVAL", default_value = "60s", value_parser = humantime::parse_duration, hide = true)]
     journal_prune_interval: std::time::Duration,
+    /// How long a live ticket stays valid, e.g. `60s` or `2m`.
+    #[arg(long, env = "LIDARSPACE_TICKET_TTL", default_value = "60s", value_parser = parse_ticket_ttl)]
+    ticket_ttl: std::time::Duration,
+}
+
+fn parse_ticket_ttl(s: &str) -> Result<std::time::Duration, String> {
+    let ttl = humantime::parse_duration(s).map_err(|e| e.to_string())?;
+    if ttl.is_zero() || ttl > std::time::Duration::from_secs(24 * 3600) {
+        return Err("must be more than 0 s and at most 24 h".into());
+    }
+    Ok(ttl)
 }
 
 #[derive(Args)]
@@ -308,6 +319,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         "--journal-prune-interval must be positive"
     );
     config.journal_prune_interval = args.journal_prune_interval;
+    config.ticket_ttl = args.ticket_ttl;
     if let Some(dir) = args.web_dir {
         config.web_dir = dir;
     }
