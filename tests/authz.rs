@@ -162,6 +162,16 @@ const TABLE: &[(&str, &str, [Expect; 8])] = &[
         "/api/v1/sessions/{session_id}/tracks",
         [U, U, U, U, F, A, F, A],
     ),
+    (
+        "GET",
+        "/api/v1/sessions/{session_id}/scans",
+        [U, U, U, U, F, A, F, A],
+    ),
+    (
+        "GET",
+        "/api/v1/sessions/{session_id}/summary",
+        [U, U, U, U, F, A, F, A],
+    ),
     ("GET", "/api/v1/tokens", [U, U, U, U, F, F, F, A]),
     ("POST", "/api/v1/tokens", [U, U, U, U, F, F, F, A]),
     (
