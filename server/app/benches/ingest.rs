@@ -1,19 +1,81 @@
-//! Ingest throughput over loopback: the real server binary, N rooms × 3 simulated
-//! sensors, 4-scan JSON batches of 1081 beams, as fast as the server takes them.
-//! The clock stops when every session is closed, i.e. when every scan is durable,
-//! processed and its results stored.
+//! Load benchmark of the real release server over loopback: N rooms × 3 simulated
+//! sensors (`lidarspace_core::sim`, the `three_rectangles` scenario) posting through
+//! the public REST API, one WebSocket client per room in `realtime` mode.
 //!
-//! `cargo bench -p lidarspace --bench ingest` (set `ROOMS`, `SECONDS` to change the load).
+//! ```text
+//! cargo bench -p lidarspace --bench ingest                      # full json, full binary, realtime json
+//! cargo bench -p lidarspace --bench ingest -- full --format binary --rooms 6 --seconds 20 --runs 3
+//! cargo bench -p lidarspace --bench ingest -- realtime --format json --rooms 30 --seconds 10 --runs 3
+//! ```
+//! (`ROOMS`, `SECONDS`, `RUNS`, `FORMAT` in the environment set the same defaults.)
+//!
+//! Modes:
+//! - `full`: every sensor posts its 4-scan batches (1081 beams) back to back, as fast
+//!   as the server answers (3 concurrent posters per room). The clock stops when every
+//!   session is closed, i.e. every scan is durable, processed and its results stored.
+//! - `realtime`: every sensor posts one scan per POST at its scan time (40 Hz, so
+//!   120 scans/s per room), paced by the wall clock.
+//!
+//! Figures, each run on a fresh server and database; the last row is the median of the runs:
+//! - scans/s acknowledged (202, durable) and durable + processed + stored (sessions closed);
+//! - server CPU per scan: utime + stime of the server process (`/proc/pid/stat`) over the run;
+//! - memory per live room: server VmRSS with the sessions live (after posting) minus VmRSS
+//!   before the sessions were opened, divided by the number of rooms;
+//! - `realtime` only: POST → WebSocket `frame` latency p50/p99. A frame's latency is its
+//!   arrival time at the room's client minus the send time of the POST that completed it:
+//!   the earliest POST after which every sensor of the room had posted a scan stamped at
+//!   or after the frame's stamp (the pipeline's own rule for emitting a frame). Frames
+//!   emitted earlier by the fusion-lag rule (no such POST yet when they arrive) are
+//!   counted, not timed; frames of the first second (warm-up) are not timed.
 
+use std::collections::HashMap;
 use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
-use std::time::Instant;
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
+use bytes::Bytes;
+use futures_util::StreamExt;
 use lidarspace::gateway;
-use lidarspace_core::sim::scenarios;
+use lidarspace::wire;
+use lidarspace_core::sim::{Scenario, scenarios};
 use serde_json::{Value, json};
+use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 
 const ADMIN: &str = "bench-admin";
+
+#[derive(Clone, Copy, PartialEq)]
+enum Mode {
+    Full,
+    Realtime,
+}
+
+#[derive(Clone, Copy, PartialEq)]
+enum Format {
+    Json,
+    Binary,
+}
+
+impl Format {
+    fn name(self) -> &'static str {
+        match self {
+            Format::Json => "json",
+            Format::Binary => "binary",
+        }
+    }
+    fn content_type(self) -> &'static str {
+        match self {
+            Format::Json => "application/json",
+            Format::Binary => wire::BINARY_CONTENT_TYPE,
+        }
+    }
+}
+
+struct Options {
+    runs: usize,
+    plans: Vec<(Mode, Format, usize, usize)>,
+}
 
 fn env_or(name: &str, default: usize) -> usize {
     std::env::var(name)
@@ -22,72 +84,185 @@ fn env_or(name: &str, default: usize) -> usize {
         .unwrap_or(default)
 }
 
-fn cpu_seconds(pid: u32) -> f64 {
-    // utime + stime from /proc/<pid>/stat, in clock ticks of 1/100 s.
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
-    let fields: Vec<&str> = stat
-        .rsplit(')')
-        .next()
-        .unwrap_or("")
-        .split_whitespace()
-        .collect();
-    let ticks: f64 = fields.get(11).and_then(|v| v.parse().ok()).unwrap_or(0.0)
-        + fields.get(12).and_then(|v| v.parse().ok()).unwrap_or(0.0);
-    ticks / 100.0
+fn parse_format(s: &str) -> anyhow::Result<Format> {
+    match s {
+        "json" => Ok(Format::Json),
+        "binary" => Ok(Format::Binary),
+        other => anyhow::bail!("unknown format `{other}` (json or binary)"),
+    }
 }
 
-#[tokio::main]
-async fn main() -> anyhow::Result<()> {
-    if std::env::args().any(|a| a == "--list" || a == "--test") {
-        return Ok(()); // `cargo test --all-targets` probes bench binaries; this one only runs under `cargo bench`.
+fn options() -> anyhow::Result<Options> {
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| a != "--bench")
+        .collect();
+    let mut mode = None;
+    let mut format = std::env::var("FORMAT")
+        .ok()
+        .map(|f| parse_format(&f))
+        .transpose()?;
+    let mut rooms = std::env::var("ROOMS").ok().and_then(|v| v.parse().ok());
+    let mut seconds = std::env::var("SECONDS").ok().and_then(|v| v.parse().ok());
+    let mut runs = env_or("RUNS", 3);
+    let mut it = args.iter();
+    while let Some(arg) = it.next() {
+        let mut value = || {
+            it.next()
+                .ok_or_else(|| anyhow::anyhow!("`{arg}` needs a value"))
+        };
+        match arg.as_str() {
+            "full" => mode = Some(Mode::Full),
+            "realtime" => mode = Some(Mode::Realtime),
+            "--format" => format = Some(parse_format(value()?)?),
+            "--rooms" => rooms = Some(value()?.parse()?),
+            "--seconds" => seconds = Some(value()?.parse()?),
+            "--runs" => runs = value()?.parse()?,
+            other => anyhow::bail!("unknown argument `{other}` (see the bench's doc)"),
+        }
     }
-    let rooms = env_or("ROOMS", 6);
-    let seconds = env_or("SECONDS", 20);
-    let dir = tempfile::tempdir()?;
-    let db = dir.path().join("bench.db");
-    let exe = env!("CARGO_BIN_EXE_lidarspace");
-    let mut child = Command::new(exe)
-        .args([
-            "serve",
-            "--bind",
-            "127.0.0.1:0",
-            "--admin-token",
-            ADMIN,
-            "--database",
-        ])
-        .arg(format!("sqlite://{}", db.display()))
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .spawn()?;
-    let mut lines = BufReader::new(
-        child
+    let plan = |mode: Mode, format: Format| match mode {
+        Mode::Full => (mode, format, rooms.unwrap_or(6), seconds.unwrap_or(20)),
+        Mode::Realtime => (mode, format, rooms.unwrap_or(30), seconds.unwrap_or(10)),
+    };
+    let plans = match mode {
+        Some(m) => vec![plan(m, format.unwrap_or(Format::Json))],
+        None => vec![
+            plan(Mode::Full, Format::Json),
+            plan(Mode::Full, Format::Binary),
+            plan(Mode::Realtime, format.unwrap_or(Format::Json)),
+        ],
+    };
+    Ok(Options {
+        runs: runs.max(1),
+        plans,
+    })
+}
+
+/// One run's figures.
+#[derive(Clone, Copy, Default)]
+struct Figures {
+    scans: usize,
+    acked_per_s: f64,
+    processed_per_s: f64,
+    cpu_us_per_scan: f64,
+    mb_per_room: f64,
+    p50_ms: f64,
+    p99_ms: f64,
+    refused: usize,
+}
+
+/// The release server on a fresh database; killed on drop.
+struct Server {
+    child: Child,
+    base: String,
+    _dir: tempfile::TempDir,
+}
+
+impl Server {
+    fn start() -> anyhow::Result<Server> {
+        let dir = tempfile::tempdir()?;
+        let db = dir.path().join("bench.db");
+        let mut child = Command::new(env!("CARGO_BIN_EXE_lidarspace"))
+            .args(["serve", "--bind", "127.0.0.1:0", "--admin-token", ADMIN])
+            .arg("--database")
+            .arg(format!("sqlite://{}", db.display()))
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .spawn()?;
+        let stdout = child
             .stdout
             .take()
-            .ok_or_else(|| anyhow::anyhow!("no stdout"))?,
-    )
-    .lines();
-    let base = loop {
-        let line = lines
+            .ok_or_else(|| anyhow::anyhow!("no stdout"))?;
+        let mut lines = BufReader::new(stdout).lines();
+        let base = loop {
+            let line = lines
+                .next()
+                .ok_or_else(|| anyhow::anyhow!("server exited"))??;
+            if let Some(a) = line.strip_prefix("listening on ") {
+                break a.trim().to_string();
+            }
+        };
+        std::thread::spawn(move || for _ in lines {});
+        Ok(Server {
+            child,
+            base,
+            _dir: dir,
+        })
+    }
+
+    /// utime + stime, seconds (clock ticks of 1/100 s).
+    fn cpu_seconds(&self) -> f64 {
+        let stat =
+            std::fs::read_to_string(format!("/proc/{}/stat", self.child.id())).unwrap_or_default();
+        let fields: Vec<&str> = stat
+            .rsplit(')')
             .next()
-            .ok_or_else(|| anyhow::anyhow!("server exited"))??;
-        if let Some(a) = line.strip_prefix("listening on ") {
-            break a.trim().to_string();
-        }
-    };
-    std::thread::spawn(move || for _ in lines {});
-    let client = reqwest::Client::new();
+            .unwrap_or("")
+            .split_whitespace()
+            .collect();
+        let ticks = |i: usize| -> f64 { fields.get(i).and_then(|v| v.parse().ok()).unwrap_or(0.0) };
+        (ticks(11) + ticks(12)) / 100.0
+    }
 
-    let mut scenario = scenarios::three_rectangles();
-    scenario.duration_s = seconds as f64;
-    let bodies: Vec<bytes::Bytes> = gateway::batches(scenario.clone(), 1, 4, 0.0)
-        .into_iter()
-        .map(|b| bytes::Bytes::from(serde_json::to_vec(&b.body).unwrap_or_default()))
+    /// Resident memory, bytes.
+    fn rss_bytes(&self) -> f64 {
+        let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id()))
+            .unwrap_or_default();
+        status
+            .lines()
+            .find_map(|l| l.strip_prefix("VmRSS:"))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+            .unwrap_or(0.0)
+            * 1024.0
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// One sensor's posts: (stamp of its newest scan, body).
+type Posts = Vec<(f64, Bytes)>;
+
+/// The scenario's scans as request bodies, per sensor index, `per_batch` scans per POST.
+fn bodies(scenario: &Scenario, per_batch: usize, format: Format) -> anyhow::Result<Vec<Posts>> {
+    let index: HashMap<String, usize> = scenario
+        .sensors
+        .iter()
+        .enumerate()
+        .map(|(i, s)| (s.id.clone(), i))
         .collect();
-    let scans_per_room: usize = bodies.len() * 4;
-    let mean_body = bodies.iter().map(|b| b.len()).sum::<usize>() / bodies.len().max(1);
+    let mut out = vec![Vec::new(); scenario.sensors.len()];
+    for batch in gateway::batches(scenario.clone(), 1, per_batch, 0.0) {
+        let json = serde_json::to_vec(&batch.body)?;
+        let decoded = wire::decode_json(&json).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let Some(sensor) = decoded.scans.first().and_then(|s| index.get(&s.sensor_id)) else {
+            continue;
+        };
+        let body = match format {
+            Format::Json => json,
+            Format::Binary => {
+                wire::encode_binary(&decoded.scans).map_err(|e| anyhow::anyhow!("{e}"))?
+            }
+        };
+        out[*sensor].push((batch.last_stamp, Bytes::from(body)));
+    }
+    Ok(out)
+}
 
-    let mut sessions = Vec::new();
-    for r in 0..rooms {
+/// Rooms with the scenario's sensors: room ids.
+async fn rooms(
+    client: &reqwest::Client,
+    base: &str,
+    scenario: &Scenario,
+    n: usize,
+) -> anyhow::Result<Vec<String>> {
+    let mut out = Vec::new();
+    for r in 0..n {
         let room: Value = client
             .post(format!("{base}/api/v1/rooms"))
             .bearer_auth(ADMIN)
@@ -106,77 +281,303 @@ async fn main() -> anyhow::Result<()> {
                 .bearer_auth(ADMIN)
                 .json(&gateway::sensor_body(sensor))
                 .send()
-                .await?;
+                .await?
+                .error_for_status()?;
         }
-        let session: Value = client
-            .post(format!("{base}/api/v1/rooms/{room_id}/sessions"))
-            .bearer_auth(ADMIN)
-            .json(&json!({}))
-            .send()
-            .await?
-            .json()
-            .await?;
-        sessions.push(session["id"].as_str().unwrap_or_default().to_string());
+        out.push(room_id);
+    }
+    Ok(out)
+}
+
+async fn open_session(
+    client: &reqwest::Client,
+    base: &str,
+    room_id: &str,
+) -> anyhow::Result<String> {
+    let session: Value = client
+        .post(format!("{base}/api/v1/rooms/{room_id}/sessions"))
+        .bearer_auth(ADMIN)
+        .json(&json!({}))
+        .send()
+        .await?
+        .json()
+        .await?;
+    Ok(session["id"].as_str().unwrap_or_default().to_string())
+}
+
+async fn close_session(
+    client: &reqwest::Client,
+    base: &str,
+    session_id: &str,
+) -> anyhow::Result<i64> {
+    let closed: Value = client
+        .post(format!("{base}/api/v1/sessions/{session_id}/close"))
+        .bearer_auth(ADMIN)
+        .json(&json!({}))
+        .send()
+        .await?
+        .json()
+        .await?;
+    Ok(closed["scans_processed"].as_i64().unwrap_or(0))
+}
+
+/// When each room became complete up to a stamp: (min over sensors of the newest posted
+/// stamp, send time of the POST that raised it), increasing.
+#[derive(Default)]
+struct Timeline {
+    newest: Vec<f64>,
+    complete: Vec<(f64, Instant)>,
+}
+
+impl Timeline {
+    fn posted(&mut self, sensor: usize, stamp: f64, at: Instant) {
+        self.newest[sensor] = self.newest[sensor].max(stamp);
+        let min = self.newest.iter().copied().fold(f64::INFINITY, f64::min);
+        if self.complete.last().is_none_or(|(m, _)| min > *m) {
+            self.complete.push((min, at));
+        }
+    }
+    /// Send time of the earliest POST after which every sensor had a scan at or after `stamp`.
+    fn completed(&self, stamp: f64) -> Option<Instant> {
+        let i = self.complete.partition_point(|(m, _)| *m < stamp);
+        self.complete.get(i).map(|(_, at)| *at)
+    }
+}
+
+async fn run_once(
+    mode: Mode,
+    format: Format,
+    n_rooms: usize,
+    seconds: usize,
+) -> anyhow::Result<Figures> {
+    let server = Server::start()?;
+    let base = server.base.clone();
+    let client = reqwest::Client::builder()
+        .pool_max_idle_per_host(512)
+        .build()?;
+    let mut scenario = scenarios::three_rectangles();
+    scenario.duration_s = seconds as f64;
+    let per_batch = if mode == Mode::Full { 4 } else { 1 };
+    let posts = Arc::new(bodies(&scenario, per_batch, format)?);
+    let scans_per_room = posts.iter().map(Vec::len).sum::<usize>() * per_batch;
+    let sensor_count = posts.len();
+    let room_ids = rooms(&client, &base, &scenario, n_rooms).await?;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let rss_before = server.rss_bytes();
+    let mut sessions = Vec::new();
+    for room_id in &room_ids {
+        sessions.push(open_session(&client, &base, room_id).await?);
     }
 
-    let cpu_before = cpu_seconds(child.id());
-    let started = Instant::now();
-    let mut tasks = Vec::new();
-    for session_id in sessions.clone() {
-        let (client, base, bodies) = (client.clone(), base.clone(), bodies.clone());
-        tasks.push(tokio::spawn(async move {
-            let mut refused = 0usize;
-            for body in bodies {
-                let resp = client
-                    .post(format!("{base}/api/v1/sessions/{session_id}/scans"))
-                    .bearer_auth(ADMIN)
-                    .header("content-type", "application/json")
-                    .body(body)
-                    .send()
-                    .await;
-                if !resp.map(|r| r.status().as_u16() == 202).unwrap_or(false) {
-                    refused += 1;
+    // Realtime: one live client per room, timing frames against the room's timeline.
+    let timelines: Vec<Arc<Mutex<Timeline>>> = (0..n_rooms)
+        .map(|_| {
+            Arc::new(Mutex::new(Timeline {
+                newest: vec![f64::NEG_INFINITY; sensor_count],
+                complete: Vec::new(),
+            }))
+        })
+        .collect();
+    let latencies = Arc::new(Mutex::new(Vec::<f64>::new()));
+    let early = Arc::new(Mutex::new(0usize));
+    let mut clients = Vec::new();
+    if mode == Mode::Realtime {
+        for (room_id, timeline) in room_ids.iter().zip(&timelines) {
+            let url = format!(
+                "{}/api/v1/rooms/{room_id}/live",
+                base.replacen("http", "ws", 1)
+            );
+            let mut request = url.into_client_request()?;
+            request
+                .headers_mut()
+                .insert("authorization", format!("Bearer {ADMIN}").parse()?);
+            let (mut ws, _) = tokio_tungstenite::connect_async(request).await?;
+            let (timeline, latencies, early) = (timeline.clone(), latencies.clone(), early.clone());
+            clients.push(tokio::spawn(async move {
+                while let Some(Ok(msg)) = ws.next().await {
+                    let arrived = Instant::now();
+                    let Message::Text(text) = msg else { continue };
+                    let Ok(event) = serde_json::from_str::<Value>(text.as_str()) else {
+                        continue;
+                    };
+                    if event["type"] != "frame" {
+                        continue;
+                    }
+                    let stamp = event["stamp"].as_f64().unwrap_or(0.0);
+                    if stamp < 1.0 {
+                        continue; // warm-up
+                    }
+                    let sent = timeline.lock().ok().and_then(|t| t.completed(stamp));
+                    match sent {
+                        Some(sent) if sent <= arrived => {
+                            if let Ok(mut l) = latencies.lock() {
+                                l.push((arrived - sent).as_secs_f64() * 1e3);
+                            }
+                        }
+                        _ => {
+                            if let Ok(mut e) = early.lock() {
+                                *e += 1;
+                            }
+                        }
+                    }
                 }
-            }
-            refused
-        }));
+            }));
+        }
+    }
+
+    let cpu_before = server.cpu_seconds();
+    let started = Instant::now();
+    let first_stamp = posts
+        .iter()
+        .filter_map(|p| p.first().map(|(s, _)| *s))
+        .fold(f64::INFINITY, f64::min);
+    let mut tasks = Vec::new();
+    for (room, session_id) in sessions.iter().enumerate() {
+        for sensor in 0..sensor_count {
+            let (client, posts, timeline) =
+                (client.clone(), posts.clone(), timelines[room].clone());
+            let url = format!("{base}/api/v1/sessions/{session_id}/scans");
+            tasks.push(tokio::spawn(async move {
+                let mut refused = 0usize;
+                for (stamp, body) in &posts[sensor] {
+                    if mode == Mode::Realtime {
+                        let due = started + Duration::from_secs_f64((stamp - first_stamp).max(0.0));
+                        tokio::time::sleep_until(due.into()).await;
+                    }
+                    let sent = Instant::now();
+                    if let Ok(mut t) = timeline.lock() {
+                        t.posted(sensor, *stamp, sent);
+                    }
+                    let resp = client
+                        .post(&url)
+                        .bearer_auth(ADMIN)
+                        .header("content-type", format.content_type())
+                        .body(body.clone())
+                        .send()
+                        .await;
+                    if !resp.map(|r| r.status().as_u16() == 202).unwrap_or(false) {
+                        refused += 1;
+                    }
+                }
+                refused
+            }));
+        }
     }
     let mut refused = 0;
     for t in tasks {
         refused += t.await?;
     }
     let acked = started.elapsed().as_secs_f64();
-    let mut processed = 0i64;
-    for session_id in &sessions {
-        let closed: Value = client
-            .post(format!("{base}/api/v1/sessions/{session_id}/close"))
-            .bearer_auth(ADMIN)
-            .json(&json!({}))
-            .send()
-            .await?
-            .json()
-            .await?;
-        processed += closed["scans_processed"].as_i64().unwrap_or(0);
+    let rss_live = server.rss_bytes();
+    let mut closes = Vec::new();
+    for session_id in sessions {
+        let (client, base) = (client.clone(), base.clone());
+        closes.push(tokio::spawn(async move {
+            close_session(&client, &base, &session_id).await
+        }));
+    }
+    let mut processed = 0;
+    for c in closes {
+        processed += c.await??;
     }
     let total = started.elapsed().as_secs_f64();
-    let cpu = cpu_seconds(child.id()) - cpu_before;
-    let scans = rooms * scans_per_room;
+    let cpu = server.cpu_seconds() - cpu_before;
+    drop(server);
+    for c in clients {
+        c.abort();
+    }
+    let scans = n_rooms * scans_per_room;
+    if processed as usize + refused * per_batch < scans {
+        eprintln!("warning: {processed} of {scans} scans processed");
+    }
+    let mut lat = latencies.lock().map(|l| l.clone()).unwrap_or_default();
+    lat.sort_by(f64::total_cmp);
+    let pct = |p: f64| {
+        if lat.is_empty() {
+            f64::NAN
+        } else {
+            lat[((lat.len() - 1) as f64 * p).round() as usize]
+        }
+    };
+    if mode == Mode::Realtime {
+        eprintln!(
+            "  ({} frames timed, {} emitted before their completing POST by the lag rule)",
+            lat.len(),
+            early.lock().map(|e| *e).unwrap_or(0)
+        );
+    }
+    Ok(Figures {
+        scans,
+        acked_per_s: scans as f64 / acked,
+        processed_per_s: scans as f64 / total,
+        cpu_us_per_scan: cpu / scans as f64 * 1e6,
+        mb_per_room: (rss_live - rss_before) / n_rooms as f64 / 1e6,
+        p50_ms: pct(0.5),
+        p99_ms: pct(0.99),
+        refused,
+    })
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+fn row(label: &str, f: &Figures) {
     println!(
-        "ingest: {rooms} rooms x 3 sensors, 4-scan JSON batches of 1081 beams (~{} kB each), {scans} scans",
-        mean_body / 1000
+        "{label:<24} {:>7} {:>10.0} {:>10.0} {:>9.1} {:>8.2} {:>7.2} {:>7.2} {:>7}",
+        f.scans,
+        f.acked_per_s,
+        f.processed_per_s,
+        f.cpu_us_per_scan,
+        f.mb_per_room,
+        f.p50_ms,
+        f.p99_ms,
+        f.refused
     );
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    if std::env::args().any(|a| a == "--list" || a == "--test") {
+        return Ok(()); // `cargo test --all-targets` probes bench binaries; this one only runs under `cargo bench`.
+    }
+    let options = options()?;
     println!(
-        "  acknowledged (durable):      {:>8.0} scans/s  ({acked:.2} s, {refused} refused)",
-        scans as f64 / acked
+        "{:<24} {:>7} {:>10} {:>10} {:>9} {:>8} {:>7} {:>7} {:>7}",
+        "run", "scans", "acked/s", "stored/s", "CPU µs", "MB/room", "p50 ms", "p99 ms", "refused"
     );
-    println!(
-        "  durable + processed + stored:{:>8.0} scans/s  ({total:.2} s, {processed} processed)",
-        scans as f64 / total
-    );
-    println!(
-        "  server CPU: {:.1} µs per scan ({cpu:.2} s)",
-        cpu / scans as f64 * 1e6
-    );
-    let _ = child.kill();
+    for (mode, format, n_rooms, seconds) in options.plans {
+        let name = format!(
+            "{} {} {}x3",
+            if mode == Mode::Full {
+                "full"
+            } else {
+                "realtime"
+            },
+            format.name(),
+            n_rooms
+        );
+        let mut runs = Vec::new();
+        for i in 0..options.runs {
+            let f = run_once(mode, format, n_rooms, seconds).await?;
+            row(&format!("{name} #{}", i + 1), &f);
+            runs.push(f);
+        }
+        let m = |get: fn(&Figures) -> f64| median(runs.iter().map(get).collect());
+        row(
+            &format!("{name} median"),
+            &Figures {
+                scans: runs[0].scans,
+                acked_per_s: m(|f| f.acked_per_s),
+                processed_per_s: m(|f| f.processed_per_s),
+                cpu_us_per_scan: m(|f| f.cpu_us_per_scan),
+                mb_per_room: m(|f| f.mb_per_room),
+                p50_ms: m(|f| f.p50_ms),
+                p99_ms: m(|f| f.p99_ms),
+                refused: runs.iter().map(|f| f.refused).sum(),
+            },
+        );
+    }
     Ok(())
 }

@@ -22,6 +22,7 @@
 //! - [`api`]: one router per resource, auth, problem+json errors, the OpenAPI document.
 //! - [`session`]: the writer, the workers and the registry of open sessions.
 //! - [`store`]: every SQL query, behind one small interface.
+//! - [`wire`]: the scan-batch codecs (JSON and the binary `application/vnd.lidarspace.scans.v1`).
 //! - [`metrics`]: the Prometheus registry of one server.
 //! - [`config`]: limits and settings of `lidarspace serve`.
 //! - [`gateway`]: a simulated sensor gateway; [`demo`]: `lidarspace demo`;
@@ -35,6 +36,7 @@ pub mod import;
 pub mod metrics;
 pub mod session;
 pub mod store;
+pub mod wire;
 
 use std::future::Future;
 use std::time::Duration;

@@ -122,13 +122,25 @@ pub struct JournalRow {
 }
 
 /// What a worker stores after processing journal rows up to `processed_seq`.
-pub struct ResultsCommit<'a> {
-    pub session_id: &'a str,
+/// Owned, so the journal writer can commit it in its group transaction.
+#[derive(Debug)]
+pub struct ResultsCommit {
+    pub session_id: String,
     pub processed_seq: i64,
     pub processed: i64,
     /// Journal rows found late (older than their sensor's newest processed scan).
-    pub late_seqs: &'a [i64],
-    pub frames: &'a [Frame],
+    pub late_seqs: Vec<i64>,
+    pub frames: Vec<Frame>,
+    /// The session's new line map, when it changed.
+    pub map: Option<MapRow>,
+}
+
+/// A session's stored line map: stamp, segments JSON and static points (LE f32 x, y pairs).
+#[derive(Clone, Debug)]
+pub struct MapRow {
+    pub stamp: f64,
+    pub segments_json: String,
+    pub static_points: Vec<u8>,
 }
 
 /// A token as stored (never the secret).
@@ -420,57 +432,27 @@ impl Store {
     // ---- journal ----
 
     /// Appends scans of several requests in one transaction (the group commit).
-    /// Returns, per request and per scan, whether the scan was new (false = duplicate).
-    pub async fn append_scans(
+    /// Returns, per request, how many of its scans were new (the rest are duplicates).
+    pub async fn append_scans(&self, requests: &[AppendRequest<'_>]) -> StoreResult<Vec<usize>> {
+        self.commit_group(requests, &[]).await
+    }
+
+    /// The journal writer's group commit: the scans of many requests and the results
+    /// of many workers in one transaction, so one `fsync` covers them all. Each
+    /// worker's results and its journal position are stored together or not at all.
+    /// Returns, per request, how many of its scans were new (the rest are duplicates).
+    pub async fn commit_group(
         &self,
         requests: &[AppendRequest<'_>],
-    ) -> StoreResult<Vec<Vec<bool>>> {
+        results: &[&ResultsCommit],
+    ) -> StoreResult<Vec<usize>> {
         let mut tx = self.pool.begin().await?;
         let mut outcome = Vec::with_capacity(requests.len());
-        for AppendRequest {
-            session_id,
-            scans,
-            late,
-            late_duplicates,
-        } in requests
-        {
-            let mut inserted = Vec::with_capacity(scans.len());
-            let mut accepted = 0i64;
-            for scan in scans.iter() {
-                let (px, py, pt) = match scan.pose {
-                    Some((x, y, t)) => (Some(x), Some(y), Some(t)),
-                    None => (None, None, None),
-                };
-                let done = sqlx::query(
-                    "INSERT INTO scans (session_id, sensor_id, stamp, ranges, intensities, pose_x, pose_y, pose_theta) \
-                     VALUES (?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT DO NOTHING",
-                )
-                .bind(session_id)
-                .bind(&scan.sensor_id)
-                .bind(scan.stamp)
-                .bind(&scan.ranges)
-                .bind(&scan.intensities)
-                .bind(px)
-                .bind(py)
-                .bind(pt)
-                .execute(&mut *tx)
-                .await?;
-                let new = done.rows_affected() > 0;
-                accepted += new as i64;
-                inserted.push(new);
-            }
-            let duplicates = scans.len() as i64 - accepted + late_duplicates;
-            sqlx::query(
-                "UPDATE sessions SET scans_accepted = scans_accepted + ?, scans_duplicate = scans_duplicate + ?, \
-                 scans_late = scans_late + ? WHERE id = ?",
-            )
-            .bind(accepted)
-            .bind(duplicates)
-            .bind(late)
-            .bind(session_id)
-                .execute(&mut *tx)
-                .await?;
-            outcome.push(inserted);
+        for request in requests {
+            outcome.push(append_in(&mut tx, request).await?);
+        }
+        for commit in results {
+            results_in(&mut tx, commit).await?;
         }
         tx.commit().await?;
         Ok(outcome)
@@ -539,62 +521,8 @@ impl Store {
     }
 
     /// Stores a worker's results and advances the session's processed position, atomically.
-    pub async fn commit_results(&self, commit: &ResultsCommit<'_>) -> StoreResult<()> {
-        let mut tx = self.pool.begin().await?;
-        for seq in commit.late_seqs {
-            sqlx::query("UPDATE scans SET late = 1 WHERE seq = ?")
-                .bind(seq)
-                .execute(&mut *tx)
-                .await?;
-        }
-        for frame in commit.frames {
-            for person in &frame.people {
-                let track_id = person.track_id as i64;
-                sqlx::query(
-                    "INSERT INTO track_points (session_id, t, track_id, x, y, vx, vy) VALUES (?, ?, ?, ?, ?, ?, ?) \
-                     ON CONFLICT DO NOTHING",
-                )
-                .bind(commit.session_id)
-                .bind(frame.stamp)
-                .bind(track_id)
-                .bind(person.x)
-                .bind(person.y)
-                .bind(person.vx)
-                .bind(person.vy)
-                .execute(&mut *tx)
-                .await?;
-                sqlx::query(
-                    "INSERT INTO tracks (session_id, track_id, first_seen, last_seen) VALUES (?, ?, ?, ?) \
-                     ON CONFLICT (session_id, track_id) DO UPDATE SET \
-                     first_seen = MIN(first_seen, excluded.first_seen), last_seen = MAX(last_seen, excluded.last_seen)",
-                )
-                .bind(commit.session_id)
-                .bind(track_id)
-                .bind(frame.stamp)
-                .bind(frame.stamp)
-                .execute(&mut *tx)
-                .await?;
-            }
-        }
-        let last_frame = match commit.frames.last() {
-            Some(frame) => {
-                Some(serde_json::to_string(frame).map_err(|e| StoreError::Corrupt(e.to_string()))?)
-            }
-            None => None,
-        };
-        sqlx::query(
-            "UPDATE sessions SET processed_seq = MAX(processed_seq, ?), scans_processed = scans_processed + ?, \
-             scans_late = scans_late + ?, last_frame = COALESCE(?, last_frame) WHERE id = ?",
-        )
-        .bind(commit.processed_seq)
-        .bind(commit.processed)
-        .bind(commit.late_seqs.len() as i64)
-        .bind(last_frame)
-        .bind(commit.session_id)
-        .execute(&mut *tx)
-        .await?;
-        tx.commit().await?;
-        Ok(())
+    pub async fn commit_results(&self, commit: &ResultsCommit) -> StoreResult<()> {
+        self.commit_group(&[], &[commit]).await.map(|_| ())
     }
 
     // ---- results ----
@@ -670,17 +598,13 @@ impl Store {
         segments_json: &str,
         static_points: &[u8],
     ) -> StoreResult<()> {
-        sqlx::query(
-            "INSERT INTO session_maps (session_id, stamp, segments, static_points) VALUES (?, ?, ?, ?) \
-             ON CONFLICT (session_id) DO UPDATE SET stamp = excluded.stamp, segments = excluded.segments, \
-             static_points = excluded.static_points",
-        )
-        .bind(session_id)
-        .bind(stamp)
-        .bind(segments_json)
-        .bind(static_points)
-        .execute(&self.pool)
-        .await?;
+        sqlx::query(SAVE_MAP)
+            .bind(session_id)
+            .bind(stamp)
+            .bind(segments_json)
+            .bind(static_points)
+            .execute(&self.pool)
+            .await?;
         Ok(())
     }
 
@@ -949,6 +873,159 @@ fn token_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<TokenRow> {
         revoked_at: r.try_get(5)?,
     })
 }
+
+/// Rows per multi-row INSERT: well under SQLite's 32 766 bound parameters, and
+/// one statement (one round trip to the connection's thread) instead of one per row.
+const ROWS_PER_INSERT: usize = 256;
+
+/// `INSERT INTO <head> VALUES (?, …), (?, …) <tail>` for `rows` rows of `columns` values.
+fn multi_row_insert(head: &str, columns: usize, rows: usize, tail: &str) -> String {
+    let row = format!("({})", vec!["?"; columns].join(", "));
+    format!(
+        "INSERT INTO {head} VALUES {} {tail}",
+        vec![row; rows].join(", ")
+    )
+}
+
+/// Journals one request's scans inside the group transaction; returns how many were new
+/// (the rest are duplicates of journaled (sensor_id, stamp)).
+async fn append_in(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    request: &AppendRequest<'_>,
+) -> StoreResult<usize> {
+    let mut accepted = 0usize;
+    for chunk in request.scans.chunks(ROWS_PER_INSERT) {
+        let sql = multi_row_insert(
+            "scans (session_id, sensor_id, stamp, ranges, intensities, pose_x, pose_y, pose_theta)",
+            8,
+            chunk.len(),
+            "ON CONFLICT DO NOTHING",
+        );
+        let mut query = sqlx::query(AssertSqlSafe(sql));
+        for scan in chunk {
+            let (px, py, pt) = match scan.pose {
+                Some((x, y, t)) => (Some(x), Some(y), Some(t)),
+                None => (None, None, None),
+            };
+            query = query
+                .bind(request.session_id)
+                .bind(&scan.sensor_id)
+                .bind(scan.stamp)
+                .bind(&scan.ranges)
+                .bind(&scan.intensities)
+                .bind(px)
+                .bind(py)
+                .bind(pt);
+        }
+        accepted += query.execute(&mut **tx).await?.rows_affected() as usize;
+    }
+    let duplicates = (request.scans.len() - accepted) as i64 + request.late_duplicates;
+    sqlx::query(
+        "UPDATE sessions SET scans_accepted = scans_accepted + ?, scans_duplicate = scans_duplicate + ?, \
+         scans_late = scans_late + ? WHERE id = ?",
+    )
+    .bind(accepted as i64)
+    .bind(duplicates)
+    .bind(request.late)
+    .bind(request.session_id)
+    .execute(&mut **tx)
+    .await?;
+    Ok(accepted)
+}
+
+/// Stores one worker's results and its journal position inside the group transaction.
+async fn results_in(
+    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
+    commit: &ResultsCommit,
+) -> StoreResult<()> {
+    for seq in &commit.late_seqs {
+        sqlx::query("UPDATE scans SET late = 1 WHERE seq = ?")
+            .bind(seq)
+            .execute(&mut **tx)
+            .await?;
+    }
+    // One multi-row insert of the points and one summary upsert per track and commit.
+    let points: Vec<(f64, &lidarspace_core::pipeline::Person)> = commit
+        .frames
+        .iter()
+        .flat_map(|f| f.people.iter().map(move |p| (f.stamp, p)))
+        .collect();
+    for chunk in points.chunks(ROWS_PER_INSERT) {
+        let sql = multi_row_insert(
+            "track_points (session_id, t, track_id, x, y, vx, vy)",
+            7,
+            chunk.len(),
+            "ON CONFLICT DO NOTHING",
+        );
+        let mut query = sqlx::query(AssertSqlSafe(sql));
+        for (t, person) in chunk {
+            query = query
+                .bind(&commit.session_id)
+                .bind(*t)
+                .bind(person.track_id as i64)
+                .bind(person.x)
+                .bind(person.y)
+                .bind(person.vx)
+                .bind(person.vy);
+        }
+        query.execute(&mut **tx).await?;
+    }
+    let mut seen: Vec<(i64, f64, f64)> = Vec::new();
+    for (t, person) in &points {
+        let track_id = person.track_id as i64;
+        match seen.iter_mut().find(|(id, _, _)| *id == track_id) {
+            Some((_, first, last)) => {
+                *first = first.min(*t);
+                *last = last.max(*t);
+            }
+            None => seen.push((track_id, *t, *t)),
+        }
+    }
+    for (track_id, first, last) in seen {
+        sqlx::query(
+            "INSERT INTO tracks (session_id, track_id, first_seen, last_seen) VALUES (?, ?, ?, ?) \
+             ON CONFLICT (session_id, track_id) DO UPDATE SET \
+             first_seen = MIN(first_seen, excluded.first_seen), last_seen = MAX(last_seen, excluded.last_seen)",
+        )
+        .bind(&commit.session_id)
+        .bind(track_id)
+        .bind(first)
+        .bind(last)
+        .execute(&mut **tx)
+        .await?;
+    }
+    if let Some(map) = &commit.map {
+        sqlx::query(SAVE_MAP)
+            .bind(&commit.session_id)
+            .bind(map.stamp)
+            .bind(&map.segments_json)
+            .bind(&map.static_points)
+            .execute(&mut **tx)
+            .await?;
+    }
+    let last_frame = match commit.frames.last() {
+        Some(frame) => {
+            Some(serde_json::to_string(frame).map_err(|e| StoreError::Corrupt(e.to_string()))?)
+        }
+        None => None,
+    };
+    sqlx::query(
+        "UPDATE sessions SET processed_seq = MAX(processed_seq, ?), scans_processed = scans_processed + ?, \
+         scans_late = scans_late + ?, last_frame = COALESCE(?, last_frame) WHERE id = ?",
+    )
+    .bind(commit.processed_seq)
+    .bind(commit.processed)
+    .bind(commit.late_seqs.len() as i64)
+    .bind(last_frame)
+    .bind(&commit.session_id)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
+
+const SAVE_MAP: &str = "INSERT INTO session_maps (session_id, stamp, segments, static_points) VALUES (?, ?, ?, ?) \
+     ON CONFLICT (session_id) DO UPDATE SET stamp = excluded.stamp, segments = excluded.segments, \
+     static_points = excluded.static_points";
 
 async fn insert_pose_history(
     tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,

@@ -6,6 +6,7 @@ use axum::http::{HeaderMap, StatusCode, header};
 use serde::de::DeserializeOwned;
 
 use super::error::{ApiError, FieldError};
+use crate::wire::WireError;
 
 /// Whether the request declares a JSON body (`application/json` or any `+json`).
 pub fn is_json(headers: &HeaderMap) -> bool {
@@ -49,43 +50,19 @@ pub fn json<T: DeserializeOwned>(headers: &HeaderMap, body: &[u8]) -> Result<T, 
 }
 
 pub fn parse_json<T: DeserializeOwned>(body: &[u8]) -> Result<T, ApiError> {
-    let mut deserializer = serde_json::Deserializer::from_slice(body);
-    let value = serde_path_to_error::deserialize(&mut deserializer);
-    if value.is_ok() {
-        deserializer
-            .end()
-            .map_err(|e| ApiError::Malformed(format!("the body is not valid JSON: {e}")))?;
-    }
-    value.map_err(|e| {
-        let pointer = pointer(e.path());
-        let inner = e.into_inner();
-        match inner.classify() {
-            serde_json::error::Category::Data => ApiError::Invalid(
-                "the body does not match the schema".into(),
-                vec![FieldError {
-                    pointer,
-                    detail: inner.to_string(),
-                }],
-            ),
-            _ => ApiError::Malformed(format!("the body is not valid JSON: {inner}")),
-        }
-    })
+    crate::wire::parse_json(body).map_err(ApiError::from)
 }
 
-/// A serde path as an RFC 6901 JSON Pointer.
-fn pointer(path: &serde_path_to_error::Path) -> String {
-    use serde_path_to_error::Segment;
-    let mut out = String::new();
-    for segment in path.iter() {
-        out.push('/');
-        match segment {
-            Segment::Seq { index } => out.push_str(&index.to_string()),
-            Segment::Map { key } => out.push_str(&key.replace('~', "~0").replace('/', "~1")),
-            Segment::Enum { variant } => out.push_str(variant),
-            Segment::Unknown => out.push('?'),
+impl From<WireError> for ApiError {
+    fn from(e: WireError) -> ApiError {
+        match e {
+            WireError::Malformed(detail) => ApiError::Malformed(detail),
+            WireError::Invalid { pointer, detail } => ApiError::Invalid(
+                "the body does not match the schema".into(),
+                vec![FieldError { pointer, detail }],
+            ),
         }
     }
-    out
 }
 
 #[cfg(test)]

@@ -16,10 +16,11 @@ use super::AppState;
 use super::auth::Principal;
 use super::body;
 use super::error::{ApiError, ApiResult, FieldError, Problem};
-use super::rooms::{Pose, room_or_404, room_settings};
+use super::rooms::{room_or_404, room_settings};
 use super::sessions::{new_session_id, session_or_404};
 use crate::session::{IngestError, SessionHandle};
 use crate::store::{JournalScan, encode_f32s};
+use crate::wire::{self, BINARY_CONTENT_TYPE, BinaryScanBatch};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -27,29 +28,7 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(post_room_scans))
 }
 
-/// A batch of scans, of one or several sensors.
-#[derive(Debug, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct ScanBatch {
-    pub scans: Vec<ScanIn>,
-}
-
-/// One sweep of one sensor (ROS `sensor_msgs/LaserScan`).
-#[derive(Debug, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct ScanIn {
-    pub sensor_id: String,
-    /// Time of beam 0, seconds since the Unix epoch.
-    pub stamp: f64,
-    /// Metres, one per beam; `null`, 0 and values outside `[range_min, range_max]` mean no return.
-    pub ranges: Vec<Option<f32>>,
-    /// Optional, one per beam.
-    #[serde(default)]
-    pub intensities: Option<Vec<Option<f32>>>,
-    /// The sensor's pose at this scan (a moving sensor); overrides the registered pose.
-    #[serde(default)]
-    pub pose: Option<Pose>,
-}
+pub use crate::wire::{ScanBatch, ScanIn};
 
 /// What happened to a batch.
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
@@ -64,7 +43,8 @@ pub struct IngestResult {
 }
 
 #[utoipa::path(post, path = "/api/v1/sessions/{session_id}/scans", tag = "scans", security(("bearer" = [])),
-    params(("session_id" = String, Path)), request_body = ScanBatch,
+    params(("session_id" = String, Path)), request_body(description = "A JSON batch, or the same batch in the binary layout of `BinaryScanBatch`",
+        content((ScanBatch = "application/json"), (BinaryScanBatch = "application/vnd.lidarspace.scans.v1"))),
     responses((status = 202, body = IngestResult, description = "Journaled durably"),
         (status = 400, body = Problem), (status = 401, body = Problem), (status = 403, body = Problem),
         (status = 404, body = Problem), (status = 409, body = Problem, description = "The session is closed"),
@@ -80,7 +60,7 @@ async fn post_session_scans(
     let row = session_or_404(&state, &session_id).await?;
     principal.require_ingest(&row.room_id)?;
     let raw = body::bytes(raw, state.config.max_body_bytes)?;
-    let batch: ScanBatch = body::json(&headers, &raw)?;
+    let batch = decode_batch(&headers, &raw)?;
     let handle = state
         .sessions
         .handle(&session_id)
@@ -90,7 +70,8 @@ async fn post_session_scans(
 }
 
 #[utoipa::path(post, path = "/api/v1/rooms/{room_id}/scans", tag = "scans", security(("bearer" = [])),
-    params(("room_id" = String, Path)), request_body = ScanBatch,
+    params(("room_id" = String, Path)), request_body(description = "A JSON batch, or the same batch in the binary layout of `BinaryScanBatch`",
+        content((ScanBatch = "application/json"), (BinaryScanBatch = "application/vnd.lidarspace.scans.v1"))),
     responses((status = 202, body = IngestResult, description = "Journaled durably into the room's open session (opened if none)"),
         (status = 400, body = Problem), (status = 401, body = Problem), (status = 403, body = Problem),
         (status = 404, body = Problem), (status = 413, body = Problem), (status = 415, body = Problem),
@@ -105,7 +86,7 @@ async fn post_room_scans(
     principal.require_ingest(&room_id)?;
     room_or_404(&state, &room_id).await?;
     let raw = body::bytes(raw, state.config.max_body_bytes)?;
-    let batch: ScanBatch = body::json(&headers, &raw)?;
+    let batch = decode_batch(&headers, &raw)?;
     let settings = serde_json::to_string(&room_settings(&state, &room_id).await?)
         .map_err(|e| ApiError::Internal(e.to_string()))?;
     let handle = state
@@ -113,6 +94,19 @@ async fn post_room_scans(
         .open_or_create(&room_id, new_session_id, &settings)
         .await?;
     ingest(&state, handle, batch).await
+}
+
+/// Decodes the body by its content type: JSON or the binary layout; anything else is 415.
+fn decode_batch(headers: &HeaderMap, raw: &[u8]) -> ApiResult<ScanBatch> {
+    if body::content_type(headers).as_deref() == Some(BINARY_CONTENT_TYPE) {
+        Ok(wire::decode_binary(raw)?)
+    } else if body::is_json(headers) {
+        Ok(wire::decode_json(raw)?)
+    } else {
+        Err(ApiError::UnsupportedMediaType(format!(
+            "expected `Content-Type: application/json` or `{BINARY_CONTENT_TYPE}`"
+        )))
+    }
 }
 
 async fn ingest(
@@ -191,16 +185,9 @@ fn validate(
                     slot.beam_count
                 ),
             });
-        } else if let Some(j) = scan
-            .ranges
-            .iter()
-            .position(|r| r.is_some_and(|r| !r.is_finite()))
-        {
-            errors.push(FieldError {
-                pointer: format!("/scans/{i}/ranges/{j}"),
-                detail: "must be a finite number or null".into(),
-            });
         }
+        // Non-finite ranges are REP 117 "no return" (the JSON decoder already refused
+        // non-finite numbers, which JSON cannot carry).
         if let Some(intensities) = &scan.intensities {
             if intensities.len() != slot.beam_count {
                 errors.push(FieldError {
@@ -211,13 +198,10 @@ fn validate(
                         slot.beam_count
                     ),
                 });
-            } else if let Some(j) = intensities
-                .iter()
-                .position(|v| v.is_some_and(|v| !v.is_finite()))
-            {
+            } else if let Some(j) = intensities.iter().position(|v| v.is_infinite()) {
                 errors.push(FieldError {
                     pointer: format!("/scans/{i}/intensities/{j}"),
-                    detail: "must be a finite number or null".into(),
+                    detail: "must be a finite number or NaN (no value)".into(),
                 });
             }
         }
@@ -235,10 +219,8 @@ fn validate(
             out.push(JournalScan {
                 sensor_id: scan.sensor_id,
                 stamp: scan.stamp,
-                ranges: encode_f32s(scan.ranges.iter().map(|r| r.unwrap_or(f32::NAN))),
-                intensities: scan
-                    .intensities
-                    .map(|v| encode_f32s(v.iter().map(|x| x.unwrap_or(f32::NAN)))),
+                ranges: encode_f32s(scan.ranges.iter().copied()),
+                intensities: scan.intensities.map(|v| encode_f32s(v.iter().copied())),
                 pose: scan.pose.map(|p| (p.x, p.y, p.theta)),
             });
         }

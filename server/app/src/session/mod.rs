@@ -3,8 +3,9 @@
 //! Data flows one way: an ingest request is validated, handed to the single
 //! [`writer`] that group-commits many requests in one SQLite transaction
 //! (that commit is what a 202 promises), then the session's [`worker`] reads
-//! the new journal rows, runs them through the pipeline and stores the results
-//! with its journal position in one transaction. After a restart each open
+//! the new journal rows, runs them through the pipeline and hands the results
+//! with its journal position back to the writer, which stores them atomically in
+//! its next group commit (one `fsync` for many requests and many sessions). After a restart each open
 //! session's worker rebuilds its pipeline from the journal and carries on.
 
 pub mod worker;
@@ -408,6 +409,21 @@ impl Sessions {
             Ok(result) => result,
             Err(_) => Err(IngestError::Overloaded),
         }
+    }
+
+    /// Stores a worker's results through the writer, in its next group commit.
+    /// Waits for room in the queue rather than failing: results are never dropped.
+    pub(crate) async fn commit_results(
+        &self,
+        commit: Arc<crate::store::ResultsCommit>,
+    ) -> Result<(), IngestError> {
+        let (reply, answer) = oneshot::channel();
+        self.inner
+            .writer
+            .send(writer::WriteJob::Results { commit, reply })
+            .await
+            .map_err(|_| IngestError::Overloaded)?;
+        answer.await.unwrap_or(Err(IngestError::Overloaded))
     }
 
     /// A sensor's pose changed: the room's open session uses it from its next scan.

@@ -9,7 +9,7 @@ use lidarspace_core::pipeline::{Frame, RoomPipeline, Settings};
 use lidarspace_core::sensor::{Scan, Sensor, SensorModel, pose};
 
 use super::{LiveEvent, MapSnapshot, SessionHandle, Sessions};
-use crate::store::{JournalRow, ResultsCommit, SessionRow, Store, decode_f32s};
+use crate::store::{JournalRow, MapRow, ResultsCommit, SessionRow, Store, decode_f32s};
 
 /// Journal rows read and processed per step.
 const CHUNK: i64 = 512;
@@ -210,48 +210,47 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             }
         };
         pipeline = returned;
+        let map = out.map.map(prepare_map);
         let commit = ResultsCommit {
-            session_id: &handle.id,
+            session_id: handle.id.clone(),
             processed_seq: last_seq,
             processed: out.processed,
-            late_seqs: &out.late_seqs,
-            frames: &out.frames,
+            late_seqs: out.late_seqs,
+            frames: out.frames,
+            map: map.as_ref().map(|(row, _, _)| row.clone()),
         };
-        commit_until_stored(&store, &commit).await;
+        let late = commit.late_seqs.len() as i64;
+        let commit = commit_until_stored(&sessions, commit).await;
         cursor = last_seq;
         let metrics = sessions.metrics();
-        metrics
-            .journal_depth
-            .dec_by(out.processed + out.late_seqs.len() as i64);
+        metrics.journal_depth.dec_by(out.processed + late);
         metrics.scans_processed.inc_by(out.processed as u64);
         publish_newest(&handle, &pipeline);
         for event in out.points {
             let _ = handle.live.send(Arc::new(event));
         }
-        if let Some(map) = out.map {
-            publish_map(&store, &handle, map).await;
+        if let Some(map) = map {
+            publish_map(&handle, map);
         }
-        for frame in out.frames {
-            let _ = handle.live.send(Arc::new(LiveEvent::Frame(frame)));
-        }
+        publish_frames(&handle, &commit.frames);
     }
 
     // Closing and drained: flush the frames still waiting in fusion, store the final map.
     let frames = pipeline.pipeline.finish();
-    if let Some(map) = pipeline.map_if_due(true) {
-        publish_map(&store, &handle, map).await;
-    }
+    let map = pipeline.map_if_due(true).map(prepare_map);
     let commit = ResultsCommit {
-        session_id: &handle.id,
+        session_id: handle.id.clone(),
         processed_seq: cursor,
         processed: 0,
-        late_seqs: &[],
-        frames: &frames,
+        late_seqs: Vec::new(),
+        frames,
+        map: map.as_ref().map(|(row, _, _)| row.clone()),
     };
-    commit_until_stored(&store, &commit).await;
-    for frame in frames {
-        let _ = handle.live.send(Arc::new(LiveEvent::Frame(frame)));
+    let commit = commit_until_stored(&sessions, commit).await;
+    if let Some(map) = map {
+        publish_map(&handle, map);
     }
+    publish_frames(&handle, &commit.frames);
     loop {
         match sessions.finished(&handle).await {
             Ok(()) => break,
@@ -263,15 +262,23 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
     }
 }
 
-/// Stores results, retrying until it works: the pipeline has already consumed
-/// these rows, so they must not be read again.
-async fn commit_until_stored(store: &Store, commit: &ResultsCommit<'_>) {
+fn publish_frames(handle: &SessionHandle, frames: &[Frame]) {
+    for frame in frames {
+        let _ = handle.live.send(Arc::new(LiveEvent::Frame(frame.clone())));
+    }
+}
+
+/// Stores results through the writer, retrying the very same commit until it works:
+/// the pipeline has already consumed these rows, so they must not be read again.
+async fn commit_until_stored(sessions: &Sessions, commit: ResultsCommit) -> Arc<ResultsCommit> {
+    let commit = Arc::new(commit);
     let mut backoff = Duration::from_millis(50);
-    while let Err(e) = store.commit_results(commit).await {
+    while let Err(e) = sessions.commit_results(commit.clone()).await {
         tracing::warn!(session = %commit.session_id, error = %e, "storing results failed; retrying");
         tokio::time::sleep(backoff).await;
         backoff = (backoff * 2).min(Duration::from_secs(5));
     }
+    commit
 }
 
 /// After a restart: feeds every already-processed scan again, in stamp order,
@@ -319,23 +326,26 @@ async fn rebuild(
     pipeline
 }
 
-/// Stores the map, keeps it for readers of the open session and tells live clients.
-async fn publish_map(store: &Store, handle: &SessionHandle, map: MapSnapshot) {
+/// The map as stored, and its segments as the live stream's JSON.
+fn prepare_map(map: MapSnapshot) -> (MapRow, serde_json::Value, MapSnapshot) {
     let segments = serde_json::to_value(&map.segments).unwrap_or_default();
-    let points = crate::store::encode_f32s(
-        map.static_points
-            .iter()
-            .flat_map(|p| [p.x as f32, p.y as f32]),
-    );
-    let mut backoff = Duration::from_millis(50);
-    while let Err(e) = store
-        .save_map(&handle.id, map.stamp, &segments.to_string(), &points)
-        .await
-    {
-        tracing::warn!(session = %handle.id, error = %e, "storing the map failed; retrying");
-        tokio::time::sleep(backoff).await;
-        backoff = (backoff * 2).min(Duration::from_secs(5));
-    }
+    let row = MapRow {
+        stamp: map.stamp,
+        segments_json: segments.to_string(),
+        static_points: crate::store::encode_f32s(
+            map.static_points
+                .iter()
+                .flat_map(|p| [p.x as f32, p.y as f32]),
+        ),
+    };
+    (row, segments, map)
+}
+
+/// After the map is stored: keeps it for readers of the open session and tells live clients.
+fn publish_map(
+    handle: &SessionHandle,
+    (_, segments, map): (MapRow, serde_json::Value, MapSnapshot),
+) {
     let stamp = map.stamp;
     if let Ok(mut current) = handle.map.lock() {
         *current = Some(Arc::new(map));

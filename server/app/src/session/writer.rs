@@ -1,8 +1,11 @@
-//! The single journal writer: many ingest requests, one transaction.
+//! The single writer: many ingest requests and many workers' results, one transaction.
 //!
-//! SQLite has one writer at a time anyway; funnelling every append through one
-//! task lets a burst of requests share one `fsync`, so durability does not
-//! cost throughput.
+//! SQLite has one writer at a time anyway; funnelling every write of the hot path
+//! through one task lets a burst of requests and the results of every session's
+//! worker share one `fsync`, so durability does not cost throughput. A worker's
+//! results (frames, late marks, map) and its journal position are one unit of a
+//! group: stored together or not at all. When a group fails, its parts are
+//! retried alone once, so one session's bad results cannot fail everyone's scans.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -11,7 +14,7 @@ use tokio::sync::{mpsc, oneshot};
 
 use super::{IngestCounts, IngestError, SessionHandle};
 use crate::metrics::Metrics;
-use crate::store::{AppendRequest, JournalScan, Store};
+use crate::store::{AppendRequest, JournalScan, ResultsCommit, Store, StoreError};
 
 pub enum WriteJob {
     Scans {
@@ -19,11 +22,17 @@ pub enum WriteJob {
         scans: Vec<JournalScan>,
         reply: oneshot::Sender<Result<IngestCounts, IngestError>>,
     },
+    /// A worker's results with its new journal position. On an error the worker
+    /// sends the same commit again; it never re-reads the rows.
+    Results {
+        commit: Arc<ResultsCommit>,
+        reply: oneshot::Sender<Result<(), IngestError>>,
+    },
     /// Answers once every job before it is committed.
     Barrier(oneshot::Sender<()>),
 }
 
-/// Requests per group commit; a burst larger than this takes several commits.
+/// Jobs per group commit; a burst larger than this takes several commits.
 const MAX_JOBS_PER_COMMIT: usize = 256;
 
 pub async fn run(store: Store, metrics: Metrics, mut jobs: mpsc::Receiver<WriteJob>) {
@@ -48,12 +57,20 @@ struct Prepared {
     reply: oneshot::Sender<Result<IngestCounts, IngestError>>,
 }
 
+/// A worker's results waiting in a group.
+struct PendingResults {
+    commit: Arc<ResultsCommit>,
+    reply: oneshot::Sender<Result<(), IngestError>>,
+}
+
 async fn commit(store: &Store, metrics: &Metrics, batch: Vec<WriteJob>) {
     let mut prepared = Vec::new();
+    let mut results = Vec::new();
     let mut barriers = Vec::new();
     for job in batch {
         match job {
             WriteJob::Barrier(done) => barriers.push(done),
+            WriteJob::Results { commit, reply } => results.push(PendingResults { commit, reply }),
             WriteJob::Scans {
                 session,
                 scans,
@@ -80,49 +97,94 @@ async fn commit(store: &Store, metrics: &Metrics, batch: Vec<WriteJob>) {
             }
         }
     }
-    if !prepared.is_empty() {
-        let requests: Vec<AppendRequest<'_>> = prepared
-            .iter()
-            .map(|p| AppendRequest {
-                session_id: &p.session.id,
-                scans: &p.scans,
-                late: p.late as i64,
-                late_duplicates: p.late_duplicates as i64,
-            })
-            .collect();
+    if !prepared.is_empty() || !results.is_empty() {
         let started = Instant::now();
-        let result = store.append_scans(&requests).await;
+        let outcome = group(store, &prepared, &results).await;
         metrics
             .commit_seconds
             .observe(started.elapsed().as_secs_f64());
-        drop(requests);
-        match result {
-            Ok(outcome) => {
-                for (p, inserted) in prepared.into_iter().zip(outcome) {
-                    let accepted = inserted.iter().filter(|new| **new).count();
-                    let counts = IngestCounts {
-                        accepted,
-                        duplicates: inserted.len() - accepted + p.late_duplicates,
-                        late: p.late,
-                    };
-                    metrics.scans_accepted.inc_by(counts.accepted as u64);
-                    metrics.scans_duplicate.inc_by(counts.duplicates as u64);
-                    metrics.scans_late.inc_by(counts.late as u64);
-                    metrics.journal_depth.inc_by(counts.accepted as i64);
-                    p.session.wake.notify_one();
-                    let _ = p.reply.send(Ok(counts));
+        match outcome {
+            Ok(inserted) => {
+                answer_scans(metrics, prepared, Ok(inserted));
+                for r in results {
+                    let _ = r.reply.send(Ok(()));
+                }
+            }
+            Err(e) if prepared.len() + results.len() > 1 => {
+                // Retry each part alone so one failing part fails only itself.
+                tracing::warn!(error = %e, requests = prepared.len(), results = results.len(),
+                    "group commit failed; retrying its parts alone");
+                if !prepared.is_empty() {
+                    let alone = group(store, &prepared, &[]).await;
+                    answer_scans(metrics, prepared, alone);
+                }
+                for r in results {
+                    let alone = group(store, &[], std::slice::from_ref(&r)).await;
+                    let _ = r
+                        .reply
+                        .send(alone.map(|_| ()).map_err(|e| IngestError::from_store(&e)));
                 }
             }
             Err(e) => {
-                tracing::warn!(error = %e, requests = prepared.len(), "group commit failed; nothing of it was acknowledged");
-                for p in prepared {
-                    let _ = p.reply.send(Err(IngestError::from_store(&e)));
+                for r in results {
+                    let _ = r.reply.send(Err(IngestError::from_store(&e)));
                 }
+                answer_scans(metrics, prepared, Err(e));
             }
         }
     }
     for done in barriers {
         let _ = done.send(());
+    }
+}
+
+/// One transaction of scan appends and worker results.
+async fn group(
+    store: &Store,
+    prepared: &[Prepared],
+    results: &[PendingResults],
+) -> Result<Vec<usize>, StoreError> {
+    let requests: Vec<AppendRequest<'_>> = prepared
+        .iter()
+        .map(|p| AppendRequest {
+            session_id: &p.session.id,
+            scans: &p.scans,
+            late: p.late as i64,
+            late_duplicates: p.late_duplicates as i64,
+        })
+        .collect();
+    let commits: Vec<&ResultsCommit> = results.iter().map(|r| r.commit.as_ref()).collect();
+    store.commit_group(&requests, &commits).await
+}
+
+/// Answers the ingest requests of a group once it is committed (or failed).
+fn answer_scans(
+    metrics: &Metrics,
+    prepared: Vec<Prepared>,
+    outcome: Result<Vec<usize>, StoreError>,
+) {
+    match outcome {
+        Ok(outcome) => {
+            for (p, accepted) in prepared.into_iter().zip(outcome) {
+                let counts = IngestCounts {
+                    accepted,
+                    duplicates: p.scans.len() - accepted + p.late_duplicates,
+                    late: p.late,
+                };
+                metrics.scans_accepted.inc_by(counts.accepted as u64);
+                metrics.scans_duplicate.inc_by(counts.duplicates as u64);
+                metrics.scans_late.inc_by(counts.late as u64);
+                metrics.journal_depth.inc_by(counts.accepted as i64);
+                p.session.wake.notify_one();
+                let _ = p.reply.send(Ok(counts));
+            }
+        }
+        Err(e) => {
+            tracing::warn!(error = %e, requests = prepared.len(), "journal commit failed; nothing of it was acknowledged");
+            for p in prepared {
+                let _ = p.reply.send(Err(IngestError::from_store(&e)));
+            }
+        }
     }
 }
 

@@ -1,0 +1,535 @@
+//! Scan-batch codecs: the JSON body of API.md and the compact binary body
+//! [`BINARY_CONTENT_TYPE`], both decoded into the same typed [`ScanBatch`].
+//!
+//! Pure functions over bytes (no I/O, no server state), so the ingest route,
+//! the replay tool, the load benchmark and fuzz targets share them. The decoders
+//! never panic and never allocate more than the body's length can justify: a
+//! lying count fails as truncated before anything is reserved for it.
+//!
+//! # The binary layout (`application/vnd.lidarspace.scans.v1`)
+//! All little-endian, no padding:
+//! ```text
+//! magic        4 bytes  b"LSB1"
+//! scan_count   u32
+//! per scan:
+//!   sensor_id_len u8, sensor_id  sensor_id_len bytes of UTF-8
+//!   stamp        f64   seconds since the Unix epoch (time of beam 0)
+//!   beam_count   u32
+//!   flags        u8    bit 0: intensities present, bit 1: pose present; other bits 0
+//!   pose         3 × f64 (x m, y m, theta rad), only when bit 1 is set
+//!   ranges       beam_count × f32 metres
+//!   intensities  beam_count × f32, only when bit 0 is set
+//! ```
+//! Ranges follow ROS REP 117: NaN = no valid measurement, +Inf = no return
+//! within `range_max`, −Inf = closer than `range_min`; the pipeline takes all
+//! three (and any value outside `[range_min, range_max]`) as "no return".
+
+use serde::de::{self, Deserializer, SeqAccess, Visitor};
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::api::rooms::Pose;
+
+/// The media type of the binary scan batch.
+pub const BINARY_CONTENT_TYPE: &str = "application/vnd.lidarspace.scans.v1";
+/// The first four bytes of a binary scan batch.
+pub const MAGIC: &[u8; 4] = b"LSB1";
+/// Flag bit: the scan carries intensities.
+pub const FLAG_INTENSITIES: u8 = 1;
+/// Flag bit: the scan carries the sensor's pose.
+pub const FLAG_POSE: u8 = 2;
+
+/// The smallest encoded scan: empty id, stamp, beam count, flags.
+const MIN_SCAN_BYTES: usize = 1 + 8 + 4 + 1;
+
+/// A batch of scans, of one or several sensors.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ScanBatch {
+    pub scans: Vec<ScanIn>,
+}
+
+/// One sweep of one sensor (ROS `sensor_msgs/LaserScan`).
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ScanIn {
+    pub sensor_id: String,
+    /// Time of beam 0, seconds since the Unix epoch.
+    pub stamp: f64,
+    /// Metres, one per beam; `null`, 0 and values outside `[range_min, range_max]` mean no return.
+    /// (Decoded: `null` is NaN.)
+    #[schema(value_type = Vec<Option<f32>>)]
+    #[serde(deserialize_with = "json_f32s", serialize_with = "json_f32s_out")]
+    pub ranges: Vec<f32>,
+    /// Optional, one per beam.
+    #[schema(value_type = Option<Vec<Option<f32>>>)]
+    #[serde(
+        default,
+        deserialize_with = "json_opt_f32s",
+        serialize_with = "json_opt_f32s_out",
+        skip_serializing_if = "Option::is_none"
+    )]
+    pub intensities: Option<Vec<f32>>,
+    /// The sensor's pose at this scan (a moving sensor); overrides the registered pose.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pose: Option<Pose>,
+}
+
+/// The binary scan batch, `Content-Type: application/vnd.lidarspace.scans.v1`: the same
+/// batch as the JSON body in about a fifth of the bytes, decoded without parsing numbers.
+///
+/// All little-endian, no padding:
+///
+/// | field | type | notes |
+/// |---|---|---|
+/// | magic | 4 bytes | `LSB1` |
+/// | scan_count | u32 | |
+/// | per scan: sensor_id_len | u8 | |
+/// | sensor_id | sensor_id_len bytes | UTF-8 |
+/// | stamp | f64 | seconds since the Unix epoch, time of beam 0 |
+/// | beam_count | u32 | must equal the sensor's beam count |
+/// | flags | u8 | bit 0: intensities present; bit 1: pose present; other bits 0 |
+/// | pose | 3 × f64 | x, y metres, theta radians; only when bit 1 is set |
+/// | ranges | beam_count × f32 | metres |
+/// | intensities | beam_count × f32 | only when bit 0 is set; NaN = no value |
+///
+/// Ranges per ROS REP 117: NaN = no valid measurement, +Inf = no return within
+/// `range_max`, −Inf = closer than `range_min`; all three, 0 and any value outside
+/// `[range_min, range_max]` are "no return". Truncated bodies, trailing bytes, a wrong
+/// magic or unknown flag bits are 400 naming the byte offset; semantic problems are 422
+/// with the same JSON pointers as the JSON body (`/scans/3/ranges`, `/scans/0/sensor_id`).
+#[derive(ToSchema)]
+#[schema(value_type = String, format = Binary)]
+#[allow(dead_code)] // only its schema is used
+pub struct BinaryScanBatch(Vec<u8>);
+
+/// Why a body could not be decoded.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum WireError {
+    /// Not well-formed (bad syntax, truncated, trailing bytes): a 400.
+    #[error("{0}")]
+    Malformed(String),
+    /// Well-formed but a field is wrong: a 422 with a JSON Pointer to it.
+    #[error("{pointer}: {detail}")]
+    Invalid { pointer: String, detail: String },
+}
+
+/// Decodes a JSON scan batch. Syntax errors are [`WireError::Malformed`]; a wrong
+/// shape or a non-finite number points at the field (`/scans/2/ranges/17`).
+pub fn decode_json(body: &[u8]) -> Result<ScanBatch, WireError> {
+    parse_json(body)
+}
+
+/// Parses any JSON body with pointer-precise errors (see [`decode_json`]).
+pub fn parse_json<T: de::DeserializeOwned>(body: &[u8]) -> Result<T, WireError> {
+    let mut deserializer = serde_json::Deserializer::from_slice(body);
+    let value = serde_path_to_error::deserialize(&mut deserializer);
+    if value.is_ok() {
+        deserializer
+            .end()
+            .map_err(|e| WireError::Malformed(format!("the body is not valid JSON: {e}")))?;
+    }
+    value.map_err(|e| {
+        let pointer = json_pointer(e.path());
+        let inner = e.into_inner();
+        match inner.classify() {
+            serde_json::error::Category::Data => WireError::Invalid {
+                pointer,
+                detail: inner.to_string(),
+            },
+            _ => WireError::Malformed(format!("the body is not valid JSON: {inner}")),
+        }
+    })
+}
+
+/// A serde path as an RFC 6901 JSON Pointer.
+fn json_pointer(path: &serde_path_to_error::Path) -> String {
+    use serde_path_to_error::Segment;
+    let mut out = String::new();
+    for segment in path.iter() {
+        out.push('/');
+        match segment {
+            Segment::Seq { index } => out.push_str(&index.to_string()),
+            Segment::Map { key } => out.push_str(&key.replace('~', "~0").replace('/', "~1")),
+            Segment::Enum { variant } => out.push_str(variant),
+            Segment::Unknown => out.push('?'),
+        }
+    }
+    out
+}
+
+/// One JSON beam value: a finite number, or `null` for no value (NaN).
+struct JsonBeam(f32);
+
+impl<'de> Deserialize<'de> for JsonBeam {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        match Option::<f32>::deserialize(d)? {
+            None => Ok(JsonBeam(f32::NAN)),
+            // Also catches numbers beyond f32's range, which parse as infinite.
+            Some(v) if v.is_finite() => Ok(JsonBeam(v)),
+            Some(_) => Err(de::Error::custom("must be a finite number or null")),
+        }
+    }
+}
+
+/// Reads a JSON array of beams straight into an f32 buffer (no `Option` per beam).
+struct BeamsVisitor;
+
+impl<'de> Visitor<'de> for BeamsVisitor {
+    type Value = Vec<f32>;
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str("an array of numbers or nulls")
+    }
+    fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<f32>, A::Error> {
+        // A UTM-30LX has 1081 beams; one allocation covers it.
+        let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(1088).min(1 << 16));
+        while let Some(JsonBeam(v)) = seq.next_element()? {
+            out.push(v);
+        }
+        Ok(out)
+    }
+}
+
+fn json_f32s<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
+    d.deserialize_seq(BeamsVisitor)
+}
+
+fn json_opt_f32s<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Vec<f32>>, D::Error> {
+    struct OptVisitor;
+    impl<'de> Visitor<'de> for OptVisitor {
+        type Value = Option<Vec<f32>>;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("null or an array of numbers or nulls")
+        }
+        fn visit_none<E: de::Error>(self) -> Result<Self::Value, E> {
+            Ok(None)
+        }
+        fn visit_unit<E: de::Error>(self) -> Result<Self::Value, E> {
+            Ok(None)
+        }
+        fn visit_some<D: Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
+            json_f32s(d).map(Some)
+        }
+    }
+    d.deserialize_option(OptVisitor)
+}
+
+fn json_f32s_out<S: serde::Serializer>(values: &[f32], s: S) -> Result<S::Ok, S::Error> {
+    s.collect_seq(values.iter().map(|v| v.is_finite().then_some(*v)))
+}
+
+fn json_opt_f32s_out<S: serde::Serializer>(
+    values: &Option<Vec<f32>>,
+    s: S,
+) -> Result<S::Ok, S::Error> {
+    match values {
+        Some(v) => json_f32s_out(v, s),
+        None => s.serialize_none(),
+    }
+}
+
+/// Reads the binary layout front to back, naming the byte offset of any problem.
+struct Reader<'a> {
+    body: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Reader<'a> {
+    fn remaining(&self) -> usize {
+        self.body.len() - self.at
+    }
+
+    fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8], WireError> {
+        if n > self.remaining() {
+            return Err(WireError::Malformed(format!(
+                "truncated at byte offset {}: {what} needs {n} bytes, {} left",
+                self.at,
+                self.remaining()
+            )));
+        }
+        let bytes = &self.body[self.at..self.at + n];
+        self.at += n;
+        Ok(bytes)
+    }
+
+    fn array<const N: usize>(&mut self, what: &str) -> Result<[u8; N], WireError> {
+        let mut out = [0u8; N];
+        out.copy_from_slice(self.take(N, what)?);
+        Ok(out)
+    }
+
+    fn u8(&mut self, what: &str) -> Result<u8, WireError> {
+        Ok(self.array::<1>(what)?[0])
+    }
+    fn u32(&mut self, what: &str) -> Result<u32, WireError> {
+        Ok(u32::from_le_bytes(self.array(what)?))
+    }
+    fn f64(&mut self, what: &str) -> Result<f64, WireError> {
+        Ok(f64::from_le_bytes(self.array(what)?))
+    }
+
+    fn f32s(&mut self, count: usize, what: &str) -> Result<Vec<f32>, WireError> {
+        let bytes = match count.checked_mul(4) {
+            Some(n) => self.take(n, what)?,
+            None => {
+                return Err(WireError::Malformed(format!(
+                    "truncated at byte offset {}: {what} of {count} beams cannot fit",
+                    self.at
+                )));
+            }
+        };
+        Ok(bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect())
+    }
+}
+
+/// Decodes a binary scan batch (layout in the module doc). Truncation, trailing
+/// bytes, a wrong magic or unknown flag bits are [`WireError::Malformed`] naming
+/// the byte offset; a sensor id that is not UTF-8 points at `/scans/{i}/sensor_id`.
+pub fn decode_binary(body: &[u8]) -> Result<ScanBatch, WireError> {
+    let mut r = Reader { body, at: 0 };
+    if r.take(4, "the magic")? != MAGIC {
+        return Err(WireError::Malformed(
+            "byte offset 0: the magic is not `LSB1`".into(),
+        ));
+    }
+    let count_at = r.at;
+    let count = r.u32("scan_count")? as usize;
+    if count > r.remaining() / MIN_SCAN_BYTES {
+        return Err(WireError::Malformed(format!(
+            "byte offset {count_at}: scan_count {count} needs at least {} bytes, the body has {} left",
+            count.saturating_mul(MIN_SCAN_BYTES),
+            r.remaining()
+        )));
+    }
+    let mut scans = Vec::with_capacity(count);
+    for i in 0..count {
+        let id_len = r.u8("sensor_id_len")? as usize;
+        let id = r.take(id_len, "sensor_id")?;
+        let sensor_id = std::str::from_utf8(id)
+            .map_err(|_| WireError::Invalid {
+                pointer: format!("/scans/{i}/sensor_id"),
+                detail: "is not UTF-8".into(),
+            })?
+            .to_string();
+        let stamp = r.f64("stamp")?;
+        let beam_count = r.u32("beam_count")? as usize;
+        let flags_at = r.at;
+        let flags = r.u8("flags")?;
+        if flags & !(FLAG_INTENSITIES | FLAG_POSE) != 0 {
+            return Err(WireError::Malformed(format!(
+                "byte offset {flags_at}: unknown flag bits {flags:#04x} in scan {i}"
+            )));
+        }
+        let pose = if flags & FLAG_POSE != 0 {
+            Some(Pose {
+                x: r.f64("pose x")?,
+                y: r.f64("pose y")?,
+                theta: r.f64("pose theta")?,
+            })
+        } else {
+            None
+        };
+        let ranges = r.f32s(beam_count, "ranges")?;
+        let intensities = if flags & FLAG_INTENSITIES != 0 {
+            Some(r.f32s(beam_count, "intensities")?)
+        } else {
+            None
+        };
+        scans.push(ScanIn {
+            sensor_id,
+            stamp,
+            ranges,
+            intensities,
+            pose,
+        });
+    }
+    if r.remaining() > 0 {
+        return Err(WireError::Malformed(format!(
+            "byte offset {}: {} trailing bytes after the last scan",
+            r.at,
+            r.remaining()
+        )));
+    }
+    Ok(ScanBatch { scans })
+}
+
+/// Encodes scans in the binary layout. Fails (pointing at the scan) when a sensor
+/// id is longer than 255 bytes, or intensities do not match the ranges in length.
+pub fn encode_binary(scans: &[ScanIn]) -> Result<Vec<u8>, WireError> {
+    let size: usize = scans
+        .iter()
+        .map(|s| {
+            MIN_SCAN_BYTES
+                + s.sensor_id.len()
+                + s.pose.map_or(0, |_| 24)
+                + 4 * (s.ranges.len() + s.intensities.as_ref().map_or(0, Vec::len))
+        })
+        .sum();
+    let mut out = Vec::with_capacity(8 + size);
+    out.extend_from_slice(MAGIC);
+    let count = u32::try_from(scans.len()).map_err(|_| WireError::Invalid {
+        pointer: "/scans".into(),
+        detail: "more than u32::MAX scans".into(),
+    })?;
+    out.extend_from_slice(&count.to_le_bytes());
+    for (i, scan) in scans.iter().enumerate() {
+        let id_len = u8::try_from(scan.sensor_id.len()).map_err(|_| WireError::Invalid {
+            pointer: format!("/scans/{i}/sensor_id"),
+            detail: "longer than 255 bytes".into(),
+        })?;
+        let beams = u32::try_from(scan.ranges.len()).map_err(|_| WireError::Invalid {
+            pointer: format!("/scans/{i}/ranges"),
+            detail: "more than u32::MAX beams".into(),
+        })?;
+        if let Some(intensities) = &scan.intensities
+            && intensities.len() != scan.ranges.len()
+        {
+            return Err(WireError::Invalid {
+                pointer: format!("/scans/{i}/intensities"),
+                detail: "must have one value per beam".into(),
+            });
+        }
+        out.push(id_len);
+        out.extend_from_slice(scan.sensor_id.as_bytes());
+        out.extend_from_slice(&scan.stamp.to_le_bytes());
+        out.extend_from_slice(&beams.to_le_bytes());
+        let flags = scan.intensities.as_ref().map_or(0, |_| FLAG_INTENSITIES)
+            | scan.pose.map_or(0, |_| FLAG_POSE);
+        out.push(flags);
+        if let Some(p) = scan.pose {
+            for v in [p.x, p.y, p.theta] {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        for v in &scan.ranges {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        for v in scan.intensities.iter().flatten() {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scan(id: &str, beams: usize) -> ScanIn {
+        ScanIn {
+            sensor_id: id.into(),
+            stamp: 12.5,
+            ranges: (0..beams).map(|i| i as f32 * 0.01).collect(),
+            intensities: None,
+            pose: None,
+        }
+    }
+
+    #[test]
+    fn binary_round_trips_with_rep117_values() {
+        let mut a = scan("lrf-a", 5);
+        a.ranges[1] = f32::NAN;
+        a.ranges[2] = f32::INFINITY;
+        a.ranges[3] = f32::NEG_INFINITY;
+        a.intensities = Some(vec![1.0, 2.0, 3.0, 4.0, 5.0]);
+        let mut b = scan("lrf-ü", 3);
+        b.pose = Some(Pose {
+            x: 1.0,
+            y: -2.0,
+            theta: 0.5,
+        });
+        let bytes = encode_binary(&[a.clone(), b.clone()]).expect("encodes");
+        let back = decode_binary(&bytes).expect("decodes");
+        assert_eq!(back.scans[1], b);
+        let ra = &back.scans[0].ranges;
+        assert!(ra[1].is_nan() && ra[2] == f32::INFINITY && ra[3] == f32::NEG_INFINITY);
+        assert_eq!(back.scans[0].intensities, a.intensities);
+    }
+
+    #[test]
+    fn every_truncation_and_trailing_byte_is_malformed_with_an_offset() {
+        let bytes = encode_binary(&[scan("a", 4), scan("b", 2)]).expect("encodes");
+        for len in 0..bytes.len() {
+            match decode_binary(&bytes[..len]) {
+                Err(WireError::Malformed(m)) => assert!(m.contains("byte offset"), "{m}"),
+                other => panic!("prefix of {len} bytes: {other:?}"),
+            }
+        }
+        let mut longer = bytes.clone();
+        longer.push(0);
+        match decode_binary(&longer) {
+            Err(WireError::Malformed(m)) => {
+                assert!(m.contains(&format!("byte offset {}", bytes.len())), "{m}")
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_lying_count_fails_before_allocating() {
+        let mut bytes = MAGIC.to_vec();
+        bytes.extend_from_slice(&u32::MAX.to_le_bytes());
+        assert!(matches!(
+            decode_binary(&bytes),
+            Err(WireError::Malformed(_))
+        ));
+        let mut one = encode_binary(&[scan("a", 0)]).expect("encodes");
+        // beam_count sits after magic, count, id length, id and stamp.
+        one[4 + 4 + 1 + 1 + 8..4 + 4 + 1 + 1 + 8 + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+        assert!(matches!(decode_binary(&one), Err(WireError::Malformed(_))));
+    }
+
+    #[test]
+    fn json_beams_are_f32_with_null_as_nan_and_pointers_on_errors() {
+        let batch = decode_json(br#"{"scans":[{"sensor_id":"a","stamp":1,"ranges":[1.5,null]}]}"#)
+            .expect("decodes");
+        assert_eq!(batch.scans[0].ranges[0], 1.5);
+        assert!(batch.scans[0].ranges[1].is_nan());
+        for (body, pointer) in [
+            (
+                r#"{"scans":[{"sensor_id":"a","stamp":1,"ranges":[1]},{"sensor_id":"a","stamp":1,"ranges":[2,"x"]}]}"#,
+                "/scans/1/ranges/1",
+            ),
+            (
+                r#"{"scans":[{"sensor_id":"a","stamp":1,"ranges":[1e39]}]}"#,
+                "/scans/0/ranges/0",
+            ),
+            (
+                r#"{"scans":[{"sensor_id":"a","stamp":1,"ranges":[1],"intensities":[0,1e40]}]}"#,
+                "/scans/0/intensities/1",
+            ),
+        ] {
+            match decode_json(body.as_bytes()) {
+                Err(WireError::Invalid { pointer: p, .. }) => assert_eq!(p, pointer),
+                other => panic!("{body}: {other:?}"),
+            }
+        }
+        assert!(matches!(
+            decode_json(br#"{"scans":[{"ranges":[NaN]}]}"#),
+            Err(WireError::Malformed(_))
+        ));
+    }
+
+    #[test]
+    fn garbage_never_panics() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        for len in 0..512 {
+            let bytes: Vec<u8> = (0..len)
+                .map(|_| {
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    state as u8
+                })
+                .collect();
+            let _ = decode_binary(&bytes);
+            let mut framed = MAGIC.to_vec();
+            framed.extend_from_slice(&bytes);
+            let _ = decode_binary(&framed);
+            let _ = decode_json(&bytes);
+        }
+    }
+}
