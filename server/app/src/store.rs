@@ -448,8 +448,32 @@ impl Store {
     ) -> StoreResult<Vec<usize>> {
         let mut tx = self.pool.begin().await?;
         let mut outcome = Vec::with_capacity(requests.len());
+        // (session, accepted, duplicates, late): one counter update per session and group.
+        let mut counts: Vec<(&str, i64, i64, i64)> = Vec::new();
         for request in requests {
-            outcome.push(append_in(&mut tx, request).await?);
+            let accepted = append_in(&mut tx, request).await?;
+            outcome.push(accepted);
+            let duplicates = (request.scans.len() - accepted) as i64 + request.late_duplicates;
+            match counts.iter_mut().find(|c| c.0 == request.session_id) {
+                Some(c) => {
+                    c.1 += accepted as i64;
+                    c.2 += duplicates;
+                    c.3 += request.late;
+                }
+                None => counts.push((request.session_id, accepted as i64, duplicates, request.late)),
+            }
+        }
+        for (session_id, accepted, duplicates, late) in counts {
+            sqlx::query(
+                "UPDATE sessions SET scans_accepted = scans_accepted + ?, scans_duplicate = scans_duplicate + ?, \
+                 scans_late = scans_late + ? WHERE id = ?",
+            )
+            .bind(accepted)
+            .bind(duplicates)
+            .bind(late)
+            .bind(session_id)
+            .execute(&mut *tx)
+            .await?;
         }
         for commit in results {
             results_in(&mut tx, commit).await?;
@@ -888,7 +912,8 @@ fn multi_row_insert(head: &str, columns: usize, rows: usize, tail: &str) -> Stri
 }
 
 /// Journals one request's scans inside the group transaction; returns how many were new
-/// (the rest are duplicates of journaled (sensor_id, stamp)).
+/// (the rest are duplicates of journaled (sensor_id, stamp)). The session's counters are
+/// updated once per group by [`Store::commit_group`].
 async fn append_in(
     tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
     request: &AppendRequest<'_>,
@@ -919,17 +944,6 @@ async fn append_in(
         }
         accepted += query.execute(&mut **tx).await?.rows_affected() as usize;
     }
-    let duplicates = (request.scans.len() - accepted) as i64 + request.late_duplicates;
-    sqlx::query(
-        "UPDATE sessions SET scans_accepted = scans_accepted + ?, scans_duplicate = scans_duplicate + ?, \
-         scans_late = scans_late + ? WHERE id = ?",
-    )
-    .bind(accepted as i64)
-    .bind(duplicates)
-    .bind(request.late)
-    .bind(request.session_id)
-    .execute(&mut **tx)
-    .await?;
     Ok(accepted)
 }
 

@@ -57,13 +57,16 @@ async fn post_session_scans(
     headers: HeaderMap,
     raw: Result<Bytes, BytesRejection>,
 ) -> ApiResult<(StatusCode, Json<IngestResult>)> {
-    let row = session_or_404(&state, &session_id).await?;
-    principal.require_ingest(&row.room_id)?;
+    // The hot path needs no database read: an open session's handle knows its room.
+    let active = state.sessions.handle(&session_id);
+    let room_id = match &active {
+        Some(handle) => handle.room_id.clone(),
+        None => session_or_404(&state, &session_id).await?.room_id,
+    };
+    principal.require_ingest(&room_id)?;
     let raw = body::bytes(raw, state.config.max_body_bytes)?;
     let batch = decode_batch(&headers, &raw)?;
-    let handle = state
-        .sessions
-        .handle(&session_id)
+    let handle = active
         .filter(|h| h.is_open())
         .ok_or_else(|| ApiError::Conflict(format!("session `{session_id}` is closed")))?;
     ingest(&state, handle, batch).await
@@ -84,15 +87,23 @@ async fn post_room_scans(
     raw: Result<Bytes, BytesRejection>,
 ) -> ApiResult<(StatusCode, Json<IngestResult>)> {
     principal.require_ingest(&room_id)?;
-    room_or_404(&state, &room_id).await?;
+    let open = state.sessions.open_handle_of(&room_id);
+    if open.is_none() {
+        room_or_404(&state, &room_id).await?;
+    }
     let raw = body::bytes(raw, state.config.max_body_bytes)?;
     let batch = decode_batch(&headers, &raw)?;
-    let settings = serde_json::to_string(&room_settings(&state, &room_id).await?)
-        .map_err(|e| ApiError::Internal(e.to_string()))?;
-    let handle = state
-        .sessions
-        .open_or_create(&room_id, new_session_id, &settings)
-        .await?;
+    let handle = match open {
+        Some(handle) => handle,
+        None => {
+            let settings = serde_json::to_string(&room_settings(&state, &room_id).await?)
+                .map_err(|e| ApiError::Internal(e.to_string()))?;
+            state
+                .sessions
+                .open_or_create(&room_id, new_session_id, &settings)
+                .await?
+        }
+    };
     ingest(&state, handle, batch).await
 }
 

@@ -314,7 +314,8 @@ impl Sessions {
         self.activate(row).await
     }
 
-    fn open_handle_of(&self, room_id: &str) -> Option<Arc<SessionHandle>> {
+    /// The room's open session on this server, if any (no database access).
+    pub fn open_handle_of(&self, room_id: &str) -> Option<Arc<SessionHandle>> {
         let active = self.inner.active.lock().unwrap_or_else(|e| e.into_inner());
         active
             .values()
