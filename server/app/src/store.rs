@@ -460,7 +460,12 @@ impl Store {
                     c.2 += duplicates;
                     c.3 += request.late;
                 }
-                None => counts.push((request.session_id, accepted as i64, duplicates, request.late)),
+                None => counts.push((
+                    request.session_id,
+                    accepted as i64,
+                    duplicates,
+                    request.late,
+                )),
             }
         }
         for (session_id, accepted, duplicates, late) in counts {

@@ -122,6 +122,16 @@ pub fn decode_json(body: &[u8]) -> Result<ScanBatch, WireError> {
 
 /// Parses any JSON body with pointer-precise errors (see [`decode_json`]).
 pub fn parse_json<T: de::DeserializeOwned>(body: &[u8]) -> Result<T, WireError> {
+    // Path tracking costs about a third of the parse; good bodies go without it and
+    // only a failing one is parsed again to find the pointer.
+    match serde_json::from_slice(body) {
+        Ok(value) => Ok(value),
+        Err(_) => parse_json_tracked(body),
+    }
+}
+
+/// [`parse_json`] with serde_path_to_error, for the pointer of the first problem.
+fn parse_json_tracked<T: de::DeserializeOwned>(body: &[u8]) -> Result<T, WireError> {
     let mut deserializer = serde_json::Deserializer::from_slice(body);
     let value = serde_path_to_error::deserialize(&mut deserializer);
     if value.is_ok() {
