@@ -12,9 +12,9 @@
 //!    does the request get its 202. Repeated `(sensor_id, stamp)` are
 //!    duplicates; scans older than the newest processed one of their sensor are late.
 //! 3. [`session::worker`], one per open session, reads new journal rows, feeds
-//!    them in stamp order to the pure pipeline of `lidarspace-core`, and stores
-//!    the fused frames (track points) together with its journal position in one
-//!    transaction. After a crash it rebuilds the pipeline from the journal, so
+//!    them in stamp order to the pure pipeline of `lidarspace-core`, and hands
+//!    the fused frames (track points) with its journal position back to the
+//!    writer, which stores them atomically in its next group commit. After a crash it rebuilds the pipeline from the journal, so
 //!    every acknowledged scan is processed exactly once.
 //! 4. Readers get results from [`store`] (people, tracks) and from the live stream.
 //!
