@@ -5,7 +5,10 @@
 use std::path::{Path, PathBuf};
 
 /// The app's targets; the core's are listed in `CORE_TARGETS` and run by the core's test.
-const APP_TARGETS: &[(&str, fn(&[u8]))] = &[("scan_json", lidarspace::api::decode::fuzz_scan_json)];
+const APP_TARGETS: &[(&str, fn(&[u8]))] = &[
+    ("scan_json", lidarspace::api::decode::fuzz_scan_json),
+    ("scan_binary", lidarspace::api::decode::fuzz_scan_binary),
+];
 const CORE_TARGETS: &[&str] = &["carmen_parse", "pipeline_geometry"];
 
 fn fuzz_dir() -> PathBuf {

@@ -6,6 +6,7 @@ use axum::http::{HeaderMap, StatusCode, header};
 use serde::de::DeserializeOwned;
 
 use super::error::{ApiError, FieldError};
+use crate::wire::WireError;
 
 /// Whether the request declares a JSON body (`application/json` or any `+json`).
 pub fn is_json(headers: &HeaderMap) -> bool {
@@ -62,62 +63,19 @@ pub fn json<T: DeserializeOwned>(headers: &HeaderMap, body: &[u8]) -> Result<T, 
 }
 
 pub fn parse_json<T: DeserializeOwned>(body: &[u8]) -> Result<T, ApiError> {
-    let mut deserializer = serde_json::Deserializer::from_slice(body);
-    let value = serde_path_to_error::deserialize(&mut deserializer);
-    if value.is_ok() {
-        deserializer
-            .end()
-            .map_err(|e| ApiError::Malformed(format!("the body is not valid JSON: {e}")))?;
-    }
-    value.map_err(|e| {
-        let pointer = pointer(e.path());
-        let inner = e.into_inner();
-        // With exact float parsing (`float_roundtrip`) a number too large for its
-        // field (1e39 as an f32) is a syntax error to serde_json; to the client it is
-        // a bad value at that field, like any other.
-        let out_of_range = inner.to_string().starts_with("number out of range");
-        match inner.classify() {
-            serde_json::error::Category::Syntax if out_of_range => ApiError::Invalid(
-                "the body does not match the schema".into(),
-                vec![FieldError {
-                    pointer,
-                    detail: "must be a finite number or null".into(),
-                }],
-            ),
-            // A shape error can come before a syntax error (or invalid UTF-8, which skipping
-            // does not check) further on: a body that is not JSON at all is 400, whatever its
-            // start looked like (found by fuzzing). Only on this error path.
-            serde_json::error::Category::Data
-                if serde_json::from_slice::<serde_json::Value>(body).is_err() =>
-            {
-                ApiError::Malformed("the body is not valid JSON".into())
-            }
-            serde_json::error::Category::Data => ApiError::Invalid(
-                "the body does not match the schema".into(),
-                vec![FieldError {
-                    pointer,
-                    detail: inner.to_string(),
-                }],
-            ),
-            _ => ApiError::Malformed(format!("the body is not valid JSON: {inner}")),
-        }
-    })
+    crate::wire::parse_json(body).map_err(ApiError::from)
 }
 
-/// A serde path as an RFC 6901 JSON Pointer.
-fn pointer(path: &serde_path_to_error::Path) -> String {
-    use serde_path_to_error::Segment;
-    let mut out = String::new();
-    for segment in path.iter() {
-        out.push('/');
-        match segment {
-            Segment::Seq { index } => out.push_str(&index.to_string()),
-            Segment::Map { key } => out.push_str(&key.replace('~', "~0").replace('/', "~1")),
-            Segment::Enum { variant } => out.push_str(variant),
-            Segment::Unknown => out.push('?'),
+impl From<WireError> for ApiError {
+    fn from(e: WireError) -> ApiError {
+        match e {
+            WireError::Malformed(detail) => ApiError::Malformed(detail),
+            WireError::Invalid { pointer, detail } => ApiError::Invalid(
+                "the body does not match the schema".into(),
+                vec![FieldError { pointer, detail }],
+            ),
         }
     }
-    out
 }
 
 /// Beam values read as `f64` and narrowed to `f32`: a number beyond `f32` becomes

@@ -1,11 +1,11 @@
-//! Decoding a JSON scan batch and checking it against a session's sensors: the pure part
-//! of `POST .../scans` that untrusted bytes reach first, kept free of state so that it can
-//! be fuzzed (`fuzz/fuzz_targets/scan_json.rs`) and its corpus run as a test.
+//! Decoding a scan batch (JSON or binary) and checking it against a session's sensors:
+//! the pure part of `POST .../scans` that untrusted bytes reach first, kept free of state
+//! so that it can be fuzzed (`fuzz/fuzz_targets/scan_{json,binary}.rs`) and its corpus run
+//! as a test.
 
-use super::body::parse_json;
 use super::error::{ApiError, ApiResult, FieldError};
-use super::scans::ScanBatch;
 use crate::store::{JournalScan, decode_f32s, encode_f32s};
+use crate::wire::{self, ScanBatch};
 
 /// Parses a JSON body into scans ready for the journal; `beam_count` gives the beams of
 /// each sensor of the session (None: not registered).
@@ -14,7 +14,16 @@ pub fn decode_json_batch(
     beam_count: impl Fn(&str) -> Option<usize>,
     max_scans: usize,
 ) -> ApiResult<Vec<JournalScan>> {
-    validate(parse_json(body)?, beam_count, max_scans)
+    validate(wire::decode_json(body)?, beam_count, max_scans)
+}
+
+/// [`decode_json_batch`] for the binary layout of [`wire::BINARY_CONTENT_TYPE`].
+pub fn decode_binary_batch(
+    body: &[u8],
+    beam_count: impl Fn(&str) -> Option<usize>,
+    max_scans: usize,
+) -> ApiResult<Vec<JournalScan>> {
+    validate(wire::decode_binary(body)?, beam_count, max_scans)
 }
 
 /// Checks every scan against the session's sensors; all problems are reported at once
@@ -64,16 +73,9 @@ pub fn validate(
                     beams
                 ),
             });
-        } else if let Some(j) = scan
-            .ranges
-            .iter()
-            .position(|r| r.is_some_and(|r| !r.is_finite()))
-        {
-            errors.push(FieldError {
-                pointer: format!("/scans/{i}/ranges/{j}"),
-                detail: "must be a finite number or null".into(),
-            });
         }
+        // Non-finite ranges are REP 117 "no return" (NaN: no measurement, +Inf: nothing
+        // within range_max, -Inf: closer than range_min); JSON cannot carry them anyway.
         if let Some(intensities) = &scan.intensities {
             if intensities.len() != beams {
                 errors.push(FieldError {
@@ -84,13 +86,10 @@ pub fn validate(
                         beams
                     ),
                 });
-            } else if let Some(j) = intensities
-                .iter()
-                .position(|v| v.is_some_and(|v| !v.is_finite()))
-            {
+            } else if let Some(j) = intensities.iter().position(|v| v.is_infinite()) {
                 errors.push(FieldError {
                     pointer: format!("/scans/{i}/intensities/{j}"),
-                    detail: "must be a finite number or null".into(),
+                    detail: "must be a finite number or NaN (no value)".into(),
                 });
             }
         }
@@ -108,10 +107,8 @@ pub fn validate(
             out.push(JournalScan {
                 sensor_id: scan.sensor_id,
                 stamp: scan.stamp,
-                ranges: encode_f32s(scan.ranges.iter().map(|r| r.unwrap_or(f32::NAN))),
-                intensities: scan
-                    .intensities
-                    .map(|v| encode_f32s(v.iter().map(|x| x.unwrap_or(f32::NAN)))),
+                ranges: encode_f32s(scan.ranges.iter().copied()),
+                intensities: scan.intensities.map(|v| encode_f32s(v.iter().copied())),
                 pose: scan.pose.map(|p| (p.x, p.y, p.theta)),
             });
         }
@@ -170,6 +167,42 @@ pub fn fuzz_scan_json(data: &[u8]) {
                     e.detail
                 );
             }
+        }
+        Err(other) => panic!("a scan body can only be 400 or 422, got {other:?}"),
+    }
+}
+
+/// `scan_binary`: arbitrary bytes are either a batch that re-encodes to exactly those bytes
+/// and validates against its sensors, or a 400/422; never a panic.
+#[doc(hidden)]
+pub fn fuzz_scan_binary(data: &[u8]) {
+    let beam_count = |id: &str| FUZZ_SENSORS.iter().find(|(s, _)| *s == id).map(|(_, n)| *n);
+    if let Ok(batch) = wire::decode_binary(data) {
+        // The layout has one encoding per batch: decoding loses nothing.
+        let again = wire::encode_binary(&batch.scans).expect("a decoded batch encodes");
+        assert_eq!(again, data, "decode → encode is not the identity");
+    }
+    match decode_binary_batch(data, beam_count, FUZZ_MAX_SCANS) {
+        Ok(scans) => {
+            assert!(!scans.is_empty() && scans.len() <= FUZZ_MAX_SCANS);
+            for scan in &scans {
+                let beams = beam_count(&scan.sensor_id).expect("a known sensor");
+                assert!(scan.stamp.is_finite() && scan.stamp >= 0.0);
+                assert_eq!(decode_f32s(&scan.ranges).map(|r| r.len()), Some(beams));
+                if let Some(intensities) = &scan.intensities {
+                    let intensities = decode_f32s(intensities).expect("whole f32s");
+                    assert_eq!(intensities.len(), beams);
+                    assert!(intensities.iter().all(|v| !v.is_infinite()));
+                }
+                if let Some((x, y, theta)) = scan.pose {
+                    assert!([x, y, theta].iter().all(|v| v.is_finite()));
+                }
+            }
+        }
+        Err(ApiError::Malformed(detail)) => assert!(!detail.is_empty()),
+        Err(ApiError::Invalid(detail, errors)) => {
+            assert!(!detail.is_empty() && !errors.is_empty());
+            assert!(errors.iter().all(|e| e.pointer.starts_with("/scans")));
         }
         Err(other) => panic!("a scan body can only be 400 or 422, got {other:?}"),
     }

@@ -17,9 +17,10 @@ use super::auth::Principal;
 use super::body;
 use super::decode;
 use super::error::{ApiError, ApiResult, Problem};
-use super::rooms::{Pose, room_or_404, room_settings};
+use super::rooms::{room_or_404, room_settings};
 use super::sessions::{new_session_id, session_or_404};
 use crate::session::{IngestError, SessionHandle};
+use crate::wire::{self, BINARY_CONTENT_TYPE, BinaryScanBatch};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -27,30 +28,7 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(post_room_scans))
 }
 
-/// A batch of scans, of one or several sensors.
-#[derive(Debug, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct ScanBatch {
-    pub scans: Vec<ScanIn>,
-}
-
-/// One sweep of one sensor (ROS `sensor_msgs/LaserScan`).
-#[derive(Debug, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct ScanIn {
-    pub sensor_id: String,
-    /// Time of beam 0, seconds since the Unix epoch.
-    pub stamp: f64,
-    /// Metres, one per beam; `null`, 0 and values outside `[range_min, range_max]` mean no return.
-    #[serde(deserialize_with = "super::body::beams_f32")]
-    pub ranges: Vec<Option<f32>>,
-    /// Optional, one per beam.
-    #[serde(default, deserialize_with = "super::body::optional_beams_f32")]
-    pub intensities: Option<Vec<Option<f32>>>,
-    /// The sensor's pose at this scan (a moving sensor); overrides the registered pose.
-    #[serde(default)]
-    pub pose: Option<Pose>,
-}
+pub use crate::wire::{ScanBatch, ScanIn};
 
 /// What happened to a batch.
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
@@ -65,7 +43,8 @@ pub struct IngestResult {
 }
 
 #[utoipa::path(post, path = "/api/v1/sessions/{session_id}/scans", tag = "scans", security(("bearer" = [])),
-    params(("session_id" = String, Path)), request_body = ScanBatch,
+    params(("session_id" = String, Path)), request_body(description = "A JSON batch, or the same batch in the binary layout of `BinaryScanBatch`",
+        content((ScanBatch = "application/json"), (BinaryScanBatch = "application/vnd.lidarspace.scans.v1"))),
     responses((status = 202, body = IngestResult, description = "Journaled durably"),
         (status = 400, body = Problem), (status = 401, body = Problem), (status = 403, body = Problem),
         (status = 404, body = Problem), (status = 409, body = Problem, description = "The session is closed"),
@@ -78,20 +57,24 @@ async fn post_session_scans(
     headers: HeaderMap,
     raw: Result<Bytes, BytesRejection>,
 ) -> ApiResult<(StatusCode, Json<IngestResult>)> {
-    let row = session_or_404(&state, &session_id).await?;
-    principal.require_ingest(&row.room_id)?;
+    // The hot path needs no database read: an open session's handle knows its room.
+    let active = state.sessions.handle(&session_id);
+    let room_id = match &active {
+        Some(handle) => handle.room_id.clone(),
+        None => session_or_404(&state, &session_id).await?.room_id,
+    };
+    principal.require_ingest(&room_id)?;
     let raw = body::bytes(raw, state.config.max_body_bytes)?;
-    let batch: ScanBatch = body::json(&headers, &raw)?;
-    let handle = state
-        .sessions
-        .handle(&session_id)
+    let batch = decode_batch(&headers, &raw)?;
+    let handle = active
         .filter(|h| h.is_open())
         .ok_or_else(|| ApiError::Conflict(format!("session `{session_id}` is closed")))?;
     ingest(&state, handle, batch).await
 }
 
 #[utoipa::path(post, path = "/api/v1/rooms/{room_id}/scans", tag = "scans", security(("bearer" = [])),
-    params(("room_id" = String, Path)), request_body = ScanBatch,
+    params(("room_id" = String, Path)), request_body(description = "A JSON batch, or the same batch in the binary layout of `BinaryScanBatch`",
+        content((ScanBatch = "application/json"), (BinaryScanBatch = "application/vnd.lidarspace.scans.v1"))),
     responses((status = 202, body = IngestResult, description = "Journaled durably into the room's open session (opened if none)"),
         (status = 400, body = Problem), (status = 401, body = Problem), (status = 403, body = Problem),
         (status = 404, body = Problem), (status = 413, body = Problem), (status = 415, body = Problem),
@@ -104,16 +87,37 @@ async fn post_room_scans(
     raw: Result<Bytes, BytesRejection>,
 ) -> ApiResult<(StatusCode, Json<IngestResult>)> {
     principal.require_ingest(&room_id)?;
-    room_or_404(&state, &room_id).await?;
+    let open = state.sessions.open_handle_of(&room_id);
+    if open.is_none() {
+        room_or_404(&state, &room_id).await?;
+    }
     let raw = body::bytes(raw, state.config.max_body_bytes)?;
-    let batch: ScanBatch = body::json(&headers, &raw)?;
-    let settings = serde_json::to_string(&room_settings(&state, &room_id).await?)
-        .map_err(|e| ApiError::Internal(e.to_string()))?;
-    let handle = state
-        .sessions
-        .open_or_create(&room_id, new_session_id, &settings)
-        .await?;
+    let batch = decode_batch(&headers, &raw)?;
+    let handle = match open {
+        Some(handle) => handle,
+        None => {
+            let settings = serde_json::to_string(&room_settings(&state, &room_id).await?)
+                .map_err(|e| ApiError::Internal(e.to_string()))?;
+            state
+                .sessions
+                .open_or_create(&room_id, new_session_id, &settings)
+                .await?
+        }
+    };
     ingest(&state, handle, batch).await
+}
+
+/// Decodes the body by its content type: JSON or the binary layout; anything else is 415.
+fn decode_batch(headers: &HeaderMap, raw: &[u8]) -> ApiResult<ScanBatch> {
+    if body::content_type(headers).as_deref() == Some(BINARY_CONTENT_TYPE) {
+        Ok(wire::decode_binary(raw)?)
+    } else if body::is_json(headers) {
+        Ok(wire::decode_json(raw)?)
+    } else {
+        Err(ApiError::UnsupportedMediaType(format!(
+            "expected `Content-Type: application/json` or `{BINARY_CONTENT_TYPE}`"
+        )))
+    }
 }
 
 async fn ingest(
@@ -121,11 +125,8 @@ async fn ingest(
     handle: Arc<SessionHandle>,
     batch: ScanBatch,
 ) -> ApiResult<(StatusCode, Json<IngestResult>)> {
-    let scans = decode::validate(
-        batch,
-        |id| handle.sensors.get(id).map(|slot| slot.beam_count),
-        state.config.max_scans_per_batch,
-    )?;
+    let beam_count = |id: &str| handle.sensors.get(id).map(|slot| slot.beam_count);
+    let scans = decode::validate(batch, beam_count, state.config.max_scans_per_batch)?;
     let session_id = handle.id.clone();
     match state.sessions.ingest(handle, scans).await {
         Ok(counts) => Ok((
