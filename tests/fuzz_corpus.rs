@@ -5,7 +5,10 @@
 use std::path::{Path, PathBuf};
 
 /// The app's targets; the core's are listed in `CORE_TARGETS` and run by the core's test.
-const APP_TARGETS: &[(&str, fn(&[u8]))] = &[
+/// A fuzz target: its name and the function it runs on each input.
+type Target = (&'static str, fn(&[u8]));
+
+const APP_TARGETS: &[Target] = &[
     ("scan_json", lidarspace::api::decode::fuzz_scan_json),
     ("scan_binary", lidarspace::api::decode::fuzz_scan_binary),
 ];
