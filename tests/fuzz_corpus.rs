@@ -4,8 +4,11 @@
 
 use std::path::{Path, PathBuf};
 
+/// A fuzz target's body.
+type Target = fn(&[u8]);
+
 /// The app's targets; the core's are listed in `CORE_TARGETS` and run by the core's test.
-const APP_TARGETS: &[(&str, fn(&[u8]))] = &[("scan_json", lidarspace::api::decode::fuzz_scan_json)];
+const APP_TARGETS: &[(&str, Target)] = &[("scan_json", lidarspace::api::decode::fuzz_scan_json)];
 const CORE_TARGETS: &[&str] = &["carmen_parse", "pipeline_geometry"];
 
 fn fuzz_dir() -> PathBuf {
