@@ -4,11 +4,11 @@
 
 use std::path::{Path, PathBuf};
 
-/// The app's targets; the core's are listed in `CORE_TARGETS` and run by the core's test.
-/// A fuzz target: its name and the function it runs on each input.
-type Target = (&'static str, fn(&[u8]));
+/// A fuzz target's body.
+type Target = fn(&[u8]);
 
-const APP_TARGETS: &[Target] = &[
+/// The app's targets; the core's are listed in `CORE_TARGETS` and run by the core's test.
+const APP_TARGETS: &[(&str, Target)] = &[
     ("scan_json", lidarspace::api::decode::fuzz_scan_json),
     ("scan_binary", lidarspace::api::decode::fuzz_scan_binary),
 ];
