@@ -66,7 +66,7 @@ impl Config {
             max_concurrent_per_token: 32,
             limit_admin: false,
             limiter_capacity: 10_000,
-            max_concurrent_ingest: 64,
+            max_concurrent_ingest: 256,
             max_ingest_backlog: 200_000,
             ws_max_message_bytes: 64 * 1024,
             journal_retention: std::time::Duration::from_secs(24 * 3600),

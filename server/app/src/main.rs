@@ -94,7 +94,7 @@ struct ServeArgs {
     #[arg(long, env = "LIDARSPACE_LIMIT_ADMIN")]
     limit_admin: bool,
     /// Ingest requests served at the same time by the server (0 = unlimited); 503 above.
-    #[arg(long, env = "LIDARSPACE_MAX_CONCURRENT_INGEST", default_value_t = 64)]
+    #[arg(long, env = "LIDARSPACE_MAX_CONCURRENT_INGEST", default_value_t = 256)]
     max_concurrent_ingest: usize,
     /// Accepted scans waiting for the pipeline above which ingest answers 503 (0 = unlimited).
     #[arg(long, env = "LIDARSPACE_MAX_INGEST_BACKLOG", default_value_t = 200_000)]

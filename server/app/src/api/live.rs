@@ -343,6 +343,7 @@ async fn stream_session(
     mode: PointsMode,
 ) -> Result<(), Gone> {
     let mut events = handle.live.subscribe();
+    let _watching = (mode != PointsMode::None).then(|| PointsWatcher::new(handle));
     if handle.is_closing() && *handle.closed.borrow() {
         return send(
             socket,
@@ -378,6 +379,26 @@ async fn stream_session(
             Err(broadcast::error::RecvError::Lagged(_)) => continue,
             Err(broadcast::error::RecvError::Closed) => return Ok(()),
         }
+    }
+}
+
+/// Counts a client that asked for `points` while it follows the session.
+struct PointsWatcher<'a>(&'a SessionHandle);
+
+impl<'a> PointsWatcher<'a> {
+    fn new(handle: &'a SessionHandle) -> Self {
+        handle
+            .points_watchers
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        PointsWatcher(handle)
+    }
+}
+
+impl Drop for PointsWatcher<'_> {
+    fn drop(&mut self) {
+        self.0
+            .points_watchers
+            .fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
     }
 }
 

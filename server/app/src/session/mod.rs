@@ -76,6 +76,8 @@ pub struct SessionHandle {
     pub pose_updates: Mutex<Vec<PoseUpdate>>,
     /// Frames and other live events, newest kept; slow receivers skip ahead.
     pub live: broadcast::Sender<Arc<LiveEvent>>,
+    /// Live clients that asked for `points`: the worker makes them only when one listens.
+    pub points_watchers: std::sync::atomic::AtomicUsize,
     /// The newest line map while the session is open.
     pub map: Mutex<Option<Arc<MapSnapshot>>>,
 }
@@ -250,6 +252,7 @@ impl Sessions {
             closed: watch::channel(false).0,
             pose_updates: Mutex::new(Vec::new()),
             live: broadcast::channel(64).0,
+            points_watchers: std::sync::atomic::AtomicUsize::new(0),
             map: Mutex::new(None),
         });
         self.inner

@@ -196,7 +196,10 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             continue;
         }
         let last_seq = rows.last().map(|r| r.seq).unwrap_or(cursor);
-        let want_points = handle.live.receiver_count() > 0;
+        let want_points = handle
+            .points_watchers
+            .load(std::sync::atomic::Ordering::Relaxed)
+            > 0;
         let (returned, out) = match tokio::task::spawn_blocking(move || {
             let out = pipeline.process(rows, want_points);
             (pipeline, out)
@@ -220,19 +223,22 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             map: map.as_ref().map(|(row, _, _)| row.clone()),
         };
         let late = commit.late_seqs.len() as i64;
-        let commit = commit_until_stored(&sessions, commit).await;
+        // Live clients get frames before they are stored: one fsync less between a POST
+        // and its frame. Safe because processing is deterministic: after a crash the
+        // rebuilt pipeline makes and stores exactly these frames again.
+        for event in out.points {
+            let _ = handle.live.send(Arc::new(event));
+        }
+        publish_frames(&handle, &commit.frames);
+        commit_until_stored(&sessions, commit).await;
         cursor = last_seq;
         let metrics = sessions.metrics();
         metrics.journal_depth.dec_by(out.processed + late);
         metrics.scans_processed.inc_by(out.processed as u64);
         publish_newest(&handle, &pipeline);
-        for event in out.points {
-            let _ = handle.live.send(Arc::new(event));
-        }
         if let Some(map) = map {
             publish_map(&handle, map);
         }
-        publish_frames(&handle, &commit.frames);
     }
 
     // Closing and drained: flush the frames still waiting in fusion, store the final map.
