@@ -203,14 +203,16 @@ async fn a_recorded_session_replays_to_identical_tracks() {
     assert_eq!(got.len(), expected.len());
     assert!(got == expected, "replayed tracks differ from the original");
 
-    // Replaying the same file again into that (now closed) session's room opens a new
-    // session; replaying into the same open session only gives duplicates.
+    // Paced, in the binary body; replaying the same file again (as JSON) into that
+    // session only gives duplicates.
     let room_c = room_for(&s, &scenario).await;
     let started = Instant::now();
     let (paced, _) = replay(
         &s,
         &file,
-        &["--room", &room_c, "--speed", "4", "--batch", "8"],
+        &[
+            "--room", &room_c, "--speed", "4", "--batch", "8", "--binary",
+        ],
     );
     let took = started.elapsed();
     let span = scenario_span(&text);
@@ -227,7 +229,7 @@ async fn a_recorded_session_replays_to_identical_tracks() {
     close(&s, &paced).await;
     assert!(
         points_bits(&s, &paced).await == expected,
-        "tracks differ at --speed 4"
+        "tracks differ at --speed 4 with binary batches"
     );
 }
 

@@ -169,6 +169,9 @@ struct ReplayArgs {
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
+    /// Send the compact binary scan batch instead of JSON.
+    #[arg(long)]
+    binary: bool,
 }
 
 #[derive(Subcommand)]
@@ -344,7 +347,11 @@ async fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         speed: args.speed,
         format: args.format,
         batch: args.batch,
-        encoding: Encoding::Json,
+        encoding: if args.binary {
+            Encoding::Binary
+        } else {
+            Encoding::Json
+        },
         max_retries: args.max_retries,
         quiet: args.quiet,
     })

@@ -77,18 +77,40 @@ impl FromStr for Speed {
 pub enum Encoding {
     /// `application/json`, the API's scan batch.
     Json,
+    /// The compact binary batch of [`crate::wire::BINARY_CONTENT_TYPE`].
+    Binary,
 }
 
 impl Encoding {
     pub fn content_type(self) -> &'static str {
         match self {
             Encoding::Json => "application/json",
+            Encoding::Binary => crate::wire::BINARY_CONTENT_TYPE,
         }
     }
 
     pub fn encode(self, scans: &[ScanRecord]) -> anyhow::Result<Vec<u8>> {
         match self {
             Encoding::Json => Ok(serde_json::to_vec(&BatchRef { scans })?),
+            Encoding::Binary => {
+                // JSON `null` is NaN on the wire (REP 117: no valid measurement).
+                let beams = |v: &[Option<f32>]| v.iter().map(|r| r.unwrap_or(f32::NAN)).collect();
+                let scans: Vec<crate::wire::ScanIn> = scans
+                    .iter()
+                    .map(|s| crate::wire::ScanIn {
+                        sensor_id: s.sensor_id.clone(),
+                        stamp: s.stamp,
+                        ranges: beams(&s.ranges),
+                        intensities: s.intensities.as_deref().map(beams),
+                        pose: s.pose.map(|p| crate::api::rooms::Pose {
+                            x: p.x,
+                            y: p.y,
+                            theta: p.theta,
+                        }),
+                    })
+                    .collect();
+                Ok(crate::wire::encode_binary(&scans)?)
+            }
         }
     }
 }
