@@ -4,20 +4,25 @@
 //! positions and tracks of the people in each room and a line map of the room.
 //!
 //! ## How a scan travels
-//! 1. [`api::scans`] checks the batch against the session's sensors (beam
-//!    count, finite stamp and ranges) and answers problem+json with JSON
-//!    pointers when something is wrong.
-//! 2. [`session::writer`], the single journal writer, commits the scans of many
+//! 1. [`api::limits`] sheds load first (per-token rate and concurrency: 429;
+//!    server-wide ingest cap and backlog: 503), then [`api::scans`] decodes the
+//!    body ([`wire`]: JSON or the binary batch) and [`api::decode`] checks it
+//!    against the session's sensors, answering problem+json with JSON pointers.
+//! 2. [`session::writer`], the single writer, commits the scans of many
 //!    requests in one SQLite transaction (WAL, `synchronous=FULL`); only then
 //!    does the request get its 202. Repeated `(sensor_id, stamp)` are
 //!    duplicates; scans older than the newest processed one of their sensor are late.
 //! 3. [`session::worker`], one per open session, reads new journal rows, feeds
-//!    them in stamp order to the pure pipeline of `lidarspace-core`, and hands
-//!    the fused frames (track points) with its journal position back to the
-//!    writer, which stores them atomically in its next group commit. After a crash it rebuilds the pipeline from the journal, so
-//!    every acknowledged scan is processed exactly once.
-//! 4. Readers get results from [`store`] (people, tracks) and from the live stream.
-//!
+//!    them in stamp order to the pure pipeline of `lidarspace-core`, sends the
+//!    fused frames to live clients ([`api::live`]) and hands them with its
+//!    journal position back to the writer, which stores both atomically in its
+//!    next group commit. After a crash it rebuilds the pipeline from the
+//!    journal, so every acknowledged scan is processed exactly once (and the
+//!    frames live clients saw are the ones stored: processing is deterministic).
+//! 4. Readers get results from [`store`] (people, tracks, summaries, exports,
+//!    the raw-scan recording) and from the live stream; [`session::retention`]
+//!    prunes raw scans of closed sessions after the retention time.
+
 //! ## Modules
 //! - [`api`]: one router per resource, auth, problem+json errors, the OpenAPI document.
 //! - [`session`]: the writer, the workers and the registry of open sessions.
