@@ -309,7 +309,7 @@ async fn setup(s: &Server) -> World {
         stamp: 1.765e9,
     };
     // A closed session of room A with a few scans, for the session read routes.
-    world.session_a = open_session(s, &world.room_a).await;
+    world.session_a = s.open_session(&world.room_a).await;
     for _ in 0..5 {
         let body = world.scans();
         let (status, r) = s
@@ -330,18 +330,6 @@ async fn setup(s: &Server) -> World {
         .await;
     assert_eq!(status, 200, "{r}");
     world
-}
-
-async fn open_session(s: &Server, room_id: &str) -> String {
-    let (status, body) = s
-        .post(
-            &format!("/api/v1/rooms/{room_id}/sessions"),
-            Some(ADMIN),
-            json!({}),
-        )
-        .await;
-    assert_eq!(status, 201, "{body}");
-    body["id"].as_str().expect("session id").to_string()
 }
 
 /// The concrete path and body of one attempt; routes that consume what they act on
@@ -382,11 +370,11 @@ async fn request_for(
             (format!("/api/v1/rooms/{room}/settings"), Some(settings))
         }
         ("POST", "/api/v1/sessions/{session_id}/close") => {
-            let fresh = open_session(s, &room).await;
+            let fresh = s.open_session(&room).await;
             (format!("/api/v1/sessions/{fresh}/close"), Some(json!({})))
         }
         ("POST", "/api/v1/sessions/{session_id}/scans") => {
-            let fresh = open_session(s, &room).await;
+            let fresh = s.open_session(&room).await;
             (format!("/api/v1/sessions/{fresh}/scans"), Some(w.scans()))
         }
         ("POST", "/api/v1/tokens") => (

@@ -31,63 +31,9 @@ async fn post_raw(s: &Server, path: &str, content_type: &str, body: Vec<u8>) -> 
 
 /// A room with the scenario's sensors and an open session: (room id, session id).
 async fn session_for(s: &Server, scenario: &lidarspace_core::sim::Scenario) -> (String, String) {
-    let (_, room) = s
-        .post(
-            "/api/v1/rooms",
-            Some(ADMIN),
-            json!({"name": "binary", "width_m": 6.8, "depth_m": 5.2}),
-        )
-        .await;
-    let room_id = room["id"].as_str().expect("room").to_string();
-    for sensor in &scenario.sensors {
-        let (status, _) = s
-            .put(
-                &format!("/api/v1/rooms/{room_id}/sensors/{}", sensor.id),
-                Some(ADMIN),
-                gateway::sensor_body(sensor),
-            )
-            .await;
-        assert_eq!(status, 201);
-    }
-    let (status, session) = s
-        .post(
-            &format!("/api/v1/rooms/{room_id}/sessions"),
-            Some(ADMIN),
-            json!({}),
-        )
-        .await;
-    assert_eq!(status, 201, "{session}");
-    (
-        room_id,
-        session["id"].as_str().expect("session").to_string(),
-    )
-}
-
-/// Every stored track point of a session as (track_id, t, x, y).
-async fn points(s: &Server, session_id: &str) -> Vec<(u64, f64, f64, f64)> {
-    let mut out = Vec::new();
-    let mut cursor: Option<String> = None;
-    loop {
-        let mut path = format!("/api/v1/sessions/{session_id}/tracks?limit=1000");
-        if let Some(c) = &cursor {
-            path.push_str(&format!("&cursor={c}"));
-        }
-        let (status, page) = s.get(&path, Some(ADMIN)).await;
-        assert_eq!(status, 200, "{page}");
-        for track in page["tracks"].as_array().expect("tracks") {
-            let id = track["track_id"].as_u64().expect("id");
-            for p in track["points"].as_array().expect("points") {
-                let f = |k: &str| p[k].as_f64().unwrap_or(f64::NAN);
-                out.push((id, f("t"), f("x"), f("y")));
-            }
-        }
-        match page["next_cursor"].as_str() {
-            Some(c) => cursor = Some(c.to_string()),
-            None => break,
-        }
-    }
-    out.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
-    out
+    let room_id = s.scenario_room(scenario).await;
+    let session_id = s.open_session(&room_id).await;
+    (room_id, session_id)
 }
 
 #[tokio::test]
@@ -143,8 +89,8 @@ async fn a_binary_batch_is_processed_like_the_same_json_batch() {
         assert_eq!(status, 200, "{closed}");
     }
     let (from_json, from_binary) = (
-        points(&s, &json_session).await,
-        points(&s, &binary_session).await,
+        s.track_points(&json_session, 1000).await,
+        s.track_points(&binary_session, 1000).await,
     );
     assert!(!from_json.is_empty(), "the walker was tracked");
     assert_eq!(from_json, from_binary);

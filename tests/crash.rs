@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use common::{ADMIN, Server, temp_db};
 use lidarspace::gateway;
-use lidarspace_core::sim::{Scenario, scenarios};
+use lidarspace_core::sim::scenarios;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 use serde_json::{Value, json};
@@ -20,71 +20,6 @@ use tokio::sync::watch;
 
 const SEED: u64 = 20_261_213;
 const KILLS: usize = 30;
-
-async fn room_for(s: &Server, scenario: &Scenario) -> String {
-    let (_, room) = s
-        .post(
-            "/api/v1/rooms",
-            Some(ADMIN),
-            json!({"name": scenario.name, "width_m": 6.8, "depth_m": 5.2}),
-        )
-        .await;
-    let room_id = room["id"].as_str().expect("room").to_string();
-    for sensor in &scenario.sensors {
-        let (status, _) = s
-            .put(
-                &format!("/api/v1/rooms/{room_id}/sensors/{}", sensor.id),
-                Some(ADMIN),
-                gateway::sensor_body(sensor),
-            )
-            .await;
-        assert_eq!(status, 201);
-    }
-    room_id
-}
-
-async fn open_session(s: &Server, room_id: &str) -> String {
-    let (status, session) = s
-        .post(
-            &format!("/api/v1/rooms/{room_id}/sessions"),
-            Some(ADMIN),
-            json!({}),
-        )
-        .await;
-    assert_eq!(status, 201);
-    session["id"].as_str().expect("session").to_string()
-}
-
-/// Every stored track point of a session as (track_id, t, x, y), in order.
-async fn all_points(s: &Server, session_id: &str) -> Vec<(u64, f64, f64, f64)> {
-    let mut points = Vec::new();
-    let mut cursor: Option<String> = None;
-    loop {
-        let mut path = format!("/api/v1/sessions/{session_id}/tracks?limit=10000");
-        if let Some(c) = &cursor {
-            path.push_str(&format!("&cursor={c}"));
-        }
-        let (status, page) = s.get(&path, Some(ADMIN)).await;
-        assert_eq!(status, 200, "{page}");
-        for track in page["tracks"].as_array().expect("tracks") {
-            let id = track["track_id"].as_u64().expect("id");
-            for p in track["points"].as_array().expect("points") {
-                points.push((
-                    id,
-                    p["t"].as_f64().unwrap_or(f64::NAN),
-                    p["x"].as_f64().unwrap_or(f64::NAN),
-                    p["y"].as_f64().unwrap_or(f64::NAN),
-                ));
-            }
-        }
-        match page["next_cursor"].as_str() {
-            Some(c) => cursor = Some(c.to_string()),
-            None => break,
-        }
-    }
-    points.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
-    points
-}
 
 /// What the gateway was told about one batch.
 #[derive(Clone, Copy, Debug)]
@@ -167,8 +102,8 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
     // The uninterrupted run.
     let (_dir_a, db_a) = temp_db();
     let a = Server::start(&db_a, &[]);
-    let room_a = room_for(&a, &scenario).await;
-    let session_a = open_session(&a, &room_a).await;
+    let room_a = a.scenario_room(&scenario).await;
+    let session_a = a.open_session(&room_a).await;
     for body in &batches {
         let (status, ack) = a
             .post(
@@ -187,7 +122,7 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
         )
         .await;
     assert_eq!(closed_a["scans_processed"], json!(total));
-    let expected = all_points(&a, &session_a).await;
+    let expected = a.track_points(&session_a, 10_000).await;
     assert!(!expected.is_empty());
     drop(a);
     let reference_s = started.elapsed().as_secs_f64();
@@ -195,8 +130,8 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
     // The same recording, killed again and again.
     let (_dir_b, db_b) = temp_db();
     let mut server = Server::start(&db_b, &[]);
-    let room_b = room_for(&server, &scenario).await;
-    let session_b = open_session(&server, &room_b).await;
+    let room_b = server.scenario_room(&scenario).await;
+    let session_b = server.open_session(&room_b).await;
     let (base_tx, base_rx) = watch::channel(server.base.clone());
     let journal = Arc::new(Mutex::new(vec![None; batches.len()]));
     let generator = tokio::spawn(gateway_run(
@@ -273,7 +208,7 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
             .collect::<Vec<_>>()
             .join("\n")
     );
-    let got = all_points(&server, &session_b).await;
+    let got = server.track_points(&session_b, 10_000).await;
     assert_eq!(got.len(), expected.len());
     assert!(got == expected, "tracks differ after {kills} kills");
     server.kill();
@@ -325,8 +260,8 @@ async fn sigterm_drains_every_session_before_exit_and_sessions_resume() {
         .collect();
     let mut sessions = Vec::new();
     for _ in 0..2 {
-        let room_id = room_for(&s, &scenario).await;
-        sessions.push((room_id.clone(), open_session(&s, &room_id).await));
+        let room_id = s.scenario_room(&scenario).await;
+        sessions.push((room_id.clone(), s.open_session(&room_id).await));
     }
     // A live viewer stays connected through the shutdown; it must not hold it up.
     let url = format!(

@@ -98,32 +98,8 @@ async fn a_full_disk_gives_503_and_ingest_recovers_when_space_returns() {
     let s = Server::start(&db, &[]);
     let mut scenario = scenarios::line();
     scenario.duration_s = 30.0;
-    let (_, room) = s
-        .post(
-            "/api/v1/rooms",
-            Some(ADMIN),
-            json!({"name": "full", "width_m": 6.8, "depth_m": 5.2}),
-        )
-        .await;
-    let room_id = room["id"].as_str().expect("room").to_string();
-    for sensor in &scenario.sensors {
-        let (status, _) = s
-            .put(
-                &format!("/api/v1/rooms/{room_id}/sensors/{}", sensor.id),
-                Some(ADMIN),
-                gateway::sensor_body(sensor),
-            )
-            .await;
-        assert_eq!(status, 201);
-    }
-    let (_, session) = s
-        .post(
-            &format!("/api/v1/rooms/{room_id}/sessions"),
-            Some(ADMIN),
-            json!({}),
-        )
-        .await;
-    let session_id = session["id"].as_str().expect("session").to_string();
+    let room_id = s.scenario_room(&scenario).await;
+    let session_id = s.open_session(&room_id).await;
     let path = format!("/api/v1/sessions/{session_id}/scans");
     let batches: Vec<Value> = gateway::batches(scenario, 1, 4, 0.0)
         .into_iter()

@@ -14,29 +14,6 @@ use lidarspace::gateway;
 use lidarspace_core::sim::scenarios;
 use serde_json::{Value, json};
 
-async fn room_for(s: &Server, scenario: &lidarspace_core::sim::Scenario) -> String {
-    let (status, room) = s
-        .post(
-            "/api/v1/rooms",
-            Some(ADMIN),
-            json!({"name": scenario.name, "width_m": 6.8, "depth_m": 5.2}),
-        )
-        .await;
-    assert_eq!(status, 201, "{room}");
-    let room_id = room["id"].as_str().expect("room").to_string();
-    for sensor in &scenario.sensors {
-        let (status, _) = s
-            .put(
-                &format!("/api/v1/rooms/{room_id}/sensors/{}", sensor.id),
-                Some(ADMIN),
-                gateway::sensor_body(sensor),
-            )
-            .await;
-        assert_eq!(status, 201);
-    }
-    room_id
-}
-
 /// A point as (t, session_id, track_id, x, y) with the floats as bits, in the API's order.
 type Key = (u64, String, u64, u64, u64);
 
@@ -91,7 +68,7 @@ async fn room_track_cursor_misses_and_repeats_nothing_under_concurrent_ingest() 
     let s = Arc::new(Server::start(&db, &["--rate-limit", "0"]));
     let mut scenario = scenarios::three_rectangles();
     scenario.duration_s = 7.0;
-    let room_id = room_for(&s, &scenario).await;
+    let room_id = s.scenario_room(&scenario).await;
     let ingest = s.token("ingest", &room_id).await;
     let read = s.token("read", &room_id).await;
     let batches = gateway::batches(scenario, 9, 4, 0.0);
@@ -333,7 +310,7 @@ async fn the_session_summary_counts_people_and_their_walk() {
     let s = Server::start(&db, &[]);
     let mut scenario = scenarios::face_to_face();
     scenario.duration_s = 6.0;
-    let room_id = room_for(&s, &scenario).await;
+    let room_id = s.scenario_room(&scenario).await;
     let (_, session) = s
         .post(
             &format!("/api/v1/rooms/{room_id}/sessions"),

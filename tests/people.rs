@@ -8,59 +8,6 @@ use lidarspace::gateway;
 use lidarspace_core::sim::{Simulator, scenarios};
 use serde_json::json;
 
-async fn room_for(s: &Server, scenario: &lidarspace_core::sim::Scenario) -> String {
-    let (_, room) = s
-        .post(
-            "/api/v1/rooms",
-            Some(ADMIN),
-            json!({"name": scenario.name, "width_m": 6.8, "depth_m": 5.2}),
-        )
-        .await;
-    let room_id = room["id"].as_str().expect("room").to_string();
-    for sensor in &scenario.sensors {
-        let (status, _) = s
-            .put(
-                &format!("/api/v1/rooms/{room_id}/sensors/{}", sensor.id),
-                Some(ADMIN),
-                gateway::sensor_body(sensor),
-            )
-            .await;
-        assert_eq!(status, 201);
-    }
-    room_id
-}
-
-/// Every stored point of a session as (track_id, t, x, y), following cursors.
-async fn all_points(s: &Server, session_id: &str, limit: usize) -> Vec<(u64, f64, f64, f64)> {
-    let mut points = Vec::new();
-    let mut cursor: Option<String> = None;
-    loop {
-        let mut path = format!("/api/v1/sessions/{session_id}/tracks?limit={limit}");
-        if let Some(c) = &cursor {
-            path.push_str(&format!("&cursor={c}"));
-        }
-        let (status, page) = s.get(&path, Some(ADMIN)).await;
-        assert_eq!(status, 200, "{page}");
-        for track in page["tracks"].as_array().expect("tracks") {
-            let id = track["track_id"].as_u64().expect("id");
-            for p in track["points"].as_array().expect("points") {
-                points.push((
-                    id,
-                    p["t"].as_f64().unwrap_or(f64::NAN),
-                    p["x"].as_f64().unwrap_or(f64::NAN),
-                    p["y"].as_f64().unwrap_or(f64::NAN),
-                ));
-            }
-        }
-        match page["next_cursor"].as_str() {
-            Some(c) => cursor = Some(c.to_string()),
-            None => break,
-        }
-    }
-    points.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
-    points
-}
-
 async fn post_all(s: &Server, session_id: &str, batches: &[gateway::Batch]) {
     for b in batches {
         let (status, ack) = s
@@ -80,7 +27,7 @@ async fn one_walker_is_tracked_within_centimetres() {
     let s = Server::start(&db, &[]);
     let mut scenario = scenarios::line();
     scenario.duration_s = 8.0;
-    let room_id = room_for(&s, &scenario).await;
+    let room_id = s.scenario_room(&scenario).await;
     let (_, session) = s
         .post(
             &format!("/api/v1/rooms/{room_id}/sessions"),
@@ -105,7 +52,7 @@ async fn one_walker_is_tracked_within_centimetres() {
     assert_eq!(status, 200);
     assert_eq!(closed["scans_processed"], closed["scans_accepted"]);
 
-    let points = all_points(&s, &session_id, 97).await;
+    let points = s.track_points(&session_id, 97).await;
     assert!(points.len() > 200, "only {} points", points.len());
     let ids: std::collections::BTreeSet<u64> = points.iter().map(|p| p.0).collect();
     assert_eq!(ids.len(), 1, "one person, one track: {ids:?}");
@@ -157,7 +104,7 @@ async fn a_crash_mid_session_changes_nothing_in_the_results() {
     // Uninterrupted run.
     let (_dir_a, db_a) = temp_db();
     let a = Server::start(&db_a, &[]);
-    let room_a = room_for(&a, &scenario).await;
+    let room_a = a.scenario_room(&scenario).await;
     let (_, sa) = a
         .post(
             &format!("/api/v1/rooms/{room_a}/sessions"),
@@ -173,13 +120,13 @@ async fn a_crash_mid_session_changes_nothing_in_the_results() {
         json!({}),
     )
     .await;
-    let expected = all_points(&a, &sa, 10_000).await;
+    let expected = a.track_points(&sa, 10_000).await;
     assert!(!expected.is_empty());
 
     // Killed twice with SIGKILL; the gateway resends the batch it was sending (dedupe makes that safe).
     let (_dir_b, db_b) = temp_db();
     let mut b = Server::start(&db_b, &[]);
-    let room_b = room_for(&b, &scenario).await;
+    let room_b = b.scenario_room(&scenario).await;
     let (_, sb) = b
         .post(
             &format!("/api/v1/rooms/{room_b}/sessions"),
@@ -226,7 +173,7 @@ async fn a_crash_mid_session_changes_nothing_in_the_results() {
         .map(|b| b.body["scans"].as_array().map_or(0, Vec::len))
         .sum();
     assert_eq!(closed["scans_processed"], json!(total), "{closed}");
-    let got = all_points(&b, &sb, 10_000).await;
+    let got = b.track_points(&sb, 10_000).await;
     assert_eq!(got.len(), expected.len());
     assert!(got == expected, "tracks differ after crashes");
     b.kill();

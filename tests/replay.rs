@@ -11,58 +11,13 @@ use lidarspace::gateway;
 use lidarspace_core::sim::scenarios;
 use serde_json::{Value, json};
 
-async fn room_for(s: &Server, scenario: &lidarspace_core::sim::Scenario) -> String {
-    let (status, room) = s
-        .post(
-            "/api/v1/rooms",
-            Some(ADMIN),
-            json!({"name": scenario.name, "width_m": 6.8, "depth_m": 5.2}),
-        )
-        .await;
-    assert_eq!(status, 201, "{room}");
-    let room_id = room["id"].as_str().expect("room").to_string();
-    for sensor in &scenario.sensors {
-        let (status, _) = s
-            .put(
-                &format!("/api/v1/rooms/{room_id}/sensors/{}", sensor.id),
-                Some(ADMIN),
-                gateway::sensor_body(sensor),
-            )
-            .await;
-        assert_eq!(status, 201);
-    }
-    room_id
-}
-
 /// Every stored point of a session as (track_id, t, x, y) bit patterns, in (t, track_id) order.
 async fn points_bits(s: &Server, session_id: &str) -> Vec<(u64, u64, u64, u64)> {
-    let mut out = Vec::new();
-    let mut cursor: Option<String> = None;
-    loop {
-        let mut path = format!("/api/v1/sessions/{session_id}/tracks?limit=5000");
-        if let Some(c) = &cursor {
-            path.push_str(&format!("&cursor={c}"));
-        }
-        let (status, page) = s.get(&path, Some(ADMIN)).await;
-        assert_eq!(status, 200, "{page}");
-        for track in page["tracks"].as_array().expect("tracks") {
-            let id = track["track_id"].as_u64().expect("id");
-            for p in track["points"].as_array().expect("points") {
-                let f = |k: &str| p[k].as_f64().expect("number").to_bits();
-                out.push((id, f("t"), f("x"), f("y")));
-            }
-        }
-        match page["next_cursor"].as_str() {
-            Some(c) => cursor = Some(c.to_string()),
-            None => break,
-        }
-    }
-    out.sort_by(|a, b| {
-        f64::from_bits(a.1)
-            .total_cmp(&f64::from_bits(b.1))
-            .then(a.0.cmp(&b.0))
-    });
-    out
+    s.track_points(session_id, 5000)
+        .await
+        .into_iter()
+        .map(|(id, t, x, y)| (id, t.to_bits(), x.to_bits(), y.to_bits()))
+        .collect()
 }
 
 async fn recording(s: &Server, session_id: &str) -> (u16, String) {
@@ -130,7 +85,7 @@ async fn a_recorded_session_replays_to_identical_tracks() {
     scenario.duration_s = 5.0;
     assert_eq!(scenario.sensors.len(), 3);
     let batches = gateway::batches(scenario.clone(), 11, 4, 0.0);
-    let room_a = room_for(&s, &scenario).await;
+    let room_a = s.scenario_room(&scenario).await;
     let (_, session) = s
         .post(
             &format!("/api/v1/rooms/{room_a}/sessions"),
@@ -192,7 +147,7 @@ async fn a_recorded_session_replays_to_identical_tracks() {
     std::fs::write(&file, &text).expect("the recording is written");
 
     // Replayed as fast as possible into a fresh room with the same sensors.
-    let room_b = room_for(&s, &scenario).await;
+    let room_b = s.scenario_room(&scenario).await;
     let (replayed, stdout) = replay(&s, &file, &["--room", &room_b, "--speed", "max"]);
     assert!(
         stdout.contains(&format!("{} accepted", recorded.len())),
@@ -205,7 +160,7 @@ async fn a_recorded_session_replays_to_identical_tracks() {
 
     // Paced, in the binary body; replaying the same file again (as JSON) into that
     // session only gives duplicates.
-    let room_c = room_for(&s, &scenario).await;
+    let room_c = s.scenario_room(&scenario).await;
     let started = Instant::now();
     let (paced, _) = replay(
         &s,
@@ -294,8 +249,8 @@ async fn retention_prunes_raw_scans_of_closed_sessions_only() {
     scenario.duration_s = 5.0;
     let batches = gateway::batches(scenario.clone(), 5, 4, 0.0);
     let half = batches.len() / 2;
-    let room_closed = room_for(&s, &scenario).await;
-    let room_open = room_for(&s, &scenario).await;
+    let room_closed = s.scenario_room(&scenario).await;
+    let room_open = s.scenario_room(&scenario).await;
     let mut sessions = Vec::new();
     for room in [&room_closed, &room_open] {
         let (_, session) = s

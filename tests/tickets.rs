@@ -64,26 +64,14 @@ fn unix_now() -> f64 {
         .as_secs_f64()
 }
 
-async fn open_session(s: &Server, room_id: &str) -> String {
-    let (status, body) = s
-        .post(
-            &format!("/api/v1/rooms/{room_id}/sessions"),
-            Some(ADMIN),
-            json!({}),
-        )
-        .await;
-    assert_eq!(status, 201, "{body}");
-    body["id"].as_str().expect("session id").to_string()
-}
-
 #[tokio::test]
 async fn a_ticket_opens_one_connection_of_its_own_room() {
     let (_dir, db) = temp_db();
     let s = Server::start(&db, &[]);
     let room_a = s.room_with_sensors(&[("a", 0.0, 0.0, 0.0)]).await;
     let room_b = s.room_with_sensors(&[("b", 0.0, 0.0, 0.0)]).await;
-    let session_a = open_session(&s, &room_a).await;
-    let session_b = open_session(&s, &room_b).await;
+    let session_a = s.open_session(&room_a).await;
+    let session_b = s.open_session(&room_b).await;
     let read_a = s.token("read", &room_a).await;
 
     // Default TTL: 60 s (API.md).

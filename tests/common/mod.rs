@@ -127,6 +127,71 @@ impl Server {
         room_id
     }
 
+    /// A room with the sensors of a simulated scenario, returning its id.
+    pub async fn scenario_room(&self, scenario: &lidarspace_core::sim::Scenario) -> String {
+        let (status, room) = self
+            .post(
+                "/api/v1/rooms",
+                Some(ADMIN),
+                json!({"name": scenario.name, "width_m": 6.8, "depth_m": 5.2}),
+            )
+            .await;
+        assert_eq!(status, 201, "{room}");
+        let room_id = room["id"].as_str().expect("room").to_string();
+        for sensor in &scenario.sensors {
+            let (status, body) = self
+                .put(
+                    &format!("/api/v1/rooms/{room_id}/sensors/{}", sensor.id),
+                    Some(ADMIN),
+                    lidarspace::gateway::sensor_body(sensor),
+                )
+                .await;
+            assert_eq!(status, 201, "{body}");
+        }
+        room_id
+    }
+
+    /// Opens a new session in the room, returning its id.
+    pub async fn open_session(&self, room_id: &str) -> String {
+        let (status, body) = self
+            .post(
+                &format!("/api/v1/rooms/{room_id}/sessions"),
+                Some(ADMIN),
+                json!({}),
+            )
+            .await;
+        assert_eq!(status, 201, "{body}");
+        body["id"].as_str().expect("session id").to_string()
+    }
+
+    /// Every stored point of a session as (track_id, t, x, y) in (t, track_id) order,
+    /// following cursors with pages of `limit` points.
+    pub async fn track_points(&self, session_id: &str, limit: usize) -> Vec<(u64, f64, f64, f64)> {
+        let mut points = Vec::new();
+        let mut cursor: Option<String> = None;
+        loop {
+            let mut path = format!("/api/v1/sessions/{session_id}/tracks?limit={limit}");
+            if let Some(c) = &cursor {
+                path.push_str(&format!("&cursor={c}"));
+            }
+            let (status, page) = self.get(&path, Some(ADMIN)).await;
+            assert_eq!(status, 200, "{page}");
+            for track in page["tracks"].as_array().expect("tracks") {
+                let id = track["track_id"].as_u64().expect("id");
+                for p in track["points"].as_array().expect("points") {
+                    let f = |k: &str| p[k].as_f64().expect("a number");
+                    points.push((id, f("t"), f("x"), f("y")));
+                }
+            }
+            match page["next_cursor"].as_str() {
+                Some(c) => cursor = Some(c.to_string()),
+                None => break,
+            }
+        }
+        points.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+        points
+    }
+
     pub async fn token(&self, scope: &str, room_id: &str) -> String {
         let (status, body) = self
             .post(
