@@ -562,11 +562,6 @@ impl Store {
         rows.iter().map(journal_from_row).collect()
     }
 
-    /// Stores a worker's results and advances the session's processed position, atomically.
-    pub async fn commit_results(&self, commit: &ResultsCommit) -> StoreResult<()> {
-        self.commit_group(&[], &[commit]).await.map(|_| ())
-    }
-
     // ---- results ----
 
     pub async fn session_track_summaries(&self, session_id: &str) -> StoreResult<Vec<TrackRow>> {
@@ -633,24 +628,6 @@ impl Store {
     }
 
     // ---- maps ----
-
-    /// Stores the newest map of a session (replacing the previous one).
-    pub async fn save_map(
-        &self,
-        session_id: &str,
-        stamp: f64,
-        segments_json: &str,
-        static_points: &[u8],
-    ) -> StoreResult<()> {
-        sqlx::query(SAVE_MAP)
-            .bind(session_id)
-            .bind(stamp)
-            .bind(segments_json)
-            .bind(static_points)
-            .execute(&self.pool)
-            .await?;
-        Ok(())
-    }
 
     /// The stored map of a session: (stamp, segments JSON, static points).
     pub async fn load_map(&self, session_id: &str) -> StoreResult<Option<(f64, String, Vec<u8>)>> {

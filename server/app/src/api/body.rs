@@ -106,16 +106,6 @@ where
     deserializer.deserialize_seq(Beams)
 }
 
-/// [`beams_f32`] for an optional array.
-pub fn optional_beams_f32<'de, D>(deserializer: D) -> Result<Option<Vec<Option<f32>>>, D::Error>
-where
-    D: serde::Deserializer<'de>,
-{
-    #[derive(serde::Deserialize)]
-    struct Wrapped(#[serde(deserialize_with = "beams_f32")] Vec<Option<f32>>);
-    Ok(<Option<Wrapped> as serde::Deserialize>::deserialize(deserializer)?.map(|w| w.0))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
