@@ -88,7 +88,7 @@ async fn gateway_run(
 async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
     let started = Instant::now();
     let mut scenario = scenarios::face_to_face();
-    scenario.duration_s = 12.0;
+    scenario.duration_s = 30.0;
     let batches: Vec<Value> = gateway::batches(scenario.clone(), 11, 3, 0.0)
         .into_iter()
         .map(|b| b.body)

@@ -20,7 +20,10 @@ use lidarspace_core::pipeline::Frame;
 use tokio::sync::{Notify, broadcast, mpsc, oneshot, watch};
 
 use crate::metrics::Metrics;
-use crate::store::{JournalScan, SensorRow, SessionRow, Store, StoreError, StoreResult};
+use crate::store::journal::JournalWriter;
+use crate::store::{
+    JournalRow, JournalScan, SensorRow, SessionRow, Store, StoreError, StoreResult,
+};
 
 /// What a live client is sent (issue "Live stream").
 #[derive(Clone, Debug)]
@@ -68,6 +71,8 @@ pub struct SessionHandle {
     state: AtomicU8,
     /// Newest processed stamp per sensor id: a scan older than this is late.
     pub newest_processed: Mutex<HashMap<String, f64>>,
+    /// Journal rows committed and not yet taken by the worker (see [`Inbox`]).
+    inbox: Mutex<Inbox>,
     /// Wakes the worker when new journal rows are committed or the session closes.
     pub wake: Notify,
     /// Becomes true once the worker has drained and stored everything after close.
@@ -90,7 +95,60 @@ pub struct MapSnapshot {
     pub static_points: Vec<nalgebra::Point2<f64>>,
 }
 
+/// Journal rows on their way from the writer to the worker, so the worker need
+/// not read back what was just written. Bounded: when the worker lags, the writer
+/// drops what does not fit and says so, and the worker reads the journal instead
+/// until it has caught up. It also starts that way, since after a restart the
+/// journal may hold rows the inbox never saw.
+struct Inbox {
+    rows: Vec<JournalRow>,
+    /// Rows were dropped (or never delivered) since the worker last emptied it.
+    incomplete: bool,
+}
+
+/// Most rows an inbox holds (about 4.4 MB of 1081-beam scans).
+const INBOX_ROWS: usize = 1024;
+
+/// Where a worker's next rows come from.
+pub enum NextRows {
+    /// Every row committed after the worker's position, in commit order.
+    Inbox(Vec<JournalRow>),
+    /// The inbox has been emptied and may miss rows: read the journal.
+    Journal,
+}
+
 impl SessionHandle {
+    /// Called by the writer once `rows` (in commit order) are durable.
+    pub(crate) fn deliver(&self, rows: Vec<JournalRow>) {
+        if rows.is_empty() {
+            return;
+        }
+        {
+            let mut inbox = self.inbox.lock().unwrap_or_else(|e| e.into_inner());
+            if inbox.incomplete || inbox.rows.len() + rows.len() > INBOX_ROWS {
+                inbox.incomplete = true;
+                inbox.rows = Vec::new();
+            } else {
+                inbox.rows.extend(rows);
+            }
+        }
+        self.wake.notify_one();
+    }
+
+    /// The worker's next rows. After [`NextRows::Journal`] every row committed from
+    /// then on is delivered again, so a journal read made after it, followed by the
+    /// inbox, misses nothing (rows in both are told apart by their seq).
+    pub(crate) fn take_rows(&self) -> NextRows {
+        let mut inbox = self.inbox.lock().unwrap_or_else(|e| e.into_inner());
+        if inbox.incomplete {
+            inbox.incomplete = false;
+            inbox.rows = Vec::new();
+            NextRows::Journal
+        } else {
+            NextRows::Inbox(std::mem::take(&mut inbox.rows))
+        }
+    }
+
     pub fn is_open(&self) -> bool {
         self.state.load(Ordering::Acquire) == OPEN
     }
@@ -158,7 +216,12 @@ impl Sessions {
     /// Starts the writer and a worker for every session left open by a previous run.
     pub async fn start(store: Store, metrics: Metrics) -> StoreResult<Sessions> {
         let (tx, rx) = mpsc::channel(1024);
-        tokio::spawn(writer::run(store.clone(), metrics.clone(), rx));
+        let journal = JournalWriter::open(&store)?;
+        let writer_metrics = metrics.clone();
+        std::thread::Builder::new()
+            .name("journal-writer".into())
+            .spawn(move || writer::run(journal, writer_metrics, rx))
+            .map_err(StoreError::Thread)?;
         let sessions = Sessions {
             inner: Arc::new(Inner {
                 store: store.clone(),
@@ -248,6 +311,10 @@ impl Sessions {
             sensors,
             state: AtomicU8::new(OPEN),
             newest_processed: Mutex::new(HashMap::new()),
+            inbox: Mutex::new(Inbox {
+                rows: Vec::new(),
+                incomplete: true,
+            }),
             wake: Notify::new(),
             closed: watch::channel(false).0,
             pose_updates: Mutex::new(Vec::new()),

@@ -8,7 +8,7 @@ use lidarspace_core::mapping::{MapBuilder, MapSettings};
 use lidarspace_core::pipeline::{Frame, RoomPipeline, Settings};
 use lidarspace_core::sensor::{Scan, Sensor, SensorModel, pose};
 
-use super::{LiveEvent, MapSnapshot, SessionHandle, Sessions};
+use super::{LiveEvent, MapSnapshot, NextRows, SessionHandle, Sessions};
 use crate::store::{JournalRow, MapRow, ResultsCommit, SessionRow, Store, decode_f32s};
 
 /// Journal rows read and processed per step.
@@ -178,9 +178,13 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
     pipeline = rebuild(&store, &handle, pipeline, cursor).await;
     publish_newest(&handle, &pipeline);
 
+    // Rows come from the inbox once the journal has been read up to its end.
+    let mut reading_journal = true;
+    // One results commit in flight: the next chunk is processed while it is stored.
+    let mut storing: Option<tokio::task::JoinHandle<()>> = None;
     loop {
         apply_pose_updates(&handle, &mut pipeline);
-        let rows = match store.journal_after(&handle.id, cursor, CHUNK).await {
+        let rows = match next_rows(&store, &handle, cursor, &mut reading_journal).await {
             Ok(rows) => rows,
             Err(e) => {
                 tracing::warn!(session = %handle.id, error = %e, "reading the journal failed; retrying");
@@ -222,7 +226,6 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             frames: out.frames,
             map: map.as_ref().map(|(row, _, _)| row.clone()),
         };
-        let late = commit.late_seqs.len() as i64;
         // Live clients get frames before they are stored: one fsync less between a POST
         // and its frame. Safe because processing is deterministic: after a crash the
         // rebuilt pipeline makes and stores exactly these frames again.
@@ -230,15 +233,19 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             let _ = handle.live.send(Arc::new(event));
         }
         publish_frames(&handle, &commit.frames);
-        commit_until_stored(&sessions, commit).await;
+        // Commits stay in order: the previous one is stored before this one is sent.
+        if let Some(previous) = storing.take() {
+            let _ = previous.await;
+        }
+        storing = Some(tokio::spawn(store_results(sessions.clone(), commit)));
         cursor = last_seq;
-        let metrics = sessions.metrics();
-        metrics.journal_depth.dec_by(out.processed + late);
-        metrics.scans_processed.inc_by(out.processed as u64);
         publish_newest(&handle, &pipeline);
         if let Some(map) = map {
             publish_map(&handle, map);
         }
+    }
+    if let Some(previous) = storing.take() {
+        let _ = previous.await;
     }
 
     // Closing and drained: flush the frames still waiting in fusion, store the final map.
@@ -272,6 +279,40 @@ fn publish_frames(handle: &SessionHandle, frames: &[Frame]) {
     for frame in frames {
         let _ = handle.live.send(Arc::new(LiveEvent::Frame(frame.clone())));
     }
+}
+
+/// The rows after `cursor`: everything the inbox holds, or the next chunk of the
+/// journal while `reading_journal`, which ends with the first short read (the
+/// inbox was emptied just before it, so it holds whatever came after).
+async fn next_rows(
+    store: &Store,
+    handle: &SessionHandle,
+    cursor: i64,
+    reading_journal: &mut bool,
+) -> crate::store::StoreResult<Vec<JournalRow>> {
+    let taken = handle.take_rows();
+    if !*reading_journal {
+        match taken {
+            NextRows::Inbox(rows) => {
+                return Ok(rows.into_iter().filter(|r| r.seq > cursor).collect());
+            }
+            NextRows::Journal => *reading_journal = true,
+        }
+    }
+    let rows = store.journal_after(&handle.id, cursor, CHUNK).await?;
+    if (rows.len() as i64) < CHUNK {
+        *reading_journal = false;
+    }
+    Ok(rows)
+}
+
+/// Stores one chunk's results and then counts its scans as processed.
+async fn store_results(sessions: Sessions, commit: ResultsCommit) {
+    let (processed, late) = (commit.processed, commit.late_seqs.len() as i64);
+    commit_until_stored(&sessions, commit).await;
+    let metrics = sessions.metrics();
+    metrics.journal_depth.dec_by(processed + late);
+    metrics.scans_processed.inc_by(processed as u64);
 }
 
 /// Stores results through the writer, retrying the very same commit until it works:

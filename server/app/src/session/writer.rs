@@ -1,8 +1,11 @@
 //! The single writer: many ingest requests and many workers' results, one transaction.
 //!
 //! SQLite has one writer at a time anyway; funnelling every write of the hot path
-//! through one task lets a burst of requests and the results of every session's
-//! worker share one `fsync`, so durability does not cost throughput. A worker's
+//! through one thread (with its own connection, [`JournalWriter`]) lets a burst of
+//! requests and the results of every session's worker share one `fsync`, so
+//! durability does not cost throughput. Once committed, the new rows go straight
+//! to their session's in-memory inbox, so a worker does not read back what was
+//! just written. A worker's
 //! results (frames, late marks, map) and its journal position are one unit of a
 //! group: stored together or not at all. When a group fails, its parts are
 //! retried alone once, so one session's bad results cannot fail everyone's scans.
@@ -14,7 +17,8 @@ use tokio::sync::{mpsc, oneshot};
 
 use super::{IngestCounts, IngestError, SessionHandle};
 use crate::metrics::Metrics;
-use crate::store::{AppendRequest, JournalScan, ResultsCommit, Store, StoreError};
+use crate::store::journal::{Appended, JournalWriter};
+use crate::store::{AppendRequest, JournalRow, JournalScan, ResultsCommit, StoreError};
 
 pub enum WriteJob {
     Scans {
@@ -35,8 +39,9 @@ pub enum WriteJob {
 /// Jobs per group commit; a burst larger than this takes several commits.
 const MAX_JOBS_PER_COMMIT: usize = 256;
 
-pub async fn run(store: Store, metrics: Metrics, mut jobs: mpsc::Receiver<WriteJob>) {
-    while let Some(first) = jobs.recv().await {
+/// The writer thread's loop; returns when every sender is gone.
+pub fn run(mut store: JournalWriter, metrics: Metrics, mut jobs: mpsc::Receiver<WriteJob>) {
+    while let Some(first) = jobs.blocking_recv() {
         let mut batch = vec![first];
         while batch.len() < MAX_JOBS_PER_COMMIT {
             match jobs.try_recv() {
@@ -44,7 +49,7 @@ pub async fn run(store: Store, metrics: Metrics, mut jobs: mpsc::Receiver<WriteJ
                 Err(_) => break,
             }
         }
-        commit(&store, &metrics, batch).await;
+        commit(&mut store, &metrics, batch);
     }
 }
 
@@ -63,7 +68,7 @@ struct PendingResults {
     reply: oneshot::Sender<Result<(), IngestError>>,
 }
 
-async fn commit(store: &Store, metrics: &Metrics, batch: Vec<WriteJob>) {
+fn commit(store: &mut JournalWriter, metrics: &Metrics, batch: Vec<WriteJob>) {
     let mut prepared = Vec::new();
     let mut results = Vec::new();
     let mut barriers = Vec::new();
@@ -82,7 +87,7 @@ async fn commit(store: &Store, metrics: &Metrics, batch: Vec<WriteJob>) {
                     let _ = reply.send(Err(IngestError::Closed));
                     continue;
                 }
-                match split_late(store, &session, scans).await {
+                match split_late(store, &session, scans) {
                     Ok((scans, late, late_duplicates)) => prepared.push(Prepared {
                         session,
                         scans,
@@ -99,7 +104,7 @@ async fn commit(store: &Store, metrics: &Metrics, batch: Vec<WriteJob>) {
     }
     if !prepared.is_empty() || !results.is_empty() {
         let started = Instant::now();
-        let outcome = group(store, &prepared, &results).await;
+        let outcome = group(store, &prepared, &results);
         metrics
             .commit_seconds
             .observe(started.elapsed().as_secs_f64());
@@ -115,11 +120,11 @@ async fn commit(store: &Store, metrics: &Metrics, batch: Vec<WriteJob>) {
                 tracing::warn!(error = %e, requests = prepared.len(), results = results.len(),
                     "group commit failed; retrying its parts alone");
                 if !prepared.is_empty() {
-                    let alone = group(store, &prepared, &[]).await;
+                    let alone = group(store, &prepared, &[]);
                     answer_scans(metrics, prepared, alone);
                 }
                 for r in results {
-                    let alone = group(store, &[], std::slice::from_ref(&r)).await;
+                    let alone = group(store, &[], std::slice::from_ref(&r));
                     let _ = r
                         .reply
                         .send(alone.map(|_| ()).map_err(|e| IngestError::from_store(&e)));
@@ -139,11 +144,11 @@ async fn commit(store: &Store, metrics: &Metrics, batch: Vec<WriteJob>) {
 }
 
 /// One transaction of scan appends and worker results.
-async fn group(
-    store: &Store,
+fn group(
+    store: &mut JournalWriter,
     prepared: &[Prepared],
     results: &[PendingResults],
-) -> Result<Vec<usize>, StoreError> {
+) -> Result<Appended, StoreError> {
     let requests: Vec<AppendRequest<'_>> = prepared
         .iter()
         .map(|p| AppendRequest {
@@ -154,28 +159,41 @@ async fn group(
         })
         .collect();
     let commits: Vec<&ResultsCommit> = results.iter().map(|r| r.commit.as_ref()).collect();
-    store.commit_group(&requests, &commits).await
+    store.commit_group(&requests, &commits)
 }
 
-/// Answers the ingest requests of a group once it is committed (or failed).
-fn answer_scans(
-    metrics: &Metrics,
-    prepared: Vec<Prepared>,
-    outcome: Result<Vec<usize>, StoreError>,
-) {
+/// Answers the ingest requests of a group once it is committed (or failed), and
+/// hands the new journal rows to their sessions' workers.
+fn answer_scans(metrics: &Metrics, prepared: Vec<Prepared>, outcome: Result<Appended, StoreError>) {
     match outcome {
         Ok(outcome) => {
-            for (p, accepted) in prepared.into_iter().zip(outcome) {
+            for (p, seqs) in prepared.into_iter().zip(outcome) {
+                let total = p.scans.len();
+                let rows: Vec<JournalRow> = p
+                    .scans
+                    .into_iter()
+                    .zip(seqs)
+                    .filter_map(|(scan, seq)| {
+                        Some(JournalRow {
+                            seq: seq?,
+                            sensor_id: scan.sensor_id,
+                            stamp: scan.stamp,
+                            ranges: scan.ranges,
+                            pose: scan.pose,
+                        })
+                    })
+                    .collect();
+                let accepted = rows.len();
                 let counts = IngestCounts {
                     accepted,
-                    duplicates: p.scans.len() - accepted + p.late_duplicates,
+                    duplicates: total - accepted + p.late_duplicates,
                     late: p.late,
                 };
                 metrics.scans_accepted.inc_by(counts.accepted as u64);
                 metrics.scans_duplicate.inc_by(counts.duplicates as u64);
                 metrics.scans_late.inc_by(counts.late as u64);
                 metrics.journal_depth.inc_by(counts.accepted as i64);
-                p.session.wake.notify_one();
+                p.session.deliver(rows);
                 let _ = p.reply.send(Ok(counts));
             }
         }
@@ -190,8 +208,8 @@ fn answer_scans(
 
 /// Splits off scans older than their sensor's newest processed scan: late,
 /// unless the very same scan is already journaled (a gateway's retry), which is a duplicate.
-async fn split_late(
-    store: &Store,
+fn split_late(
+    store: &JournalWriter,
     session: &SessionHandle,
     scans: Vec<JournalScan>,
 ) -> Result<(Vec<JournalScan>, usize, usize), crate::store::StoreError> {
@@ -200,10 +218,7 @@ async fn split_late(
     for scan in scans {
         match session.newest_processed(&scan.sensor_id) {
             Some(newest) if scan.stamp < newest => {
-                if store
-                    .scan_exists(&session.id, &scan.sensor_id, scan.stamp)
-                    .await?
-                {
+                if store.scan_exists(&session.id, &scan.sensor_id, scan.stamp)? {
                     duplicates += 1;
                 } else {
                     late += 1;

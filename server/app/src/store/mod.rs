@@ -4,6 +4,9 @@
 //! PostgreSQL backend can take this module's place without touching them.
 //! Rooms share no rows, so they could be spread over several servers.
 
+pub mod journal;
+
+use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::Duration;
 
@@ -20,8 +23,12 @@ pub type StoreResult<T> = Result<T, StoreError>;
 pub enum StoreError {
     #[error("database: {0}")]
     Database(#[from] sqlx::Error),
+    #[error("database: {0}")]
+    Sqlite(#[from] rusqlite::Error),
     #[error("migration: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),
+    #[error("starting the journal writer: {0}")]
+    Thread(std::io::Error),
     #[error("stored data is corrupt: {0}")]
     Corrupt(String),
 }
@@ -40,6 +47,15 @@ impl StoreError {
                     || msg.contains("disk i/o")
             }
             StoreError::Database(sqlx::Error::PoolTimedOut | sqlx::Error::Io(_)) => true,
+            StoreError::Sqlite(rusqlite::Error::SqliteFailure(e, _)) => matches!(
+                e.code,
+                rusqlite::ErrorCode::DiskFull
+                    | rusqlite::ErrorCode::DatabaseBusy
+                    | rusqlite::ErrorCode::DatabaseLocked
+                    | rusqlite::ErrorCode::ReadOnly
+                    | rusqlite::ErrorCode::SystemIoFailure
+                    | rusqlite::ErrorCode::CannotOpen
+            ),
             _ => false,
         }
     }
@@ -101,7 +117,7 @@ pub struct JournalScan {
     pub pose: Option<(f64, f64, f64)>,
 }
 
-/// The scans of one ingest request, for [`Store::append_scans`].
+/// The scans of one ingest request, for [`journal::JournalWriter::commit_group`].
 pub struct AppendRequest<'a> {
     pub session_id: &'a str,
     pub scans: &'a [JournalScan],
@@ -196,6 +212,8 @@ pub fn now_rfc3339() -> String {
 #[derive(Clone)]
 pub struct Store {
     pool: SqlitePool,
+    /// The database file (or sqlx's shared in-memory name), for the journal writer's connection.
+    filename: PathBuf,
 }
 
 impl Store {
@@ -208,13 +226,18 @@ impl Store {
             .synchronous(SqliteSynchronous::Full)
             .busy_timeout(Duration::from_secs(5))
             .foreign_keys(true);
+        let filename = options.get_filename().to_path_buf();
         let pool = SqlitePoolOptions::new()
             .max_connections(8)
             .acquire_timeout(Duration::from_secs(10))
             .connect_with(options)
             .await?;
         sqlx::migrate!("../../migrations").run(&pool).await?;
-        Ok(Store { pool })
+        Ok(Store { pool, filename })
+    }
+
+    fn filename(&self) -> &Path {
+        &self.filename
     }
 
     pub async fn ping(&self) -> StoreResult<()> {
@@ -443,80 +466,6 @@ impl Store {
     }
 
     // ---- journal ----
-
-    /// Appends scans of several requests in one transaction (the group commit).
-    /// Returns, per request, how many of its scans were new (the rest are duplicates).
-    pub async fn append_scans(&self, requests: &[AppendRequest<'_>]) -> StoreResult<Vec<usize>> {
-        self.commit_group(requests, &[]).await
-    }
-
-    /// The journal writer's group commit: the scans of many requests and the results
-    /// of many workers in one transaction, so one `fsync` covers them all. Each
-    /// worker's results and its journal position are stored together or not at all.
-    /// Returns, per request, how many of its scans were new (the rest are duplicates).
-    pub async fn commit_group(
-        &self,
-        requests: &[AppendRequest<'_>],
-        results: &[&ResultsCommit],
-    ) -> StoreResult<Vec<usize>> {
-        let mut tx = self.pool.begin().await?;
-        let mut outcome = Vec::with_capacity(requests.len());
-        // (session, accepted, duplicates, late): one counter update per session and group.
-        let mut counts: Vec<(&str, i64, i64, i64)> = Vec::new();
-        for request in requests {
-            let accepted = append_in(&mut tx, request).await?;
-            outcome.push(accepted);
-            let duplicates = (request.scans.len() - accepted) as i64 + request.late_duplicates;
-            match counts.iter_mut().find(|c| c.0 == request.session_id) {
-                Some(c) => {
-                    c.1 += accepted as i64;
-                    c.2 += duplicates;
-                    c.3 += request.late;
-                }
-                None => counts.push((
-                    request.session_id,
-                    accepted as i64,
-                    duplicates,
-                    request.late,
-                )),
-            }
-        }
-        for (session_id, accepted, duplicates, late) in counts {
-            sqlx::query(
-                "UPDATE sessions SET scans_accepted = scans_accepted + ?, scans_duplicate = scans_duplicate + ?, \
-                 scans_late = scans_late + ? WHERE id = ?",
-            )
-            .bind(accepted)
-            .bind(duplicates)
-            .bind(late)
-            .bind(session_id)
-            .execute(&mut *tx)
-            .await?;
-        }
-        for commit in results {
-            results_in(&mut tx, commit).await?;
-        }
-        tx.commit().await?;
-        Ok(outcome)
-    }
-
-    /// Whether a scan with this key is already in the journal.
-    pub async fn scan_exists(
-        &self,
-        session_id: &str,
-        sensor_id: &str,
-        stamp: f64,
-    ) -> StoreResult<bool> {
-        let row =
-            sqlx::query("SELECT 1 FROM scans WHERE session_id = ? AND sensor_id = ? AND stamp = ?")
-                .bind(session_id)
-                .bind(sensor_id)
-                .bind(stamp)
-                .fetch_optional(&self.pool)
-                .await?;
-        Ok(row.is_some())
-    }
-
     /// Journal rows appended after `after_seq`, in append order.
     pub async fn journal_after(
         &self,
@@ -894,149 +843,6 @@ fn token_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<TokenRow> {
         revoked_at: r.try_get(5)?,
     })
 }
-
-/// Rows per multi-row INSERT: well under SQLite's 32 766 bound parameters, and
-/// one statement (one round trip to the connection's thread) instead of one per row.
-const ROWS_PER_INSERT: usize = 256;
-
-/// `INSERT INTO <head> VALUES (?, …), (?, …) <tail>` for `rows` rows of `columns` values.
-fn multi_row_insert(head: &str, columns: usize, rows: usize, tail: &str) -> String {
-    let row = format!("({})", vec!["?"; columns].join(", "));
-    format!(
-        "INSERT INTO {head} VALUES {} {tail}",
-        vec![row; rows].join(", ")
-    )
-}
-
-/// Journals one request's scans inside the group transaction; returns how many were new
-/// (the rest are duplicates of journaled (sensor_id, stamp)). The session's counters are
-/// updated once per group by [`Store::commit_group`].
-async fn append_in(
-    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
-    request: &AppendRequest<'_>,
-) -> StoreResult<usize> {
-    let mut accepted = 0usize;
-    for chunk in request.scans.chunks(ROWS_PER_INSERT) {
-        let sql = multi_row_insert(
-            "scans (session_id, sensor_id, stamp, ranges, intensities, pose_x, pose_y, pose_theta)",
-            8,
-            chunk.len(),
-            "ON CONFLICT DO NOTHING",
-        );
-        let mut query = sqlx::query(AssertSqlSafe(sql));
-        for scan in chunk {
-            let (px, py, pt) = match scan.pose {
-                Some((x, y, t)) => (Some(x), Some(y), Some(t)),
-                None => (None, None, None),
-            };
-            query = query
-                .bind(request.session_id)
-                .bind(&scan.sensor_id)
-                .bind(scan.stamp)
-                .bind(&scan.ranges)
-                .bind(&scan.intensities)
-                .bind(px)
-                .bind(py)
-                .bind(pt);
-        }
-        accepted += query.execute(&mut **tx).await?.rows_affected() as usize;
-    }
-    Ok(accepted)
-}
-
-/// Stores one worker's results and its journal position inside the group transaction.
-async fn results_in(
-    tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
-    commit: &ResultsCommit,
-) -> StoreResult<()> {
-    for seq in &commit.late_seqs {
-        sqlx::query("UPDATE scans SET late = 1 WHERE seq = ?")
-            .bind(seq)
-            .execute(&mut **tx)
-            .await?;
-    }
-    // One multi-row insert of the points and one summary upsert per track and commit.
-    let points: Vec<(f64, &lidarspace_core::pipeline::Person)> = commit
-        .frames
-        .iter()
-        .flat_map(|f| f.people.iter().map(move |p| (f.stamp, p)))
-        .collect();
-    for chunk in points.chunks(ROWS_PER_INSERT) {
-        let sql = multi_row_insert(
-            "track_points (session_id, t, track_id, x, y, vx, vy)",
-            7,
-            chunk.len(),
-            "ON CONFLICT DO NOTHING",
-        );
-        let mut query = sqlx::query(AssertSqlSafe(sql));
-        for (t, person) in chunk {
-            query = query
-                .bind(&commit.session_id)
-                .bind(*t)
-                .bind(person.track_id as i64)
-                .bind(person.x)
-                .bind(person.y)
-                .bind(person.vx)
-                .bind(person.vy);
-        }
-        query.execute(&mut **tx).await?;
-    }
-    let mut seen: Vec<(i64, f64, f64)> = Vec::new();
-    for (t, person) in &points {
-        let track_id = person.track_id as i64;
-        match seen.iter_mut().find(|(id, _, _)| *id == track_id) {
-            Some((_, first, last)) => {
-                *first = first.min(*t);
-                *last = last.max(*t);
-            }
-            None => seen.push((track_id, *t, *t)),
-        }
-    }
-    for (track_id, first, last) in seen {
-        sqlx::query(
-            "INSERT INTO tracks (session_id, track_id, first_seen, last_seen) VALUES (?, ?, ?, ?) \
-             ON CONFLICT (session_id, track_id) DO UPDATE SET \
-             first_seen = MIN(first_seen, excluded.first_seen), last_seen = MAX(last_seen, excluded.last_seen)",
-        )
-        .bind(&commit.session_id)
-        .bind(track_id)
-        .bind(first)
-        .bind(last)
-        .execute(&mut **tx)
-        .await?;
-    }
-    if let Some(map) = &commit.map {
-        sqlx::query(SAVE_MAP)
-            .bind(&commit.session_id)
-            .bind(map.stamp)
-            .bind(&map.segments_json)
-            .bind(&map.static_points)
-            .execute(&mut **tx)
-            .await?;
-    }
-    let last_frame = match commit.frames.last() {
-        Some(frame) => {
-            Some(serde_json::to_string(frame).map_err(|e| StoreError::Corrupt(e.to_string()))?)
-        }
-        None => None,
-    };
-    sqlx::query(
-        "UPDATE sessions SET processed_seq = MAX(processed_seq, ?), scans_processed = scans_processed + ?, \
-         scans_late = scans_late + ?, last_frame = COALESCE(?, last_frame) WHERE id = ?",
-    )
-    .bind(commit.processed_seq)
-    .bind(commit.processed)
-    .bind(commit.late_seqs.len() as i64)
-    .bind(last_frame)
-    .bind(&commit.session_id)
-    .execute(&mut **tx)
-    .await?;
-    Ok(())
-}
-
-const SAVE_MAP: &str = "INSERT INTO session_maps (session_id, stamp, segments, static_points) VALUES (?, ?, ?, ?) \
-     ON CONFLICT (session_id) DO UPDATE SET stamp = excluded.stamp, segments = excluded.segments, \
-     static_points = excluded.static_points";
 
 async fn insert_pose_history(
     tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
