@@ -20,7 +20,6 @@ use lidarspace_core::pipeline::Frame;
 use tokio::sync::{Notify, broadcast, mpsc, oneshot, watch};
 
 use crate::metrics::Metrics;
-use crate::store::journal::JournalWriter;
 use crate::store::{
     JournalRow, JournalScan, SensorRow, SessionRow, Store, StoreError, StoreResult,
 };
@@ -215,13 +214,7 @@ struct Inner {
 impl Sessions {
     /// Starts the writer and a worker for every session left open by a previous run.
     pub async fn start(store: Store, metrics: Metrics) -> StoreResult<Sessions> {
-        let (tx, rx) = mpsc::channel(1024);
-        let journal = JournalWriter::open(&store)?;
-        let writer_metrics = metrics.clone();
-        std::thread::Builder::new()
-            .name("journal-writer".into())
-            .spawn(move || writer::run(journal, writer_metrics, rx))
-            .map_err(StoreError::Thread)?;
+        let tx = writer::start(&store, metrics.clone())?;
         let sessions = Sessions {
             inner: Arc::new(Inner {
                 store: store.clone(),

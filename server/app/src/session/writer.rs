@@ -17,8 +17,8 @@ use tokio::sync::{mpsc, oneshot};
 
 use super::{IngestCounts, IngestError, SessionHandle};
 use crate::metrics::Metrics;
-use crate::store::journal::{Appended, JournalWriter};
-use crate::store::{AppendRequest, JournalRow, JournalScan, ResultsCommit, StoreError};
+use crate::store::journal::{Appended, Checkpointer, JournalWriter};
+use crate::store::{AppendRequest, JournalRow, JournalScan, ResultsCommit, Store, StoreError};
 
 pub enum WriteJob {
     Scans {
@@ -39,8 +39,43 @@ pub enum WriteJob {
 /// Jobs per group commit; a burst larger than this takes several commits.
 const MAX_JOBS_PER_COMMIT: usize = 256;
 
+/// Least time between two WAL checkpoints.
+const CHECKPOINT_INTERVAL: std::time::Duration = std::time::Duration::from_millis(50);
+
+/// Starts the writer and checkpointer threads; they stop once every sender is dropped.
+pub fn start(store: &Store, metrics: Metrics) -> Result<mpsc::Sender<WriteJob>, StoreError> {
+    let journal = JournalWriter::open(store)?;
+    let checkpointer = Checkpointer::open(store)?;
+    let (jobs_tx, jobs) = mpsc::channel(1024);
+    // At most one pending nudge: a checkpoint covers every commit before it.
+    let (committed, nudges) = std::sync::mpsc::sync_channel::<()>(1);
+    std::thread::Builder::new()
+        .name("wal-checkpoint".into())
+        .spawn(move || {
+            while nudges.recv().is_ok() {
+                if let Err(e) = checkpointer.checkpoint() {
+                    tracing::warn!(error = %e, "WAL checkpoint failed; the next commit retries it");
+                }
+                // Each checkpoint ends with an fsync of the database; batching a few
+                // commits' worth per checkpoint keeps that cost small.
+                std::thread::sleep(CHECKPOINT_INTERVAL);
+            }
+        })
+        .map_err(StoreError::Thread)?;
+    std::thread::Builder::new()
+        .name("journal-writer".into())
+        .spawn(move || run(journal, metrics, jobs, committed))
+        .map_err(StoreError::Thread)?;
+    Ok(jobs_tx)
+}
+
 /// The writer thread's loop; returns when every sender is gone.
-pub fn run(mut store: JournalWriter, metrics: Metrics, mut jobs: mpsc::Receiver<WriteJob>) {
+fn run(
+    mut store: JournalWriter,
+    metrics: Metrics,
+    mut jobs: mpsc::Receiver<WriteJob>,
+    committed: std::sync::mpsc::SyncSender<()>,
+) {
     while let Some(first) = jobs.blocking_recv() {
         let mut batch = vec![first];
         while batch.len() < MAX_JOBS_PER_COMMIT {
@@ -50,6 +85,8 @@ pub fn run(mut store: JournalWriter, metrics: Metrics, mut jobs: mpsc::Receiver<
             }
         }
         commit(&mut store, &metrics, batch);
+        // Full means a checkpoint is already due; it will see this commit too.
+        let _ = committed.try_send(());
     }
 }
 

@@ -8,6 +8,11 @@
 //! and the blobs are bound without copying. Same database, same schema, same
 //! durability (WAL, `synchronous = FULL`); SQLite serialises it with the pool's
 //! writers through the busy timeout.
+//!
+//! Checkpoints (copying the WAL back into the database file, with its own
+//! `fsync`) would otherwise run inside the writer's commits and stall every
+//! request waiting on them; a [`Checkpointer`] on another thread and connection
+//! runs them beside the writer instead.
 
 use std::path::Path;
 use std::time::Duration;
@@ -33,6 +38,8 @@ impl JournalWriter {
         conn.pragma_update(None, "synchronous", "FULL")?;
         conn.pragma_update(None, "foreign_keys", "ON")?;
         conn.set_prepared_statement_cache_capacity(32);
+        // The Checkpointer does this connection's checkpoints.
+        conn.pragma_update(None, "wal_autocheckpoint", 0)?;
         Ok(JournalWriter { conn })
     }
 
@@ -111,6 +118,41 @@ impl JournalWriter {
         }
         tx.commit()?;
         Ok(appended)
+    }
+}
+
+/// WAL frames after which a checkpoint waits for the writer so the log can start
+/// over (see [`Checkpointer::checkpoint`]): 16 MB of 4 KiB pages.
+const WAL_RESTART_FRAMES: i64 = 4096;
+
+/// Checkpoints the WAL beside the writer (see the module doc).
+pub struct Checkpointer {
+    conn: Connection,
+}
+
+impl Checkpointer {
+    pub fn open(store: &super::Store) -> StoreResult<Checkpointer> {
+        let conn = open_connection(store.filename())?;
+        conn.busy_timeout(Duration::from_secs(5))?;
+        conn.pragma_update(None, "synchronous", "FULL")?;
+        Ok(Checkpointer { conn })
+    }
+
+    /// Copies what it can of the WAL into the database without blocking the writer.
+    /// A busy writer can keep the log from ever being fully copied, and so from
+    /// starting over; once it is long, the checkpoint waits for the writer instead
+    /// (RESTART), which bounds the WAL file.
+    pub fn checkpoint(&self) -> StoreResult<()> {
+        let (log, copied): (i64, i64) =
+            self.conn
+                .query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |r| {
+                    Ok((r.get(1)?, r.get(2)?))
+                })?;
+        if log >= WAL_RESTART_FRAMES && copied < log {
+            self.conn
+                .query_row("PRAGMA wal_checkpoint(RESTART)", [], |_| Ok(()))?;
+        }
+        Ok(())
     }
 }
 
