@@ -87,6 +87,14 @@ pub async fn serve(
 ) -> anyhow::Result<()> {
     let (router, state) = build(config).await?;
     tracing::info!(addr = %listener.local_addr()?, "lidarspace listening");
+    use axum::serve::ListenerExt;
+    // Without TCP_NODELAY a small write (a live frame, a 202) can wait for the
+    // peer's delayed ACK, tens of milliseconds.
+    let listener = listener.tap_io(|stream| {
+        if let Err(e) = stream.set_nodelay(true) {
+            tracing::debug!(error = %e, "TCP_NODELAY not set");
+        }
+    });
     axum::serve(listener, router)
         .with_graceful_shutdown(shutdown)
         .await?;

@@ -541,6 +541,37 @@ mod tests {
     }
 
     #[test]
+    fn json_beams_read_back_bit_for_bit_in_both_spellings_of_an_f32() {
+        // f32 bit patterns over every exponent, printed as the shortest f32 text
+        // and as the 17-digit f64 text a gateway's JSON library may make of it.
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let values: Vec<f32> = (0..20_000)
+            .filter_map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                let v = f32::from_bits(state as u32);
+                v.is_finite().then_some(v)
+            })
+            .collect();
+        for text in [
+            values.iter().map(|v| v.to_string()).collect::<Vec<_>>(),
+            values.iter().map(|v| format!("{:?}", *v as f64)).collect(),
+        ] {
+            let body = format!(
+                r#"{{"scans":[{{"sensor_id":"a","stamp":1,"ranges":[{}]}}]}}"#,
+                text.join(",")
+            );
+            let batch = decode_json(body.as_bytes()).expect("decodes");
+            let back = &batch.scans[0].ranges;
+            assert_eq!(back.len(), values.len());
+            for (v, b) in values.iter().zip(back) {
+                assert_eq!(v.to_bits(), b.to_bits(), "{v}");
+            }
+        }
+    }
+
+    #[test]
     fn garbage_never_panics() {
         let mut state = 0x2545_f491_4f6c_dd1du64;
         for len in 0..512 {

@@ -78,6 +78,14 @@ async fn get_people(
 ) -> ApiResult<Json<People>> {
     let row = session_or_404(&state, &session_id).await?;
     principal.require_read(&row.room_id)?;
+    // An open session served here has its newest frame in memory, maybe not stored yet.
+    let live = state
+        .sessions
+        .handle(&session_id)
+        .and_then(|h| h.newest_frame.lock().ok()?.clone());
+    if let Some(frame) = live {
+        return Ok(Json(frame.into()));
+    }
     let people = match row.last_frame {
         Some(json) => serde_json::from_str::<Frame>(&json)
             .map_err(|e| ApiError::Internal(format!("stored frame: {e}")))?

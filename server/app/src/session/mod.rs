@@ -84,6 +84,8 @@ pub struct SessionHandle {
     pub points_watchers: std::sync::atomic::AtomicUsize,
     /// The newest line map while the session is open.
     pub map: Mutex<Option<Arc<MapSnapshot>>>,
+    /// The newest frame sent to live clients (it may not be stored yet).
+    pub newest_frame: Mutex<Option<Frame>>,
 }
 
 /// A line map at one instant, with the static points it came from.
@@ -314,6 +316,7 @@ impl Sessions {
             live: broadcast::channel(64).0,
             points_watchers: std::sync::atomic::AtomicUsize::new(0),
             map: Mutex::new(None),
+            newest_frame: Mutex::new(None),
         });
         self.inner
             .active

@@ -13,6 +13,8 @@ use crate::store::{JournalRow, MapRow, ResultsCommit, SessionRow, Store, decode_
 
 /// Journal rows read and processed per step.
 const CHUNK: i64 = 512;
+/// Chunks up to this many rows are processed on the worker's own task (about 15 µs a scan).
+const INLINE_ROWS: usize = 8;
 
 /// What the pipeline made of one chunk of journal rows.
 #[derive(Default)]
@@ -180,8 +182,7 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
 
     // Rows come from the inbox once the journal has been read up to its end.
     let mut reading_journal = true;
-    // One results commit in flight: the next chunk is processed while it is stored.
-    let mut storing: Option<tokio::task::JoinHandle<()>> = None;
+    let mut unstored = Unstored::default();
     loop {
         apply_pose_updates(&handle, &mut pipeline);
         let rows = match next_rows(&store, &handle, cursor, &mut reading_journal).await {
@@ -196,7 +197,15 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             if handle.is_closing() {
                 break;
             }
-            handle.wake.notified().await;
+            match unstored.due_at() {
+                Some(due) => {
+                    let woken = tokio::time::timeout_at(due, handle.wake.notified()).await;
+                    if woken.is_err() {
+                        unstored.store(&sessions).await;
+                    }
+                }
+                None => handle.wake.notified().await,
+            }
             continue;
         }
         let last_seq = rows.last().map(|r| r.seq).unwrap_or(cursor);
@@ -204,12 +213,23 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             .points_watchers
             .load(std::sync::atomic::Ordering::Relaxed)
             > 0;
-        let (returned, out) = match tokio::task::spawn_blocking(move || {
-            let out = pipeline.process(rows, want_points);
-            (pipeline, out)
-        })
-        .await
-        {
+        let processed = if rows.len() <= INLINE_ROWS {
+            // A few scans take tens of microseconds: cheaper here than a hop to
+            // the blocking pool and back, which would add to the POST → frame latency.
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || {
+                let out = pipeline.process(rows, want_points);
+                (pipeline, out)
+            }))
+            .map_err(|_| "panic".to_string())
+        } else {
+            tokio::task::spawn_blocking(move || {
+                let out = pipeline.process(rows, want_points);
+                (pipeline, out)
+            })
+            .await
+            .map_err(|e| e.to_string())
+        };
+        let (returned, out) = match processed {
             Ok(done) => done,
             Err(e) => {
                 tracing::error!(session = %handle.id, error = %e, "the pipeline panicked; the session stops processing");
@@ -233,20 +253,18 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             let _ = handle.live.send(Arc::new(event));
         }
         publish_frames(&handle, &commit.frames);
-        // Commits stay in order: the previous one is stored before this one is sent.
-        if let Some(previous) = storing.take() {
-            let _ = previous.await;
+        unstored.add(commit);
+        if unstored.is_due() {
+            unstored.store(&sessions).await;
         }
-        storing = Some(tokio::spawn(store_results(sessions.clone(), commit)));
         cursor = last_seq;
         publish_newest(&handle, &pipeline);
         if let Some(map) = map {
             publish_map(&handle, map);
         }
     }
-    if let Some(previous) = storing.take() {
-        let _ = previous.await;
-    }
+    unstored.store(&sessions).await;
+    unstored.stored().await;
 
     // Closing and drained: flush the frames still waiting in fusion, store the final map.
     let frames = pipeline.pipeline.finish();
@@ -279,6 +297,11 @@ fn publish_frames(handle: &SessionHandle, frames: &[Frame]) {
     for frame in frames {
         let _ = handle.live.send(Arc::new(LiveEvent::Frame(frame.clone())));
     }
+    if let Some(newest) = frames.last()
+        && let Ok(mut current) = handle.newest_frame.lock()
+    {
+        *current = Some(newest.clone());
+    }
 }
 
 /// The rows after `cursor`: everything the inbox holds, or the next chunk of the
@@ -304,6 +327,76 @@ async fn next_rows(
         *reading_journal = false;
     }
     Ok(rows)
+}
+
+/// Most wall-clock time results wait before they go to the writer. Storing
+/// every chunk of a live room (a scan or two) would cost a commit each; frames
+/// reach live clients before they are stored anyway, so only the stored copy
+/// (history, `GET .../people` from another server, the journal position) waits.
+/// Processing never depends on this timing.
+const STORE_EVERY: Duration = Duration::from_millis(100);
+/// Results of this many processed rows are stored without waiting.
+const STORE_ROWS: i64 = CHUNK;
+
+/// Results made and not yet stored, and the store in flight (at most one, so
+/// they reach the writer in order while the next chunks are processed).
+#[derive(Default)]
+struct Unstored {
+    commit: Option<ResultsCommit>,
+    since: Option<tokio::time::Instant>,
+    in_flight: Option<tokio::task::JoinHandle<()>>,
+}
+
+impl Unstored {
+    fn add(&mut self, next: ResultsCommit) {
+        match &mut self.commit {
+            None => {
+                self.commit = Some(next);
+                self.since = Some(tokio::time::Instant::now());
+            }
+            Some(commit) => {
+                commit.processed_seq = next.processed_seq;
+                commit.processed += next.processed;
+                commit.late_seqs.extend(next.late_seqs);
+                commit.frames.extend(next.frames);
+                if next.map.is_some() {
+                    commit.map = next.map;
+                }
+            }
+        }
+    }
+
+    fn due_at(&self) -> Option<tokio::time::Instant> {
+        self.since.map(|since| since + STORE_EVERY)
+    }
+
+    fn is_due(&self) -> bool {
+        let rows = self
+            .commit
+            .as_ref()
+            .map_or(0, |c| c.processed + c.late_seqs.len() as i64);
+        rows >= STORE_ROWS
+            || self
+                .due_at()
+                .is_some_and(|due| tokio::time::Instant::now() >= due)
+    }
+
+    /// Hands what is unstored to the writer, after the previous store has finished.
+    async fn store(&mut self, sessions: &Sessions) {
+        let Some(commit) = self.commit.take() else {
+            return;
+        };
+        self.since = None;
+        self.stored().await;
+        self.in_flight = Some(tokio::spawn(store_results(sessions.clone(), commit)));
+    }
+
+    /// Waits until the store in flight has finished.
+    async fn stored(&mut self) {
+        if let Some(previous) = self.in_flight.take() {
+            let _ = previous.await;
+        }
+    }
 }
 
 /// Stores one chunk's results and then counts its scans as processed.
