@@ -44,6 +44,8 @@ use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 
 const ADMIN: &str = "bench-admin";
+/// The simulated UTM-30LX's scan period (40 Hz), seconds.
+const SCAN_PERIOD_S: f64 = 0.025;
 
 #[derive(Clone, Copy, PartialEq)]
 enum Mode {
@@ -431,17 +433,28 @@ async fn run_once(
         .iter()
         .filter_map(|p| p.first().map(|(s, _)| *s))
         .fold(f64::INFINITY, f64::min);
+    // Every room plays the same recording; real rooms' sensors are not in step with
+    // each other's, so each room starts at its own (seeded) offset within a scan period.
+    let room_offsets: Vec<f64> = {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(30);
+        (0..sessions.len())
+            .map(|_| rng.random_range(0.0..SCAN_PERIOD_S))
+            .collect()
+    };
     let mut tasks = Vec::new();
     for (room, session_id) in sessions.iter().enumerate() {
         for sensor in 0..sensor_count {
             let (client, posts, timeline) =
                 (client.clone(), posts.clone(), timelines[room].clone());
+            let offset = room_offsets[room];
             let url = format!("{base}/api/v1/sessions/{session_id}/scans");
             tasks.push(tokio::spawn(async move {
                 let mut refused = 0usize;
                 for (stamp, body) in &posts[sensor] {
                     if mode == Mode::Realtime {
-                        let due = started + Duration::from_secs_f64((stamp - first_stamp).max(0.0));
+                        let due = started
+                            + Duration::from_secs_f64((stamp - first_stamp).max(0.0) + offset);
                         tokio::time::sleep_until(due.into()).await;
                     }
                     let sent = Instant::now();

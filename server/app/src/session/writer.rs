@@ -11,6 +11,7 @@
 //! retried alone once, so one session's bad results cannot fail everyone's scans.
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use tokio::sync::{mpsc, oneshot};
@@ -39,8 +40,11 @@ pub enum WriteJob {
 /// Jobs per group commit; a burst larger than this takes several commits.
 const MAX_JOBS_PER_COMMIT: usize = 256;
 
-/// Least time between two WAL checkpoints.
-const CHECKPOINT_INTERVAL: std::time::Duration = std::time::Duration::from_millis(50);
+/// Least time between two WAL checkpoints. Each ends with an fsync of the database
+/// file, which the writer's next commit (an fsync of the WAL on the same disk) waits
+/// behind: fewer, larger checkpoints cost the commits less (measured: p99 POST → frame
+/// at 30 live rooms 10.8 ms at 250 ms, 12.1 ms at 100 ms, 12–19 ms at 50 ms).
+const CHECKPOINT_INTERVAL: std::time::Duration = std::time::Duration::from_millis(250);
 
 /// Starts the writer and checkpointer threads; they stop once every sender is dropped.
 pub fn start(store: &Store, metrics: Metrics) -> Result<mpsc::Sender<WriteJob>, StoreError> {
@@ -49,44 +53,65 @@ pub fn start(store: &Store, metrics: Metrics) -> Result<mpsc::Sender<WriteJob>, 
     let (jobs_tx, jobs) = mpsc::channel(1024);
     // At most one pending nudge: a checkpoint covers every commit before it.
     let (committed, nudges) = std::sync::mpsc::sync_channel::<()>(1);
+    let restart_due = Arc::new(AtomicBool::new(false));
+    let restart_asked = restart_due.clone();
     std::thread::Builder::new()
         .name("wal-checkpoint".into())
         .spawn(move || {
             while nudges.recv().is_ok() {
-                if let Err(e) = checkpointer.checkpoint() {
-                    tracing::warn!(error = %e, "WAL checkpoint failed; the next commit retries it");
+                match checkpointer.checkpoint() {
+                    Ok(due) => restart_asked.store(due, Ordering::Relaxed),
+                    Err(e) => {
+                        tracing::warn!(error = %e, "WAL checkpoint failed; the next commit retries it")
+                    }
                 }
-                // Each checkpoint ends with an fsync of the database; batching a few
-                // commits' worth per checkpoint keeps that cost small.
                 std::thread::sleep(CHECKPOINT_INTERVAL);
             }
         })
         .map_err(StoreError::Thread)?;
+    let writer = Writer {
+        journal,
+        metrics,
+        committed,
+        restart_due,
+    };
     std::thread::Builder::new()
         .name("journal-writer".into())
-        .spawn(move || run(journal, metrics, jobs, committed))
+        .spawn(move || writer.run(jobs))
         .map_err(StoreError::Thread)?;
     Ok(jobs_tx)
 }
 
-/// The writer thread's loop; returns when every sender is gone.
-fn run(
-    mut store: JournalWriter,
+/// The writer thread's state.
+struct Writer {
+    journal: JournalWriter,
     metrics: Metrics,
-    mut jobs: mpsc::Receiver<WriteJob>,
+    /// Nudges the checkpointer after each commit.
     committed: std::sync::mpsc::SyncSender<()>,
-) {
-    while let Some(first) = jobs.blocking_recv() {
-        let mut batch = vec![first];
-        while batch.len() < MAX_JOBS_PER_COMMIT {
-            match jobs.try_recv() {
-                Ok(job) => batch.push(job),
-                Err(_) => break,
+    /// Set by the checkpointer when only the writer can let the WAL start over.
+    restart_due: Arc<AtomicBool>,
+}
+
+impl Writer {
+    /// The writer thread's loop; returns when every sender is gone.
+    fn run(mut self, mut jobs: mpsc::Receiver<WriteJob>) {
+        while let Some(first) = jobs.blocking_recv() {
+            let mut batch = vec![first];
+            while batch.len() < MAX_JOBS_PER_COMMIT {
+                match jobs.try_recv() {
+                    Ok(job) => batch.push(job),
+                    Err(_) => break,
+                }
             }
+            commit(&mut self.journal, &self.metrics, batch);
+            if self.restart_due.swap(false, Ordering::Relaxed)
+                && let Err(e) = self.journal.restart_wal()
+            {
+                tracing::warn!(error = %e, "restarting the WAL failed; it is tried again later");
+            }
+            // Full means a checkpoint is already due; it will see this commit too.
+            let _ = self.committed.try_send(());
         }
-        commit(&mut store, &metrics, batch);
-        // Full means a checkpoint is already due; it will see this commit too.
-        let _ = committed.try_send(());
     }
 }
 

@@ -40,7 +40,17 @@ impl JournalWriter {
         conn.set_prepared_statement_cache_capacity(32);
         // The Checkpointer does this connection's checkpoints.
         conn.pragma_update(None, "wal_autocheckpoint", 0)?;
+        // A log that started over is cut back to this size, so a burst does not keep its disk space.
+        conn.pragma_update(None, "journal_size_limit", WAL_RESTART_FRAMES * 4096)?;
         Ok(JournalWriter { conn })
+    }
+
+    /// Copies the rest of the WAL (the Checkpointer has done most of it) and has the
+    /// next commit write it from the start again, between two group commits.
+    pub fn restart_wal(&self) -> StoreResult<()> {
+        self.conn
+            .query_row("PRAGMA wal_checkpoint(RESTART)", [], |_| Ok(()))?;
+        Ok(())
     }
 
     /// Whether a scan with this key is already in the journal.
@@ -122,8 +132,9 @@ impl JournalWriter {
 }
 
 /// WAL frames after which a checkpoint waits for the writer so the log can start
-/// over (see [`Checkpointer::checkpoint`]): 16 MB of 4 KiB pages.
-const WAL_RESTART_FRAMES: i64 = 4096;
+/// over (see [`Checkpointer::checkpoint`]): 64 MB of 4 KiB pages. The passive
+/// checkpoint just before has copied nearly all of it, so the wait is short.
+const WAL_RESTART_FRAMES: i64 = 16384;
 
 /// Checkpoints the WAL beside the writer (see the module doc).
 pub struct Checkpointer {
@@ -139,20 +150,17 @@ impl Checkpointer {
     }
 
     /// Copies what it can of the WAL into the database without blocking the writer.
-    /// A busy writer can keep the log from ever being fully copied, and so from
-    /// starting over; once it is long, the checkpoint waits for the writer instead
-    /// (RESTART), which bounds the WAL file.
-    pub fn checkpoint(&self) -> StoreResult<()> {
-        let (log, copied): (i64, i64) =
-            self.conn
-                .query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |r| {
-                    Ok((r.get(1)?, r.get(2)?))
-                })?;
-        if log >= WAL_RESTART_FRAMES && copied < log {
-            self.conn
-                .query_row("PRAGMA wal_checkpoint(RESTART)", [], |_| Ok(()))?;
-        }
-        Ok(())
+    /// Returns whether the log has grown long: a busy writer can keep it from ever
+    /// starting over, and only the writer itself can then make it
+    /// ([`JournalWriter::restart_wal`]); a blocking checkpoint here would wait for
+    /// the write lock and starve.
+    pub fn checkpoint(&self) -> StoreResult<bool> {
+        // Even fully copied, a log only starts over when no commit came in meanwhile;
+        // its length says whether that keeps happening.
+        let log: i64 = self
+            .conn
+            .query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |r| r.get(1))?;
+        Ok(log >= WAL_RESTART_FRAMES)
     }
 }
 
