@@ -8,15 +8,18 @@
 //!    server-wide ingest cap and backlog: 503), then [`api::scans`] decodes the
 //!    body ([`wire`]: JSON or the binary batch) and [`api::decode`] checks it
 //!    against the session's sensors, answering problem+json with JSON pointers.
-//! 2. [`session::writer`], the single writer, commits the scans of many
-//!    requests in one SQLite transaction (WAL, `synchronous=FULL`); only then
-//!    does the request get its 202. Repeated `(sensor_id, stamp)` are
-//!    duplicates; scans older than the newest processed one of their sensor are late.
-//! 3. [`session::worker`], one per open session, reads new journal rows, feeds
-//!    them in stamp order to the pure pipeline of `lidarspace-core`, sends the
-//!    fused frames to live clients ([`api::live`]) and hands them with its
-//!    journal position back to the writer, which stores both atomically in its
-//!    next group commit. After a crash it rebuilds the pipeline from the
+//! 2. [`session::writer`], the single writer thread, commits the scans of many
+//!    requests in one SQLite transaction (WAL, `synchronous=FULL`) on its own
+//!    connection ([`store::journal`]); only then does the request get its 202.
+//!    Repeated `(sensor_id, stamp)` are duplicates; scans older than the newest
+//!    processed one of their sensor are late. The committed rows go straight to
+//!    their session's in-memory inbox; a second thread checkpoints the WAL.
+//! 3. [`session::worker`], one per open session, takes the new rows (from the
+//!    journal instead after a restart or when it lags), feeds them in stamp order
+//!    to the pure pipeline of `lidarspace-core`, sends the fused frames to live
+//!    clients ([`api::live`]) at once and, at most every 100 ms, hands them with
+//!    its journal position back to the writer, which stores both atomically in
+//!    its next group commit. After a crash it rebuilds the pipeline from the
 //!    journal, so every acknowledged scan is processed exactly once (and the
 //!    frames live clients saw are the ones stored: processing is deterministic).
 //! 4. Readers get results from [`store`] (people, tracks, summaries, exports,

@@ -131,10 +131,12 @@ impl JournalWriter {
     }
 }
 
-/// WAL frames after which a checkpoint waits for the writer so the log can start
-/// over (see [`Checkpointer::checkpoint`]): 64 MB of 4 KiB pages. The passive
-/// checkpoint just before has copied nearly all of it, so the wait is short.
-const WAL_RESTART_FRAMES: i64 = 16384;
+/// WAL frames after which the writer makes the log start over (see
+/// [`Checkpointer::checkpoint`]): 256 MB of 4 KiB pages. That stalls commits for
+/// about 15 ms (copying what came in during the last passive checkpoint, and an
+/// fsync), so it should be rare: at 30 live rooms the WAL grows about 50 MB/s,
+/// and a restart every 5 s delays well under 1 % of the frames.
+const WAL_RESTART_FRAMES: i64 = 65536;
 
 /// Checkpoints the WAL beside the writer (see the module doc).
 pub struct Checkpointer {
