@@ -25,6 +25,8 @@ const SCANS_PER_BATCH: usize = 2;
 const T0: f64 = 1765000000.0;
 /// The flood offers this many times the calm request rate (at most; a gateway waits for its answer).
 const FLOOD_FACTOR: f64 = 4.5;
+/// In-order gateways of the calm phase.
+const CALM_GATEWAYS: usize = 2;
 
 /// What the gateways saw.
 #[derive(Default)]
@@ -246,9 +248,10 @@ async fn an_ingest_flood_is_shed_quickly_and_loses_nothing_acknowledged() {
         })
         .collect();
 
-    // 1. The sustainable rate: a few gateways, well under the caps.
+    // 1. The sustainable rate: a few gateways, well under the caps. Two, so that on
+    // 2 cores the flood's client can still offer several times their rate.
     let window = Duration::from_millis(1500);
-    let calm = run_gateways(&s, &rooms, &next, 6, None, window).await;
+    let calm = run_gateways(&s, &rooms, &next, CALM_GATEWAYS, None, window).await;
     let sustainable = calm.acked_scans.load(Ordering::Relaxed) as f64 / window.as_secs_f64();
     let calm_requests = calm.attempts.load(Ordering::Relaxed) as f64 / window.as_secs_f64();
     assert_eq!(
@@ -357,7 +360,7 @@ async fn an_ingest_flood_is_shed_quickly_and_loses_nothing_acknowledged() {
         percentile(&mut read_latency, 1.0),
     );
     eprintln!(
-        "overload: sustainable {sustainable:.0} scans/s ({calm_requests:.0} requests/s from 6 gateways); \
+        "overload: sustainable {sustainable:.0} scans/s ({calm_requests:.0} requests/s from {CALM_GATEWAYS} gateways); \
          flood offered {offered:.0} requests/s = {:.1}x the sustainable request rate from {} gateways, \
          {flood_acked:.0} scans/s acknowledged, {r429} x 429 and {r503} x 503; \
          refusal latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms; 202 latency p50 {:.1} ms, p99 {:.1} ms; \

@@ -74,6 +74,9 @@ pub struct SessionHandle {
     inbox: Mutex<Inbox>,
     /// Wakes the worker when new journal rows are committed or the session closes.
     pub wake: Notify,
+    /// Set once a close has begun and every scan accepted before it is committed:
+    /// from then on the worker's empty inbox means it has everything.
+    close_committed: std::sync::atomic::AtomicBool,
     /// Becomes true once the worker has drained and stored everything after close.
     pub closed: watch::Sender<bool>,
     /// Sensor poses changed since the worker last looked (sensor index, x, y, theta).
@@ -155,6 +158,10 @@ impl SessionHandle {
     }
     pub fn is_closing(&self) -> bool {
         self.state.load(Ordering::Acquire) != OPEN
+    }
+    /// A close has begun and nothing accepted before it is still being committed.
+    pub fn close_committed(&self) -> bool {
+        self.close_committed.load(Ordering::Acquire)
     }
     fn set_state(&self, state: u8) {
         self.state.store(state, Ordering::Release);
@@ -311,6 +318,7 @@ impl Sessions {
                 incomplete: true,
             }),
             wake: Notify::new(),
+            close_committed: std::sync::atomic::AtomicBool::new(false),
             closed: watch::channel(false).0,
             pose_updates: Mutex::new(Vec::new()),
             live: broadcast::channel(64).0,
@@ -409,8 +417,9 @@ impl Sessions {
             return Ok(());
         };
         handle.set_state(CLOSING);
-        // Everything queued before this barrier is committed when it answers.
+        // Everything queued before this barrier is committed (and delivered) when it answers.
         self.barrier().await;
+        handle.close_committed.store(true, Ordering::Release);
         handle.wake.notify_one();
         let mut closed = handle.closed.subscribe();
         while !*closed.borrow_and_update() {

@@ -194,7 +194,9 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             }
         };
         if rows.is_empty() {
-            if handle.is_closing() {
+            // Not merely closing: a group commit of this session's scans may still
+            // be under way then, and its rows would arrive after the worker left.
+            if handle.close_committed() {
                 break;
             }
             match unstored.due_at() {
