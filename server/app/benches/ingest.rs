@@ -291,19 +291,24 @@ async fn rooms(
     Ok(out)
 }
 
-async fn open_session(
-    client: &reqwest::Client,
-    base: &str,
-    room_id: &str,
-) -> anyhow::Result<String> {
-    let session: Value = client
-        .post(format!("{base}/api/v1/rooms/{room_id}/sessions"))
+/// POSTs an empty JSON body as the admin and returns the JSON answer.
+async fn post_admin(client: &reqwest::Client, url: String) -> anyhow::Result<Value> {
+    Ok(client
+        .post(url)
         .bearer_auth(ADMIN)
         .json(&json!({}))
         .send()
         .await?
         .json()
-        .await?;
+        .await?)
+}
+
+async fn open_session(
+    client: &reqwest::Client,
+    base: &str,
+    room_id: &str,
+) -> anyhow::Result<String> {
+    let session = post_admin(client, format!("{base}/api/v1/rooms/{room_id}/sessions")).await?;
     Ok(session["id"].as_str().unwrap_or_default().to_string())
 }
 
@@ -312,14 +317,7 @@ async fn close_session(
     base: &str,
     session_id: &str,
 ) -> anyhow::Result<i64> {
-    let closed: Value = client
-        .post(format!("{base}/api/v1/sessions/{session_id}/close"))
-        .bearer_auth(ADMIN)
-        .json(&json!({}))
-        .send()
-        .await?
-        .json()
-        .await?;
+    let closed = post_admin(client, format!("{base}/api/v1/sessions/{session_id}/close")).await?;
     Ok(closed["scans_processed"].as_i64().unwrap_or(0))
 }
 

@@ -215,21 +215,20 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             .points_watchers
             .load(std::sync::atomic::Ordering::Relaxed)
             > 0;
-        let processed = if rows.len() <= INLINE_ROWS {
+        let inline = rows.len() <= INLINE_ROWS;
+        let work = move || {
+            let out = pipeline.process(rows, want_points);
+            (pipeline, out)
+        };
+        let processed = if inline {
             // A few scans take tens of microseconds: cheaper here than a hop to
             // the blocking pool and back, which would add to the POST → frame latency.
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || {
-                let out = pipeline.process(rows, want_points);
-                (pipeline, out)
-            }))
-            .map_err(|_| "panic".to_string())
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(work))
+                .map_err(|_| "panic".to_string())
         } else {
-            tokio::task::spawn_blocking(move || {
-                let out = pipeline.process(rows, want_points);
-                (pipeline, out)
-            })
-            .await
-            .map_err(|e| e.to_string())
+            tokio::task::spawn_blocking(work)
+                .await
+                .map_err(|e| e.to_string())
         };
         let (returned, out) = match processed {
             Ok(done) => done,
@@ -344,19 +343,16 @@ const STORE_ROWS: i64 = CHUNK;
 /// they reach the writer in order while the next chunks are processed).
 #[derive(Default)]
 struct Unstored {
-    commit: Option<ResultsCommit>,
-    since: Option<tokio::time::Instant>,
+    /// The merged results, and when the oldest of them was made.
+    commit: Option<(ResultsCommit, tokio::time::Instant)>,
     in_flight: Option<tokio::task::JoinHandle<()>>,
 }
 
 impl Unstored {
     fn add(&mut self, next: ResultsCommit) {
         match &mut self.commit {
-            None => {
-                self.commit = Some(next);
-                self.since = Some(tokio::time::Instant::now());
-            }
-            Some(commit) => {
+            None => self.commit = Some((next, tokio::time::Instant::now())),
+            Some((commit, _)) => {
                 commit.processed_seq = next.processed_seq;
                 commit.processed += next.processed;
                 commit.late_seqs.extend(next.late_seqs);
@@ -369,14 +365,14 @@ impl Unstored {
     }
 
     fn due_at(&self) -> Option<tokio::time::Instant> {
-        self.since.map(|since| since + STORE_EVERY)
+        self.commit.as_ref().map(|(_, since)| *since + STORE_EVERY)
     }
 
     fn is_due(&self) -> bool {
         let rows = self
             .commit
             .as_ref()
-            .map_or(0, |c| c.processed + c.late_seqs.len() as i64);
+            .map_or(0, |(c, _)| c.processed + c.late_seqs.len() as i64);
         rows >= STORE_ROWS
             || self
                 .due_at()
@@ -385,10 +381,9 @@ impl Unstored {
 
     /// Hands what is unstored to the writer, after the previous store has finished.
     async fn store(&mut self, sessions: &Sessions) {
-        let Some(commit) = self.commit.take() else {
+        let Some((commit, _)) = self.commit.take() else {
             return;
         };
-        self.since = None;
         self.stored().await;
         self.in_flight = Some(tokio::spawn(store_results(sessions.clone(), commit)));
     }
