@@ -9,11 +9,13 @@
 //!    body ([`wire`]: JSON or the binary batch) and [`api::decode`] checks it
 //!    against the session's sensors, answering problem+json with JSON pointers.
 //! 2. [`session::writer`], the single writer thread, commits the scans of many
-//!    requests in one SQLite transaction (WAL, `synchronous=FULL`) on its own
-//!    connection ([`store::journal`]); only then does the request get its 202.
-//!    Repeated `(sensor_id, stamp)` are duplicates; scans older than the newest
-//!    processed one of their sensor are late. The committed rows go straight to
-//!    their session's in-memory inbox; a second thread checkpoints the WAL.
+//!    requests in one SQLite transaction (WAL) on its own connection
+//!    ([`store::journal`]); a syncer thread then `fdatasync`s the WAL, and only
+//!    then does the request get its 202. Repeated `(sensor_id, stamp)` are
+//!    duplicates; scans older than the newest processed one of their sensor are
+//!    late. The committed rows go straight to their session's in-memory inbox
+//!    (before the sync: live frames do not wait for the disk); a third thread
+//!    checkpoints the WAL.
 //! 3. [`session::worker`], one per open session, takes the new rows (from the
 //!    journal instead after a restart or when it lags), feeds them in stamp order
 //!    to the pure pipeline of `lidarspace-core`, sends the fused frames to live

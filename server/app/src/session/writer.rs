@@ -2,13 +2,19 @@
 //!
 //! SQLite has one writer at a time anyway; funnelling every write of the hot path
 //! through one thread (with its own connection, [`JournalWriter`]) lets a burst of
-//! requests and the results of every session's worker share one `fsync`, so
-//! durability does not cost throughput. Once committed, the new rows go straight
-//! to their session's in-memory inbox, so a worker does not read back what was
-//! just written. A worker's
-//! results (frames, late marks, map) and its journal position are one unit of a
-//! group: stored together or not at all. When a group fails, its parts are
-//! retried alone once, so one session's bad results cannot fail everyone's scans.
+//! requests and the results of every session's worker share one transaction. A
+//! commit only writes the WAL; a second thread, the syncer, makes it durable
+//! (`fdatasync`, one for every commit that came in meanwhile) and only then
+//! answers the requests. So once committed, the new rows go straight to their
+//! session's in-memory inbox, and live frames never wait for the disk, while a
+//! 202 still means the scans survive power loss. (Rows handed on are committed:
+//! a crash of the process keeps them; only a power cut in the milliseconds before
+//! the sync could lose a scan a live client has seen, and its gateway, without a
+//! 202, sends it again.)
+//!
+//! A worker's results (frames, late marks, map) and its journal position are one
+//! unit of a group: stored together or not at all. When a group fails, its parts
+//! are retried alone once, so one session's bad results cannot fail everyone's scans.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -33,7 +39,7 @@ pub enum WriteJob {
         commit: Arc<ResultsCommit>,
         reply: oneshot::Sender<Result<(), IngestError>>,
     },
-    /// Answers once every job before it is committed.
+    /// Answers once every job before it is committed and on disk.
     Barrier(oneshot::Sender<()>),
 }
 
@@ -60,7 +66,11 @@ pub fn start(store: &Store, metrics: Metrics) -> Result<mpsc::Sender<WriteJob>, 
         .spawn(move || {
             while nudges.recv().is_ok() {
                 match checkpointer.checkpoint() {
-                    Ok(due) => restart_asked.store(due, Ordering::Relaxed),
+                    Ok(due) => {
+                        if due {
+                            restart_asked.store(true, Ordering::Relaxed)
+                        }
+                    }
                     Err(e) => {
                         tracing::warn!(error = %e, "WAL checkpoint failed; the next commit retries it")
                     }
@@ -69,11 +79,18 @@ pub fn start(store: &Store, metrics: Metrics) -> Result<mpsc::Sender<WriteJob>, 
             }
         })
         .map_err(StoreError::Thread)?;
+    let wal = journal.wal_file()?;
+    let (answers, synced) = std::sync::mpsc::channel::<Answers>();
+    std::thread::Builder::new()
+        .name("wal-sync".into())
+        .spawn(move || sync_and_answer(wal, synced))
+        .map_err(StoreError::Thread)?;
     let writer = Writer {
         journal,
         metrics,
         committed,
         restart_due,
+        answers,
     };
     std::thread::Builder::new()
         .name("journal-writer".into())
@@ -90,6 +107,8 @@ struct Writer {
     committed: std::sync::mpsc::SyncSender<()>,
     /// Set by the checkpointer when only the writer can let the WAL start over.
     restart_due: Arc<AtomicBool>,
+    /// Each commit's answers, to the syncer.
+    answers: std::sync::mpsc::Sender<Answers>,
 }
 
 impl Writer {
@@ -103,7 +122,11 @@ impl Writer {
                     Err(_) => break,
                 }
             }
-            commit(&mut self.journal, &self.metrics, batch);
+            let answers = commit(&mut self.journal, &self.metrics, batch);
+            if self.answers.send(answers).is_err() {
+                tracing::error!("the WAL syncer has stopped; the writer stops");
+                return;
+            }
             if self.restart_due.swap(false, Ordering::Relaxed)
                 && let Err(e) = self.journal.restart_wal()
             {
@@ -130,7 +153,74 @@ struct PendingResults {
     reply: oneshot::Sender<Result<(), IngestError>>,
 }
 
-fn commit(store: &mut JournalWriter, metrics: &Metrics, batch: Vec<WriteJob>) {
+/// One job's answer, sent once its commit is on disk.
+struct Answer<T> {
+    reply: oneshot::Sender<Result<T, IngestError>>,
+    result: Result<T, IngestError>,
+}
+
+impl<T> Answer<T> {
+    fn new(reply: oneshot::Sender<Result<T, IngestError>>, result: Result<T, IngestError>) -> Self {
+        Answer { reply, result }
+    }
+
+    fn send(self, synced: &std::io::Result<()>) {
+        let result = match synced {
+            Ok(()) => self.result,
+            Err(e) => self.result.and(Err(IngestError::Unavailable(format!(
+                "syncing the journal: {e}"
+            )))),
+        };
+        let _ = self.reply.send(result);
+    }
+}
+
+/// What a group commit owes its jobs once the WAL is on disk.
+#[derive(Default)]
+struct Answers {
+    scans: Vec<Answer<IngestCounts>>,
+    results: Vec<Answer<()>>,
+    barriers: Vec<oneshot::Sender<()>>,
+}
+
+impl Answers {
+    /// Whether anything was committed, so that the answers wait for a sync.
+    fn committed(&self) -> bool {
+        self.scans.iter().any(|a| a.result.is_ok()) || self.results.iter().any(|a| a.result.is_ok())
+    }
+}
+
+/// The syncer thread: makes commits durable with one `fdatasync` of the WAL for
+/// as many of them as came in meanwhile, then answers their jobs. The writer has
+/// already handed the rows on, so live frames never wait for the disk; a 202
+/// (and a barrier, and stored results) still does.
+fn sync_and_answer(wal: Option<std::fs::File>, answers: std::sync::mpsc::Receiver<Answers>) {
+    while let Ok(first) = answers.recv() {
+        let mut batch = vec![first];
+        batch.extend(answers.try_iter());
+        let synced = match &wal {
+            Some(wal) if batch.iter().any(Answers::committed) => wal.sync_data(),
+            _ => Ok(()),
+        };
+        if let Err(e) = &synced {
+            tracing::error!(error = %e, "syncing the WAL failed; its commits are not acknowledged");
+        }
+        for answers in batch {
+            for answer in answers.scans {
+                answer.send(&synced);
+            }
+            for answer in answers.results {
+                answer.send(&synced);
+            }
+            for done in answers.barriers {
+                let _ = done.send(());
+            }
+        }
+    }
+}
+
+fn commit(store: &mut JournalWriter, metrics: &Metrics, batch: Vec<WriteJob>) -> Answers {
+    let mut answers = Answers::default();
     let mut prepared = Vec::new();
     let mut results = Vec::new();
     let mut barriers = Vec::new();
@@ -146,7 +236,9 @@ fn commit(store: &mut JournalWriter, metrics: &Metrics, batch: Vec<WriteJob>) {
                 // Once a close has begun nothing more is journaled for the session, so
                 // everything acknowledged is before the close's barrier and gets processed.
                 if !session.is_open() {
-                    let _ = reply.send(Err(IngestError::Closed));
+                    answers
+                        .scans
+                        .push(Answer::new(reply, Err(IngestError::Closed)));
                     continue;
                 }
                 match split_late(store, &session, scans) {
@@ -157,9 +249,9 @@ fn commit(store: &mut JournalWriter, metrics: &Metrics, batch: Vec<WriteJob>) {
                         late_duplicates,
                         reply,
                     }),
-                    Err(e) => {
-                        let _ = reply.send(Err(IngestError::from_store(&e)));
-                    }
+                    Err(e) => answers
+                        .scans
+                        .push(Answer::new(reply, Err(IngestError::from_store(&e)))),
                 }
             }
         }
@@ -172,9 +264,9 @@ fn commit(store: &mut JournalWriter, metrics: &Metrics, batch: Vec<WriteJob>) {
             .observe(started.elapsed().as_secs_f64());
         match outcome {
             Ok(inserted) => {
-                answer_scans(metrics, prepared, Ok(inserted));
+                answer_scans(metrics, &mut answers, prepared, Ok(inserted));
                 for r in results {
-                    let _ = r.reply.send(Ok(()));
+                    answers.results.push(Answer::new(r.reply, Ok(())));
                 }
             }
             Err(e) if prepared.len() + results.len() > 1 => {
@@ -183,26 +275,28 @@ fn commit(store: &mut JournalWriter, metrics: &Metrics, batch: Vec<WriteJob>) {
                     "group commit failed; retrying its parts alone");
                 if !prepared.is_empty() {
                     let alone = group(store, &prepared, &[]);
-                    answer_scans(metrics, prepared, alone);
+                    answer_scans(metrics, &mut answers, prepared, alone);
                 }
                 for r in results {
                     let alone = group(store, &[], std::slice::from_ref(&r));
-                    let _ = r
-                        .reply
-                        .send(alone.map(|_| ()).map_err(|e| IngestError::from_store(&e)));
+                    answers.results.push(Answer::new(
+                        r.reply,
+                        alone.map(|_| ()).map_err(|e| IngestError::from_store(&e)),
+                    ));
                 }
             }
             Err(e) => {
                 for r in results {
-                    let _ = r.reply.send(Err(IngestError::from_store(&e)));
+                    answers
+                        .results
+                        .push(Answer::new(r.reply, Err(IngestError::from_store(&e))));
                 }
-                answer_scans(metrics, prepared, Err(e));
+                answer_scans(metrics, &mut answers, prepared, Err(e));
             }
         }
     }
-    for done in barriers {
-        let _ = done.send(());
-    }
+    answers.barriers = barriers;
+    answers
 }
 
 /// One transaction of scan appends and worker results.
@@ -224,9 +318,14 @@ fn group(
     store.commit_group(&requests, &commits)
 }
 
-/// Answers the ingest requests of a group once it is committed (or failed), and
+/// The answers to the ingest requests of a group once it is committed (or failed);
 /// hands the new journal rows to their sessions' workers.
-fn answer_scans(metrics: &Metrics, prepared: Vec<Prepared>, outcome: Result<Appended, StoreError>) {
+fn answer_scans(
+    metrics: &Metrics,
+    answers: &mut Answers,
+    prepared: Vec<Prepared>,
+    outcome: Result<Appended, StoreError>,
+) {
     match outcome {
         Ok(outcome) => {
             for (p, seqs) in prepared.into_iter().zip(outcome) {
@@ -256,13 +355,15 @@ fn answer_scans(metrics: &Metrics, prepared: Vec<Prepared>, outcome: Result<Appe
                 metrics.scans_late.inc_by(counts.late as u64);
                 metrics.journal_depth.inc_by(counts.accepted as i64);
                 p.session.deliver(rows);
-                let _ = p.reply.send(Ok(counts));
+                answers.scans.push(Answer::new(p.reply, Ok(counts)));
             }
         }
         Err(e) => {
             tracing::warn!(error = %e, requests = prepared.len(), "journal commit failed; nothing of it was acknowledged");
             for p in prepared {
-                let _ = p.reply.send(Err(IngestError::from_store(&e)));
+                answers
+                    .scans
+                    .push(Answer::new(p.reply, Err(IngestError::from_store(&e))));
             }
         }
     }

@@ -5,9 +5,11 @@
 //! (a scan insert per scan, results of several sessions), so the writer owns
 //! one plain SQLite connection on its own thread instead and runs the whole
 //! transaction there with cached prepared statements: no hand-off per statement,
-//! and the blobs are bound without copying. Same database, same schema, same
-//! durability (WAL, `synchronous = FULL`); SQLite serialises it with the pool's
-//! writers through the busy timeout.
+//! and the blobs are bound without copying. Same database, same schema; SQLite
+//! serialises it with the pool's writers through the busy timeout. Its commits
+//! leave the WAL unsynced (`synchronous = NORMAL`): the writer's syncer thread
+//! syncs the WAL file itself ([`JournalWriter::wal_file`]) before anything is
+//! acknowledged, so the rows can be handed on while the disk catches up.
 //!
 //! Checkpoints (copying the WAL back into the database file, with its own
 //! `fsync`) would otherwise run inside the writer's commits and stall every
@@ -34,23 +36,54 @@ impl JournalWriter {
     pub fn open(store: &super::Store) -> StoreResult<JournalWriter> {
         let conn = open_connection(store.filename())?;
         conn.busy_timeout(Duration::from_secs(5))?;
-        // FULL: a committed transaction survives power loss, which a 202 promises.
-        conn.pragma_update(None, "synchronous", "FULL")?;
+        // NORMAL: a commit writes the WAL without syncing it, so the writer can hand
+        // the rows on at once; the syncer thread then syncs the WAL ([`Self::wal_file`])
+        // before any 202, which promises that the scans survive power loss.
+        conn.pragma_update(None, "synchronous", "NORMAL")?;
         conn.pragma_update(None, "foreign_keys", "ON")?;
         conn.set_prepared_statement_cache_capacity(32);
         // The Checkpointer does this connection's checkpoints.
         conn.pragma_update(None, "wal_autocheckpoint", 0)?;
-        // A log that started over is cut back to this size, so a burst does not keep its disk space.
-        conn.pragma_update(None, "journal_size_limit", WAL_RESTART_FRAMES * 4096)?;
+        // A log that started over is cut back to this size, so a burst does not keep
+        // its disk space. Above the restart length: under steady load the file is
+        // written over in place rather than cut and grown again each time.
+        conn.pragma_update(
+            None,
+            "journal_size_limit",
+            WAL_RESTART_FRAMES * 4096 * 5 / 4,
+        )?;
         Ok(JournalWriter { conn })
     }
 
-    /// Copies the rest of the WAL (the Checkpointer has done most of it) and has the
-    /// next commit write it from the start again, between two group commits.
+    /// Copies the little the [`Checkpointer`] left of the WAL, between two group
+    /// commits, so that the next commit finds the log fully copied and starts it
+    /// over: a cheap reset of the log's header rather than a blocking checkpoint.
+    /// (The reset waits for no one: if a reader still holds an old snapshot, the
+    /// log goes on growing and the Checkpointer asks again.)
     pub fn restart_wal(&self) -> StoreResult<()> {
         self.conn
-            .query_row("PRAGMA wal_checkpoint(RESTART)", [], |_| Ok(()))?;
+            .query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |_| Ok(()))?;
         Ok(())
+    }
+
+    /// The WAL file, for syncing commits from another thread (`fdatasync` of any
+    /// handle of the file makes all of it durable); None for an in-memory database.
+    /// The writer's connection keeps the WAL open, so the file stays the same one.
+    pub fn wal_file(&self) -> StoreResult<Option<std::fs::File>> {
+        let Some(path) = self.conn.path().filter(|p| !p.is_empty()) else {
+            return Ok(None);
+        };
+        // A read opens the WAL (and creates it, should every other connection be closed).
+        self.conn
+            .query_row("SELECT count(*) FROM sqlite_master", [], |_| Ok(()))?;
+        let wal = format!("{path}-wal");
+        match std::fs::File::open(&wal) {
+            Ok(file) => Ok(Some(file)),
+            Err(e) => Err(StoreError::Thread(std::io::Error::new(
+                e.kind(),
+                format!("opening {wal}: {e}"),
+            ))),
+        }
     }
 
     /// Whether a scan with this key is already in the journal.
@@ -131,12 +164,20 @@ impl JournalWriter {
     }
 }
 
-/// WAL frames after which the writer makes the log start over (see
-/// [`Checkpointer::checkpoint`]): 256 MB of 4 KiB pages. That stalls commits for
-/// about 15 ms (copying what came in during the last passive checkpoint, and an
-/// fsync), so it should be rare: at 30 live rooms the WAL grows about 50 MB/s,
-/// and a restart every 5 s delays well under 1 % of the frames.
+/// WAL frames after which the log should start over: 256 MB of 4 KiB pages. Under
+/// constant commits it never does by itself (each commit finds frames not yet copied),
+/// so the [`Checkpointer`] catches up with the writer and then has the writer copy
+/// the last few frames itself ([`JournalWriter::restart_wal`]). At 30 live rooms the
+/// WAL grows about 50 MB/s: a restart every 5 s.
 const WAL_RESTART_FRAMES: i64 = 65536;
+
+/// The Checkpointer's catch-up stops once a pass finds at most this many new frames
+/// (4 MB): what is left for the writer to copy between two commits.
+const CATCH_UP_FRAMES: i64 = 1024;
+
+/// Catch-up passes at most: under a write rate close to the disk's, the
+/// Checkpointer never gets closer and the writer copies what is left.
+const CATCH_UP_PASSES: usize = 8;
 
 /// Checkpoints the WAL beside the writer (see the module doc).
 pub struct Checkpointer {
@@ -152,17 +193,32 @@ impl Checkpointer {
     }
 
     /// Copies what it can of the WAL into the database without blocking the writer.
-    /// Returns whether the log has grown long: a busy writer can keep it from ever
-    /// starting over, and only the writer itself can then make it
-    /// ([`JournalWriter::restart_wal`]); a blocking checkpoint here would wait for
-    /// the write lock and starve.
+    /// Returns whether the writer should now let the log start over: a busy writer
+    /// keeps it from ever starting over by itself, and a blocking checkpoint here
+    /// would wait for the write lock and starve. Once the log is long this catches
+    /// up with the writer first, so that the writer's own share is small.
     pub fn checkpoint(&self) -> StoreResult<bool> {
-        // Even fully copied, a log only starts over when no commit came in meanwhile;
-        // its length says whether that keeps happening.
-        let log: i64 = self
+        let mut log = self.passive()?;
+        if log < WAL_RESTART_FRAMES {
+            return Ok(false);
+        }
+        for _ in 0..CATCH_UP_PASSES {
+            let now = self.passive()?;
+            let grown = now - log;
+            log = now;
+            if grown <= CATCH_UP_FRAMES {
+                break;
+            }
+        }
+        Ok(true)
+    }
+
+    /// One passive checkpoint; the log's length in frames, -1 when it could not run
+    /// (another checkpoint was running).
+    fn passive(&self) -> StoreResult<i64> {
+        Ok(self
             .conn
-            .query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |r| r.get(1))?;
-        Ok(log >= WAL_RESTART_FRAMES)
+            .query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |r| r.get(1))?)
     }
 }
 
