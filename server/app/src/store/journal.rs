@@ -86,16 +86,11 @@ impl JournalWriter {
         }
     }
 
-    /// Whether a scan with this key is already in the journal.
+    /// Whether a scan with this key is already in the journal. This is the
+    /// duplicate check: the writer is the only writer of scans, so a lookup
+    /// before each insert is exact (and cheaper than a unique index's page).
     pub fn scan_exists(&self, session_id: &str, sensor_id: &str, stamp: f64) -> StoreResult<bool> {
-        let found = self
-            .conn
-            .prepare_cached(
-                "SELECT 1 FROM scans WHERE session_id = ? AND sensor_id = ? AND stamp = ?",
-            )?
-            .query_row(params![session_id, sensor_id, stamp], |_| Ok(()))
-            .optional()?;
-        Ok(found.is_some())
+        scan_exists(&self.conn, session_id, sensor_id, stamp)
     }
 
     /// The group commit: the scans of many requests and the results of many workers
@@ -115,7 +110,7 @@ impl JournalWriter {
         {
             let mut insert = tx.prepare_cached(
                 "INSERT INTO scans (session_id, sensor_id, stamp, ranges, intensities, pose_x, pose_y, pose_theta) \
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT DO NOTHING",
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
             )?;
             for request in requests {
                 let mut seqs = Vec::with_capacity(request.scans.len());
@@ -124,7 +119,12 @@ impl JournalWriter {
                         Some((x, y, theta)) => (Some(x), Some(y), Some(theta)),
                         None => (None, None, None),
                     };
-                    let inserted = insert.execute(params![
+                    // Within the transaction, so a repeat inside one group is found too.
+                    if scan_exists(&tx, request.session_id, &scan.sensor_id, scan.stamp)? {
+                        seqs.push(None);
+                        continue;
+                    }
+                    insert.execute(params![
                         request.session_id,
                         scan.sensor_id,
                         scan.stamp,
@@ -134,7 +134,7 @@ impl JournalWriter {
                         y,
                         theta
                     ])?;
-                    seqs.push((inserted == 1).then(|| tx.last_insert_rowid()));
+                    seqs.push(Some(tx.last_insert_rowid()));
                 }
                 let accepted = seqs.iter().flatten().count() as i64;
                 let duplicates = seqs.len() as i64 - accepted + request.late_duplicates;
@@ -220,6 +220,14 @@ impl Checkpointer {
             .conn
             .query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |r| r.get(1))?)
     }
+}
+
+fn scan_exists(conn: &Connection, session_id: &str, sensor_id: &str, stamp: f64) -> StoreResult<bool> {
+    let found = conn
+        .prepare_cached("SELECT 1 FROM scans WHERE session_id = ? AND stamp = ? AND sensor_id = ?")?
+        .query_row(params![session_id, stamp, sensor_id], |_| Ok(()))
+        .optional()?;
+    Ok(found.is_some())
 }
 
 fn open_connection(filename: &Path) -> StoreResult<Connection> {

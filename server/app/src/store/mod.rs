@@ -473,9 +473,12 @@ impl Store {
         after_seq: i64,
         limit: i64,
     ) -> StoreResult<Vec<JournalRow>> {
+        // `+session_id` keeps SQLite off scans_by_stamp, which would visit (and sort)
+        // every row of the session for each chunk; walking seq from `after_seq`
+        // reads only what came after, the other sessions' rows without their blobs.
         let rows = sqlx::query(
             "SELECT seq, sensor_id, stamp, ranges, pose_x, pose_y, pose_theta FROM scans \
-             WHERE session_id = ? AND seq > ? ORDER BY seq LIMIT ?",
+             WHERE +session_id = ? AND seq > ? ORDER BY seq LIMIT ?",
         )
         .bind(session_id)
         .bind(after_seq)
