@@ -21,7 +21,7 @@
 //! - server CPU per scan: utime + stime of the server process (`/proc/pid/stat`) over the run;
 //! - memory per live room: server VmRSS with the sessions live (after posting) minus VmRSS
 //!   before the sessions were opened, divided by the number of rooms;
-//! - `realtime` only: POST → WebSocket `frame` latency p50/p99. A frame's latency is its
+//! - `realtime` only: POST → WebSocket `frame` latency p50/p99/p99.9/max. A frame's latency is its
 //!   arrival time at the room's client minus the send time of the POST that completed it:
 //!   the earliest POST after which every sensor of the room had posted a scan stamped at
 //!   or after the frame's stamp (the pipeline's own rule for emitting a frame). Frames
@@ -151,6 +151,8 @@ struct Figures {
     mb_per_room: f64,
     p50_ms: f64,
     p99_ms: f64,
+    p999_ms: f64,
+    max_ms: f64,
     refused: usize,
 }
 
@@ -525,6 +527,8 @@ async fn run_once(
         mb_per_room: (rss_live - rss_before) / n_rooms as f64 / 1e6,
         p50_ms: pct(0.5),
         p99_ms: pct(0.99),
+        p999_ms: pct(0.999),
+        max_ms: pct(1.0),
         refused,
     })
 }
@@ -536,7 +540,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn row(label: &str, f: &Figures) {
     println!(
-        "{label:<24} {:>7} {:>10.0} {:>10.0} {:>9.1} {:>8.2} {:>7.2} {:>7.2} {:>7}",
+        "{label:<24} {:>7} {:>10.0} {:>10.0} {:>9.1} {:>8.2} {:>7.2} {:>7.2} {:>8.2} {:>7.1} {:>7}",
         f.scans,
         f.acked_per_s,
         f.processed_per_s,
@@ -544,6 +548,8 @@ fn row(label: &str, f: &Figures) {
         f.mb_per_room,
         f.p50_ms,
         f.p99_ms,
+        f.p999_ms,
+        f.max_ms,
         f.refused
     );
 }
@@ -555,8 +561,18 @@ async fn main() -> anyhow::Result<()> {
     }
     let options = options()?;
     println!(
-        "{:<24} {:>7} {:>10} {:>10} {:>9} {:>8} {:>7} {:>7} {:>7}",
-        "run", "scans", "acked/s", "stored/s", "CPU µs", "MB/room", "p50 ms", "p99 ms", "refused"
+        "{:<24} {:>7} {:>10} {:>10} {:>9} {:>8} {:>7} {:>7} {:>8} {:>7} {:>7}",
+        "run",
+        "scans",
+        "acked/s",
+        "stored/s",
+        "CPU µs",
+        "MB/room",
+        "p50 ms",
+        "p99 ms",
+        "p99.9 ms",
+        "max ms",
+        "refused"
     );
     for (mode, format, n_rooms, seconds) in options.plans {
         let name = format!(
@@ -586,6 +602,8 @@ async fn main() -> anyhow::Result<()> {
                 mb_per_room: m(|f| f.mb_per_room),
                 p50_ms: m(|f| f.p50_ms),
                 p99_ms: m(|f| f.p99_ms),
+                p999_ms: m(|f| f.p999_ms),
+                max_ms: m(|f| f.max_ms),
                 refused: runs.iter().map(|f| f.refused).sum(),
             },
         );

@@ -222,7 +222,12 @@ impl Checkpointer {
     }
 }
 
-fn scan_exists(conn: &Connection, session_id: &str, sensor_id: &str, stamp: f64) -> StoreResult<bool> {
+fn scan_exists(
+    conn: &Connection,
+    session_id: &str,
+    sensor_id: &str,
+    stamp: f64,
+) -> StoreResult<bool> {
     let found = conn
         .prepare_cached("SELECT 1 FROM scans WHERE session_id = ? AND stamp = ? AND sensor_id = ?")?
         .query_row(params![session_id, stamp, sensor_id], |_| Ok(()))
