@@ -5,8 +5,12 @@
 //! ```text
 //! cargo bench -p lidarspace --bench ingest                      # full json, full binary, realtime json
 //! cargo bench -p lidarspace --bench ingest -- full --format binary --rooms 6 --seconds 20 --runs 3
-//! cargo bench -p lidarspace --bench ingest -- realtime --format json --rooms 30 --seconds 10 --runs 3
+//! cargo bench -p lidarspace --bench ingest -- realtime --format json --rooms 30 --seconds 30 --runs 3
 //! ```
+//! Realtime runs default to 30 s of scans, so that each run holds the WAL's first fill
+//! (its file grows, and every sync also writes the inode) and several WAL restarts
+//! (one about every 3 s at 30 rooms, each holding up commits for 15–40 ms): the tail
+//! a live server has, not only its quiet stretches.
 //! (`ROOMS`, `SECONDS`, `RUNS`, `FORMAT` in the environment set the same defaults.)
 //!
 //! Modes:
@@ -125,7 +129,7 @@ fn options() -> anyhow::Result<Options> {
     }
     let plan = |mode: Mode, format: Format| match mode {
         Mode::Full => (mode, format, rooms.unwrap_or(6), seconds.unwrap_or(20)),
-        Mode::Realtime => (mode, format, rooms.unwrap_or(30), seconds.unwrap_or(10)),
+        Mode::Realtime => (mode, format, rooms.unwrap_or(30), seconds.unwrap_or(30)),
     };
     let plans = match mode {
         Some(m) => vec![plan(m, format.unwrap_or(Format::Json))],
