@@ -184,33 +184,37 @@ struct Answers {
 }
 
 impl Answers {
-    /// Whether anything was committed, so that the answers wait for a sync.
-    fn committed(&self) -> bool {
-        self.scans.iter().any(|a| a.result.is_ok()) || self.results.iter().any(|a| a.result.is_ok())
+    /// Whether scans were committed, so that the answers wait for a sync. Results
+    /// alone need none: lost with the disk, they are made again from the journal
+    /// (their journal position is lost with them).
+    fn scans_committed(&self) -> bool {
+        self.scans.iter().any(|a| a.result.is_ok())
     }
 }
 
 /// The syncer thread: makes commits durable with one `fdatasync` of the WAL for
 /// as many of them as came in meanwhile, then answers their jobs. The writer has
 /// already handed the rows on, so live frames never wait for the disk; a 202
-/// (and a barrier, and stored results) still does.
+/// (and a barrier) still does.
 fn sync_and_answer(wal: Option<std::fs::File>, answers: std::sync::mpsc::Receiver<Answers>) {
     while let Ok(first) = answers.recv() {
         let mut batch = vec![first];
         batch.extend(answers.try_iter());
         let synced = match &wal {
-            Some(wal) if batch.iter().any(Answers::committed) => wal.sync_data(),
+            Some(wal) if batch.iter().any(Answers::scans_committed) => wal.sync_data(),
             _ => Ok(()),
         };
         if let Err(e) = &synced {
-            tracing::error!(error = %e, "syncing the WAL failed; its commits are not acknowledged");
+            tracing::error!(error = %e, "syncing the WAL failed; its scans are not acknowledged");
         }
         for answers in batch {
             for answer in answers.scans {
                 answer.send(&synced);
             }
+            // Committed either way (see `scans_committed`); a worker retrying them
+            // would count its scans twice.
             for answer in answers.results {
-                answer.send(&synced);
+                answer.send(&Ok(()));
             }
             for done in answers.barriers {
                 let _ = done.send(());
