@@ -190,7 +190,11 @@ fn fit_all(reps: &[Representative]) -> Option<EllipseFit> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(64))]
+    // Seeded, like everything here: every run checks the same cases.
+    #![proptest_config(ProptestConfig {
+        rng_seed: proptest::test_runner::RngSeed::Fixed(20261214),
+        ..ProptestConfig::with_cases(64)
+    })]
 
     #[test]
     fn ellipse_fit_of_exact_arcs_recovers_the_centre_in_any_frame(

@@ -558,7 +558,11 @@ mod tests {
         use proptest::prelude::*;
 
         proptest! {
-            #![proptest_config(ProptestConfig::with_cases(300))]
+            // Seeded, like everything here: every run checks the same cases.
+            #![proptest_config(ProptestConfig {
+                rng_seed: proptest::test_runner::RngSeed::Fixed(20261214),
+                ..ProptestConfig::with_cases(300)
+            })]
             /// Exact sightings of spots on a coarse grid (so spots coincide now and
             /// then) with random visibility and random known spots: the solver
             /// either errs or recovers the truth exactly; it never panics.

@@ -712,7 +712,11 @@ mod no_panics {
     }
 
     proptest! {
-        #![proptest_config(ProptestConfig::with_cases(200))]
+        // Seeded, like everything here: every run checks the same cases.
+        #![proptest_config(ProptestConfig {
+            rng_seed: proptest::test_runner::RngSeed::Fixed(20261214),
+            ..ProptestConfig::with_cases(200)
+        })]
         #[test]
         fn arbitrary_input_gives_a_result_or_an_error(
             background in scans(2),
