@@ -167,8 +167,9 @@ impl JournalWriter {
 /// WAL frames after which the log should start over: 256 MB of 4 KiB pages. Under
 /// constant commits it never does by itself (each commit finds frames not yet copied),
 /// so the [`Checkpointer`] catches up with the writer and then has the writer copy
-/// the last few frames itself ([`JournalWriter::restart_wal`]). At 30 live rooms the
-/// WAL grows about 50 MB/s: a restart every 5 s.
+/// the last few frames itself ([`JournalWriter::restart_wal`]), which holds up
+/// commits for 15–40 ms on this disk. At 30 live rooms the WAL grows about 80 MB/s:
+/// a restart every 3.3 s.
 const WAL_RESTART_FRAMES: i64 = 65536;
 
 /// The Checkpointer's catch-up stops once a pass finds at most this many new frames
