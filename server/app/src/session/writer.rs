@@ -153,14 +153,17 @@ struct PendingResults {
     reply: oneshot::Sender<Result<(), IngestError>>,
 }
 
-/// One job's answer, sent once its commit is on disk.
-struct Answer<T> {
-    reply: oneshot::Sender<Result<T, IngestError>>,
-    result: Result<T, IngestError>,
+/// An ingest request's answer, sent once its commit is on disk.
+struct Answer {
+    reply: oneshot::Sender<Result<IngestCounts, IngestError>>,
+    result: Result<IngestCounts, IngestError>,
 }
 
-impl<T> Answer<T> {
-    fn new(reply: oneshot::Sender<Result<T, IngestError>>, result: Result<T, IngestError>) -> Self {
+impl Answer {
+    fn new(
+        reply: oneshot::Sender<Result<IngestCounts, IngestError>>,
+        result: Result<IngestCounts, IngestError>,
+    ) -> Self {
         Answer { reply, result }
     }
 
@@ -175,26 +178,26 @@ impl<T> Answer<T> {
     }
 }
 
-/// What a group commit owes its jobs once the WAL is on disk.
+/// What a group commit owes its ingest requests and barriers once the WAL is on
+/// disk. Workers' results are answered at once: they need no sync, since lost
+/// with the disk they are made again from the journal (their journal position is
+/// lost with them).
 #[derive(Default)]
 struct Answers {
-    scans: Vec<Answer<IngestCounts>>,
-    results: Vec<Answer<()>>,
+    scans: Vec<Answer>,
     barriers: Vec<oneshot::Sender<()>>,
 }
 
 impl Answers {
-    /// Whether scans were committed, so that the answers wait for a sync. Results
-    /// alone need none: lost with the disk, they are made again from the journal
-    /// (their journal position is lost with them).
+    /// Whether scans were committed, so that the answers wait for a sync.
     fn scans_committed(&self) -> bool {
         self.scans.iter().any(|a| a.result.is_ok())
     }
 }
 
 /// The syncer thread: makes commits durable with one `fdatasync` of the WAL for
-/// as many of them as came in meanwhile, then answers their jobs. The writer has
-/// already handed the rows on, so live frames never wait for the disk; a 202
+/// as many of them as came in meanwhile, then answers their requests. The writer
+/// has already handed the rows on, so live frames never wait for the disk; a 202
 /// (and a barrier) still does.
 fn sync_and_answer(wal: Option<std::fs::File>, answers: std::sync::mpsc::Receiver<Answers>) {
     while let Ok(first) = answers.recv() {
@@ -210,11 +213,6 @@ fn sync_and_answer(wal: Option<std::fs::File>, answers: std::sync::mpsc::Receive
         for answers in batch {
             for answer in answers.scans {
                 answer.send(&synced);
-            }
-            // Committed either way (see `scans_committed`); a worker retrying them
-            // would count its scans twice.
-            for answer in answers.results {
-                answer.send(&Ok(()));
             }
             for done in answers.barriers {
                 let _ = done.send(());
@@ -270,7 +268,7 @@ fn commit(store: &mut JournalWriter, metrics: &Metrics, batch: Vec<WriteJob>) ->
             Ok(inserted) => {
                 answer_scans(metrics, &mut answers, prepared, Ok(inserted));
                 for r in results {
-                    answers.results.push(Answer::new(r.reply, Ok(())));
+                    let _ = r.reply.send(Ok(()));
                 }
             }
             Err(e) if prepared.len() + results.len() > 1 => {
@@ -283,17 +281,14 @@ fn commit(store: &mut JournalWriter, metrics: &Metrics, batch: Vec<WriteJob>) ->
                 }
                 for r in results {
                     let alone = group(store, &[], std::slice::from_ref(&r));
-                    answers.results.push(Answer::new(
-                        r.reply,
-                        alone.map(|_| ()).map_err(|e| IngestError::from_store(&e)),
-                    ));
+                    let _ = r
+                        .reply
+                        .send(alone.map(|_| ()).map_err(|e| IngestError::from_store(&e)));
                 }
             }
             Err(e) => {
                 for r in results {
-                    answers
-                        .results
-                        .push(Answer::new(r.reply, Err(IngestError::from_store(&e))));
+                    let _ = r.reply.send(Err(IngestError::from_store(&e)));
                 }
                 answer_scans(metrics, &mut answers, prepared, Err(e));
             }
