@@ -277,16 +277,18 @@ async fn setup(s: &Server) -> World {
     let ingest_a = s.token("ingest", &room_a).await;
     let read_a = s.token("read", &room_a).await;
     let read_b = s.token("read", &room_b).await;
-    let revoked = s.token("read", &room_a).await;
-    let (_, tokens) = s.get("/api/v1/tokens", Some(ADMIN)).await;
-    let revoked_id = tokens["tokens"]
-        .as_array()
-        .into_iter()
-        .flatten()
-        .last()
-        .and_then(|t| t["id"].as_str())
-        .expect("the last token made")
-        .to_string();
+    // Its id from its own answer: the token list is in creation order only to the
+    // millisecond, so "the last one listed" could be read_b.
+    let (status, created) = s
+        .post(
+            "/api/v1/tokens",
+            Some(ADMIN),
+            json!({"scope": "read", "room_id": room_a, "name": "t"}),
+        )
+        .await;
+    assert_eq!(status, 201, "{created}");
+    let revoked = created["token"].as_str().expect("the secret").to_string();
+    let revoked_id = created["id"].as_str().expect("the id").to_string();
     let (status, _) = s
         .req(
             Method::DELETE,
@@ -382,16 +384,15 @@ async fn request_for(
             Some(json!({"scope": "read", "room_id": room, "name": "made by the matrix"})),
         ),
         ("DELETE", "/api/v1/tokens/{token_id}") => {
-            s.token("read", &room).await;
-            let (_, tokens) = s.get("/api/v1/tokens", Some(ADMIN)).await;
-            let id = tokens["tokens"]
-                .as_array()
-                .into_iter()
-                .flatten()
-                .rfind(|t| t.get("revoked_at").is_none())
-                .and_then(|t| t["id"].as_str())
-                .expect("an active token")
-                .to_string();
+            // A fresh token by its own id (the list's order is only to the millisecond).
+            let (_, created) = s
+                .post(
+                    "/api/v1/tokens",
+                    Some(ADMIN),
+                    json!({"scope": "read", "room_id": room, "name": "t"}),
+                )
+                .await;
+            let id = created["id"].as_str().expect("the id").to_string();
             (format!("/api/v1/tokens/{id}"), None)
         }
         _ => {
