@@ -17,6 +17,8 @@
 //! - [`carmen`]: parsing CARMEN laser logs (text in, scans out).
 //! - [`sim`]: a ray-casting simulator of rooms, sensors and walking people,
 //!   used by tests, benchmarks and the demo.
+//! - [`settings`]: the settings tables of the pipeline, the map and calibration,
+//!   and the one routine that validates them.
 //! - [`eval`]: scoring tracks against the simulator's ground truth (mean error,
 //!   CLEAR-MOT MOTA, IDF1, identity switches).
 
@@ -28,4 +30,5 @@ pub mod fuzzing;
 pub mod mapping;
 pub mod pipeline;
 pub mod sensor;
+pub mod settings;
 pub mod sim;

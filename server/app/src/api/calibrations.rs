@@ -309,8 +309,8 @@ struct Scanned {
 fn prepare(create: CalibrationCreate, sensors: &[SensorRow]) -> ApiResult<Prepared> {
     let mut errors = Errors::default();
     let settings = create.settings.unwrap_or_default();
-    if let Err(e) = settings.validate() {
-        errors.push(settings_pointer(&e, &settings), e.to_string());
+    for e in settings.validate().err().unwrap_or_default() {
+        errors.push(e.pointer("/settings"), e.detail);
     }
     if create.background.is_empty() {
         errors.push(
@@ -528,22 +528,6 @@ impl Errors {
     }
 }
 
-/// `/settings/<field>` for a settings error that names its field, else `/settings`.
-fn settings_pointer(error: &CalibrationError, settings: &CalibrationSettings) -> String {
-    let named = match error {
-        CalibrationError::BadInput { detail } => detail
-            .strip_prefix("setting ")
-            .and_then(|rest| rest.split_once(' '))
-            .map(|(name, _)| name.to_string()),
-        _ => None,
-    };
-    let fields = serde_json::to_value(settings).unwrap_or_default();
-    match named {
-        Some(name) if fields.get(&name).is_some() => format!("/settings/{name}"),
-        _ => "/settings".into(),
-    }
-}
-
 /// A solver error as a 422 that names sensor ids and points at the placement.
 fn solver_problem(error: CalibrationError, ids: &[String], scanned: &Scanned) -> ApiError {
     let id = |s: usize| ids.get(s).map_or_else(|| format!("#{s}"), Clone::clone);
@@ -694,10 +678,8 @@ mod tests {
             rod_radius_m: f64::NAN,
             ..CalibrationSettings::default()
         };
-        let error = settings.validate().expect_err("NaN radius is refused");
-        assert_eq!(
-            settings_pointer(&error, &settings),
-            "/settings/rod_radius_m"
-        );
+        let errors = settings.validate().expect_err("NaN radius is refused");
+        let pointers: Vec<String> = errors.iter().map(|e| e.pointer("/settings")).collect();
+        assert_eq!(pointers, vec!["/settings/rod_radius_m"]);
     }
 }

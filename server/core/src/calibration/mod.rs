@@ -34,9 +34,9 @@ mod solve;
 mod tests;
 
 use nalgebra::{Isometry2, Point2};
-use serde::{Deserialize, Serialize};
 
 use crate::sensor::SensorModel;
+use crate::settings::{closed, declare_settings};
 
 /// One scan from one sensor, as given to calibration.
 #[derive(Clone, Debug, PartialEq)]
@@ -56,87 +56,31 @@ pub struct Placement {
     pub scans: Vec<RodScan>,
 }
 
-/// Tunables of rod detection and of the pose solve.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-#[serde(default, deny_unknown_fields)]
-pub struct CalibrationSettings {
-    /// Radius of the rod, metres (the paper's rod: 0.008).
-    pub rod_radius_m: f64,
-    /// A return at least this much nearer than the background is foreground, metres.
-    pub foreground_margin_m: f64,
-    /// Fraction of a placement's scans in which a beam must be foreground.
-    pub min_foreground_fraction: f64,
-    /// Largest range step between neighbouring beams of one object, metres.
-    pub cluster_jump_m: f64,
-    /// How much wider than the rod's diameter a sighting may be (beam width, noise), metres.
-    pub width_tolerance_m: f64,
-    /// Lower bound on the standard deviation of a rod centre (model error), metres.
-    pub centre_sigma_floor_m: f64,
-    /// Candidates that recur within this distance in other placements are static clutter, metres.
-    pub clutter_radius_m: f64,
-    /// Spots closer than this count as one, metres (two distinct spots fix a 2-D pose).
-    pub min_separation_m: f64,
-    /// Largest acceptable predicted standard deviation of a sensor's angle, radians.
-    pub max_theta_sigma_rad: f64,
-    /// Largest acceptable predicted standard deviation of a sensor's position, metres.
-    pub max_position_sigma_m: f64,
-    /// A sighting this far from its solved spot is dropped as a misdetection, metres.
-    pub outlier_residual_m: f64,
-}
-
-impl Default for CalibrationSettings {
-    fn default() -> Self {
-        Self {
-            rod_radius_m: 0.008,
-            foreground_margin_m: 0.05,
-            min_foreground_fraction: 0.5,
-            cluster_jump_m: 0.05,
-            width_tolerance_m: 0.02,
-            centre_sigma_floor_m: 0.001,
-            clutter_radius_m: 0.03,
-            min_separation_m: 0.05,
-            max_theta_sigma_rad: 0.02,
-            max_position_sigma_m: 0.05,
-            outlier_residual_m: 0.05,
-        }
-    }
-}
-
-impl CalibrationSettings {
-    /// Checks every field is finite and in range.
-    pub fn validate(&self) -> Result<(), CalibrationError> {
-        let checks: [(&str, f64, f64, f64); 11] = [
-            ("rod_radius_m", self.rod_radius_m, 1e-4, 0.5),
-            ("foreground_margin_m", self.foreground_margin_m, 0.0, 5.0),
-            (
-                "min_foreground_fraction",
-                self.min_foreground_fraction,
-                0.0,
-                1.0,
-            ),
-            ("cluster_jump_m", self.cluster_jump_m, 1e-4, 5.0),
-            ("width_tolerance_m", self.width_tolerance_m, 0.0, 1.0),
-            ("centre_sigma_floor_m", self.centre_sigma_floor_m, 1e-6, 1.0),
-            ("clutter_radius_m", self.clutter_radius_m, 0.0, 1.0),
-            ("min_separation_m", self.min_separation_m, 1e-4, 10.0),
-            ("max_theta_sigma_rad", self.max_theta_sigma_rad, 1e-6, 1.0),
-            (
-                "max_position_sigma_m",
-                self.max_position_sigma_m,
-                1e-6,
-                10.0,
-            ),
-            ("outlier_residual_m", self.outlier_residual_m, 1e-3, 100.0),
-        ];
-        for (name, value, low, high) in checks {
-            if !(value.is_finite() && value >= low && value <= high) {
-                return Err(CalibrationError::BadInput {
-                    detail: format!("setting {name} = {value} is outside [{low}, {high}]"),
-                });
-            }
-        }
-        Ok(())
+declare_settings! {
+    /// Tunables of rod detection and of the pose solve.
+    pub struct CalibrationSettings {
+        /// Radius of the rod, metres (the paper's rod: 0.008).
+        rod_radius_m: f64 = 0.008, closed(1e-4, 0.5), "m";
+        /// A return at least this much nearer than the background is foreground, metres.
+        foreground_margin_m: f64 = 0.05, closed(0.0, 5.0), "m";
+        /// Fraction of a placement's scans in which a beam must be foreground.
+        min_foreground_fraction: f64 = 0.5, closed(0.0, 1.0), "";
+        /// Largest range step between neighbouring beams of one object, metres.
+        cluster_jump_m: f64 = 0.05, closed(1e-4, 5.0), "m";
+        /// How much wider than the rod's diameter a sighting may be (beam width, noise), metres.
+        width_tolerance_m: f64 = 0.02, closed(0.0, 1.0), "m";
+        /// Lower bound on the standard deviation of a rod centre (model error), metres.
+        centre_sigma_floor_m: f64 = 0.001, closed(1e-6, 1.0), "m";
+        /// Candidates that recur within this distance in other placements are static clutter, metres.
+        clutter_radius_m: f64 = 0.03, closed(0.0, 1.0), "m";
+        /// Spots closer than this count as one, metres (two distinct spots fix a 2-D pose).
+        min_separation_m: f64 = 0.05, closed(1e-4, 10.0), "m";
+        /// Largest acceptable predicted standard deviation of a sensor's angle, radians.
+        max_theta_sigma_rad: f64 = 0.02, closed(1e-6, 1.0), "rad";
+        /// Largest acceptable predicted standard deviation of a sensor's position, metres.
+        max_position_sigma_m: f64 = 0.05, closed(1e-6, 10.0), "m";
+        /// A sighting this far from its solved spot is dropped as a misdetection, metres.
+        outlier_residual_m: f64 = 0.05, closed(1e-3, 100.0), "m";
     }
 }
 
@@ -383,7 +327,13 @@ fn validate(
     settings: &CalibrationSettings,
 ) -> Result<(), CalibrationError> {
     let bad = |detail: String| Err(CalibrationError::BadInput { detail });
-    settings.validate()?;
+    if let Err(errors) = settings.validate() {
+        let named: Vec<String> = errors
+            .iter()
+            .map(|e| format!("setting {} {}", e.field, e.detail))
+            .collect();
+        return bad(named.join("; "));
+    }
     if models.is_empty() {
         return bad("no sensors".into());
     }

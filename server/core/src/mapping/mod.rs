@@ -28,8 +28,8 @@ use std::hash::{BuildHasherDefault, Hasher};
 use nalgebra::{Isometry2, Point2};
 use serde::{Deserialize, Serialize};
 
-use crate::pipeline::SettingError;
 use crate::sensor::{SensorModel, point_in_sensor};
+use crate::settings::{above, closed, declare_settings};
 
 pub use kmeans::{KMeansResult, kmeans, kmeans_map};
 
@@ -85,205 +85,52 @@ impl Segment {
     }
 }
 
-/// Every tunable of the default map, with defaults for indoor laser data.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-#[serde(default, deny_unknown_fields)]
-pub struct MapSettings {
-    /// A scan point farther than this from its piece's chord splits the piece, metres.
-    pub split_distance_m: f64,
-    /// Fewest scan points on an extracted line; fewer are outliers.
-    pub min_points: usize,
-    /// Shortest extracted line, metres.
-    pub min_length_m: f64,
-    /// Grazing angle of the adaptive breakpoint detector, degrees.
-    pub breakpoint_angle_deg: f64,
-    /// Smallest distance between consecutive points that breaks a run, metres.
-    pub breakpoint_min_m: f64,
-    /// Range noise for breakpoints and the line covariance floor, metres.
-    pub range_sigma_m: f64,
-    /// Returns farther than this are not used for lines, metres.
-    pub max_range_m: f64,
-    /// Largest angle between lines that merge, degrees.
-    pub merge_angle_deg: f64,
-    /// Largest distance of an end point from the other line when merging, metres.
-    pub merge_distance_m: f64,
-    /// Largest gap along the line bridged by a merge, metres.
-    pub merge_gap_m: f64,
-    /// Largest RMS residual of a merged line, metres (keeps curved walls as polylines).
-    pub merge_rms_m: f64,
-    /// Distinct scans of a moving sensor that must support a line before it is mapped.
-    pub min_scans: u32,
-    /// A moving sensor's line still below `min_scans` after this long is forgotten, seconds.
-    pub transient_timeout_s: f64,
-    /// Side of the evidence grid's cells, metres.
-    pub grid_cell_m: f64,
-    /// A beam crossing a line counts as seeing through it only when it returns more
-    /// than this far beyond it, metres.
-    pub free_margin_m: f64,
-    /// A moving sensor's line is gone (a person who walked on, a door opened) once the
-    /// scans whose beams crossed it exceed `see_through_ratio` × the scans that observed it, + 2.
-    pub see_through_ratio: f64,
-    /// A moving sensor's returns in a grid cell count as static only once they span
-    /// this long (a person walking by is in view for less, a wall for longer), seconds.
-    pub min_age_s: f64,
-    /// Beams closer than this to parallel with a line never count as crossing it, degrees.
-    pub min_crossing_angle_deg: f64,
-}
-
-impl Default for MapSettings {
-    fn default() -> Self {
-        Self {
-            split_distance_m: 0.03,
-            min_points: 3,
-            min_length_m: 0.05,
-            breakpoint_angle_deg: 10.0,
-            breakpoint_min_m: 0.05,
-            range_sigma_m: 0.01,
-            max_range_m: 30.0,
-            merge_angle_deg: 3.0,
-            merge_distance_m: 0.035,
-            merge_gap_m: 0.15,
-            merge_rms_m: 0.015,
-            min_scans: 2,
-            transient_timeout_s: 10.0,
-            grid_cell_m: 0.05,
-            free_margin_m: 0.3,
-            see_through_ratio: 2.0,
-            min_age_s: 1.0,
-            min_crossing_angle_deg: 30.0,
-        }
+declare_settings! {
+    /// Every tunable of the default map, with defaults for indoor laser data.
+    pub struct MapSettings {
+        /// A scan point farther than this from its piece's chord splits the piece, metres.
+        split_distance_m: f64 = 0.03, above(0.0, 1.0), "m";
+        /// Fewest scan points on an extracted line; fewer are outliers.
+        min_points: usize = 3, closed(2.0, 1000.0), "points";
+        /// Shortest extracted line, metres.
+        min_length_m: f64 = 0.05, closed(0.0, 10.0), "m";
+        /// Grazing angle of the adaptive breakpoint detector, degrees.
+        breakpoint_angle_deg: f64 = 10.0, above(0.0, 89.0), "°";
+        /// Smallest distance between consecutive points that breaks a run, metres.
+        breakpoint_min_m: f64 = 0.05, above(0.0, 10.0), "m";
+        /// Range noise for breakpoints and the line covariance floor, metres.
+        range_sigma_m: f64 = 0.01, above(0.0, 1.0), "m";
+        /// Returns farther than this are not used for lines, metres.
+        max_range_m: f64 = 30.0, above(0.0, 1000.0), "m";
+        /// Largest angle between lines that merge, degrees.
+        merge_angle_deg: f64 = 3.0, above(0.0, 45.0), "°";
+        /// Largest distance of an end point from the other line when merging, metres.
+        merge_distance_m: f64 = 0.035, above(0.0, 1.0), "m";
+        /// Largest gap along the line bridged by a merge, metres.
+        merge_gap_m: f64 = 0.15, closed(0.0, 0.9), "m";
+        /// Largest RMS residual of a merged line, metres (keeps curved walls as polylines).
+        merge_rms_m: f64 = 0.015, above(0.0, 1.0), "m";
+        /// Distinct scans of a moving sensor that must support a line before it is mapped.
+        min_scans: u32 = 2, closed(1.0, 1000.0), "scans";
+        /// A moving sensor's line still below `min_scans` after this long is forgotten, seconds.
+        transient_timeout_s: f64 = 10.0, above(0.0, 86_400.0), "s";
+        /// Side of the evidence grid's cells, metres.
+        grid_cell_m: f64 = 0.05, closed(0.01, 1.0), "m";
+        /// A beam crossing a line counts as seeing through it only when it returns more
+        /// than this far beyond it, metres.
+        free_margin_m: f64 = 0.3, closed(0.0, 5.0), "m";
+        /// A moving sensor's line is gone (a person who walked on, a door opened) once the
+        /// scans whose beams crossed it exceed `see_through_ratio` × the scans that observed it, + 2.
+        see_through_ratio: f64 = 2.0, above(0.0, 1000.0), "";
+        /// A moving sensor's returns in a grid cell count as static only once they span
+        /// this long (a person walking by is in view for less, a wall for longer), seconds.
+        min_age_s: f64 = 1.0, closed(0.0, 3600.0), "s";
+        /// Beams closer than this to parallel with a line never count as crossing it, degrees.
+        min_crossing_angle_deg: f64 = 30.0, above(0.0, 90.0), "°";
     }
-}
-
-fn check(errors: &mut Vec<SettingError>, field: &'static str, ok: bool, detail: &str) {
-    if !ok {
-        errors.push(SettingError {
-            field,
-            detail: detail.into(),
-        });
-    }
-}
-
-fn within(v: f64, lo: f64, hi: f64) -> bool {
-    v.is_finite() && v > lo && v <= hi
 }
 
 impl MapSettings {
-    /// Checks every field; returns all problems at once.
-    pub fn validate(&self) -> Result<(), Vec<SettingError>> {
-        let mut e = Vec::new();
-        check(
-            &mut e,
-            "split_distance_m",
-            within(self.split_distance_m, 0.0, 1.0),
-            "must be in (0, 1] m",
-        );
-        check(
-            &mut e,
-            "min_points",
-            (2..=1000).contains(&self.min_points),
-            "must be in 2..=1000",
-        );
-        check(
-            &mut e,
-            "min_length_m",
-            self.min_length_m.is_finite() && (0.0..=10.0).contains(&self.min_length_m),
-            "must be in [0, 10] m",
-        );
-        check(
-            &mut e,
-            "breakpoint_angle_deg",
-            within(self.breakpoint_angle_deg, 0.0, 89.0),
-            "must be in (0, 89] degrees",
-        );
-        check(
-            &mut e,
-            "breakpoint_min_m",
-            within(self.breakpoint_min_m, 0.0, 10.0),
-            "must be in (0, 10] m",
-        );
-        check(
-            &mut e,
-            "range_sigma_m",
-            within(self.range_sigma_m, 0.0, 1.0),
-            "must be in (0, 1] m",
-        );
-        check(
-            &mut e,
-            "max_range_m",
-            within(self.max_range_m, 0.0, 1000.0),
-            "must be in (0, 1000] m",
-        );
-        check(
-            &mut e,
-            "merge_angle_deg",
-            within(self.merge_angle_deg, 0.0, 45.0),
-            "must be in (0, 45] degrees",
-        );
-        check(
-            &mut e,
-            "merge_distance_m",
-            within(self.merge_distance_m, 0.0, 1.0),
-            "must be in (0, 1] m",
-        );
-        check(
-            &mut e,
-            "merge_gap_m",
-            self.merge_gap_m.is_finite() && (0.0..=0.9).contains(&self.merge_gap_m),
-            "must be in [0, 0.9] m",
-        );
-        check(
-            &mut e,
-            "merge_rms_m",
-            within(self.merge_rms_m, 0.0, 1.0),
-            "must be in (0, 1] m",
-        );
-        check(
-            &mut e,
-            "min_scans",
-            (1..=1000).contains(&self.min_scans),
-            "must be in 1..=1000",
-        );
-        check(
-            &mut e,
-            "transient_timeout_s",
-            within(self.transient_timeout_s, 0.0, 86_400.0),
-            "must be in (0, 86400] s",
-        );
-        check(
-            &mut e,
-            "grid_cell_m",
-            self.grid_cell_m.is_finite() && (0.01..=1.0).contains(&self.grid_cell_m),
-            "must be in [0.01, 1] m",
-        );
-        check(
-            &mut e,
-            "free_margin_m",
-            self.free_margin_m.is_finite() && (0.0..=5.0).contains(&self.free_margin_m),
-            "must be in [0, 5] m",
-        );
-        check(
-            &mut e,
-            "see_through_ratio",
-            within(self.see_through_ratio, 0.0, 1000.0),
-            "must be in (0, 1000]",
-        );
-        check(
-            &mut e,
-            "min_age_s",
-            self.min_age_s.is_finite() && (0.0..=3600.0).contains(&self.min_age_s),
-            "must be in [0, 3600] s",
-        );
-        check(
-            &mut e,
-            "min_crossing_angle_deg",
-            within(self.min_crossing_angle_deg, 0.0, 90.0),
-            "must be in (0, 90] degrees",
-        );
-        if e.is_empty() { Ok(()) } else { Err(e) }
-    }
-
     fn extraction(&self) -> ExtractionParams {
         ExtractionParams {
             split_distance_m: self.split_distance_m,

@@ -28,6 +28,9 @@
 //! in place and never moves at all is taken for furniture after about twice
 //! `furniture_absorb_s`.
 //!
+//! Settings: [`Settings`] is one table (doc, name, type, default, range, unit per
+//! field, see [`crate::settings`]); the torso size rules are its cross-field checks.
+//!
 //! Reported people: confirmed tracks; a confirmed track that is momentarily
 //! unseen is reported at its predicted position for `track_report_coast_s`,
 //! and keeps its id for `track_delete_s`.
@@ -47,6 +50,8 @@ use nalgebra::{Isometry2, Point2};
 use serde::{Deserialize, Serialize};
 
 use crate::sensor::{Scan, Sensor, point_in_sensor};
+pub use crate::settings::SettingError;
+use crate::settings::{Bounds, Checked, SettingValue, above, closed, declare_settings};
 use background::{Background, BackgroundParams};
 use beam_filter::{BeamFilter, BeamFilterParams};
 use cluster::grid::GridClusterer;
@@ -69,453 +74,115 @@ pub enum ClusterMethod {
     MeanShift,
 }
 
-/// Every tunable of the pipeline, with defaults for UTM-30LX rooms. Stored per room.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-#[serde(default, deny_unknown_fields)]
-pub struct Settings {
-    /// How foreground points are clustered: `grid` (default) or `mean_shift`.
-    pub cluster_method: ClusterMethod,
-    /// Process noise of the per-beam Kalman filter per scan, metres (Q = σ²).
-    pub beam_process_sigma_m: f64,
-    /// Fixed part of the beam filter's reset threshold (eq. 4), metres: a larger change resets the estimate to the measurement.
-    pub beam_reset_threshold_m: f64,
-    /// Range-dependent part of the reset threshold, in measurement standard deviations (`SensorModel::range_sigma`).
-    pub beam_reset_sigmas: f64,
-    /// Scan time after a sensor's first scan until its background counts as learned, seconds.
-    pub background_learn_s: f64,
-    /// How long a farther range must hold before it replaces the background (a person present from the start stepping away), seconds.
-    pub background_stable_s: f64,
-    /// Time constant of the slow background update where the range is within the margin, seconds.
-    pub background_tau_s: f64,
-    /// A return closer than the background by more than this is foreground, metres.
-    pub background_margin_m: f64,
-    /// Two ranges of one beam within this count as the same surface (background stability tests), metres.
-    pub background_same_surface_m: f64,
-    /// A static object not on a confirmed track for this long becomes background (moved furniture), seconds.
-    pub furniture_absorb_s: f64,
-    /// A track that never moved farther than this from where it appeared (an object put down
-    /// and left, not a person who walked in) stops protecting its returns once it is
-    /// `furniture_absorb_s` old, so such an object becomes background after at most twice
-    /// `furniture_absorb_s`, metres.
-    pub furniture_still_m: f64,
-    /// Returns within this of a confirmed track are never absorbed into the background, metres.
-    pub track_protect_radius_m: f64,
-    /// Side of the square cells of the area-divided clustering, metres (the paper's 10 cm).
-    pub grid_cell_m: f64,
-    /// Radius of the flat kernel of mean shift clustering, metres.
-    pub mean_shift_bandwidth_m: f64,
-    /// Mean shift stops when a shift is shorter than this (the paper's ε), metres.
-    pub mean_shift_epsilon_m: f64,
-    /// Representatives closer than this belong to the same new person candidate, metres.
-    pub segment_gap_m: f64,
-    /// A tracked person claims the representatives within this of their predicted centre, metres.
-    pub segment_claim_radius_m: f64,
-    /// A foreground return needs a neighbouring beam within this range difference, metres
-    /// (drops lone returns: mixed pixels at depth edges, dust).
-    pub foreground_neighbour_m: f64,
-    /// A person candidate needs at least this many foreground points.
-    pub segment_min_points: usize,
-    /// A candidate longer than this along its main axis is split in two (people side by side), metres.
-    pub segment_split_m: f64,
-    /// Typical torso half-width (half the shoulder width), metres.
-    pub torso_half_width_m: f64,
-    /// Typical torso half-depth (chest to back), metres.
-    pub torso_half_depth_m: f64,
-    /// Standard deviation of the torso size prior, metres.
-    pub torso_size_sigma_m: f64,
-    /// Smallest torso half-width the fit accepts, metres.
-    pub torso_half_width_min_m: f64,
-    /// Largest torso half-width the fit accepts, metres.
-    pub torso_half_width_max_m: f64,
-    /// Smallest torso half-depth the fit accepts, metres.
-    pub torso_half_depth_min_m: f64,
-    /// Largest torso half-depth the fit accepts, metres.
-    pub torso_half_depth_max_m: f64,
-    /// Standard deviation of a representative's distance to the torso outline, metres.
-    pub fit_point_sigma_m: f64,
-    /// Points of a tracked person farther than this outside the predicted torso outline,
-    /// beside the shoulders, are taken for arms and dropped before the fit, metres (0 = keep).
-    pub arm_reject_margin_m: f64,
-    /// How far beyond the torso outline an arm (swinging forward or back) reaches, metres.
-    pub arm_reach_m: f64,
-    /// Scale of the fit's Cauchy loss, metres: points farther off the outline (arms) lose weight.
-    pub fit_robust_m: f64,
-    /// Gauss-Newton iterations of the torso fit.
-    pub fit_iterations: usize,
-    /// Longest a frame waits for a silent sensor, seconds of scan time.
-    pub fusion_lag_s: f64,
-    /// Spacing of the fused frames on the grid of scan time, seconds.
-    pub frame_interval_s: f64,
-    /// Assignment gate around a freshly updated track, metres.
-    pub track_gate_m: f64,
-    /// The gate of a coasting track grows by this speed times its time unseen (up to 3 × the gate), metres per second.
-    pub track_reacquire_speed_mps: f64,
-    /// Standard deviation of the white-noise acceleration of the constant-velocity model, m/s².
-    pub track_accel_sigma_mps2: f64,
-    /// Standard deviation of a torso fit seen by several sensors, metres (doubled for one sensor).
-    pub track_measurement_sigma_m: f64,
-    /// Detections needed to confirm a track (and give it an id).
-    pub track_confirm_hits: u32,
-    /// A tentative track unseen for longer is deleted, seconds.
-    pub track_tentative_miss_s: f64,
-    /// A confirmed track unseen for longer is deleted, seconds (its id survives shorter occlusions).
-    pub track_delete_s: f64,
-    /// An unseen confirmed track is still reported, at its predicted position, for this long, seconds.
-    pub track_report_coast_s: f64,
-    /// A tentative track this close to another track is a duplicate and is dropped, metres; of two reported tracks closer than 0.75 × this, the one seen less recently is dropped.
-    pub track_merge_m: f64,
-    /// Learning rate of a person's torso size from multi-sensor fits (0 to 1).
-    pub track_shape_rate: f64,
-}
-
-impl Default for Settings {
-    fn default() -> Self {
-        Self {
-            cluster_method: ClusterMethod::Grid,
-            beam_process_sigma_m: 0.05,
-            beam_reset_threshold_m: 0.03,
-            beam_reset_sigmas: 2.0,
-            background_learn_s: 2.0,
-            background_stable_s: 0.25,
-            background_tau_s: 60.0,
-            background_margin_m: 0.10,
-            background_same_surface_m: 0.05,
-            furniture_absorb_s: 30.0,
-            furniture_still_m: 0.3,
-            track_protect_radius_m: 0.5,
-            grid_cell_m: 0.10,
-            mean_shift_bandwidth_m: 0.10,
-            mean_shift_epsilon_m: 0.001,
-            segment_gap_m: 0.20,
-            segment_claim_radius_m: 0.45,
-            foreground_neighbour_m: 0.05,
-            segment_min_points: 6,
-            segment_split_m: 0.85,
-            torso_half_width_m: 0.225,
-            torso_half_depth_m: 0.13,
-            torso_size_sigma_m: 0.02,
-            torso_half_width_min_m: 0.15,
-            torso_half_width_max_m: 0.32,
-            torso_half_depth_min_m: 0.08,
-            torso_half_depth_max_m: 0.2,
-            fit_point_sigma_m: 0.01,
-            fit_robust_m: 0.03,
-            fit_iterations: 8,
-            arm_reject_margin_m: 0.01,
-            arm_reach_m: 0.16,
-            fusion_lag_s: 0.25,
-            frame_interval_s: 0.025,
-            track_gate_m: 0.5,
-            track_reacquire_speed_mps: 0.7,
-            track_accel_sigma_mps2: 4.0,
-            track_measurement_sigma_m: 0.01,
-            track_confirm_hits: 4,
-            track_tentative_miss_s: 0.1,
-            track_delete_s: 2.0,
-            track_report_coast_s: 0.2,
-            track_merge_m: 0.4,
-            track_shape_rate: 0.02,
-        }
+declare_settings! {
+    /// Every tunable of the pipeline, with defaults for UTM-30LX rooms. Stored per room.
+    pub struct Settings {
+        /// How foreground points are clustered: `grid` (default) or `mean_shift`.
+        cluster_method: ClusterMethod = ClusterMethod::Grid, Bounds::Any, "";
+        /// Process noise of the per-beam Kalman filter per scan, metres (Q = σ²).
+        beam_process_sigma_m: f64 = 0.05, closed(0.0, 1.0), "m";
+        /// Fixed part of the beam filter's reset threshold (eq. 4), metres: a larger change resets the estimate to the measurement.
+        beam_reset_threshold_m: f64 = 0.03, closed(0.0, 10.0), "m";
+        /// Range-dependent part of the reset threshold, in measurement standard deviations (`SensorModel::range_sigma`).
+        beam_reset_sigmas: f64 = 2.0, closed(0.0, 100.0), "σ";
+        /// Scan time after a sensor's first scan until its background counts as learned, seconds.
+        background_learn_s: f64 = 2.0, closed(0.0, 3600.0), "s";
+        /// How long a farther range must hold before it replaces the background (a person present from the start stepping away), seconds.
+        background_stable_s: f64 = 0.25, closed(0.0, 60.0), "s";
+        /// Time constant of the slow background update where the range is within the margin, seconds.
+        background_tau_s: f64 = 60.0, closed(0.1, 1.0e6), "s";
+        /// A return closer than the background by more than this is foreground, metres.
+        background_margin_m: f64 = 0.10, closed(0.0, 5.0), "m";
+        /// Two ranges of one beam within this count as the same surface (background stability tests), metres.
+        background_same_surface_m: f64 = 0.05, closed(0.001, 5.0), "m";
+        /// A static object not on a confirmed track for this long becomes background (moved furniture), seconds.
+        furniture_absorb_s: f64 = 30.0, closed(0.1, 1.0e6), "s";
+        /// A track that never moved farther than this from where it appeared (an object put down
+        /// and left, not a person who walked in) stops protecting its returns once it is
+        /// `furniture_absorb_s` old, so such an object becomes background after at most twice
+        /// `furniture_absorb_s`, metres.
+        furniture_still_m: f64 = 0.3, closed(0.0, 10.0), "m";
+        /// Returns within this of a confirmed track are never absorbed into the background, metres.
+        track_protect_radius_m: f64 = 0.5, closed(0.0, 5.0), "m";
+        /// Side of the square cells of the area-divided clustering, metres (the paper's 10 cm).
+        grid_cell_m: f64 = 0.10, closed(0.005, 1.0), "m";
+        /// Radius of the flat kernel of mean shift clustering, metres.
+        mean_shift_bandwidth_m: f64 = 0.10, closed(0.005, 1.0), "m";
+        /// Mean shift stops when a shift is shorter than this (the paper's ε), metres.
+        mean_shift_epsilon_m: f64 = 0.001, closed(1.0e-7, 0.5), "m";
+        /// Representatives closer than this belong to the same new person candidate, metres.
+        segment_gap_m: f64 = 0.20, closed(0.01, 2.0), "m";
+        /// A tracked person claims the representatives within this of their predicted centre, metres.
+        segment_claim_radius_m: f64 = 0.45, closed(0.05, 2.0), "m";
+        /// A foreground return needs a neighbouring beam within this range difference, metres
+        /// (drops lone returns: mixed pixels at depth edges, dust).
+        foreground_neighbour_m: f64 = 0.05, closed(0.001, 10.0), "m";
+        /// A person candidate needs at least this many foreground points.
+        segment_min_points: usize = 6, closed(1.0, 1.0e6), "points";
+        /// A candidate longer than this along its main axis is split in two (people side by side), metres.
+        segment_split_m: f64 = 0.85, closed(0.1, 10.0), "m";
+        /// Typical torso half-width (half the shoulder width), metres.
+        torso_half_width_m: f64 = 0.225, closed(0.05, 1.0), "m";
+        /// Typical torso half-depth (chest to back), metres.
+        torso_half_depth_m: f64 = 0.13, closed(0.03, 1.0), "m";
+        /// Standard deviation of the torso size prior, metres.
+        torso_size_sigma_m: f64 = 0.02, closed(0.001, 1.0), "m";
+        /// Smallest torso half-width the fit accepts, metres.
+        torso_half_width_min_m: f64 = 0.15, closed(0.01, 1.0), "m";
+        /// Largest torso half-width the fit accepts, metres.
+        torso_half_width_max_m: f64 = 0.32, closed(0.01, 2.0), "m";
+        /// Smallest torso half-depth the fit accepts, metres.
+        torso_half_depth_min_m: f64 = 0.08, closed(0.01, 1.0), "m";
+        /// Largest torso half-depth the fit accepts, metres.
+        torso_half_depth_max_m: f64 = 0.2, closed(0.01, 2.0), "m";
+        /// Standard deviation of a representative's distance to the torso outline, metres.
+        fit_point_sigma_m: f64 = 0.01, closed(1.0e-4, 1.0), "m";
+        /// Points of a tracked person farther than this outside the predicted torso outline,
+        /// beside the shoulders, are taken for arms and dropped before the fit, metres (0 = keep).
+        arm_reject_margin_m: f64 = 0.01, closed(0.0, 1.0), "m";
+        /// How far beyond the torso outline an arm (swinging forward or back) reaches, metres.
+        arm_reach_m: f64 = 0.16, closed(0.0, 1.0), "m";
+        /// Scale of the fit's Cauchy loss, metres: points farther off the outline (arms) lose weight.
+        fit_robust_m: f64 = 0.03, closed(1.0e-4, 1.0), "m";
+        /// Gauss-Newton iterations of the torso fit.
+        fit_iterations: usize = 8, closed(1.0, 200.0), "iterations";
+        /// Longest a frame waits for a silent sensor, seconds of scan time.
+        fusion_lag_s: f64 = 0.25, above(0.0, 10.0), "s";
+        /// Spacing of the fused frames on the grid of scan time, seconds.
+        frame_interval_s: f64 = 0.025, closed(0.001, 1.0), "s";
+        /// Assignment gate around a freshly updated track, metres.
+        track_gate_m: f64 = 0.5, closed(0.01, 5.0), "m";
+        /// The gate of a coasting track grows by this speed times its time unseen (up to 3 × the gate), metres per second.
+        track_reacquire_speed_mps: f64 = 0.7, closed(0.0, 10.0), "m/s";
+        /// Standard deviation of the white-noise acceleration of the constant-velocity model, m/s².
+        track_accel_sigma_mps2: f64 = 4.0, closed(0.001, 100.0), "m/s²";
+        /// Standard deviation of a torso fit seen by several sensors, metres (doubled for one sensor).
+        track_measurement_sigma_m: f64 = 0.01, closed(1.0e-4, 1.0), "m";
+        /// Detections needed to confirm a track (and give it an id).
+        track_confirm_hits: u32 = 4, closed(1.0, 1000.0), "detections";
+        /// A tentative track unseen for longer is deleted, seconds.
+        track_tentative_miss_s: f64 = 0.1, closed(0.0, 10.0), "s";
+        /// A confirmed track unseen for longer is deleted, seconds (its id survives shorter occlusions).
+        track_delete_s: f64 = 2.0, closed(0.0, 600.0), "s";
+        /// An unseen confirmed track is still reported, at its predicted position, for this long, seconds.
+        track_report_coast_s: f64 = 0.2, closed(0.0, 600.0), "s";
+        /// A tentative track this close to another track is a duplicate and is dropped, metres; of two reported tracks closer than 0.75 × this, the one seen less recently is dropped.
+        track_merge_m: f64 = 0.4, closed(0.0, 5.0), "m";
+        /// Learning rate of a person's torso size from multi-sensor fits (0 to 1).
+        track_shape_rate: f64 = 0.02, closed(0.0, 1.0), "";
     }
+    cross_field: torso_range_errors;
 }
 
-/// A setting that is out of range: the field's name and why.
-#[derive(Clone, Debug, PartialEq)]
-pub struct SettingError {
-    /// Name of the offending field.
-    pub field: &'static str,
-    /// What is wrong with it.
-    pub detail: String,
-}
-
-fn check_f64(errors: &mut Vec<SettingError>, field: &'static str, value: f64, lo: f64, hi: f64) {
-    if !(value.is_finite() && value >= lo && value <= hi) {
-        errors.push(SettingError {
-            field,
-            detail: format!("must be a finite number in [{lo}, {hi}], got {value}"),
-        });
-    }
-}
-
-fn check_int(errors: &mut Vec<SettingError>, field: &'static str, value: f64, lo: f64, hi: f64) {
-    if !(value >= lo && value <= hi) {
-        errors.push(SettingError {
-            field,
-            detail: format!("must be an integer in [{lo}, {hi}], got {value}"),
-        });
+impl SettingValue for ClusterMethod {
+    fn checked(&self) -> Checked {
+        Checked::Choice
     }
 }
 
 impl Settings {
-    /// Checks every field; returns all problems at once.
-    pub fn validate(&self) -> Result<(), Vec<SettingError>> {
-        let mut errors = Vec::new();
-        check_f64(
-            &mut errors,
-            "beam_process_sigma_m",
-            self.beam_process_sigma_m,
-            0.0,
-            1.0,
-        );
-        check_f64(
-            &mut errors,
-            "beam_reset_threshold_m",
-            self.beam_reset_threshold_m,
-            0.0,
-            10.0,
-        );
-        check_f64(
-            &mut errors,
-            "beam_reset_sigmas",
-            self.beam_reset_sigmas,
-            0.0,
-            100.0,
-        );
-        check_f64(
-            &mut errors,
-            "background_learn_s",
-            self.background_learn_s,
-            0.0,
-            3600.0,
-        );
-        check_f64(
-            &mut errors,
-            "background_stable_s",
-            self.background_stable_s,
-            0.0,
-            60.0,
-        );
-        check_f64(
-            &mut errors,
-            "background_tau_s",
-            self.background_tau_s,
-            0.1,
-            1.0e6,
-        );
-        check_f64(
-            &mut errors,
-            "background_margin_m",
-            self.background_margin_m,
-            0.0,
-            5.0,
-        );
-        check_f64(
-            &mut errors,
-            "background_same_surface_m",
-            self.background_same_surface_m,
-            0.001,
-            5.0,
-        );
-        check_f64(
-            &mut errors,
-            "furniture_still_m",
-            self.furniture_still_m,
-            0.0,
-            10.0,
-        );
-        check_f64(
-            &mut errors,
-            "furniture_absorb_s",
-            self.furniture_absorb_s,
-            0.1,
-            1.0e6,
-        );
-        check_f64(
-            &mut errors,
-            "track_protect_radius_m",
-            self.track_protect_radius_m,
-            0.0,
-            5.0,
-        );
-        check_f64(&mut errors, "grid_cell_m", self.grid_cell_m, 0.005, 1.0);
-        check_f64(
-            &mut errors,
-            "mean_shift_bandwidth_m",
-            self.mean_shift_bandwidth_m,
-            0.005,
-            1.0,
-        );
-        check_f64(
-            &mut errors,
-            "mean_shift_epsilon_m",
-            self.mean_shift_epsilon_m,
-            1.0e-7,
-            0.5,
-        );
-        check_f64(&mut errors, "segment_gap_m", self.segment_gap_m, 0.01, 2.0);
-        check_f64(
-            &mut errors,
-            "segment_claim_radius_m",
-            self.segment_claim_radius_m,
-            0.05,
-            2.0,
-        );
-        check_int(
-            &mut errors,
-            "segment_min_points",
-            self.segment_min_points as f64,
-            1.0,
-            1.0e6,
-        );
-        check_f64(
-            &mut errors,
-            "foreground_neighbour_m",
-            self.foreground_neighbour_m,
-            0.001,
-            10.0,
-        );
-        check_f64(&mut errors, "arm_reach_m", self.arm_reach_m, 0.0, 1.0);
-        check_f64(
-            &mut errors,
-            "arm_reject_margin_m",
-            self.arm_reject_margin_m,
-            0.0,
-            1.0,
-        );
-        check_f64(
-            &mut errors,
-            "segment_split_m",
-            self.segment_split_m,
-            0.1,
-            10.0,
-        );
-        check_f64(
-            &mut errors,
-            "torso_half_width_m",
-            self.torso_half_width_m,
-            0.05,
-            1.0,
-        );
-        check_f64(
-            &mut errors,
-            "torso_half_depth_m",
-            self.torso_half_depth_m,
-            0.03,
-            1.0,
-        );
-        check_f64(
-            &mut errors,
-            "torso_size_sigma_m",
-            self.torso_size_sigma_m,
-            0.001,
-            1.0,
-        );
-        check_f64(
-            &mut errors,
-            "torso_half_width_min_m",
-            self.torso_half_width_min_m,
-            0.01,
-            1.0,
-        );
-        check_f64(
-            &mut errors,
-            "torso_half_width_max_m",
-            self.torso_half_width_max_m,
-            0.01,
-            2.0,
-        );
-        check_f64(
-            &mut errors,
-            "torso_half_depth_min_m",
-            self.torso_half_depth_min_m,
-            0.01,
-            1.0,
-        );
-        check_f64(
-            &mut errors,
-            "torso_half_depth_max_m",
-            self.torso_half_depth_max_m,
-            0.01,
-            2.0,
-        );
-        check_f64(
-            &mut errors,
-            "fit_point_sigma_m",
-            self.fit_point_sigma_m,
-            1.0e-4,
-            1.0,
-        );
-        check_f64(&mut errors, "fit_robust_m", self.fit_robust_m, 1.0e-4, 1.0);
-        check_int(
-            &mut errors,
-            "fit_iterations",
-            self.fit_iterations as f64,
-            1.0,
-            200.0,
-        );
-        check_f64(&mut errors, "fusion_lag_s", self.fusion_lag_s, 0.0, 10.0);
-        check_f64(
-            &mut errors,
-            "frame_interval_s",
-            self.frame_interval_s,
-            0.001,
-            1.0,
-        );
-        check_f64(&mut errors, "track_gate_m", self.track_gate_m, 0.01, 5.0);
-        check_f64(
-            &mut errors,
-            "track_reacquire_speed_mps",
-            self.track_reacquire_speed_mps,
-            0.0,
-            10.0,
-        );
-        check_f64(
-            &mut errors,
-            "track_accel_sigma_mps2",
-            self.track_accel_sigma_mps2,
-            0.001,
-            100.0,
-        );
-        check_f64(
-            &mut errors,
-            "track_measurement_sigma_m",
-            self.track_measurement_sigma_m,
-            1.0e-4,
-            1.0,
-        );
-        check_int(
-            &mut errors,
-            "track_confirm_hits",
-            self.track_confirm_hits as f64,
-            1.0,
-            1000.0,
-        );
-        check_f64(
-            &mut errors,
-            "track_tentative_miss_s",
-            self.track_tentative_miss_s,
-            0.0,
-            10.0,
-        );
-        check_f64(
-            &mut errors,
-            "track_delete_s",
-            self.track_delete_s,
-            0.0,
-            600.0,
-        );
-        check_f64(
-            &mut errors,
-            "track_report_coast_s",
-            self.track_report_coast_s,
-            0.0,
-            600.0,
-        );
-        check_f64(&mut errors, "track_merge_m", self.track_merge_m, 0.0, 5.0);
-        check_f64(
-            &mut errors,
-            "track_shape_rate",
-            self.track_shape_rate,
-            0.0,
-            1.0,
-        );
-        if self.fusion_lag_s.is_nan() || self.fusion_lag_s <= 0.0 {
-            errors.push(SettingError {
-                field: "fusion_lag_s",
-                detail: "must be positive".into(),
-            });
-        }
+    /// The rules that tie the torso size to its accepted range.
+    fn torso_range_errors(&self, errors: &mut Vec<SettingError>) {
         if self.torso_half_width_min_m > self.torso_half_width_max_m {
             errors.push(SettingError {
                 field: "torso_half_width_min_m",
@@ -543,11 +210,6 @@ impl Settings {
                 field: "torso_half_depth_m",
                 detail: "must lie within [torso_half_depth_min_m, torso_half_depth_max_m]".into(),
             });
-        }
-        if errors.is_empty() {
-            Ok(())
-        } else {
-            Err(errors)
         }
     }
 
