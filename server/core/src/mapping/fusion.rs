@@ -11,6 +11,7 @@
 //! A coarse hash grid over the lines finds the candidates.
 
 use nalgebra::Point2;
+use serde::{Deserialize, Serialize};
 
 use super::CellMap;
 use super::lines::{LineFit, Moments};
@@ -22,7 +23,7 @@ const INDEX_CELL_M: f64 = 0.5;
 const SHORT_LINE_M: f64 = 0.3;
 
 /// Merge gates (a part of [`super::MapSettings`]).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MergeParams {
     /// Largest angle between merged lines, radians.
     pub max_angle: f64,
@@ -35,7 +36,7 @@ pub struct MergeParams {
 }
 
 /// One fused line.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FusedLine {
     /// Moments of every point fused into the line.
     pub moments: Moments,
@@ -160,7 +161,7 @@ fn line_through(l: &FusedLine) -> Option<LineFit> {
 }
 
 /// The map's lines with a spatial index for merging.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct LineStore {
     params: MergeParams,
     /// Lines by id; `None` for free slots.
@@ -170,12 +171,14 @@ pub struct LineStore {
     /// Free ids, reused.
     free: Vec<usize>,
     /// Line ids by index cell.
+    #[serde(with = "crate::snapshot::sorted_map")]
     index: CellMap<Vec<usize>>,
     /// Per-id marks for deduplicating candidates.
     seen: Vec<u32>,
     /// Current mark.
     mark: u32,
     /// Scratch for candidates.
+    #[serde(skip)]
     candidates: Vec<usize>,
 }
 
@@ -191,6 +194,19 @@ impl LineStore {
             mark: 0,
             candidates: Vec::new(),
         }
+    }
+
+    /// Whether every stored id points into the tables (a restored snapshot
+    /// must not index out of them).
+    pub fn is_consistent(&self) -> bool {
+        let n = self.lines.len();
+        self.cells_of.len() == n
+            && self.seen.len() == n
+            && self
+                .free
+                .iter()
+                .all(|&id| id < n && self.lines[id].is_none())
+            && self.index.values().flatten().all(|&id| id < n)
     }
 
     /// Number of lines.
@@ -220,8 +236,8 @@ impl LineStore {
         let cx = (p.x / INDEX_CELL_M).floor() as i64;
         let cy = (p.y / INDEX_CELL_M).floor() as i64;
         let mut ids = Vec::new();
-        for ix in cx - 1..=cx + 1 {
-            for iy in cy - 1..=cy + 1 {
+        for ix in cx.saturating_sub(1)..=cx.saturating_add(1) {
+            for iy in cy.saturating_sub(1)..=cy.saturating_add(1) {
                 for &id in self.index.get(&(ix, iy)).map_or(&[][..], |v| v.as_slice()) {
                     if let Some(l) = self.get(id)
                         && super::quality::distance_to_segment(p, &l.p1, &l.p2) <= radius
@@ -385,8 +401,8 @@ impl LineStore {
         }
         self.candidates.clear();
         for (cx, cy) in index_cells(line) {
-            for ix in cx - 1..=cx + 1 {
-                for iy in cy - 1..=cy + 1 {
+            for ix in cx.saturating_sub(1)..=cx.saturating_add(1) {
+                for iy in cy.saturating_sub(1)..=cy.saturating_add(1) {
                     if let Some(ids) = self.index.get(&(ix, iy)) {
                         for &id in ids {
                             if self.seen[id] != self.mark {

@@ -9,6 +9,7 @@
 //! seen, not with time. Counts saturate.
 
 use nalgebra::Point2;
+use serde::{Deserialize, Serialize};
 
 use super::CellMap;
 
@@ -16,7 +17,7 @@ use super::CellMap;
 const CHUNK: i64 = 64;
 
 /// Evidence of one cell.
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
 pub struct Cell {
     /// Distinct scans with a return in this cell.
     pub hit_scans: u32,
@@ -42,11 +43,12 @@ pub struct Cell {
 type Chunk = ((i64, i64), Box<[Cell]>);
 
 /// The sparse evidence grid.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EvidenceGrid {
     /// Cell side, metres.
     cell: f64,
     /// Chunk index by chunk coordinates.
+    #[serde(with = "crate::snapshot::sorted_map")]
     index: CellMap<usize>,
     /// Chunk coordinates and cells, in creation order (deterministic iteration).
     chunks: Vec<Chunk>,
@@ -59,6 +61,16 @@ impl EvidenceGrid {
             index: CellMap::default(),
             chunks: Vec::new(),
         }
+    }
+
+    /// Whether the chunk index points into the chunks and every chunk is
+    /// whole (a restored snapshot must not index out of them).
+    pub fn is_consistent(&self) -> bool {
+        self.index.values().all(|&i| i < self.chunks.len())
+            && self
+                .chunks
+                .iter()
+                .all(|(_, cells)| cells.len() == (CHUNK * CHUNK) as usize)
     }
 
     /// Cell side, metres.
@@ -155,7 +167,10 @@ impl EvidenceGrid {
             return (ly - 1..=ly + 1)
                 .any(|y| (lx - 1..=lx + 1).any(|x| test(&cells[(y * CHUNK + x) as usize])));
         }
-        (cx - 1..=cx + 1).any(|ix| (cy - 1..=cy + 1).any(|iy| self.get(ix, iy).is_some_and(&test)))
+        (cx.saturating_sub(1)..=cx.saturating_add(1)).any(|ix| {
+            (cy.saturating_sub(1)..=cy.saturating_add(1))
+                .any(|iy| self.get(ix, iy).is_some_and(&test))
+        })
     }
 
     /// Each cell with returns: its mean return and its evidence, in a deterministic order.

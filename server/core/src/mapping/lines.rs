@@ -10,10 +10,11 @@
 //! union of points exactly) and the covariance of its (angle, offset).
 
 use nalgebra::{Point2, Vector2};
+use serde::{Deserialize, Serialize};
 
 /// Centred first and second moments of a point set: enough to refit a
 /// total-least-squares line to any union of sets exactly.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Moments {
     /// Number of points.
     pub n: f64,
@@ -126,7 +127,7 @@ impl Moments {
 }
 
 /// A line extracted from one scan.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ExtractedLine {
     /// First end point: the first point's projection on the line (room frame, metres).
     pub p1: Point2<f64>,

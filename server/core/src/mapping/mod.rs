@@ -21,6 +21,7 @@ pub mod grid;
 pub mod kmeans;
 pub mod lines;
 pub mod quality;
+mod snapshot;
 
 use std::collections::{BTreeMap, HashMap};
 use std::hash::{BuildHasherDefault, Hasher};
@@ -306,7 +307,7 @@ impl MapSettings {
 }
 
 /// What one fixed sensor contributes: the lines and points of its static background.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 struct Background {
     /// Lines extracted from the background ranges.
     lines: Vec<ExtractedLine>,

@@ -10,6 +10,8 @@
 //! moved furniture eventually is. Ranges within the margin of the background
 //! pull it slowly (time constant `background_tau_s`) to follow drift.
 
+use serde::{Deserialize, Serialize};
+
 /// Parameters of the background model, taken from `Settings`.
 #[derive(Clone, Copy, Debug)]
 pub struct BackgroundParams {
@@ -28,7 +30,7 @@ pub struct BackgroundParams {
 }
 
 /// The change candidates of one beam.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
 struct Candidates {
     /// Candidate farther range, metres (NaN = none).
     far: f32,
@@ -41,7 +43,7 @@ struct Candidates {
 }
 
 /// The background state of every beam of one sensor.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Background {
     /// Background range per beam, metres; NaN = no return seen yet (anything is foreground).
     range: Vec<f32>,

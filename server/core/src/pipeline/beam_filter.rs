@@ -7,10 +7,12 @@
 //! the prediction is the measurement itself (eq. 4): the filter follows jumps at
 //! once and only smooths the small, noisy changes.
 
+use serde::{Deserialize, Serialize};
+
 use crate::sensor::SensorModel;
 
 /// Filter state of every beam of one sensor.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct BeamFilter {
     /// Posterior range estimate per beam, metres; NaN = no return.
     estimate: Vec<f32>,

@@ -6,11 +6,12 @@
 //! the registered one. Beam directions are precomputed once per sensor.
 
 use nalgebra::Isometry2;
+use serde::{Deserialize, Serialize};
 
 use crate::sensor::SensorModel;
 
 /// One foreground return in the room frame.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ForegroundPoint {
     /// Room x, metres.
     pub x: f64,

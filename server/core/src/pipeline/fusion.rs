@@ -13,10 +13,12 @@
 
 use std::collections::VecDeque;
 
+use serde::{Deserialize, Serialize};
+
 use super::foreground::ForegroundPoint;
 
 /// A frame waiting for its scans.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct PendingFrame {
     /// Grid index k; the frame stamp is `k · interval`.
     pub slot: i64,
@@ -25,7 +27,7 @@ pub struct PendingFrame {
 }
 
 /// The frames being gathered for one room.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Fusion {
     /// Frame interval, seconds.
     interval: f64,
@@ -39,7 +41,8 @@ pub struct Fusion {
     last_emitted: Option<i64>,
     /// Frames waiting, by increasing slot.
     pending: VecDeque<PendingFrame>,
-    /// Point buffers to reuse.
+    /// Point buffers to reuse (capacity only: not state).
+    #[serde(skip)]
     pool: Vec<Vec<ForegroundPoint>>,
 }
 
@@ -66,6 +69,11 @@ impl Fusion {
     pub fn slot_of(&self, stamp: f64) -> Option<i64> {
         let k = (stamp / self.interval).floor() + 1.0;
         (k.is_finite() && k.abs() < 9.0e15).then_some(k as i64)
+    }
+
+    /// Number of sensors.
+    pub fn sensor_count(&self) -> usize {
+        self.last_stamp.len()
     }
 
     /// Newest scan stamp of any sensor.

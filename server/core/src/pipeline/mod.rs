@@ -39,6 +39,7 @@ pub mod cluster;
 pub mod ellipse;
 pub mod foreground;
 pub mod fusion;
+mod snapshot;
 pub mod tracker;
 
 use std::collections::VecDeque;
@@ -650,6 +651,7 @@ struct SensorState {
 }
 
 /// Positions of the reported tracks at one frame, for background protection.
+#[derive(Serialize, Deserialize)]
 struct TrackSnapshot {
     /// Frame stamp, seconds.
     stamp: f64,

@@ -11,6 +11,7 @@
 //! fit as a [`ShapeHint`], which keeps single-arc fits unbiased.
 
 use nalgebra::{Matrix2, Matrix4, Vector2, Vector4};
+use serde::{Deserialize, Serialize};
 
 use super::Person;
 use super::assignment::Assigner;
@@ -50,7 +51,7 @@ pub struct TrackerParams {
 }
 
 /// Where a track is in its life.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum TrackStatus {
     /// Seen too few times to be reported.
     Tentative,
@@ -61,7 +62,7 @@ pub enum TrackStatus {
 }
 
 /// One tracked person.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Track {
     /// Public id, 0 until confirmed.
     pub id: u64,
@@ -124,17 +125,20 @@ pub struct Detection {
 }
 
 /// All tracks of a room.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct Tracker {
     /// Live tracks, oldest first.
     tracks: Vec<Track>,
     /// Next public id.
     next_id: u64,
-    /// Assignment buffers.
+    /// Assignment buffers (scratch from here on: not state).
+    #[serde(skip)]
     assigner: Assigner,
     /// Column assigned to each track.
+    #[serde(skip)]
     assigned: Vec<Option<usize>>,
     /// Whether each detection was used.
+    #[serde(skip)]
     used: Vec<bool>,
 }
 
