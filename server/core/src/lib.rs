@@ -19,6 +19,8 @@
 //!   used by tests, benchmarks and the demo.
 //! - [`settings`]: the settings tables of the pipeline, the map and calibration,
 //!   and the one routine that validates them.
+//! - [`snapshot`]: the versioned envelope of pipeline and map snapshots
+//!   (`RoomPipeline::snapshot`/`restore`, `MapBuilder::snapshot`/`restore`).
 //! - [`eval`]: scoring tracks against the simulator's ground truth (mean error,
 //!   CLEAR-MOT MOTA, IDF1, identity switches).
 
@@ -32,3 +34,4 @@ pub mod pipeline;
 pub mod sensor;
 pub mod settings;
 pub mod sim;
+pub mod snapshot;
