@@ -1,4 +1,5 @@
-//! Scoring tracked people against ground truth: mean error, CLEAR-MOT MOTA, IDF1, identity switches.
+//! Scoring tracked people against ground truth: mean error, CLEAR-MOT MOTA, IDF1, identity switches,
+//! and zone counts of tracks against those of the truth ([`zone_agreement`]).
 //!
 //! Pure functions over the pipeline's frames and the truth at each frame's
 //! stamp. Per frame, tracks are matched to true people CLEAR-MOT style: a
@@ -227,6 +228,130 @@ pub fn run_scenario(
         .map(|f| scenario.present_at(f.stamp))
         .collect();
     (frames, truth)
+}
+
+/// The truth at each frame's stamp as frames of its own (track id = person id + 1,
+/// no velocity), so anything evaluated on tracks can be evaluated on the truth.
+pub fn truth_frames(frames: &[Frame], truth: &[Truth]) -> Vec<Frame> {
+    frames
+        .iter()
+        .zip(truth)
+        .map(|(frame, people)| Frame {
+            stamp: frame.stamp,
+            people: people
+                .iter()
+                .map(|(id, centre)| crate::pipeline::Person {
+                    track_id: *id as u64 + 1,
+                    x: centre.x,
+                    y: centre.y,
+                    vx: 0.0,
+                    vy: 0.0,
+                })
+                .collect(),
+        })
+        .collect()
+}
+
+/// How the zone counts of tracked people agree with those of the truth.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ZoneAgreement {
+    /// Frames compared.
+    pub frames: usize,
+    /// Per zone, ascending id: (zone id, frames whose occupancy equals the truth's);
+    /// polygons only.
+    pub occupancy_exact_frames: Vec<(u64, usize)>,
+    /// Per line, ascending id: its counts at the end.
+    pub crossings: Vec<LineAgreement>,
+}
+
+/// One counting line's totals from the tracks and from the truth.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LineAgreement {
+    /// The line.
+    pub line_id: u64,
+    /// Crossings in and out counted from the tracks.
+    pub tracked: (u64, u64),
+    /// Crossings in and out counted from the truth.
+    pub truth: (u64, u64),
+}
+
+impl ZoneAgreement {
+    /// The fraction of (frame, polygon) pairs whose occupancy is exact (1 without polygons).
+    pub fn occupancy_exact_fraction(&self) -> f64 {
+        let exact: usize = self.occupancy_exact_frames.iter().map(|(_, n)| n).sum();
+        let pairs = self.frames * self.occupancy_exact_frames.len();
+        if pairs == 0 {
+            1.0
+        } else {
+            exact as f64 / pairs as f64
+        }
+    }
+
+    /// The largest relative error of a line count, in or out (a count of 0
+    /// against a true 0 is exact; anything against a true 0 is an error of 1).
+    pub fn worst_crossing_error(&self) -> f64 {
+        self.crossings
+            .iter()
+            .flat_map(|l| [(l.tracked.0, l.truth.0), (l.tracked.1, l.truth.1)])
+            .map(|(tracked, real)| match (tracked, real) {
+                (t, r) if t == r => 0.0,
+                (_, 0) => 1.0,
+                (t, r) => (t as f64 - r as f64).abs() / r as f64,
+            })
+            .fold(0.0, f64::max)
+    }
+}
+
+/// Evaluates `zones` on the tracked `frames` and on the `truth` at their
+/// stamps with the same evaluator, and compares occupancy frame by frame and
+/// the line counts at the end.
+pub fn zone_agreement(
+    zones: &[crate::zones::ZoneDefinition],
+    settings: &crate::zones::ZoneSettings,
+    frames: &[Frame],
+    truth: &[Truth],
+) -> ZoneAgreement {
+    use crate::zones::{ZoneEvaluator, ZoneKind};
+    let truth_frames = truth_frames(frames, truth);
+    let mut tracked = ZoneEvaluator::new(settings.clone(), zones.to_vec());
+    let mut real = ZoneEvaluator::new(settings.clone(), zones.to_vec());
+    let polygons: Vec<bool> = tracked
+        .definitions()
+        .map(|d| d.kind == ZoneKind::Polygon)
+        .collect();
+    let mut exact = vec![0usize; polygons.len()];
+    let (mut last_tracked, mut last_real) = (Vec::new(), Vec::new());
+    for (frame, true_frame) in frames.iter().zip(&truth_frames) {
+        last_tracked = tracked.evaluate(frame).counts;
+        last_real = real.evaluate(true_frame).counts;
+        for (i, (t, r)) in last_tracked.iter().zip(&last_real).enumerate() {
+            if t.occupancy == r.occupancy {
+                exact[i] += 1;
+            }
+        }
+    }
+    let ids: Vec<u64> = tracked.definitions().map(|d| d.id).collect();
+    ZoneAgreement {
+        frames: truth_frames.len(),
+        occupancy_exact_frames: ids
+            .iter()
+            .zip(&exact)
+            .zip(&polygons)
+            .filter(|(_, is_polygon)| **is_polygon)
+            .map(|((id, n), _)| (*id, *n))
+            .collect(),
+        crossings: last_tracked
+            .iter()
+            .zip(&last_real)
+            .zip(&polygons)
+            .filter(|(_, is_polygon)| !**is_polygon)
+            .map(|((t, r), _)| LineAgreement {
+                line_id: t.zone_id,
+                tracked: (t.crossings_in, t.crossings_out),
+                truth: (r.crossings_in, r.crossings_out),
+            })
+            .collect(),
+    }
 }
 
 #[cfg(test)]

@@ -19,6 +19,8 @@
 //!   used by tests, benchmarks and the demo.
 //! - [`eval`]: scoring tracks against the simulator's ground truth (mean error,
 //!   CLEAR-MOT MOTA, IDF1, identity switches).
+//! - [`zones`]: polygon zones and counting lines, and their evaluation on
+//!   frames (occupancy, enter/exit, dwell, crossings, loitering, capacity).
 
 pub mod calibration;
 pub mod carmen;
@@ -29,3 +31,4 @@ pub mod mapping;
 pub mod pipeline;
 pub mod sensor;
 pub mod sim;
+pub mod zones;

@@ -80,6 +80,51 @@ pub fn paper_sensors() -> Vec<Sensor> {
     .collect()
 }
 
+/// Zones and counting lines over the walkable middle of the paper's room, for
+/// counting tests, the zones benchmark and the demo (ids 1–3 polygons, 11–13 lines):
+/// - 1 `west`: the room's half left of x = 2.9;
+/// - 2 `queue`: a 1.3 m square at x 3.3–4.6, y 1.5–2.8;
+/// - 3 `corner`: a triangle at (1.0, 1.0), (2.6, 1.0), (1.0, 2.6) (capacity 1);
+/// - 11 `door`: x = 2.9 from y 0.3 up to 2.1 ("in" = west);
+/// - 12 `hall`: y = 2.1 from x 2.9 to 0.3 ("in" = south);
+/// - 13 `east`: x = 4.2 from y 3.5 down to 0.3 ("in" = east).
+pub fn paper_room_zones() -> Vec<crate::zones::ZoneDefinition> {
+    use crate::zones::{ZoneDefinition, ZoneKind};
+    let zone = |id, name: &str, kind, points: &[[f64; 2]]| ZoneDefinition {
+        id,
+        name: name.to_string(),
+        kind,
+        points: points.to_vec(),
+        capacity: None,
+        loitering_s: None,
+    };
+    let mut corner = zone(
+        3,
+        "corner",
+        ZoneKind::Polygon,
+        &[[1.0, 1.0], [2.6, 1.0], [1.0, 2.6]],
+    );
+    corner.capacity = Some(1);
+    vec![
+        zone(
+            1,
+            "west",
+            ZoneKind::Polygon,
+            &[[0.3, 0.3], [2.9, 0.3], [2.9, 4.6], [0.3, 4.6]],
+        ),
+        zone(
+            2,
+            "queue",
+            ZoneKind::Polygon,
+            &[[3.3, 1.5], [4.6, 1.5], [4.6, 2.8], [3.3, 2.8]],
+        ),
+        corner,
+        zone(11, "door", ZoneKind::Line, &[[2.9, 0.3], [2.9, 2.1]]),
+        zone(12, "hall", ZoneKind::Line, &[[2.9, 2.1], [0.3, 2.1]]),
+        zone(13, "east", ZoneKind::Line, &[[4.2, 3.5], [4.2, 0.3]]),
+    ]
+}
+
 /// The part of a ground-truth straight surface that some sensor's beams reach.
 #[derive(Clone, Debug, PartialEq)]
 pub struct VisibleSurface {

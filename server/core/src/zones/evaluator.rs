@@ -1,0 +1,575 @@
+//! Evaluating frames against zones, in scan time.
+//!
+//! [`ZoneEvaluator::evaluate`] takes the pipeline's frames in stamp order and
+//! gives, per frame, each zone's occupancy and the ids inside ([`ZoneCount`])
+//! and the events of that frame ([`ZoneEvent`]).
+//!
+//! Rules, all decided from the frames alone:
+//! - **Hysteresis.** A track enters a polygon once it is at least half the
+//!   band (`hysteresis_m / 2`) inside the border and leaves once it is that far
+//!   outside; in between it keeps its state, so a person standing on the
+//!   border does not chatter. A counting line has the same band on each side:
+//!   a track's side changes only once it is half the band beyond the line.
+//! - **Crossings** of a line are counted when a track's side changes and its
+//!   last pass over the line (between two consecutive frames) went through the
+//!   segment itself; walking round an end of the line changes the side without
+//!   counting. Direction `in` is towards the left of the line walking from its
+//!   first point to its second.
+//! - **Births.** A track id not in the previous frame is born. Born inside a
+//!   polygon (beyond the band), it enters with cause `born`; born on a line's
+//!   band it has no side until it leaves the band, and that is not a crossing.
+//! - **Losses.** A track id that was in the previous frame and is not in this
+//!   one has ended (the tracker already reports an unseen track for a while
+//!   before dropping it): each visit it had exits with cause `lost` at this
+//!   frame's stamp. An id that comes back later is a new birth.
+//! - **Dwell** of a visit is the exit stamp minus the enter stamp.
+//! - **Loitering** is raised once per visit, at the first frame at which the
+//!   visit has lasted the zone's `loitering_s`.
+//! - **Over capacity** is raised at the frame where occupancy first exceeds the
+//!   zone's capacity, and again only after it has come back within it.
+//! - **Definitions** change through [`ZoneEvaluator::set_definitions`] and
+//!   apply from the next frame. A zone whose id stays keeps its visits, counters
+//!   and line sides (its new border then applies as if people had moved); a new
+//!   zone's first frame enters the tracks already inside with cause `defined`;
+//!   a removed zone's state is dropped without events.
+//! - **Event ids** are made of the frame stamp in milliseconds, the zone, the
+//!   track and the event type, so a replay gives the same ids and an
+//!   integrator can use them as idempotency keys.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use serde::{Deserialize, Serialize};
+
+use super::{ZoneDefinition, ZoneKind, polygon_signed_distance};
+use crate::pipeline::Frame;
+
+/// Tunables of the evaluation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(default, deny_unknown_fields)]
+pub struct ZoneSettings {
+    /// Width of the band around a border or line inside which a track keeps its
+    /// previous state, metres (half of it on each side).
+    pub hysteresis_m: f64,
+}
+
+impl Default for ZoneSettings {
+    fn default() -> Self {
+        Self { hysteresis_m: 0.10 }
+    }
+}
+
+impl ZoneSettings {
+    /// Checks the band: finite, in [0, 2] m.
+    pub fn validate(&self) -> Result<(), super::DefinitionError> {
+        if self.hysteresis_m.is_finite() && (0.0..=2.0).contains(&self.hysteresis_m) {
+            Ok(())
+        } else {
+            Err(super::DefinitionError {
+                pointer: "/hysteresis_m".into(),
+                detail: format!(
+                    "must be a finite number of metres in [0, 2], got {}",
+                    self.hysteresis_m
+                ),
+            })
+        }
+    }
+}
+
+/// Why a track entered a zone.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum EnterCause {
+    /// It walked in across the border.
+    Crossed,
+    /// Its track began inside the zone.
+    Born,
+    /// The zone was defined (or its kind changed) while it was inside.
+    Defined,
+}
+
+/// Why a track left a zone.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum ExitCause {
+    /// It walked out across the border.
+    Crossed,
+    /// Its track ended inside the zone.
+    Lost,
+}
+
+/// Direction of a line crossing.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum Direction {
+    /// From the right to the left of the line (walking from its first point to its second).
+    In,
+    /// From the left to the right.
+    Out,
+}
+
+/// What happened.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum EventKind {
+    /// A track entered a polygon.
+    Enter {
+        /// Why.
+        cause: EnterCause,
+    },
+    /// A track left a polygon.
+    Exit {
+        /// Why.
+        cause: ExitCause,
+        /// How long the visit lasted, seconds.
+        dwell_s: f64,
+    },
+    /// A track crossed a counting line.
+    Crossing {
+        /// Which way.
+        direction: Direction,
+    },
+    /// A visit reached the zone's loitering threshold.
+    Loitering {
+        /// How long the visit has lasted, seconds.
+        dwell_s: f64,
+    },
+    /// Occupancy went above the zone's capacity.
+    OverCapacity {
+        /// People inside.
+        occupancy: u32,
+        /// The zone's capacity.
+        capacity: u32,
+    },
+}
+
+impl EventKind {
+    /// The event's type as it appears in JSON and in the API's `type` filter.
+    pub fn type_name(&self) -> &'static str {
+        match self {
+            EventKind::Enter { .. } => "enter",
+            EventKind::Exit { .. } => "exit",
+            EventKind::Crossing { .. } => "crossing",
+            EventKind::Loitering { .. } => "loitering",
+            EventKind::OverCapacity { .. } => "over_capacity",
+        }
+    }
+
+    /// Every type name, for validating filters.
+    pub const TYPE_NAMES: [&'static str; 5] =
+        ["enter", "exit", "crossing", "loitering", "over_capacity"];
+}
+
+/// One event at one frame.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ZoneEvent {
+    /// Deterministic id: `{stamp_ms}-{zone_id}-{track_id or 0}-{type}`.
+    pub id: String,
+    /// Scan time of the frame, seconds since the Unix epoch.
+    pub stamp: f64,
+    /// The zone or line.
+    pub zone_id: u64,
+    /// The track, for every type but `over_capacity`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub track_id: Option<u64>,
+    /// What happened, with its details.
+    #[serde(flatten)]
+    pub kind: EventKind,
+}
+
+impl ZoneEvent {
+    fn new(stamp: f64, zone_id: u64, track_id: Option<u64>, kind: EventKind) -> Self {
+        // Frame stamps are multiples of the frame interval (25 ms by default), so milliseconds are exact.
+        let stamp_ms = (stamp * 1000.0).round() as i64;
+        let id = format!(
+            "{stamp_ms}-{zone_id}-{}-{}",
+            track_id.unwrap_or(0),
+            kind.type_name()
+        );
+        Self {
+            id,
+            stamp,
+            zone_id,
+            track_id,
+            kind,
+        }
+    }
+}
+
+/// One zone's state after a frame.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ZoneCount {
+    /// The zone or line.
+    pub zone_id: u64,
+    /// People inside (0 for a line).
+    pub occupancy: u32,
+    /// Their track ids, ascending (empty for a line).
+    pub track_ids: Vec<u64>,
+    /// Enter events since the evaluation started.
+    pub entries: u64,
+    /// Exit events since the evaluation started.
+    pub exits: u64,
+    /// Crossings in since the evaluation started (lines).
+    pub crossings_in: u64,
+    /// Crossings out since the evaluation started (lines).
+    pub crossings_out: u64,
+}
+
+/// What one frame gave.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ZoneFrame {
+    /// Scan time of the frame, seconds since the Unix epoch.
+    pub stamp: f64,
+    /// Every zone, in ascending id.
+    pub counts: Vec<ZoneCount>,
+    /// This frame's events: zones in ascending id, within a zone the tracks'
+    /// losses, then tracks ascending, then zone-wide events.
+    pub events: Vec<ZoneEvent>,
+}
+
+/// An open visit of a track to a polygon.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct Visit {
+    /// Stamp of the enter event, seconds.
+    entered: f64,
+    /// Whether this visit's loitering event has been raised.
+    loitering_raised: bool,
+}
+
+/// Side of a counting line.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+enum Side {
+    /// Left walking from the first point to the second.
+    In,
+    /// Right.
+    Out,
+}
+
+/// A track's relation to a counting line.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct LineTrack {
+    /// The side it was last beyond the band on; None while it has not left the band since birth.
+    side: Option<Side>,
+    /// Signed distance to the line at the last frame, metres (left positive).
+    distance_m: f64,
+    /// Position along the line at the last frame, as a fraction of its length.
+    along: f64,
+    /// Whether its last pass over the line went through the segment.
+    passed_through: bool,
+}
+
+/// The per-zone state that lives from frame to frame.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+enum Presence {
+    /// A polygon's open visits by track id, and whether it is over capacity.
+    Polygon {
+        visits: BTreeMap<u64, Visit>,
+        over_capacity: bool,
+    },
+    /// A line's tracks by id.
+    Line { tracks: BTreeMap<u64, LineTrack> },
+}
+
+/// One zone: its definition, what is in it, and its counters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct ZoneState {
+    definition: ZoneDefinition,
+    presence: Presence,
+    /// Counters since the evaluation started; `occupancy` and `track_ids` are filled per frame.
+    totals: ZoneCount,
+    /// True until the zone's first frame (tracks inside then enter with cause `defined`).
+    fresh: bool,
+}
+
+impl ZoneState {
+    fn new(definition: ZoneDefinition) -> Self {
+        let presence = match definition.kind {
+            ZoneKind::Polygon => Presence::Polygon {
+                visits: BTreeMap::new(),
+                over_capacity: false,
+            },
+            ZoneKind::Line => Presence::Line {
+                tracks: BTreeMap::new(),
+            },
+        };
+        let totals = ZoneCount {
+            zone_id: definition.id,
+            ..ZoneCount::default()
+        };
+        Self {
+            definition,
+            presence,
+            totals,
+            fresh: true,
+        }
+    }
+}
+
+/// Evaluates frames against a room's zones. Serialisable, so it can be
+/// checkpointed with the pipeline and resumed with the same results.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ZoneEvaluator {
+    settings: ZoneSettings,
+    /// Ascending zone id.
+    zones: Vec<ZoneState>,
+    /// Track ids of the last frame.
+    tracks: BTreeSet<u64>,
+    /// Stamp of the last frame evaluated.
+    last_stamp: Option<f64>,
+}
+
+impl ZoneEvaluator {
+    /// An evaluator of `definitions` (each assumed validated; the service
+    /// stores only valid ones).
+    pub fn new(settings: ZoneSettings, definitions: Vec<ZoneDefinition>) -> Self {
+        let mut evaluator = Self {
+            settings,
+            zones: Vec::new(),
+            tracks: BTreeSet::new(),
+            last_stamp: None,
+        };
+        evaluator.set_definitions(definitions);
+        evaluator
+    }
+
+    /// Replaces the zones from the next frame on (see the module doc for what a zone keeps).
+    pub fn set_definitions(&mut self, mut definitions: Vec<ZoneDefinition>) {
+        definitions.sort_by_key(|d| d.id);
+        definitions.dedup_by_key(|d| d.id);
+        let mut old: BTreeMap<u64, ZoneState> =
+            self.zones.drain(..).map(|z| (z.definition.id, z)).collect();
+        self.zones = definitions
+            .into_iter()
+            .map(|definition| match old.remove(&definition.id) {
+                Some(mut state) if state.definition.kind == definition.kind => {
+                    state.definition = definition;
+                    state
+                }
+                _ => ZoneState::new(definition),
+            })
+            .collect();
+    }
+
+    /// The zones evaluated, ascending id.
+    pub fn definitions(&self) -> impl Iterator<Item = &ZoneDefinition> {
+        self.zones.iter().map(|z| &z.definition)
+    }
+
+    /// Stamp of the last frame evaluated.
+    pub fn last_stamp(&self) -> Option<f64> {
+        self.last_stamp
+    }
+
+    /// Evaluates the next frame. Frames must come in increasing stamp order; one
+    /// not after the last is ignored (no events, the current counts).
+    pub fn evaluate(&mut self, frame: &Frame) -> ZoneFrame {
+        let stamp = frame.stamp;
+        let in_order = stamp.is_finite() && self.last_stamp.is_none_or(|last| stamp > last);
+        let mut events = Vec::new();
+        if in_order {
+            let current: BTreeSet<u64> = frame.people.iter().map(|p| p.track_id).collect();
+            let lost: Vec<u64> = self.tracks.difference(&current).copied().collect();
+            let half_band = self.settings.hysteresis_m / 2.0;
+            for zone in &mut self.zones {
+                zone.step(frame, &self.tracks, &lost, half_band, &mut events);
+            }
+            self.tracks = current;
+            self.last_stamp = Some(stamp);
+        }
+        let counts = self.zones.iter().map(ZoneState::count).collect();
+        ZoneFrame {
+            stamp,
+            counts,
+            events,
+        }
+    }
+}
+
+impl ZoneState {
+    fn count(&self) -> ZoneCount {
+        let mut count = self.totals.clone();
+        if let Presence::Polygon { visits, .. } = &self.presence {
+            count.track_ids = visits.keys().copied().collect();
+            count.occupancy = u32::try_from(visits.len()).unwrap_or(u32::MAX);
+        }
+        count
+    }
+
+    /// One frame for one zone: losses first, then every person, then zone-wide events.
+    fn step(
+        &mut self,
+        frame: &Frame,
+        previous: &BTreeSet<u64>,
+        lost: &[u64],
+        half_band: f64,
+        events: &mut Vec<ZoneEvent>,
+    ) {
+        let stamp = frame.stamp;
+        let zone_id = self.definition.id;
+        let fresh = std::mem::take(&mut self.fresh);
+        match &mut self.presence {
+            Presence::Polygon {
+                visits,
+                over_capacity,
+            } => {
+                for track_id in lost {
+                    if let Some(visit) = visits.remove(track_id) {
+                        self.totals.exits += 1;
+                        events.push(ZoneEvent::new(
+                            stamp,
+                            zone_id,
+                            Some(*track_id),
+                            EventKind::Exit {
+                                cause: ExitCause::Lost,
+                                dwell_s: stamp - visit.entered,
+                            },
+                        ));
+                    }
+                }
+                for person in &frame.people {
+                    let id = person.track_id;
+                    let distance =
+                        polygon_signed_distance(&self.definition.points, [person.x, person.y]);
+                    let was_inside = visits.contains_key(&id);
+                    if !was_inside && distance >= half_band && distance > 0.0 {
+                        let cause = if !previous.contains(&id) {
+                            EnterCause::Born
+                        } else if fresh {
+                            EnterCause::Defined
+                        } else {
+                            EnterCause::Crossed
+                        };
+                        visits.insert(
+                            id,
+                            Visit {
+                                entered: stamp,
+                                loitering_raised: false,
+                            },
+                        );
+                        self.totals.entries += 1;
+                        events.push(ZoneEvent::new(
+                            stamp,
+                            zone_id,
+                            Some(id),
+                            EventKind::Enter { cause },
+                        ));
+                    } else if was_inside
+                        && distance <= -half_band
+                        && distance < 0.0
+                        && let Some(visit) = visits.remove(&id)
+                    {
+                        self.totals.exits += 1;
+                        events.push(ZoneEvent::new(
+                            stamp,
+                            zone_id,
+                            Some(id),
+                            EventKind::Exit {
+                                cause: ExitCause::Crossed,
+                                dwell_s: stamp - visit.entered,
+                            },
+                        ));
+                    }
+                    if let (Some(threshold), Some(visit)) =
+                        (self.definition.loitering_s, visits.get_mut(&id))
+                    {
+                        let dwell_s = stamp - visit.entered;
+                        if !visit.loitering_raised && dwell_s >= threshold {
+                            visit.loitering_raised = true;
+                            events.push(ZoneEvent::new(
+                                stamp,
+                                zone_id,
+                                Some(id),
+                                EventKind::Loitering { dwell_s },
+                            ));
+                        }
+                    }
+                }
+                let occupancy = u32::try_from(visits.len()).unwrap_or(u32::MAX);
+                let over = self.definition.capacity.is_some_and(|c| occupancy > c);
+                if over
+                    && !*over_capacity
+                    && let Some(capacity) = self.definition.capacity
+                {
+                    events.push(ZoneEvent::new(
+                        stamp,
+                        zone_id,
+                        None,
+                        EventKind::OverCapacity {
+                            occupancy,
+                            capacity,
+                        },
+                    ));
+                }
+                *over_capacity = over;
+            }
+            Presence::Line { tracks } => {
+                for track_id in lost {
+                    tracks.remove(track_id);
+                }
+                let [from, to] = match self.definition.points.as_slice() {
+                    [from, to] => [*from, *to],
+                    _ => return, // validation guarantees two points
+                };
+                let (ex, ey) = (to[0] - from[0], to[1] - from[1]);
+                let length = ex.hypot(ey);
+                if length <= 0.0 {
+                    return;
+                }
+                for person in &frame.people {
+                    let (dx, dy) = (person.x - from[0], person.y - from[1]);
+                    // Left of from→to is positive ("in").
+                    let distance_m = (ex * dy - ey * dx) / length;
+                    let along = (ex * dx + ey * dy) / (length * length);
+                    let now = if distance_m >= half_band && distance_m > 0.0 {
+                        Some(Side::In)
+                    } else if distance_m <= -half_band && distance_m < 0.0 {
+                        Some(Side::Out)
+                    } else {
+                        None
+                    };
+                    let track = tracks.entry(person.track_id).or_insert(LineTrack {
+                        side: now,
+                        distance_m,
+                        along,
+                        passed_through: false,
+                    });
+                    if (track.distance_m > 0.0) != (distance_m > 0.0) {
+                        // Where the step from the last frame met the line, as a fraction of its length.
+                        let t = track.distance_m / (track.distance_m - distance_m);
+                        let at = track.along + t * (along - track.along);
+                        track.passed_through = (0.0..=1.0).contains(&at);
+                    }
+                    track.distance_m = distance_m;
+                    track.along = along;
+                    if let Some(side) = now {
+                        if track.side.is_some_and(|old| old != side) && track.passed_through {
+                            let direction = match side {
+                                Side::In => Direction::In,
+                                Side::Out => Direction::Out,
+                            };
+                            match direction {
+                                Direction::In => self.totals.crossings_in += 1,
+                                Direction::Out => self.totals.crossings_out += 1,
+                            }
+                            events.push(ZoneEvent::new(
+                                stamp,
+                                zone_id,
+                                Some(person.track_id),
+                                EventKind::Crossing { direction },
+                            ));
+                        }
+                        track.side = Some(side);
+                        track.passed_through = false;
+                    }
+                }
+            }
+        }
+    }
+}
