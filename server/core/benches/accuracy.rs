@@ -60,16 +60,7 @@ fn main() {
         "{:<18} {:>6} {:>12} {:>10} {:>7} {:>7} {:>5} {:>6}",
         "scenario", "person", "error_cm", "paper_cm", "MOTA", "IDF1", "IDSW", "bars"
     );
-    for mut scenario in scenarios::all() {
-        if only.as_deref().is_some_and(|o| o != scenario.name) {
-            continue;
-        }
-        if smoke {
-            if scenario.name != "line" {
-                continue;
-            }
-            scenario.duration_s = scenario.empty_lead_s + 3.0;
-        }
+    for mut scenario in scenarios::for_bench(only.as_deref(), smoke) {
         // Tuning aids: remove the walkers' sway or arms to see what they cost.
         for w in &mut scenario.walkers {
             if std::env::var("LIDARSPACE_NO_SWAY").is_ok() {

@@ -31,16 +31,7 @@ fn main() {
         "{:<18} {:>4} {:>6} {:>10}  lines: id tracked in/out vs true in/out",
         "scenario", "seed", "frames", "occ_exact"
     );
-    for mut scenario in scenarios::all() {
-        if only.as_deref().is_some_and(|o| o != scenario.name) {
-            continue;
-        }
-        if smoke {
-            if scenario.name != "line" {
-                continue;
-            }
-            scenario.duration_s = scenario.empty_lead_s + 3.0;
-        }
+    for scenario in scenarios::for_bench(only.as_deref(), smoke) {
         for seed in 1..=seeds {
             let (frames, truth) = run_scenario(&scenario, seed, &Settings::default());
             let agreement = zone_agreement(&zones, &zone_settings, &frames, &truth);

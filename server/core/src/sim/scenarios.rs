@@ -57,6 +57,22 @@ pub fn all() -> Vec<Scenario> {
     ]
 }
 
+/// The scenarios a benchmark runs: every one, or only the one called `only`;
+/// a smoke run (a benchmark built as a test) gets just the first 3 s of `line`
+/// after its empty-room lead.
+pub fn for_bench(only: Option<&str>, smoke: bool) -> Vec<Scenario> {
+    all()
+        .into_iter()
+        .filter(|s| only.is_none_or(|o| o == s.name) && (!smoke || s.name == "line"))
+        .map(|mut s| {
+            if smoke {
+                s.duration_s = s.empty_lead_s + 3.0;
+            }
+            s
+        })
+        .collect()
+}
+
 /// The built-in scenario called `name`, if any.
 pub fn by_name(name: &str) -> Option<Scenario> {
     all().into_iter().find(|s| s.name == name)
