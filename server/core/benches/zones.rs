@@ -5,7 +5,7 @@
 //! paper room's zones and lines (`sim::paper_room_zones`) on the tracks and, with
 //! the same evaluator, on the simulator's ground truth at the same stamps, and
 //! prints per scenario: frames, the share of (frame, polygon) pairs whose
-//! occupancy is exact, and each line's counts in/out tracked vs true. Bars:
+//! occupancy is exact (and, informative, within one frame of the truth's), and each line's counts in/out tracked vs true. Bars:
 //! every line count within 1 % and occupancy exact in ≥ 99 % of frames; exits
 //! with status 1 when one is missed. `-- <name>` runs one scenario;
 //! `LIDARSPACE_SEEDS=n` runs seeds 1..=n (default 3); `LIDARSPACE_DIAG=1` prints
@@ -28,8 +28,8 @@ fn main() {
     let zone_settings = ZoneSettings::default();
     let mut all_ok = true;
     println!(
-        "{:<18} {:>4} {:>6} {:>10}  lines: id tracked in/out vs true in/out",
-        "scenario", "seed", "frames", "occ_exact"
+        "{:<18} {:>4} {:>6} {:>10} {:>10}  lines: id tracked in/out vs true in/out",
+        "scenario", "seed", "frames", "occ_exact", "occ_±1fr"
     );
     for scenario in scenarios::for_bench(only.as_deref(), smoke) {
         for seed in 1..=seeds {
@@ -48,11 +48,12 @@ fn main() {
                 })
                 .collect();
             println!(
-                "{:<18} {:>4} {:>6} {:>9.2}%  {}  {}",
+                "{:<18} {:>4} {:>6} {:>9.2}% {:>9.2}%  {}  {}",
                 scenario.name,
                 seed,
                 agreement.frames,
                 occupancy * 100.0,
+                agreement.occupancy_within_a_frame_fraction() * 100.0,
                 lines.join(", "),
                 if ok { "met" } else { "MISSED" }
             );

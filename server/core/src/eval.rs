@@ -260,6 +260,10 @@ pub struct ZoneAgreement {
     /// Per zone, ascending id: (zone id, frames whose occupancy equals the truth's);
     /// polygons only.
     pub occupancy_exact_frames: Vec<(u64, usize)>,
+    /// (Frame, polygon) pairs whose occupancy equals the truth's at that frame or
+    /// at one next to it: what is left of the errors when one frame of timing at
+    /// a border (2.5 cm at 1 m/s and 40 frames/s) is forgiven.
+    pub occupancy_within_a_frame: usize,
     /// Per line, ascending id: its counts at the end.
     pub crossings: Vec<LineAgreement>,
 }
@@ -284,6 +288,16 @@ impl ZoneAgreement {
             1.0
         } else {
             exact as f64 / pairs as f64
+        }
+    }
+
+    /// [`Self::occupancy_within_a_frame`] as a fraction of the (frame, polygon) pairs.
+    pub fn occupancy_within_a_frame_fraction(&self) -> f64 {
+        let pairs = self.frames * self.occupancy_exact_frames.len();
+        if pairs == 0 {
+            1.0
+        } else {
+            self.occupancy_within_a_frame as f64 / pairs as f64
         }
     }
 
@@ -321,6 +335,8 @@ pub fn zone_agreement(
         .collect();
     let mut exact = vec![0usize; polygons.len()];
     let (mut last_tracked, mut last_real) = (Vec::new(), Vec::new());
+    // Occupancy per frame and zone, from the tracks and from the truth.
+    let (mut tracked_occupancy, mut real_occupancy) = (Vec::new(), Vec::new());
     for (frame, true_frame) in frames.iter().zip(&truth_frames) {
         last_tracked = tracked.evaluate(frame).counts;
         last_real = real.evaluate(true_frame).counts;
@@ -329,6 +345,17 @@ pub fn zone_agreement(
                 exact[i] += 1;
             }
         }
+        tracked_occupancy.push(last_tracked.iter().map(|c| c.occupancy).collect::<Vec<_>>());
+        real_occupancy.push(last_real.iter().map(|c| c.occupancy).collect::<Vec<_>>());
+    }
+    let mut occupancy_within_a_frame = 0;
+    for (k, tracked_k) in tracked_occupancy.iter().enumerate() {
+        let near = &real_occupancy[k.saturating_sub(1)..(k + 2).min(real_occupancy.len())];
+        occupancy_within_a_frame += tracked_k
+            .iter()
+            .enumerate()
+            .filter(|(i, occupancy)| polygons[*i] && near.iter().any(|r| r[*i] == **occupancy))
+            .count();
     }
     let ids: Vec<u64> = tracked.definitions().map(|d| d.id).collect();
     ZoneAgreement {
@@ -340,6 +367,7 @@ pub fn zone_agreement(
             .filter(|(_, is_polygon)| **is_polygon)
             .map(|((id, n), _)| (*id, *n))
             .collect(),
+        occupancy_within_a_frame,
         crossings: last_tracked
             .iter()
             .zip(&last_real)

@@ -525,3 +525,24 @@ fn crowd_counts_agree_with_the_truth() {
         "{agreement:?}"
     );
 }
+
+/// Tracks a frame behind the truth miss exact occupancy only at the border
+/// frames, and agree within a frame everywhere.
+#[test]
+fn zone_agreement_counts_exact_and_within_a_frame() {
+    use nalgebra::Point2;
+    let xs: Vec<f64> = (0..40).map(|k| -1.0 + k as f64 * 0.1).collect();
+    let truth: Vec<crate::eval::Truth> =
+        xs.iter().map(|&x| vec![(0, Point2::new(x, 1.0))]).collect();
+    let frames: Vec<Frame> = (0..40)
+        .map(|k| frame(k, &[(1, xs[k.saturating_sub(1)], 1.0)]))
+        .collect();
+    let zones = [square(1), line(2, [1.0, 0.0], [1.0, 2.0])];
+    let agreement = crate::eval::zone_agreement(&zones, &ZoneSettings::default(), &frames, &truth);
+    assert_eq!(agreement.frames, 40);
+    // In at x = 0.1 (frame 11) and out at x = 2.1 (frame 31): one frame late each.
+    assert_eq!(agreement.occupancy_exact_frames, [(1, 38)]);
+    assert_eq!(agreement.occupancy_within_a_frame, 40);
+    assert_eq!(agreement.crossings[0].tracked, agreement.crossings[0].truth);
+    assert_eq!(agreement.worst_crossing_error(), 0.0);
+}
