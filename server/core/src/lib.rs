@@ -23,6 +23,8 @@
 //!   (`RoomPipeline::snapshot`/`restore`, `MapBuilder::snapshot`/`restore`).
 //! - [`eval`]: scoring tracks against the simulator's ground truth (mean error,
 //!   CLEAR-MOT MOTA, IDF1, identity switches).
+//! - [`zones`]: polygon zones and counting lines, and their evaluation on
+//!   frames (occupancy, enter/exit, dwell, crossings, loitering, capacity).
 
 pub mod calibration;
 pub mod carmen;
@@ -35,3 +37,4 @@ pub mod sensor;
 pub mod settings;
 pub mod sim;
 pub mod snapshot;
+pub mod zones;
