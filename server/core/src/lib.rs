@@ -14,6 +14,8 @@
 //! - [`mapping`]: straight-line maps of the static surroundings (the paper's
 //!   k-means map and the default line-extraction map).
 //! - [`calibration`]: sensor poses from a slender rod.
+//! - [`codec`]: the journal's compact, lossless codec for ranges and
+//!   intensities (whole millimetres as zig-zag deltas in zstd, raw `f32` otherwise).
 //! - [`carmen`]: parsing CARMEN laser logs (text in, scans out).
 //! - [`sim`]: a ray-casting simulator of rooms, sensors and walking people,
 //!   used by tests, benchmarks and the demo.
@@ -24,6 +26,7 @@
 
 pub mod calibration;
 pub mod carmen;
+pub mod codec;
 pub mod eval;
 #[doc(hidden)]
 pub mod fuzzing;
