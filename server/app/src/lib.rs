@@ -47,7 +47,9 @@ pub mod metrics;
 pub mod replay;
 pub mod session;
 pub mod store;
-pub mod wire;
+
+/// The scan-batch codecs, from [`lidarspace_model::wire`].
+pub use lidarspace_model::wire;
 
 use std::future::Future;
 use std::time::Duration;

@@ -27,6 +27,7 @@ use anyhow::{Context, bail, ensure};
 use indicatif::{ProgressBar, ProgressStyle};
 use lidarspace_core::carmen;
 use lidarspace_core::sensor::SensorModel;
+use lidarspace_model::Pose;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
@@ -102,11 +103,7 @@ impl Encoding {
                         stamp: s.stamp,
                         ranges: beams(&s.ranges),
                         intensities: s.intensities.as_deref().map(beams),
-                        pose: s.pose.map(|p| crate::api::rooms::Pose {
-                            x: p.x,
-                            y: p.y,
-                            theta: p.theta,
-                        }),
+                        pose: s.pose,
                     })
                     .collect();
                 Ok(crate::wire::encode_binary(&scans)?)
@@ -169,15 +166,7 @@ pub struct ScanRecord {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub intensities: Option<Vec<Option<f32>>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub pose: Option<PoseRecord>,
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PoseRecord {
-    pub x: f64,
-    pub y: f64,
-    pub theta: f64,
+    pub pose: Option<Pose>,
 }
 
 /// One line of an NDJSON recording.
@@ -301,7 +290,7 @@ pub fn carmen_record(s: &carmen::CarmenScan) -> ScanRecord {
             .map(|r| r.is_finite().then_some(*r))
             .collect(),
         intensities: None,
-        pose: Some(PoseRecord {
+        pose: Some(Pose {
             x: s.x,
             y: s.y,
             theta: s.theta,

@@ -18,6 +18,7 @@ use lidarspace_core::calibration::{
     self, CalibrationError, CalibrationSettings, Placement, RodScan,
 };
 use lidarspace_core::sensor::SensorModel;
+use lidarspace_model::{Pose, Sensor};
 use nalgebra::Point2;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
@@ -28,8 +29,8 @@ use super::AppState;
 use super::auth::{Principal, random_hex};
 use super::body;
 use super::error::{ApiError, ApiResult, FieldError, Problem};
-use super::rooms::{room_or_404, sensor_model};
-use crate::store::{CalibrationRow, SensorRow, now_rfc3339};
+use super::rooms::room_or_404;
+use crate::store::{CalibrationRow, now_rfc3339};
 
 /// Most placements in one calibration: the solve is dense in the placements, and the
 /// method needs a handful (the paper uses five).
@@ -232,11 +233,18 @@ async fn create_calibration(
         inputs: problem_inputs(&ids, &scanned_by),
         settings,
     };
-    let new_poses: Vec<(String, (f64, f64, f64))> = if apply {
+    let new_poses: Vec<(String, Pose)> = if apply {
         calibration
             .poses
             .iter()
-            .map(|(id, p)| (id.clone(), (p.x, p.y, p.theta)))
+            .map(|(id, p)| {
+                let pose = Pose {
+                    x: p.x,
+                    y: p.y,
+                    theta: p.theta,
+                };
+                (id.clone(), pose)
+            })
             .collect()
     } else {
         Vec::new()
@@ -245,16 +253,11 @@ async fn create_calibration(
         .store
         .insert_calibration(&to_row(&calibration)?, &new_poses)
         .await?;
-    for (sensor_id, (x, y, theta)) in &new_poses {
-        if let Some(row) = sensors.iter().find(|r| &r.sensor_id == sensor_id) {
-            let row = SensorRow {
-                pose_x: *x,
-                pose_y: *y,
-                pose_theta: *theta,
-                ..row.clone()
-            };
-            state.sessions.sensor_pose_changed(&room_id, &row).await;
-        }
+    for (sensor_id, pose) in &new_poses {
+        state
+            .sessions
+            .sensor_pose_changed(&room_id, sensor_id, *pose)
+            .await;
     }
     Ok((StatusCode::CREATED, Json(calibration)))
 }
@@ -306,7 +309,7 @@ struct Scanned {
 
 /// Checks the request against the room's sensors and converts it; every problem found
 /// is reported at once, with a pointer.
-fn prepare(create: CalibrationCreate, sensors: &[SensorRow]) -> ApiResult<Prepared> {
+fn prepare(create: CalibrationCreate, sensors: &[Sensor]) -> ApiResult<Prepared> {
     let mut errors = Errors::default();
     let settings = create.settings.unwrap_or_default();
     if let Err(e) = settings.validate() {
@@ -334,7 +337,7 @@ fn prepare(create: CalibrationCreate, sensors: &[SensorRow]) -> ApiResult<Prepar
     let room: HashMap<&str, (usize, Option<SensorModel>)> = sensors
         .iter()
         .enumerate()
-        .map(|(i, r)| (r.sensor_id.as_str(), (i, sensor_model(r))))
+        .map(|(i, r)| (r.sensor_id.as_str(), (i, r.sensor_model())))
         .collect();
     let mut used = vec![false; sensors.len()];
     let mut check = |scan: &RawScan, at: &str, errors: &mut Errors| -> Option<usize> {
@@ -431,7 +434,7 @@ fn prepare(create: CalibrationCreate, sensors: &[SensorRow]) -> ApiResult<Prepar
     let mut ids = Vec::new();
     let mut models = Vec::new();
     for (i, row) in sensors.iter().enumerate() {
-        if let (true, Some(model)) = (used[i], sensor_model(row)) {
+        if let (true, Some(model)) = (used[i], row.sensor_model()) {
             solver_index[i] = ids.len();
             ids.push(row.sensor_id.clone());
             models.push(model);

@@ -109,7 +109,7 @@ pub fn validate(
                 stamp: scan.stamp,
                 ranges: encode_f32s(scan.ranges.iter().copied()),
                 intensities: scan.intensities.map(|v| encode_f32s(v.iter().copied())),
-                pose: scan.pose.map(|p| (p.x, p.y, p.theta)),
+                pose: scan.pose,
             });
         }
     }
@@ -148,8 +148,8 @@ pub fn fuzz_scan_json(data: &[u8]) {
                 if let Some(intensities) = &scan.intensities {
                     assert_eq!(decode_f32s(intensities).map(|v| v.len()), Some(beams));
                 }
-                if let Some((x, y, theta)) = scan.pose {
-                    assert!([x, y, theta].iter().all(|v| v.is_finite()));
+                if let Some(p) = scan.pose {
+                    assert!([p.x, p.y, p.theta].iter().all(|v| v.is_finite()));
                 }
             }
         }
@@ -197,8 +197,8 @@ pub fn fuzz_scan_binary(data: &[u8]) {
                     assert_eq!(intensities.len(), beams);
                     assert!(intensities.iter().all(|v| !v.is_infinite()));
                 }
-                if let Some((x, y, theta)) = scan.pose {
-                    assert!([x, y, theta].iter().all(|v| v.is_finite()));
+                if let Some(p) = scan.pose {
+                    assert!([p.x, p.y, p.theta].iter().all(|v| v.is_finite()));
                 }
             }
         }

@@ -18,8 +18,9 @@ use axum::extract::{FromRequestParts, Path, Query, State};
 use axum::http::request::Parts;
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::Response;
+use lidarspace_model::SessionState;
+use lidarspace_model::live::LiveMessage;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 use tokio::sync::broadcast;
 use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
@@ -29,7 +30,7 @@ use super::AppState;
 use super::auth::{Principal, authenticate, bearer, hash_token, random_hex};
 use super::body;
 use super::error::{ApiError, ApiResult, Problem};
-use super::rooms::{Sensor, room_or_404};
+use super::rooms::room_or_404;
 use super::sessions::session_or_404;
 use crate::session::{LiveEvent, SessionHandle};
 
@@ -246,12 +247,11 @@ async fn session_live(
                 let _ = stream_session(&mut socket, &handle, mode).await;
             }
             None => {
-                let _ = send(
-                    &mut socket,
-                    json!({"type": "session", "session_id": row.id, "state": row.state})
-                        .to_string(),
-                )
-                .await;
+                let ended = LiveMessage::Session {
+                    session_id: row.id,
+                    state: row.state,
+                };
+                let _ = send(&mut socket, ended.to_json()).await;
             }
         }
         let _ = socket.send(Message::Close(None)).await;
@@ -290,10 +290,11 @@ async fn room_live(
             let handle = current.borrow_and_update().clone();
             match handle {
                 Some(handle) => {
-                    let opened =
-                        json!({"type": "session", "session_id": handle.id, "state": "open"})
-                            .to_string();
-                    if send(&mut socket, opened).await.is_err()
+                    let opened = LiveMessage::Session {
+                        session_id: handle.id.clone(),
+                        state: SessionState::Open,
+                    };
+                    if send(&mut socket, opened.to_json()).await.is_err()
                         || stream_session(&mut socket, &handle, mode).await.is_err()
                     {
                         return;
@@ -316,15 +317,12 @@ async fn room_live(
 }
 
 async fn hello(state: &AppState, room_id: &str, session_id: Option<&str>) -> ApiResult<String> {
-    let room = room_or_404(state, room_id).await?;
-    let sensors: Vec<Sensor> = state
-        .store
-        .list_sensors(room_id)
-        .await?
-        .into_iter()
-        .map(Sensor::from_row)
-        .collect();
-    Ok(json!({"type": "hello", "session_id": session_id, "room": super::rooms::Room::from(room), "sensors": sensors}).to_string())
+    let hello = LiveMessage::Hello {
+        session_id: session_id.map(str::to_string),
+        room: room_or_404(state, room_id).await?,
+        sensors: state.store.list_sensors(room_id).await?,
+    };
+    Ok(hello.to_json())
 }
 
 struct Gone;
@@ -345,11 +343,11 @@ async fn stream_session(
     let mut events = handle.live.subscribe();
     let _watching = (mode != PointsMode::None).then(|| PointsWatcher::new(handle));
     if handle.is_closing() && *handle.closed.borrow() {
-        return send(
-            socket,
-            json!({"type": "session", "session_id": handle.id, "state": "closed"}).to_string(),
-        )
-        .await;
+        let closed = LiveMessage::Session {
+            session_id: handle.id.clone(),
+            state: SessionState::Closed,
+        };
+        return send(socket, closed.to_json()).await;
     }
     loop {
         let event = tokio::select! {
@@ -369,7 +367,8 @@ async fn stream_session(
                     send(socket, text).await?;
                 }
                 if let LiveEvent::Session {
-                    state: "closed", ..
+                    state: SessionState::Closed,
+                    ..
                 } = *event
                 {
                     return Ok(());
@@ -403,10 +402,11 @@ impl Drop for PointsWatcher<'_> {
 }
 
 fn render(event: &LiveEvent, mode: PointsMode) -> Option<String> {
-    match event {
-        LiveEvent::Frame(frame) => {
-            Some(json!({"type": "frame", "stamp": frame.stamp, "people": frame.people}).to_string())
-        }
+    let message = match event {
+        LiveEvent::Frame(frame) => LiveMessage::Frame {
+            stamp: frame.stamp,
+            people: frame.people.clone(),
+        },
         LiveEvent::Points {
             stamp,
             sensor_id,
@@ -418,16 +418,20 @@ fn render(event: &LiveEvent, mode: PointsMode) -> Option<String> {
                 PointsMode::Foreground => foreground,
                 PointsMode::All => all,
             };
-            Some(
-                json!({"type": "points", "stamp": stamp, "sensor_id": sensor_id, "xy": xy})
-                    .to_string(),
-            )
+            LiveMessage::Points {
+                stamp: *stamp,
+                sensor_id: sensor_id.clone(),
+                xy: xy.clone(),
+            }
         }
-        LiveEvent::Map { stamp, segments } => {
-            Some(json!({"type": "map", "stamp": stamp, "segments": segments}).to_string())
-        }
-        LiveEvent::Session { session_id, state } => {
-            Some(json!({"type": "session", "session_id": session_id, "state": state}).to_string())
-        }
-    }
+        LiveEvent::Map(map) => LiveMessage::Map {
+            stamp: map.stamp,
+            segments: map.segments.clone(),
+        },
+        LiveEvent::Session { session_id, state } => LiveMessage::Session {
+            session_id: session_id.clone(),
+            state: *state,
+        },
+    };
+    Some(message.to_json())
 }

@@ -14,7 +14,6 @@ use super::AppState;
 use super::auth::Principal;
 use super::error::{ApiError, ApiResult, Problem};
 use super::sessions::session_or_404;
-use crate::store::decode_f32s;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(get_map))
@@ -98,16 +97,7 @@ async fn get_map(
             },
         ),
         None => match state.store.load_map(&session_id).await? {
-            Some((stamp, segments, points)) => {
-                let segments = serde_json::from_str(&segments)
-                    .map_err(|e| ApiError::Internal(format!("stored map: {e}")))?;
-                let points = decode_f32s(&points)
-                    .unwrap_or_default()
-                    .chunks_exact(2)
-                    .map(|c| Point2::new(c[0] as f64, c[1] as f64))
-                    .collect();
-                (Some(stamp), segments, points)
-            }
+            Some(map) => (Some(map.stamp), map.segments, map.static_points),
             None => (None, Vec::new(), Vec::new()),
         },
     };

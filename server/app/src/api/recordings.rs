@@ -17,6 +17,7 @@ use axum::extract::{Path, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use futures_util::stream;
+use lidarspace_model::Pose;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 use utoipa_axum::router::OpenApiRouter;
@@ -25,7 +26,6 @@ use utoipa_axum::routes;
 use super::AppState;
 use super::auth::Principal;
 use super::error::{ApiResult, Problem, problem_response};
-use super::rooms::Pose;
 use super::sessions::session_or_404;
 use crate::store::{RecordedScan, decode_f32s};
 
@@ -150,7 +150,7 @@ fn scan_out(row: RecordedScan) -> Result<RecordedScanOut, String> {
     Ok(RecordedScanOut {
         ranges: beams(&row.ranges)?,
         intensities: row.intensities.as_deref().map(beams).transpose()?,
-        pose: row.pose.map(|(x, y, theta)| Pose { x, y, theta }),
+        pose: row.pose,
         sensor_id: row.sensor_id,
         stamp: row.stamp,
     })

@@ -7,6 +7,7 @@ use axum::extract::{Path, State};
 use axum::http::{HeaderMap, StatusCode};
 use lidarspace_core::pipeline::Settings;
 use lidarspace_core::sensor::SensorModel;
+pub use lidarspace_model::{Pose, Room, Sensor};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 use utoipa_axum::router::OpenApiRouter;
@@ -16,7 +17,7 @@ use super::AppState;
 use super::auth::{Principal, random_hex};
 use super::body;
 use super::error::{ApiError, ApiResult, FieldError, Problem};
-use crate::store::{RoomRow, SensorRow, now_rfc3339};
+use crate::store::now_rfc3339;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -39,115 +40,16 @@ pub struct RoomCreate {
     pub depth_m: f64,
 }
 
-/// A room.
-#[derive(Debug, Serialize, Deserialize, ToSchema)]
-pub struct Room {
-    pub id: String,
-    pub name: String,
-    pub width_m: f64,
-    pub depth_m: f64,
-    /// RFC 3339.
-    pub created_at: String,
-}
-
 /// The rooms visible to the caller.
 #[derive(Debug, Serialize, ToSchema)]
 pub struct RoomList {
     pub rooms: Vec<Room>,
 }
 
-impl From<RoomRow> for Room {
-    fn from(r: RoomRow) -> Self {
-        Room {
-            id: r.id,
-            name: r.name,
-            width_m: r.width_m,
-            depth_m: r.depth_m,
-            created_at: r.created_at,
-        }
-    }
-}
-
-/// A pose in the room frame: metres, and radians counter-clockwise from +x.
-#[derive(Clone, Copy, Debug, Serialize, Deserialize, ToSchema, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct Pose {
-    pub x: f64,
-    pub y: f64,
-    pub theta: f64,
-}
-
-/// A laser range finder in a room (ROS `sensor_msgs/LaserScan` geometry).
-#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct Sensor {
-    /// The sensor's id (set from the path; ignored in a request body).
-    #[serde(default)]
-    #[schema(read_only)]
-    pub sensor_id: String,
-    /// Model name, e.g. `UTM-30LX`.
-    #[serde(default)]
-    pub model: Option<String>,
-    /// Angle of beam 0, radians.
-    pub angle_min: f64,
-    /// Angle of the last beam, radians.
-    pub angle_max: f64,
-    /// Angle between beams, radians.
-    pub angle_increment: f64,
-    /// Time between beams, seconds.
-    #[serde(default)]
-    pub time_increment: Option<f64>,
-    /// Time between scans, seconds.
-    #[serde(default)]
-    pub scan_time: Option<f64>,
-    /// Shortest valid range, metres.
-    pub range_min: f64,
-    /// Longest valid range, metres.
-    pub range_max: f64,
-    /// Pose of the sensor in the room frame.
-    pub pose: Pose,
-}
-
 /// The sensors of a room.
 #[derive(Debug, Serialize, ToSchema)]
 pub struct SensorList {
     pub sensors: Vec<Sensor>,
-}
-
-impl Sensor {
-    pub fn from_row(r: SensorRow) -> Sensor {
-        Sensor {
-            sensor_id: r.sensor_id,
-            model: r.model,
-            angle_min: r.angle_min,
-            angle_max: r.angle_max,
-            angle_increment: r.angle_increment,
-            time_increment: r.time_increment,
-            scan_time: r.scan_time,
-            range_min: r.range_min,
-            range_max: r.range_max,
-            pose: Pose {
-                x: r.pose_x,
-                y: r.pose_y,
-                theta: r.pose_theta,
-            },
-        }
-    }
-}
-
-/// The core sensor model of a stored sensor, when its geometry is sound.
-pub fn sensor_model(r: &SensorRow) -> Option<SensorModel> {
-    let beam_count = SensorModel::beam_count_for(r.angle_min, r.angle_max, r.angle_increment)?;
-    let scan_time = r.scan_time.unwrap_or(0.025);
-    Some(SensorModel {
-        angle_min: r.angle_min,
-        angle_increment: r.angle_increment,
-        beam_count,
-        time_increment: r.time_increment.unwrap_or(0.0),
-        scan_time,
-        range_min: r.range_min,
-        range_max: r.range_max,
-    })
 }
 
 /// Whether `id` is 1 to 64 of `A-Z a-z 0-9 . _ -`.
@@ -188,7 +90,7 @@ async fn create_room(
     if !errors.is_empty() {
         return Err(ApiError::Invalid("the room is invalid".into(), errors));
     }
-    let row = RoomRow {
+    let room = Room {
         id: format!("room_{}", random_hex(10)?),
         name: create.name,
         width_m: create.width_m,
@@ -197,8 +99,8 @@ async fn create_room(
     };
     let settings = serde_json::to_string(&Settings::default())
         .map_err(|e| ApiError::Internal(e.to_string()))?;
-    state.store.create_room(&row, &settings).await?;
-    Ok((StatusCode::CREATED, Json(row.into())))
+    state.store.create_room(&room, &settings).await?;
+    Ok((StatusCode::CREATED, Json(room)))
 }
 
 #[utoipa::path(get, path = "/api/v1/rooms", tag = "rooms", security(("bearer" = [])),
@@ -216,13 +118,11 @@ async fn list_rooms(
             rooms.into_iter().filter(|r| r.id == room_id).collect()
         }
     };
-    Ok(Json(RoomList {
-        rooms: rooms.into_iter().map(Room::from).collect(),
-    }))
+    Ok(Json(RoomList { rooms }))
 }
 
 /// The room, or 404.
-pub async fn room_or_404(state: &AppState, room_id: &str) -> ApiResult<RoomRow> {
+pub async fn room_or_404(state: &AppState, room_id: &str) -> ApiResult<Room> {
     state
         .store
         .get_room(room_id)
@@ -239,7 +139,7 @@ async fn get_room(
     Path(room_id): Path<String>,
 ) -> ApiResult<Json<Room>> {
     principal.require_read(&room_id)?;
-    Ok(Json(room_or_404(&state, &room_id).await?.into()))
+    Ok(Json(room_or_404(&state, &room_id).await?))
 }
 
 #[utoipa::path(put, path = "/api/v1/rooms/{room_id}/sensors/{sensor_id}", tag = "rooms", security(("bearer" = [])),
@@ -278,22 +178,11 @@ async fn put_sensor(
             state.config.max_sensors_per_room
         )));
     }
-    let row = SensorRow {
-        sensor_id: sensor.sensor_id.clone(),
-        model: sensor.model.clone(),
-        angle_min: sensor.angle_min,
-        angle_max: sensor.angle_max,
-        angle_increment: sensor.angle_increment,
-        time_increment: sensor.time_increment,
-        scan_time: sensor.scan_time,
-        range_min: sensor.range_min,
-        range_max: sensor.range_max,
-        pose_x: sensor.pose.x,
-        pose_y: sensor.pose.y,
-        pose_theta: sensor.pose.theta,
-    };
-    let created = state.store.upsert_sensor(&room_id, &row).await?;
-    state.sessions.sensor_pose_changed(&room_id, &row).await;
+    let created = state.store.upsert_sensor(&room_id, &sensor).await?;
+    state
+        .sessions
+        .sensor_pose_changed(&room_id, &sensor.sensor_id, sensor.pose)
+        .await;
     Ok((
         if created {
             StatusCode::CREATED
@@ -404,9 +293,7 @@ async fn list_sensors(
     principal.require_read(&room_id)?;
     room_or_404(&state, &room_id).await?;
     let sensors = state.store.list_sensors(&room_id).await?;
-    Ok(Json(SensorList {
-        sensors: sensors.into_iter().map(Sensor::from_row).collect(),
-    }))
+    Ok(Json(SensorList { sensors }))
 }
 
 /// The room's stored settings, falling back to defaults for fields stored before they existed.

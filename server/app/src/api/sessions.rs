@@ -5,6 +5,7 @@ use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, StatusCode};
+use lidarspace_model::SessionState;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 use utoipa_axum::router::OpenApiRouter;
@@ -29,8 +30,7 @@ pub fn router() -> OpenApiRouter<AppState> {
 pub struct Session {
     pub id: String,
     pub room_id: String,
-    /// `open` or `closed`.
-    pub state: String,
+    pub state: SessionState,
     /// RFC 3339.
     pub opened_at: String,
     /// RFC 3339, once closed.

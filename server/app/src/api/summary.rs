@@ -10,6 +10,7 @@ use std::collections::HashMap;
 
 use axum::Json;
 use axum::extract::{Path, State};
+use lidarspace_model::SessionState;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 use utoipa_axum::router::OpenApiRouter;
@@ -58,7 +59,7 @@ pub struct TrackSummary {
 pub struct SessionSummary {
     pub session_id: String,
     /// `open` (the numbers so far) or `closed`.
-    pub state: String,
+    pub state: SessionState,
     /// Scan time of the first track point (null without any).
     pub first_seen: Option<f64>,
     /// Scan time of the last track point.

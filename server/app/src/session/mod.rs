@@ -19,10 +19,10 @@ use std::sync::{Arc, Mutex};
 use lidarspace_core::pipeline::Frame;
 use tokio::sync::{Notify, broadcast, mpsc, oneshot, watch};
 
+use lidarspace_model::{MapSnapshot, Pose, Sensor, SessionState};
+
 use crate::metrics::Metrics;
-use crate::store::{
-    JournalRow, JournalScan, SensorRow, SessionRow, Store, StoreError, StoreResult,
-};
+use crate::store::{JournalRow, JournalScan, SessionRow, Store, StoreError, StoreResult};
 
 /// What a live client is sent (issue "Live stream").
 #[derive(Clone, Debug)]
@@ -34,14 +34,11 @@ pub enum LiveEvent {
         foreground: Vec<f32>,
         all: Vec<f32>,
     },
-    /// The line map changed (segments as the API's JSON).
-    Map {
-        stamp: f64,
-        segments: Arc<serde_json::Value>,
-    },
+    /// The line map changed.
+    Map(Arc<MapSnapshot>),
     Session {
         session_id: String,
-        state: &'static str,
+        state: SessionState,
     },
 }
 
@@ -54,11 +51,11 @@ const CLOSED: u8 = 2;
 pub struct SensorSlot {
     pub index: usize,
     pub beam_count: usize,
-    pub row: SensorRow,
+    pub sensor: Sensor,
 }
 
-/// A sensor's new pose: its index, and x, y (metres), theta (radians).
-pub type PoseUpdate = (usize, (f64, f64, f64));
+/// A sensor's new pose, with the sensor's index in the pipeline.
+pub type PoseUpdate = (usize, Pose);
 
 /// One open session's shared state.
 pub struct SessionHandle {
@@ -89,14 +86,6 @@ pub struct SessionHandle {
     pub map: Mutex<Option<Arc<MapSnapshot>>>,
     /// The newest frame sent to live clients (it may not be stored yet).
     pub newest_frame: Mutex<Option<Frame>>,
-}
-
-/// A line map at one instant, with the static points it came from.
-#[derive(Debug)]
-pub struct MapSnapshot {
-    pub stamp: f64,
-    pub segments: Vec<lidarspace_core::mapping::Segment>,
-    pub static_points: Vec<nalgebra::Point2<f64>>,
 }
 
 /// Journal rows on their way from the writer to the worker, so the worker need
@@ -295,15 +284,13 @@ impl Sessions {
         let sensor_rows = self.inner.store.list_sensors(&row.room_id).await?;
         let mut sensors = HashMap::new();
         for (index, sensor) in sensor_rows.into_iter().enumerate() {
-            let beam_count = crate::api::rooms::sensor_model(&sensor)
-                .map(|m| m.beam_count)
-                .unwrap_or(0);
+            let beam_count = sensor.sensor_model().map(|m| m.beam_count).unwrap_or(0);
             sensors.insert(
                 sensor.sensor_id.clone(),
                 SensorSlot {
                     index,
                     beam_count,
-                    row: sensor,
+                    sensor,
                 },
             );
         }
@@ -361,7 +348,7 @@ impl Sessions {
         let handle = self.activate(row.clone()).await?;
         let _ = handle.live.send(Arc::new(LiveEvent::Session {
             session_id: row.id.clone(),
-            state: "open",
+            state: SessionState::Open,
         }));
         Ok(row)
     }
@@ -410,7 +397,7 @@ impl Sessions {
         let Some(handle) = self.handle(session_id) else {
             // Not active here: closed already (or open in a database no worker serves).
             if let Some(row) = self.inner.store.get_session(session_id).await?
-                && row.state == "open"
+                && row.state == SessionState::Open
             {
                 self.inner.store.mark_session_closed(session_id).await?;
             }
@@ -441,7 +428,7 @@ impl Sessions {
             .remove(&handle.id);
         let _ = handle.live.send(Arc::new(LiveEvent::Session {
             session_id: handle.id.clone(),
-            state: "closed",
+            state: SessionState::Closed,
         }));
         self.publish_room(&handle.room_id, None);
         handle.closed.send_replace(true);
@@ -504,15 +491,12 @@ impl Sessions {
     }
 
     /// A sensor's pose changed: the room's open session uses it from its next scan.
-    pub async fn sensor_pose_changed(&self, room_id: &str, sensor: &SensorRow) {
+    pub async fn sensor_pose_changed(&self, room_id: &str, sensor_id: &str, pose: Pose) {
         if let Some(handle) = self.open_handle_of(room_id)
-            && let Some(slot) = handle.sensors.get(&sensor.sensor_id)
+            && let Some(slot) = handle.sensors.get(sensor_id)
         {
             if let Ok(mut updates) = handle.pose_updates.lock() {
-                updates.push((
-                    slot.index,
-                    (sensor.pose_x, sensor.pose_y, sensor.pose_theta),
-                ));
+                updates.push((slot.index, pose));
             }
             handle.wake.notify_one();
         }

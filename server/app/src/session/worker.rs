@@ -6,10 +6,12 @@ use std::time::Duration;
 
 use lidarspace_core::mapping::{MapBuilder, MapSettings};
 use lidarspace_core::pipeline::{Frame, RoomPipeline, Settings};
-use lidarspace_core::sensor::{Scan, Sensor, SensorModel, pose};
+use lidarspace_core::sensor::{Scan, Sensor, SensorModel};
 
-use super::{LiveEvent, MapSnapshot, NextRows, SessionHandle, Sessions};
-use crate::store::{JournalRow, MapRow, ResultsCommit, SessionRow, Store, decode_f32s};
+use lidarspace_model::MapSnapshot;
+
+use super::{LiveEvent, NextRows, SessionHandle, Sessions};
+use crate::store::{JournalRow, ResultsCommit, SessionRow, Store, decode_f32s};
 
 /// Journal rows read and processed per step.
 const CHUNK: i64 = 512;
@@ -54,18 +56,18 @@ impl Pipeline {
         let sensors: Vec<Sensor> = slots
             .iter()
             .map(|s| Sensor {
-                id: s.row.sensor_id.clone(),
-                model: crate::api::rooms::sensor_model(&s.row).unwrap_or(SensorModel {
+                id: s.sensor.sensor_id.clone(),
+                model: s.sensor.sensor_model().unwrap_or(SensorModel {
                     beam_count: 0,
                     ..SensorModel::utm30lx()
                 }),
-                room_from_sensor: pose(s.row.pose_x, s.row.pose_y, s.row.pose_theta),
+                room_from_sensor: s.sensor.pose.room_from_sensor(),
             })
             .collect();
         Pipeline {
             index: slots
                 .iter()
-                .map(|s| (s.row.sensor_id.clone(), s.index))
+                .map(|s| (s.sensor.sensor_id.clone(), s.index))
                 .collect(),
             newest: vec![f64::NEG_INFINITY; sensors.len()],
             background_sent: vec![f64::NEG_INFINITY; sensors.len()],
@@ -95,7 +97,7 @@ impl Pipeline {
                 sensor,
                 stamp: row.stamp,
                 ranges,
-                room_from_sensor: row.pose.map(|(x, y, theta)| pose(x, y, theta)),
+                room_from_sensor: row.pose.map(|p| p.room_from_sensor()),
             };
             let result = self.pipeline.process(&scan);
             self.feed_map(&scan);
@@ -238,14 +240,14 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             }
         };
         pipeline = returned;
-        let map = out.map.map(prepare_map);
+        let map = out.map.map(Arc::new);
         let commit = ResultsCommit {
             session_id: handle.id.clone(),
             processed_seq: last_seq,
             processed: out.processed,
             late_seqs: out.late_seqs,
             frames: out.frames,
-            map: map.as_ref().map(|(row, _, _)| row.clone()),
+            map: map.clone(),
         };
         // Live clients get frames before they are stored: one fsync less between a POST
         // and its frame. Safe because processing is deterministic: after a crash the
@@ -269,14 +271,14 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
 
     // Closing and drained: flush the frames still waiting in fusion, store the final map.
     let frames = pipeline.pipeline.finish();
-    let map = pipeline.map_if_due(true).map(prepare_map);
+    let map = pipeline.map_if_due(true).map(Arc::new);
     let commit = ResultsCommit {
         session_id: handle.id.clone(),
         processed_seq: cursor,
         processed: 0,
         late_seqs: Vec::new(),
         frames,
-        map: map.as_ref().map(|(row, _, _)| row.clone()),
+        map: map.clone(),
     };
     let commit = commit_until_stored(&sessions, commit).await;
     if let Some(map) = map {
@@ -463,34 +465,12 @@ async fn rebuild(
     pipeline
 }
 
-/// The map as stored, and its segments as the live stream's JSON.
-fn prepare_map(map: MapSnapshot) -> (MapRow, serde_json::Value, MapSnapshot) {
-    let segments = serde_json::to_value(&map.segments).unwrap_or_default();
-    let row = MapRow {
-        stamp: map.stamp,
-        segments_json: segments.to_string(),
-        static_points: crate::store::encode_f32s(
-            map.static_points
-                .iter()
-                .flat_map(|p| [p.x as f32, p.y as f32]),
-        ),
-    };
-    (row, segments, map)
-}
-
 /// After the map is stored: keeps it for readers of the open session and tells live clients.
-fn publish_map(
-    handle: &SessionHandle,
-    (_, segments, map): (MapRow, serde_json::Value, MapSnapshot),
-) {
-    let stamp = map.stamp;
+fn publish_map(handle: &SessionHandle, map: Arc<MapSnapshot>) {
     if let Ok(mut current) = handle.map.lock() {
-        *current = Some(Arc::new(map));
+        *current = Some(map.clone());
     }
-    let _ = handle.live.send(Arc::new(LiveEvent::Map {
-        stamp,
-        segments: Arc::new(segments),
-    }));
+    let _ = handle.live.send(Arc::new(LiveEvent::Map(map)));
 }
 
 fn publish_newest(handle: &SessionHandle, pipeline: &Pipeline) {
@@ -504,9 +484,9 @@ fn apply_pose_updates(handle: &SessionHandle, pipeline: &mut Pipeline) {
         Ok(mut updates) => updates.drain(..).collect(),
         Err(_) => return,
     };
-    for (index, (x, y, theta)) in updates {
+    for (index, pose) in updates {
         pipeline
             .pipeline
-            .set_room_from_sensor(index, pose(x, y, theta));
+            .set_room_from_sensor(index, pose.room_from_sensor());
     }
 }

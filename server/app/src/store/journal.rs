@@ -21,7 +21,7 @@ use std::time::Duration;
 
 use rusqlite::{Connection, OpenFlags, OptionalExtension, TransactionBehavior, params};
 
-use super::{AppendRequest, ResultsCommit, StoreError, StoreResult};
+use super::{AppendRequest, ResultsCommit, StoreError, StoreResult, encode_map};
 
 /// The journal writer's connection (see the module doc).
 pub struct JournalWriter {
@@ -116,7 +116,7 @@ impl JournalWriter {
                 let mut seqs = Vec::with_capacity(request.scans.len());
                 for scan in request.scans {
                     let (x, y, theta) = match scan.pose {
-                        Some((x, y, theta)) => (Some(x), Some(y), Some(theta)),
+                        Some(p) => (Some(p.x), Some(p.y), Some(p.theta)),
                         None => (None, None, None),
                     };
                     // Within the transaction, so a repeat inside one group is found too.
@@ -305,6 +305,7 @@ fn results_in(tx: &rusqlite::Transaction<'_>, commit: &ResultsCommit) -> StoreRe
         }
     }
     if let Some(map) = &commit.map {
+        let (segments, static_points) = encode_map(map)?;
         tx.prepare_cached(
             "INSERT INTO session_maps (session_id, stamp, segments, static_points) VALUES (?, ?, ?, ?) \
              ON CONFLICT (session_id) DO UPDATE SET stamp = excluded.stamp, segments = excluded.segments, \
@@ -313,8 +314,8 @@ fn results_in(tx: &rusqlite::Transaction<'_>, commit: &ResultsCommit) -> StoreRe
         .execute(params![
             commit.session_id,
             map.stamp,
-            map.segments_json,
-            map.static_points
+            segments,
+            static_points
         ])?;
     }
     let last_frame = match commit.frames.last() {

@@ -16,6 +16,8 @@ use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, S
 use sqlx::{AssertSqlSafe, Row, SqlitePool};
 
 use lidarspace_core::pipeline::Frame;
+use lidarspace_model::{MapSnapshot, Pose, Room, Sensor, SessionState};
+use nalgebra::Point2;
 
 pub type StoreResult<T> = Result<T, StoreError>;
 
@@ -61,39 +63,12 @@ impl StoreError {
     }
 }
 
-/// A room as stored.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct RoomRow {
-    pub id: String,
-    pub name: String,
-    pub width_m: f64,
-    pub depth_m: f64,
-    pub created_at: String,
-}
-
-/// A sensor as stored: the API's Sensor fields with the pose flattened.
-#[derive(Clone, Debug, PartialEq)]
-pub struct SensorRow {
-    pub sensor_id: String,
-    pub model: Option<String>,
-    pub angle_min: f64,
-    pub angle_max: f64,
-    pub angle_increment: f64,
-    pub time_increment: Option<f64>,
-    pub scan_time: Option<f64>,
-    pub range_min: f64,
-    pub range_max: f64,
-    pub pose_x: f64,
-    pub pose_y: f64,
-    pub pose_theta: f64,
-}
-
 /// A session as stored.
 #[derive(Clone, Debug)]
 pub struct SessionRow {
     pub id: String,
     pub room_id: String,
-    pub state: String,
+    pub state: SessionState,
     pub opened_at: String,
     pub closed_at: Option<String>,
     /// Pipeline settings JSON copied from the room when the session opened.
@@ -114,7 +89,7 @@ pub struct JournalScan {
     /// Little-endian f32 per beam.
     pub ranges: Vec<u8>,
     pub intensities: Option<Vec<u8>>,
-    pub pose: Option<(f64, f64, f64)>,
+    pub pose: Option<Pose>,
 }
 
 /// The scans of one ingest request, for [`journal::JournalWriter::commit_group`].
@@ -134,7 +109,7 @@ pub struct JournalRow {
     pub sensor_id: String,
     pub stamp: f64,
     pub ranges: Vec<u8>,
-    pub pose: Option<(f64, f64, f64)>,
+    pub pose: Option<Pose>,
 }
 
 /// What a worker stores after processing journal rows up to `processed_seq`.
@@ -148,15 +123,7 @@ pub struct ResultsCommit {
     pub late_seqs: Vec<i64>,
     pub frames: Vec<Frame>,
     /// The session's new line map, when it changed.
-    pub map: Option<MapRow>,
-}
-
-/// A session's stored line map: stamp, segments JSON and static points (LE f32 x, y pairs).
-#[derive(Clone, Debug)]
-pub struct MapRow {
-    pub stamp: f64,
-    pub segments_json: String,
-    pub static_points: Vec<u8>,
+    pub map: Option<std::sync::Arc<MapSnapshot>>,
 }
 
 /// A token as stored (never the secret).
@@ -254,7 +221,7 @@ impl Store {
 
     // ---- rooms ----
 
-    pub async fn create_room(&self, room: &RoomRow, settings_json: &str) -> StoreResult<()> {
+    pub async fn create_room(&self, room: &Room, settings_json: &str) -> StoreResult<()> {
         sqlx::query("INSERT INTO rooms (id, name, width_m, depth_m, created_at, settings) VALUES (?, ?, ?, ?, ?, ?)")
             .bind(&room.id)
             .bind(&room.name)
@@ -267,7 +234,7 @@ impl Store {
         Ok(())
     }
 
-    pub async fn list_rooms(&self) -> StoreResult<Vec<RoomRow>> {
+    pub async fn list_rooms(&self) -> StoreResult<Vec<Room>> {
         let rows = sqlx::query(
             "SELECT id, name, width_m, depth_m, created_at FROM rooms ORDER BY created_at, id",
         )
@@ -276,7 +243,7 @@ impl Store {
         rows.iter().map(room_from_row).collect()
     }
 
-    pub async fn get_room(&self, room_id: &str) -> StoreResult<Option<RoomRow>> {
+    pub async fn get_room(&self, room_id: &str) -> StoreResult<Option<Room>> {
         let row =
             sqlx::query("SELECT id, name, width_m, depth_m, created_at FROM rooms WHERE id = ?")
                 .bind(room_id)
@@ -305,7 +272,7 @@ impl Store {
     // ---- sensors ----
 
     /// Creates or replaces a sensor; returns true when it was created. The pose joins the history.
-    pub async fn upsert_sensor(&self, room_id: &str, sensor: &SensorRow) -> StoreResult<bool> {
+    pub async fn upsert_sensor(&self, room_id: &str, sensor: &Sensor) -> StoreResult<bool> {
         // IMMEDIATE: this transaction reads before it writes, and a deferred one would fail
         // with SQLITE_BUSY (no busy wait) when the journal writer commits in between.
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
@@ -336,9 +303,9 @@ impl Store {
         .bind(sensor.scan_time)
         .bind(sensor.range_min)
         .bind(sensor.range_max)
-        .bind(sensor.pose_x)
-        .bind(sensor.pose_y)
-        .bind(sensor.pose_theta)
+        .bind(sensor.pose.x)
+        .bind(sensor.pose.y)
+        .bind(sensor.pose.theta)
         .bind(&now)
         .execute(&mut *tx)
         .await?;
@@ -346,7 +313,7 @@ impl Store {
             &mut tx,
             room_id,
             &sensor.sensor_id,
-            (sensor.pose_x, sensor.pose_y, sensor.pose_theta),
+            sensor.pose,
             "put",
             &now,
         )
@@ -355,7 +322,7 @@ impl Store {
         Ok(!existed)
     }
 
-    pub async fn list_sensors(&self, room_id: &str) -> StoreResult<Vec<SensorRow>> {
+    pub async fn list_sensors(&self, room_id: &str) -> StoreResult<Vec<Sensor>> {
         let rows = sqlx::query(
             "SELECT sensor_id, model, angle_min, angle_max, angle_increment, time_increment, scan_time, range_min, \
              range_max, pose_x, pose_y, pose_theta FROM sensors WHERE room_id = ? ORDER BY sensor_id",
@@ -365,7 +332,7 @@ impl Store {
         .await?;
         rows.iter()
             .map(|r| {
-                Ok(SensorRow {
+                Ok(Sensor {
                     sensor_id: r.try_get(0)?,
                     model: r.try_get(1)?,
                     angle_min: r.try_get(2)?,
@@ -375,9 +342,11 @@ impl Store {
                     scan_time: r.try_get(6)?,
                     range_min: r.try_get(7)?,
                     range_max: r.try_get(8)?,
-                    pose_x: r.try_get(9)?,
-                    pose_y: r.try_get(10)?,
-                    pose_theta: r.try_get(11)?,
+                    pose: Pose {
+                        x: r.try_get(9)?,
+                        y: r.try_get(10)?,
+                        theta: r.try_get(11)?,
+                    },
                 })
             })
             .collect()
@@ -581,18 +550,29 @@ impl Store {
 
     // ---- maps ----
 
-    /// The stored map of a session: (stamp, segments JSON, static points).
-    pub async fn load_map(&self, session_id: &str) -> StoreResult<Option<(f64, String, Vec<u8>)>> {
+    /// The stored map of a session.
+    pub async fn load_map(&self, session_id: &str) -> StoreResult<Option<MapSnapshot>> {
         let row = sqlx::query(
             "SELECT stamp, segments, static_points FROM session_maps WHERE session_id = ?",
         )
         .bind(session_id)
         .fetch_optional(&self.pool)
         .await?;
-        match row {
-            Some(r) => Ok(Some((r.try_get(0)?, r.try_get(1)?, r.try_get(2)?))),
-            None => Ok(None),
-        }
+        let Some(r) = row else {
+            return Ok(None);
+        };
+        let segments: String = r.try_get(1)?;
+        let points: Vec<u8> = r.try_get(2)?;
+        let corrupt = |what: &str| StoreError::Corrupt(format!("session {session_id} map: {what}"));
+        Ok(Some(MapSnapshot {
+            stamp: r.try_get(0)?,
+            segments: serde_json::from_str(&segments).map_err(|e| corrupt(&e.to_string()))?,
+            static_points: decode_f32s(&points)
+                .ok_or_else(|| corrupt("ragged static points"))?
+                .chunks_exact(2)
+                .map(|c| Point2::new(c[0] as f64, c[1] as f64))
+                .collect(),
+        }))
     }
 
     // ---- live tickets ----
@@ -693,7 +673,7 @@ impl Store {
     pub async fn insert_calibration(
         &self,
         calibration: &CalibrationRow,
-        poses: &[(String, (f64, f64, f64))],
+        poses: &[(String, Pose)],
     ) -> StoreResult<()> {
         let mut tx = self.pool.begin().await?;
         sqlx::query(
@@ -712,11 +692,11 @@ impl Store {
         .execute(&mut *tx)
         .await?;
         let source = format!("calibration:{}", calibration.id);
-        for (sensor_id, (x, y, theta)) in poses {
+        for (sensor_id, pose) in poses {
             sqlx::query("UPDATE sensors SET pose_x = ?, pose_y = ?, pose_theta = ?, updated_at = ? WHERE room_id = ? AND sensor_id = ?")
-                .bind(x)
-                .bind(y)
-                .bind(theta)
+                .bind(pose.x)
+                .bind(pose.y)
+                .bind(pose.theta)
                 .bind(&calibration.created_at)
                 .bind(&calibration.room_id)
                 .bind(sensor_id)
@@ -726,7 +706,7 @@ impl Store {
                 &mut tx,
                 &calibration.room_id,
                 sensor_id,
-                (*x, *y, *theta),
+                *pose,
                 &source,
                 &calibration.created_at,
             )
@@ -793,8 +773,8 @@ pub enum TrackScope<'a> {
 const SESSION_SELECT: &str = "SELECT id, room_id, state, opened_at, closed_at, settings, scans_accepted, \
     scans_processed, scans_duplicate, scans_late, processed_seq, last_frame FROM sessions";
 
-fn room_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<RoomRow> {
-    Ok(RoomRow {
+fn room_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<Room> {
+    Ok(Room {
         id: r.try_get(0)?,
         name: r.try_get(1)?,
         width_m: r.try_get(2)?,
@@ -807,7 +787,11 @@ fn session_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<SessionRow> {
     Ok(SessionRow {
         id: r.try_get(0)?,
         room_id: r.try_get(1)?,
-        state: r.try_get(2)?,
+        state: {
+            let text: String = r.try_get(2)?;
+            SessionState::parse(&text)
+                .ok_or_else(|| StoreError::Corrupt(format!("session state `{text}`")))?
+        },
         opened_at: r.try_get(3)?,
         closed_at: r.try_get(4)?,
         settings: r.try_get(5)?,
@@ -829,11 +813,16 @@ fn journal_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<JournalRow> {
         sensor_id: r.try_get(1)?,
         stamp: r.try_get(2)?,
         ranges: r.try_get(3)?,
-        pose: match (x, y, theta) {
-            (Some(x), Some(y), Some(theta)) => Some((x, y, theta)),
-            _ => None,
-        },
+        pose: stored_pose(x, y, theta),
     })
+}
+
+/// A scan's pose from its three nullable columns.
+fn stored_pose(x: Option<f64>, y: Option<f64>, theta: Option<f64>) -> Option<Pose> {
+    match (x, y, theta) {
+        (Some(x), Some(y), Some(theta)) => Some(Pose { x, y, theta }),
+        _ => None,
+    }
 }
 
 fn token_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<TokenRow> {
@@ -851,7 +840,7 @@ async fn insert_pose_history(
     tx: &mut sqlx::Transaction<'_, sqlx::Sqlite>,
     room_id: &str,
     sensor_id: &str,
-    (x, y, theta): (f64, f64, f64),
+    Pose { x, y, theta }: Pose,
     source: &str,
     now: &str,
 ) -> StoreResult<()> {
@@ -866,6 +855,18 @@ async fn insert_pose_history(
         .execute(&mut **tx)
         .await?;
     Ok(())
+}
+
+/// A map's segments as their JSON column and its static points as little-endian f32 x, y pairs.
+fn encode_map(map: &MapSnapshot) -> StoreResult<(String, Vec<u8>)> {
+    let segments =
+        serde_json::to_string(&map.segments).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+    let points = encode_f32s(
+        map.static_points
+            .iter()
+            .flat_map(|p| [p.x as f32, p.y as f32]),
+    );
+    Ok((segments, points))
 }
 
 /// Encodes ranges as little-endian f32 (NaN = no return), the journal's compact form.
@@ -894,7 +895,7 @@ pub struct RecordedScan {
     /// Little-endian f32 per beam, NaN = no return.
     pub ranges: Vec<u8>,
     pub intensities: Option<Vec<u8>>,
-    pub pose: Option<(f64, f64, f64)>,
+    pub pose: Option<Pose>,
 }
 
 impl Store {
@@ -944,10 +945,7 @@ impl Store {
                     stamp: r.try_get(2)?,
                     ranges: r.try_get(3)?,
                     intensities: r.try_get(4)?,
-                    pose: match (x, y, theta) {
-                        (Some(x), Some(y), Some(theta)) => Some((x, y, theta)),
-                        _ => None,
-                    },
+                    pose: stored_pose(x, y, theta),
                 })
             })
             .collect()

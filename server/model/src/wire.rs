@@ -26,9 +26,8 @@
 
 use serde::de::{self, Deserializer, SeqAccess, Visitor};
 use serde::{Deserialize, Serialize};
-use utoipa::ToSchema;
 
-use crate::api::rooms::Pose;
+use crate::Pose;
 
 /// The media type of the binary scan batch.
 pub const BINARY_CONTENT_TYPE: &str = "application/vnd.lidarspace.scans.v1";
@@ -43,14 +42,16 @@ pub const FLAG_POSE: u8 = 2;
 const MIN_SCAN_BYTES: usize = 1 + 8 + 4 + 1;
 
 /// A batch of scans, of one or several sensors.
-#[derive(Clone, Debug, PartialEq, Deserialize, Serialize, ToSchema)]
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct ScanBatch {
     pub scans: Vec<ScanIn>,
 }
 
 /// One sweep of one sensor (ROS `sensor_msgs/LaserScan`).
-#[derive(Clone, Debug, PartialEq, Deserialize, Serialize, ToSchema)]
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct ScanIn {
     pub sensor_id: String,
@@ -58,11 +59,11 @@ pub struct ScanIn {
     pub stamp: f64,
     /// Metres, one per beam; `null`, 0 and values outside `[range_min, range_max]` mean no return.
     /// (Decoded: `null` is NaN.)
-    #[schema(value_type = Vec<Option<f32>>)]
+    #[cfg_attr(feature = "openapi", schema(value_type = Vec<Option<f32>>))]
     #[serde(deserialize_with = "json_f32s", serialize_with = "json_f32s_out")]
     pub ranges: Vec<f32>,
     /// Optional, one per beam.
-    #[schema(value_type = Option<Vec<Option<f32>>>)]
+    #[cfg_attr(feature = "openapi", schema(value_type = Option<Vec<Option<f32>>>))]
     #[serde(
         default,
         deserialize_with = "json_opt_f32s",
@@ -98,7 +99,8 @@ pub struct ScanIn {
 /// `[range_min, range_max]` are "no return". Truncated bodies, trailing bytes, a wrong
 /// magic or unknown flag bits are 400 naming the byte offset; semantic problems are 422
 /// with the same JSON pointers as the JSON body (`/scans/3/ranges`, `/scans/0/sensor_id`).
-#[derive(ToSchema)]
+#[cfg(feature = "openapi")]
+#[derive(utoipa::ToSchema)]
 #[schema(value_type = String, format = Binary)]
 #[allow(dead_code)] // only its schema is used
 pub struct BinaryScanBatch(Vec<u8>);

@@ -1,0 +1,73 @@
+//! The messages of the live stream (`/api/v1/sessions/{id}/live`, `/api/v1/rooms/{id}/live`):
+//! one JSON text message each, told apart by `type` (API.md "Live stream").
+
+use lidarspace_core::mapping::Segment;
+use lidarspace_core::pipeline::Person;
+use serde::{Deserialize, Serialize};
+
+use crate::{Room, Sensor, SessionState};
+
+/// One message of the live stream.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "lowercase")]
+pub enum LiveMessage {
+    /// First message: the room, its sensors and the session followed (none yet for a room's stream).
+    Hello {
+        session_id: Option<String>,
+        room: Room,
+        sensors: Vec<Sensor>,
+    },
+    /// A session opened or closed; after `closed` a session's stream ends.
+    Session {
+        session_id: String,
+        state: SessionState,
+    },
+    /// A fused frame: the people at one scan time.
+    Frame { stamp: f64, people: Vec<Person> },
+    /// One scan's points in the room frame, `[x0, y0, x1, y1, …]` metres (only when asked for).
+    Points {
+        stamp: f64,
+        sensor_id: String,
+        xy: Vec<f32>,
+    },
+    /// The line map changed.
+    Map { stamp: f64, segments: Vec<Segment> },
+}
+
+impl LiveMessage {
+    /// The message as the JSON text sent to a client.
+    pub fn to_json(&self) -> String {
+        // Every field is a string, a number, a sequence or a map with string keys:
+        // serialising cannot fail (serde_json writes a non-finite number as null).
+        serde_json::to_string(self).unwrap_or_default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn messages_are_tagged_by_type_and_read_back() {
+        let closed = LiveMessage::Session {
+            session_id: "sess_1".into(),
+            state: SessionState::Closed,
+        };
+        let text = closed.to_json();
+        let value: serde_json::Value = serde_json::from_str(&text).expect("JSON");
+        assert_eq!(value["type"], "session");
+        assert_eq!(value["state"], "closed");
+        assert_eq!(
+            serde_json::from_str::<LiveMessage>(&text).expect("reads back"),
+            closed
+        );
+        let points = LiveMessage::Points {
+            stamp: 2.5,
+            sensor_id: "lrf-a".into(),
+            xy: vec![1.0, 2.0],
+        };
+        let value: serde_json::Value = serde_json::from_str(&points.to_json()).expect("JSON");
+        assert_eq!(value["type"], "points");
+        assert_eq!(value["xy"], serde_json::json!([1.0, 2.0]));
+    }
+}
