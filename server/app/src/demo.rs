@@ -6,6 +6,7 @@ use anyhow::{Context, ensure};
 use lidarspace_core::sim::scenarios;
 use serde_json::{Value, json};
 
+use crate::client::{ApiClient, ClientError};
 use crate::config::Config;
 use crate::gateway;
 
@@ -39,21 +40,10 @@ pub async fn run(options: DemoOptions) -> anyhow::Result<()> {
         let _ = tokio::signal::ctrl_c().await;
     }));
 
-    let client = reqwest::Client::new();
+    let api = ApiClient::new(&base, &admin)?;
     let call = |method: reqwest::Method, path: String, body: Option<Value>| {
-        let mut rb = client
-            .request(method, format!("{base}{path}"))
-            .bearer_auth(&admin);
-        if let Some(b) = body {
-            rb = rb.json(&b);
-        }
-        async move {
-            let resp = rb.send().await?;
-            let status = resp.status();
-            let body: Value = resp.json().await.unwrap_or(Value::Null);
-            ensure!(status.is_success(), "{status}: {body}");
-            anyhow::Ok(body)
-        }
+        let api = &api;
+        async move { api.call(method, &path, body).await }
     };
     let room = call(reqwest::Method::POST, "/api/v1/rooms".into(), Some(json!({"name": "demo lab", "width_m": scenario.room.width_m, "depth_m": scenario.room.depth_m}))).await?;
     let room_id = room["id"].as_str().context("room id")?.to_string();
@@ -80,6 +70,7 @@ pub async fn run(options: DemoOptions) -> anyhow::Result<()> {
         .as_str()
         .context("token")?
         .to_string();
+    let gateway_api = api.with_token(&ingest);
     println!("listening on {base}");
     println!("viewer: {base}/#token={read}&room={room_id}");
     println!("admin token: {admin}");
@@ -104,14 +95,17 @@ pub async fn run(options: DemoOptions) -> anyhow::Result<()> {
         for batch in batches {
             let due = Duration::from_secs_f64(((batch.last_stamp - now) / options.speed).max(0.0));
             tokio::time::sleep_until(tokio::time::Instant::from_std(started + due)).await;
-            let resp = client
-                .post(format!("{base}/api/v1/sessions/{session_id}/scans"))
-                .bearer_auth(&ingest)
-                .json(&batch.body)
-                .send()
-                .await?;
-            if !resp.status().is_success() {
-                tracing::warn!(status = %resp.status(), "the demo gateway's batch was refused");
+            let path = format!("/api/v1/sessions/{session_id}/scans");
+            match gateway_api
+                .call(reqwest::Method::POST, &path, Some(batch.body))
+                .await
+            {
+                Ok(_) => {}
+                // Refused batches are told, not fatal: the demo runs on.
+                Err(e @ ClientError::Problem { .. }) => {
+                    tracing::warn!(error = %e, "the demo gateway's batch was refused");
+                }
+                Err(e) => return Err(e.into()),
             }
         }
         call(

@@ -9,7 +9,8 @@ use anyhow::{Context, ensure};
 use lidarspace_core::carmen;
 use serde_json::json;
 
-use crate::replay::{self, Api, Encoding, Format, ReplayOptions, Speed, Target};
+use crate::client::ApiClient;
+use crate::replay::{self, Encoding, Format, ReplayOptions, Speed, Target};
 
 pub struct ImportOptions {
     pub file: std::path::PathBuf,
@@ -46,7 +47,7 @@ pub async fn carmen(options: ImportOptions) -> anyhow::Result<ImportSummary> {
         "{} has no FLASER scans",
         options.file.display()
     );
-    let api = Api::new(&options.server, &options.token)?;
+    let api = ApiClient::new(&options.server, &options.token)?;
     let room_id = match &options.room {
         Some(room) => room.clone(),
         None => {

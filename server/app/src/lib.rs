@@ -3,42 +3,23 @@
 //! Sensor gateways upload laser scans over REST; lidarspace turns them into the
 //! positions and tracks of the people in each room and a line map of the room.
 //!
-//! ## How a scan travels
-//! 1. [`api::limits`] sheds load first (per-token rate and concurrency: 429;
-//!    server-wide ingest cap and backlog: 503), then [`api::scans`] decodes the
-//!    body ([`wire`]: JSON or the binary batch) and [`api::decode`] checks it
-//!    against the session's sensors, answering problem+json with JSON pointers.
-//! 2. [`session::writer`], the single writer thread, commits the scans of many
-//!    requests in one SQLite transaction (WAL) on its own connection
-//!    ([`store::journal`]); a syncer thread then `fdatasync`s the WAL, and only
-//!    then does the request get its 202. Repeated `(sensor_id, stamp)` are
-//!    duplicates; scans older than the newest processed one of their sensor are
-//!    late. The committed rows go straight to their session's in-memory inbox
-//!    (before the sync: live frames do not wait for the disk); a third thread
-//!    checkpoints the WAL.
-//! 3. [`session::worker`], one per open session, takes the new rows (from the
-//!    journal instead after a restart or when it lags), feeds them in stamp order
-//!    to the pure pipeline of `lidarspace-core`, sends the fused frames to live
-//!    clients ([`api::live`]) at once and, at most every 100 ms, hands them with
-//!    its journal position back to the writer, which stores both atomically in
-//!    its next group commit. After a crash it rebuilds the pipeline from the
-//!    journal, so every acknowledged scan is processed exactly once (and the
-//!    frames live clients saw are the ones stored: processing is deterministic).
-//! 4. Readers get results from [`store`] (people, tracks, summaries, exports,
-//!    the raw-scan recording) and from the live stream; [`session::retention`]
-//!    prunes raw scans of closed sessions after the retention time.
+//! How a scan travels from a gateway to a dashboard, and which module does
+//! what on the way, is told once: in the Architecture section of the
+//! repository's `README.md`.
 
 //! ## Modules
 //! - [`api`]: one router per resource, auth, problem+json errors, the OpenAPI document.
 //! - [`session`]: the writer, the workers and the registry of open sessions.
-//! - [`store`]: every SQL query, behind one small interface.
-//! - [`wire`]: the scan-batch codecs (JSON and the binary `application/vnd.lidarspace.scans.v1`).
+//! - [`store`]: every SQL query, one module per resource, typed values out.
+//! - [`wire`]: the scan-batch codecs, re-exported from `lidarspace-model`.
 //! - [`metrics`]: the Prometheus registry of one server.
 //! - [`config`]: limits and settings of `lidarspace serve`.
+//! - [`client`]: the REST client of the CLI commands below.
 //! - [`gateway`]: a simulated sensor gateway; [`demo`]: `lidarspace demo`;
 //!   [`import`]: `lidarspace import carmen`; [`replay`]: `lidarspace replay`.
 
 pub mod api;
+pub mod client;
 pub mod config;
 pub mod demo;
 pub mod gateway;

@@ -29,16 +29,15 @@ use lidarspace_core::carmen;
 use lidarspace_core::sensor::SensorModel;
 use lidarspace_model::Pose;
 use serde::{Deserialize, Serialize};
-use serde_json::{Value, json};
+use serde_json::json;
+
+use crate::client::ApiClient;
 
 /// The sensor id CARMEN scans are uploaded under (the front laser).
 pub const CARMEN_SENSOR_ID: &str = "carmen-front";
 
 /// Scans held back to put a slightly unordered file into stamp order.
 const REORDER_WINDOW: usize = 1024;
-/// First retry delay; doubles up to [`MAX_RETRY_DELAY`].
-const FIRST_RETRY_DELAY: Duration = Duration::from_millis(200);
-const MAX_RETRY_DELAY: Duration = Duration::from_secs(30);
 
 /// What the file holds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -197,7 +196,7 @@ pub async fn run(options: ReplayOptions) -> anyhow::Result<ReplaySummary> {
         Format::Auto => detect_format(&options.file)?,
         f => f,
     };
-    let api = Api::new(&options.server, &options.token)?;
+    let api = ApiClient::new(&options.server, &options.token)?;
     let bar = progress_bar(options.quiet);
     let mut uploader = Uploader {
         api: &api,
@@ -244,7 +243,7 @@ pub async fn run(options: ReplayOptions) -> anyhow::Result<ReplaySummary> {
 
 /// Registers the CARMEN laser in the room unless it is there (needs the admin token then).
 pub async fn ensure_carmen_sensor(
-    api: &Api,
+    api: &ApiClient,
     room_id: &str,
     model: &SensorModel,
 ) -> anyhow::Result<()> {
@@ -380,7 +379,7 @@ impl Ord for Queued {
 }
 
 struct Uploader<'a> {
-    api: &'a Api,
+    api: &'a ApiClient,
     url: String,
     options: &'a ReplayOptions,
     bar: ProgressBar,
@@ -459,7 +458,7 @@ impl Uploader<'_> {
             }
         }
         let body = self.options.encoding.encode(&scans)?;
-        let (ack, retries) = self
+        let (ack, retries): (IngestAck, u32) = self
             .api
             .post_scans(
                 &self.url,
@@ -469,7 +468,7 @@ impl Uploader<'_> {
             )
             .await?;
         self.summary.requests += 1;
-        self.summary.retries += retries;
+        self.summary.retries += u64::from(retries);
         self.summary.accepted += ack.accepted;
         self.summary.duplicates += ack.duplicates;
         self.summary.late += ack.late;
@@ -479,129 +478,6 @@ impl Uploader<'_> {
         self.bar.inc(scans.len() as u64);
         Ok(())
     }
-}
-
-/// A small client of the REST API with the bearer token.
-pub struct Api {
-    base: String,
-    token: String,
-    client: reqwest::Client,
-}
-
-impl Api {
-    pub fn new(server: &str, token: &str) -> anyhow::Result<Api> {
-        Ok(Api {
-            base: server.trim_end_matches('/').to_string(),
-            token: token.to_string(),
-            client: reqwest::Client::builder()
-                .timeout(Duration::from_secs(120))
-                .build()?,
-        })
-    }
-
-    /// One JSON request; a non-2xx answer is an error with the problem's detail.
-    pub async fn call(
-        &self,
-        method: reqwest::Method,
-        path: &str,
-        body: Option<Value>,
-    ) -> anyhow::Result<Value> {
-        let mut rb = self
-            .client
-            .request(method, format!("{}{path}", self.base))
-            .bearer_auth(&self.token);
-        if let Some(body) = body {
-            rb = rb.json(&body);
-        }
-        let resp = rb.send().await?;
-        let status = resp.status();
-        let text = resp.text().await.unwrap_or_default();
-        ensure!(
-            status.is_success(),
-            "{path}: {status}: {}",
-            problem_text(&text)
-        );
-        Ok(serde_json::from_str(&text).unwrap_or(Value::Null))
-    }
-
-    /// Posts one batch, retrying connection errors, 5xx and 429 with backoff;
-    /// returns the answer and the number of retries.
-    async fn post_scans(
-        &self,
-        path: &str,
-        body: Vec<u8>,
-        content_type: &'static str,
-        max_retries: u32,
-    ) -> anyhow::Result<(IngestAck, u64)> {
-        let body = bytes::Bytes::from(body);
-        let mut delay = FIRST_RETRY_DELAY;
-        let mut retries = 0u32;
-        loop {
-            let sent = self
-                .client
-                .post(format!("{}{path}", self.base))
-                .bearer_auth(&self.token)
-                .header(reqwest::header::CONTENT_TYPE, content_type)
-                .body(body.clone())
-                .send()
-                .await;
-            let (wait, why) = match sent {
-                Ok(resp) => {
-                    let status = resp.status();
-                    let retry_after = resp
-                        .headers()
-                        .get(reqwest::header::RETRY_AFTER)
-                        .and_then(|v| v.to_str().ok())
-                        .and_then(|v| v.trim().parse::<u64>().ok())
-                        .map(Duration::from_secs);
-                    let text = resp.text().await.unwrap_or_default();
-                    if status.is_success() {
-                        let ack: IngestAck = serde_json::from_str(&text)
-                            .with_context(|| format!("{path}: unexpected answer {text}"))?;
-                        return Ok((ack, retries as u64));
-                    }
-                    if !(status.is_server_error()
-                        || status == reqwest::StatusCode::TOO_MANY_REQUESTS)
-                    {
-                        bail!("{path}: {status}: {}", problem_text(&text));
-                    }
-                    (
-                        retry_after.unwrap_or(delay),
-                        format!("{status}: {}", problem_text(&text)),
-                    )
-                }
-                Err(e) => (delay, e.to_string()),
-            };
-            if retries >= max_retries {
-                bail!("{path}: giving up after {retries} retries: {why}");
-            }
-            retries += 1;
-            tracing::warn!(%path, retry = retries, wait_s = wait.as_secs_f64(), %why, "retrying a scan batch");
-            tokio::time::sleep(wait).await;
-            delay = (delay * 2).min(MAX_RETRY_DELAY);
-        }
-    }
-}
-
-/// A problem+json body as one line: its detail and the invalid fields.
-fn problem_text(text: &str) -> String {
-    let Ok(problem) = serde_json::from_str::<Value>(text) else {
-        return text.chars().take(300).collect();
-    };
-    let mut out = problem["detail"]
-        .as_str()
-        .unwrap_or("(no detail)")
-        .to_string();
-    if let Some(errors) = problem["errors"].as_array() {
-        for e in errors.iter().take(5) {
-            out.push_str(&format!(
-                "; {}: {}",
-                e["pointer"].as_str().unwrap_or("?"),
-                e["detail"].as_str().unwrap_or("?")
-            ));
-        }
-    }
-    out
 }
 
 #[cfg(test)]

@@ -17,6 +17,8 @@
 //! - [`carmen`]: parsing CARMEN laser logs (text in, scans out).
 //! - [`sim`]: a ray-casting simulator of rooms, sensors and walking people,
 //!   used by tests, benchmarks and the demo.
+//! - [`summary`]: session analytics over stored tracks (people over time,
+//!   distance walked per track).
 //! - [`eval`]: scoring tracks against the simulator's ground truth (mean error,
 //!   CLEAR-MOT MOTA, IDF1, identity switches).
 
@@ -29,3 +31,4 @@ pub mod mapping;
 pub mod pipeline;
 pub mod sensor;
 pub mod sim;
+pub mod summary;

@@ -253,12 +253,10 @@ async fn create_calibration(
         .store
         .insert_calibration(&to_row(&calibration)?, &new_poses)
         .await?;
-    for (sensor_id, pose) in &new_poses {
-        state
-            .sessions
-            .sensor_pose_changed(&room_id, sensor_id, *pose)
-            .await;
-    }
+    state
+        .sessions
+        .apply_calibrated_poses(&room_id, &new_poses)
+        .await;
     Ok((StatusCode::CREATED, Json(calibration)))
 }
 

@@ -4,7 +4,7 @@
 //! as a test.
 
 use super::error::{ApiError, ApiResult, FieldError};
-use crate::store::{JournalScan, decode_f32s, encode_f32s};
+use crate::store::JournalScan;
 use crate::wire::{self, ScanBatch};
 
 /// Parses a JSON body into scans ready for the journal; `beam_count` gives the beams of
@@ -107,8 +107,8 @@ pub fn validate(
             out.push(JournalScan {
                 sensor_id: scan.sensor_id,
                 stamp: scan.stamp,
-                ranges: encode_f32s(scan.ranges.iter().copied()),
-                intensities: scan.intensities.map(|v| encode_f32s(v.iter().copied())),
+                ranges: scan.ranges,
+                intensities: scan.intensities,
                 pose: scan.pose,
             });
         }
@@ -142,11 +142,10 @@ pub fn fuzz_scan_json(data: &[u8]) {
             for scan in &scans {
                 let beams = beam_count(&scan.sensor_id).expect("a known sensor");
                 assert!(scan.stamp.is_finite() && scan.stamp >= 0.0);
-                let ranges = decode_f32s(&scan.ranges).expect("whole f32s");
-                assert_eq!(ranges.len(), beams);
-                assert!(ranges.iter().all(|r| r.is_finite() || r.is_nan()));
+                assert_eq!(scan.ranges.len(), beams);
+                assert!(scan.ranges.iter().all(|r| r.is_finite() || r.is_nan()));
                 if let Some(intensities) = &scan.intensities {
-                    assert_eq!(decode_f32s(intensities).map(|v| v.len()), Some(beams));
+                    assert_eq!(intensities.len(), beams);
                 }
                 if let Some(p) = scan.pose {
                     assert!([p.x, p.y, p.theta].iter().all(|v| v.is_finite()));
@@ -191,9 +190,8 @@ pub fn fuzz_scan_binary(data: &[u8]) {
             for scan in &scans {
                 let beams = beam_count(&scan.sensor_id).expect("a known sensor");
                 assert!(scan.stamp.is_finite() && scan.stamp >= 0.0);
-                assert_eq!(decode_f32s(&scan.ranges).map(|r| r.len()), Some(beams));
+                assert_eq!(scan.ranges.len(), beams);
                 if let Some(intensities) = &scan.intensities {
-                    let intensities = decode_f32s(intensities).expect("whole f32s");
                     assert_eq!(intensities.len(), beams);
                     assert!(intensities.iter().all(|v| !v.is_infinite()));
                 }

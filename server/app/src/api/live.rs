@@ -291,7 +291,7 @@ async fn room_live(
             match handle {
                 Some(handle) => {
                     let opened = LiveMessage::Session {
-                        session_id: handle.id.clone(),
+                        session_id: handle.id().to_string(),
                         state: SessionState::Open,
                     };
                     if send(&mut socket, opened.to_json()).await.is_err()
@@ -340,11 +340,11 @@ async fn stream_session(
     handle: &Arc<SessionHandle>,
     mode: PointsMode,
 ) -> Result<(), Gone> {
-    let mut events = handle.live.subscribe();
-    let _watching = (mode != PointsMode::None).then(|| PointsWatcher::new(handle));
-    if handle.is_closing() && *handle.closed.borrow() {
+    let mut events = handle.subscribe();
+    let _watching = (mode != PointsMode::None).then(|| handle.watch_points());
+    if handle.is_closed() {
         let closed = LiveMessage::Session {
-            session_id: handle.id.clone(),
+            session_id: handle.id().to_string(),
             state: SessionState::Closed,
         };
         return send(socket, closed.to_json()).await;
@@ -378,26 +378,6 @@ async fn stream_session(
             Err(broadcast::error::RecvError::Lagged(_)) => continue,
             Err(broadcast::error::RecvError::Closed) => return Ok(()),
         }
-    }
-}
-
-/// Counts a client that asked for `points` while it follows the session.
-struct PointsWatcher<'a>(&'a SessionHandle);
-
-impl<'a> PointsWatcher<'a> {
-    fn new(handle: &'a SessionHandle) -> Self {
-        handle
-            .points_watchers
-            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        PointsWatcher(handle)
-    }
-}
-
-impl Drop for PointsWatcher<'_> {
-    fn drop(&mut self) {
-        self.0
-            .points_watchers
-            .fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
     }
 }
 

@@ -82,10 +82,7 @@ async fn get_map(
         return Err(ApiError::invalid("/k", "must be 1 to 1000"));
     }
     // The open session's newest map from memory, else the stored one.
-    let live = state
-        .sessions
-        .handle(&session_id)
-        .and_then(|h| h.map.lock().ok().and_then(|m| m.clone()));
+    let live = state.sessions.handle(&session_id).and_then(|h| h.map());
     let (stamp, segments, points): (Option<f64>, Vec<Segment>, Vec<Point2<f64>>) = match live {
         Some(map) => (
             Some(map.stamp),

@@ -27,7 +27,7 @@ use super::AppState;
 use super::auth::Principal;
 use super::error::{ApiResult, Problem, problem_response};
 use super::sessions::session_or_404;
-use crate::store::{RecordedScan, decode_f32s};
+use crate::store::RecordedScan;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(session_scans))
@@ -134,24 +134,23 @@ fn render_lines(rows: Vec<RecordedScan>) -> Result<Vec<u8>, String> {
             .by_ref()
             .take(SCANS_PER_LINE)
             .map(scan_out)
-            .collect::<Result<Vec<_>, _>>()?;
+            .collect::<Vec<_>>();
         serde_json::to_writer(&mut out, &RecordedBatch { scans }).map_err(|e| e.to_string())?;
         out.push(b'\n');
     }
     Ok(out)
 }
 
-fn scan_out(row: RecordedScan) -> Result<RecordedScanOut, String> {
-    let beams = |bytes: &[u8]| -> Result<Vec<Option<f32>>, String> {
-        decode_f32s(bytes)
-            .map(|v| v.into_iter().map(|r| r.is_finite().then_some(r)).collect())
-            .ok_or_else(|| format!("journal row {} has a ragged float array", row.seq))
+fn scan_out(row: RecordedScan) -> RecordedScanOut {
+    // JSON has no NaN: a beam without a value is `null`.
+    let beams = |v: Vec<f32>| -> Vec<Option<f32>> {
+        v.into_iter().map(|r| r.is_finite().then_some(r)).collect()
     };
-    Ok(RecordedScanOut {
-        ranges: beams(&row.ranges)?,
-        intensities: row.intensities.as_deref().map(beams).transpose()?,
+    RecordedScanOut {
+        ranges: beams(row.ranges),
+        intensities: row.intensities.map(beams),
         pose: row.pose,
         sensor_id: row.sensor_id,
         stamp: row.stamp,
-    })
+    }
 }

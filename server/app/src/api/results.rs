@@ -82,7 +82,7 @@ async fn get_people(
     let live = state
         .sessions
         .handle(&session_id)
-        .and_then(|h| h.newest_frame.lock().ok()?.clone());
+        .and_then(|h| h.newest_frame());
     if let Some(frame) = live {
         return Ok(Json(frame.into()));
     }

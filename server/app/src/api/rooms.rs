@@ -97,9 +97,7 @@ async fn create_room(
         depth_m: create.depth_m,
         created_at: now_rfc3339(),
     };
-    let settings = serde_json::to_string(&Settings::default())
-        .map_err(|e| ApiError::Internal(e.to_string()))?;
-    state.store.create_room(&room, &settings).await?;
+    state.store.create_room(&room, &Settings::default()).await?;
     Ok((StatusCode::CREATED, Json(room)))
 }
 
@@ -298,13 +296,11 @@ async fn list_sensors(
 
 /// The room's stored settings, falling back to defaults for fields stored before they existed.
 pub async fn room_settings(state: &AppState, room_id: &str) -> ApiResult<Settings> {
-    let json = state
+    state
         .store
         .room_settings(room_id)
         .await?
-        .ok_or_else(|| ApiError::NotFound(format!("no room `{room_id}`")))?;
-    serde_json::from_str(&json)
-        .map_err(|e| ApiError::Internal(format!("room {room_id} settings: {e}")))
+        .ok_or_else(|| ApiError::NotFound(format!("no room `{room_id}`")))
 }
 
 #[utoipa::path(get, path = "/api/v1/rooms/{room_id}/settings", tag = "rooms", security(("bearer" = [])),
@@ -344,7 +340,6 @@ async fn put_settings(
             .collect();
         return Err(ApiError::Invalid("the settings are invalid".into(), errors));
     }
-    let json = serde_json::to_string(&settings).map_err(|e| ApiError::Internal(e.to_string()))?;
-    state.store.set_room_settings(&room_id, &json).await?;
+    state.store.set_room_settings(&room_id, &settings).await?;
     Ok(Json(settings))
 }

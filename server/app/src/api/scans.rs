@@ -60,7 +60,7 @@ async fn post_session_scans(
     // The hot path needs no database read: an open session's handle knows its room.
     let active = state.sessions.handle(&session_id);
     let room_id = match &active {
-        Some(handle) => handle.room_id.clone(),
+        Some(handle) => handle.room_id().to_string(),
         None => session_or_404(&state, &session_id).await?.room_id,
     };
     principal.require_ingest(&room_id)?;
@@ -96,8 +96,7 @@ async fn post_room_scans(
     let handle = match open {
         Some(handle) => handle,
         None => {
-            let settings = serde_json::to_string(&room_settings(&state, &room_id).await?)
-                .map_err(|e| ApiError::Internal(e.to_string()))?;
+            let settings = room_settings(&state, &room_id).await?;
             state
                 .sessions
                 .open_or_create(&room_id, new_session_id, &settings)
@@ -125,9 +124,9 @@ async fn ingest(
     handle: Arc<SessionHandle>,
     batch: ScanBatch,
 ) -> ApiResult<(StatusCode, Json<IngestResult>)> {
-    let beam_count = |id: &str| handle.sensors.get(id).map(|slot| slot.beam_count);
+    let beam_count = |id: &str| handle.sensor(id).map(|slot| slot.beam_count);
     let scans = decode::validate(batch, beam_count, state.config.max_scans_per_batch)?;
-    let session_id = handle.id.clone();
+    let session_id = handle.id().to_string();
     match state.sessions.ingest(handle, scans).await {
         Ok(counts) => Ok((
             StatusCode::ACCEPTED,

@@ -107,8 +107,7 @@ async fn open_session(
     if !raw.is_empty() {
         let _: SessionCreate = body::json(&headers, &raw)?;
     }
-    let settings = serde_json::to_string(&room_settings(&state, &room_id).await?)
-        .map_err(|e| ApiError::Internal(e.to_string()))?;
+    let settings = room_settings(&state, &room_id).await?;
     let row = state
         .sessions
         .open(&room_id, new_session_id(), &settings)

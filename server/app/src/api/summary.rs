@@ -1,15 +1,12 @@
 //! Per-session summary: people count over time, distance walked and time in
 //! the room per track, and the session's totals.
 //!
-//! Distances come from streaming the session's stored points in time order a
-//! page at a time, keeping only each track's last position, so the memory is
-//! per track, not per point. The count over time comes from the tracks'
-//! first and last sightings (a person counts from `first_seen` to `last_seen`).
-
-use std::collections::HashMap;
+//! The handler streams the session's stored points from the store in time order,
+//! a page at a time, into [`lidarspace_core::summary`], which owns the analytics.
 
 use axum::Json;
 use axum::extract::{Path, State};
+use lidarspace_core::summary::{PathLengths, count_over_time};
 use lidarspace_model::SessionState;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
@@ -20,7 +17,8 @@ use super::AppState;
 use super::auth::Principal;
 use super::error::{ApiResult, Problem};
 use super::sessions::session_or_404;
-use crate::store::{TrackCursor, TrackQuery, TrackRow, TrackScope};
+use crate::store::{TrackCursor, TrackQuery, TrackScope};
+pub use lidarspace_core::summary::CountChange;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(session_summary))
@@ -28,15 +26,6 @@ pub fn router() -> OpenApiRouter<AppState> {
 
 /// Points read per store query.
 const PAGE_POINTS: i64 = 5_000;
-
-/// A change of the number of people in the room.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
-pub struct CountChange {
-    /// Scan time, seconds.
-    pub t: f64,
-    /// People in the room from `t` until the next change.
-    pub count: u32,
-}
 
 /// One person's track in numbers.
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
@@ -90,9 +79,8 @@ async fn session_summary(
     let row = session_or_404(&state, &session_id).await?;
     principal.require_read(&row.room_id)?;
     // Walk every point once, in time order; per track only the last position is kept.
-    let mut walked: HashMap<i64, Walked> = HashMap::new();
+    let mut walked = PathLengths::default();
     let mut after: Option<TrackCursor> = None;
-    let mut span: Option<(f64, f64)> = None;
     loop {
         let query = TrackQuery {
             from: None,
@@ -105,15 +93,7 @@ async fn session_summary(
             .track_points(TrackScope::Session(&session_id), &query)
             .await?;
         for p in &points {
-            span = Some(span.map_or((p.t, p.t), |(a, b)| (a.min(p.t), b.max(p.t))));
-            let w = walked.entry(p.track_id).or_insert(Walked {
-                last: (p.x, p.y),
-                distance_m: 0.0,
-                points: 0,
-            });
-            w.distance_m += (p.x - w.last.0).hypot(p.y - w.last.1);
-            w.last = (p.x, p.y);
-            w.points += 1;
+            walked.add(p.track_id, p.t, p.x, p.y);
         }
         if (points.len() as i64) < PAGE_POINTS {
             break;
@@ -125,11 +105,11 @@ async fn session_summary(
         });
     }
     let rows = state.store.session_track_summaries(&session_id).await?;
-    let people_count = count_over_time(&rows);
+    let people_count = count_over_time(rows.iter().map(|r| (r.first_seen, r.last_seen)));
     let tracks: Vec<TrackSummary> = rows
         .iter()
         .map(|r| {
-            let w = walked.get(&r.track_id);
+            let w = walked.track(r.track_id);
             TrackSummary {
                 track_id: r.track_id as u64,
                 first_seen: r.first_seen,
@@ -140,6 +120,7 @@ async fn session_summary(
             }
         })
         .collect();
+    let span = walked.span();
     Ok(Json(SessionSummary {
         session_id,
         state: row.state,
@@ -152,58 +133,4 @@ async fn session_summary(
         people_count,
         tracks,
     }))
-}
-
-struct Walked {
-    last: (f64, f64),
-    distance_m: f64,
-    points: u64,
-}
-
-/// The count at each instant it changes: a track counts from its first to its
-/// last sighting; one leaving and one arriving at the same instant is no change.
-pub fn count_over_time(tracks: &[TrackRow]) -> Vec<CountChange> {
-    let mut events: Vec<(f64, i32)> = tracks
-        .iter()
-        .flat_map(|t| [(t.first_seen, 1), (t.last_seen, -1)])
-        .collect();
-    events.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let mut out: Vec<CountChange> = Vec::new();
-    let mut count = 0i64;
-    let mut i = 0;
-    while i < events.len() {
-        let t = events[i].0;
-        while i < events.len() && events[i].0 == t {
-            count += events[i].1 as i64;
-            i += 1;
-        }
-        let count = count.max(0) as u32;
-        if out.last().map_or(count > 0, |c| c.count != count) {
-            out.push(CountChange { t, count });
-        }
-    }
-    out
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn track(track_id: i64, first_seen: f64, last_seen: f64) -> TrackRow {
-        TrackRow {
-            track_id,
-            first_seen,
-            last_seen,
-        }
-    }
-
-    #[test]
-    fn count_steps_at_arrivals_and_departures() {
-        let series =
-            count_over_time(&[track(1, 0.0, 10.0), track(2, 2.0, 5.0), track(3, 5.0, 8.0)]);
-        let got: Vec<(f64, u32)> = series.iter().map(|c| (c.t, c.count)).collect();
-        // At 5.0 one leaves and one arrives: no change.
-        assert_eq!(got, vec![(0.0, 1), (2.0, 2), (8.0, 1), (10.0, 0)]);
-        assert!(count_over_time(&[]).is_empty());
-    }
 }

@@ -1,22 +1,18 @@
-//! Sessions at run time: the journal writer and one worker per open session.
-//!
-//! Data flows one way: an ingest request is validated, handed to the single
-//! [`writer`] that group-commits many requests in one SQLite transaction
-//! (that commit is what a 202 promises), then the session's [`worker`] reads
-//! the new journal rows, runs them through the pipeline and hands the results
-//! with its journal position back to the writer, which stores them atomically in
-//! its next group commit (one `fsync` for many requests and many sessions). After a restart each open
-//! session's worker rebuilds its pipeline from the journal and carries on.
+//! Sessions at run time: the registry of open sessions ([`Sessions`]), each one's
+//! shared state ([`SessionHandle`]: its sensors, inbox, live channel and newest map),
+//! the single journal [`writer`], one [`worker`] per open session, and [`retention`].
+//! How a scan moves through them is told in the README's Architecture section.
 
 pub mod retention;
 pub mod worker;
 pub mod writer;
 
 use std::collections::HashMap;
+use std::sync::atomic::AtomicBool;
 use std::sync::atomic::{AtomicU8, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, PoisonError};
 
-use lidarspace_core::pipeline::Frame;
+use lidarspace_core::pipeline::{Frame, Settings};
 use tokio::sync::{Notify, broadcast, mpsc, oneshot, watch};
 
 use lidarspace_model::{MapSnapshot, Pose, Sensor, SessionState};
@@ -59,33 +55,33 @@ pub type PoseUpdate = (usize, Pose);
 
 /// One open session's shared state.
 pub struct SessionHandle {
-    pub id: String,
-    pub room_id: String,
+    id: String,
+    room_id: String,
     /// The room's sensors when the session opened, by id.
-    pub sensors: HashMap<String, SensorSlot>,
+    sensors: HashMap<String, SensorSlot>,
     /// Open, closing or closed.
     state: AtomicU8,
     /// Newest processed stamp per sensor id: a scan older than this is late.
-    pub newest_processed: Mutex<HashMap<String, f64>>,
+    newest_processed: Mutex<HashMap<String, f64>>,
     /// Journal rows committed and not yet taken by the worker (see [`Inbox`]).
     inbox: Mutex<Inbox>,
     /// Wakes the worker when new journal rows are committed or the session closes.
-    pub wake: Notify,
+    wake: Notify,
     /// Set once a close has begun and every scan accepted before it is committed:
     /// from then on the worker's empty inbox means it has everything.
     close_committed: std::sync::atomic::AtomicBool,
     /// Becomes true once the worker has drained and stored everything after close.
-    pub closed: watch::Sender<bool>,
+    closed: watch::Sender<bool>,
     /// Sensor poses changed since the worker last looked (sensor index, x, y, theta).
-    pub pose_updates: Mutex<Vec<PoseUpdate>>,
+    pose_updates: Mutex<Vec<PoseUpdate>>,
     /// Frames and other live events, newest kept; slow receivers skip ahead.
-    pub live: broadcast::Sender<Arc<LiveEvent>>,
+    live: broadcast::Sender<Arc<LiveEvent>>,
     /// Live clients that asked for `points`: the worker makes them only when one listens.
-    pub points_watchers: std::sync::atomic::AtomicUsize,
+    points_watchers: std::sync::atomic::AtomicUsize,
     /// The newest line map while the session is open.
-    pub map: Mutex<Option<Arc<MapSnapshot>>>,
+    map: Mutex<Option<Arc<MapSnapshot>>>,
     /// The newest frame sent to live clients (it may not be stored yet).
-    pub newest_frame: Mutex<Option<Frame>>,
+    newest_frame: Mutex<Option<Frame>>,
 }
 
 /// Journal rows on their way from the writer to the worker, so the worker need
@@ -117,7 +113,7 @@ impl SessionHandle {
             return;
         }
         {
-            let mut inbox = self.inbox.lock().unwrap_or_else(|e| e.into_inner());
+            let mut inbox = self.inbox.lock().unwrap_or_else(recover);
             if inbox.incomplete || inbox.rows.len() + rows.len() > INBOX_ROWS {
                 inbox.incomplete = true;
                 inbox.rows = Vec::new();
@@ -132,7 +128,7 @@ impl SessionHandle {
     /// then on is delivered again, so a journal read made after it, followed by the
     /// inbox, misses nothing (rows in both are told apart by their seq).
     pub(crate) fn take_rows(&self) -> NextRows {
-        let mut inbox = self.inbox.lock().unwrap_or_else(|e| e.into_inner());
+        let mut inbox = self.inbox.lock().unwrap_or_else(recover);
         if inbox.incomplete {
             inbox.incomplete = false;
             inbox.rows = Vec::new();
@@ -156,8 +152,75 @@ impl SessionHandle {
         self.state.store(state, Ordering::Release);
     }
     pub fn newest_processed(&self, sensor_id: &str) -> Option<f64> {
-        self.newest_processed.lock().ok()?.get(sensor_id).copied()
+        self.newest_processed
+            .lock()
+            .unwrap_or_else(recover)
+            .get(sensor_id)
+            .copied()
     }
+
+    /// The session's id.
+    pub fn id(&self) -> &str {
+        &self.id
+    }
+
+    /// The room the session records.
+    pub fn room_id(&self) -> &str {
+        &self.room_id
+    }
+
+    /// A sensor of the room as the session knows it, by id.
+    pub fn sensor(&self, sensor_id: &str) -> Option<&SensorSlot> {
+        self.sensors.get(sensor_id)
+    }
+
+    /// Closed, with everything it accepted processed and stored.
+    pub fn is_closed(&self) -> bool {
+        self.is_closing() && *self.closed.borrow()
+    }
+
+    /// Follows the session's live events from now on.
+    pub fn subscribe(&self) -> broadcast::Receiver<Arc<LiveEvent>> {
+        self.live.subscribe()
+    }
+
+    /// Counts a live client that wants `points` for as long as the guard lives.
+    pub fn watch_points(&self) -> PointsWatch<'_> {
+        self.points_watchers.fetch_add(1, Ordering::Relaxed);
+        PointsWatch(self)
+    }
+
+    /// The newest frame sent to live clients (it may not be stored yet).
+    pub fn newest_frame(&self) -> Option<Frame> {
+        self.newest_frame.lock().unwrap_or_else(recover).clone()
+    }
+
+    /// The newest line map while the session is open.
+    pub fn map(&self) -> Option<Arc<MapSnapshot>> {
+        self.map.lock().unwrap_or_else(recover).clone()
+    }
+}
+
+/// A live client that wants `points` (see [`SessionHandle::watch_points`]).
+pub struct PointsWatch<'a>(&'a SessionHandle);
+
+impl Drop for PointsWatch<'_> {
+    fn drop(&mut self) {
+        self.0.points_watchers.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+/// The one poison policy of the session layer: a lock poisoned by a panic is a bug,
+/// logged (the first time in the process) and recovered, never skipped: the value
+/// a panicking holder left is still the newest there is.
+pub(crate) fn recover<T>(poisoned: PoisonError<T>) -> T {
+    static LOGGED: AtomicBool = AtomicBool::new(false);
+    if !LOGGED.swap(true, Ordering::Relaxed) {
+        tracing::error!(
+            "a lock was poisoned by a panicking thread (a bug); carrying on with its value"
+        );
+    }
+    poisoned.into_inner()
 }
 
 /// Per-request counts of an ingest.
@@ -236,11 +299,7 @@ impl Sessions {
     }
 
     fn room_lock(&self, room_id: &str) -> Arc<tokio::sync::Mutex<()>> {
-        let mut locks = self
-            .inner
-            .room_locks
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
+        let mut locks = self.inner.room_locks.lock().unwrap_or_else(recover);
         locks.entry(room_id.to_string()).or_default().clone()
     }
 
@@ -249,18 +308,14 @@ impl Sessions {
         self.inner
             .active
             .lock()
-            .unwrap_or_else(|e| e.into_inner())
+            .unwrap_or_else(recover)
             .get(session_id)
             .cloned()
     }
 
     /// Follows a room's open session (None while the room has none).
     pub fn watch_room(&self, room_id: &str) -> watch::Receiver<Option<Arc<SessionHandle>>> {
-        let mut rooms = self
-            .inner
-            .room_sessions
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
+        let mut rooms = self.inner.room_sessions.lock().unwrap_or_else(recover);
         rooms
             .entry(room_id.to_string())
             .or_insert_with(|| watch::channel(None).0)
@@ -268,11 +323,7 @@ impl Sessions {
     }
 
     fn publish_room(&self, room_id: &str, handle: Option<Arc<SessionHandle>>) {
-        let mut rooms = self
-            .inner
-            .room_sessions
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
+        let mut rooms = self.inner.room_sessions.lock().unwrap_or_else(recover);
         let sender = rooms
             .entry(room_id.to_string())
             .or_insert_with(|| watch::channel(None).0);
@@ -316,14 +367,10 @@ impl Sessions {
         self.inner
             .active
             .lock()
-            .unwrap_or_else(|e| e.into_inner())
+            .unwrap_or_else(recover)
             .insert(row.id.clone(), handle.clone());
         let task = tokio::spawn(worker::run(self.clone(), handle.clone(), row));
-        self.inner
-            .workers
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .push(task);
+        self.inner.workers.lock().unwrap_or_else(recover).push(task);
         self.publish_room(&handle.room_id, Some(handle.clone()));
         Ok(handle)
     }
@@ -333,7 +380,7 @@ impl Sessions {
         &self,
         room_id: &str,
         session_id: String,
-        settings_json: &str,
+        settings: &Settings,
     ) -> StoreResult<SessionRow> {
         let lock = self.room_lock(room_id);
         let _guard = lock.lock().await;
@@ -343,7 +390,7 @@ impl Sessions {
         let row = self
             .inner
             .store
-            .create_session(&session_id, room_id, settings_json)
+            .create_session(&session_id, room_id, settings)
             .await?;
         let handle = self.activate(row.clone()).await?;
         let _ = handle.live.send(Arc::new(LiveEvent::Session {
@@ -358,7 +405,7 @@ impl Sessions {
         &self,
         room_id: &str,
         new_id: impl FnOnce() -> String,
-        settings_json: &str,
+        settings: &Settings,
     ) -> StoreResult<Arc<SessionHandle>> {
         if let Some(handle) = self.open_handle_of(room_id) {
             return Ok(handle);
@@ -371,14 +418,14 @@ impl Sessions {
         let row = self
             .inner
             .store
-            .create_session(&new_id(), room_id, settings_json)
+            .create_session(&new_id(), room_id, settings)
             .await?;
         self.activate(row).await
     }
 
     /// The room's open session on this server, if any (no database access).
     pub fn open_handle_of(&self, room_id: &str) -> Option<Arc<SessionHandle>> {
-        let active = self.inner.active.lock().unwrap_or_else(|e| e.into_inner());
+        let active = self.inner.active.lock().unwrap_or_else(recover);
         active
             .values()
             .find(|h| h.room_id == room_id && h.is_open())
@@ -424,7 +471,7 @@ impl Sessions {
         self.inner
             .active
             .lock()
-            .unwrap_or_else(|e| e.into_inner())
+            .unwrap_or_else(recover)
             .remove(&handle.id);
         let _ = handle.live.send(Arc::new(LiveEvent::Session {
             session_id: handle.id.clone(),
@@ -495,10 +542,20 @@ impl Sessions {
         if let Some(handle) = self.open_handle_of(room_id)
             && let Some(slot) = handle.sensors.get(sensor_id)
         {
-            if let Ok(mut updates) = handle.pose_updates.lock() {
-                updates.push((slot.index, pose));
-            }
+            handle
+                .pose_updates
+                .lock()
+                .unwrap_or_else(recover)
+                .push((slot.index, pose));
             handle.wake.notify_one();
+        }
+    }
+
+    /// Calibrated poses were stored for some of the room's sensors: its open session
+    /// uses them from its next scans.
+    pub async fn apply_calibrated_poses(&self, room_id: &str, poses: &[(String, Pose)]) {
+        for (sensor_id, pose) in poses {
+            self.sensor_pose_changed(room_id, sensor_id, *pose).await;
         }
     }
 
@@ -508,11 +565,7 @@ impl Sessions {
 
     /// Number of sessions with a running worker.
     pub fn active_count(&self) -> usize {
-        self.inner
-            .active
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .len()
+        self.inner.active.lock().unwrap_or_else(recover).len()
     }
 
     /// Stops accepting scans and waits (up to `deadline`) until every worker has drained its journal.
@@ -521,7 +574,7 @@ impl Sessions {
             .inner
             .active
             .lock()
-            .unwrap_or_else(|e| e.into_inner())
+            .unwrap_or_else(recover)
             .values()
             .cloned()
             .collect();

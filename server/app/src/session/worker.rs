@@ -1,4 +1,6 @@
-//! One worker per open session: journal → pipeline → store and live stream.
+//! One worker per open session: its scans (from the inbox, or the journal after a
+//! restart or lag) → the pipeline → results to the writer and frames to live clients.
+//! The whole data flow: the README's Architecture section.
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -10,8 +12,8 @@ use lidarspace_core::sensor::{Scan, Sensor, SensorModel};
 
 use lidarspace_model::MapSnapshot;
 
-use super::{LiveEvent, NextRows, SessionHandle, Sessions};
-use crate::store::{JournalRow, ResultsCommit, SessionRow, Store, decode_f32s};
+use super::{LiveEvent, NextRows, SessionHandle, Sessions, recover};
+use crate::store::{JournalRow, ResultsCommit, SessionRow, Store};
 
 /// Journal rows read and processed per step.
 const CHUNK: i64 = 512;
@@ -82,9 +84,7 @@ impl Pipeline {
         rows.sort_by(|a, b| a.stamp.total_cmp(&b.stamp).then(a.seq.cmp(&b.seq)));
         let mut out = ChunkOutput::default();
         for row in rows {
-            let (Some(&sensor), Some(ranges)) =
-                (self.index.get(&row.sensor_id), decode_f32s(&row.ranges))
-            else {
+            let Some(&sensor) = self.index.get(&row.sensor_id) else {
                 out.late_seqs.push(row.seq);
                 continue;
             };
@@ -96,7 +96,7 @@ impl Pipeline {
             let scan = Scan {
                 sensor,
                 stamp: row.stamp,
-                ranges,
+                ranges: row.ranges,
                 room_from_sensor: row.pose.map(|p| p.room_from_sensor()),
             };
             let result = self.pipeline.process(&scan);
@@ -173,11 +173,7 @@ impl Pipeline {
 
 pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow) {
     let store = sessions.store().clone();
-    let settings = serde_json::from_str::<Settings>(&row.settings).unwrap_or_else(|e| {
-        tracing::warn!(session = %row.id, error = %e, "stored settings unreadable; using defaults");
-        Settings::default()
-    });
-    let mut pipeline = Box::new(Pipeline::new(&handle, settings));
+    let mut pipeline = Box::new(Pipeline::new(&handle, row.settings.clone()));
     let mut cursor = row.processed_seq;
     pipeline = rebuild(&store, &handle, pipeline, cursor).await;
     publish_newest(&handle, &pipeline);
@@ -300,10 +296,8 @@ fn publish_frames(handle: &SessionHandle, frames: &[Frame]) {
     for frame in frames {
         let _ = handle.live.send(Arc::new(LiveEvent::Frame(frame.clone())));
     }
-    if let Some(newest) = frames.last()
-        && let Ok(mut current) = handle.newest_frame.lock()
-    {
-        *current = Some(newest.clone());
+    if let Some(newest) = frames.last() {
+        *handle.newest_frame.lock().unwrap_or_else(recover) = Some(newest.clone());
     }
 }
 
@@ -467,23 +461,21 @@ async fn rebuild(
 
 /// After the map is stored: keeps it for readers of the open session and tells live clients.
 fn publish_map(handle: &SessionHandle, map: Arc<MapSnapshot>) {
-    if let Ok(mut current) = handle.map.lock() {
-        *current = Some(map.clone());
-    }
+    *handle.map.lock().unwrap_or_else(recover) = Some(map.clone());
     let _ = handle.live.send(Arc::new(LiveEvent::Map(map)));
 }
 
 fn publish_newest(handle: &SessionHandle, pipeline: &Pipeline) {
-    if let Ok(mut newest) = handle.newest_processed.lock() {
-        *newest = pipeline.newest_by_id();
-    }
+    *handle.newest_processed.lock().unwrap_or_else(recover) = pipeline.newest_by_id();
 }
 
 fn apply_pose_updates(handle: &SessionHandle, pipeline: &mut Pipeline) {
-    let updates: Vec<_> = match handle.pose_updates.lock() {
-        Ok(mut updates) => updates.drain(..).collect(),
-        Err(_) => return,
-    };
+    let updates: Vec<_> = handle
+        .pose_updates
+        .lock()
+        .unwrap_or_else(recover)
+        .drain(..)
+        .collect();
     for (index, pose) in updates {
         pipeline
             .pipeline

@@ -15,6 +15,7 @@
 //! A worker's results (frames, late marks, map) and its journal position are one
 //! unit of a group: stored together or not at all. When a group fails, its parts
 //! are retried alone once, so one session's bad results cannot fail everyone's scans.
+//! Where the writer sits in the data flow: the README's Architecture section.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};

@@ -21,7 +21,8 @@ use std::time::Duration;
 
 use rusqlite::{Connection, OpenFlags, OptionalExtension, TransactionBehavior, params};
 
-use super::{AppendRequest, ResultsCommit, StoreError, StoreResult, encode_map};
+use super::maps::encode_map;
+use super::{AppendRequest, ResultsCommit, StoreError, StoreResult, encode_f32s};
 
 /// The journal writer's connection (see the module doc).
 pub struct JournalWriter {
@@ -128,8 +129,10 @@ impl JournalWriter {
                         request.session_id,
                         scan.sensor_id,
                         scan.stamp,
-                        scan.ranges,
-                        scan.intensities,
+                        encode_f32s(scan.ranges.iter().copied()),
+                        scan.intensities
+                            .as_ref()
+                            .map(|v| encode_f32s(v.iter().copied())),
                         x,
                         y,
                         theta

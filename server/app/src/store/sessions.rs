@@ -1,0 +1,132 @@
+//! The `sessions` table: a session's state, settings and scan counters.
+
+use lidarspace_core::pipeline::Settings;
+use lidarspace_model::SessionState;
+use sqlx::{AssertSqlSafe, Row};
+
+use super::rooms::{settings_json, stored_settings};
+use super::{Store, StoreError, StoreResult, now_rfc3339};
+
+/// A session as stored.
+#[derive(Clone, Debug)]
+pub struct SessionRow {
+    pub id: String,
+    pub room_id: String,
+    pub state: SessionState,
+    pub opened_at: String,
+    pub closed_at: Option<String>,
+    /// Pipeline settings copied from the room when the session opened.
+    pub settings: Settings,
+    pub scans_accepted: i64,
+    pub scans_processed: i64,
+    pub scans_duplicate: i64,
+    pub scans_late: i64,
+    pub processed_seq: i64,
+    pub last_frame: Option<String>,
+}
+
+impl Store {
+    /// Opens a new session in a room. Fails on the unique index if one is already open.
+    pub async fn create_session(
+        &self,
+        id: &str,
+        room_id: &str,
+        settings: &Settings,
+    ) -> StoreResult<SessionRow> {
+        let opened_at = now_rfc3339();
+        sqlx::query(
+            "INSERT INTO sessions (id, room_id, seq, state, opened_at, settings) \
+             VALUES (?, ?, (SELECT COALESCE(MAX(seq), 0) + 1 FROM sessions), 'open', ?, ?)",
+        )
+        .bind(id)
+        .bind(room_id)
+        .bind(&opened_at)
+        .bind(settings_json(settings)?)
+        .execute(&self.pool)
+        .await?;
+        self.get_session(id)
+            .await?
+            .ok_or_else(|| StoreError::Corrupt(format!("session {id} vanished")))
+    }
+
+    pub async fn get_session(&self, session_id: &str) -> StoreResult<Option<SessionRow>> {
+        let row = sqlx::query(AssertSqlSafe(format!("{SESSION_SELECT} WHERE id = ?")))
+            .bind(session_id)
+            .fetch_optional(&self.pool)
+            .await?;
+        row.as_ref().map(session_from_row).transpose()
+    }
+
+    pub async fn list_sessions(&self, room_id: &str) -> StoreResult<Vec<SessionRow>> {
+        let rows = sqlx::query(AssertSqlSafe(format!(
+            "{SESSION_SELECT} WHERE room_id = ? ORDER BY seq DESC"
+        )))
+        .bind(room_id)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(session_from_row).collect()
+    }
+
+    pub async fn open_session_of(&self, room_id: &str) -> StoreResult<Option<SessionRow>> {
+        let row = sqlx::query(AssertSqlSafe(format!(
+            "{SESSION_SELECT} WHERE room_id = ? AND state = 'open'"
+        )))
+        .bind(room_id)
+        .fetch_optional(&self.pool)
+        .await?;
+        row.as_ref().map(session_from_row).transpose()
+    }
+
+    pub async fn open_sessions(&self) -> StoreResult<Vec<SessionRow>> {
+        let rows = sqlx::query(AssertSqlSafe(format!(
+            "{SESSION_SELECT} WHERE state = 'open' ORDER BY seq"
+        )))
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(session_from_row).collect()
+    }
+
+    /// Journal rows of open sessions not yet handed to the pipeline (the journal depth at start).
+    pub async fn journal_backlog(&self) -> StoreResult<i64> {
+        let row = sqlx::query(
+            "SELECT COUNT(*) FROM scans JOIN sessions ON scans.session_id = sessions.id \
+             WHERE sessions.state = 'open' AND scans.seq > sessions.processed_seq",
+        )
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(row.try_get::<i64, _>(0)?)
+    }
+
+    pub async fn mark_session_closed(&self, session_id: &str) -> StoreResult<()> {
+        sqlx::query("UPDATE sessions SET state = 'closed', closed_at = ? WHERE id = ?")
+            .bind(now_rfc3339())
+            .bind(session_id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+}
+
+const SESSION_SELECT: &str = "SELECT id, room_id, state, opened_at, closed_at, settings, scans_accepted, \
+    scans_processed, scans_duplicate, scans_late, processed_seq, last_frame FROM sessions";
+
+fn session_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<SessionRow> {
+    Ok(SessionRow {
+        id: r.try_get(0)?,
+        room_id: r.try_get(1)?,
+        state: {
+            let text: String = r.try_get(2)?;
+            SessionState::parse(&text)
+                .ok_or_else(|| StoreError::Corrupt(format!("session state `{text}`")))?
+        },
+        opened_at: r.try_get(3)?,
+        closed_at: r.try_get(4)?,
+        settings: stored_settings(&r.try_get::<String, _>(5)?)?,
+        scans_accepted: r.try_get(6)?,
+        scans_processed: r.try_get(7)?,
+        scans_duplicate: r.try_get(8)?,
+        scans_late: r.try_get(9)?,
+        processed_seq: r.try_get(10)?,
+        last_frame: r.try_get(11)?,
+    })
+}
