@@ -23,6 +23,8 @@
 //!   and the one routine that validates them.
 //! - [`snapshot`]: the versioned envelope of pipeline and map snapshots
 //!   (`RoomPipeline::snapshot`/`restore`, `MapBuilder::snapshot`/`restore`).
+//! - [`summary`]: session analytics over stored tracks (people over time,
+//!   distance walked per track).
 //! - [`eval`]: scoring tracks against the simulator's ground truth (mean error,
 //!   CLEAR-MOT MOTA, IDF1, identity switches).
 //! - [`zones`]: polygon zones and counting lines, and their evaluation on
@@ -41,3 +43,4 @@ pub mod settings;
 pub mod sim;
 pub mod snapshot;
 pub mod zones;
+pub mod summary;

@@ -14,7 +14,6 @@ use super::AppState;
 use super::auth::Principal;
 use super::error::{ApiError, ApiResult, Problem};
 use super::sessions::session_or_404;
-use crate::store::decode_f32s;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(get_map))
@@ -83,10 +82,7 @@ async fn get_map(
         return Err(ApiError::invalid("/k", "must be 1 to 1000"));
     }
     // The open session's newest map from memory, else the stored one.
-    let live = state
-        .sessions
-        .handle(&session_id)
-        .and_then(|h| h.map.lock().ok().and_then(|m| m.clone()));
+    let live = state.sessions.handle(&session_id).and_then(|h| h.map());
     let (stamp, segments, points): (Option<f64>, Vec<Segment>, Vec<Point2<f64>>) = match live {
         Some(map) => (
             Some(map.stamp),
@@ -98,16 +94,7 @@ async fn get_map(
             },
         ),
         None => match state.store.load_map(&session_id).await? {
-            Some((stamp, segments, points)) => {
-                let segments = serde_json::from_str(&segments)
-                    .map_err(|e| ApiError::Internal(format!("stored map: {e}")))?;
-                let points = decode_f32s(&points)
-                    .unwrap_or_default()
-                    .chunks_exact(2)
-                    .map(|c| Point2::new(c[0] as f64, c[1] as f64))
-                    .collect();
-                (Some(stamp), segments, points)
-            }
+            Some(map) => (Some(map.stamp), map.segments, map.static_points),
             None => (None, Vec::new(), Vec::new()),
         },
     };
