@@ -47,7 +47,7 @@ use serde_json::{Value, json};
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 
-const ADMIN: &str = "bench-admin";
+const ADMIN: &str = "bench-admin-4e8b1d7a3c9f0625e2b8d4a7";
 /// The simulated UTM-30LX's scan period (40 Hz), seconds.
 const SCAN_PERIOD_S: f64 = 0.025;
 

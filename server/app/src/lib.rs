@@ -59,7 +59,7 @@ use session::Sessions;
 use store::Store;
 
 /// Opens the database, resumes open sessions and builds the application.
-pub async fn build(config: Config) -> anyhow::Result<(axum::Router, AppState)> {
+pub async fn build(mut config: Config) -> anyhow::Result<(axum::Router, AppState)> {
     let store = Store::open(&config.database_url).await?;
     let metrics = Metrics::new();
     // The workers about to resume count down from what the last run left unprocessed.
@@ -73,6 +73,8 @@ pub async fn build(config: Config) -> anyhow::Result<(axum::Router, AppState)> {
         },
     );
     let admin_hash = api::auth::hash_token(&config.admin_token);
+    // Only the hash is kept: the running server holds no admin secret to leak.
+    zeroize::Zeroize::zeroize(&mut config.admin_token);
     let state = AppState::new(App {
         store,
         config,

@@ -291,7 +291,16 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
 
 async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let admin_token = match args.admin_token {
-        Some(t) if !t.is_empty() => t,
+        Some(t) if !t.is_empty() => {
+            if let Some(why) = lidarspace::api::admin_token::admin_token_weakness(&t) {
+                anyhow::bail!(
+                    "the admin token (--admin-token / LIDARSPACE_ADMIN_TOKEN) is too weak: {why}. \
+                     Use at least 32 random characters (e.g. `openssl rand -hex 32`), \
+                     or leave it out and one is made and printed once"
+                );
+            }
+            t
+        }
         _ => {
             let t = lidarspace::api::auth::new_secret().map_err(|e| anyhow::anyhow!("{e:?}"))?;
             println!("admin token (shown once): {t}");

@@ -4,7 +4,11 @@
 //! Pure functions over bytes (no I/O, no server state), so the ingest route,
 //! the replay tool, the load benchmark and fuzz targets share them. The decoders
 //! never panic and never allocate more than the body's length can justify: a
-//! lying count fails as truncated before anything is reserved for it.
+//! lying count fails as truncated before anything is reserved for it, nothing is
+//! reserved ahead of the values actually read, and the server's limits
+//! ([`DecodeLimits`]: scans per batch, beams per scan) stop a decode as soon as
+//! they are passed, so a request holds at most its body plus about twice it
+//! decoded (an f32 for every two bytes of `0,`), whatever the body says.
 //!
 //! # The binary layout (`application/vnd.lidarspace.scans.v1`)
 //! All little-endian, no padding:
@@ -24,7 +28,7 @@
 //! within `range_max`, −Inf = closer than `range_min`; the pipeline takes all
 //! three (and any value outside `[range_min, range_max]`) as "no return".
 
-use serde::de::{self, Deserializer, SeqAccess, Visitor};
+use serde::de::{self, DeserializeSeed, Deserializer, IgnoredAny, MapAccess, SeqAccess, Visitor};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
@@ -114,34 +118,84 @@ pub enum WireError {
     Invalid { pointer: String, detail: String },
 }
 
+/// The limits a decoder enforces while it reads: a batch over them fails at the first
+/// scan or beam too many, before the rest of the body is decoded.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DecodeLimits {
+    /// Most scans in one batch (`/scans` beyond it).
+    pub max_scans: usize,
+    /// Most beams (ranges, and intensities) in one scan (`/scans/{i}/ranges` beyond it).
+    pub max_beams: usize,
+}
+
+impl DecodeLimits {
+    /// No limit but the body's own length (tools reading their own files).
+    pub const NONE: DecodeLimits = DecodeLimits {
+        max_scans: usize::MAX,
+        max_beams: usize::MAX,
+    };
+}
+
 /// Decodes a JSON scan batch. Syntax errors are [`WireError::Malformed`]; a wrong
 /// shape or a non-finite number points at the field (`/scans/2/ranges/17`).
 pub fn decode_json(body: &[u8]) -> Result<ScanBatch, WireError> {
-    parse_json(body)
+    decode_json_within(body, DecodeLimits::NONE)
+}
+
+/// [`decode_json`] that stops at the first scan or beam beyond `limits` (a 422 at
+/// `/scans` or `/scans/{i}/ranges`), having decoded no more than that.
+pub fn decode_json_within(body: &[u8], limits: DecodeLimits) -> Result<ScanBatch, WireError> {
+    parse_json_seed(body, BatchSeed(limits))
 }
 
 /// Parses any JSON body with pointer-precise errors (see [`decode_json`]).
 pub fn parse_json<T: de::DeserializeOwned>(body: &[u8]) -> Result<T, WireError> {
+    parse_json_seed(body, std::marker::PhantomData::<T>)
+}
+
+/// [`parse_json`] for a seeded decode (one that carries limits).
+fn parse_json_seed<T, S>(body: &[u8], seed: S) -> Result<T, WireError>
+where
+    S: for<'de> DeserializeSeed<'de, Value = T> + Clone,
+{
     // Path tracking costs about a third of the parse; good bodies go without it and
     // only a failing one is parsed again to find the pointer.
-    match serde_json::from_slice(body) {
-        Ok(value) => Ok(value),
-        Err(_) => parse_json_tracked(body),
+    let mut deserializer = serde_json::Deserializer::from_slice(body);
+    match seed.clone().deserialize(&mut deserializer) {
+        Ok(value) if deserializer.end().is_ok() => Ok(value),
+        _ => parse_json_tracked(body, seed),
     }
 }
 
+/// Whether the body is JSON at all, checked without building anything from it (a
+/// `serde_json::Value` of a large body is many times its size). Skipping does not check
+/// strings' UTF-8, but JSON text is UTF-8 as a whole (RFC 8259 §8.1).
+fn is_json_text(body: &[u8]) -> bool {
+    std::str::from_utf8(body).is_ok() && serde_json::from_slice::<IgnoredAny>(body).is_ok()
+}
+
 /// [`parse_json`] with serde_path_to_error, for the pointer of the first problem.
-fn parse_json_tracked<T: de::DeserializeOwned>(body: &[u8]) -> Result<T, WireError> {
+fn parse_json_tracked<T, S>(body: &[u8], seed: S) -> Result<T, WireError>
+where
+    S: for<'de> DeserializeSeed<'de, Value = T>,
+{
     let mut deserializer = serde_json::Deserializer::from_slice(body);
-    let value = serde_path_to_error::deserialize(&mut deserializer);
-    if value.is_ok() {
-        deserializer
-            .end()
-            .map_err(|e| WireError::Malformed(format!("the body is not valid JSON: {e}")))?;
-    }
-    value.map_err(|e| {
-        let pointer = json_pointer(e.path());
-        let inner = e.into_inner();
+    let mut track = serde_path_to_error::Track::new();
+    let value = seed.deserialize(serde_path_to_error::Deserializer::new(
+        &mut deserializer,
+        &mut track,
+    ));
+    let inner = match value {
+        Ok(value) => {
+            deserializer
+                .end()
+                .map_err(|e| WireError::Malformed(format!("the body is not valid JSON: {e}")))?;
+            return Ok(value);
+        }
+        Err(inner) => inner,
+    };
+    let pointer = json_pointer(&track.path());
+    Err({
         // With exact float parsing (`float_roundtrip`) a number too large for its
         // field is a syntax error to serde_json; to the client it is a bad value there.
         let out_of_range = inner.to_string().starts_with("number out of range");
@@ -153,9 +207,7 @@ fn parse_json_tracked<T: de::DeserializeOwned>(body: &[u8]) -> Result<T, WireErr
             // A shape error can come before a syntax error (or invalid UTF-8, which
             // skipping does not check) further on: a body that is not JSON at all is a
             // 400, whatever its start looked like (found by fuzzing).
-            serde_json::error::Category::Data
-                if serde_json::from_slice::<serde_json::Value>(body).is_err() =>
-            {
+            serde_json::error::Category::Data if !is_json_text(body) => {
                 WireError::Malformed("the body is not valid JSON".into())
             }
             serde_json::error::Category::Data => WireError::Invalid {
@@ -199,46 +251,223 @@ impl<'de> Deserialize<'de> for JsonBeam {
     }
 }
 
-/// Reads a JSON array of beams straight into an f32 buffer (no `Option` per beam).
-struct BeamsVisitor;
+/// Reads a JSON array of beams straight into an f32 buffer (no `Option` per beam),
+/// failing at the first beam beyond `max_beams`.
+#[derive(Clone, Copy)]
+struct BeamsSeed {
+    max_beams: usize,
+}
 
-impl<'de> Visitor<'de> for BeamsVisitor {
+impl<'de> DeserializeSeed<'de> for BeamsSeed {
+    type Value = Vec<f32>;
+    fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<Vec<f32>, D::Error> {
+        d.deserialize_seq(self)
+    }
+}
+
+impl<'de> Visitor<'de> for BeamsSeed {
     type Value = Vec<f32>;
     fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
         f.write_str("an array of numbers or nulls")
     }
     fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<f32>, A::Error> {
-        // A UTM-30LX has 1081 beams; one allocation covers it.
-        let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(1088).min(1 << 16));
+        // Nothing reserved ahead of what was read (JSON gives no length): the buffer
+        // grows with the values, never past the limit, and is trimmed to them at the
+        // end, so 2 bytes of `0,` hold at most 4 bytes of f32 once decoded.
+        let mut out = Vec::new();
         while let Some(JsonBeam(v)) = seq.next_element()? {
+            if out.len() == self.max_beams {
+                return Err(de::Error::custom(format!(
+                    "more than {} beams (the most a sensor may have)",
+                    self.max_beams
+                )));
+            }
+            if out.len() == out.capacity() {
+                let room = self.max_beams - out.len();
+                out.reserve_exact(out.len().clamp(64, 1 << 16).min(room));
+            }
             out.push(v);
         }
+        out.shrink_to_fit();
         Ok(out)
     }
 }
 
+/// `intensities`: absent or `null` is none, else beams like `ranges`.
+#[derive(Clone, Copy)]
+struct OptBeamsSeed(BeamsSeed);
+
+impl<'de> DeserializeSeed<'de> for OptBeamsSeed {
+    type Value = Option<Vec<f32>>;
+    fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
+        d.deserialize_option(self)
+    }
+}
+
+impl<'de> Visitor<'de> for OptBeamsSeed {
+    type Value = Option<Vec<f32>>;
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str("null or an array of numbers or nulls")
+    }
+    fn visit_none<E: de::Error>(self) -> Result<Self::Value, E> {
+        Ok(None)
+    }
+    fn visit_unit<E: de::Error>(self) -> Result<Self::Value, E> {
+        Ok(None)
+    }
+    fn visit_some<D: Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
+        self.0.deserialize(d).map(Some)
+    }
+}
+
 fn json_f32s<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
-    d.deserialize_seq(BeamsVisitor)
+    BeamsSeed {
+        max_beams: usize::MAX,
+    }
+    .deserialize(d)
 }
 
 fn json_opt_f32s<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Vec<f32>>, D::Error> {
-    struct OptVisitor;
-    impl<'de> Visitor<'de> for OptVisitor {
-        type Value = Option<Vec<f32>>;
-        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-            f.write_str("null or an array of numbers or nulls")
-        }
-        fn visit_none<E: de::Error>(self) -> Result<Self::Value, E> {
-            Ok(None)
-        }
-        fn visit_unit<E: de::Error>(self) -> Result<Self::Value, E> {
-            Ok(None)
-        }
-        fn visit_some<D: Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
-            json_f32s(d).map(Some)
-        }
+    OptBeamsSeed(BeamsSeed {
+        max_beams: usize::MAX,
+    })
+    .deserialize(d)
+}
+
+/// A whole JSON batch under [`DecodeLimits`]: `{"scans": [...]}` and nothing else.
+#[derive(Clone, Copy)]
+struct BatchSeed(DecodeLimits);
+
+impl<'de> DeserializeSeed<'de> for BatchSeed {
+    type Value = ScanBatch;
+    fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<ScanBatch, D::Error> {
+        d.deserialize_struct("ScanBatch", &["scans"], self)
     }
-    d.deserialize_option(OptVisitor)
+}
+
+impl<'de> Visitor<'de> for BatchSeed {
+    type Value = ScanBatch;
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str("an object with `scans`")
+    }
+    fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<ScanBatch, A::Error> {
+        let mut scans = None;
+        while let Some(key) = map.next_key::<FieldName>()? {
+            match key.0.as_str() {
+                "scans" if scans.is_some() => return Err(de::Error::duplicate_field("scans")),
+                "scans" => scans = Some(map.next_value_seed(ScansSeed(self.0))?),
+                other => return Err(de::Error::unknown_field(other, &["scans"])),
+            }
+        }
+        let scans = scans.ok_or_else(|| de::Error::missing_field("scans"))?;
+        Ok(ScanBatch { scans })
+    }
+}
+
+/// The `scans` array, failing at the first scan beyond the limit.
+#[derive(Clone, Copy)]
+struct ScansSeed(DecodeLimits);
+
+impl<'de> DeserializeSeed<'de> for ScansSeed {
+    type Value = Vec<ScanIn>;
+    fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<Vec<ScanIn>, D::Error> {
+        d.deserialize_seq(self)
+    }
+}
+
+impl<'de> Visitor<'de> for ScansSeed {
+    type Value = Vec<ScanIn>;
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str("an array of scans")
+    }
+    fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<ScanIn>, A::Error> {
+        let beams = BeamsSeed {
+            max_beams: self.0.max_beams,
+        };
+        let mut scans = Vec::new();
+        while let Some(scan) = seq.next_element_seed(ScanSeed(beams))? {
+            if scans.len() == self.0.max_scans {
+                return Err(de::Error::custom(format!(
+                    "at most {} scans per batch",
+                    self.0.max_scans
+                )));
+            }
+            scans.push(scan);
+        }
+        Ok(scans)
+    }
+}
+
+/// An object key, read without keeping it past the match (short; freed at once).
+struct FieldName(String);
+
+impl<'de> Deserialize<'de> for FieldName {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        String::deserialize(d).map(FieldName)
+    }
+}
+
+/// One scan object with its beams under the limit; the same fields and errors as the
+/// derived `ScanIn` (unknown fields refused).
+#[derive(Clone, Copy)]
+struct ScanSeed(BeamsSeed);
+
+const SCAN_FIELDS: &[&str] = &["sensor_id", "stamp", "ranges", "intensities", "pose"];
+
+impl<'de> DeserializeSeed<'de> for ScanSeed {
+    type Value = ScanIn;
+    fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<ScanIn, D::Error> {
+        d.deserialize_struct("ScanIn", SCAN_FIELDS, self)
+    }
+}
+
+impl<'de> Visitor<'de> for ScanSeed {
+    type Value = ScanIn;
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str("a scan object")
+    }
+    fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<ScanIn, A::Error> {
+        fn once<T, E: de::Error>(slot: &Option<T>, name: &'static str) -> Result<(), E> {
+            match slot {
+                Some(_) => Err(E::duplicate_field(name)),
+                None => Ok(()),
+            }
+        }
+        let (mut sensor_id, mut stamp, mut ranges) = (None, None, None);
+        let (mut intensities, mut pose) = (None, None);
+        while let Some(key) = map.next_key::<FieldName>()? {
+            match key.0.as_str() {
+                "sensor_id" => {
+                    once(&sensor_id, "sensor_id")?;
+                    sensor_id = Some(map.next_value::<String>()?);
+                }
+                "stamp" => {
+                    once(&stamp, "stamp")?;
+                    stamp = Some(map.next_value::<f64>()?);
+                }
+                "ranges" => {
+                    once(&ranges, "ranges")?;
+                    ranges = Some(map.next_value_seed(self.0)?);
+                }
+                "intensities" => {
+                    once(&intensities, "intensities")?;
+                    intensities = Some(map.next_value_seed(OptBeamsSeed(self.0))?);
+                }
+                "pose" => {
+                    once(&pose, "pose")?;
+                    pose = Some(map.next_value::<Option<Pose>>()?);
+                }
+                other => return Err(de::Error::unknown_field(other, SCAN_FIELDS)),
+            }
+        }
+        Ok(ScanIn {
+            sensor_id: sensor_id.ok_or_else(|| de::Error::missing_field("sensor_id"))?,
+            stamp: stamp.ok_or_else(|| de::Error::missing_field("stamp"))?,
+            ranges: ranges.ok_or_else(|| de::Error::missing_field("ranges"))?,
+            intensities: intensities.flatten(),
+            pose: pose.flatten(),
+        })
+    }
 }
 
 fn json_f32s_out<S: serde::Serializer>(values: &[f32], s: S) -> Result<S::Ok, S::Error> {
@@ -316,6 +545,12 @@ impl<'a> Reader<'a> {
 /// bytes, a wrong magic or unknown flag bits are [`WireError::Malformed`] naming
 /// the byte offset; a sensor id that is not UTF-8 points at `/scans/{i}/sensor_id`.
 pub fn decode_binary(body: &[u8]) -> Result<ScanBatch, WireError> {
+    decode_binary_within(body, DecodeLimits::NONE)
+}
+
+/// [`decode_binary`] that refuses a `scan_count` or `beam_count` beyond `limits` as soon
+/// as it reads it (a 422 at `/scans` or `/scans/{i}/ranges`).
+pub fn decode_binary_within(body: &[u8], limits: DecodeLimits) -> Result<ScanBatch, WireError> {
     let mut r = Reader { body, at: 0 };
     if r.take(4, "the magic")? != MAGIC {
         return Err(WireError::Malformed(
@@ -331,7 +566,15 @@ pub fn decode_binary(body: &[u8]) -> Result<ScanBatch, WireError> {
             r.remaining()
         )));
     }
-    let mut scans = Vec::with_capacity(count);
+    if count > limits.max_scans {
+        return Err(WireError::Invalid {
+            pointer: "/scans".into(),
+            detail: format!("at most {} scans per batch", limits.max_scans),
+        });
+    }
+    // A decoded scan is several times its smallest encoding: reserved only up to the
+    // limit, whatever the count.
+    let mut scans = Vec::with_capacity(count.min(limits.max_scans).min(1024));
     for i in 0..count {
         let id_len = r.u8("sensor_id_len")? as usize;
         let id = r.take(id_len, "sensor_id")?;
@@ -349,6 +592,15 @@ pub fn decode_binary(body: &[u8]) -> Result<ScanBatch, WireError> {
             return Err(WireError::Malformed(format!(
                 "byte offset {flags_at}: unknown flag bits {flags:#04x} in scan {i}"
             )));
+        }
+        if beam_count > limits.max_beams {
+            return Err(WireError::Invalid {
+                pointer: format!("/scans/{i}/ranges"),
+                detail: format!(
+                    "more than {} beams (the most a sensor may have)",
+                    limits.max_beams
+                ),
+            });
         }
         let pose = if flags & FLAG_POSE != 0 {
             Some(Pose {

@@ -5,25 +5,33 @@
 
 use super::error::{ApiError, ApiResult, FieldError};
 use crate::store::{JournalScan, decode_f32s, encode_f32s};
-use crate::wire::{self, ScanBatch};
+use crate::wire::{self, DecodeLimits, ScanBatch};
 
 /// Parses a JSON body into scans ready for the journal; `beam_count` gives the beams of
 /// each sensor of the session (None: not registered).
 pub fn decode_json_batch(
     body: &[u8],
     beam_count: impl Fn(&str) -> Option<usize>,
-    max_scans: usize,
+    limits: DecodeLimits,
 ) -> ApiResult<Vec<JournalScan>> {
-    validate(wire::decode_json(body)?, beam_count, max_scans)
+    validate(
+        wire::decode_json_within(body, limits)?,
+        beam_count,
+        limits.max_scans,
+    )
 }
 
 /// [`decode_json_batch`] for the binary layout of [`wire::BINARY_CONTENT_TYPE`].
 pub fn decode_binary_batch(
     body: &[u8],
     beam_count: impl Fn(&str) -> Option<usize>,
-    max_scans: usize,
+    limits: DecodeLimits,
 ) -> ApiResult<Vec<JournalScan>> {
-    validate(wire::decode_binary(body)?, beam_count, max_scans)
+    validate(
+        wire::decode_binary_within(body, limits)?,
+        beam_count,
+        limits.max_scans,
+    )
 }
 
 /// Checks every scan against the session's sensors; all problems are reported at once
@@ -128,17 +136,20 @@ pub fn validate(
 
 /// The sensors the fuzz target decodes against.
 const FUZZ_SENSORS: [(&str, usize); 3] = [("a", 1081), ("b", 3), ("", 1)];
-/// The batch limit of the fuzz target (small, so that the limit is reached).
-const FUZZ_MAX_SCANS: usize = 8;
+/// The limits of the fuzz targets (small, so that they are reached).
+const FUZZ_LIMITS: DecodeLimits = DecodeLimits {
+    max_scans: 8,
+    max_beams: 2048,
+};
 
 /// `scan_json`: arbitrary bytes are either scans that match their sensors, or a 400/422
 /// whose pointers name places in the body; never a panic.
 #[doc(hidden)]
 pub fn fuzz_scan_json(data: &[u8]) {
     let beam_count = |id: &str| FUZZ_SENSORS.iter().find(|(s, _)| *s == id).map(|(_, n)| *n);
-    match decode_json_batch(data, beam_count, FUZZ_MAX_SCANS) {
+    match decode_json_batch(data, beam_count, FUZZ_LIMITS) {
         Ok(scans) => {
-            assert!(!scans.is_empty() && scans.len() <= FUZZ_MAX_SCANS);
+            assert!(!scans.is_empty() && scans.len() <= FUZZ_LIMITS.max_scans);
             for scan in &scans {
                 let beams = beam_count(&scan.sensor_id).expect("a known sensor");
                 assert!(scan.stamp.is_finite() && scan.stamp >= 0.0);
@@ -185,9 +196,9 @@ pub fn fuzz_scan_binary(data: &[u8]) {
         let again = wire::encode_binary(&batch.scans).expect("a decoded batch encodes");
         assert_eq!(again, data, "decode → encode is not the identity");
     }
-    match decode_binary_batch(data, beam_count, FUZZ_MAX_SCANS) {
+    match decode_binary_batch(data, beam_count, FUZZ_LIMITS) {
         Ok(scans) => {
-            assert!(!scans.is_empty() && scans.len() <= FUZZ_MAX_SCANS);
+            assert!(!scans.is_empty() && scans.len() <= FUZZ_LIMITS.max_scans);
             for scan in &scans {
                 let beams = beam_count(&scan.sensor_id).expect("a known sensor");
                 assert!(scan.stamp.is_finite() && scan.stamp >= 0.0);

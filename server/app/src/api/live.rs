@@ -79,10 +79,21 @@ async fn create_ticket(
     principal.require_read(&create.room_id)?;
     room_or_404(&state, &create.room_id).await?;
     let ticket = format!("ltk_{}", random_hex(24)?);
-    let expires = unix_now() + state.config.ticket_ttl.as_secs_f64();
+    let now = unix_now();
+    let expires = now + state.config.ticket_ttl.as_secs_f64();
+    let token_id = match &principal {
+        Principal::Admin => None,
+        Principal::Room { token_id, .. } => Some(token_id.as_str()),
+    };
     state
         .store
-        .create_ticket(&hash_token(&ticket), &create.room_id, expires)
+        .create_ticket(
+            &hash_token(&ticket),
+            &create.room_id,
+            token_id,
+            now,
+            expires,
+        )
         .await?;
     let expires_at =
         humantime::format_rfc3339_millis(UNIX_EPOCH + Duration::from_secs_f64(expires)).to_string();
@@ -106,17 +117,30 @@ enum PointsMode {
     All,
 }
 
-/// Who may watch which room: from the bearer header, or from a ticket.
+/// Who may watch which room: from the bearer header, or from a ticket (bound to the
+/// token that asked for it; None: the admin's).
 enum Viewer {
     Principal(Principal),
-    Ticket { room_id: String },
+    Ticket {
+        room_id: String,
+        token_id: Option<String>,
+    },
 }
 
 impl Viewer {
+    /// The room token behind the connection, whose revocation closes it.
+    fn token_id(&self) -> Option<String> {
+        match self {
+            Viewer::Principal(Principal::Room { token_id, .. }) => Some(token_id.clone()),
+            Viewer::Principal(Principal::Admin) => None,
+            Viewer::Ticket { token_id, .. } => token_id.clone(),
+        }
+    }
+
     fn require_read(&self, room_id: &str) -> ApiResult<()> {
         match self {
             Viewer::Principal(p) => p.require_read(room_id),
-            Viewer::Ticket { room_id: r } if r == room_id => Ok(()),
+            Viewer::Ticket { room_id: r, .. } if r == room_id => Ok(()),
             Viewer::Ticket { .. } => Err(ApiError::Forbidden(
                 "the ticket belongs to another room".into(),
             )),
@@ -134,7 +158,7 @@ async fn viewer(state: &AppState, parts: &Parts, params: &LiveParams) -> ApiResu
             .redeem_ticket(&hash_token(ticket), unix_now())
             .await?
         {
-            Some(room_id) => Ok(Viewer::Ticket { room_id }),
+            Some((room_id, token_id)) => Ok(Viewer::Ticket { room_id, token_id }),
             None => Err(ApiError::Unauthorized(
                 "the ticket is unknown, used or expired".into(),
             )),
@@ -230,31 +254,40 @@ async fn session_live(
     check_origin(&state, &parts.headers)?;
     let mode = points_mode(&params)?;
     let row = session_or_404(&state, &session_id).await?;
-    viewer(&state, &parts, &params)
-        .await?
-        .require_read(&row.room_id)?;
+    let viewer = viewer(&state, &parts, &params).await?;
+    viewer.require_read(&row.room_id)?;
     let upgrade = upgrade_or_problem(upgrade, state.config.ws_max_message_bytes)?;
     let hello = hello(&state, &row.room_id, Some(&row.id)).await?;
     let handle = state.sessions.handle(&session_id);
+    let revoked = token_revoked(state.clone(), viewer.token_id());
     Ok(upgrade.on_upgrade(move |socket| async move {
         let mut socket = socket;
-        if send(&mut socket, hello).await.is_err() {
-            return;
-        }
-        match handle {
-            Some(handle) => {
-                let _ = stream_session(&mut socket, &handle, mode).await;
+        let streaming = async {
+            if send(&mut socket, hello).await.is_err() {
+                return;
             }
-            None => {
-                let _ = send(
-                    &mut socket,
-                    json!({"type": "session", "session_id": row.id, "state": row.state})
-                        .to_string(),
-                )
-                .await;
+            match handle {
+                Some(handle) => {
+                    let _ = stream_session(&mut socket, &handle, mode).await;
+                }
+                None => {
+                    let _ = send(
+                        &mut socket,
+                        json!({"type": "session", "session_id": row.id, "state": row.state})
+                            .to_string(),
+                    )
+                    .await;
+                }
             }
+            let _ = socket.send(Message::Close(None)).await;
+        };
+        let was_revoked = tokio::select! {
+            () = streaming => false,
+            () = revoked => true,
+        };
+        if was_revoked {
+            close_revoked(&mut socket).await;
         }
-        let _ = socket.send(Message::Close(None)).await;
     }))
 }
 
@@ -274,45 +307,94 @@ async fn room_live(
     check_origin(&state, &parts.headers)?;
     let mode = points_mode(&params)?;
     room_or_404(&state, &room_id).await?;
-    viewer(&state, &parts, &params)
-        .await?
-        .require_read(&room_id)?;
+    let viewer = viewer(&state, &parts, &params).await?;
+    viewer.require_read(&room_id)?;
     let upgrade = upgrade_or_problem(upgrade, state.config.ws_max_message_bytes)?;
     let mut current = state.sessions.watch_room(&room_id);
     let open = state.store.open_session_of(&room_id).await?;
     let hello = hello(&state, &room_id, open.as_ref().map(|s| s.id.as_str())).await?;
+    let revoked = token_revoked(state.clone(), viewer.token_id());
     Ok(upgrade.on_upgrade(move |socket| async move {
         let mut socket = socket;
-        if send(&mut socket, hello).await.is_err() {
-            return;
+        let streaming = async {
+            if send(&mut socket, hello).await.is_err() {
+                return;
+            }
+            follow_room(&mut socket, &mut current, mode).await;
+        };
+        let was_revoked = tokio::select! {
+            () = streaming => false,
+            () = revoked => true,
+        };
+        if was_revoked {
+            close_revoked(&mut socket).await;
         }
-        loop {
-            let handle = current.borrow_and_update().clone();
-            match handle {
-                Some(handle) => {
-                    let opened =
-                        json!({"type": "session", "session_id": handle.id, "state": "open"})
-                            .to_string();
-                    if send(&mut socket, opened).await.is_err()
-                        || stream_session(&mut socket, &handle, mode).await.is_err()
-                    {
-                        return;
-                    }
+    }))
+}
+
+/// How often a live socket checks that its token is still valid: a revoked token's
+/// sockets close within this (plus one query).
+const REVOCATION_CHECK: Duration = Duration::from_secs(2);
+
+/// Resolves once the room token `token_id` is revoked (never for the admin token). Asks
+/// the database, so revocations by another server or by `lidarspace token revoke` count.
+async fn token_revoked(state: AppState, token_id: Option<String>) {
+    let Some(id) = token_id else {
+        return std::future::pending().await;
+    };
+    let mut tick = tokio::time::interval(REVOCATION_CHECK);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        match state.store.token_is_live(&id).await {
+            Ok(true) => {}
+            Ok(false) => return,
+            // Checked again at the next tick; a database fault does not close sockets.
+            Err(e) => tracing::warn!(error = %e, token_id = %id, "token check failed"),
+        }
+    }
+}
+
+/// Closes a socket whose token was revoked: policy violation (1008).
+async fn close_revoked(socket: &mut WebSocket) {
+    let frame = axum::extract::ws::CloseFrame {
+        code: axum::extract::ws::close_code::POLICY,
+        reason: "the token was revoked".into(),
+    };
+    let _ = tokio::time::timeout(SEND_DEADLINE, socket.send(Message::Close(Some(frame)))).await;
+}
+
+/// Follows the room's open session from session to session until the client goes.
+async fn follow_room(
+    socket: &mut WebSocket,
+    current: &mut tokio::sync::watch::Receiver<Option<Arc<SessionHandle>>>,
+    mode: PointsMode,
+) {
+    loop {
+        let handle = current.borrow_and_update().clone();
+        match handle {
+            Some(handle) => {
+                let opened = json!({"type": "session", "session_id": handle.id, "state": "open"})
+                    .to_string();
+                if send(socket, opened).await.is_err()
+                    || stream_session(socket, &handle, mode).await.is_err()
+                {
+                    return;
                 }
-                None => {
-                    // Wait for the next session, but notice a client that has gone away.
-                    tokio::select! {
-                        changed = current.changed() => if changed.is_err() { return },
-                        msg = socket.recv() => match msg {
-                            Some(Err(e)) => return close_if_too_big(&mut socket, &e).await,
-                            Some(Ok(Message::Close(_))) | None => return,
-                            _ => {}
-                        },
-                    }
+            }
+            None => {
+                // Wait for the next session, but notice a client that has gone away.
+                tokio::select! {
+                    changed = current.changed() => if changed.is_err() { return },
+                    msg = socket.recv() => match msg {
+                        Some(Err(e)) => return close_if_too_big(socket, &e).await,
+                        Some(Ok(Message::Close(_))) | None => return,
+                        _ => {}
+                    },
                 }
             }
         }
-    }))
+    }
 }
 
 async fn hello(state: &AppState, room_id: &str, session_id: Option<&str>) -> ApiResult<String> {

@@ -1,10 +1,12 @@
 //! The HTTP API: one router per resource, merged here, with the OpenAPI document.
 
+pub mod admin_token;
 pub mod auth;
 pub mod body;
 pub mod calibrations;
 pub mod decode;
 pub mod error;
+pub mod headers;
 pub mod limits;
 pub mod live;
 pub mod maps;
@@ -181,6 +183,7 @@ pub fn router(state: AppState) -> Router {
             state.clone(),
             count_requests,
         ))
+        .layer(middleware::from_fn(headers::security_headers))
         .with_state(state)
 }
 
@@ -195,7 +198,7 @@ async fn count_requests(State(state): State<AppState>, request: Request, next: N
         .get::<MatchedPath>()
         .map(|p| p.as_str().to_string())
         .unwrap_or_else(|| "unmatched".into());
-    let method = request.method().to_string();
+    let method = method_label(request.method()).to_string();
     let response = next.run(request).await;
     let response = if response.status() == StatusCode::METHOD_NOT_ALLOWED && !is_problem(&response)
     {
@@ -226,6 +229,27 @@ async fn count_requests(State(state): State<AppState>, request: Request, next: N
         })
         .inc();
     response
+}
+
+/// The method as a metric label: the standard ones by name, any other as `other`, so
+/// made-up methods cannot grow `/metrics` (one series per method otherwise).
+fn method_label(method: &axum::http::Method) -> &'static str {
+    use axum::http::Method;
+    const KNOWN: [(Method, &str); 9] = [
+        (Method::GET, "GET"),
+        (Method::HEAD, "HEAD"),
+        (Method::POST, "POST"),
+        (Method::PUT, "PUT"),
+        (Method::DELETE, "DELETE"),
+        (Method::PATCH, "PATCH"),
+        (Method::OPTIONS, "OPTIONS"),
+        (Method::CONNECT, "CONNECT"),
+        (Method::TRACE, "TRACE"),
+    ];
+    KNOWN
+        .iter()
+        .find(|(known, _)| known == method)
+        .map_or("other", |(_, name)| name)
 }
 
 fn is_problem(response: &Response) -> bool {

@@ -65,7 +65,7 @@ async fn post_session_scans(
     };
     principal.require_ingest(&room_id)?;
     let raw = body::bytes(raw, state.config.max_body_bytes)?;
-    let batch = decode_batch(&headers, &raw)?;
+    let batch = decode_batch(&state, &headers, &raw)?;
     let handle = active
         .filter(|h| h.is_open())
         .ok_or_else(|| ApiError::Conflict(format!("session `{session_id}` is closed")))?;
@@ -92,7 +92,7 @@ async fn post_room_scans(
         room_or_404(&state, &room_id).await?;
     }
     let raw = body::bytes(raw, state.config.max_body_bytes)?;
-    let batch = decode_batch(&headers, &raw)?;
+    let batch = decode_batch(&state, &headers, &raw)?;
     let handle = match open {
         Some(handle) => handle,
         None => {
@@ -108,11 +108,16 @@ async fn post_room_scans(
 }
 
 /// Decodes the body by its content type: JSON or the binary layout; anything else is 415.
-fn decode_batch(headers: &HeaderMap, raw: &[u8]) -> ApiResult<ScanBatch> {
+/// The server's limits stop the decode at the first scan or beam too many.
+fn decode_batch(state: &AppState, headers: &HeaderMap, raw: &[u8]) -> ApiResult<ScanBatch> {
+    let limits = wire::DecodeLimits {
+        max_scans: state.config.max_scans_per_batch,
+        max_beams: state.config.max_beams,
+    };
     if body::content_type(headers).as_deref() == Some(BINARY_CONTENT_TYPE) {
-        Ok(wire::decode_binary(raw)?)
+        Ok(wire::decode_binary_within(raw, limits)?)
     } else if body::is_json(headers) {
-        Ok(wire::decode_json(raw)?)
+        Ok(wire::decode_json_within(raw, limits)?)
     } else {
         Err(ApiError::UnsupportedMediaType(format!(
             "expected `Content-Type: application/json` or `{BINARY_CONTENT_TYPE}`"

@@ -597,29 +597,45 @@ impl Store {
 
     // ---- live tickets ----
 
+    /// Stores a ticket for `room_id`, bound to the token that asked for it (None: the
+    /// admin token), after deleting the tickets that have expired by `now` (only those:
+    /// the others are valid whatever the TTL).
     pub async fn create_ticket(
         &self,
         ticket_hash: &[u8],
         room_id: &str,
+        token_id: Option<&str>,
+        now: f64,
         expires_at: f64,
     ) -> StoreResult<()> {
         sqlx::query("DELETE FROM live_tickets WHERE expires_at < ?")
-            .bind(expires_at - 120.0)
+            .bind(now)
             .execute(&self.pool)
             .await?;
-        sqlx::query("INSERT INTO live_tickets (ticket_hash, room_id, expires_at) VALUES (?, ?, ?)")
-            .bind(ticket_hash)
-            .bind(room_id)
-            .bind(expires_at)
-            .execute(&self.pool)
-            .await?;
+        sqlx::query(
+            "INSERT INTO live_tickets (ticket_hash, room_id, token_id, expires_at) VALUES (?, ?, ?, ?)",
+        )
+        .bind(ticket_hash)
+        .bind(room_id)
+        .bind(token_id)
+        .bind(expires_at)
+        .execute(&self.pool)
+        .await?;
         Ok(())
     }
 
-    /// Redeems a ticket once: returns its room when it exists and has not expired, and deletes it.
-    pub async fn redeem_ticket(&self, ticket_hash: &[u8], now: f64) -> StoreResult<Option<String>> {
+    /// Redeems a ticket once: returns its room and token (None: the admin's) when it
+    /// exists, has not expired and its token is not revoked, and deletes it.
+    pub async fn redeem_ticket(
+        &self,
+        ticket_hash: &[u8],
+        now: f64,
+    ) -> StoreResult<Option<(String, Option<String>)>> {
         let row = sqlx::query(
-            "DELETE FROM live_tickets WHERE ticket_hash = ? RETURNING room_id, expires_at",
+            "DELETE FROM live_tickets WHERE ticket_hash = ? \
+             RETURNING room_id, expires_at, token_id, \
+             token_id IS NULL OR EXISTS (SELECT 1 FROM tokens t \
+                 WHERE t.id = live_tickets.token_id AND t.revoked_at IS NULL)",
         )
         .bind(ticket_hash)
         .fetch_optional(&self.pool)
@@ -627,10 +643,23 @@ impl Store {
         match row {
             Some(r) => {
                 let expires_at: f64 = r.try_get(1)?;
-                Ok((expires_at >= now).then(|| r.try_get(0)).transpose()?)
+                let token_live: bool = r.try_get(3)?;
+                if expires_at < now || !token_live {
+                    return Ok(None);
+                }
+                Ok(Some((r.try_get(0)?, r.try_get(2)?)))
             }
             None => Ok(None),
         }
+    }
+
+    /// Whether the token with this id exists and is not revoked.
+    pub async fn token_is_live(&self, id: &str) -> StoreResult<bool> {
+        let row = sqlx::query("SELECT 1 FROM tokens WHERE id = ? AND revoked_at IS NULL")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(row.is_some())
     }
 
     // ---- tokens ----
@@ -657,12 +686,19 @@ impl Store {
 
     /// Revokes a token; false when there is no such token.
     pub async fn revoke_token(&self, id: &str) -> StoreResult<bool> {
+        let mut tx = self.pool.begin().await?;
         let done =
             sqlx::query("UPDATE tokens SET revoked_at = COALESCE(revoked_at, ?) WHERE id = ?")
                 .bind(now_rfc3339())
                 .bind(id)
-                .execute(&self.pool)
+                .execute(&mut *tx)
                 .await?;
+        // Its tickets die with it.
+        sqlx::query("DELETE FROM live_tickets WHERE token_id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
         Ok(done.rows_affected() > 0)
     }
 
