@@ -824,6 +824,72 @@ mod tests {
     }
 
     #[test]
+    fn limits_stop_the_decode_at_the_first_scan_or_beam_too_many() {
+        let limits = DecodeLimits {
+            max_scans: 2,
+            max_beams: 3,
+        };
+        let three = br#"{"scans":[{"sensor_id":"a","stamp":1,"ranges":[]},{"sensor_id":"a","stamp":1,"ranges":[]},{"sensor_id":"a","stamp":1,"ranges":[]}]}"#;
+        let wide = br#"{"scans":[{"sensor_id":"a","stamp":1,"ranges":[1,2,3,4]}]}"#;
+        let wide_intensities =
+            br#"{"scans":[{"sensor_id":"a","stamp":1,"ranges":[1],"intensities":[1,2,3,4]}]}"#;
+        for (body, pointer) in [
+            (&three[..], "/scans"),
+            (&wide[..], "/scans/0/ranges"),
+            (&wide_intensities[..], "/scans/0/intensities"),
+        ] {
+            match decode_json_within(body, limits) {
+                Err(WireError::Invalid { pointer: p, .. }) => assert_eq!(p, pointer),
+                other => panic!("{}: {other:?}", String::from_utf8_lossy(body)),
+            }
+        }
+        let binary_three =
+            encode_binary(&[scan("a", 0), scan("a", 0), scan("a", 0)]).expect("encodes");
+        let binary_wide = encode_binary(&[scan("a", 4)]).expect("encodes");
+        for (body, pointer) in [(binary_three, "/scans"), (binary_wide, "/scans/0/ranges")] {
+            match decode_binary_within(&body, limits) {
+                Err(WireError::Invalid { pointer: p, .. }) => assert_eq!(p, pointer),
+                other => panic!("{other:?}"),
+            }
+        }
+        // At the limits, the same batch as without them.
+        let fits = br#"{"scans":[{"sensor_id":"a","stamp":1,"ranges":[1,null,3],"intensities":null,"pose":{"x":1,"y":2,"theta":0}}]}"#;
+        let batch = decode_json_within(fits, limits).expect("within the limits");
+        assert_eq!(batch.scans[0].pose.map(|p| p.y), Some(2.0));
+        assert_eq!(batch.scans[0].intensities, None);
+        assert_eq!(
+            batch.scans[0].ranges.capacity(),
+            3,
+            "nothing reserved beyond the input"
+        );
+    }
+
+    #[test]
+    fn the_limited_json_decoder_refuses_what_the_derived_one_refuses() {
+        for (body, pointer) in [
+            (
+                r#"{"scans":[{"sensor_id":"a","stamp":1,"ranges":[],"x":1}]}"#,
+                "/scans/0",
+            ),
+            (r#"{"scans":[{"sensor_id":"a","ranges":[]}]}"#, "/scans/0"),
+            (
+                r#"{"scans":[{"sensor_id":"a","stamp":1,"stamp":2,"ranges":[]}]}"#,
+                "/scans/0",
+            ),
+            (r#"{"scans":[],"more":1}"#, ""),
+            (
+                r#"{"scans":[{"sensor_id":"a","stamp":1,"ranges":[],"pose":{"x":1}}]}"#,
+                "/scans/0/pose",
+            ),
+        ] {
+            match decode_json(body.as_bytes()) {
+                Err(WireError::Invalid { pointer: p, .. }) => assert_eq!(p, pointer, "{body}"),
+                other => panic!("{body}: {other:?}"),
+            }
+        }
+    }
+
+    #[test]
     fn garbage_never_panics() {
         let mut state = 0x2545_f491_4f6c_dd1du64;
         for len in 0..512 {
