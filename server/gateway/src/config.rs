@@ -1,0 +1,178 @@
+//! `gateway.toml`: what the gateway connects to and where it keeps its spool.
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+/// The whole configuration file.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct GatewayConfig {
+    /// The server, e.g. `http://10.0.0.5:8080`.
+    pub server: String,
+    /// The room the sensors stand in.
+    pub room_id: String,
+    /// A file holding the ingest token; without it, `LIDARSPACE_TOKEN` is read.
+    pub token_file: Option<PathBuf>,
+    /// The spool directory.
+    pub spool_dir: PathBuf,
+    /// Cap on the spool's bytes (default 2 GiB: about an hour of three UTM-30LX at 40 Hz).
+    #[serde(default = "default_spool_bytes")]
+    pub spool_max_bytes: u64,
+    /// Where Prometheus metrics are served (default `127.0.0.1:9108`).
+    #[serde(default = "default_metrics")]
+    pub metrics_bind: String,
+    /// Most scans per POST (default 12: a few per sensor).
+    #[serde(default = "default_batch")]
+    pub max_scans_per_post: usize,
+    /// Seconds SIGTERM lets the spool drain before exiting (default 5).
+    #[serde(default = "default_drain")]
+    pub drain_timeout_s: f64,
+    /// Register each sensor's geometry from what the device reports (needs an admin token;
+    /// with an ingest token the registration is only checked). Default true.
+    #[serde(default = "default_true")]
+    pub register_sensors: bool,
+    #[serde(rename = "sensor")]
+    pub sensors: Vec<SensorConfig>,
+}
+
+/// One sensor.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SensorConfig {
+    /// The sensor id in the room (1 to 64 of `A-Z a-z 0-9 . _ -`).
+    pub id: String,
+    /// `scip` (Hokuyo SCIP 2.0 over TCP).
+    pub driver: String,
+    /// `host:port` (a UST-10LX listens on 192.168.0.10:10940).
+    pub address: String,
+    /// Ask for intensities (`ME` instead of `MD`).
+    #[serde(default)]
+    pub intensities: bool,
+    /// The sensor's pose in the room; without it a registered pose is kept.
+    pub pose: Option<PoseHint>,
+}
+
+/// A pose in the room frame: metres and radians.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PoseHint {
+    pub x: f64,
+    pub y: f64,
+    pub theta: f64,
+}
+
+fn default_spool_bytes() -> u64 {
+    2 << 30
+}
+fn default_metrics() -> String {
+    "127.0.0.1:9108".into()
+}
+fn default_batch() -> usize {
+    12
+}
+fn default_drain() -> f64 {
+    5.0
+}
+fn default_true() -> bool {
+    true
+}
+
+impl GatewayConfig {
+    /// Reads and checks a configuration file; errors name the file and the field.
+    pub fn load(path: &Path) -> Result<GatewayConfig, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let config: GatewayConfig =
+            toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+        config
+            .check()
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+        Ok(config)
+    }
+
+    fn check(&self) -> Result<(), String> {
+        if self.sensors.is_empty() {
+            return Err("no [[sensor]]".into());
+        }
+        for (i, s) in self.sensors.iter().enumerate() {
+            let valid_id = (1..=64).contains(&s.id.len())
+                && s.id
+                    .bytes()
+                    .all(|b| b.is_ascii_alphanumeric() || b"._-".contains(&b));
+            if !valid_id {
+                return Err(format!(
+                    "sensor[{i}].id {:?}: 1 to 64 of A-Z a-z 0-9 . _ -",
+                    s.id
+                ));
+            }
+            if s.driver != "scip" {
+                return Err(format!(
+                    "sensor[{i}].driver {:?}: only \"scip\" is supported",
+                    s.driver
+                ));
+            }
+            if self.sensors[..i].iter().any(|o| o.id == s.id) {
+                return Err(format!("sensor[{i}].id {:?} appears twice", s.id));
+            }
+        }
+        if !(self.drain_timeout_s.is_finite() && self.drain_timeout_s >= 0.0) {
+            return Err("drain_timeout_s must be a non-negative number".into());
+        }
+        if self.max_scans_per_post == 0 {
+            return Err("max_scans_per_post must be at least 1".into());
+        }
+        Ok(())
+    }
+
+    /// The ingest token: the file's first line, else `LIDARSPACE_TOKEN`.
+    pub fn token(&self) -> Result<String, String> {
+        let token = match &self.token_file {
+            Some(path) => std::fs::read_to_string(path)
+                .map_err(|e| format!("token_file {}: {e}", path.display()))?
+                .lines()
+                .next()
+                .unwrap_or_default()
+                .trim()
+                .to_string(),
+            None => std::env::var("LIDARSPACE_TOKEN")
+                .map_err(|_| "no token: set token_file or LIDARSPACE_TOKEN".to_string())?,
+        };
+        if token.is_empty() {
+            return Err("the token is empty".into());
+        }
+        Ok(token)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_config_of_three_sensors_reads_and_bad_fields_are_named() {
+        let text = r#"
+server = "http://127.0.0.1:8080"
+room_id = "r1"
+spool_dir = "/var/lib/lidarspace-gateway"
+[[sensor]]
+id = "ust-a"
+driver = "scip"
+address = "192.168.0.10:10940"
+pose = { x = 0.2, y = 0.2, theta = 0.785 }
+[[sensor]]
+id = "ust-b"
+driver = "scip"
+address = "192.168.0.11:10940"
+"#;
+        let config: GatewayConfig = toml::from_str(text).expect("parses");
+        assert!(config.check().is_ok());
+        assert_eq!(config.sensors.len(), 2);
+        assert_eq!(config.max_scans_per_post, 12);
+        let bad = text.replace("\"ust-b\"", "\"ust a\"");
+        let config: GatewayConfig = toml::from_str(&bad).expect("parses");
+        assert!(config.check().expect_err("bad id").contains("sensor[1].id"));
+        let err = toml::from_str::<GatewayConfig>(&text.replace("room_id", "room"))
+            .expect_err("unknown field");
+        assert!(err.to_string().contains("room"), "{err}");
+    }
+}
