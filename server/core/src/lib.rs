@@ -42,5 +42,5 @@ pub mod sensor;
 pub mod settings;
 pub mod sim;
 pub mod snapshot;
-pub mod zones;
 pub mod summary;
+pub mod zones;
