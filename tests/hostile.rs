@@ -333,3 +333,673 @@ async fn revocation_closes_live_sockets_and_kills_tickets() {
         ),
     }
 }
+
+/// A slow-loris client that trickles its headers is cut off after the header-read
+/// timeout (before the fix it was served for as long as it kept trickling).
+#[tokio::test]
+async fn slow_headers_are_cut_off() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let (_dir, db) = temp_db();
+    let server = Server::start(&db, &["--header-read-timeout", "1s"]);
+    let addr = server.base.trim_start_matches("http://").to_string();
+    let stream = tokio::net::TcpStream::connect(&addr)
+        .await
+        .expect("connects");
+    let (mut read, mut write) = stream.into_split();
+    let started = Instant::now();
+    let trickle = tokio::spawn(async move {
+        if write
+            .write_all(b"GET /api/v1/rooms HTTP/1.1\r\nHost: x\r\n")
+            .await
+            .is_err()
+        {
+            return;
+        }
+        for i in 0..100 {
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            if write
+                .write_all(format!("X-Slow-{i}: a\r\n").as_bytes())
+                .await
+                .is_err()
+            {
+                return;
+            }
+        }
+    });
+    let mut buf = [0u8; 1024];
+    let ended = tokio::time::timeout(Duration::from_secs(10), async {
+        loop {
+            match read.read(&mut buf).await {
+                Ok(0) | Err(_) => return,
+                Ok(_) => continue,
+            }
+        }
+    })
+    .await;
+    let took = started.elapsed();
+    trickle.abort();
+    eprintln!("slow-loris connection closed after {took:?}");
+    assert!(ended.is_ok(), "still open after 10 s of trickled headers");
+    assert!(took < Duration::from_secs(4), "closed only after {took:?}");
+    // Everyone else is still served.
+    let (status, _) = server.get("/api/v1/rooms", Some(ADMIN)).await;
+    assert_eq!(status, 200);
+}
+
+/// Beyond `--max-connections` a connection is closed at once and counted; when one
+/// goes, the next is served (before the fix every connection was served).
+#[tokio::test]
+async fn connections_beyond_the_cap_are_closed() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let (_dir, db) = temp_db();
+    let server = Server::start(
+        &db,
+        &["--max-connections", "3", "--header-read-timeout", "30s"],
+    );
+    let addr = server.base.trim_start_matches("http://").to_string();
+    let mut idle = Vec::new();
+    for _ in 0..3 {
+        idle.push(
+            tokio::net::TcpStream::connect(&addr)
+                .await
+                .expect("connects"),
+        );
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let mut extra = tokio::net::TcpStream::connect(&addr)
+        .await
+        .expect("the kernel accepts");
+    let _ = extra
+        .write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+        .await;
+    let mut answer = Vec::new();
+    let read = tokio::time::timeout(Duration::from_secs(5), extra.read_to_end(&mut answer)).await;
+    assert!(
+        read.is_ok(),
+        "the connection over the cap was neither served nor closed"
+    );
+    assert!(
+        answer.is_empty(),
+        "served over the cap: {}",
+        String::from_utf8_lossy(&answer)
+    );
+    drop(idle.pop());
+    let mut metrics = String::new();
+    for _ in 0..50 {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        if let Ok(response) = server.client.get(server.url("/metrics")).send().await {
+            metrics = response.text().await.expect("the metrics");
+            break;
+        }
+    }
+    assert!(
+        metrics.contains("lidarspace_connections_refused_total 1"),
+        "{metrics}"
+    );
+}
+
+type Ws =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+/// A live socket of the room, with `token` in the bearer header.
+async fn room_socket(server: &Server, room: &str, token: &str) -> Result<Ws, u16> {
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let ws_base = server.base.replacen("http", "ws", 1);
+    let mut request = format!("{ws_base}/api/v1/rooms/{room}/live")
+        .into_client_request()
+        .expect("request");
+    request.headers_mut().insert(
+        "authorization",
+        format!("Bearer {token}").parse().expect("header"),
+    );
+    match tokio_tungstenite::connect_async(request).await {
+        Ok((ws, _)) => Ok(ws),
+        Err(tokio_tungstenite::tungstenite::Error::Http(response)) => {
+            Err(response.status().as_u16())
+        }
+        Err(e) => panic!("live socket: {e}"),
+    }
+}
+
+/// Live sockets are pinged; one that reads (and so answers pings) stays open, one that
+/// stays silent is closed with 1001 after the idle timeout (it stayed open forever
+/// before the fix).
+#[tokio::test]
+async fn silent_live_sockets_are_closed() {
+    use futures_util::StreamExt;
+    use tokio_tungstenite::tungstenite::Message;
+    let (_dir, db) = temp_db();
+    let server = Server::start(
+        &db,
+        &["--ws-ping-interval", "300ms", "--ws-idle-timeout", "1s"],
+    );
+    let room = server.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
+    let mut listening = room_socket(&server, &room, ADMIN).await.expect("opens");
+    let mut silent = room_socket(&server, &room, ADMIN).await.expect("opens");
+    let started = Instant::now();
+    let mut pings = 0;
+    while started.elapsed() < Duration::from_secs(3) {
+        match tokio::time::timeout(Duration::from_millis(500), listening.next()).await {
+            Err(_) => {}
+            Ok(Some(Ok(Message::Ping(_)))) => pings += 1,
+            Ok(Some(Ok(Message::Close(frame)))) => panic!("a listening socket closed: {frame:?}"),
+            Ok(Some(Ok(_))) => {}
+            Ok(other) => panic!("a listening socket ended: {other:?}"),
+        }
+    }
+    assert!(pings >= 3, "{pings} pings in 3 s");
+    // Its close frame (1001) may be lost behind the pongs it owes: it has ended either way.
+    let (code, _) = closed_within(&mut silent, Duration::from_secs(2)).await;
+    assert!(code.is_none() || code == Some(1001), "{code:?}");
+    let metrics = server.get("/metrics", None).await.1;
+    assert!(
+        metrics
+            .as_str()
+            .is_some_and(|m| m.contains("lidarspace_live_sockets_idle_closed_total 1")),
+        "{metrics}"
+    );
+}
+
+/// Live sockets are capped per token (bearer and ticket sockets alike: 429) and per
+/// server (503); a closed socket gives its place back.
+#[tokio::test]
+async fn live_sockets_are_capped_per_token_and_per_server() {
+    let (_dir, db) = temp_db();
+    let server = Server::start(&db, &["--max-sockets-per-token", "2", "--max-sockets", "3"]);
+    let room = server.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
+    let (read, _) = read_token(&server, &room).await;
+    let mut first = room_socket(&server, &room, &read).await.expect("opens");
+    let _second = room_socket(&server, &room, &read).await.expect("opens");
+    assert_eq!(room_socket(&server, &room, &read).await.err(), Some(429));
+    let (status, ticket) = server
+        .post(
+            "/api/v1/live-tickets",
+            Some(&read),
+            serde_json::json!({ "room_id": room }),
+        )
+        .await;
+    assert_eq!(status, 201, "{ticket}");
+    let ws_base = server.base.replacen("http", "ws", 1);
+    let by_ticket = tokio_tungstenite::connect_async(format!(
+        "{ws_base}/api/v1/rooms/{room}/live?ticket={}",
+        ticket["ticket"].as_str().expect("a ticket")
+    ))
+    .await;
+    match by_ticket {
+        Err(tokio_tungstenite::tungstenite::Error::Http(response)) => {
+            assert_eq!(response.status().as_u16(), 429)
+        }
+        other => panic!(
+            "a third socket of the token by ticket: {:?}",
+            other.map(|r| r.1)
+        ),
+    }
+    let _admin = room_socket(&server, &room, ADMIN).await.expect("opens");
+    assert_eq!(room_socket(&server, &room, ADMIN).await.err(), Some(503));
+    first.close(None).await.expect("closes");
+    drop(first);
+    let mut reopened = Err(0);
+    for _ in 0..40 {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        reopened = room_socket(&server, &room, ADMIN).await;
+        if reopened.is_ok() {
+            break;
+        }
+    }
+    assert!(reopened.is_ok(), "{:?}", reopened.err());
+}
+
+/// A live socket opened with a bearer token holds one of that token's concurrent
+/// requests while it is open (before the fix it left the count once its 101 was sent).
+#[tokio::test]
+async fn live_sockets_count_against_the_token_concurrency() {
+    let (_dir, db) = temp_db();
+    let server = Server::start(&db, &["--max-concurrent-per-token", "2"]);
+    let room = server.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
+    let (read, _) = read_token(&server, &room).await;
+    let path = format!("/api/v1/rooms/{room}");
+    assert_eq!(server.get(&path, Some(&read)).await.0, 200);
+    let mut first = room_socket(&server, &room, &read).await.expect("opens");
+    let _second = room_socket(&server, &room, &read).await.expect("opens");
+    let (status, problem) = server.get(&path, Some(&read)).await;
+    assert_eq!(status, 429, "{problem}");
+    first.close(None).await.expect("closes");
+    drop(first);
+    let mut status = 0;
+    for _ in 0..40 {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        status = server.get(&path, Some(&read)).await.0;
+        if status == 200 {
+            break;
+        }
+    }
+    assert_eq!(status, 200);
+}
+
+/// A scan whose own pose lies outside the room (plus the margin) is refused at the
+/// pose's field; nothing of its batch is journaled (before the fix anything within
+/// ±1e5 m was taken).
+#[tokio::test]
+async fn poses_outside_the_room_are_refused() {
+    let (_dir, db) = temp_db();
+    let server = Server::start(&db, &["--pose-margin", "2"]);
+    let room = server.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
+    let mut inside = common::flat_scan("lrf-a", 1.0, 1081, 3.0);
+    inside["pose"] = serde_json::json!({"x": -8.0, "y": 7.0, "theta": 0.5});
+    let mut outside = common::flat_scan("lrf-a", 2.0, 1081, 3.0);
+    outside["pose"] = serde_json::json!({"x": 8.0, "y": -90000.0, "theta": 0.0});
+    let (status, problem) = server
+        .post(
+            &format!("/api/v1/rooms/{room}/scans"),
+            Some(ADMIN),
+            serde_json::json!({ "scans": [inside.clone(), outside] }),
+        )
+        .await;
+    assert_eq!(status, 422, "{problem}");
+    assert_eq!(common::pointers(&problem), ["/scans/1/pose/y"], "{problem}");
+    let (status, body) = server
+        .post(
+            &format!("/api/v1/rooms/{room}/scans"),
+            Some(ADMIN),
+            serde_json::json!({ "scans": [inside] }),
+        )
+        .await;
+    assert_eq!(status, 202, "{body}");
+    assert_eq!(body["accepted"], 1, "{body}");
+}
+
+/// Prometheus counter value of `name` (0 when absent).
+async fn counter(server: &Server, name: &str) -> f64 {
+    let text = server.get("/metrics", None).await.1;
+    text.as_str()
+        .unwrap_or_default()
+        .lines()
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.parse().ok())
+        .unwrap_or(0.0)
+}
+
+/// A pose flood over a large room: scans at scattered poses with 29 m ranges. The
+/// session's map stays within `--max-map-bytes` (least-seen chunks dropped and counted),
+/// so RSS grows by a few MiB; before the fix every place reached made a 192 KiB chunk
+/// (4.0 GB for the issue's flood, never freed).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pose_flood_keeps_the_map_within_its_cap() {
+    use rand::{Rng, SeedableRng};
+    let (_dir, db) = temp_db();
+    let server = Server::start(&db, &["--max-map-bytes", "8388608"]);
+    let (status, room) = server
+        .post(
+            "/api/v1/rooms",
+            Some(ADMIN),
+            serde_json::json!({"name": "hangar", "width_m": 2000.0, "depth_m": 2000.0}),
+        )
+        .await;
+    assert_eq!(status, 201, "{room}");
+    let room = room["id"].as_str().expect("room id").to_string();
+    let (status, body) = server
+        .put(
+            &format!("/api/v1/rooms/{room}/sensors/lrf-a"),
+            Some(ADMIN),
+            common::utm30lx(0.0, 0.0, 0.0),
+        )
+        .await;
+    assert_eq!(status, 201, "{body}");
+    let session = server.open_session(&room).await;
+    let pid = server.child.id();
+    let before = proc_status_bytes(pid, "VmRSS");
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(17);
+    let mut stamp = 1.0;
+    for _ in 0..8 {
+        let scans: Vec<Value> = (0..100)
+            .map(|_| {
+                stamp += 0.025;
+                let mut scan = common::flat_scan("lrf-a", stamp, 1081, 29.0);
+                scan["pose"] = serde_json::json!({
+                    "x": rng.random_range(-2000.0..2000.0),
+                    "y": rng.random_range(-2000.0..2000.0),
+                    "theta": rng.random_range(-3.0..3.0),
+                });
+                scan
+            })
+            .collect();
+        let (status, body) = server
+            .post(
+                &format!("/api/v1/sessions/{session}/scans"),
+                Some(ADMIN),
+                serde_json::json!({ "scans": scans }),
+            )
+            .await;
+        assert_eq!(status, 202, "{body}");
+    }
+    server.wait_processed(&session).await;
+    let after = proc_status_bytes(pid, "VmRSS");
+    let dropped = counter(&server, "lidarspace_map_chunks_dropped_total").await;
+    eprintln!(
+        "pose flood: RSS {} MiB before, {} MiB after 800 scans; {dropped} map chunks dropped",
+        before / MIB,
+        after / MIB
+    );
+    // 800 scans reach ~45 000 chunks (8.6 GB) without the cap.
+    assert!(dropped > 1000.0, "{dropped} chunks dropped");
+    assert!(
+        after <= before + 128 * MIB,
+        "RSS grew from {} MiB to {} MiB",
+        before / MIB,
+        after / MIB
+    );
+}
+
+/// A flood of random bearer secrets from one address: after a small budget of failed
+/// lookups every one is refused from memory (429, then 401 for a repeat) without a
+/// database query or a limiter bucket each, while a token that works keeps working
+/// (before the fix every random secret got its own burst and a lookup).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn random_tokens_cost_no_lookup_each() {
+    let (_dir, db) = temp_db();
+    let server = Server::start(&db, &[]);
+    let room = server.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
+    let (read, _) = read_token(&server, &room).await;
+    let path = format!("/api/v1/rooms/{room}");
+    assert_eq!(server.get(&path, Some(&read)).await.0, 200);
+    let mut statuses = std::collections::BTreeMap::new();
+    for chunk in (0..400).collect::<Vec<u32>>().chunks(10) {
+        let answers = futures_util::future::join_all(chunk.iter().map(|i| {
+            let secret = format!("lds_{i:064x}");
+            let path = path.clone();
+            let server = &server;
+            async move { server.get(&path, Some(&secret)).await.0 }
+        }))
+        .await;
+        for status in answers {
+            *statuses.entry(status).or_insert(0) += 1;
+        }
+    }
+    // The same unknown secret again and again is answered from the negative cache.
+    let first = format!("lds_{:064x}", 0);
+    for _ in 0..50 {
+        assert_eq!(server.get(&path, Some(&first)).await.0, 401);
+    }
+    let lookups = counter(&server, "lidarspace_auth_failures_total").await;
+    let unchecked = counter(&server, "lidarspace_auth_refused_unchecked_total").await;
+    eprintln!(
+        "random tokens: statuses {statuses:?}; {lookups} failed lookups, {unchecked} refused unchecked"
+    );
+    assert!(
+        statuses.keys().all(|s| *s == 401 || *s == 429),
+        "{statuses:?}"
+    );
+    assert!(
+        statuses.get(&429).copied().unwrap_or(0) >= 360,
+        "{statuses:?}"
+    );
+    assert!(lookups <= 32.0, "{lookups} lookups for 450 random secrets");
+    assert!(unchecked >= 400.0, "{unchecked}");
+    // The working token is not locked out by the flood from its address.
+    assert_eq!(server.get(&path, Some(&read)).await.0, 200);
+}
+
+/// Live routes check credentials before looking the room or session up (401, not 404,
+/// for an unknown id), and a ticket is spent only by an upgrade: a plain GET with it
+/// leaves it usable (before the fix it answered 404 for unknown ids and burnt the ticket).
+#[tokio::test]
+async fn live_routes_check_credentials_first_and_spend_tickets_on_upgrade() {
+    let (_dir, db) = temp_db();
+    let server = Server::start(&db, &[]);
+    let room = server.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
+    let ws_base = server.base.replacen("http", "ws", 1);
+    for path in [
+        "/api/v1/rooms/room_nosuchroom/live",
+        "/api/v1/sessions/ses_nosuchsession/live",
+    ] {
+        match tokio_tungstenite::connect_async(format!("{ws_base}{path}")).await {
+            Err(tokio_tungstenite::tungstenite::Error::Http(response)) => {
+                assert_eq!(response.status().as_u16(), 401, "{path}")
+            }
+            other => panic!("{path}: {:?}", other.map(|r| r.1)),
+        }
+    }
+    let (status, ticket) = server
+        .post(
+            "/api/v1/live-tickets",
+            Some(ADMIN),
+            serde_json::json!({ "room_id": room }),
+        )
+        .await;
+    assert_eq!(status, 201, "{ticket}");
+    let ticket = ticket["ticket"].as_str().expect("a ticket").to_string();
+    let live = format!("/api/v1/rooms/{room}/live?ticket={ticket}");
+    let (status, _) = server.get(&live, None).await;
+    assert_eq!(status, 400, "a plain GET is not an upgrade");
+    let (ws, _) = tokio_tungstenite::connect_async(format!("{ws_base}{live}"))
+        .await
+        .expect("the ticket still opens a socket");
+    drop(ws);
+    match tokio_tungstenite::connect_async(format!("{ws_base}{live}")).await {
+        Err(tokio_tungstenite::tungstenite::Error::Http(response)) => {
+            assert_eq!(response.status().as_u16(), 401)
+        }
+        other => panic!("a spent ticket opened a socket: {:?}", other.map(|r| r.1)),
+    }
+}
+
+/// A room's sessions come a page at a time with a cursor, newest first, and the worker
+/// handles of closed sessions are let go (one was kept per session forever before).
+#[tokio::test]
+async fn sessions_page_with_a_cursor_and_closed_workers_are_let_go() {
+    let (_dir, db) = temp_db();
+    let server = Server::start(&db, &[]);
+    let room = server.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
+    let mut opened = Vec::new();
+    for _ in 0..7 {
+        // Opening a session closes the room's previous one.
+        opened.push(server.open_session(&room).await);
+    }
+    opened.reverse();
+    let mut listed = Vec::new();
+    let mut cursor: Option<String> = None;
+    let mut pages = 0;
+    loop {
+        let mut path = format!("/api/v1/rooms/{room}/sessions?limit=3");
+        if let Some(c) = &cursor {
+            path.push_str(&format!("&cursor={c}"));
+        }
+        let (status, page) = server.get(&path, Some(ADMIN)).await;
+        assert_eq!(status, 200, "{page}");
+        pages += 1;
+        for s in page["sessions"].as_array().expect("sessions") {
+            listed.push(s["id"].as_str().expect("an id").to_string());
+        }
+        match page["next_cursor"].as_str() {
+            Some(c) => cursor = Some(c.to_string()),
+            None => break,
+        }
+    }
+    assert_eq!(pages, 3);
+    assert_eq!(listed, opened, "every session once, newest first");
+    let (status, problem) = server
+        .get(
+            &format!("/api/v1/rooms/{room}/sessions?limit=100000"),
+            Some(ADMIN),
+        )
+        .await;
+    assert_eq!(status, 422, "{problem}");
+    assert_eq!(common::pointers(&problem), ["/limit"]);
+    let (status, problem) = server
+        .get(
+            &format!("/api/v1/rooms/{room}/sessions?cursor=nonsense"),
+            Some(ADMIN),
+        )
+        .await;
+    assert_eq!(status, 422, "{problem}");
+    assert_eq!(common::pointers(&problem), ["/cursor"]);
+    let workers = counter(&server, "lidarspace_session_workers").await;
+    assert!(
+        workers <= 2.0,
+        "{workers} worker handles for 1 open session"
+    );
+}
+
+/// Asking for the same k-means map again is answered from a bounded cache (it was
+/// recomputed on every request before).
+#[tokio::test]
+async fn kmeans_maps_are_cached() {
+    let (_dir, db) = temp_db();
+    let server = Server::start(&db, &[]);
+    let room = server.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
+    let session = server.open_session(&room).await;
+    let path = format!("/api/v1/sessions/{session}/map?method=kmeans&k=5");
+    let (status, first) = server.get(&path, Some(ADMIN)).await;
+    assert_eq!(status, 200, "{first}");
+    for _ in 0..5 {
+        let (status, again) = server.get(&path, Some(ADMIN)).await;
+        assert_eq!(status, 200);
+        assert_eq!(again, first);
+    }
+    assert_eq!(
+        counter(&server, "lidarspace_kmeans_cache_misses_total").await,
+        1.0
+    );
+    assert_eq!(
+        counter(&server, "lidarspace_kmeans_cache_hits_total").await,
+        5.0
+    );
+    for k in 1..=100 {
+        let path = format!("/api/v1/sessions/{session}/map?method=kmeans&k={k}");
+        assert_eq!(server.get(&path, Some(ADMIN)).await.0, 200);
+    }
+    // k = 5 was pushed out by the 100 others: computed again.
+    assert_eq!(server.get(&path, Some(ADMIN)).await.0, 200);
+    assert_eq!(
+        counter(&server, "lidarspace_kmeans_cache_misses_total").await,
+        101.0
+    );
+}
+
+/// One room's ingest flood gives *that room* 503s; another room posting at its usual
+/// pace keeps getting 202 (before the fix the flood held every server-wide ingest slot
+/// and the other room got 503 too).
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn one_rooms_flood_leaves_another_room_served() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+    let (_dir, db) = temp_db();
+    let server = Arc::new(Server::start(
+        &db,
+        &[
+            "--max-concurrent-ingest",
+            "8",
+            "--room-ingest-share",
+            "0.5",
+            "--rate-limit",
+            "0",
+            "--max-concurrent-per-token",
+            "0",
+        ],
+    ));
+    let flooded = server.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
+    let calm = server.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
+    let flood_token = server.token("ingest", &flooded).await;
+    let calm_token = server.token("ingest", &calm).await;
+    let stop = Arc::new(AtomicBool::new(false));
+    let flood_refused = Arc::new(AtomicU64::new(0));
+    let mut flooders = Vec::new();
+    for g in 0..24u32 {
+        let (server, room, token) = (server.clone(), flooded.clone(), flood_token.clone());
+        let (stop, refused) = (stop.clone(), flood_refused.clone());
+        flooders.push(tokio::spawn(async move {
+            let mut stamp = 1.0 + f64::from(g) * 1e4;
+            while !stop.load(Ordering::Relaxed) {
+                let scans: Vec<Value> = (0..50)
+                    .map(|_| {
+                        stamp += 0.025;
+                        common::flat_scan("lrf-a", stamp, 1081, 4.0)
+                    })
+                    .collect();
+                let (status, _) = server
+                    .post(
+                        &format!("/api/v1/rooms/{room}/scans"),
+                        Some(&token),
+                        serde_json::json!({ "scans": scans }),
+                    )
+                    .await;
+                if status == 503 {
+                    refused.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }));
+    }
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let mut latencies = Vec::new();
+    let mut statuses = std::collections::BTreeMap::new();
+    for i in 0..40 {
+        let scan = common::flat_scan("lrf-a", 1.0 + f64::from(i) * 0.025, 1081, 4.0);
+        let started = Instant::now();
+        let (status, _) = server
+            .post(
+                &format!("/api/v1/rooms/{calm}/scans"),
+                Some(&calm_token),
+                serde_json::json!({ "scans": [scan] }),
+            )
+            .await;
+        latencies.push(started.elapsed().as_secs_f64());
+        *statuses.entry(status).or_insert(0) += 1;
+        tokio::time::sleep(Duration::from_millis(25)).await;
+    }
+    stop.store(true, Ordering::Relaxed);
+    for f in flooders {
+        let _ = f.await;
+    }
+    latencies.sort_by(f64::total_cmp);
+    let refused = flood_refused.load(Ordering::Relaxed);
+    eprintln!(
+        "fairness: calm room {statuses:?}, latency p50 {:.3} s p95 {:.3} s; flooded room 503s: {refused}; load {}",
+        latencies[latencies.len() / 2],
+        latencies[latencies.len() * 95 / 100],
+        std::fs::read_to_string("/proc/loadavg")
+            .unwrap_or_default()
+            .trim()
+    );
+    assert_eq!(statuses.get(&202).copied(), Some(40), "{statuses:?}");
+    assert!(
+        refused > 0,
+        "the flood was never refused: no overload to be fair about"
+    );
+}
+
+/// A token without the scope is refused before its body is read: the 403 comes while
+/// the body is still on its way (before the fix the server read the whole body first,
+/// here waiting for bytes that never came until the body timeout).
+#[tokio::test]
+async fn the_scope_is_checked_before_the_body_is_read() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let (_dir, db) = temp_db();
+    let server = Server::start(&db, &[]);
+    let room = server.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
+    let (read, _) = read_token(&server, &room).await;
+    let addr = server.base.trim_start_matches("http://").to_string();
+    let mut stream = tokio::net::TcpStream::connect(&addr)
+        .await
+        .expect("connects");
+    let started = Instant::now();
+    stream
+        .write_all(
+            format!(
+                "POST /api/v1/rooms/{room}/scans HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {read}\r\n\
+                 Content-Type: application/json\r\nContent-Length: 15000000\r\n\r\n{{\"scans\":["
+            )
+            .as_bytes(),
+        )
+        .await
+        .expect("sends the head");
+    let mut answer = vec![0u8; 4096];
+    let n = tokio::time::timeout(Duration::from_secs(5), stream.read(&mut answer))
+        .await
+        .expect("answered before the body arrived")
+        .expect("readable");
+    let head = String::from_utf8_lossy(&answer[..n]).to_string();
+    eprintln!(
+        "scope refusal after {:?} with the body unsent",
+        started.elapsed()
+    );
+    assert!(head.starts_with("HTTP/1.1 403"), "{head}");
+}

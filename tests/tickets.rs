@@ -93,9 +93,11 @@ async fn a_ticket_opens_one_connection_of_its_own_room() {
     assert_eq!(connect_status(&session_url(&t, &session_a)).await, 101);
     assert_eq!(connect_status(&session_url(&t, &session_a)).await, 401);
 
-    // Bound to its room: refused on another room's streams, and spent by the attempt.
+    // Bound to its room: refused on another room's streams; only an upgrade spends it
+    // (issue #17), so it still opens its own room's stream once.
     let (t, _) = ticket(&s, &read_a, &room_a).await;
     assert_eq!(connect_status(&room_url(&t, &room_b)).await, 403);
+    assert_eq!(connect_status(&room_url(&t, &room_a)).await, 101);
     assert_eq!(connect_status(&room_url(&t, &room_a)).await, 401);
     let (t, _) = ticket(&s, &read_a, &room_a).await;
     assert_eq!(connect_status(&session_url(&t, &session_b)).await, 403);

@@ -46,6 +46,26 @@ pub struct Config {
     pub journal_prune_interval: std::time::Duration,
     /// How long a live ticket stays valid.
     pub ticket_ttl: Duration,
+    // --- Hostile clients (issue #17): connections, sockets, poses, maps. ---
+    /// Time a client has to send a request's headers; the connection is closed after.
+    pub header_read_timeout: Duration,
+    /// TCP connections served at once; further ones are closed at accept (0 = no limit).
+    pub max_connections: usize,
+    /// How often a live socket is pinged.
+    pub ws_ping_interval: Duration,
+    /// A live socket from which nothing (not even a pong) arrives for this long is closed.
+    pub ws_idle_timeout: Duration,
+    /// Live sockets open at once per room token (0 = no limit); 429 above.
+    pub max_sockets_per_token: usize,
+    /// Live sockets open at once on the whole server (0 = no limit); 503 above.
+    pub max_sockets: usize,
+    /// How far outside the room (|x| ≤ width + margin, |y| ≤ depth + margin) a scan's pose may be, metres.
+    pub pose_margin_m: f64,
+    /// Memory of one session's map grid, bytes; beyond it the least-seen parts go.
+    pub max_map_bytes: usize,
+    /// Most of the server's ingest concurrency and backlog one room may hold (0 to 1; 1 = no share).
+    pub room_ingest_share: f64,
+    // --- end of the hostile-client block ---
 }
 
 impl Config {
@@ -72,6 +92,16 @@ impl Config {
             journal_retention: std::time::Duration::from_secs(24 * 3600),
             journal_prune_interval: std::time::Duration::from_secs(60),
             ticket_ttl: Duration::from_secs(60),
+            // Hostile clients (issue #17).
+            header_read_timeout: Duration::from_secs(10),
+            max_connections: 4096,
+            ws_ping_interval: Duration::from_secs(15),
+            ws_idle_timeout: Duration::from_secs(45),
+            max_sockets_per_token: 16,
+            max_sockets: 1024,
+            pose_margin_m: 10.0,
+            max_map_bytes: 128 * 1024 * 1024,
+            room_ingest_share: 0.5,
         }
     }
 }

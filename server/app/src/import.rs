@@ -70,7 +70,7 @@ pub async fn carmen(options: ImportOptions) -> anyhow::Result<ImportSummary> {
                 .unwrap_or_else(|| "carmen".into());
             let room = api
                 .call(reqwest::Method::POST, "/api/v1/rooms",
-                    Some(json!({"name": name, "width_m": (max_x - min_x).max(1.0), "depth_m": (max_y - min_y).max(1.0)})))
+                    Some(json!({"name": name, "width_m": extent(min_x, max_x), "depth_m": extent(min_y, max_y)})))
                 .await?;
             room["id"].as_str().context("room id")?.to_string()
         }
@@ -121,4 +121,10 @@ pub async fn carmen(options: ImportOptions) -> anyhow::Result<ImportSummary> {
         late: closed["scans_late"].as_i64().unwrap_or(0),
         segments: map["segments"].as_array().map_or(0, Vec::len),
     })
+}
+
+/// A room side that holds the log's poses: the server takes poses within the room's
+/// extent of the origin (plus a margin), wherever in the room the origin is.
+fn extent(min: f64, max: f64) -> f64 {
+    (max - min).max(min.abs()).max(max.abs()).max(1.0)
 }

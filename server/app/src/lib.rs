@@ -14,6 +14,7 @@
 //! - [`wire`]: the scan-batch codecs, re-exported from `lidarspace-model`.
 //! - [`metrics`]: the Prometheus registry of one server.
 //! - [`config`]: limits and settings of `lidarspace serve`.
+//! - [`connections`]: the accept loop (header-read timeout, connection cap, client address).
 //! - [`client`]: the REST client of the CLI commands below.
 //! - [`gateway`]: a simulated sensor gateway; [`demo`]: `lidarspace demo`;
 //!   [`import`]: `lidarspace import carmen`; [`replay`]: `lidarspace replay`.
@@ -21,6 +22,7 @@
 pub mod api;
 pub mod client;
 pub mod config;
+pub mod connections;
 pub mod demo;
 pub mod gateway;
 pub mod import;
@@ -47,7 +49,14 @@ pub async fn build(mut config: Config) -> anyhow::Result<(axum::Router, AppState
     let metrics = Metrics::new();
     // The workers about to resume count down from what the last run left unprocessed.
     metrics.journal_depth.set(store.journal_backlog().await?);
-    let sessions = Sessions::start(store.clone(), metrics.clone()).await?;
+    let sessions = Sessions::start_with(
+        store.clone(),
+        metrics.clone(),
+        session::SessionLimits {
+            max_map_bytes: config.max_map_bytes,
+        },
+    )
+    .await?;
     session::retention::spawn(
         store.clone(),
         session::retention::Retention {
@@ -65,6 +74,7 @@ pub async fn build(mut config: Config) -> anyhow::Result<(axum::Router, AppState
         metrics,
         admin_hash,
         limits: api::limits::Limits::new(),
+        kmeans_cache: api::maps::KmeansCache::default(),
     });
     Ok((api::router(state.clone()), state))
 }
@@ -77,17 +87,7 @@ pub async fn serve(
 ) -> anyhow::Result<()> {
     let (router, state) = build(config).await?;
     tracing::info!(addr = %listener.local_addr()?, "lidarspace listening");
-    use axum::serve::ListenerExt;
-    // Without TCP_NODELAY a small write (a live frame, a 202) can wait for the
-    // peer's delayed ACK, tens of milliseconds.
-    let listener = listener.tap_io(|stream| {
-        if let Err(e) = stream.set_nodelay(true) {
-            tracing::debug!(error = %e, "TCP_NODELAY not set");
-        }
-    });
-    axum::serve(listener, router)
-        .with_graceful_shutdown(shutdown)
-        .await?;
+    connections::serve(listener, router, &state.config, &state.metrics, shutdown).await;
     state.sessions.drain(Duration::from_secs(30)).await;
     Ok(())
 }

@@ -111,6 +111,71 @@ struct ServeArgs {
     /// How long a live ticket stays valid, e.g. `60s` or `2m`.
     #[arg(long, env = "LIDARSPACE_TICKET_TTL", default_value = "60s", value_parser = parse_ticket_ttl)]
     ticket_ttl: std::time::Duration,
+    #[command(flatten)]
+    hostile: HostileArgs,
+}
+
+/// The limits against hostile clients (issue #17), kept together.
+#[derive(Args)]
+struct HostileArgs {
+    /// Time a client has to send a request's headers (e.g. 10s); the connection is closed after.
+    #[arg(long, env = "LIDARSPACE_HEADER_READ_TIMEOUT", default_value = "10s", value_parser = parse_positive_duration)]
+    header_read_timeout: std::time::Duration,
+    /// TCP connections served at once (0 = unlimited); further ones are closed at accept.
+    #[arg(long, env = "LIDARSPACE_MAX_CONNECTIONS", default_value_t = 4096)]
+    max_connections: usize,
+    /// How often live WebSockets are pinged.
+    #[arg(long, env = "LIDARSPACE_WS_PING_INTERVAL", default_value = "15s", value_parser = parse_positive_duration)]
+    ws_ping_interval: std::time::Duration,
+    /// A live WebSocket from which nothing (not even a pong) arrives for this long is closed.
+    #[arg(long, env = "LIDARSPACE_WS_IDLE_TIMEOUT", default_value = "45s", value_parser = parse_positive_duration)]
+    ws_idle_timeout: std::time::Duration,
+    /// Live WebSockets open at once per room token (0 = unlimited); 429 above.
+    #[arg(long, env = "LIDARSPACE_MAX_SOCKETS_PER_TOKEN", default_value_t = 16)]
+    max_sockets_per_token: usize,
+    /// Live WebSockets open at once on the server (0 = unlimited); 503 above.
+    #[arg(long, env = "LIDARSPACE_MAX_SOCKETS", default_value_t = 1024)]
+    max_sockets: usize,
+    /// How far outside the room a scan's own pose may be, metres (|x| ≤ width + margin, |y| ≤ depth + margin); 422 beyond.
+    #[arg(long, env = "LIDARSPACE_POSE_MARGIN", default_value_t = 10.0)]
+    pose_margin: f64,
+    /// Memory of one session's map grid, bytes (at least one 192 KiB chunk); beyond it the least-seen parts go.
+    #[arg(long, env = "LIDARSPACE_MAX_MAP_BYTES", default_value_t = 128 * 1024 * 1024)]
+    max_map_bytes: usize,
+    /// Most of the server's ingest concurrency and backlog one room may hold (above 0, up to 1 = no share); 503 for that room beyond.
+    #[arg(long, env = "LIDARSPACE_ROOM_INGEST_SHARE", default_value_t = 0.5)]
+    room_ingest_share: f64,
+}
+
+impl HostileArgs {
+    fn apply(self, config: &mut Config) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.pose_margin.is_finite() && self.pose_margin >= 0.0,
+            "--pose-margin must be a non-negative number of metres"
+        );
+        config.pose_margin_m = self.pose_margin;
+        config.max_map_bytes = self.max_map_bytes;
+        anyhow::ensure!(
+            self.room_ingest_share > 0.0 && self.room_ingest_share <= 1.0,
+            "--room-ingest-share must be above 0 and at most 1"
+        );
+        config.room_ingest_share = self.room_ingest_share;
+        config.header_read_timeout = self.header_read_timeout;
+        config.max_connections = self.max_connections;
+        config.ws_ping_interval = self.ws_ping_interval;
+        config.ws_idle_timeout = self.ws_idle_timeout;
+        config.max_sockets_per_token = self.max_sockets_per_token;
+        config.max_sockets = self.max_sockets;
+        Ok(())
+    }
+}
+
+fn parse_positive_duration(s: &str) -> Result<std::time::Duration, String> {
+    let d = humantime::parse_duration(s).map_err(|e| e.to_string())?;
+    if d.is_zero() {
+        return Err("must be more than 0 s".into());
+    }
+    Ok(d)
 }
 
 fn parse_ticket_ttl(s: &str) -> Result<std::time::Duration, String> {
@@ -335,6 +400,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     if let Some(dir) = args.web_dir {
         config.web_dir = dir;
     }
+    args.hostile.apply(&mut config)?;
     let listener = tokio::net::TcpListener::bind(&args.bind).await?;
     // Tests and scripts read this line to find a port-0 server.
     println!("listening on http://{}", listener.local_addr()?);

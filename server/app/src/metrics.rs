@@ -30,6 +30,28 @@ pub struct Metrics {
     pub journal_depth: Gauge,
     /// Duration of one group commit of the journal.
     pub commit_seconds: Histogram,
+    /// TCP connections being served (issue #17: connection cap).
+    pub connections_open: Gauge,
+    /// TCP connections closed at accept because `max_connections` were open.
+    pub connections_refused: Counter,
+    /// Live WebSockets open.
+    pub live_sockets: Gauge,
+    /// Live WebSockets refused by a socket cap, or closed for silence.
+    pub live_sockets_refused: Counter,
+    pub live_sockets_idle_closed: Counter,
+    /// Map grid chunks dropped to keep sessions' maps within their memory cap.
+    pub map_chunks_dropped: Counter,
+    /// Bearer secrets the store did not know.
+    pub auth_failures: Counter,
+    /// Bearer secrets refused from memory (negative cache, address over its failure budget).
+    pub auth_refused_unchecked: Counter,
+    /// Worker task handles held (one per open session, and finished ones until the next open).
+    pub session_workers: Gauge,
+    /// K-means map requests answered from the cache, and computed.
+    pub kmeans_cache_hits: Counter,
+    pub kmeans_cache_misses: Counter,
+    /// Ingest requests refused because their room was over its share.
+    pub room_share_refused: Counter,
 }
 
 impl Default for Metrics {
@@ -79,8 +101,88 @@ impl Metrics {
             "Duration of one journal group commit",
             commit_seconds.clone(),
         );
+        let connections_open = Gauge::default();
+        registry.register(
+            "connections_open",
+            "TCP connections being served",
+            connections_open.clone(),
+        );
+        let connections_refused = Counter::default();
+        registry.register(
+            "connections_refused",
+            "TCP connections closed at accept because the connection cap was reached",
+            connections_refused.clone(),
+        );
+        let live_sockets = Gauge::default();
+        registry.register("live_sockets", "Live WebSockets open", live_sockets.clone());
+        let live_sockets_refused = Counter::default();
+        registry.register(
+            "live_sockets_refused",
+            "Live WebSockets refused by the per-token or server-wide socket cap",
+            live_sockets_refused.clone(),
+        );
+        let live_sockets_idle_closed = Counter::default();
+        registry.register(
+            "live_sockets_idle_closed",
+            "Live WebSockets closed because nothing, not even a pong, arrived within the idle timeout",
+            live_sockets_idle_closed.clone(),
+        );
+        let map_chunks_dropped = Counter::default();
+        registry.register(
+            "map_chunks_dropped",
+            "Least-seen map grid chunks dropped to keep a session's map within --max-map-bytes",
+            map_chunks_dropped.clone(),
+        );
+        let auth_failures = Counter::default();
+        registry.register(
+            "auth_failures",
+            "Bearer secrets looked up and not found (unknown or revoked)",
+            auth_failures.clone(),
+        );
+        let auth_refused_unchecked = Counter::default();
+        registry.register(
+            "auth_refused_unchecked",
+            "Bearer secrets refused without a lookup: recently unknown, or their address spent its failure budget",
+            auth_refused_unchecked.clone(),
+        );
+        let session_workers = Gauge::default();
+        registry.register(
+            "session_workers",
+            "Session worker handles held, as of the latest session opened",
+            session_workers.clone(),
+        );
+        let kmeans_cache_hits = Counter::default();
+        registry.register(
+            "kmeans_cache_hits",
+            "K-means map requests answered from the cache",
+            kmeans_cache_hits.clone(),
+        );
+        let kmeans_cache_misses = Counter::default();
+        registry.register(
+            "kmeans_cache_misses",
+            "K-means maps computed",
+            kmeans_cache_misses.clone(),
+        );
+        let room_share_refused = Counter::default();
+        registry.register(
+            "room_share_refused",
+            "Ingest requests refused with 503 because their room held its share of the server's ingest",
+            room_share_refused.clone(),
+        );
         Metrics {
             registry: Arc::new(registry),
+            room_share_refused,
+            kmeans_cache_hits,
+            kmeans_cache_misses,
+            session_workers,
+            auth_failures,
+            auth_refused_unchecked,
+            map_chunks_dropped,
+            connections_open,
+            connections_refused,
+            live_sockets,
+            live_sockets_refused,
+            live_sockets_idle_closed,
             requests,
             scans_accepted,
             scans_duplicate,

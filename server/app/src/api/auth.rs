@@ -105,8 +105,13 @@ pub fn random_hex(bytes: usize) -> Result<String, ApiError> {
     Ok(buf.iter().map(|b| format!("{b:02x}")).collect())
 }
 
-/// Checks a presented secret against the admin token and the stored tokens.
-pub async fn authenticate(state: &AppState, secret: &str) -> Result<Principal, ApiError> {
+/// Checks a presented secret against the admin token and the stored tokens; an
+/// unknown one is remembered with its client address (see `auth_failures`).
+pub async fn authenticate(
+    state: &AppState,
+    secret: &str,
+    client: Option<std::net::IpAddr>,
+) -> Result<Principal, ApiError> {
     let hash = hash_token(secret);
     if bool::from(hash.ct_eq(&state.admin_hash)) {
         return Ok(Principal::Admin);
@@ -122,10 +127,23 @@ pub async fn authenticate(state: &AppState, secret: &str) -> Result<Principal, A
                 room_id: row.room_id,
             })
         }
-        _ => Err(ApiError::Unauthorized(
-            "the token is unknown or revoked".into(),
-        )),
+        _ => {
+            state.metrics.auth_failures.inc();
+            state
+                .limits
+                .auth_failures
+                .record(hash, client, std::time::Instant::now());
+            state.limits.forget(&hash);
+            Err(ApiError::Unauthorized(
+                "the token is unknown or revoked".into(),
+            ))
+        }
     }
+}
+
+/// The client address of a request, for `authenticate`.
+pub fn client_ip(parts: &Parts) -> Option<std::net::IpAddr> {
+    crate::connections::client_of(&parts.extensions).map(|a| a.ip())
 }
 
 /// The bearer secret of a request, if any.
@@ -156,7 +174,7 @@ impl FromRequestParts<AppState> for Principal {
         state: &AppState,
     ) -> Result<Self, Self::Rejection> {
         match bearer(parts)? {
-            Some(secret) => authenticate(state, secret).await,
+            Some(secret) => authenticate(state, secret, client_ip(parts)).await,
             None => Err(ApiError::Unauthorized(
                 "this route needs `Authorization: Bearer <token>`".into(),
             )),

@@ -1,8 +1,7 @@
 //! Reading request bodies: content type, size limit, and JSON with pointers to the bad field.
 
 use axum::body::Bytes;
-use axum::extract::rejection::BytesRejection;
-use axum::http::{HeaderMap, StatusCode, header};
+use axum::http::{HeaderMap, header};
 use serde::de::DeserializeOwned;
 
 use super::error::{ApiError, FieldError};
@@ -26,29 +25,35 @@ pub fn content_type(headers: &HeaderMap) -> Option<String> {
     )
 }
 
-/// The raw body, with the size limit and a stalled body turned into problems.
-pub fn bytes(body: Result<Bytes, BytesRejection>, limit: usize) -> Result<Bytes, ApiError> {
-    body.map_err(|rejection| match rejection.status() {
-        StatusCode::PAYLOAD_TOO_LARGE => ApiError::PayloadTooLarge(limit),
-        StatusCode::REQUEST_TIMEOUT => ApiError::RequestTimeout,
-        _ if timed_out(&rejection) => ApiError::RequestTimeout,
-        _ => ApiError::Malformed(format!(
-            "the body could not be read: {}",
-            rejection.body_text()
-        )),
-    })
+/// A request body not read yet. Handlers read it after checking the caller's scope,
+/// so a token without the scope (or a room's) cannot make the server read megabytes.
+pub struct UnreadBody(axum::body::Body);
+
+impl<S: Send + Sync> axum::extract::FromRequest<S> for UnreadBody {
+    type Rejection = std::convert::Infallible;
+
+    async fn from_request(request: axum::extract::Request, _: &S) -> Result<Self, Self::Rejection> {
+        Ok(UnreadBody(request.into_body()))
+    }
 }
 
-/// Whether the body failed because its deadline passed (axum reports that as an unknown body error).
-fn timed_out(rejection: &BytesRejection) -> bool {
-    let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(rejection);
-    while let Some(e) = cause {
-        if e.is::<tower_http::timeout::TimeoutError>() {
-            return true;
-        }
-        cause = e.source();
+impl UnreadBody {
+    /// The whole body, at most `limit` bytes (413 beyond; 408 when it stalls).
+    pub async fn read(self, limit: usize) -> Result<Bytes, ApiError> {
+        axum::body::to_bytes(self.0, limit).await.map_err(|e| {
+            let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(&e);
+            while let Some(c) = cause {
+                if c.is::<http_body_util::LengthLimitError>() {
+                    return ApiError::PayloadTooLarge(limit);
+                }
+                if c.is::<tower_http::timeout::TimeoutError>() {
+                    return ApiError::RequestTimeout;
+                }
+                cause = c.source();
+            }
+            ApiError::Malformed(format!("the body could not be read: {e}"))
+        })
     }
-    false
 }
 
 /// Parses a JSON body. Syntax errors (including `NaN`) are 400; a well-formed body of
@@ -64,6 +69,46 @@ pub fn json<T: DeserializeOwned>(headers: &HeaderMap, body: &[u8]) -> Result<T, 
 
 pub fn parse_json<T: DeserializeOwned>(body: &[u8]) -> Result<T, ApiError> {
     crate::wire::parse_json(body).map_err(ApiError::from)
+}
+
+/// A fuzz target's check of what a request body came to: accepted, a 400 with a
+/// message, or a 422 whose pointers lead into the body (or, for a missing field, to
+/// its parent); never another status, never a panic.
+#[doc(hidden)]
+pub fn fuzz_check_outcome(data: &[u8], outcome: Result<(), ApiError>) {
+    match outcome {
+        Ok(()) => {}
+        Err(ApiError::Malformed(detail)) => assert!(!detail.is_empty()),
+        Err(ApiError::Invalid(detail, errors)) => {
+            assert!(!detail.is_empty() && !errors.is_empty());
+            let Ok(value) = serde_json::from_slice::<serde_json::Value>(data) else {
+                return;
+            };
+            // serde also reads a struct from an array; pointers then name the object form.
+            if !value.is_object() {
+                return;
+            }
+            for e in &errors {
+                let parent = e.pointer.rsplit_once('/').map_or("", |(p, _)| p);
+                assert!(
+                    value.pointer(&e.pointer).is_some() || value.pointer(parent).is_some(),
+                    "pointer {} is not in the body: {}",
+                    e.pointer,
+                    e.detail
+                );
+            }
+        }
+        Err(other) => panic!("a body can only be 400 or 422, got {other:?}"),
+    }
+}
+
+/// Field errors as a 422, or nothing.
+pub fn invalid_unless_empty(title: &str, errors: Vec<FieldError>) -> Result<(), ApiError> {
+    if errors.is_empty() {
+        Ok(())
+    } else {
+        Err(ApiError::Invalid(title.into(), errors))
+    }
 }
 
 impl From<WireError> for ApiError {

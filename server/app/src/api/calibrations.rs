@@ -10,8 +10,6 @@
 use std::collections::{BTreeMap, HashMap};
 
 use axum::Json;
-use axum::body::Bytes;
-use axum::extract::rejection::BytesRejection;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, StatusCode};
 use lidarspace_core::calibration::{
@@ -175,12 +173,12 @@ async fn create_calibration(
     principal: Principal,
     Path(room_id): Path<String>,
     headers: HeaderMap,
-    raw: Result<Bytes, BytesRejection>,
+    raw: body::UnreadBody,
 ) -> ApiResult<(StatusCode, Json<Calibration>)> {
     principal.require_admin()?;
     room_or_404(&state, &room_id).await?;
     let create: CalibrationCreate =
-        body::json(&headers, &body::bytes(raw, state.config.max_body_bytes)?)?;
+        body::json(&headers, &raw.read(state.config.max_body_bytes).await?)?;
     let sensors = state.store.list_sensors(&room_id).await?;
     let apply = create.apply;
     let problem = prepare(create, &sensors)?;
@@ -482,6 +480,33 @@ fn prepare(create: CalibrationCreate, sensors: &[Sensor]) -> ApiResult<Prepared>
 
 /// A checked scan: the room index of its sensor and its ranges (NaN = no return).
 type Indexed = (usize, Vec<f32>);
+
+/// `calibration_body`: `POST /api/v1/rooms/{room_id}/calibrations` on arbitrary bytes,
+/// prepared against two registered UTM-30LX sensors `a` and `b` (the solve itself is
+/// the core's and has its own fuzz target).
+#[doc(hidden)]
+pub fn fuzz_calibration_body(data: &[u8]) {
+    let sensor = |id: &str, x: f64| Sensor {
+        sensor_id: id.into(),
+        model: Some("UTM-30LX".into()),
+        angle_min: -2.356194490192345,
+        angle_max: 2.356194490192345,
+        angle_increment: 0.004363323129985824,
+        time_increment: Some(1.736e-5),
+        scan_time: Some(0.025),
+        range_min: 0.1,
+        range_max: 30.0,
+        pose: lidarspace_model::Pose {
+            x,
+            y: 0.0,
+            theta: 0.0,
+        },
+    };
+    let sensors = [sensor("a", 0.0), sensor("b", 3.0)];
+    let outcome = body::parse_json::<CalibrationCreate>(data)
+        .and_then(|create| prepare(create, &sensors).map(|_| ()));
+    body::fuzz_check_outcome(data, outcome);
+}
 
 fn ranges_of(scan: RawScan) -> Vec<f32> {
     scan.ranges

@@ -134,6 +134,51 @@ pub fn validate(
     }
 }
 
+/// Where a scan's own pose may be: the room's `(width_m, depth_m)` and a margin, metres.
+/// The room frame's origin may be anywhere in the room (a calibration puts it at the
+/// first rod placement), so a pose is within `|x| ≤ width + margin`, `|y| ≤ depth + margin`.
+#[derive(Clone, Copy, Debug)]
+pub struct PoseExtent {
+    pub width_m: f64,
+    pub depth_m: f64,
+    pub margin_m: f64,
+}
+
+/// Refuses poses outside the room's extent (422 at `/scans/i/pose/x` or `/y`): a pose
+/// far away would make the map grow over places no sensor of the room can see.
+pub fn check_pose_extent(batch: &ScanBatch, extent: PoseExtent) -> ApiResult<()> {
+    let mut errors = Vec::new();
+    for (i, scan) in batch.scans.iter().enumerate() {
+        let Some(pose) = &scan.pose else { continue };
+        for (name, v, half) in [
+            ("x", pose.x, extent.width_m + extent.margin_m),
+            ("y", pose.y, extent.depth_m + extent.margin_m),
+        ] {
+            // NaN and infinities are refused by `validate`, with their own message.
+            if v.is_finite() && v.abs() > half {
+                errors.push(FieldError {
+                    pointer: format!("/scans/{i}/pose/{name}"),
+                    detail: format!(
+                        "{v} m is outside the room: |{name}| may be at most {half} m (the room's extent plus {} m)",
+                        extent.margin_m
+                    ),
+                });
+            }
+        }
+    }
+    if errors.is_empty() {
+        Ok(())
+    } else {
+        Err(ApiError::Invalid(
+            format!(
+                "{} pose(s) outside the room; nothing was journaled",
+                errors.len()
+            ),
+            errors,
+        ))
+    }
+}
+
 /// The sensors the fuzz target decodes against.
 const FUZZ_SENSORS: [(&str, usize); 3] = [("a", 1081), ("b", 3), ("", 1)];
 /// The limits of the fuzz targets (small, so that they are reached).
@@ -183,6 +228,32 @@ pub fn fuzz_scan_json(data: &[u8]) {
         }
         Err(other) => panic!("a scan body can only be 400 or 422, got {other:?}"),
     }
+}
+
+/// `scan_pose`: JSON scan batches whose scans carry their own poses, checked against a
+/// 6.8 × 5.2 m room with a 10 m margin as `POST .../scans` checks them.
+#[doc(hidden)]
+pub fn fuzz_scan_pose(data: &[u8]) {
+    let beam_count = |id: &str| FUZZ_SENSORS.iter().find(|(s, _)| *s == id).map(|(_, n)| *n);
+    let extent = PoseExtent {
+        width_m: 6.8,
+        depth_m: 5.2,
+        margin_m: 10.0,
+    };
+    let outcome = wire::decode_json_within(data, FUZZ_LIMITS)
+        .map_err(ApiError::from)
+        .and_then(|batch| {
+            check_pose_extent(&batch, extent)?;
+            validate(batch, beam_count, FUZZ_LIMITS.max_scans)
+        });
+    if let Ok(scans) = &outcome {
+        for scan in scans {
+            if let Some(p) = scan.pose {
+                assert!(p.x.abs() <= 16.8 && p.y.abs() <= 15.2, "{p:?} accepted");
+            }
+        }
+    }
+    super::body::fuzz_check_outcome(data, outcome.map(|_| ()));
 }
 
 /// `scan_binary`: arbitrary bytes are either a batch that re-encodes to exactly those bytes

@@ -15,19 +15,31 @@
 //!   flood the server answers quickly instead of queueing without bound.
 //! - Request bodies must arrive within `body_timeout` (see [`super::router`]); a
 //!   slow or stalled body is a 408.
+//! - A token's request holds its concurrency slot until its response is done:
+//!   the slot rides in the response body (an export streams for as long as it
+//!   streams) and, for a WebSocket, in the socket's task ([`TokenSlot`] in the
+//!   request's extensions), so long-lived responses count while they run.
+//! - Live sockets: at most `max_sockets_per_token` per room token (429) and
+//!   `max_sockets` on the server (503), counted by [`Sockets`].
 
 use std::collections::HashMap;
-use std::sync::Mutex;
+use std::pin::Pin;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
+use axum::body::Body;
 use axum::extract::{MatchedPath, Request, State};
 use axum::http::{Method, StatusCode, header};
 use axum::middleware::Next;
 use axum::response::Response;
 
+use axum::response::IntoResponse;
+
 use super::AppState;
 use super::auth::hash_token;
+use super::auth_failures::Precheck;
 use super::error::problem_response;
 use crate::config::Config;
 
@@ -38,6 +50,12 @@ const IDLE_EVICT_AFTER: Duration = Duration::from_secs(60);
 pub struct Limits {
     per_token: Mutex<HashMap<[u8; 32], TokenState>>,
     ingest_in_flight: AtomicUsize,
+    /// Live sockets open, per room token and in all.
+    pub sockets: Sockets,
+    /// Failed authentications: the negative cache and the per-address budget.
+    pub auth_failures: super::auth_failures::AuthFailures,
+    /// Ingest requests in flight per room (`room_shares`).
+    pub room_shares: super::room_shares::RoomShares,
 }
 
 /// One token's bucket and its requests in flight.
@@ -68,6 +86,9 @@ impl Limits {
         Limits {
             per_token: Mutex::new(HashMap::new()),
             ingest_in_flight: AtomicUsize::new(0),
+            sockets: Sockets::default(),
+            auth_failures: Default::default(),
+            room_shares: Default::default(),
         }
     }
 
@@ -107,6 +128,23 @@ impl Limits {
         if let Some(state) = map.get_mut(key) {
             state.in_flight = state.in_flight.saturating_sub(1);
         }
+    }
+
+    /// Whether `key` has limiter state (it has been presented before).
+    fn is_tracked(&self, key: &[u8; 32]) -> bool {
+        self.per_token
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .contains_key(key)
+    }
+
+    /// Forgets a secret the store did not know, so that random secrets keep no
+    /// limiter state (see `auth_failures`).
+    pub fn forget(&self, key: &[u8; 32]) {
+        self.per_token
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .remove(key);
     }
 
     /// Number of tokens whose state is kept.
@@ -149,15 +187,48 @@ fn evict(
     }
 }
 
+/// A token's concurrency slot, released when the last clone goes: the middleware
+/// keeps one in the response body, a WebSocket handler moves one into its socket task.
+#[derive(Clone)]
+pub struct TokenSlot {
+    _guard: Arc<TokenGuard>,
+}
+
 /// Releases a token's slot when its request ends, however it ends.
-struct TokenGuard<'a> {
-    limits: &'a Limits,
+struct TokenGuard {
+    state: AppState,
     key: [u8; 32],
 }
 
-impl Drop for TokenGuard<'_> {
+impl Drop for TokenGuard {
     fn drop(&mut self) {
-        self.limits.release(&self.key);
+        self.state.limits.release(&self.key);
+    }
+}
+
+/// A response body that holds its request's [`TokenSlot`] until it is sent or dropped.
+struct SlotBody {
+    inner: Body,
+    _slot: TokenSlot,
+}
+
+impl axum::body::HttpBody for SlotBody {
+    type Data = bytes::Bytes;
+    type Error = axum::Error;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<hyper::body::Frame<Self::Data>, Self::Error>>> {
+        Pin::new(&mut self.inner).poll_frame(cx)
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> hyper::body::SizeHint {
+        self.inner.size_hint()
     }
 }
 
@@ -187,13 +258,45 @@ pub async fn per_token(State(state): State<AppState>, request: Request, next: Ne
     if is_admin && !state.config.limit_admin {
         return next.run(request).await;
     }
+    if !is_admin {
+        let client = crate::connections::client_of(request.extensions()).map(|a| a.ip());
+        let seen = state.limits.is_tracked(&key);
+        match state
+            .limits
+            .auth_failures
+            .precheck(&key, client, seen, Instant::now())
+        {
+            Precheck::Lookup => {}
+            Precheck::KnownBad => {
+                state.metrics.auth_refused_unchecked.inc();
+                return super::error::ApiError::Unauthorized(
+                    "the token is unknown or revoked".into(),
+                )
+                .into_response();
+            }
+            Precheck::AddressBlocked(after) => {
+                state.metrics.auth_refused_unchecked.inc();
+                return refuse(
+                    StatusCode::TOO_MANY_REQUESTS,
+                    "too many failed authentications from this address; retry later".into(),
+                    after,
+                );
+            }
+        }
+    }
     match state.limits.acquire(&state.config, key, Instant::now()) {
         Ok(()) => {
-            let _guard = TokenGuard {
-                limits: &state.limits,
-                key,
+            let slot = TokenSlot {
+                _guard: Arc::new(TokenGuard {
+                    state: state.clone(),
+                    key,
+                }),
             };
-            next.run(request).await
+            let mut request = request;
+            request.extensions_mut().insert(slot.clone());
+            next.run(request)
+                .await
+                .map(|inner| Body::new(SlotBody { inner, _slot: slot }))
         }
         Err(Refusal::TooMany(after)) => refuse(
             StatusCode::TOO_MANY_REQUESTS,
@@ -228,6 +331,37 @@ fn is_ingest(request: &Request) -> bool {
             .is_some_and(|p| p.as_str().ends_with("/scans"))
 }
 
+/// The room an ingest request posts to, with its open session's backlog, from memory:
+/// `/api/v1/rooms/{room_id}/scans` names it, `/api/v1/sessions/{session_id}/scans`
+/// through the open session's handle (an unknown or closed session has none: its
+/// handler answers 404 or 409).
+fn ingest_room(state: &AppState, request: &Request) -> Option<(String, usize)> {
+    let mut segments = request.uri().path().trim_start_matches('/').split('/');
+    let (api, version, kind, id) = (
+        segments.next()?,
+        segments.next()?,
+        segments.next()?,
+        segments.next()?,
+    );
+    if (api, version) != ("api", "v1") {
+        return None;
+    }
+    match kind {
+        "rooms" => {
+            let backlog = state
+                .sessions
+                .open_handle_of(id)
+                .map_or(0, |handle| handle.backlog());
+            Some((id.to_string(), backlog))
+        }
+        "sessions" => state
+            .sessions
+            .handle(id)
+            .map(|handle| (handle.room_id().to_string(), handle.backlog())),
+        _ => None,
+    }
+}
+
 /// Releases a server-wide ingest slot.
 struct IngestGuard<'a>(&'a AtomicUsize);
 
@@ -252,6 +386,18 @@ pub async fn shed_ingest(State(state): State<AppState>, request: Request, next: 
             1,
         );
     }
+    // The room's share first, so that one room's flood never holds the server-wide slots.
+    let _room_slot = match ingest_room(&state, &request) {
+        Some((room_id, backlog)) => match super::room_shares::admit(&state, &room_id, backlog) {
+            Ok(slot) => Some(slot),
+            // Not through `ApiError`, which logs every 503: under a flood that costs more than the refusal.
+            Err(super::error::ApiError::Unavailable(detail, after)) => {
+                return refuse(StatusCode::SERVICE_UNAVAILABLE, detail, after);
+            }
+            Err(other) => return other.into_response(),
+        },
+        None => None,
+    };
     let in_flight = state.limits.ingest_in_flight.fetch_add(1, Ordering::AcqRel);
     let _guard = IngestGuard(&state.limits.ingest_in_flight);
     if state.config.max_concurrent_ingest > 0 && in_flight >= state.config.max_concurrent_ingest {
@@ -262,6 +408,69 @@ pub async fn shed_ingest(State(state): State<AppState>, request: Request, next: 
         );
     }
     next.run(request).await
+}
+
+/// Live sockets open, per room token (by token id, so bearer and ticket sockets
+/// count alike) and on the whole server. The map holds only tokens with an open
+/// socket, so it is bounded by `max_sockets`.
+#[derive(Default)]
+pub struct Sockets {
+    open: Mutex<SocketCounts>,
+}
+
+#[derive(Default)]
+struct SocketCounts {
+    total: usize,
+    per_token: HashMap<String, usize>,
+}
+
+impl Sockets {
+    /// Takes a socket for `token_id` (None: the admin's, capped only server-wide);
+    /// the caller releases it with [`Sockets::release`].
+    pub fn acquire(&self, config: &Config, token_id: Option<&str>) -> Result<(), Refusal> {
+        let mut open = self.open.lock().unwrap_or_else(|e| e.into_inner());
+        if config.max_sockets > 0 && open.total >= config.max_sockets {
+            return Err(Refusal::Busy);
+        }
+        if let Some(id) = token_id {
+            let count = open.per_token.get(id).copied().unwrap_or(0);
+            if config.max_sockets_per_token > 0 && count >= config.max_sockets_per_token {
+                return Err(Refusal::TooMany(1));
+            }
+            open.per_token.insert(id.to_string(), count + 1);
+        }
+        open.total += 1;
+        Ok(())
+    }
+
+    pub fn release(&self, token_id: Option<&str>) {
+        let mut open = self.open.lock().unwrap_or_else(|e| e.into_inner());
+        open.total = open.total.saturating_sub(1);
+        if let Some(id) = token_id
+            && let Some(count) = open.per_token.get_mut(id)
+        {
+            *count = count.saturating_sub(1);
+            if *count == 0 {
+                open.per_token.remove(id);
+            }
+        }
+    }
+}
+
+/// A socket refusal as problem+json: 429 for the token's cap, 503 for the server's.
+pub fn refuse_socket(refusal: Refusal) -> Response {
+    match refusal {
+        Refusal::TooMany(after) => refuse(
+            StatusCode::TOO_MANY_REQUESTS,
+            "this token has as many live sockets open as it may; close one first".into(),
+            after,
+        ),
+        Refusal::Busy => refuse(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "the server has as many live sockets open as it may; retry later".into(),
+            1,
+        ),
+    }
 }
 
 #[cfg(test)]
@@ -328,5 +537,24 @@ mod tests {
         assert_eq!(limits.acquire(&busy, [9; 32], t0), Err(Refusal::Busy));
         limits.release(&[0; 32]);
         assert_eq!(limits.acquire(&busy, [9; 32], t0), Ok(()));
+    }
+
+    #[test]
+    fn sockets_are_capped_per_token_and_per_server() {
+        let mut c = config(0.0, 1, 0, 10);
+        c.max_sockets_per_token = 2;
+        c.max_sockets = 3;
+        let sockets = Sockets::default();
+        assert_eq!(sockets.acquire(&c, Some("a")), Ok(()));
+        assert_eq!(sockets.acquire(&c, Some("a")), Ok(()));
+        assert_eq!(sockets.acquire(&c, Some("a")), Err(Refusal::TooMany(1)));
+        assert_eq!(sockets.acquire(&c, None), Ok(()));
+        assert_eq!(sockets.acquire(&c, Some("b")), Err(Refusal::Busy));
+        sockets.release(Some("a"));
+        assert_eq!(sockets.acquire(&c, Some("b")), Ok(()));
+        for id in [Some("a"), Some("b"), None] {
+            sockets.release(id);
+        }
+        assert!(sockets.open.lock().expect("lock").per_token.is_empty());
     }
 }

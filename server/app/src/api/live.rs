@@ -5,13 +5,17 @@
 //! bounded and lagging receivers jump ahead), and a client that does not take
 //! a message within the send deadline is closed: no client can slow the
 //! pipeline or another client.
+//!
+//! Every socket is pinged each `ws_ping_interval` and closed (1001) when nothing,
+//! not even a pong, has come from the client for `ws_idle_timeout`. Sockets are
+//! capped per room token and per server (`api::limits::Sockets`), and a socket
+//! opened with a bearer token holds that token's concurrency slot while it lives.
 
 use std::sync::Arc;
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use axum::Json;
 use axum::body::Bytes;
-use axum::extract::rejection::BytesRejection;
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{FromRequestParts, Path, Query, State};
@@ -27,9 +31,10 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::AppState;
-use super::auth::{Principal, authenticate, bearer, hash_token, random_hex};
+use super::auth::{Principal, authenticate, bearer, client_ip, hash_token, random_hex};
 use super::body;
 use super::error::{ApiError, ApiResult, Problem};
+use super::limits::{TokenSlot, refuse_socket};
 use super::rooms::room_or_404;
 use super::sessions::session_or_404;
 use crate::session::{LiveEvent, SessionHandle};
@@ -44,11 +49,22 @@ pub fn router() -> OpenApiRouter<AppState> {
 /// How long a client may take to accept one message before it is dropped.
 const SEND_DEADLINE: Duration = Duration::from_secs(2);
 
+/// Largest ticket request body: any authenticated caller may post one before its
+/// room is known, so it gets no more than a room id needs.
+const TICKET_BODY_BYTES: usize = 4096;
+
 /// A ticket request.
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TicketCreate {
     pub room_id: String,
+}
+
+/// `ticket_body`: `POST /api/v1/live-tickets` on arbitrary bytes.
+#[doc(hidden)]
+pub fn fuzz_ticket_body(data: &[u8]) {
+    let outcome = body::parse_json::<TicketCreate>(data).map(|_| ());
+    body::fuzz_check_outcome(data, outcome);
 }
 
 /// A single-use ticket for `?ticket=` on a live WebSocket.
@@ -73,10 +89,9 @@ async fn create_ticket(
     State(state): State<AppState>,
     principal: Principal,
     headers: HeaderMap,
-    raw: Result<Bytes, BytesRejection>,
+    raw: body::UnreadBody,
 ) -> ApiResult<(StatusCode, Json<Ticket>)> {
-    let create: TicketCreate =
-        body::json(&headers, &body::bytes(raw, state.config.max_body_bytes)?)?;
+    let create: TicketCreate = body::json(&headers, &raw.read(TICKET_BODY_BYTES).await?)?;
     principal.require_read(&create.room_id)?;
     room_or_404(&state, &create.room_id).await?;
     let ticket = format!("ltk_{}", random_hex(24)?);
@@ -149,14 +164,18 @@ impl Viewer {
     }
 }
 
+/// Who is asking, from the bearer header or a ticket. A ticket is only looked at
+/// here; [`spend_ticket`] spends it once every other check has passed.
 async fn viewer(state: &AppState, parts: &Parts, params: &LiveParams) -> ApiResult<Viewer> {
     if let Some(secret) = bearer(parts)? {
-        return Ok(Viewer::Principal(authenticate(state, secret).await?));
+        return Ok(Viewer::Principal(
+            authenticate(state, secret, client_ip(parts)).await?,
+        ));
     }
     match &params.ticket {
         Some(ticket) => match state
             .store
-            .redeem_ticket(&hash_token(ticket), unix_now())
+            .peek_ticket(&hash_token(ticket), unix_now())
             .await?
         {
             Some((room_id, token_id)) => Ok(Viewer::Ticket { room_id, token_id }),
@@ -166,6 +185,24 @@ async fn viewer(state: &AppState, parts: &Parts, params: &LiveParams) -> ApiResu
         },
         None => Err(ApiError::Unauthorized(
             "needs `Authorization: Bearer <token>` or `?ticket=`".into(),
+        )),
+    }
+}
+
+/// Spends the ticket of a handshake about to be upgraded (a concurrent handshake
+/// with the same ticket may have spent it since [`viewer`] looked).
+async fn spend_ticket(state: &AppState, params: &LiveParams, viewer: &Viewer) -> ApiResult<()> {
+    let (Viewer::Ticket { .. }, Some(ticket)) = (viewer, &params.ticket) else {
+        return Ok(());
+    };
+    match state
+        .store
+        .redeem_ticket(&hash_token(ticket), unix_now())
+        .await?
+    {
+        Some(_) => Ok(()),
+        None => Err(ApiError::Unauthorized(
+            "the ticket is unknown, used or expired".into(),
         )),
     }
 }
@@ -244,7 +281,9 @@ async fn close_if_too_big(socket: &mut WebSocket, error: &axum::Error) {
     description = "WebSocket. Text frames of JSON, each with `type`: `hello` first, then `frame` per fused frame, \
         `points` when asked with `?points=`, `session` when the session closes.",
     responses((status = 101, description = "Switching to the WebSocket protocol"), (status = 400, body = Problem),
-        (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem), (status = 422, body = Problem)))]
+        (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem), (status = 422, body = Problem),
+        (status = 429, body = Problem, description = "The token has as many live sockets open as it may (`--max-sockets-per-token`)"),
+        (status = 503, body = Problem, description = "The server has as many live sockets open as it may (`--max-sockets`)")))]
 async fn session_live(
     State(state): State<AppState>,
     Path(session_id): Path<String>,
@@ -254,14 +293,23 @@ async fn session_live(
 ) -> ApiResult<Response> {
     check_origin(&state, &parts.headers)?;
     let mode = points_mode(&params)?;
-    let row = session_or_404(&state, &session_id).await?;
-    let viewer = viewer(&state, &parts, &params).await?;
-    viewer.require_read(&row.room_id)?;
+    // Credentials before any lookup (401 before 404), and a ticket only spent by an upgrade.
     let upgrade = upgrade_or_problem(upgrade, state.config.ws_max_message_bytes)?;
+    let viewer = viewer(&state, &parts, &params).await?;
+    let row = session_or_404(&state, &session_id).await?;
+    viewer.require_read(&row.room_id)?;
+    let slot = match LiveSlot::acquire(&state, viewer.token_id()) {
+        Ok(slot) => slot,
+        Err(refused) => return Ok(refused),
+    };
     let hello = hello(&state, &row.room_id, Some(&row.id)).await?;
+    spend_ticket(&state, &params, &viewer).await?;
     let handle = state.sessions.handle(&session_id);
     let revoked = token_revoked(state.clone(), viewer.token_id());
+    let token_slot = parts.extensions.get::<TokenSlot>().cloned();
+    let mut keepalive = Keepalive::new(&state);
     Ok(upgrade.on_upgrade(move |socket| async move {
+        let _held = (slot, token_slot);
         let mut socket = socket;
         let streaming = async {
             if send(&mut socket, hello).await.is_err() {
@@ -269,7 +317,7 @@ async fn session_live(
             }
             match handle {
                 Some(handle) => {
-                    let _ = stream_session(&mut socket, &handle, mode).await;
+                    let _ = stream_session(&mut socket, &handle, mode, &mut keepalive).await;
                 }
                 None => {
                     let ended = LiveMessage::Session {
@@ -296,7 +344,9 @@ async fn session_live(
     description = "WebSocket following the room's open session from session to session; messages as for a session, \
         with a `session` message whenever a session opens or closes.",
     responses((status = 101, description = "Switching to the WebSocket protocol"), (status = 400, body = Problem),
-        (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem), (status = 422, body = Problem)))]
+        (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem), (status = 422, body = Problem),
+        (status = 429, body = Problem, description = "The token has as many live sockets open as it may (`--max-sockets-per-token`)"),
+        (status = 503, body = Problem, description = "The server has as many live sockets open as it may (`--max-sockets`)")))]
 async fn room_live(
     State(state): State<AppState>,
     Path(room_id): Path<String>,
@@ -306,21 +356,30 @@ async fn room_live(
 ) -> ApiResult<Response> {
     check_origin(&state, &parts.headers)?;
     let mode = points_mode(&params)?;
-    room_or_404(&state, &room_id).await?;
+    // Credentials before any lookup (401 before 404), and a ticket only spent by an upgrade.
+    let upgrade = upgrade_or_problem(upgrade, state.config.ws_max_message_bytes)?;
     let viewer = viewer(&state, &parts, &params).await?;
     viewer.require_read(&room_id)?;
-    let upgrade = upgrade_or_problem(upgrade, state.config.ws_max_message_bytes)?;
+    room_or_404(&state, &room_id).await?;
+    let slot = match LiveSlot::acquire(&state, viewer.token_id()) {
+        Ok(slot) => slot,
+        Err(refused) => return Ok(refused),
+    };
     let mut current = state.sessions.watch_room(&room_id);
     let open = state.store.open_session_of(&room_id).await?;
     let hello = hello(&state, &room_id, open.as_ref().map(|s| s.id.as_str())).await?;
+    spend_ticket(&state, &params, &viewer).await?;
     let revoked = token_revoked(state.clone(), viewer.token_id());
+    let token_slot = parts.extensions.get::<TokenSlot>().cloned();
+    let mut keepalive = Keepalive::new(&state);
     Ok(upgrade.on_upgrade(move |socket| async move {
+        let _held = (slot, token_slot);
         let mut socket = socket;
         let streaming = async {
             if send(&mut socket, hello).await.is_err() {
                 return;
             }
-            follow_room(&mut socket, &mut current, mode).await;
+            follow_room(&mut socket, &mut current, mode, &mut keepalive).await;
         };
         let was_revoked = tokio::select! {
             () = streaming => false,
@@ -369,6 +428,7 @@ async fn follow_room(
     socket: &mut WebSocket,
     current: &mut tokio::sync::watch::Receiver<Option<Arc<SessionHandle>>>,
     mode: PointsMode,
+    keepalive: &mut Keepalive,
 ) {
     loop {
         let handle = current.borrow_and_update().clone();
@@ -379,7 +439,9 @@ async fn follow_room(
                     state: SessionState::Open,
                 };
                 if send(socket, opened.to_json()).await.is_err()
-                    || stream_session(socket, &handle, mode).await.is_err()
+                    || stream_session(socket, &handle, mode, keepalive)
+                        .await
+                        .is_err()
                 {
                     return;
                 }
@@ -391,7 +453,10 @@ async fn follow_room(
                     msg = socket.recv() => match msg {
                         Some(Err(e)) => return close_if_too_big(socket, &e).await,
                         Some(Ok(Message::Close(_))) | None => return,
-                        _ => {}
+                        _ => keepalive.heard(),
+                    },
+                    _ = keepalive.ping.tick() => if keepalive.ping_or_close(socket).await.is_err() {
+                        return;
                     },
                 }
             }
@@ -410,6 +475,86 @@ async fn hello(state: &AppState, room_id: &str, session_id: Option<&str>) -> Api
 
 struct Gone;
 
+/// A live socket's share of the socket caps, given back when the socket ends.
+struct LiveSlot {
+    state: AppState,
+    token_id: Option<String>,
+}
+
+impl LiveSlot {
+    fn acquire(state: &AppState, token_id: Option<String>) -> Result<LiveSlot, Response> {
+        match state
+            .limits
+            .sockets
+            .acquire(&state.config, token_id.as_deref())
+        {
+            Ok(()) => {
+                state.metrics.live_sockets.inc();
+                Ok(LiveSlot {
+                    state: state.clone(),
+                    token_id,
+                })
+            }
+            Err(refusal) => {
+                state.metrics.live_sockets_refused.inc();
+                Err(refuse_socket(refusal))
+            }
+        }
+    }
+}
+
+impl Drop for LiveSlot {
+    fn drop(&mut self) {
+        self.state.limits.sockets.release(self.token_id.as_deref());
+        self.state.metrics.live_sockets.dec();
+    }
+}
+
+/// Pings a socket and closes it once the client has been silent too long.
+struct Keepalive {
+    ping: tokio::time::Interval,
+    idle_after: Duration,
+    last_heard: Instant,
+    idle_closed: prometheus_client::metrics::counter::Counter,
+}
+
+impl Keepalive {
+    fn new(state: &AppState) -> Keepalive {
+        let every = state.config.ws_ping_interval;
+        let mut ping = tokio::time::interval_at(tokio::time::Instant::now() + every, every);
+        ping.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        Keepalive {
+            ping,
+            idle_after: state.config.ws_idle_timeout,
+            last_heard: Instant::now(),
+            idle_closed: state.metrics.live_sockets_idle_closed.clone(),
+        }
+    }
+
+    /// Something (a pong, any message) came from the client.
+    fn heard(&mut self) {
+        self.last_heard = Instant::now();
+    }
+
+    /// At a ping tick: closes a silent socket (1001), else pings it.
+    async fn ping_or_close(&mut self, socket: &mut WebSocket) -> Result<(), Gone> {
+        if self.last_heard.elapsed() >= self.idle_after {
+            self.idle_closed.inc();
+            let frame = axum::extract::ws::CloseFrame {
+                code: axum::extract::ws::close_code::AWAY,
+                reason: "no pong within the idle timeout".into(),
+            };
+            let _ =
+                tokio::time::timeout(SEND_DEADLINE, socket.send(Message::Close(Some(frame)))).await;
+            return Err(Gone);
+        }
+        match tokio::time::timeout(SEND_DEADLINE, socket.send(Message::Ping(Bytes::new()))).await {
+            Ok(Ok(())) => Ok(()),
+            _ => Err(Gone),
+        }
+    }
+}
+
 async fn send(socket: &mut WebSocket, text: String) -> Result<(), Gone> {
     match tokio::time::timeout(SEND_DEADLINE, socket.send(Message::Text(text.into()))).await {
         Ok(Ok(())) => Ok(()),
@@ -422,6 +567,7 @@ async fn stream_session(
     socket: &mut WebSocket,
     handle: &Arc<SessionHandle>,
     mode: PointsMode,
+    keepalive: &mut Keepalive,
 ) -> Result<(), Gone> {
     let mut events = handle.subscribe();
     let _watching = (mode != PointsMode::None).then(|| handle.watch_points());
@@ -441,8 +587,15 @@ async fn stream_session(
                     return Err(Gone);
                 }
                 Some(Ok(Message::Close(_))) | None => return Err(Gone),
-                _ => continue,
+                _ => {
+                    keepalive.heard();
+                    continue;
+                }
             },
+            _ = keepalive.ping.tick() => {
+                keepalive.ping_or_close(socket).await?;
+                continue;
+            }
         };
         match event {
             Ok(event) => {

@@ -1,4 +1,6 @@
-//! The line map of a session's static surroundings.
+//! The line map of a session's static surroundings, and the bounded cache of its
+//! k-means variant ([`KmeansCache`]: computing one takes a while, and a dashboard
+//! asks again and again for the same).
 
 use axum::Json;
 use axum::extract::rejection::QueryRejection;
@@ -54,6 +56,50 @@ pub struct LineMap {
 /// The k-means seed: fixed, so the same points always give the same map.
 const KMEANS_SEED: u64 = 0x6c69_6461_7273;
 
+/// K-means maps kept at most.
+pub const KMEANS_CACHE_ENTRIES: usize = 32;
+
+/// The k-means maps last computed, by (session, map stamp, k): the same map at the
+/// same scan time with the same k is the same (fixed seed). Least recently used go
+/// first; hits and misses are in `lidarspace_kmeans_cache_{hits,misses}_total`.
+#[derive(Default)]
+pub struct KmeansCache {
+    entries:
+        std::sync::Mutex<std::collections::VecDeque<(KmeansKey, std::sync::Arc<Vec<Segment>>)>>,
+}
+
+/// Session id, map stamp (bits) and k.
+type KmeansKey = (String, u64, usize);
+
+impl KmeansCache {
+    fn get(&self, key: &KmeansKey) -> Option<std::sync::Arc<Vec<Segment>>> {
+        let mut entries = self.entries.lock().unwrap_or_else(|e| e.into_inner());
+        let at = entries.iter().position(|(k, _)| k == key)?;
+        let entry = entries.remove(at)?;
+        let value = entry.1.clone();
+        entries.push_back(entry);
+        Some(value)
+    }
+
+    fn put(&self, key: KmeansKey, value: std::sync::Arc<Vec<Segment>>) {
+        let mut entries = self.entries.lock().unwrap_or_else(|e| e.into_inner());
+        entries.retain(|(k, _)| *k != key);
+        if entries.len() >= KMEANS_CACHE_ENTRIES {
+            entries.pop_front();
+        }
+        entries.push_back((key, value));
+    }
+
+    /// Maps kept.
+    pub fn len(&self) -> usize {
+        self.entries.lock().unwrap_or_else(|e| e.into_inner()).len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
 #[utoipa::path(get, path = "/api/v1/sessions/{session_id}/map", tag = "results", security(("bearer" = [])),
     params(("session_id" = String, Path), MapParams),
     responses((status = 200, body = LineMap), (status = 401, body = Problem), (status = 403, body = Problem),
@@ -99,9 +145,24 @@ async fn get_map(
         },
     };
     let segments = if method == "kmeans" {
-        tokio::task::spawn_blocking(move || kmeans_map(&points, k, KMEANS_SEED))
-            .await
-            .map_err(|e| ApiError::Internal(format!("k-means: {e}")))?
+        let key = (session_id.clone(), stamp.unwrap_or(f64::NAN).to_bits(), k);
+        match state.kmeans_cache.get(&key) {
+            Some(cached) => {
+                state.metrics.kmeans_cache_hits.inc();
+                cached.as_ref().clone()
+            }
+            None => {
+                state.metrics.kmeans_cache_misses.inc();
+                let computed =
+                    tokio::task::spawn_blocking(move || kmeans_map(&points, k, KMEANS_SEED))
+                        .await
+                        .map_err(|e| ApiError::Internal(format!("k-means: {e}")))?;
+                state
+                    .kmeans_cache
+                    .put(key, std::sync::Arc::new(computed.clone()));
+                computed
+            }
+        }
     } else {
         segments
     };
@@ -119,4 +180,25 @@ async fn get_map(
             })
             .collect(),
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_cache_is_bounded_and_least_recently_used_go() {
+        let cache = KmeansCache::default();
+        let map = std::sync::Arc::new(Vec::new());
+        let key = |k| ("ses".to_string(), 1.5f64.to_bits(), k);
+        for k in 0..100 {
+            cache.put(key(k), map.clone());
+            // Key 0 is asked for all the time, so it stays.
+            assert!(cache.get(&key(0)).is_some());
+            assert!(cache.len() <= KMEANS_CACHE_ENTRIES);
+        }
+        assert_eq!(cache.len(), KMEANS_CACHE_ENTRIES);
+        assert!(cache.get(&key(99)).is_some());
+        assert!(cache.get(&key(50)).is_none());
+    }
 }

@@ -2,6 +2,7 @@
 
 pub mod admin_token;
 pub mod auth;
+pub mod auth_failures;
 pub mod body;
 pub mod calibrations;
 pub mod decode;
@@ -12,6 +13,7 @@ pub mod live;
 pub mod maps;
 pub mod recordings;
 pub mod results;
+pub mod room_shares;
 pub mod rooms;
 pub mod scans;
 pub mod service;
@@ -51,6 +53,8 @@ pub struct App {
     pub admin_hash: [u8; 32],
     /// Per-token and server-wide request limits.
     pub limits: limits::Limits,
+    /// The k-means maps last computed.
+    pub kmeans_cache: maps::KmeansCache,
 }
 
 impl Deref for AppState {

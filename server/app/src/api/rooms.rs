@@ -1,8 +1,6 @@
 //! Rooms, their sensors and their pipeline settings.
 
 use axum::Json;
-use axum::body::Bytes;
-use axum::extract::rejection::BytesRejection;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, StatusCode};
 use lidarspace_core::pipeline::Settings;
@@ -68,28 +66,11 @@ async fn create_room(
     State(state): State<AppState>,
     principal: Principal,
     headers: HeaderMap,
-    raw: Result<Bytes, BytesRejection>,
+    raw: body::UnreadBody,
 ) -> ApiResult<(StatusCode, Json<Room>)> {
     principal.require_admin()?;
-    let create: RoomCreate = body::json(&headers, &body::bytes(raw, state.config.max_body_bytes)?)?;
-    let mut errors = Vec::new();
-    if create.name.trim().is_empty() || create.name.chars().count() > 200 {
-        errors.push(FieldError {
-            pointer: "/name".into(),
-            detail: "must be 1 to 200 characters".into(),
-        });
-    }
-    for (field, value) in [("width_m", create.width_m), ("depth_m", create.depth_m)] {
-        if !(value.is_finite() && value > 0.0 && value <= 10_000.0) {
-            errors.push(FieldError {
-                pointer: format!("/{field}"),
-                detail: "must be a positive number of metres up to 10000".into(),
-            });
-        }
-    }
-    if !errors.is_empty() {
-        return Err(ApiError::Invalid("the room is invalid".into(), errors));
-    }
+    let create: RoomCreate = body::json(&headers, &raw.read(state.config.max_body_bytes).await?)?;
+    body::invalid_unless_empty("the room is invalid", validate_room(&create))?;
     let room = Room {
         id: format!("room_{}", random_hex(10)?),
         name: create.name,
@@ -151,7 +132,7 @@ async fn put_sensor(
     principal: Principal,
     Path((room_id, sensor_id)): Path<(String, String)>,
     headers: HeaderMap,
-    raw: Result<Bytes, BytesRejection>,
+    raw: body::UnreadBody,
 ) -> ApiResult<(StatusCode, Json<Sensor>)> {
     principal.require_admin()?;
     room_or_404(&state, &room_id).await?;
@@ -161,7 +142,7 @@ async fn put_sensor(
             "must be 1 to 64 of `A-Z a-z 0-9 . _ -` (path parameter)",
         ));
     }
-    let mut sensor: Sensor = body::json(&headers, &body::bytes(raw, state.config.max_body_bytes)?)?;
+    let mut sensor: Sensor = body::json(&headers, &raw.read(state.config.max_body_bytes).await?)?;
     sensor.sensor_id = sensor_id;
     let errors = validate_sensor(&sensor, state.config.max_beams);
     if !errors.is_empty() {
@@ -189,6 +170,67 @@ async fn put_sensor(
         },
         Json(sensor),
     ))
+}
+
+/// What is wrong with a room to be made.
+pub fn validate_room(create: &RoomCreate) -> Vec<FieldError> {
+    let mut errors = Vec::new();
+    if create.name.trim().is_empty() || create.name.chars().count() > 200 {
+        errors.push(FieldError {
+            pointer: "/name".into(),
+            detail: "must be 1 to 200 characters".into(),
+        });
+    }
+    for (field, value) in [("width_m", create.width_m), ("depth_m", create.depth_m)] {
+        if !(value.is_finite() && value > 0.0 && value <= 10_000.0) {
+            errors.push(FieldError {
+                pointer: format!("/{field}"),
+                detail: "must be a positive number of metres up to 10000".into(),
+            });
+        }
+    }
+    errors
+}
+
+/// Settings' problems as field errors.
+fn settings_errors(settings: &Settings) -> Vec<FieldError> {
+    settings
+        .validate()
+        .err()
+        .unwrap_or_default()
+        .into_iter()
+        .map(|e| FieldError {
+            pointer: format!("/{}", e.field),
+            detail: e.detail,
+        })
+        .collect()
+}
+
+/// `room_body`: `POST /api/v1/rooms` on arbitrary bytes.
+#[doc(hidden)]
+pub fn fuzz_room_body(data: &[u8]) {
+    let outcome = body::parse_json::<RoomCreate>(data)
+        .and_then(|c| body::invalid_unless_empty("the room is invalid", validate_room(&c)));
+    body::fuzz_check_outcome(data, outcome);
+}
+
+/// `sensor_body`: `PUT /api/v1/rooms/{room_id}/sensors/{sensor_id}` on arbitrary bytes.
+#[doc(hidden)]
+pub fn fuzz_sensor_body(data: &[u8]) {
+    let outcome = body::parse_json::<Sensor>(data).and_then(|mut sensor| {
+        sensor.sensor_id = "lrf-a".into();
+        body::invalid_unless_empty("the sensor is invalid", validate_sensor(&sensor, 10_000))
+    });
+    body::fuzz_check_outcome(data, outcome);
+}
+
+/// `settings_body`: `PUT /api/v1/rooms/{room_id}/settings` on arbitrary bytes.
+#[doc(hidden)]
+pub fn fuzz_settings_body(data: &[u8]) {
+    let outcome = body::parse_json::<Settings>(data).and_then(|settings| {
+        body::invalid_unless_empty("the settings are invalid", settings_errors(&settings))
+    });
+    body::fuzz_check_outcome(data, outcome);
 }
 
 fn validate_sensor(s: &Sensor, max_beams: usize) -> Vec<FieldError> {
@@ -325,21 +367,12 @@ async fn put_settings(
     principal: Principal,
     Path(room_id): Path<String>,
     headers: HeaderMap,
-    raw: Result<Bytes, BytesRejection>,
+    raw: body::UnreadBody,
 ) -> ApiResult<Json<Settings>> {
     principal.require_admin()?;
     room_or_404(&state, &room_id).await?;
-    let settings: Settings = body::json(&headers, &body::bytes(raw, state.config.max_body_bytes)?)?;
-    if let Err(errors) = settings.validate() {
-        let errors = errors
-            .into_iter()
-            .map(|e| FieldError {
-                pointer: format!("/{}", e.field),
-                detail: e.detail,
-            })
-            .collect();
-        return Err(ApiError::Invalid("the settings are invalid".into(), errors));
-    }
+    let settings: Settings = body::json(&headers, &raw.read(state.config.max_body_bytes).await?)?;
+    body::invalid_unless_empty("the settings are invalid", settings_errors(&settings))?;
     state.store.set_room_settings(&room_id, &settings).await?;
     Ok(Json(settings))
 }

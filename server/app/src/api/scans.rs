@@ -3,8 +3,6 @@
 use std::sync::Arc;
 
 use axum::Json;
-use axum::body::Bytes;
-use axum::extract::rejection::BytesRejection;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, StatusCode};
 use serde::{Deserialize, Serialize};
@@ -55,7 +53,7 @@ async fn post_session_scans(
     principal: Principal,
     Path(session_id): Path<String>,
     headers: HeaderMap,
-    raw: Result<Bytes, BytesRejection>,
+    raw: body::UnreadBody,
 ) -> ApiResult<(StatusCode, Json<IngestResult>)> {
     // The hot path needs no database read: an open session's handle knows its room.
     let active = state.sessions.handle(&session_id);
@@ -64,7 +62,7 @@ async fn post_session_scans(
         None => session_or_404(&state, &session_id).await?.room_id,
     };
     principal.require_ingest(&room_id)?;
-    let raw = body::bytes(raw, state.config.max_body_bytes)?;
+    let raw = raw.read(state.config.max_body_bytes).await?;
     let batch = decode_batch(&state, &headers, &raw)?;
     let handle = active
         .filter(|h| h.is_open())
@@ -84,14 +82,15 @@ async fn post_room_scans(
     principal: Principal,
     Path(room_id): Path<String>,
     headers: HeaderMap,
-    raw: Result<Bytes, BytesRejection>,
+    raw: body::UnreadBody,
 ) -> ApiResult<(StatusCode, Json<IngestResult>)> {
     principal.require_ingest(&room_id)?;
     let open = state.sessions.open_handle_of(&room_id);
     if open.is_none() {
         room_or_404(&state, &room_id).await?;
     }
-    let raw = body::bytes(raw, state.config.max_body_bytes)?;
+
+    let raw = raw.read(state.config.max_body_bytes).await?;
     let batch = decode_batch(&state, &headers, &raw)?;
     let handle = match open {
         Some(handle) => handle,
@@ -129,6 +128,14 @@ async fn ingest(
     handle: Arc<SessionHandle>,
     batch: ScanBatch,
 ) -> ApiResult<(StatusCode, Json<IngestResult>)> {
+    if let Some((width_m, depth_m)) = handle.room_extent() {
+        let extent = decode::PoseExtent {
+            width_m,
+            depth_m,
+            margin_m: state.config.pose_margin_m,
+        };
+        decode::check_pose_extent(&batch, extent)?;
+    }
     let beam_count = |id: &str| handle.sensor(id).map(|slot| slot.beam_count);
     let scans = decode::validate(batch, beam_count, state.config.max_scans_per_batch)?;
     let session_id = handle.id().to_string();

@@ -1,13 +1,12 @@
 //! Sessions: open, list, read, close.
 
 use axum::Json;
-use axum::body::Bytes;
-use axum::extract::rejection::BytesRejection;
-use axum::extract::{Path, State};
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, StatusCode};
 use lidarspace_model::SessionState;
 use serde::{Deserialize, Serialize};
-use utoipa::ToSchema;
+use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
@@ -66,7 +65,24 @@ impl From<SessionRow> for Session {
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
 pub struct SessionList {
     pub sessions: Vec<Session>,
+    /// Set when older sessions follow: pass it as `cursor` for the next page.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub next_cursor: Option<String>,
 }
+
+/// Which page of a room's sessions.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct SessionListParams {
+    /// Sessions per page, 1 to 1000 (default 100).
+    pub limit: Option<i64>,
+    /// `next_cursor` of the previous page.
+    pub cursor: Option<String>,
+}
+
+/// Sessions per page unless `limit` says otherwise, and at most.
+const SESSIONS_PER_PAGE: i64 = 100;
+const MAX_SESSIONS_PER_PAGE: i64 = 1000;
 
 /// Options for a new session (none yet; the room's settings apply).
 #[derive(Debug, Default, Deserialize, ToSchema)]
@@ -98,11 +114,11 @@ async fn open_session(
     principal: Principal,
     Path(room_id): Path<String>,
     headers: HeaderMap,
-    raw: Result<Bytes, BytesRejection>,
+    raw: body::UnreadBody,
 ) -> ApiResult<(StatusCode, Json<Session>)> {
     principal.require_ingest(&room_id)?;
     room_or_404(&state, &room_id).await?;
-    let raw = body::bytes(raw, state.config.max_body_bytes)?;
+    let raw = raw.read(state.config.max_body_bytes).await?;
     // An empty body is taken as `{}`; gateways often post nothing.
     if !raw.is_empty() {
         let _: SessionCreate = body::json(&headers, &raw)?;
@@ -116,18 +132,58 @@ async fn open_session(
 }
 
 #[utoipa::path(get, path = "/api/v1/rooms/{room_id}/sessions", tag = "sessions", security(("bearer" = [])),
-    params(("room_id" = String, Path)),
-    responses((status = 200, body = SessionList), (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem)))]
+    params(("room_id" = String, Path), SessionListParams),
+    responses((status = 200, body = SessionList), (status = 401, body = Problem), (status = 403, body = Problem),
+        (status = 404, body = Problem), (status = 422, body = Problem)))]
 async fn list_sessions(
     State(state): State<AppState>,
     principal: Principal,
     Path(room_id): Path<String>,
+    params: Result<Query<SessionListParams>, QueryRejection>,
 ) -> ApiResult<Json<SessionList>> {
     principal.require_read(&room_id)?;
+    let Query(params) = params.map_err(|e| {
+        let text = e.body_text();
+        let field = if text.contains("`cursor`") {
+            "/cursor"
+        } else {
+            "/limit"
+        };
+        ApiError::invalid(field, text)
+    })?;
+    let limit = params.limit.unwrap_or(SESSIONS_PER_PAGE);
+    if !(1..=MAX_SESSIONS_PER_PAGE).contains(&limit) {
+        return Err(ApiError::invalid(
+            "/limit",
+            format!("must be 1 to {MAX_SESSIONS_PER_PAGE}"),
+        ));
+    }
+    let before = match &params.cursor {
+        None => None,
+        Some(c) => Some(
+            c.parse::<i64>()
+                .ok()
+                .filter(|seq| *seq > 0)
+                .ok_or_else(|| ApiError::invalid("/cursor", "is not a cursor this server made"))?,
+        ),
+    };
     room_or_404(&state, &room_id).await?;
-    let sessions = state.store.list_sessions(&room_id).await?;
+    let mut page = state
+        .store
+        .list_sessions_page(&room_id, before, limit + 1)
+        .await?;
+    let next_cursor = if page.len() as i64 > limit {
+        page.truncate(limit as usize);
+        page.last().map(|(seq, _)| seq.to_string())
+    } else {
+        None
+    };
     Ok(Json(SessionList {
-        sessions: sessions.into_iter().map(Session::from).collect(),
+        sessions: page
+            .into_iter()
+            .map(|(_, row)| Session::from(row))
+            .collect(),
+        next_cursor,
     }))
 }
 

@@ -1,8 +1,6 @@
 //! Room-bound `ingest` and `read` tokens (admin only).
 
 use axum::Json;
-use axum::body::Bytes;
-use axum::extract::rejection::BytesRejection;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, StatusCode};
 use serde::{Deserialize, Serialize};
@@ -77,6 +75,35 @@ impl From<TokenRow> for TokenInfo {
     }
 }
 
+/// The scope of a token to be made, and what is wrong with it (its room aside, which
+/// needs the store).
+pub fn validate_token(create: &TokenCreate) -> (Option<Scope>, Vec<FieldError>) {
+    let mut errors = Vec::new();
+    let scope = Scope::parse(&create.scope);
+    if scope.is_none() {
+        errors.push(FieldError {
+            pointer: "/scope".into(),
+            detail: "must be `ingest` or `read`".into(),
+        });
+    }
+    if create.name.trim().is_empty() || create.name.chars().count() > 200 {
+        errors.push(FieldError {
+            pointer: "/name".into(),
+            detail: "must be 1 to 200 characters".into(),
+        });
+    }
+    (scope, errors)
+}
+
+/// `token_body`: `POST /api/v1/tokens` on arbitrary bytes.
+#[doc(hidden)]
+pub fn fuzz_token_body(data: &[u8]) {
+    let outcome = body::parse_json::<TokenCreate>(data).and_then(|create| {
+        body::invalid_unless_empty("the token request is invalid", validate_token(&create).1)
+    });
+    body::fuzz_check_outcome(data, outcome);
+}
+
 /// Makes and stores a token; returns it with its secret. Shared by the API and `lidarspace token create`.
 pub async fn make_token(
     store: &crate::store::Store,
@@ -116,25 +143,11 @@ async fn create_token(
     State(state): State<AppState>,
     principal: Principal,
     headers: HeaderMap,
-    raw: Result<Bytes, BytesRejection>,
+    raw: body::UnreadBody,
 ) -> ApiResult<(StatusCode, Json<TokenCreated>)> {
     principal.require_admin()?;
-    let create: TokenCreate =
-        body::json(&headers, &body::bytes(raw, state.config.max_body_bytes)?)?;
-    let mut errors = Vec::new();
-    let scope = Scope::parse(&create.scope);
-    if scope.is_none() {
-        errors.push(FieldError {
-            pointer: "/scope".into(),
-            detail: "must be `ingest` or `read`".into(),
-        });
-    }
-    if create.name.trim().is_empty() || create.name.chars().count() > 200 {
-        errors.push(FieldError {
-            pointer: "/name".into(),
-            detail: "must be 1 to 200 characters".into(),
-        });
-    }
+    let create: TokenCreate = body::json(&headers, &raw.read(state.config.max_body_bytes).await?)?;
+    let (scope, mut errors) = validate_token(&create);
     if state.store.get_room(&create.room_id).await?.is_none() {
         errors.push(FieldError {
             pointer: "/room_id".into(),

@@ -57,6 +57,8 @@ pub type PoseUpdate = (usize, Pose);
 pub struct SessionHandle {
     id: String,
     room_id: String,
+    /// The room's (width_m, depth_m), for checking the poses scans carry.
+    room_extent: Option<(f64, f64)>,
     /// The room's sensors when the session opened, by id.
     sensors: HashMap<String, SensorSlot>,
     /// Open, closing or closed.
@@ -82,6 +84,9 @@ pub struct SessionHandle {
     map: Mutex<Option<Arc<MapSnapshot>>>,
     /// The newest frame sent to live clients (it may not be stored yet).
     newest_frame: Mutex<Option<Frame>>,
+    /// Scans delivered to the worker and not yet processed: the room's share of the
+    /// server's ingest backlog (`api::room_shares`).
+    backlog: std::sync::atomic::AtomicUsize,
 }
 
 /// Journal rows on their way from the writer to the worker, so the worker need
@@ -112,6 +117,8 @@ impl SessionHandle {
         if rows.is_empty() {
             return;
         }
+        self.backlog
+            .fetch_add(rows.len(), std::sync::atomic::Ordering::Relaxed);
         {
             let mut inbox = self.inbox.lock().unwrap_or_else(recover);
             if inbox.incomplete || inbox.rows.len() + rows.len() > INBOX_ROWS {
@@ -165,6 +172,24 @@ impl SessionHandle {
     }
 
     /// The room the session records.
+    /// Scans accepted and not yet processed (since this run started).
+    pub fn backlog(&self) -> usize {
+        self.backlog.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// The worker processed (or found late) `count` scans.
+    pub(crate) fn processed(&self, count: usize) {
+        let _ = self.backlog.fetch_update(
+            std::sync::atomic::Ordering::Relaxed,
+            std::sync::atomic::Ordering::Relaxed,
+            |n| Some(n.saturating_sub(count)),
+        );
+    }
+
+    pub fn room_extent(&self) -> Option<(f64, f64)> {
+        self.room_extent
+    }
+
     pub fn room_id(&self) -> &str {
         &self.room_id
     }
@@ -270,11 +295,36 @@ struct Inner {
     /// Follows each room's open session, for room-level live streams.
     room_sessions: Mutex<HashMap<String, watch::Sender<Option<Arc<SessionHandle>>>>>,
     workers: Mutex<Vec<tokio::task::JoinHandle<()>>>,
+    limits: SessionLimits,
+}
+
+/// What one session may hold, against hostile clients (issue #17).
+#[derive(Clone, Copy, Debug)]
+pub struct SessionLimits {
+    /// Memory of a session's map evidence grid, bytes; beyond it the least-seen parts go.
+    pub max_map_bytes: usize,
+}
+
+impl Default for SessionLimits {
+    fn default() -> Self {
+        SessionLimits {
+            max_map_bytes: 128 * 1024 * 1024,
+        }
+    }
 }
 
 impl Sessions {
     /// Starts the writer and a worker for every session left open by a previous run.
     pub async fn start(store: Store, metrics: Metrics) -> StoreResult<Sessions> {
+        Sessions::start_with(store, metrics, SessionLimits::default()).await
+    }
+
+    /// [`Sessions::start`] with these limits.
+    pub async fn start_with(
+        store: Store,
+        metrics: Metrics,
+        limits: SessionLimits,
+    ) -> StoreResult<Sessions> {
         let tx = writer::start(&store, metrics.clone())?;
         let sessions = Sessions {
             inner: Arc::new(Inner {
@@ -285,6 +335,7 @@ impl Sessions {
                 room_locks: Mutex::new(HashMap::new()),
                 room_sessions: Mutex::new(HashMap::new()),
                 workers: Mutex::new(Vec::new()),
+                limits,
             }),
         };
         for row in store.open_sessions().await? {
@@ -296,6 +347,10 @@ impl Sessions {
 
     pub fn store(&self) -> &Store {
         &self.inner.store
+    }
+
+    pub fn limits(&self) -> SessionLimits {
+        self.inner.limits
     }
 
     fn room_lock(&self, room_id: &str) -> Arc<tokio::sync::Mutex<()>> {
@@ -345,9 +400,16 @@ impl Sessions {
                 },
             );
         }
+        let room_extent = self
+            .inner
+            .store
+            .get_room(&row.room_id)
+            .await?
+            .map(|room| (room.width_m, room.depth_m));
         let handle = Arc::new(SessionHandle {
             id: row.id.clone(),
             room_id: row.room_id.clone(),
+            room_extent,
             sensors,
             state: AtomicU8::new(OPEN),
             newest_processed: Mutex::new(HashMap::new()),
@@ -363,6 +425,7 @@ impl Sessions {
             points_watchers: std::sync::atomic::AtomicUsize::new(0),
             map: Mutex::new(None),
             newest_frame: Mutex::new(None),
+            backlog: std::sync::atomic::AtomicUsize::new(0),
         });
         self.inner
             .active
@@ -370,7 +433,16 @@ impl Sessions {
             .unwrap_or_else(recover)
             .insert(row.id.clone(), handle.clone());
         let task = tokio::spawn(worker::run(self.clone(), handle.clone(), row));
-        self.inner.workers.lock().unwrap_or_else(recover).push(task);
+        {
+            let mut workers = self.inner.workers.lock().unwrap_or_else(recover);
+            // The workers of closed sessions have finished: keep one handle per open session.
+            workers.retain(|worker| !worker.is_finished());
+            workers.push(task);
+            self.inner
+                .metrics
+                .session_workers
+                .set(i64::try_from(workers.len()).unwrap_or(i64::MAX));
+        }
         self.publish_room(&handle.room_id, Some(handle.clone()));
         Ok(handle)
     }

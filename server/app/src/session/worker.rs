@@ -173,9 +173,13 @@ impl Pipeline {
 
 pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow) {
     let store = sessions.store().clone();
+    let max_map_bytes = sessions.limits().max_map_bytes;
     let mut pipeline = Box::new(Pipeline::new(&handle, row.settings.clone()));
+    pipeline.map.set_max_grid_bytes(max_map_bytes);
     let mut cursor = row.processed_seq;
     pipeline = rebuild(&store, &handle, pipeline, cursor).await;
+    pipeline.map.set_max_grid_bytes(max_map_bytes);
+    let mut map_chunks_dropped = 0;
     publish_newest(&handle, &pipeline);
 
     // Rows come from the inbox once the journal has been read up to its end.
@@ -236,6 +240,15 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             }
         };
         pipeline = returned;
+        let dropped = pipeline.map.dropped_grid_chunks();
+        if dropped > map_chunks_dropped {
+            sessions
+                .metrics()
+                .map_chunks_dropped
+                .inc_by(dropped - map_chunks_dropped);
+            map_chunks_dropped = dropped;
+        }
+        handle.processed(usize::try_from(out.processed).unwrap_or(0) + out.late_seqs.len());
         let map = out.map.map(Arc::new);
         let commit = ResultsCommit {
             session_id: handle.id.clone(),

@@ -57,14 +57,26 @@ impl Store {
         row.as_ref().map(session_from_row).transpose()
     }
 
-    pub async fn list_sessions(&self, room_id: &str) -> StoreResult<Vec<SessionRow>> {
+    /// A page of a room's sessions, newest first: at most `limit` older than the session
+    /// numbered `before` (None: from the newest), each with its number for the next page.
+    pub async fn list_sessions_page(
+        &self,
+        room_id: &str,
+        before: Option<i64>,
+        limit: i64,
+    ) -> StoreResult<Vec<(i64, SessionRow)>> {
+        let select = SESSION_SELECT.replace(" FROM sessions", ", seq FROM sessions");
         let rows = sqlx::query(AssertSqlSafe(format!(
-            "{SESSION_SELECT} WHERE room_id = ? ORDER BY seq DESC"
+            "{select} WHERE room_id = ? AND seq < ? ORDER BY seq DESC LIMIT ?"
         )))
         .bind(room_id)
+        .bind(before.unwrap_or(i64::MAX))
+        .bind(limit)
         .fetch_all(&self.pool)
         .await?;
-        rows.iter().map(session_from_row).collect()
+        rows.iter()
+            .map(|r| Ok((r.try_get(12)?, session_from_row(r)?)))
+            .collect()
     }
 
     pub async fn open_session_of(&self, room_id: &str) -> StoreResult<Option<SessionRow>> {

@@ -43,6 +43,26 @@ impl Store {
         Ok(())
     }
 
+    /// A ticket's room and token, like [`Store::redeem_ticket`] but without spending it:
+    /// a handshake checks everything else first, so only an upgrade spends a ticket.
+    pub async fn peek_ticket(
+        &self,
+        ticket_hash: &[u8],
+        now: f64,
+    ) -> StoreResult<Option<(String, Option<String>)>> {
+        let row = sqlx::query(
+            "SELECT room_id, token_id FROM live_tickets WHERE ticket_hash = ? AND expires_at >= ?              AND (token_id IS NULL OR EXISTS (SELECT 1 FROM tokens t                  WHERE t.id = live_tickets.token_id AND t.revoked_at IS NULL))",
+        )
+        .bind(ticket_hash)
+        .bind(now)
+        .fetch_optional(&self.pool)
+        .await?;
+        match row {
+            Some(r) => Ok(Some((r.try_get(0)?, r.try_get(1)?))),
+            None => Ok(None),
+        }
+    }
+
     /// Redeems a ticket once: returns its room and token (None: the admin's) when it
     /// exists, has not expired and its token is not revoked, and deletes it.
     pub async fn redeem_ticket(

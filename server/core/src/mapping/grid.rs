@@ -7,6 +7,13 @@
 //! seen through again and again), and the cell means are the thinned static points. The grid
 //! is stored in chunks created on first touch, so memory grows with the area
 //! seen, not with time. Counts saturate.
+//!
+//! The area seen is up to the client (a sensor's pose travels with its scans),
+//! so the chunks are capped ([`EvidenceGrid::set_max_chunks`]): a new chunk
+//! beyond the cap first drops the least-seen eighth of the chunks (fewest
+//! scans hitting them; ties by chunk coordinates), counted in
+//! [`EvidenceGrid::dropped_chunks`]. The map degrades where it was seen least
+//! and stays deterministic. The cap is the service's, not part of a snapshot.
 
 use nalgebra::Point2;
 use serde::{Deserialize, Serialize};
@@ -52,7 +59,24 @@ pub struct EvidenceGrid {
     index: CellMap<usize>,
     /// Chunk coordinates and cells, in creation order (deterministic iteration).
     chunks: Vec<Chunk>,
+    /// Most chunks kept (see the module doc).
+    #[serde(skip, default = "no_cap")]
+    max_chunks: usize,
+    /// Chunks dropped to stay within `max_chunks`.
+    #[serde(skip)]
+    dropped_chunks: u64,
+    /// Scan hits per chunk, aligned with `chunks` (recounted from the cells after a
+    /// restore), so that finding the least-seen chunks reads no cells.
+    #[serde(skip)]
+    chunk_hits: Vec<u64>,
 }
+
+fn no_cap() -> usize {
+    usize::MAX
+}
+
+/// Bytes of one chunk's cells.
+pub const CHUNK_BYTES: usize = (CHUNK * CHUNK) as usize * std::mem::size_of::<Cell>();
 
 impl EvidenceGrid {
     pub fn new(cell: f64) -> Self {
@@ -60,7 +84,57 @@ impl EvidenceGrid {
             cell,
             index: CellMap::default(),
             chunks: Vec::new(),
+            max_chunks: no_cap(),
+            dropped_chunks: 0,
+            chunk_hits: Vec::new(),
         }
+    }
+
+    /// Recounts `chunk_hits` when it is not aligned with the chunks (after a restore).
+    fn align_chunk_hits(&mut self) {
+        if self.chunk_hits.len() != self.chunks.len() {
+            self.chunk_hits = self
+                .chunks
+                .iter()
+                .map(|(_, cells)| cells.iter().map(|x| u64::from(x.hit_scans)).sum())
+                .collect();
+        }
+    }
+
+    /// Keeps at most `max` chunks (at least one); see the module doc.
+    pub fn set_max_chunks(&mut self, max: usize) {
+        self.max_chunks = max.max(1);
+        if self.chunks.len() > self.max_chunks {
+            self.drop_least_seen(self.chunks.len() - self.max_chunks);
+        }
+    }
+
+    /// Chunks dropped so far to stay within the cap.
+    pub fn dropped_chunks(&self) -> u64 {
+        self.dropped_chunks
+    }
+
+    /// Drops the `count` chunks hit by the fewest scans, keeping the creation order
+    /// of the others.
+    fn drop_least_seen(&mut self, count: usize) {
+        self.align_chunk_hits();
+        let mut seen: Vec<(u64, (i64, i64))> = self
+            .chunk_hits
+            .iter()
+            .zip(&self.chunks)
+            .map(|(hits, (c, _))| (*hits, *c))
+            .collect();
+        seen.sort_unstable();
+        let gone: std::collections::BTreeSet<(i64, i64)> =
+            seen.iter().take(count).map(|(_, c)| *c).collect();
+        let mut keep = self.chunks.iter().map(|(c, _)| !gone.contains(c));
+        self.chunk_hits.retain(|_| keep.next().unwrap_or(false));
+        self.chunks.retain(|(c, _)| !gone.contains(c));
+        self.index.clear();
+        for (i, (c, _)) in self.chunks.iter().enumerate() {
+            self.index.insert(*c, i);
+        }
+        self.dropped_chunks += gone.len() as u64;
     }
 
     /// Whether the chunk index points into the chunks and every chunk is
@@ -98,14 +172,22 @@ impl EvidenceGrid {
     }
 
     fn chunk_mut(&mut self, c: (i64, i64)) -> usize {
+        self.align_chunk_hits();
         if let Some(i) = self.index.get(&c) {
             return *i;
+        }
+        if self.chunks.len() >= self.max_chunks {
+            // An eighth at once, so that a flood of new places does not scan every
+            // chunk for each one.
+            let count = (self.max_chunks / 8).max(1).min(self.chunks.len());
+            self.drop_least_seen(count);
         }
         let i = self.chunks.len();
         self.chunks.push((
             c,
             vec![Cell::default(); (CHUNK * CHUNK) as usize].into_boxed_slice(),
         ));
+        self.chunk_hits.push(0);
         self.index.insert(c, i);
         i
     }
@@ -130,6 +212,7 @@ impl EvidenceGrid {
             cell.last_hit = scan_id;
             cell.last_hit_stamp = stamp;
             cell.hit_scans = cell.hit_scans.saturating_add(1);
+            self.chunk_hits[ci] += 1;
         }
         if cell.returns >= 1 << 16 {
             cell.returns /= 2;
@@ -219,5 +302,43 @@ mod tests {
         // Across a chunk border (cells -64 and -65).
         assert!(g.any_near(&Point2::new(-6.35, 0.55), |c| c.hit_scans == 2));
         assert!(!g.any_near(&Point2::new(3.0, 3.0), |c| c.hit_scans > 0));
+    }
+
+    #[test]
+    fn the_least_seen_chunks_go_beyond_the_cap() {
+        let mut g = EvidenceGrid::new(0.1);
+        g.set_max_chunks(16);
+        // A wall seen by many scans, in one chunk.
+        for scan in 1..=50 {
+            g.add_hit(&Point2::new(1.0, 1.0), scan, f64::from(scan));
+        }
+        // A flood of places each seen once, one chunk (6.4 m) apart.
+        for i in 0..1000 {
+            g.add_hit(
+                &Point2::new(10.0 + 6.4 * f64::from(i), -50.0),
+                100 + i as u32,
+                100.0,
+            );
+            assert!(g.allocated_cells() <= 16 * (CHUNK * CHUNK) as usize);
+            assert!(g.is_consistent());
+        }
+        assert!(g.dropped_chunks() >= 1000 - 16);
+        // The wall is still there, with its evidence.
+        assert_eq!(g.get(10, 10).map(|c| c.hit_scans), Some(50));
+        // Deterministic: the same input gives the same grid.
+        let mut again = EvidenceGrid::new(0.1);
+        again.set_max_chunks(16);
+        for scan in 1..=50 {
+            again.add_hit(&Point2::new(1.0, 1.0), scan, f64::from(scan));
+        }
+        for i in 0..1000 {
+            again.add_hit(
+                &Point2::new(10.0 + 6.4 * f64::from(i), -50.0),
+                100 + i as u32,
+                100.0,
+            );
+        }
+        let keys = |g: &EvidenceGrid| g.chunks.iter().map(|(c, _)| *c).collect::<Vec<_>>();
+        assert_eq!(keys(&g), keys(&again));
     }
 }

@@ -482,6 +482,17 @@ impl MapBuilder {
         points
     }
 
+    /// Caps the evidence grid at about `max_bytes` (at least one chunk); beyond it the
+    /// least-seen parts of the map go (see [`grid`]).
+    pub fn set_max_grid_bytes(&mut self, max_bytes: usize) {
+        self.grid.set_max_chunks(max_bytes / grid::CHUNK_BYTES);
+    }
+
+    /// Grid chunks dropped so far to stay within [`MapBuilder::set_max_grid_bytes`].
+    pub fn dropped_grid_chunks(&self) -> u64 {
+        self.grid.dropped_chunks()
+    }
+
     /// Memory in use, roughly: (fused lines, allocated grid cells).
     pub fn footprint(&self) -> (usize, usize) {
         (self.store.len(), self.grid.allocated_cells())

@@ -1,0 +1,3 @@
+//! `PUT .../settings` bodies on arbitrary bytes (see `lidarspace::api::rooms::fuzz_settings_body`).
+#![no_main]
+libfuzzer_sys::fuzz_target!(|data: &[u8]| lidarspace::api::rooms::fuzz_settings_body(data));
