@@ -679,7 +679,7 @@ async fn a_pose_flood_keeps_the_map_within_its_cap() {
         before / MIB,
         after / MIB
     );
-    // 800 scans reach ~45 000 chunks (8.6 GB) without the cap.
+    // These 800 scans reach about 45 000 chunks: some 8 GiB of grid without the cap.
     assert!(dropped > 1000.0, "{dropped} chunks dropped");
     assert!(
         after <= before + 128 * MIB,
