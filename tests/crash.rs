@@ -4,6 +4,10 @@
 //! whatever was not (dedupe makes that safe). In the end every acknowledged
 //! scan is processed exactly once: the counts add up, the tracks equal an
 //! uninterrupted run's bit for bit, and the database passes its integrity check.
+//! The killed server checkpoints every 200 ms of scan time, so the kills land
+//! before, during and after checkpoints and most restarts resume from one; the
+//! uninterrupted run never checkpoints. A checkpoint the server cannot read
+//! falls back to an older one or to the whole journal, with the same tracks.
 
 mod common;
 
@@ -20,6 +24,8 @@ use tokio::sync::watch;
 
 const SEED: u64 = 20_261_213;
 const KILLS: usize = 30;
+/// The killed servers' checkpoint interval (scan time).
+const CHECKPOINTS: [&str; 2] = ["--checkpoint-interval", "200ms"];
 
 /// What the gateway was told about one batch.
 #[derive(Clone, Copy, Debug)]
@@ -129,7 +135,7 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
 
     // The same recording, killed again and again.
     let (_dir_b, db_b) = temp_db();
-    let mut server = Server::start(&db_b, &[]);
+    let mut server = Server::start(&db_b, &CHECKPOINTS);
     let room_b = server.scenario_room(&scenario).await;
     let session_b = server.open_session(&room_b).await;
     let (base_tx, base_rx) = watch::channel(server.base.clone());
@@ -143,16 +149,23 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
     let mut rng = Pcg64::seed_from_u64(SEED);
     let mut kills = 0;
     let mut acked_at_kill = Vec::new();
+    // Per kill: the newest stored checkpoint's seq, and whether that server had resumed from one.
+    let mut checkpoint_at_kill = Vec::new();
+    let mut resumed_from_checkpoint = 0;
     while kills < KILLS && !generator.is_finished() {
-        let uptime = Duration::from_millis(rng.random_range(10..100));
+        let uptime = Duration::from_millis(rng.random_range(10..300));
         tokio::time::sleep(uptime).await;
         if generator.is_finished() {
             break;
         }
         acked_at_kill.push(journal.lock().expect("journal").iter().flatten().count());
+        checkpoint_at_kill.push(newest_checkpoint(&db_b, &session_b).await);
+        if counter(&server, "lidarspace_checkpoint_restores_total").await == Some(1) {
+            resumed_from_checkpoint += 1;
+        }
         server.kill();
         kills += 1;
-        server = Server::start(&db_b, &[]);
+        server = Server::start(&db_b, &CHECKPOINTS);
         base_tx.send_replace(server.base.clone());
     }
     tokio::time::timeout(Duration::from_secs(120), generator)
@@ -162,6 +175,17 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
     assert!(
         kills >= 20,
         "only {kills} kills before the recording ended; acked at each kill: {acked_at_kill:?}"
+    );
+    // Kills fell before the first checkpoint and between many later ones.
+    let mut checkpoints_seen = checkpoint_at_kill.clone();
+    checkpoints_seen.dedup();
+    assert!(
+        checkpoints_seen.len() >= 6,
+        "kills between too few checkpoints: {checkpoint_at_kill:?}"
+    );
+    assert!(
+        resumed_from_checkpoint >= 5,
+        "only {resumed_from_checkpoint} restarts resumed from a checkpoint"
     );
 
     let journal: Vec<Ack> = journal
@@ -219,10 +243,195 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
     eprintln!(
         "crash: {kills} SIGKILLs survived; {} batches ({total} scans), {retried} resent, \
          {acked_twice} scans acknowledged as duplicates of a lost ack; acked at each kill {acked_at_kill:?}; \
-         reference run {reference_s:.1} s, whole test {:.1} s",
+         newest checkpoint seq at each kill {checkpoint_at_kill:?}; {resumed_from_checkpoint} restarts \
+         resumed from a checkpoint; reference run {reference_s:.1} s, whole test {:.1} s",
         batches.len(),
         started.elapsed().as_secs_f64()
     );
+}
+
+/// The seq of the session's newest stored checkpoint (0 for none).
+async fn newest_checkpoint(db: &std::path::Path, session_id: &str) -> i64 {
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", db.display()))
+        .await
+        .expect("pool");
+    let seq: i64 =
+        sqlx::query_scalar("SELECT COALESCE(MAX(seq), 0) FROM checkpoints WHERE session_id = ?")
+            .bind(session_id)
+            .fetch_one(&pool)
+            .await
+            .expect("newest checkpoint");
+    pool.close().await;
+    seq
+}
+
+/// A counter of the server's `/metrics`, None when it is not there.
+async fn counter(server: &Server, name: &str) -> Option<u64> {
+    counter_f64(server, name).await.map(|v| v as u64)
+}
+
+/// A sample of the server's `/metrics` (name with labels), None when it is not there.
+async fn counter_f64(server: &Server, name: &str) -> Option<f64> {
+    let text = server
+        .client
+        .get(server.url("/metrics"))
+        .send()
+        .await
+        .ok()?
+        .text()
+        .await
+        .ok()?;
+    text.lines()
+        .find_map(|l| l.strip_prefix(name)?.trim().parse().ok())
+}
+
+/// Posts batches one after the other, each acknowledged.
+async fn post_all(server: &Server, session_id: &str, batches: &[Value]) {
+    for body in batches {
+        let (status, ack) = server
+            .post(
+                &format!("/api/v1/sessions/{session_id}/scans"),
+                Some(ADMIN),
+                body.clone(),
+            )
+            .await;
+        assert_eq!(status, 202, "{ack}");
+    }
+}
+
+/// Rewrites one checkpoint blob column of every stored checkpoint of a session
+/// (only the newest when `newest_only`).
+async fn damage_checkpoints(
+    db: &std::path::Path,
+    session_id: &str,
+    column: &str,
+    newest_only: bool,
+    damage: impl Fn(&mut Vec<u8>),
+) -> usize {
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", db.display()))
+        .await
+        .expect("pool");
+    let select = format!(
+        "SELECT seq, {column} FROM checkpoints WHERE session_id = ? ORDER BY seq DESC LIMIT ?"
+    );
+    let rows: Vec<(i64, Vec<u8>)> = sqlx::query_as(sqlx::AssertSqlSafe(select))
+        .bind(session_id)
+        .bind(if newest_only { 1 } else { 100 })
+        .fetch_all(&pool)
+        .await
+        .expect("checkpoints");
+    for (seq, mut bytes) in rows.clone() {
+        damage(&mut bytes);
+        let update =
+            format!("UPDATE checkpoints SET {column} = ? WHERE session_id = ? AND seq = ?");
+        sqlx::query(sqlx::AssertSqlSafe(update))
+            .bind(bytes)
+            .bind(session_id)
+            .bind(seq)
+            .execute(&pool)
+            .await
+            .expect("damaged");
+    }
+    pool.close().await;
+    rows.len()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unreadable_checkpoints_fall_back_to_older_ones_and_the_journal() {
+    let mut scenario = scenarios::face_to_face();
+    scenario.duration_s = 12.0;
+    let batches: Vec<Value> = gateway::batches(scenario.clone(), 11, 3, 0.0)
+        .into_iter()
+        .map(|b| b.body)
+        .collect();
+    let (first, rest) = batches.split_at(batches.len() / 3);
+    let (second, third) = rest.split_at(rest.len() / 2);
+
+    let (_dir_a, db_a) = temp_db();
+    let a = Server::start(&db_a, &[]);
+    let room_a = a.scenario_room(&scenario).await;
+    let session_a = a.open_session(&room_a).await;
+    post_all(&a, &session_a, &batches).await;
+    a.post(
+        &format!("/api/v1/sessions/{session_a}/close"),
+        Some(ADMIN),
+        json!({}),
+    )
+    .await;
+    let expected = a.track_points(&session_a, 10_000).await;
+    assert!(!expected.is_empty());
+    drop(a);
+
+    let (_dir_b, db_b) = temp_db();
+    let b = Server::start(&db_b, &CHECKPOINTS);
+    let room_b = b.scenario_room(&scenario).await;
+    let session_b = b.open_session(&room_b).await;
+    post_all(&b, &session_b, first).await;
+    b.wait_processed(&session_b).await;
+    b.kill();
+    // The newest checkpoint truncated: the one before it is restored instead.
+    let damaged = damage_checkpoints(&db_b, &session_b, "pipeline", true, |bytes| {
+        bytes.truncate(bytes.len() / 2)
+    })
+    .await;
+    assert_eq!(damaged, 1);
+    let b = Server::start(&db_b, &CHECKPOINTS);
+    post_all(&b, &session_b, second).await;
+    b.wait_processed(&session_b).await;
+    assert_eq!(
+        counter(&b, "lidarspace_checkpoint_restore_failures_total").await,
+        Some(1)
+    );
+    assert_eq!(
+        counter(&b, "lidarspace_checkpoint_restores_total").await,
+        Some(1)
+    );
+    // The open session's checkpoint age (scan time, under the 1 s interval) and restore time.
+    let age = counter_f64(
+        &b,
+        &format!("lidarspace_checkpoint_age_seconds{{session_id=\"{session_b}\"}}"),
+    )
+    .await
+    .expect("checkpoint age");
+    assert!((0.0..0.5).contains(&age), "{age}");
+    let restore = counter_f64(
+        &b,
+        &format!("lidarspace_session_restore_seconds{{session_id=\"{session_b}\"}}"),
+    )
+    .await
+    .expect("restore time");
+    assert!(restore > 0.0 && restore < 3.0, "{restore}");
+    b.kill();
+    // Every checkpoint in a format version this build does not read (as after an
+    // upgrade): none is misread, the whole journal is replayed.
+    let damaged = damage_checkpoints(&db_b, &session_b, "worker", false, |bytes| {
+        bytes[4] = bytes[4].wrapping_add(1)
+    })
+    .await;
+    assert_eq!(damaged, 2);
+    let b = Server::start(&db_b, &CHECKPOINTS);
+    post_all(&b, &session_b, third).await;
+    let (_, closed) = b
+        .post(
+            &format!("/api/v1/sessions/{session_b}/close"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    assert_eq!(closed["scans_processed"], closed["scans_accepted"]);
+    assert_eq!(
+        counter(&b, "lidarspace_checkpoint_restore_failures_total").await,
+        Some(2)
+    );
+    assert_eq!(
+        counter(&b, "lidarspace_checkpoint_restores_total").await,
+        Some(0)
+    );
+    let got = b.track_points(&session_b, 10_000).await;
+    assert!(got == expected, "tracks differ after falling back");
+    // A closed session is never rebuilt: its checkpoints are gone.
+    b.kill();
+    assert_eq!(newest_checkpoint(&db_b, &session_b).await, 0);
 }
 
 /// Session counters as stored: (state, accepted, processed, processed_seq, newest journal seq).

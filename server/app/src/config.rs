@@ -46,6 +46,9 @@ pub struct Config {
     pub journal_prune_interval: std::time::Duration,
     /// How long a live ticket stays valid.
     pub ticket_ttl: Duration,
+    // --- Round-the-clock rooms (issue 16) ---
+    /// Scan time between a worker's checkpoints of its whole state (> 0).
+    pub checkpoint_interval: Duration,
 }
 
 impl Config {
@@ -72,6 +75,7 @@ impl Config {
             journal_retention: std::time::Duration::from_secs(24 * 3600),
             journal_prune_interval: std::time::Duration::from_secs(60),
             ticket_ttl: Duration::from_secs(60),
+            checkpoint_interval: Duration::from_secs(60),
         }
     }
 }

@@ -47,7 +47,10 @@ pub async fn build(mut config: Config) -> anyhow::Result<(axum::Router, AppState
     let metrics = Metrics::new();
     // The workers about to resume count down from what the last run left unprocessed.
     metrics.journal_depth.set(store.journal_backlog().await?);
-    let sessions = Sessions::start(store.clone(), metrics.clone()).await?;
+    let durability = session::Durability {
+        checkpoint_interval_s: config.checkpoint_interval.as_secs_f64(),
+    };
+    let sessions = Sessions::start_with(store.clone(), metrics.clone(), durability).await?;
     session::retention::spawn(
         store.clone(),
         session::retention::Retention {

@@ -111,6 +111,19 @@ struct ServeArgs {
     /// How long a live ticket stays valid, e.g. `60s` or `2m`.
     #[arg(long, env = "LIDARSPACE_TICKET_TTL", default_value = "60s", value_parser = parse_ticket_ttl)]
     ticket_ttl: std::time::Duration,
+    // --- Round-the-clock rooms (issue 16) ---
+    /// Scan time between checkpoints of an open session's whole state (e.g. 60s); a restart
+    /// replays only the journal after the newest one.
+    #[arg(long, env = "LIDARSPACE_CHECKPOINT_INTERVAL", default_value = "60s", value_parser = parse_checkpoint_interval)]
+    checkpoint_interval: std::time::Duration,
+}
+
+fn parse_checkpoint_interval(s: &str) -> Result<std::time::Duration, String> {
+    let interval = humantime::parse_duration(s).map_err(|e| e.to_string())?;
+    if interval.is_zero() {
+        return Err("must be more than 0 s".into());
+    }
+    Ok(interval)
 }
 
 fn parse_ticket_ttl(s: &str) -> Result<std::time::Duration, String> {
@@ -326,6 +339,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     config.max_ingest_backlog = args.max_ingest_backlog;
     config.ws_max_message_bytes = args.ws_max_message_bytes;
     config.journal_retention = args.journal_retention;
+    config.checkpoint_interval = args.checkpoint_interval;
     anyhow::ensure!(
         !args.journal_prune_interval.is_zero(),
         "--journal-prune-interval must be positive"

@@ -18,6 +18,16 @@ pub struct RequestLabels {
     pub status: u16,
 }
 
+/// One open session, for per-session gauges (removed when the session closes,
+/// so their number is bounded by the open sessions).
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct SessionLabels {
+    pub session_id: String,
+}
+
+/// A gauge of seconds.
+pub type SecondsGauge = Gauge<f64, std::sync::atomic::AtomicU64>;
+
 #[derive(Clone)]
 pub struct Metrics {
     registry: Arc<Registry>,
@@ -30,6 +40,17 @@ pub struct Metrics {
     pub journal_depth: Gauge,
     /// Duration of one group commit of the journal.
     pub commit_seconds: Histogram,
+    // --- Checkpoints (issue 16) ---
+    /// Worker checkpoints handed to the writer.
+    pub checkpoints_written: Counter,
+    /// Sessions resumed from a checkpoint.
+    pub checkpoint_restores: Counter,
+    /// Checkpoints this build could not restore (another format version, corrupt).
+    pub checkpoint_restore_failures: Counter,
+    /// Per open session: scan time from its newest checkpoint to its newest processed scan.
+    pub checkpoint_age_seconds: Family<SessionLabels, SecondsGauge>,
+    /// Per open session: wall-clock time its worker took to restore and replay after the start.
+    pub restore_seconds: Family<SessionLabels, SecondsGauge>,
 }
 
 impl Default for Metrics {
@@ -79,6 +100,36 @@ impl Metrics {
             "Duration of one journal group commit",
             commit_seconds.clone(),
         );
+        let checkpoints_written = Counter::default();
+        registry.register(
+            "checkpoints_written",
+            "Worker checkpoints stored with their results",
+            checkpoints_written.clone(),
+        );
+        let checkpoint_restores = Counter::default();
+        registry.register(
+            "checkpoint_restores",
+            "Open sessions resumed from a checkpoint",
+            checkpoint_restores.clone(),
+        );
+        let checkpoint_restore_failures = Counter::default();
+        registry.register(
+            "checkpoint_restore_failures",
+            "Checkpoints that could not be restored (another format version, corrupt); the journal was replayed instead",
+            checkpoint_restore_failures.clone(),
+        );
+        let checkpoint_age_seconds = Family::<SessionLabels, SecondsGauge>::default();
+        registry.register(
+            "checkpoint_age_seconds",
+            "Scan time from an open session's newest checkpoint to its newest processed scan",
+            checkpoint_age_seconds.clone(),
+        );
+        let restore_seconds = Family::<SessionLabels, SecondsGauge>::default();
+        registry.register(
+            "session_restore_seconds",
+            "Time an open session's worker took at start to restore its checkpoint and replay the journal after it",
+            restore_seconds.clone(),
+        );
         Metrics {
             registry: Arc::new(registry),
             requests,
@@ -88,6 +139,11 @@ impl Metrics {
             scans_processed,
             journal_depth,
             commit_seconds,
+            checkpoints_written,
+            checkpoint_restores,
+            checkpoint_restore_failures,
+            checkpoint_age_seconds,
+            restore_seconds,
         }
     }
 

@@ -51,9 +51,10 @@ pub enum SnapshotError {
     },
 }
 
-/// What a snapshot holds, its magic and its current format version.
+/// What a snapshot holds, its magic and its current format version. Public so
+/// that the service can put its own per-room bookkeeping in the same envelope.
 #[derive(Clone, Copy, Debug)]
-pub(crate) struct Kind {
+pub struct Kind {
     /// Human name, for errors.
     pub name: &'static str,
     /// The first four bytes.
@@ -65,7 +66,7 @@ pub(crate) struct Kind {
 const HEADER_BYTES: usize = 6;
 
 /// The snapshot bytes of `state`.
-pub(crate) fn encode<T: Serialize>(kind: Kind, state: &T) -> Vec<u8> {
+pub fn encode<T: Serialize>(kind: Kind, state: &T) -> Vec<u8> {
     let mut out = Vec::with_capacity(4096);
     out.extend_from_slice(&kind.magic);
     out.extend_from_slice(&kind.version.to_le_bytes());
@@ -83,7 +84,7 @@ pub(crate) fn encode<T: Serialize>(kind: Kind, state: &T) -> Vec<u8> {
 }
 
 /// The state in `bytes`, after checking that they are a `kind` snapshot of its current version.
-pub(crate) fn decode<T: DeserializeOwned>(kind: Kind, bytes: &[u8]) -> Result<T, SnapshotError> {
+pub fn decode<T: DeserializeOwned>(kind: Kind, bytes: &[u8]) -> Result<T, SnapshotError> {
     if bytes.len() < HEADER_BYTES || bytes[..4] != kind.magic {
         return Err(SnapshotError::NotASnapshot {
             expected: kind.name,

@@ -270,11 +270,37 @@ struct Inner {
     /// Follows each room's open session, for room-level live streams.
     room_sessions: Mutex<HashMap<String, watch::Sender<Option<Arc<SessionHandle>>>>>,
     workers: Mutex<Vec<tokio::task::JoinHandle<()>>>,
+    /// How the workers keep their state (issue 16).
+    durability: Durability,
+}
+
+/// How workers checkpoint their state, so a restart replays little of the journal.
+#[derive(Clone, Copy, Debug)]
+pub struct Durability {
+    /// Scan time between a worker's checkpoints, seconds (> 0).
+    pub checkpoint_interval_s: f64,
+}
+
+impl Default for Durability {
+    fn default() -> Self {
+        Durability {
+            checkpoint_interval_s: 60.0,
+        }
+    }
 }
 
 impl Sessions {
     /// Starts the writer and a worker for every session left open by a previous run.
     pub async fn start(store: Store, metrics: Metrics) -> StoreResult<Sessions> {
+        Sessions::start_with(store, metrics, Durability::default()).await
+    }
+
+    /// [`Sessions::start`] with workers checkpointing as `durability` says.
+    pub async fn start_with(
+        store: Store,
+        metrics: Metrics,
+        durability: Durability,
+    ) -> StoreResult<Sessions> {
         let tx = writer::start(&store, metrics.clone())?;
         let sessions = Sessions {
             inner: Arc::new(Inner {
@@ -285,6 +311,7 @@ impl Sessions {
                 room_locks: Mutex::new(HashMap::new()),
                 room_sessions: Mutex::new(HashMap::new()),
                 workers: Mutex::new(Vec::new()),
+                durability,
             }),
         };
         for row in store.open_sessions().await? {
@@ -296,6 +323,11 @@ impl Sessions {
 
     pub fn store(&self) -> &Store {
         &self.inner.store
+    }
+
+    /// Scan time between a worker's checkpoints, seconds.
+    pub fn checkpoint_interval_s(&self) -> f64 {
+        self.inner.durability.checkpoint_interval_s
     }
 
     fn room_lock(&self, room_id: &str) -> Arc<tokio::sync::Mutex<()>> {

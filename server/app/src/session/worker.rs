@@ -1,6 +1,13 @@
 //! One worker per open session: its scans (from the inbox, or the journal after a
 //! restart or lag) → the pipeline → results to the writer and frames to live clients.
 //! The whole data flow: the README's Architecture section.
+//!
+//! Checkpoints: at least every checkpoint interval of scan time the worker hands
+//! the writer its whole state (pipeline, map builder, its own bookkeeping) with
+//! the results of the rows it covers, in the same transaction. A restart restores
+//! the newest checkpoint it can read and replays only the journal after it; one it
+//! cannot read (another format version, corrupt) is logged and counted, and the
+//! journal is replayed from the start instead.
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -9,11 +16,14 @@ use std::time::Duration;
 use lidarspace_core::mapping::{MapBuilder, MapSettings};
 use lidarspace_core::pipeline::{Frame, RoomPipeline, Settings};
 use lidarspace_core::sensor::{Scan, Sensor, SensorModel};
+use lidarspace_core::snapshot::{self, Kind, SnapshotError};
+use serde::{Deserialize, Serialize};
 
 use lidarspace_model::MapSnapshot;
 
 use super::{LiveEvent, NextRows, SessionHandle, Sessions, recover};
-use crate::store::{JournalRow, ResultsCommit, SessionRow, Store};
+use crate::metrics::SessionLabels;
+use crate::store::{Checkpoint, JournalRow, ResultsCommit, SessionRow, Store};
 
 /// Journal rows read and processed per step.
 const CHUNK: i64 = 512;
@@ -29,6 +39,33 @@ struct ChunkOutput {
     points: Vec<LiveEvent>,
     /// The map, when it changed and is due to be published.
     map: Option<MapSnapshot>,
+    /// The state after this chunk, when a checkpoint was due.
+    checkpoint: Option<StateBytes>,
+}
+
+/// A worker's whole state as snapshot bytes (a [`Checkpoint`] without its place).
+struct StateBytes {
+    /// Scan time of the newest scan in the state.
+    stamp: f64,
+    pipeline: Vec<u8>,
+    map: Vec<u8>,
+    worker: Vec<u8>,
+}
+
+/// The worker's own bookkeeping in a checkpoint, beside the pipeline's and the map's.
+const WORKER_KIND: Kind = Kind {
+    name: "worker",
+    magic: *b"LSWK",
+    // Bump when the fields of WorkerState change.
+    version: 1,
+};
+
+/// What [`Pipeline`] holds besides the pipeline and the map builder.
+#[derive(Serialize, Deserialize)]
+struct WorkerState {
+    newest: Vec<f64>,
+    background_sent: Vec<f64>,
+    map_published: (u64, f64),
 }
 
 /// Scan time between a fixed sensor's background updates of the map, seconds.
@@ -49,34 +86,105 @@ struct Pipeline {
     background_sent: Vec<f64>,
     /// Map version and scan time of the last published map.
     map_published: (u64, f64),
+    /// Scan time of the last checkpoint (of the first scan before there is one).
+    checkpointed_at: f64,
+    /// Scan time between checkpoints, seconds.
+    checkpoint_every_s: f64,
+}
+
+/// The session's sensors in pipeline order.
+fn session_sensors(handle: &SessionHandle) -> Vec<Sensor> {
+    let mut slots: Vec<_> = handle.sensors.values().collect();
+    slots.sort_by_key(|s| s.index);
+    slots
+        .iter()
+        .map(|s| Sensor {
+            id: s.sensor.sensor_id.clone(),
+            model: s.sensor.sensor_model().unwrap_or(SensorModel {
+                beam_count: 0,
+                ..SensorModel::utm30lx()
+            }),
+            room_from_sensor: s.sensor.pose.room_from_sensor(),
+        })
+        .collect()
 }
 
 impl Pipeline {
     fn new(handle: &SessionHandle, settings: Settings) -> Pipeline {
-        let mut slots: Vec<_> = handle.sensors.values().collect();
-        slots.sort_by_key(|s| s.index);
-        let sensors: Vec<Sensor> = slots
-            .iter()
-            .map(|s| Sensor {
-                id: s.sensor.sensor_id.clone(),
-                model: s.sensor.sensor_model().unwrap_or(SensorModel {
-                    beam_count: 0,
-                    ..SensorModel::utm30lx()
-                }),
-                room_from_sensor: s.sensor.pose.room_from_sensor(),
-            })
-            .collect();
+        let sensors = session_sensors(handle);
         Pipeline {
-            index: slots
-                .iter()
+            index: handle
+                .sensors
+                .values()
                 .map(|s| (s.sensor.sensor_id.clone(), s.index))
                 .collect(),
             newest: vec![f64::NEG_INFINITY; sensors.len()],
             background_sent: vec![f64::NEG_INFINITY; sensors.len()],
             map: MapBuilder::new(MapSettings::default()),
             map_published: (0, f64::NEG_INFINITY),
+            checkpointed_at: f64::NEG_INFINITY,
+            checkpoint_every_s: f64::INFINITY,
             pipeline: RoomPipeline::new(sensors, settings),
         }
+    }
+
+    /// The worker as it was when `checkpoint` was taken, for this session's sensors
+    /// and settings; refuses snapshots of another format version, other sensors or
+    /// settings, and corrupt ones.
+    fn restore(
+        handle: &SessionHandle,
+        settings: Settings,
+        checkpoint: &Checkpoint,
+    ) -> Result<Pipeline, SnapshotError> {
+        let sensors = session_sensors(handle);
+        let count = sensors.len();
+        let pipeline = RoomPipeline::restore(sensors, settings.clone(), &checkpoint.pipeline)?;
+        let map = MapBuilder::restore(MapSettings::default(), &checkpoint.map)?;
+        let worker: WorkerState = snapshot::decode(WORKER_KIND, &checkpoint.worker)?;
+        if worker.newest.len() != count || worker.background_sent.len() != count {
+            return Err(SnapshotError::Mismatch {
+                kind: WORKER_KIND.name,
+                what: "sensors",
+            });
+        }
+        let mut restored = Pipeline::new(handle, settings);
+        restored.pipeline = pipeline;
+        restored.map = map;
+        restored.newest = worker.newest;
+        restored.background_sent = worker.background_sent;
+        restored.map_published = worker.map_published;
+        restored.checkpointed_at = checkpoint.stamp;
+        Ok(restored)
+    }
+
+    /// The newest processed stamp of any sensor.
+    fn newest_stamp(&self) -> f64 {
+        self.newest
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max)
+    }
+
+    /// The whole state, when the checkpoint interval of scan time has passed since the last one.
+    fn checkpoint_if_due(&mut self) -> Option<StateBytes> {
+        let stamp = self.newest_stamp();
+        // NaN (no scan yet) is never due.
+        let due = stamp - self.checkpointed_at >= self.checkpoint_every_s;
+        if !due {
+            return None;
+        }
+        self.checkpointed_at = stamp;
+        let worker = WorkerState {
+            newest: self.newest.clone(),
+            background_sent: self.background_sent.clone(),
+            map_published: self.map_published,
+        };
+        Some(StateBytes {
+            stamp,
+            pipeline: self.pipeline.snapshot(),
+            map: self.map.snapshot(),
+            worker: snapshot::encode(WORKER_KIND, &worker),
+        })
     }
 
     /// Feeds rows in stamp order; a row older than its sensor's newest processed scan is late.
@@ -93,6 +201,10 @@ impl Pipeline {
                 continue;
             }
             self.newest[sensor] = row.stamp;
+            if self.checkpointed_at == f64::NEG_INFINITY {
+                // Checkpoints count from the session's first scan.
+                self.checkpointed_at = row.stamp;
+            }
             let scan = Scan {
                 sensor,
                 stamp: row.stamp,
@@ -145,11 +257,7 @@ impl Pipeline {
 
     /// The map when it changed and (unless `force`) enough scan time has passed since the last one.
     fn map_if_due(&mut self, force: bool) -> Option<MapSnapshot> {
-        let stamp = self
-            .newest
-            .iter()
-            .copied()
-            .fold(f64::NEG_INFINITY, f64::max);
+        let stamp = self.newest_stamp();
         let (version, at) = self.map_published;
         if self.map.version() == version || !(force || stamp - at >= MAP_PUBLISH_S) {
             return None;
@@ -173,9 +281,20 @@ impl Pipeline {
 
 pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow) {
     let store = sessions.store().clone();
-    let mut pipeline = Box::new(Pipeline::new(&handle, row.settings.clone()));
+    let metrics = sessions.metrics().clone();
+    let labels = SessionLabels {
+        session_id: handle.id.clone(),
+    };
     let mut cursor = row.processed_seq;
-    pipeline = rebuild(&store, &handle, pipeline, cursor).await;
+    // Wall-clock time, for the metric only: processing never looks at it.
+    let restore_started = std::time::Instant::now();
+    let (mut pipeline, checkpoint_seq) = restore_newest(&sessions, &handle, &row).await;
+    pipeline.checkpoint_every_s = sessions.checkpoint_interval_s();
+    pipeline = rebuild(&store, &handle, pipeline, checkpoint_seq, cursor).await;
+    metrics
+        .restore_seconds
+        .get_or_create(&labels)
+        .set(restore_started.elapsed().as_secs_f64());
     publish_newest(&handle, &pipeline);
 
     // Rows come from the inbox once the journal has been read up to its end.
@@ -215,7 +334,8 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             > 0;
         let inline = rows.len() <= INLINE_ROWS;
         let work = move || {
-            let out = pipeline.process(rows, want_points);
+            let mut out = pipeline.process(rows, want_points);
+            out.checkpoint = pipeline.checkpoint_if_due();
             (pipeline, out)
         };
         let processed = if inline {
@@ -244,7 +364,22 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             late_seqs: out.late_seqs,
             frames: out.frames,
             map: map.clone(),
+            checkpoint: out.checkpoint.map(|state| Checkpoint {
+                session_id: handle.id.clone(),
+                seq: last_seq,
+                stamp: state.stamp,
+                pipeline: state.pipeline,
+                map: state.map,
+                worker: state.worker,
+            }),
         };
+        let age = pipeline.newest_stamp() - pipeline.checkpointed_at;
+        if age.is_finite() {
+            metrics
+                .checkpoint_age_seconds
+                .get_or_create(&labels)
+                .set(age);
+        }
         // Live clients get frames before they are stored: one fsync less between a POST
         // and its frame. Safe because processing is deterministic: after a crash the
         // rebuilt pipeline makes and stores exactly these frames again.
@@ -275,12 +410,19 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
         late_seqs: Vec::new(),
         frames,
         map: map.clone(),
+        checkpoint: None,
     };
     let commit = commit_until_stored(&sessions, commit).await;
     if let Some(map) = map {
         publish_map(&handle, map);
     }
     publish_frames(&handle, &commit.frames);
+    // A closed session is never rebuilt: its checkpoints go (before it is marked
+    // closed, so a client that saw it closed sees them gone; a crash in between
+    // leaves an open session without checkpoints, which the journal rebuilds).
+    if let Err(e) = store.delete_checkpoints(&handle.id).await {
+        tracing::warn!(session = %handle.id, error = %e, "deleting the closing session's checkpoints failed");
+    }
     loop {
         match sessions.finished(&handle).await {
             Ok(()) => break,
@@ -290,6 +432,8 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             }
         }
     }
+    metrics.checkpoint_age_seconds.remove(&labels);
+    metrics.restore_seconds.remove(&labels);
 }
 
 fn publish_frames(handle: &SessionHandle, frames: &[Frame]) {
@@ -356,6 +500,9 @@ impl Unstored {
                 if next.map.is_some() {
                     commit.map = next.map;
                 }
+                if next.checkpoint.is_some() {
+                    commit.checkpoint = next.checkpoint;
+                }
             }
         }
     }
@@ -395,8 +542,12 @@ impl Unstored {
 /// Stores one chunk's results and then counts its scans as processed.
 async fn store_results(sessions: Sessions, commit: ResultsCommit) {
     let (processed, late) = (commit.processed, commit.late_seqs.len() as i64);
+    let checkpointed = commit.checkpoint.is_some();
     commit_until_stored(&sessions, commit).await;
     let metrics = sessions.metrics();
+    if checkpointed {
+        metrics.checkpoints_written.inc();
+    }
     metrics.journal_depth.dec_by(processed + late);
     metrics.scans_processed.inc_by(processed as u64);
 }
@@ -414,24 +565,84 @@ async fn commit_until_stored(sessions: &Sessions, commit: ResultsCommit) -> Arc<
     commit
 }
 
-/// After a restart: feeds every already-processed scan again, in stamp order,
-/// so the pipeline is exactly where it was. Its frames are already stored.
+/// At the start: the worker restored from the session's newest checkpoint it can
+/// read (with the checkpoint's journal position), or a fresh one at position 0.
+async fn restore_newest(
+    sessions: &Sessions,
+    handle: &Arc<SessionHandle>,
+    row: &SessionRow,
+) -> (Box<Pipeline>, i64) {
+    let fresh = || Box::new(Pipeline::new(handle, row.settings.clone()));
+    if row.processed_seq <= 0 {
+        return (fresh(), 0);
+    }
+    let checkpoints = loop {
+        match sessions
+            .store()
+            .checkpoints(&handle.id, row.processed_seq)
+            .await
+        {
+            Ok(checkpoints) => break checkpoints,
+            Err(e) => {
+                tracing::warn!(session = %handle.id, error = %e, "reading the checkpoints failed; retrying");
+                tokio::time::sleep(Duration::from_millis(500)).await;
+            }
+        }
+    };
+    let metrics = sessions.metrics();
+    for checkpoint in checkpoints {
+        let (settings, seq, stamp) = (row.settings.clone(), checkpoint.seq, checkpoint.stamp);
+        let owner = handle.clone();
+        let restored = tokio::task::spawn_blocking(move || {
+            Pipeline::restore(&owner, settings, &checkpoint).map(Box::new)
+        })
+        .await;
+        match restored {
+            Ok(Ok(pipeline)) => {
+                metrics.checkpoint_restores.inc();
+                tracing::info!(session = %handle.id, seq, stamp, "pipeline restored from a checkpoint");
+                return (pipeline, seq);
+            }
+            Ok(Err(e)) => {
+                metrics.checkpoint_restore_failures.inc();
+                tracing::warn!(session = %handle.id, seq, error = %e,
+                    "a checkpoint this build cannot restore; falling back to an older one or the whole journal");
+            }
+            Err(e) => {
+                metrics.checkpoint_restore_failures.inc();
+                tracing::error!(session = %handle.id, seq, error = %e, "restoring a checkpoint panicked");
+            }
+        }
+    }
+    (fresh(), 0)
+}
+
+/// After a restart: feeds every already-processed scan after `after_seq` (the
+/// restored checkpoint's position, 0 for none) again, in stamp order, so the
+/// pipeline is exactly where it was. Its frames are already stored.
 async fn rebuild(
     store: &Store,
     handle: &SessionHandle,
     mut pipeline: Box<Pipeline>,
+    after_seq: i64,
     up_to_seq: i64,
 ) -> Box<Pipeline> {
-    if up_to_seq <= 0 {
+    if up_to_seq <= after_seq {
         return pipeline;
     }
     let mut after = None;
     let mut replayed = 0usize;
     loop {
-        let rows = match store
-            .journal_processed_by_stamp(&handle.id, up_to_seq, after, 2048)
-            .await
-        {
+        let read = if after_seq <= 0 {
+            store
+                .journal_processed_by_stamp(&handle.id, up_to_seq, after, 2048)
+                .await
+        } else {
+            store
+                .journal_after_checkpoint(&handle.id, after_seq, up_to_seq, after, 2048)
+                .await
+        };
+        let rows = match read {
             Ok(rows) => rows,
             Err(e) => {
                 tracing::warn!(session = %handle.id, error = %e, "reading the journal for rebuild failed; retrying");
@@ -455,7 +666,7 @@ async fn rebuild(
             }
         };
     }
-    tracing::info!(session = %handle.id, replayed, "pipeline rebuilt from the journal");
+    tracing::info!(session = %handle.id, after_seq, replayed, "pipeline rebuilt from the journal");
     pipeline
 }
 

@@ -321,6 +321,9 @@ fn results_in(tx: &rusqlite::Transaction<'_>, commit: &ResultsCommit) -> StoreRe
             static_points
         ])?;
     }
+    if let Some(checkpoint) = &commit.checkpoint {
+        super::checkpoints::checkpoint_in(tx, checkpoint)?;
+    }
     let last_frame = match commit.frames.last() {
         Some(frame) => {
             Some(serde_json::to_string(frame).map_err(|e| StoreError::Corrupt(e.to_string()))?)

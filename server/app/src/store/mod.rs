@@ -11,6 +11,7 @@
 //! (the only use of `sqlx::AssertSqlSafe`).
 
 pub mod calibrations;
+pub mod checkpoints;
 pub mod journal;
 pub mod maps;
 pub mod results;
@@ -21,6 +22,7 @@ pub mod sessions;
 pub mod tokens;
 
 pub use calibrations::CalibrationRow;
+pub use checkpoints::Checkpoint;
 pub use results::{ResultsCommit, TrackCursor, TrackPointRow, TrackQuery, TrackRow, TrackScope};
 pub use scans::{AppendRequest, JournalRow, JournalScan, RecordedScan};
 pub use sessions::SessionRow;

@@ -21,6 +21,8 @@ pub struct ResultsCommit {
     pub frames: Vec<Frame>,
     /// The session's new line map, when it changed.
     pub map: Option<Arc<MapSnapshot>>,
+    /// The worker's state at a journal position up to `processed_seq`, when one was due.
+    pub checkpoint: Option<super::Checkpoint>,
 }
 
 /// One stored track point, with the session it belongs to.

@@ -88,7 +88,7 @@ impl Store {
     }
 }
 
-fn journal_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<JournalRow> {
+pub(super) fn journal_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<JournalRow> {
     let x: Option<f64> = r.try_get(4)?;
     let y: Option<f64> = r.try_get(5)?;
     let theta: Option<f64> = r.try_get(6)?;

@@ -1,0 +1,153 @@
+//! The `checkpoints` table: snapshots of open sessions' workers, so a restart
+//! replays only the journal after the newest one (see `session::worker`).
+//!
+//! A checkpoint is written by the journal writer inside the group transaction
+//! that stores the results of the rows it covers ([`checkpoint_in`]), so the
+//! state, the results and `processed_seq` never disagree after a crash. The
+//! newest [`KEPT`] per session are kept; closing a session deletes them.
+
+use rusqlite::params;
+use sqlx::Row;
+
+use super::scans::journal_from_row;
+use super::{JournalRow, Store, StoreResult, now_rfc3339};
+
+/// Checkpoints kept per session: the newest, and the one before as a fallback.
+pub const KEPT: i64 = 2;
+
+/// A worker's whole state after processing every journal row up to `seq`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Checkpoint {
+    pub session_id: String,
+    /// Journal position: every row with a seq up to this one went into the state.
+    pub seq: i64,
+    /// Scan time of the newest scan in the state, seconds.
+    pub stamp: f64,
+    /// `RoomPipeline::snapshot`.
+    pub pipeline: Vec<u8>,
+    /// `MapBuilder::snapshot`.
+    pub map: Vec<u8>,
+    /// The worker's own bookkeeping, in its own versioned snapshot.
+    pub worker: Vec<u8>,
+}
+
+/// Stores a checkpoint inside the writer's group transaction and drops the
+/// session's older ones beyond [`KEPT`].
+pub(super) fn checkpoint_in(
+    tx: &rusqlite::Transaction<'_>,
+    checkpoint: &Checkpoint,
+) -> StoreResult<()> {
+    tx.prepare_cached(
+        "INSERT INTO checkpoints (session_id, seq, stamp, pipeline, map, worker, created_at) \
+         VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT (session_id, seq) DO UPDATE SET stamp = excluded.stamp, \
+         pipeline = excluded.pipeline, map = excluded.map, worker = excluded.worker, created_at = excluded.created_at",
+    )?
+    .execute(params![
+        checkpoint.session_id,
+        checkpoint.seq,
+        checkpoint.stamp,
+        checkpoint.pipeline,
+        checkpoint.map,
+        checkpoint.worker,
+        now_rfc3339()
+    ])?;
+    tx.prepare_cached(
+        "DELETE FROM checkpoints WHERE session_id = ?1 AND seq < \
+         (SELECT MIN(seq) FROM (SELECT seq FROM checkpoints WHERE session_id = ?1 ORDER BY seq DESC LIMIT ?2))",
+    )?
+    .execute(params![checkpoint.session_id, KEPT])?;
+    Ok(())
+}
+
+impl Store {
+    /// The session's checkpoints up to `up_to_seq` (its stored journal position), newest first.
+    pub async fn checkpoints(
+        &self,
+        session_id: &str,
+        up_to_seq: i64,
+    ) -> StoreResult<Vec<Checkpoint>> {
+        let rows = sqlx::query(
+            "SELECT seq, stamp, pipeline, map, worker FROM checkpoints \
+             WHERE session_id = ? AND seq <= ? ORDER BY seq DESC LIMIT ?",
+        )
+        .bind(session_id)
+        .bind(up_to_seq)
+        .bind(KEPT)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(Checkpoint {
+                    session_id: session_id.to_string(),
+                    seq: r.try_get(0)?,
+                    stamp: r.try_get(1)?,
+                    pipeline: r.try_get(2)?,
+                    map: r.try_get(3)?,
+                    worker: r.try_get(4)?,
+                })
+            })
+            .collect()
+    }
+
+    /// The seq of the session's newest checkpoint (0 when it has none).
+    pub async fn newest_checkpoint_seq(&self, session_id: &str) -> StoreResult<i64> {
+        let row = sqlx::query("SELECT COALESCE(MAX(seq), 0) FROM checkpoints WHERE session_id = ?")
+            .bind(session_id)
+            .fetch_one(&self.pool)
+            .await?;
+        Ok(row.try_get(0)?)
+    }
+
+    /// Deletes a session's checkpoints (it closed: it is never rebuilt again).
+    pub async fn delete_checkpoints(&self, session_id: &str) -> StoreResult<()> {
+        sqlx::query("DELETE FROM checkpoints WHERE session_id = ?")
+            .bind(session_id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// Processed, non-late journal rows with `after_seq < seq <= up_to_seq`, in stamp
+    /// order after `after` (stamp, seq): what a worker restored from the checkpoint
+    /// at `after_seq` replays to be where it was.
+    pub async fn journal_after_checkpoint(
+        &self,
+        session_id: &str,
+        after_seq: i64,
+        up_to_seq: i64,
+        after: Option<(f64, i64)>,
+        limit: i64,
+    ) -> StoreResult<Vec<JournalRow>> {
+        // The range's oldest stamp, found on the primary key, lets SQLite seek
+        // scans_by_stamp there rather than walk the session's whole journal.
+        let oldest: Option<f64> = sqlx::query(
+            "SELECT MIN(stamp) FROM scans WHERE seq > ? AND seq <= ? AND +session_id = ?",
+        )
+        .bind(after_seq)
+        .bind(up_to_seq)
+        .bind(session_id)
+        .fetch_one(&self.pool)
+        .await?
+        .try_get(0)?;
+        let Some(oldest) = oldest else {
+            return Ok(Vec::new());
+        };
+        let (stamp, seq) = after.unwrap_or((f64::NEG_INFINITY, i64::MIN));
+        let rows = sqlx::query(
+            "SELECT seq, sensor_id, stamp, ranges, pose_x, pose_y, pose_theta FROM scans \
+             WHERE session_id = ? AND stamp >= ? AND seq > ? AND seq <= ? AND late = 0 \
+             AND (stamp > ? OR (stamp = ? AND seq > ?)) ORDER BY stamp, seq LIMIT ?",
+        )
+        .bind(session_id)
+        .bind(oldest.max(stamp))
+        .bind(after_seq)
+        .bind(up_to_seq)
+        .bind(stamp)
+        .bind(stamp)
+        .bind(seq)
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(journal_from_row).collect()
+    }
+}
