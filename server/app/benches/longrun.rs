@@ -1,0 +1,336 @@
+//! Long-run bench (issue 16): one room fed hours of scan time as fast as the
+//! server takes it — a looped simulator recording with its stamps shifted by the
+//! loop's length — through the real server binary on a fresh database. Every
+//! simulated hour it reports the database's bytes per scan accepted and per
+//! journal row kept, the server's RSS and the journal rows kept; at the hours
+//! given it SIGKILLs the server, restarts it on the same database and times the
+//! restart to the first new scan processed.
+//!
+//! `cargo bench -p lidarspace --bench longrun -- --hours 3 --kill-at 1,3
+//! [--loop-seconds 60] [--retention 1h] [--checkpoint-interval 60s]`
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use bytes::Bytes;
+use lidarspace::gateway;
+use lidarspace::wire::{self, ScanIn};
+use lidarspace_core::sim::scenarios;
+use serde_json::{Value, json};
+
+const ADMIN: &str = "bench-admin-token-longrun-0123456789";
+
+struct Options {
+    hours: usize,
+    kill_at: Vec<usize>,
+    loop_seconds: usize,
+    retention: String,
+    checkpoint_interval: String,
+}
+
+fn options() -> anyhow::Result<Options> {
+    let mut o = Options {
+        hours: 2,
+        kill_at: vec![1, 2],
+        loop_seconds: 60,
+        retention: "1h".into(),
+        checkpoint_interval: "60s".into(),
+    };
+    let mut args = std::env::args().skip(1);
+    while let Some(arg) = args.next() {
+        let mut value = || {
+            args.next()
+                .ok_or_else(|| anyhow::anyhow!("{arg} needs a value"))
+        };
+        match arg.as_str() {
+            "--hours" => o.hours = value()?.parse()?,
+            "--kill-at" => {
+                o.kill_at = value()?
+                    .split(',')
+                    .map(str::parse)
+                    .collect::<Result<_, _>>()?
+            }
+            "--loop-seconds" => o.loop_seconds = value()?.parse()?,
+            "--retention" => o.retention = value()?,
+            "--checkpoint-interval" => o.checkpoint_interval = value()?,
+            // cargo bench passes --bench.
+            _ => {}
+        }
+    }
+    Ok(o)
+}
+
+/// The server binary on `db`; killed on drop.
+struct Server {
+    child: Child,
+    base: String,
+}
+
+impl Server {
+    fn start(db: &Path, o: &Options) -> anyhow::Result<Server> {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_lidarspace"))
+            .args(["serve", "--bind", "127.0.0.1:0", "--admin-token", ADMIN])
+            .arg("--database")
+            .arg(format!("sqlite://{}", db.display()))
+            .args(["--journal-retention", &o.retention])
+            .args(["--checkpoint-interval", &o.checkpoint_interval])
+            .args(["--rate-limit", "0", "--max-concurrent-per-token", "0"])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .spawn()?;
+        let stdout = child
+            .stdout
+            .take()
+            .ok_or_else(|| anyhow::anyhow!("no stdout"))?;
+        let mut lines = BufReader::new(stdout).lines();
+        let base = loop {
+            let line = lines
+                .next()
+                .ok_or_else(|| anyhow::anyhow!("server exited"))??;
+            if let Some(a) = line.strip_prefix("listening on ") {
+                break a.trim().to_string();
+            }
+        };
+        std::thread::spawn(move || for _ in lines {});
+        Ok(Server { child, base })
+    }
+
+    /// Resident memory, bytes.
+    fn rss_bytes(&self) -> f64 {
+        let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id()))
+            .unwrap_or_default();
+        status
+            .lines()
+            .find_map(|l| l.strip_prefix("VmRSS:"))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+            .unwrap_or(0.0)
+            * 1024.0
+    }
+
+    fn kill(mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The database's bytes on disk: the file, its WAL and shared memory.
+fn db_bytes(db: &Path) -> u64 {
+    ["", "-wal", "-shm"]
+        .iter()
+        .map(|suffix| {
+            let mut path = db.as_os_str().to_owned();
+            path.push(suffix);
+            std::fs::metadata(PathBuf::from(path)).map_or(0, |m| m.len())
+        })
+        .sum()
+}
+
+/// Journal rows kept in the database.
+fn journal_rows(db: &Path) -> anyhow::Result<i64> {
+    let conn = rusqlite::Connection::open_with_flags(
+        db,
+        rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY | rusqlite::OpenFlags::SQLITE_OPEN_NO_MUTEX,
+    )?;
+    Ok(conn.query_row("SELECT COUNT(*) FROM scans", [], |r| r.get(0))?)
+}
+
+async fn session_counts(
+    client: &reqwest::Client,
+    base: &str,
+    session: &str,
+) -> anyhow::Result<(i64, i64)> {
+    let s: Value = client
+        .get(format!("{base}/api/v1/sessions/{session}"))
+        .bearer_auth(ADMIN)
+        .send()
+        .await?
+        .json()
+        .await?;
+    Ok((
+        s["scans_accepted"].as_i64().unwrap_or(0),
+        s["scans_processed"].as_i64().unwrap_or(0) + s["scans_late"].as_i64().unwrap_or(0),
+    ))
+}
+
+/// Posts until the server answers 202 (retrying 503s and refused connections).
+async fn post(client: &reqwest::Client, url: &str, body: Bytes) -> anyhow::Result<()> {
+    loop {
+        match client
+            .post(url)
+            .bearer_auth(ADMIN)
+            .header("content-type", "application/vnd.lidarspace.scans.v1")
+            .body(body.clone())
+            .send()
+            .await
+        {
+            Ok(r) if r.status() == 202 => return Ok(()),
+            Ok(r) if r.status() == 503 || r.status() == 429 => {
+                tokio::time::sleep(Duration::from_millis(20)).await
+            }
+            Ok(r) => anyhow::bail!("{} {}", r.status(), r.text().await.unwrap_or_default()),
+            Err(_) => tokio::time::sleep(Duration::from_millis(20)).await,
+        }
+    }
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let o = options()?;
+    let dir = tempfile::tempdir()?;
+    let db = dir.path().join("longrun.db");
+    let mut server = Server::start(&db, &o)?;
+    let client = reqwest::Client::builder().build()?;
+
+    // One loop of the simulator, as batches of 4 scans of one sensor each.
+    let mut scenario = scenarios::three_rectangles();
+    scenario.duration_s = o.loop_seconds as f64;
+    let mut batches: Vec<Vec<ScanIn>> = Vec::new();
+    for batch in gateway::batches(scenario.clone(), 1, 4, 0.0) {
+        let json = serde_json::to_vec(&batch.body)?;
+        batches.push(
+            wire::decode_json(&json)
+                .map_err(|e| anyhow::anyhow!("{e}"))?
+                .scans,
+        );
+    }
+    let scans_per_loop: usize = batches.iter().map(Vec::len).sum();
+    let loop_span = o.loop_seconds as f64;
+
+    let base = server.base.clone();
+    let room: Value = client
+        .post(format!("{base}/api/v1/rooms"))
+        .bearer_auth(ADMIN)
+        .json(&json!({"name": "longrun", "width_m": 6.8, "depth_m": 5.2}))
+        .send()
+        .await?
+        .json()
+        .await?;
+    let room_id = room["id"].as_str().unwrap_or_default().to_string();
+    for sensor in &scenario.sensors {
+        client
+            .put(format!(
+                "{base}/api/v1/rooms/{room_id}/sensors/{}",
+                sensor.id
+            ))
+            .bearer_auth(ADMIN)
+            .json(&gateway::sensor_body(sensor))
+            .send()
+            .await?
+            .error_for_status()?;
+    }
+    let session: Value = client
+        .post(format!("{base}/api/v1/rooms/{room_id}/sessions"))
+        .bearer_auth(ADMIN)
+        .json(&json!({}))
+        .send()
+        .await?
+        .json()
+        .await?;
+    let session_id = session["id"].as_str().unwrap_or_default().to_string();
+
+    println!(
+        "longrun: 1 room, 3 sensors at 40 Hz, {scans_per_loop} scans per {loop_span} s loop, \
+         retention {}, checkpoint interval {}",
+        o.retention, o.checkpoint_interval
+    );
+    println!(
+        "{:>4} {:>10} {:>12} {:>10} {:>12} {:>10} {:>9} {:>10}",
+        "hour", "scans", "db MB", "B/scan", "journal kept", "B/kept", "RSS MB", "wall s"
+    );
+    let loops_per_hour = (3600 / o.loop_seconds).max(1);
+    let started = Instant::now();
+    let mut accepted = 0usize;
+    for hour in 1..=o.hours {
+        for l in 0..loops_per_hour {
+            let shift = (((hour - 1) * loops_per_hour + l) as f64) * loop_span;
+            let url = format!("{}/api/v1/sessions/{session_id}/scans", server.base);
+            // Two requests in flight, as a gateway with a small window would keep.
+            let mut in_flight = Vec::new();
+            for scans in &batches {
+                let shifted: Vec<ScanIn> = scans
+                    .iter()
+                    .map(|s| ScanIn {
+                        stamp: s.stamp + shift,
+                        ..s.clone()
+                    })
+                    .collect();
+                let body =
+                    Bytes::from(wire::encode_binary(&shifted).map_err(|e| anyhow::anyhow!("{e}"))?);
+                in_flight.push(tokio::spawn({
+                    let (client, url) = (client.clone(), url.clone());
+                    async move { post(&client, &url, body).await }
+                }));
+                if in_flight.len() >= 2 {
+                    in_flight.remove(0).await??;
+                }
+                accepted += shifted.len();
+            }
+            for task in in_flight {
+                task.await??;
+            }
+        }
+        // Let the worker catch up, so the figures are of a drained room.
+        loop {
+            let (acc, done) = session_counts(&client, &server.base, &session_id).await?;
+            if done >= acc {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        let bytes = db_bytes(&db) as f64;
+        let kept = journal_rows(&db)?;
+        println!(
+            "{hour:>4} {accepted:>10} {:>12.1} {:>10.0} {kept:>12} {:>10.0} {:>9.1} {:>10.1}",
+            bytes / 1e6,
+            bytes / accepted as f64,
+            bytes / kept.max(1) as f64,
+            server.rss_bytes() / 1e6,
+            started.elapsed().as_secs_f64()
+        );
+        if o.kill_at.contains(&hour) {
+            server.kill();
+            let restart = Instant::now();
+            server = Server::start(&db, &o)?;
+            let listening = restart.elapsed().as_secs_f64();
+            // The first new scan: one sensor's next batch after everything sent so far.
+            let shift = (hour * loops_per_hour) as f64 * loop_span;
+            let first: Vec<ScanIn> = batches[0]
+                .iter()
+                .map(|s| ScanIn {
+                    stamp: s.stamp + shift - 1e-3,
+                    ..s.clone()
+                })
+                .collect();
+            let body = wire::encode_binary(&first).map_err(|e| anyhow::anyhow!("{e}"))?;
+            post(
+                &client,
+                &format!("{}/api/v1/sessions/{session_id}/scans", server.base),
+                Bytes::from(body),
+            )
+            .await?;
+            accepted += first.len();
+            loop {
+                let (acc, done) = session_counts(&client, &server.base, &session_id).await?;
+                if done >= acc {
+                    break;
+                }
+                tokio::time::sleep(Duration::from_millis(5)).await;
+            }
+            println!(
+                "     SIGKILL after hour {hour}: listening {listening:.2} s, first new scan processed \
+                 {:.2} s after the restart",
+                restart.elapsed().as_secs_f64()
+            );
+        }
+    }
+    Ok(())
+}
