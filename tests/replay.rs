@@ -461,3 +461,72 @@ async fn replay_retries_through_503_and_dropped_connections() {
         "Retry-After: 1 was not honoured"
     );
 }
+
+/// A journal row's seq, ranges and intensities blobs and codec, as stored.
+type JournalBlobs = (i64, Vec<u8>, Option<Vec<u8>>, i64);
+
+#[tokio::test]
+async fn journal_rows_of_earlier_builds_stay_readable_and_new_ones_are_compact() {
+    let (_dir, db) = temp_db();
+    let s = Server::start(&db, &[]);
+    let mut scenario = scenarios::face_to_face();
+    scenario.duration_s = 3.0;
+    let batches = gateway::batches(scenario.clone(), 11, 4, 0.0);
+    let room = s.scenario_room(&scenario).await;
+    let session = s.open_session(&room).await;
+    for b in &batches {
+        let (status, ack) = s
+            .post(
+                &format!("/api/v1/sessions/{session}/scans"),
+                Some(ADMIN),
+                b.body.clone(),
+            )
+            .await;
+        assert_eq!(status, 202, "{ack}");
+    }
+    close(&s, &session).await;
+    let (status, written) = recording(&s, &session).await;
+    assert_eq!(status, 200, "{written}");
+    s.kill();
+
+    // The simulator's millimetre scans take a quarter of their raw f32 size (4 bytes a beam) or less.
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", db.display()))
+        .await
+        .expect("pool");
+    let rows: Vec<JournalBlobs> =
+        sqlx::query_as("SELECT seq, ranges, intensities, codec FROM scans WHERE session_id = ?")
+            .bind(&session)
+            .fetch_all(&pool)
+            .await
+            .expect("rows");
+    let beams = scenario.sensors[0].model.beam_count;
+    let per_scan = rows.iter().map(|r| r.1.len()).sum::<usize>() / rows.len();
+    assert!(
+        per_scan <= beams,
+        "{per_scan} bytes per scan of {beams} beams"
+    );
+    assert!(rows.iter().all(|r| r.3 == 1));
+    // Rewritten as an earlier build wrote them (little-endian f32, codec 0): they
+    // read back the same, and the recording is the very same text.
+    let raw = |bytes: &[u8]| -> Vec<u8> {
+        lidarspace_core::codec::decode(bytes)
+            .expect("decodes")
+            .into_iter()
+            .flat_map(f32::to_le_bytes)
+            .collect()
+    };
+    for (seq, ranges, intensities, _) in &rows {
+        sqlx::query("UPDATE scans SET ranges = ?, intensities = ?, codec = 0 WHERE seq = ?")
+            .bind(raw(ranges))
+            .bind(intensities.as_deref().map(raw))
+            .bind(seq)
+            .execute(&pool)
+            .await
+            .expect("rewritten");
+    }
+    pool.close().await;
+    let s = Server::start(&db, &[]);
+    let (status, read) = recording(&s, &session).await;
+    assert_eq!(status, 200, "{read}");
+    assert!(read == written, "the recording of raw rows differs");
+}

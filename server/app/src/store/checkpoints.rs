@@ -134,7 +134,7 @@ impl Store {
         };
         let (stamp, seq) = after.unwrap_or((f64::NEG_INFINITY, i64::MIN));
         let rows = sqlx::query(
-            "SELECT seq, sensor_id, stamp, ranges, pose_x, pose_y, pose_theta FROM scans \
+            "SELECT seq, sensor_id, stamp, ranges, pose_x, pose_y, pose_theta, codec FROM scans \
              WHERE session_id = ? AND stamp >= ? AND seq > ? AND seq <= ? AND late = 0 \
              AND (stamp > ? OR (stamp = ? AND seq > ?)) ORDER BY stamp, seq LIMIT ?",
         )

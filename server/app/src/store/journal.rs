@@ -19,10 +19,12 @@
 use std::path::Path;
 use std::time::Duration;
 
+use lidarspace_core::codec;
 use rusqlite::{Connection, OpenFlags, OptionalExtension, TransactionBehavior, params};
 
 use super::maps::encode_map;
-use super::{AppendRequest, ResultsCommit, StoreError, StoreResult, encode_f32s};
+use super::scans::JOURNAL_CODEC;
+use super::{AppendRequest, ResultsCommit, StoreError, StoreResult};
 
 /// The journal writer's connection (see the module doc).
 pub struct JournalWriter {
@@ -110,8 +112,8 @@ impl JournalWriter {
         let mut counts: Vec<(&str, i64, i64, i64)> = Vec::new();
         {
             let mut insert = tx.prepare_cached(
-                "INSERT INTO scans (session_id, sensor_id, stamp, ranges, intensities, pose_x, pose_y, pose_theta) \
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                "INSERT INTO scans (session_id, sensor_id, stamp, ranges, intensities, pose_x, pose_y, pose_theta, codec) \
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
             )?;
             for request in requests {
                 let mut seqs = Vec::with_capacity(request.scans.len());
@@ -129,13 +131,14 @@ impl JournalWriter {
                         request.session_id,
                         scan.sensor_id,
                         scan.stamp,
-                        encode_f32s(scan.ranges.iter().copied()),
+                        codec::encode_ranges(&scan.ranges),
                         scan.intensities
                             .as_ref()
-                            .map(|v| encode_f32s(v.iter().copied())),
+                            .map(|v| codec::encode_intensities(v)),
                         x,
                         y,
-                        theta
+                        theta,
+                        JOURNAL_CODEC
                     ])?;
                     seqs.push(Some(tx.last_insert_rowid()));
                 }

@@ -5,6 +5,8 @@
 use lidarspace_model::Pose;
 use sqlx::Row;
 
+use lidarspace_core::codec;
+
 use super::{Store, StoreError, StoreResult, decode_f32s, now_rfc3339};
 
 /// One scan to append to a session's journal.
@@ -51,7 +53,7 @@ impl Store {
         // every row of the session for each chunk; walking seq from `after_seq`
         // reads only what came after, the other sessions' rows without their blobs.
         let rows = sqlx::query(
-            "SELECT seq, sensor_id, stamp, ranges, pose_x, pose_y, pose_theta FROM scans \
+            "SELECT seq, sensor_id, stamp, ranges, pose_x, pose_y, pose_theta, codec FROM scans \
              WHERE +session_id = ? AND seq > ? ORDER BY seq LIMIT ?",
         )
         .bind(session_id)
@@ -96,15 +98,29 @@ pub(super) fn journal_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<Journ
         seq: r.try_get(0)?,
         sensor_id: r.try_get(1)?,
         stamp: r.try_get(2)?,
-        ranges: stored_f32s(r.try_get(3)?)?,
+        ranges: stored_values(r.try_get(3)?, r.try_get(7)?)?,
         pose: stored_pose(x, y, theta),
     })
 }
 
-/// A float-array column read back.
-fn stored_f32s(bytes: Vec<u8>) -> StoreResult<Vec<f32>> {
-    decode_f32s(&bytes)
-        .ok_or_else(|| StoreError::Corrupt("a float array of a length not a multiple of 4".into()))
+/// How the journal writes ranges and intensities now (`scans.codec`): [`codec`].
+pub(super) const JOURNAL_CODEC: i64 = 1;
+/// `scans.codec` of rows written before the codec: little-endian `f32` per beam.
+const RAW_F32: i64 = 0;
+
+/// A ranges or intensities column read back, in the layout its row's `codec` names.
+fn stored_values(bytes: Vec<u8>, layout: i64) -> StoreResult<Vec<f32>> {
+    match layout {
+        RAW_F32 => decode_f32s(&bytes).ok_or_else(|| {
+            StoreError::Corrupt("a float array of a length not a multiple of 4".into())
+        }),
+        JOURNAL_CODEC => {
+            codec::decode(&bytes).map_err(|e| StoreError::Corrupt(format!("journal scan: {e}")))
+        }
+        other => Err(StoreError::Corrupt(format!(
+            "journal codec {other} unknown"
+        ))),
+    }
 }
 
 /// A scan's pose from its three nullable columns.
@@ -150,7 +166,7 @@ impl Store {
         let (stamp, seq) = after.unwrap_or((f64::NEG_INFINITY, i64::MIN));
         let rows = sqlx::query(
             // `stamp >= ?` lets SQLite seek `scans_by_stamp` to the page start; the OR alone is no range.
-            "SELECT seq, sensor_id, stamp, ranges, intensities, pose_x, pose_y, pose_theta FROM scans \
+            "SELECT seq, sensor_id, stamp, ranges, intensities, pose_x, pose_y, pose_theta, codec FROM scans \
              WHERE session_id = ? AND stamp >= ? AND seq <= ? AND late = 0 AND (stamp > ? OR (stamp = ? AND seq > ?)) \
              ORDER BY stamp, seq LIMIT ?",
         )
@@ -168,14 +184,15 @@ impl Store {
                 let x: Option<f64> = r.try_get(5)?;
                 let y: Option<f64> = r.try_get(6)?;
                 let theta: Option<f64> = r.try_get(7)?;
+                let layout: i64 = r.try_get(8)?;
                 Ok(RecordedScan {
                     seq: r.try_get(0)?,
                     sensor_id: r.try_get(1)?,
                     stamp: r.try_get(2)?,
-                    ranges: stored_f32s(r.try_get(3)?)?,
+                    ranges: stored_values(r.try_get(3)?, layout)?,
                     intensities: r
                         .try_get::<Option<Vec<u8>>, _>(4)?
-                        .map(stored_f32s)
+                        .map(|bytes| stored_values(bytes, layout))
                         .transpose()?,
                     pose: stored_pose(x, y, theta),
                 })
