@@ -66,6 +66,9 @@ pub struct Config {
     /// Most of the server's ingest concurrency and backlog one room may hold (0 to 1; 1 = no share).
     pub room_ingest_share: f64,
     // --- end of the hostile-client block ---
+    // --- Round-the-clock rooms (issue 16) ---
+    /// Scan time between a worker's checkpoints of its whole state (> 0).
+    pub checkpoint_interval: Duration,
 }
 
 impl Config {
@@ -102,6 +105,7 @@ impl Config {
             pose_margin_m: 10.0,
             max_map_bytes: 128 * 1024 * 1024,
             room_ingest_share: 0.5,
+            checkpoint_interval: Duration::from_secs(60),
         }
     }
 }

@@ -49,12 +49,16 @@ pub async fn build(mut config: Config) -> anyhow::Result<(axum::Router, AppState
     let metrics = Metrics::new();
     // The workers about to resume count down from what the last run left unprocessed.
     metrics.journal_depth.set(store.journal_backlog().await?);
+    let durability = session::Durability {
+        checkpoint_interval_s: config.checkpoint_interval.as_secs_f64(),
+    };
     let sessions = Sessions::start_with(
         store.clone(),
         metrics.clone(),
         session::SessionLimits {
             max_map_bytes: config.max_map_bytes,
         },
+        durability,
     )
     .await?;
     session::retention::spawn(

@@ -296,6 +296,8 @@ struct Inner {
     room_sessions: Mutex<HashMap<String, watch::Sender<Option<Arc<SessionHandle>>>>>,
     workers: Mutex<Vec<tokio::task::JoinHandle<()>>>,
     limits: SessionLimits,
+    /// How the workers keep their state (issue 16).
+    durability: Durability,
 }
 
 /// What one session may hold, against hostile clients (issue #17).
@@ -313,17 +315,39 @@ impl Default for SessionLimits {
     }
 }
 
+/// How workers checkpoint their state, so a restart replays little of the journal.
+#[derive(Clone, Copy, Debug)]
+pub struct Durability {
+    /// Scan time between a worker's checkpoints, seconds (> 0).
+    pub checkpoint_interval_s: f64,
+}
+
+impl Default for Durability {
+    fn default() -> Self {
+        Durability {
+            checkpoint_interval_s: 60.0,
+        }
+    }
+}
+
 impl Sessions {
     /// Starts the writer and a worker for every session left open by a previous run.
     pub async fn start(store: Store, metrics: Metrics) -> StoreResult<Sessions> {
-        Sessions::start_with(store, metrics, SessionLimits::default()).await
+        Sessions::start_with(
+            store,
+            metrics,
+            SessionLimits::default(),
+            Durability::default(),
+        )
+        .await
     }
 
-    /// [`Sessions::start`] with these limits.
+    /// [`Sessions::start`] with these limits, workers checkpointing as `durability` says.
     pub async fn start_with(
         store: Store,
         metrics: Metrics,
         limits: SessionLimits,
+        durability: Durability,
     ) -> StoreResult<Sessions> {
         let tx = writer::start(&store, metrics.clone())?;
         let sessions = Sessions {
@@ -336,6 +360,7 @@ impl Sessions {
                 room_sessions: Mutex::new(HashMap::new()),
                 workers: Mutex::new(Vec::new()),
                 limits,
+                durability,
             }),
         };
         for row in store.open_sessions().await? {
@@ -351,6 +376,11 @@ impl Sessions {
 
     pub fn limits(&self) -> SessionLimits {
         self.inner.limits
+    }
+
+    /// Scan time between a worker's checkpoints, seconds.
+    pub fn checkpoint_interval_s(&self) -> f64 {
+        self.inner.durability.checkpoint_interval_s
     }
 
     fn room_lock(&self, room_id: &str) -> Arc<tokio::sync::Mutex<()>> {
