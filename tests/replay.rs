@@ -530,3 +530,132 @@ async fn journal_rows_of_earlier_builds_stay_readable_and_new_ones_are_compact()
     assert_eq!(status, 200, "{read}");
     assert!(read == written, "the recording of raw rows differs");
 }
+
+/// A recording with where its kept part starts (the `Journal-Kept-From` header).
+async fn recording_kept_from(s: &Server, session_id: &str) -> (u16, Option<f64>, String) {
+    let resp = s
+        .client
+        .get(s.url(&format!("/api/v1/sessions/{session_id}/scans")))
+        .bearer_auth(ADMIN)
+        .send()
+        .await
+        .expect("GET scans");
+    let status = resp.status().as_u16();
+    let kept_from = resp
+        .headers()
+        .get("journal-kept-from")
+        .and_then(|v| v.to_str().ok()?.parse().ok());
+    (status, kept_from, resp.text().await.expect("body"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn open_sessions_are_pruned_behind_their_checkpoints_and_resume_identically() {
+    let flags = [
+        "--journal-retention",
+        "2s",
+        "--journal-prune-interval",
+        "100ms",
+        "--checkpoint-interval",
+        "1s",
+    ];
+    let mut scenario = scenarios::face_to_face();
+    scenario.duration_s = 12.0;
+    let batches = gateway::batches(scenario.clone(), 11, 4, 0.0);
+    let post_all = |s: &Server, session: String, batches: Vec<Value>| {
+        let (client, url) = (
+            s.client.clone(),
+            s.url(&format!("/api/v1/sessions/{session}/scans")),
+        );
+        async move {
+            for body in batches {
+                let resp = client
+                    .post(&url)
+                    .bearer_auth(ADMIN)
+                    .json(&body)
+                    .send()
+                    .await
+                    .expect("POST");
+                assert_eq!(resp.status(), 202);
+            }
+        }
+    };
+    let bodies: Vec<Value> = batches.iter().map(|b| b.body.clone()).collect();
+    let cut = bodies.len() * 2 / 3;
+
+    let (_dir_a, db_a) = temp_db();
+    let a = Server::start(&db_a, &[]);
+    let room_a = a.scenario_room(&scenario).await;
+    let session_a = a.open_session(&room_a).await;
+    post_all(&a, session_a.clone(), bodies.clone()).await;
+    close(&a, &session_a).await;
+    let expected = points_bits(&a, &session_a).await;
+    assert!(!expected.is_empty());
+    drop(a);
+
+    let (_dir_b, db_b) = temp_db();
+    let mut s = Server::start(&db_b, &flags);
+    let room = s.scenario_room(&scenario).await;
+    let session = s.open_session(&room).await;
+    post_all(&s, session.clone(), bodies[..cut].to_vec()).await;
+    s.wait_processed(&session).await;
+    // Within a few prune intervals the old scans behind the checkpoints are gone; the
+    // recording serves the rest and says where it starts.
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let (kept_from, text) = loop {
+        let (status, kept_from, text) = recording_kept_from(&s, &session).await;
+        assert_eq!(status, 200, "{text}");
+        if let Some(kept_from) = kept_from {
+            break (kept_from, text);
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the open session was never pruned"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let stamps: Vec<f64> = text
+        .lines()
+        .flat_map(|l| {
+            let batch: Value = serde_json::from_str(l).expect("json");
+            batch["scans"]
+                .as_array()
+                .expect("scans")
+                .iter()
+                .map(|scan| scan["stamp"].as_f64().expect("stamp"))
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let sent: Vec<f64> = bodies[..cut]
+        .iter()
+        .flat_map(|b| {
+            b["scans"]
+                .as_array()
+                .expect("scans")
+                .iter()
+                .map(|scan| scan["stamp"].as_f64().expect("stamp"))
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let first_sent = sent.iter().copied().fold(f64::INFINITY, f64::min);
+    let last_sent = sent.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    assert!(
+        kept_from > first_sent && kept_from < last_sent - 1.9,
+        "kept from {kept_from}, sent {first_sent}..{last_sent}"
+    );
+    assert!(!stamps.is_empty() && stamps.iter().all(|&t| t >= kept_from));
+    assert!(stamps.len() < sent.len());
+    // Every scan at or after the kept part's start is still there.
+    assert_eq!(
+        stamps.len(),
+        sent.iter().filter(|&&t| t >= kept_from).count()
+    );
+    // A restart resumes from the checkpoint; the rest of the recording gives the
+    // same tracks as the run that kept everything.
+    s.kill();
+    s = Server::start(&db_b, &flags);
+    post_all(&s, session.clone(), bodies[cut..].to_vec()).await;
+    let closed = close(&s, &session).await;
+    assert_eq!(closed["scans_processed"], closed["scans_accepted"]);
+    let got = points_bits(&s, &session).await;
+    assert!(got == expected, "tracks differ after pruning and a restart");
+}

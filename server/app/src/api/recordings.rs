@@ -10,7 +10,10 @@
 //! Scans the worker found late (never processed) are left out, as are scans
 //! journaled after the request began. Retention prunes the raw scans of closed
 //! sessions (`--journal-retention`); once pruning of a session has begun the
-//! route answers 410 Gone rather than give an incomplete recording.
+//! route answers 410 Gone rather than give an incomplete recording. Open
+//! sessions lose the old scans behind their checkpoints: their recording is
+//! what is kept, from the stamp the `Journal-Kept-From` header gives (410 when
+//! nothing is kept).
 
 use axum::body::Body;
 use axum::extract::{Path, State};
@@ -65,7 +68,9 @@ pub struct RecordedScanOut {
     responses(
         (status = 200, body = RecordedBatch, content_type = "application/x-ndjson",
             description = "The session's journaled scans in stamp order, one scan batch (the API's JSON) per line: \
-                a file for `lidarspace replay`. Late scans are left out. Streamed; a session of hours is fine."),
+                a file for `lidarspace replay`. Late scans are left out. Streamed; a session of hours is fine.",
+            headers(("Journal-Kept-From" = f64, description = "When older scans of the open session were pruned \
+                behind its checkpoints: the stamp (seconds) where the kept part, and so this recording, starts"))),
         (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem),
         (status = 410, body = Problem, description = "The raw scans were pruned by retention (tracks are kept)")))]
 async fn session_scans(
@@ -88,7 +93,28 @@ async fn session_scans(
         ));
     }
     let up_to_seq = state.store.journal_last_seq(&session_id).await?;
-    let pages = stream::unfold(Some(None), move |after: Option<Option<(f64, i64)>>| {
+    // Pruned behind the checkpoints: the recording starts where the kept part does.
+    let kept_from = state.store.journal_kept_from(&session_id).await?;
+    let start = kept_from.map(|stamp| (stamp, i64::MIN));
+    if kept_from.is_some()
+        && state
+            .store
+            .recorded_scans(&session_id, up_to_seq, start, 1)
+            .await?
+            .is_empty()
+    {
+        return Ok(problem_response(
+            StatusCode::GONE,
+            "journal-pruned",
+            "Raw scans pruned",
+            format!(
+                "every raw scan of session `{session_id}` kept so far was pruned by retention; its tracks are kept"
+            ),
+            Vec::new(),
+            None,
+        ));
+    }
+    let pages = stream::unfold(Some(start), move |after: Option<Option<(f64, i64)>>| {
         let state = state.clone();
         let session_id = session_id.clone();
         async move {
@@ -122,6 +148,11 @@ async fn session_scans(
         header::CONTENT_TYPE,
         HeaderValue::from_static("application/x-ndjson"),
     );
+    if let Some(stamp) = kept_from
+        && let Ok(value) = HeaderValue::from_str(&stamp.to_string())
+    {
+        response.headers_mut().insert("journal-kept-from", value);
+    }
     Ok(response)
 }
 

@@ -1,18 +1,19 @@
 //! Retention of the raw-scan journal: processed scans of closed sessions are
 //! deleted once they are older than the retention; tracks, points and maps stay.
+//! Open sessions lose the scans behind their checkpoints that are older than
+//! the retention.
 //!
-//! Why only closed sessions: after a restart the worker of an open session
-//! rebuilds its pipeline by replaying every processed journal row of it. With
-//! part of that journal gone the rebuilt tracker would start afresh and hand out
-//! track ids the session has already used, mixing two people under one id. A
-//! closed session is never rebuilt, so its journal can go safely. Installations
-//! that record around the clock should close (or open a new) session
-//! periodically, e.g. daily, so the journal stays bounded.
+//! Closed sessions: age is a wall-clock matter (an operational policy, unlike the
+//! pipeline's scan time): every row of a closed session was processed by the time
+//! it closed, so a session's rows go once `closed_at` is older than the retention
+//! — never earlier than the retention after their processing.
 //!
-//! Age is a wall-clock matter (an operational policy, unlike the pipeline's scan
-//! time): every row of a closed session was processed by the time it closed, so
-//! a session's rows go once `closed_at` is older than the retention — never
-//! earlier than the retention after their processing.
+//! Open sessions: a restart restores the worker from a checkpoint and replays only
+//! the journal after it, so the rows behind the older of the two kept checkpoints
+//! are needed by no restart (the older one is the fallback should the newest not
+//! restore). Of those, the ones stamped more than the retention (in scan time)
+//! before the newest checkpoint go, and the session records where its kept
+//! journal starts, which recordings report.
 //!
 //! Pruning never blocks ingest: each batch is one short transaction of a few
 //! hundred deletes, and the task yields between batches so the journal writer's
@@ -63,6 +64,30 @@ pub async fn prune_once(store: &Store, keep: Duration) -> crate::store::StoreRes
     for session_id in store.sessions_to_prune(&cutoff, SESSIONS_PER_PASS).await? {
         loop {
             let n = store.prune_journal_batch(&session_id, BATCH_ROWS).await?;
+            deleted += n;
+            if n < BATCH_ROWS as u64 {
+                break;
+            }
+            tokio::time::sleep(BETWEEN_BATCHES).await;
+        }
+    }
+    deleted += prune_open_sessions(store, keep).await?;
+    Ok(deleted)
+}
+
+/// Deletes the journal rows of open sessions behind their checkpoints and older
+/// than `keep` in scan time (see the module doc). Returns the number deleted.
+async fn prune_open_sessions(store: &Store, keep: Duration) -> crate::store::StoreResult<u64> {
+    let mut deleted = 0;
+    for (session_id, behind_seq, newest_stamp) in store
+        .open_sessions_behind_checkpoints(SESSIONS_PER_PASS)
+        .await?
+    {
+        let before_stamp = newest_stamp - keep.as_secs_f64();
+        loop {
+            let n = store
+                .prune_open_journal_batch(&session_id, before_stamp, behind_seq, BATCH_ROWS)
+                .await?;
             deleted += n;
             if n < BATCH_ROWS as u64 {
                 break;

@@ -107,6 +107,73 @@ impl Store {
         Ok(())
     }
 
+    /// Open sessions with checkpoints: (id, seq of the oldest kept checkpoint,
+    /// stamp of the newest), for pruning their journal behind the checkpoints.
+    pub async fn open_sessions_behind_checkpoints(
+        &self,
+        limit: i64,
+    ) -> StoreResult<Vec<(String, i64, f64)>> {
+        let rows = sqlx::query(
+            "SELECT c.session_id, MIN(c.seq), MAX(c.stamp) FROM checkpoints c \
+             JOIN sessions s ON s.id = c.session_id WHERE s.state = 'open' \
+             GROUP BY c.session_id ORDER BY MIN(s.seq) LIMIT ?",
+        )
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| Ok((r.try_get(0)?, r.try_get(1)?, r.try_get(2)?)))
+            .collect()
+    }
+
+    /// Deletes up to `limit` journal rows of an open session stamped before
+    /// `before_stamp` with a seq up to `up_to_seq` (behind its checkpoints), in one
+    /// short transaction that also records where the kept part now starts.
+    pub async fn prune_open_journal_batch(
+        &self,
+        session_id: &str,
+        before_stamp: f64,
+        up_to_seq: i64,
+        limit: i64,
+    ) -> StoreResult<u64> {
+        let mut tx = self.pool.begin().await?;
+        let done = sqlx::query(
+            "DELETE FROM scans WHERE seq IN (SELECT seq FROM scans WHERE session_id = ? AND stamp < ? \
+             AND seq <= ? LIMIT ?)",
+        )
+        .bind(session_id)
+        .bind(before_stamp)
+        .bind(up_to_seq)
+        .bind(limit)
+        .execute(&mut *tx)
+        .await?;
+        if done.rows_affected() > 0 {
+            sqlx::query(
+                "UPDATE sessions SET journal_kept_from = MAX(COALESCE(journal_kept_from, ?1), ?1) \
+                 WHERE id = ?2",
+            )
+            .bind(before_stamp)
+            .bind(session_id)
+            .execute(&mut *tx)
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(done.rows_affected())
+    }
+
+    /// Where the kept part of a session's journal starts (scan time), once pruning
+    /// behind its checkpoints has begun.
+    pub async fn journal_kept_from(&self, session_id: &str) -> StoreResult<Option<f64>> {
+        let row = sqlx::query("SELECT journal_kept_from FROM sessions WHERE id = ?")
+            .bind(session_id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(row
+            .map(|r| r.try_get::<Option<f64>, _>(0))
+            .transpose()?
+            .flatten())
+    }
+
     /// Processed, non-late journal rows with `after_seq < seq <= up_to_seq`, in stamp
     /// order after `after` (stamp, seq): what a worker restored from the checkpoint
     /// at `after_seq` replays to be where it was.
