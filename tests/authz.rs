@@ -172,6 +172,51 @@ const TABLE: &[(&str, &str, [Expect; 8])] = &[
         "/api/v1/sessions/{session_id}/summary",
         [U, U, U, U, F, A, F, A],
     ),
+    (
+        "GET",
+        "/api/v1/rooms/{room_id}/zones",
+        [U, U, U, U, F, A, F, A],
+    ),
+    (
+        "POST",
+        "/api/v1/rooms/{room_id}/zones",
+        [U, U, U, U, F, F, F, A],
+    ),
+    (
+        "GET",
+        "/api/v1/rooms/{room_id}/zones/{zone_id}",
+        [U, U, U, U, F, A, F, A],
+    ),
+    (
+        "PUT",
+        "/api/v1/rooms/{room_id}/zones/{zone_id}",
+        [U, U, U, U, F, F, F, A],
+    ),
+    (
+        "DELETE",
+        "/api/v1/rooms/{room_id}/zones/{zone_id}",
+        [U, U, U, U, F, F, F, A],
+    ),
+    (
+        "GET",
+        "/api/v1/rooms/{room_id}/zones/{zone_id}/versions",
+        [U, U, U, U, F, A, F, A],
+    ),
+    (
+        "GET",
+        "/api/v1/rooms/{room_id}/zones/{zone_id}/stats",
+        [U, U, U, U, F, A, F, A],
+    ),
+    (
+        "GET",
+        "/api/v1/rooms/{room_id}/zones/live",
+        [U, U, U, U, F, A, F, A],
+    ),
+    (
+        "GET",
+        "/api/v1/sessions/{session_id}/events",
+        [U, U, U, U, F, A, F, A],
+    ),
     ("GET", "/api/v1/tokens", [U, U, U, U, F, F, F, A]),
     ("POST", "/api/v1/tokens", [U, U, U, U, F, F, F, A]),
     (
@@ -182,8 +227,9 @@ const TABLE: &[(&str, &str, [Expect; 8])] = &[
 ];
 
 /// WebSocket routes (answered with 101, not with a body).
-const WEBSOCKETS: [&str; 2] = [
+const WEBSOCKETS: [&str; 3] = [
     "/api/v1/rooms/{room_id}/live",
+    "/api/v1/rooms/{room_id}/zones/live",
     "/api/v1/sessions/{session_id}/live",
 ];
 
@@ -344,8 +390,32 @@ async fn request_for(
 ) -> (String, Option<Value>) {
     let room = w.room_a.clone();
     let session = w.session_a.clone();
-    match (method, template) {
-        ("POST", "/api/v1/live-tickets") => (template.into(), Some(json!({"room_id": room}))),
+    let zone_body = json!({"name": "door", "kind": "line", "points": [[1.0, 1.0], [2.0, 1.0]]});
+    // Routes of one zone act on a fresh one (a delete consumes it).
+    let template = &if template.contains("{zone_id}") {
+        let (status, zone) = s
+            .post(
+                &format!("/api/v1/rooms/{room}/zones"),
+                Some(ADMIN),
+                zone_body.clone(),
+            )
+            .await;
+        assert_eq!(status, 201, "{zone}");
+        template.replace("{zone_id}", &zone["id"].to_string())
+    } else {
+        template.to_string()
+    };
+    match (method, template.as_str()) {
+        ("POST", "/api/v1/rooms/{room_id}/zones") => {
+            (format!("/api/v1/rooms/{room}/zones"), Some(zone_body))
+        }
+        ("PUT", path) if path.starts_with("/api/v1/rooms/{room_id}/zones/") => {
+            (path.replace("{room_id}", &room), Some(zone_body))
+        }
+        ("DELETE", path) if path.starts_with("/api/v1/rooms/{room_id}/zones/") => {
+            (path.replace("{room_id}", &room), None)
+        }
+        ("POST", "/api/v1/live-tickets") => (template.clone(), Some(json!({"room_id": room}))),
         ("POST", "/api/v1/rooms") => (
             template.into(),
             Some(json!({"name": "made by the matrix", "width_m": 4.0, "depth_m": 3.0})),

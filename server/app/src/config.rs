@@ -46,6 +46,10 @@ pub struct Config {
     pub journal_prune_interval: std::time::Duration,
     /// How long a live ticket stays valid.
     pub ticket_ttl: Duration,
+    /// How long zone events and occupancy of closed sessions are kept (wall clock).
+    pub zone_event_retention: Duration,
+    /// Most zone events an open session keeps; its oldest go beyond.
+    pub max_zone_events_per_session: i64,
 }
 
 impl Config {
@@ -72,6 +76,8 @@ impl Config {
             journal_retention: std::time::Duration::from_secs(24 * 3600),
             journal_prune_interval: std::time::Duration::from_secs(60),
             ticket_ttl: Duration::from_secs(60),
+            zone_event_retention: Duration::from_secs(30 * 24 * 3600),
+            max_zone_events_per_session: 1_000_000,
         }
     }
 }

@@ -55,6 +55,15 @@ pub async fn build(mut config: Config) -> anyhow::Result<(axum::Router, AppState
             interval: config.journal_prune_interval,
         },
     );
+    session::zone_retention::spawn(
+        store.clone(),
+        metrics.clone(),
+        session::zone_retention::ZoneRetention {
+            keep: config.zone_event_retention,
+            max_events_per_session: config.max_zone_events_per_session,
+            interval: config.journal_prune_interval,
+        },
+    );
     let admin_hash = api::auth::hash_token(&config.admin_token);
     // Only the hash is kept: the running server holds no admin secret to leak.
     zeroize::Zeroize::zeroize(&mut config.admin_token);

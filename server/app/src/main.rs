@@ -111,6 +111,12 @@ struct ServeArgs {
     /// How long a live ticket stays valid, e.g. `60s` or `2m`.
     #[arg(long, env = "LIDARSPACE_TICKET_TTL", default_value = "60s", value_parser = parse_ticket_ttl)]
     ticket_ttl: std::time::Duration,
+    /// How long zone events and occupancy of closed sessions are kept (e.g. 30d).
+    #[arg(long, env = "LIDARSPACE_ZONE_EVENT_RETENTION", default_value = "30d", value_parser = humantime::parse_duration)]
+    zone_event_retention: std::time::Duration,
+    /// Most zone events an open session keeps (its oldest are deleted beyond), at least 1.
+    #[arg(long, env = "LIDARSPACE_MAX_ZONE_EVENTS_PER_SESSION", default_value_t = 1_000_000, value_parser = clap::value_parser!(i64).range(1..))]
+    max_zone_events_per_session: i64,
 }
 
 fn parse_ticket_ttl(s: &str) -> Result<std::time::Duration, String> {
@@ -332,6 +338,8 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     );
     config.journal_prune_interval = args.journal_prune_interval;
     config.ticket_ttl = args.ticket_ttl;
+    config.zone_event_retention = args.zone_event_retention;
+    config.max_zone_events_per_session = args.max_zone_events_per_session;
     if let Some(dir) = args.web_dir {
         config.web_dir = dir;
     }

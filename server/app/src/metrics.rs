@@ -30,6 +30,12 @@ pub struct Metrics {
     pub journal_depth: Gauge,
     /// Duration of one group commit of the journal.
     pub commit_seconds: Histogram,
+    /// Zone definitions created, changed or deleted.
+    pub zone_changes: Counter,
+    /// Zone events made by the workers (each once, live and stored).
+    pub zone_events: Counter,
+    /// Zone event and occupancy rows deleted by retention.
+    pub zone_rows_pruned: Counter,
 }
 
 impl Default for Metrics {
@@ -79,6 +85,24 @@ impl Metrics {
             "Duration of one journal group commit",
             commit_seconds.clone(),
         );
+        let zone_changes = Counter::default();
+        registry.register(
+            "zone_changes",
+            "Zones and counting lines created, changed or deleted",
+            zone_changes.clone(),
+        );
+        let zone_events = Counter::default();
+        registry.register(
+            "zone_events",
+            "Zone events made from frames",
+            zone_events.clone(),
+        );
+        let zone_rows_pruned = Counter::default();
+        registry.register(
+            "zone_rows_pruned",
+            "Zone event and occupancy rows deleted by retention",
+            zone_rows_pruned.clone(),
+        );
         Metrics {
             registry: Arc::new(registry),
             requests,
@@ -88,6 +112,9 @@ impl Metrics {
             scans_processed,
             journal_depth,
             commit_seconds,
+            zone_changes,
+            zone_events,
+            zone_rows_pruned,
         }
     }
 

@@ -3,15 +3,18 @@
 //! The values the service, its CLI clients and sensor gateways exchange and store,
 //! each written once: a sensor's [`Pose`] in the room and its [`Sensor`] spec (with
 //! the core [`SensorModel`] it stands for), a [`Room`], a session's [`SessionState`],
-//! the scan batch and its two codecs ([`wire`]), and the messages of the live
-//! stream ([`live::LiveMessage`]). Pure data and codecs: no I/O, no async, no
-//! server framework, so a gateway can depend on it alone.
+//! the scan batch and its two codecs ([`wire`]), the messages of the live
+//! stream ([`live::LiveMessage`]) and a room's [`Zone`] versions. Pure data and
+//! codecs: no I/O, no async, no server framework, so a gateway can depend on it alone.
 //!
 //! Where these values travel is told once, in the Architecture section of the
 //! repository's README.
 
 pub mod live;
 pub mod wire;
+pub mod zone;
+
+pub use zone::Zone;
 
 use lidarspace_core::mapping::Segment;
 use lidarspace_core::sensor::SensorModel;

@@ -3,6 +3,7 @@
 
 use lidarspace_core::mapping::Segment;
 use lidarspace_core::pipeline::Person;
+use lidarspace_core::zones::{ZoneCount, ZoneEvent};
 use serde::{Deserialize, Serialize};
 
 use crate::{Room, Sensor, SessionState};
@@ -32,6 +33,12 @@ pub enum LiveMessage {
     },
     /// The line map changed.
     Map { stamp: f64, segments: Vec<Segment> },
+    /// A zone event (`enter`, `exit`, `crossing`, `loitering`, `over_capacity`), in scan time;
+    /// its `id` is the same on every replay, fit as an idempotency key.
+    Event { event: ZoneEvent },
+    /// Every zone's occupancy and counters after the frame at `stamp`: sent when any of
+    /// them changed, and once after `hello` while a session is open.
+    Counts { stamp: f64, zones: Vec<ZoneCount> },
 }
 
 impl LiveMessage {

@@ -32,13 +32,23 @@ use super::body;
 use super::error::{ApiError, ApiResult, Problem};
 use super::rooms::room_or_404;
 use super::sessions::session_or_404;
-use crate::session::{LiveEvent, SessionHandle};
+use crate::session::{LiveEvent, SessionHandle, ZoneCounts};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(create_ticket))
         .routes(routes!(session_live))
         .routes(routes!(room_live))
+        .routes(routes!(room_zone_events_live))
+}
+
+/// Which messages a live socket carries besides `hello` and `session`.
+#[derive(Clone, Copy, PartialEq)]
+enum Carries {
+    /// Frames, maps, zone events and counts, and points when asked for.
+    Everything(PointsMode),
+    /// Zone events and counts only (the integrators' stream).
+    ZoneEvents,
 }
 
 /// How long a client may take to accept one message before it is dropped.
@@ -242,7 +252,8 @@ async fn close_if_too_big(socket: &mut WebSocket, error: &axum::Error) {
 #[utoipa::path(get, path = "/api/v1/sessions/{session_id}/live", tag = "live", security(("bearer" = [])),
     params(("session_id" = String, Path), LiveParams),
     description = "WebSocket. Text frames of JSON, each with `type`: `hello` first, then `frame` per fused frame, \
-        `points` when asked with `?points=`, `session` when the session closes.",
+        `event` per zone event and `counts` when any zone's counts changed (and once after `hello`), `map` when \
+        the line map changed, `points` when asked with `?points=`, `session` when the session closes.",
     responses((status = 101, description = "Switching to the WebSocket protocol"), (status = 400, body = Problem),
         (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem), (status = 422, body = Problem)))]
 async fn session_live(
@@ -269,7 +280,7 @@ async fn session_live(
             }
             match handle {
                 Some(handle) => {
-                    let _ = stream_session(&mut socket, &handle, mode).await;
+                    let _ = stream_session(&mut socket, &handle, Carries::Everything(mode)).await;
                 }
                 None => {
                     let ended = LiveMessage::Session {
@@ -320,7 +331,47 @@ async fn room_live(
             if send(&mut socket, hello).await.is_err() {
                 return;
             }
-            follow_room(&mut socket, &mut current, mode).await;
+            follow_room(&mut socket, &mut current, Carries::Everything(mode)).await;
+        };
+        let was_revoked = tokio::select! {
+            () = streaming => false,
+            () = revoked => true,
+        };
+        if was_revoked {
+            close_revoked(&mut socket).await;
+        }
+    }))
+}
+
+#[utoipa::path(get, path = "/api/v1/rooms/{room_id}/zones/live", tag = "live", security(("bearer" = [])),
+    params(("room_id" = String, Path), ("ticket" = Option<String>, Query, description = "A ticket from `POST /api/v1/live-tickets`, for browsers")),
+    description = "WebSocket for integrators: the room's zone `event` and `counts` messages only, following its open \
+        session from session to session (`hello` first, `session` when one opens or closes).",
+    responses((status = 101, description = "Switching to the WebSocket protocol"), (status = 400, body = Problem),
+        (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem)))]
+async fn room_zone_events_live(
+    State(state): State<AppState>,
+    Path(room_id): Path<String>,
+    Query(params): Query<LiveParams>,
+    RequestParts(parts): RequestParts,
+    upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+) -> ApiResult<Response> {
+    check_origin(&state, &parts.headers)?;
+    room_or_404(&state, &room_id).await?;
+    let viewer = viewer(&state, &parts, &params).await?;
+    viewer.require_read(&room_id)?;
+    let upgrade = upgrade_or_problem(upgrade, state.config.ws_max_message_bytes)?;
+    let mut current = state.sessions.watch_room(&room_id);
+    let open = state.store.open_session_of(&room_id).await?;
+    let hello = hello(&state, &room_id, open.as_ref().map(|s| s.id.as_str())).await?;
+    let revoked = token_revoked(state.clone(), viewer.token_id());
+    Ok(upgrade.on_upgrade(move |socket| async move {
+        let mut socket = socket;
+        let streaming = async {
+            if send(&mut socket, hello).await.is_err() {
+                return;
+            }
+            follow_room(&mut socket, &mut current, Carries::ZoneEvents).await;
         };
         let was_revoked = tokio::select! {
             () = streaming => false,
@@ -368,7 +419,7 @@ async fn close_revoked(socket: &mut WebSocket) {
 async fn follow_room(
     socket: &mut WebSocket,
     current: &mut tokio::sync::watch::Receiver<Option<Arc<SessionHandle>>>,
-    mode: PointsMode,
+    carries: Carries,
 ) {
     loop {
         let handle = current.borrow_and_update().clone();
@@ -379,7 +430,7 @@ async fn follow_room(
                     state: SessionState::Open,
                 };
                 if send(socket, opened.to_json()).await.is_err()
-                    || stream_session(socket, &handle, mode).await.is_err()
+                    || stream_session(socket, &handle, carries).await.is_err()
                 {
                     return;
                 }
@@ -421,16 +472,21 @@ async fn send(socket: &mut WebSocket, text: String) -> Result<(), Gone> {
 async fn stream_session(
     socket: &mut WebSocket,
     handle: &Arc<SessionHandle>,
-    mode: PointsMode,
+    carries: Carries,
 ) -> Result<(), Gone> {
     let mut events = handle.subscribe();
-    let _watching = (mode != PointsMode::None).then(|| handle.watch_points());
+    let _watching = matches!(carries, Carries::Everything(mode) if mode != PointsMode::None)
+        .then(|| handle.watch_points());
     if handle.is_closed() {
         let closed = LiveMessage::Session {
             session_id: handle.id().to_string(),
             state: SessionState::Closed,
         };
         return send(socket, closed.to_json()).await;
+    }
+    // The counts as they stand, so a client need not wait for the next change.
+    if let Some(counts) = handle.newest_counts() {
+        send(socket, counts_message(&counts).to_json()).await?;
     }
     loop {
         let event = tokio::select! {
@@ -446,7 +502,7 @@ async fn stream_session(
         };
         match event {
             Ok(event) => {
-                if let Some(text) = render(&event, mode) {
+                if let Some(text) = render(&event, carries) {
                     send(socket, text).await?;
                 }
                 if let LiveEvent::Session {
@@ -464,7 +520,22 @@ async fn stream_session(
     }
 }
 
-fn render(event: &LiveEvent, mode: PointsMode) -> Option<String> {
+fn counts_message(counts: &ZoneCounts) -> LiveMessage {
+    LiveMessage::Counts {
+        stamp: counts.stamp,
+        zones: counts.zones.clone(),
+    }
+}
+
+fn render(event: &LiveEvent, carries: Carries) -> Option<String> {
+    let mode = match (carries, event) {
+        (
+            Carries::ZoneEvents,
+            LiveEvent::Frame(_) | LiveEvent::Points { .. } | LiveEvent::Map(_),
+        ) => return None,
+        (Carries::ZoneEvents, _) => PointsMode::None,
+        (Carries::Everything(mode), _) => mode,
+    };
     let message = match event {
         LiveEvent::Frame(frame) => LiveMessage::Frame {
             stamp: frame.stamp,
@@ -495,6 +566,10 @@ fn render(event: &LiveEvent, mode: PointsMode) -> Option<String> {
             session_id: session_id.clone(),
             state: *state,
         },
+        LiveEvent::Zone(event) => LiveMessage::Event {
+            event: event.clone(),
+        },
+        LiveEvent::Counts(counts) => counts_message(counts),
     };
     Some(message.to_json())
 }

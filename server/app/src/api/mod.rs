@@ -6,6 +6,7 @@ pub mod body;
 pub mod calibrations;
 pub mod decode;
 pub mod error;
+pub mod events;
 pub mod headers;
 pub mod limits;
 pub mod live;
@@ -18,6 +19,7 @@ pub mod service;
 pub mod sessions;
 pub mod summary;
 pub mod tokens;
+pub mod zones;
 
 use std::ops::Deref;
 use std::sync::Arc;
@@ -83,6 +85,7 @@ impl AppState {
         (name = "results", description = "People, tracks and maps"),
         (name = "tokens", description = "Room-bound ingest and read tokens"),
         (name = "live", description = "WebSocket live stream and its tickets"),
+        (name = "zones", description = "Zones and counting lines of a room, versioned"),
         (name = "service", description = "Health and metrics"),
     )
 )]
@@ -114,6 +117,8 @@ fn documented_routes() -> OpenApiRouter<AppState> {
         .merge(service::router())
         .merge(recordings::router())
         .merge(summary::router())
+        .merge(zones::router())
+        .merge(events::router())
 }
 
 /// The OpenAPI document the server serves at `/api/v1/openapi.json`.

@@ -208,12 +208,12 @@ impl TrackOwner {
 }
 
 #[derive(Clone, Copy, PartialEq)]
-enum Export {
+pub(super) enum Export {
     Csv,
     Ndjson,
 }
 
-fn export_format(headers: &HeaderMap) -> Option<Export> {
+pub(super) fn export_format(headers: &HeaderMap) -> Option<Export> {
     let accept = headers
         .get(header::ACCEPT)?
         .to_str()

@@ -6,6 +6,7 @@
 pub mod retention;
 pub mod worker;
 pub mod writer;
+pub mod zone_retention;
 
 use std::collections::HashMap;
 use std::sync::atomic::AtomicBool;
@@ -13,6 +14,7 @@ use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
 
 use lidarspace_core::pipeline::{Frame, Settings};
+use lidarspace_core::zones::{ZoneCount, ZoneEvent};
 use tokio::sync::{Notify, broadcast, mpsc, oneshot, watch};
 
 use lidarspace_model::{MapSnapshot, Pose, Sensor, SessionState};
@@ -36,6 +38,17 @@ pub enum LiveEvent {
         session_id: String,
         state: SessionState,
     },
+    /// A zone event of a frame.
+    Zone(ZoneEvent),
+    /// Every zone's counts after a frame, when they changed.
+    Counts(Arc<ZoneCounts>),
+}
+
+/// Every zone's occupancy and counters after the frame at `stamp`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ZoneCounts {
+    pub stamp: f64,
+    pub zones: Vec<ZoneCount>,
 }
 
 const OPEN: u8 = 0;
@@ -82,6 +95,10 @@ pub struct SessionHandle {
     map: Mutex<Option<Arc<MapSnapshot>>>,
     /// The newest frame sent to live clients (it may not be stored yet).
     newest_frame: Mutex<Option<Frame>>,
+    /// The room's zones changed since the worker last read them (true at first).
+    zones_stale: AtomicBool,
+    /// The newest zone counts sent to live clients, for clients that join later.
+    newest_counts: Mutex<Option<Arc<ZoneCounts>>>,
 }
 
 /// Journal rows on their way from the writer to the worker, so the worker need
@@ -198,6 +215,11 @@ impl SessionHandle {
     /// The newest line map while the session is open.
     pub fn map(&self) -> Option<Arc<MapSnapshot>> {
         self.map.lock().unwrap_or_else(recover).clone()
+    }
+
+    /// The newest zone counts sent to live clients.
+    pub fn newest_counts(&self) -> Option<Arc<ZoneCounts>> {
+        self.newest_counts.lock().unwrap_or_else(recover).clone()
     }
 }
 
@@ -363,6 +385,8 @@ impl Sessions {
             points_watchers: std::sync::atomic::AtomicUsize::new(0),
             map: Mutex::new(None),
             newest_frame: Mutex::new(None),
+            zones_stale: AtomicBool::new(true),
+            newest_counts: Mutex::new(None),
         });
         self.inner
             .active
@@ -548,6 +572,14 @@ impl Sessions {
                 .unwrap_or_else(recover)
                 .push((slot.index, pose));
             handle.wake.notify_one();
+        }
+    }
+
+    /// The room's zones were changed in the store: its open session's worker reads
+    /// them again before its next frames, so a change applies from the next frame.
+    pub fn zones_changed(&self, room_id: &str) {
+        if let Some(handle) = self.open_handle_of(room_id) {
+            handle.zones_stale.store(true, Ordering::Release);
         }
     }
 

@@ -9,11 +9,13 @@ use std::time::Duration;
 use lidarspace_core::mapping::{MapBuilder, MapSettings};
 use lidarspace_core::pipeline::{Frame, RoomPipeline, Settings};
 use lidarspace_core::sensor::{Scan, Sensor, SensorModel};
+use lidarspace_core::zones::{ZoneDefinition, ZoneEvaluator, ZoneEvent, ZoneKind, ZoneSettings};
 
 use lidarspace_model::MapSnapshot;
 
-use super::{LiveEvent, NextRows, SessionHandle, Sessions, recover};
-use crate::store::{JournalRow, ResultsCommit, SessionRow, Store};
+use super::{LiveEvent, NextRows, SessionHandle, Sessions, ZoneCounts, recover};
+use crate::store::events::{add_occupancy, merge_occupancy};
+use crate::store::{JournalRow, Occupancy, ResultsCommit, SessionRow, Store};
 
 /// Journal rows read and processed per step.
 const CHUNK: i64 = 512;
@@ -29,6 +31,16 @@ struct ChunkOutput {
     points: Vec<LiveEvent>,
     /// The map, when it changed and is due to be published.
     map: Option<MapSnapshot>,
+    zones: ZoneOutput,
+}
+
+/// What the zones made of some frames.
+#[derive(Default)]
+struct ZoneOutput {
+    events: Vec<ZoneEvent>,
+    /// Every zone's counts after each frame at which they changed.
+    counts: Vec<ZoneCounts>,
+    occupancy: Occupancy,
 }
 
 /// Scan time between a fixed sensor's background updates of the map, seconds.
@@ -49,6 +61,12 @@ struct Pipeline {
     background_sent: Vec<f64>,
     /// Map version and scan time of the last published map.
     map_published: (u64, f64),
+    /// The room's zones evaluated on the frames (its state belongs with the pipeline's).
+    zones: ZoneEvaluator,
+    /// Ids of the polygons among them, ascending (lines have no occupancy).
+    polygons: Vec<u64>,
+    /// The counts last reported, to report only changes.
+    counts_reported: Option<ZoneCounts>,
 }
 
 impl Pipeline {
@@ -76,6 +94,42 @@ impl Pipeline {
             map: MapBuilder::new(MapSettings::default()),
             map_published: (0, f64::NEG_INFINITY),
             pipeline: RoomPipeline::new(sensors, settings),
+            zones: ZoneEvaluator::new(ZoneSettings::default(), Vec::new()),
+            polygons: Vec::new(),
+            counts_reported: None,
+        }
+    }
+
+    /// The room's zones from the next frame on.
+    fn set_zones(&mut self, definitions: Vec<ZoneDefinition>) {
+        let mut polygons: Vec<u64> = definitions
+            .iter()
+            .filter(|d| d.kind == ZoneKind::Polygon)
+            .map(|d| d.id)
+            .collect();
+        polygons.sort_unstable();
+        self.polygons = polygons;
+        self.zones.set_definitions(definitions);
+    }
+
+    /// Evaluates frames against the zones, in order.
+    fn evaluate_zones(&mut self, frames: &[Frame], out: &mut ZoneOutput) {
+        for frame in frames {
+            let zone_frame = self.zones.evaluate(frame);
+            add_occupancy(&mut out.occupancy, &zone_frame, &self.polygons);
+            out.events.extend(zone_frame.events);
+            let counts = ZoneCounts {
+                stamp: zone_frame.stamp,
+                zones: zone_frame.counts,
+            };
+            let changed = self
+                .counts_reported
+                .as_ref()
+                .is_none_or(|last| last.zones != counts.zones);
+            if changed {
+                self.counts_reported = Some(counts.clone());
+                out.counts.push(counts);
+            }
         }
     }
 
@@ -102,6 +156,7 @@ impl Pipeline {
             let result = self.pipeline.process(&scan);
             self.feed_map(&scan);
             out.processed += 1;
+            self.evaluate_zones(&result.frames, &mut out.zones);
             out.frames.extend(result.frames);
             if want_points {
                 let flat = |points: &[nalgebra::Point2<f64>]| {
@@ -175,6 +230,8 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
     let store = sessions.store().clone();
     let mut pipeline = Box::new(Pipeline::new(&handle, row.settings.clone()));
     let mut cursor = row.processed_seq;
+    // Zones first: the rebuild evaluates them too, so their state is where it was.
+    refresh_zones(&store, &handle, &mut pipeline).await;
     pipeline = rebuild(&store, &handle, pipeline, cursor).await;
     publish_newest(&handle, &pipeline);
 
@@ -183,6 +240,7 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
     let mut unstored = Unstored::default();
     loop {
         apply_pose_updates(&handle, &mut pipeline);
+        refresh_zones(&store, &handle, &mut pipeline).await;
         let rows = match next_rows(&store, &handle, cursor, &mut reading_journal).await {
             Ok(rows) => rows,
             Err(e) => {
@@ -244,6 +302,8 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             late_seqs: out.late_seqs,
             frames: out.frames,
             map: map.clone(),
+            zone_events: out.zones.events,
+            occupancy: out.zones.occupancy,
         };
         // Live clients get frames before they are stored: one fsync less between a POST
         // and its frame. Safe because processing is deterministic: after a crash the
@@ -252,6 +312,7 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             let _ = handle.live.send(Arc::new(event));
         }
         publish_frames(&handle, &commit.frames);
+        publish_zones(&sessions, &handle, &commit.zone_events, out.zones.counts);
         unstored.add(commit);
         if unstored.is_due() {
             unstored.store(&sessions).await;
@@ -267,6 +328,8 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
 
     // Closing and drained: flush the frames still waiting in fusion, store the final map.
     let frames = pipeline.pipeline.finish();
+    let mut zones = ZoneOutput::default();
+    pipeline.evaluate_zones(&frames, &mut zones);
     let map = pipeline.map_if_due(true).map(Arc::new);
     let commit = ResultsCommit {
         session_id: handle.id.clone(),
@@ -275,12 +338,15 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
         late_seqs: Vec::new(),
         frames,
         map: map.clone(),
+        zone_events: zones.events,
+        occupancy: zones.occupancy,
     };
     let commit = commit_until_stored(&sessions, commit).await;
     if let Some(map) = map {
         publish_map(&handle, map);
     }
     publish_frames(&handle, &commit.frames);
+    publish_zones(&sessions, &handle, &commit.zone_events, zones.counts);
     loop {
         match sessions.finished(&handle).await {
             Ok(()) => break,
@@ -298,6 +364,50 @@ fn publish_frames(handle: &SessionHandle, frames: &[Frame]) {
     }
     if let Some(newest) = frames.last() {
         *handle.newest_frame.lock().unwrap_or_else(recover) = Some(newest.clone());
+    }
+}
+
+/// Zone events and changed counts to live clients (events of a frame before its counts).
+fn publish_zones(
+    sessions: &Sessions,
+    handle: &SessionHandle,
+    events: &[ZoneEvent],
+    counts: Vec<ZoneCounts>,
+) {
+    sessions.metrics().zone_events.inc_by(events.len() as u64);
+    for event in events {
+        let _ = handle.live.send(Arc::new(LiveEvent::Zone(event.clone())));
+    }
+    let mut newest = None;
+    for counts in counts {
+        let counts = Arc::new(counts);
+        let _ = handle
+            .live
+            .send(Arc::new(LiveEvent::Counts(counts.clone())));
+        newest = Some(counts);
+    }
+    if let Some(newest) = newest {
+        *handle.newest_counts.lock().unwrap_or_else(recover) = Some(newest);
+    }
+}
+
+/// Reads the room's zones again when they changed; they apply from the next frame.
+async fn refresh_zones(store: &Store, handle: &SessionHandle, pipeline: &mut Pipeline) {
+    if !handle
+        .zones_stale
+        .swap(false, std::sync::atomic::Ordering::AcqRel)
+    {
+        return;
+    }
+    match store.zone_definitions(&handle.room_id).await {
+        Ok(definitions) => pipeline.set_zones(definitions),
+        Err(e) => {
+            // Kept stale, so the next chunk tries again.
+            tracing::warn!(session = %handle.id, error = %e, "reading the zones failed; retrying");
+            handle
+                .zones_stale
+                .store(true, std::sync::atomic::Ordering::Release);
+        }
     }
 }
 
@@ -356,6 +466,8 @@ impl Unstored {
                 if next.map.is_some() {
                     commit.map = next.map;
                 }
+                commit.zone_events.extend(next.zone_events);
+                merge_occupancy(&mut commit.occupancy, next.occupancy);
             }
         }
     }

@@ -321,6 +321,12 @@ fn results_in(tx: &rusqlite::Transaction<'_>, commit: &ResultsCommit) -> StoreRe
             static_points
         ])?;
     }
+    super::events::zone_results_in(
+        tx,
+        &commit.session_id,
+        &commit.zone_events,
+        &commit.occupancy,
+    )?;
     let last_frame = match commit.frames.last() {
         Some(frame) => {
             Some(serde_json::to_string(frame).map_err(|e| StoreError::Corrupt(e.to_string()))?)

@@ -11,6 +11,7 @@
 //! (the only use of `sqlx::AssertSqlSafe`).
 
 pub mod calibrations;
+pub mod events;
 pub mod journal;
 pub mod maps;
 pub mod results;
@@ -19,8 +20,10 @@ pub mod scans;
 pub mod sensors;
 pub mod sessions;
 pub mod tokens;
+pub mod zones;
 
 pub use calibrations::CalibrationRow;
+pub use events::{EventCursor, EventQuery, Occupancy, StatsBucket};
 pub use results::{ResultsCommit, TrackCursor, TrackPointRow, TrackQuery, TrackRow, TrackScope};
 pub use scans::{AppendRequest, JournalRow, JournalScan, RecordedScan};
 pub use sessions::SessionRow;

@@ -3,10 +3,12 @@
 use std::sync::Arc;
 
 use lidarspace_core::pipeline::Frame;
+use lidarspace_core::zones::ZoneEvent;
 use lidarspace_model::MapSnapshot;
 use serde::{Deserialize, Serialize};
 use sqlx::{AssertSqlSafe, Row};
 
+use super::events::Occupancy;
 use super::{Store, StoreResult};
 
 /// What a worker stores after processing journal rows up to `processed_seq`.
@@ -21,6 +23,10 @@ pub struct ResultsCommit {
     pub frames: Vec<Frame>,
     /// The session's new line map, when it changed.
     pub map: Option<Arc<MapSnapshot>>,
+    /// Zone events of these frames.
+    pub zone_events: Vec<ZoneEvent>,
+    /// Polygon occupancy of these frames by zone and minute.
+    pub occupancy: Occupancy,
 }
 
 /// One stored track point, with the session it belongs to.
