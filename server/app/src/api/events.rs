@@ -306,45 +306,6 @@ pub struct StatsParams {
     pub to: Option<f64>,
 }
 
-/// A zone's figures over one bucket (over every session of its room).
-#[derive(Debug, Serialize, Deserialize, ToSchema)]
-pub struct ZoneStatsBucket {
-    /// Bucket start, seconds (scan time).
-    pub start: f64,
-    /// Frames evaluated in the bucket (polygons).
-    pub frames: u64,
-    /// Mean people inside over those frames (polygons).
-    pub occupancy_mean: Option<f64>,
-    /// Most people inside at once (polygons).
-    pub occupancy_max: Option<u32>,
-    pub entries: u64,
-    pub exits: u64,
-    /// Mean length of the visits that ended in the bucket, seconds.
-    pub dwell_mean_s: Option<f64>,
-    /// Longest visit that ended in the bucket, seconds.
-    pub dwell_max_s: Option<f64>,
-    /// Crossings of a line towards its left.
-    pub crossings_in: u64,
-    pub crossings_out: u64,
-}
-
-impl From<StatsBucket> for ZoneStatsBucket {
-    fn from(b: StatsBucket) -> Self {
-        Self {
-            start: b.start,
-            frames: b.frames,
-            occupancy_mean: b.occupancy_mean,
-            occupancy_max: b.occupancy_max,
-            entries: b.entries,
-            exits: b.exits,
-            dwell_mean_s: b.dwell_mean_s,
-            dwell_max_s: b.dwell_max_s,
-            crossings_in: b.crossings_in,
-            crossings_out: b.crossings_out,
-        }
-    }
-}
-
 /// A zone's stats.
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
 pub struct ZoneStats {
@@ -352,7 +313,7 @@ pub struct ZoneStats {
     /// Bucket length, seconds.
     pub bucket_s: f64,
     /// Buckets with frames or events, oldest first (at most 10000).
-    pub buckets: Vec<ZoneStatsBucket>,
+    pub buckets: Vec<StatsBucket>,
 }
 
 /// Most buckets one answer holds.
@@ -410,7 +371,7 @@ async fn zone_stats(
     Ok(Json(ZoneStats {
         zone_id: zone_id as u64,
         bucket_s: seconds as f64,
-        buckets: buckets.into_iter().map(Into::into).collect(),
+        buckets,
     }))
 }
 

@@ -315,8 +315,28 @@ async fn room_live(
     RequestParts(parts): RequestParts,
     upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> ApiResult<Response> {
-    check_origin(&state, &parts.headers)?;
     let mode = points_mode(&params)?;
+    room_stream(
+        state,
+        room_id,
+        params,
+        parts,
+        upgrade,
+        Carries::Everything(mode),
+    )
+    .await
+}
+
+/// A socket following a room's open session from session to session.
+async fn room_stream(
+    state: AppState,
+    room_id: String,
+    params: LiveParams,
+    parts: Parts,
+    upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+    carries: Carries,
+) -> ApiResult<Response> {
+    check_origin(&state, &parts.headers)?;
     room_or_404(&state, &room_id).await?;
     let viewer = viewer(&state, &parts, &params).await?;
     viewer.require_read(&room_id)?;
@@ -331,7 +351,7 @@ async fn room_live(
             if send(&mut socket, hello).await.is_err() {
                 return;
             }
-            follow_room(&mut socket, &mut current, Carries::Everything(mode)).await;
+            follow_room(&mut socket, &mut current, carries).await;
         };
         let was_revoked = tokio::select! {
             () = streaming => false,
@@ -356,31 +376,7 @@ async fn room_zone_events_live(
     RequestParts(parts): RequestParts,
     upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> ApiResult<Response> {
-    check_origin(&state, &parts.headers)?;
-    room_or_404(&state, &room_id).await?;
-    let viewer = viewer(&state, &parts, &params).await?;
-    viewer.require_read(&room_id)?;
-    let upgrade = upgrade_or_problem(upgrade, state.config.ws_max_message_bytes)?;
-    let mut current = state.sessions.watch_room(&room_id);
-    let open = state.store.open_session_of(&room_id).await?;
-    let hello = hello(&state, &room_id, open.as_ref().map(|s| s.id.as_str())).await?;
-    let revoked = token_revoked(state.clone(), viewer.token_id());
-    Ok(upgrade.on_upgrade(move |socket| async move {
-        let mut socket = socket;
-        let streaming = async {
-            if send(&mut socket, hello).await.is_err() {
-                return;
-            }
-            follow_room(&mut socket, &mut current, Carries::ZoneEvents).await;
-        };
-        let was_revoked = tokio::select! {
-            () = streaming => false,
-            () = revoked => true,
-        };
-        if was_revoked {
-            close_revoked(&mut socket).await;
-        }
-    }))
+    room_stream(state, room_id, params, parts, upgrade, Carries::ZoneEvents).await
 }
 
 /// How often a live socket checks that its token is still valid: a revoked token's

@@ -6,7 +6,9 @@ use std::collections::BTreeMap;
 
 use lidarspace_core::zones::{EventKind, ZoneEvent, ZoneFrame};
 use rusqlite::params;
+use serde::{Deserialize, Serialize};
 use sqlx::{AssertSqlSafe, Row};
+use utoipa::ToSchema;
 
 use super::{Store, StoreError, StoreResult};
 
@@ -127,18 +129,24 @@ pub struct EventQuery {
     pub limit: i64,
 }
 
-/// One zone's figures over one time bucket.
-#[derive(Clone, Debug, Default, PartialEq)]
+/// One zone's figures over one time bucket (over every session of its room).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct StatsBucket {
     /// Bucket start, seconds (scan time).
     pub start: f64,
+    /// Frames evaluated in the bucket (polygons).
     pub frames: u64,
+    /// Mean people inside over those frames (polygons).
     pub occupancy_mean: Option<f64>,
+    /// Most people inside at once (polygons).
     pub occupancy_max: Option<u32>,
     pub entries: u64,
     pub exits: u64,
+    /// Mean length of the visits that ended in the bucket, seconds.
     pub dwell_mean_s: Option<f64>,
+    /// Longest visit that ended in the bucket, seconds.
     pub dwell_max_s: Option<f64>,
+    /// Crossings of a line towards its left.
     pub crossings_in: u64,
     pub crossings_out: u64,
 }
