@@ -69,6 +69,10 @@ pub struct Config {
     // --- Round-the-clock rooms (issue 16) ---
     /// Scan time between a worker's checkpoints of its whole state (> 0).
     pub checkpoint_interval: Duration,
+    /// How long zone events and occupancy of closed sessions are kept (wall clock).
+    pub zone_event_retention: Duration,
+    /// Most zone events an open session keeps; its oldest go beyond.
+    pub max_zone_events_per_session: i64,
 }
 
 impl Config {
@@ -106,6 +110,8 @@ impl Config {
             max_map_bytes: 128 * 1024 * 1024,
             room_ingest_share: 0.5,
             checkpoint_interval: Duration::from_secs(60),
+            zone_event_retention: Duration::from_secs(30 * 24 * 3600),
+            max_zone_events_per_session: 1_000_000,
         }
     }
 }

@@ -73,6 +73,12 @@ pub struct Metrics {
     pub checkpoint_age_seconds: Family<SessionLabels, SecondsGauge>,
     /// Per open session: wall-clock time its worker took to restore and replay after the start.
     pub restore_seconds: Family<SessionLabels, SecondsGauge>,
+    /// Zone definitions created, changed or deleted.
+    pub zone_changes: Counter,
+    /// Zone events made by the workers (each once, live and stored).
+    pub zone_events: Counter,
+    /// Zone event and occupancy rows deleted by retention.
+    pub zone_rows_pruned: Counter,
 }
 
 impl Default for Metrics {
@@ -220,6 +226,24 @@ impl Metrics {
             "Time an open session's worker took at start to restore its checkpoint and replay the journal after it",
             restore_seconds.clone(),
         );
+        let zone_changes = Counter::default();
+        registry.register(
+            "zone_changes",
+            "Zones and counting lines created, changed or deleted",
+            zone_changes.clone(),
+        );
+        let zone_events = Counter::default();
+        registry.register(
+            "zone_events",
+            "Zone events made from frames",
+            zone_events.clone(),
+        );
+        let zone_rows_pruned = Counter::default();
+        registry.register(
+            "zone_rows_pruned",
+            "Zone event and occupancy rows deleted by retention",
+            zone_rows_pruned.clone(),
+        );
         Metrics {
             registry: Arc::new(registry),
             room_share_refused,
@@ -246,6 +270,9 @@ impl Metrics {
             checkpoint_restore_failures,
             checkpoint_age_seconds,
             restore_seconds,
+            zone_changes,
+            zone_events,
+            zone_rows_pruned,
         }
     }
 

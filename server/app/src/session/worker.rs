@@ -17,13 +17,15 @@ use lidarspace_core::mapping::{MapBuilder, MapSettings};
 use lidarspace_core::pipeline::{Frame, RoomPipeline, Settings};
 use lidarspace_core::sensor::{Scan, Sensor, SensorModel};
 use lidarspace_core::snapshot::{self, Kind, SnapshotError};
+use lidarspace_core::zones::{ZoneDefinition, ZoneEvaluator, ZoneEvent, ZoneKind, ZoneSettings};
 use serde::{Deserialize, Serialize};
 
 use lidarspace_model::MapSnapshot;
 
-use super::{LiveEvent, NextRows, SessionHandle, Sessions, recover};
+use super::{LiveEvent, NextRows, SessionHandle, Sessions, ZoneCounts, recover};
 use crate::metrics::SessionLabels;
-use crate::store::{Checkpoint, JournalRow, ResultsCommit, SessionRow, Store};
+use crate::store::events::{add_occupancy, merge_occupancy};
+use crate::store::{Checkpoint, JournalRow, Occupancy, ResultsCommit, SessionRow, Store};
 
 /// Journal rows read and processed per step.
 const CHUNK: i64 = 512;
@@ -41,6 +43,7 @@ struct ChunkOutput {
     map: Option<MapSnapshot>,
     /// The state after this chunk, when a checkpoint was due.
     checkpoint: Option<StateBytes>,
+    zones: ZoneOutput,
 }
 
 /// A worker's whole state as snapshot bytes (a [`Checkpoint`] without its place).
@@ -57,7 +60,7 @@ const WORKER_KIND: Kind = Kind {
     name: "worker",
     magic: *b"LSWK",
     // Bump when the fields of WorkerState change.
-    version: 1,
+    version: 2,
 };
 
 /// What [`Pipeline`] holds besides the pipeline and the map builder.
@@ -66,6 +69,17 @@ struct WorkerState {
     newest: Vec<f64>,
     background_sent: Vec<f64>,
     map_published: (u64, f64),
+    /// The zone evaluator's state (its definitions are re-read at restore).
+    zones: ZoneEvaluator,
+}
+
+/// What the zones made of some frames.
+#[derive(Default)]
+struct ZoneOutput {
+    events: Vec<ZoneEvent>,
+    /// Every zone's counts after each frame at which they changed.
+    counts: Vec<ZoneCounts>,
+    occupancy: Occupancy,
 }
 
 /// Scan time between a fixed sensor's background updates of the map, seconds.
@@ -90,6 +104,12 @@ struct Pipeline {
     checkpointed_at: f64,
     /// Scan time between checkpoints, seconds.
     checkpoint_every_s: f64,
+    /// The room's zones evaluated on the frames (its state belongs with the pipeline's).
+    zones: ZoneEvaluator,
+    /// Ids of the polygons among them, ascending (lines have no occupancy).
+    polygons: Vec<u64>,
+    /// The counts last reported, to report only changes.
+    counts_reported: Option<ZoneCounts>,
 }
 
 /// The session's sensors in pipeline order.
@@ -125,6 +145,42 @@ impl Pipeline {
             checkpointed_at: f64::NEG_INFINITY,
             checkpoint_every_s: f64::INFINITY,
             pipeline: RoomPipeline::new(sensors, settings),
+            zones: ZoneEvaluator::new(ZoneSettings::default(), Vec::new()),
+            polygons: Vec::new(),
+            counts_reported: None,
+        }
+    }
+
+    /// The room's zones from the next frame on.
+    fn set_zones(&mut self, definitions: Vec<ZoneDefinition>) {
+        let mut polygons: Vec<u64> = definitions
+            .iter()
+            .filter(|d| d.kind == ZoneKind::Polygon)
+            .map(|d| d.id)
+            .collect();
+        polygons.sort_unstable();
+        self.polygons = polygons;
+        self.zones.set_definitions(definitions);
+    }
+
+    /// Evaluates frames against the zones, in order.
+    fn evaluate_zones(&mut self, frames: &[Frame], out: &mut ZoneOutput) {
+        for frame in frames {
+            let zone_frame = self.zones.evaluate(frame);
+            add_occupancy(&mut out.occupancy, &zone_frame, &self.polygons);
+            out.events.extend(zone_frame.events);
+            let counts = ZoneCounts {
+                stamp: zone_frame.stamp,
+                zones: zone_frame.counts,
+            };
+            let changed = self
+                .counts_reported
+                .as_ref()
+                .is_none_or(|last| last.zones != counts.zones);
+            if changed {
+                self.counts_reported = Some(counts.clone());
+                out.counts.push(counts);
+            }
         }
     }
 
@@ -153,6 +209,7 @@ impl Pipeline {
         restored.newest = worker.newest;
         restored.background_sent = worker.background_sent;
         restored.map_published = worker.map_published;
+        restored.zones = worker.zones;
         restored.checkpointed_at = checkpoint.stamp;
         Ok(restored)
     }
@@ -178,6 +235,7 @@ impl Pipeline {
             newest: self.newest.clone(),
             background_sent: self.background_sent.clone(),
             map_published: self.map_published,
+            zones: self.zones.clone(),
         };
         Some(StateBytes {
             stamp,
@@ -214,6 +272,7 @@ impl Pipeline {
             let result = self.pipeline.process(&scan);
             self.feed_map(&scan);
             out.processed += 1;
+            self.evaluate_zones(&result.frames, &mut out.zones);
             out.frames.extend(result.frames);
             if want_points {
                 let flat = |points: &[nalgebra::Point2<f64>]| {
@@ -292,6 +351,8 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
     let (mut pipeline, checkpoint_seq) = restore_newest(&sessions, &handle, &row).await;
     pipeline.map.set_max_grid_bytes(max_map_bytes);
     pipeline.checkpoint_every_s = sessions.checkpoint_interval_s();
+    // Zones before the rebuild: it evaluates them too, so their state is where it was.
+    refresh_zones(&store, &handle, &mut pipeline).await;
     pipeline = rebuild(&store, &handle, pipeline, checkpoint_seq, cursor).await;
     pipeline.map.set_max_grid_bytes(max_map_bytes);
     metrics
@@ -306,6 +367,7 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
     let mut unstored = Unstored::default();
     loop {
         apply_pose_updates(&handle, &mut pipeline);
+        refresh_zones(&store, &handle, &mut pipeline).await;
         let rows = match next_rows(&store, &handle, cursor, &mut reading_journal).await {
             Ok(rows) => rows,
             Err(e) => {
@@ -385,6 +447,8 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
                 map: state.map,
                 worker: state.worker,
             }),
+            zone_events: out.zones.events,
+            occupancy: out.zones.occupancy,
         };
         let age = pipeline.newest_stamp() - pipeline.checkpointed_at;
         if age.is_finite() {
@@ -400,6 +464,7 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             let _ = handle.live.send(Arc::new(event));
         }
         publish_frames(&handle, &commit.frames);
+        publish_zones(&sessions, &handle, &commit.zone_events, out.zones.counts);
         unstored.add(commit);
         if unstored.is_due() {
             unstored.store(&sessions).await;
@@ -415,6 +480,8 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
 
     // Closing and drained: flush the frames still waiting in fusion, store the final map.
     let frames = pipeline.pipeline.finish();
+    let mut zones = ZoneOutput::default();
+    pipeline.evaluate_zones(&frames, &mut zones);
     let map = pipeline.map_if_due(true).map(Arc::new);
     let commit = ResultsCommit {
         session_id: handle.id.clone(),
@@ -424,6 +491,8 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
         frames,
         map: map.clone(),
         checkpoint: None,
+        zone_events: zones.events,
+        occupancy: zones.occupancy,
     };
     let commit = commit_until_stored(&sessions, commit).await;
     if let Some(map) = map {
@@ -436,6 +505,7 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
     if let Err(e) = store.delete_checkpoints(&handle.id).await {
         tracing::warn!(session = %handle.id, error = %e, "deleting the closing session's checkpoints failed");
     }
+    publish_zones(&sessions, &handle, &commit.zone_events, zones.counts);
     loop {
         match sessions.finished(&handle).await {
             Ok(()) => break,
@@ -455,6 +525,50 @@ fn publish_frames(handle: &SessionHandle, frames: &[Frame]) {
     }
     if let Some(newest) = frames.last() {
         *handle.newest_frame.lock().unwrap_or_else(recover) = Some(newest.clone());
+    }
+}
+
+/// Zone events and changed counts to live clients (events of a frame before its counts).
+fn publish_zones(
+    sessions: &Sessions,
+    handle: &SessionHandle,
+    events: &[ZoneEvent],
+    counts: Vec<ZoneCounts>,
+) {
+    sessions.metrics().zone_events.inc_by(events.len() as u64);
+    for event in events {
+        let _ = handle.live.send(Arc::new(LiveEvent::Zone(event.clone())));
+    }
+    let mut newest = None;
+    for counts in counts {
+        let counts = Arc::new(counts);
+        let _ = handle
+            .live
+            .send(Arc::new(LiveEvent::Counts(counts.clone())));
+        newest = Some(counts);
+    }
+    if let Some(newest) = newest {
+        *handle.newest_counts.lock().unwrap_or_else(recover) = Some(newest);
+    }
+}
+
+/// Reads the room's zones again when they changed; they apply from the next frame.
+async fn refresh_zones(store: &Store, handle: &SessionHandle, pipeline: &mut Pipeline) {
+    if !handle
+        .zones_stale
+        .swap(false, std::sync::atomic::Ordering::AcqRel)
+    {
+        return;
+    }
+    match store.zone_definitions(&handle.room_id).await {
+        Ok(definitions) => pipeline.set_zones(definitions),
+        Err(e) => {
+            // Kept stale, so the next chunk tries again.
+            tracing::warn!(session = %handle.id, error = %e, "reading the zones failed; retrying");
+            handle
+                .zones_stale
+                .store(true, std::sync::atomic::Ordering::Release);
+        }
     }
 }
 
@@ -516,6 +630,8 @@ impl Unstored {
                 if next.checkpoint.is_some() {
                     commit.checkpoint = next.checkpoint;
                 }
+                commit.zone_events.extend(next.zone_events);
+                merge_occupancy(&mut commit.occupancy, next.occupancy);
             }
         }
     }

@@ -327,6 +327,12 @@ fn results_in(tx: &rusqlite::Transaction<'_>, commit: &ResultsCommit) -> StoreRe
     if let Some(checkpoint) = &commit.checkpoint {
         super::checkpoints::checkpoint_in(tx, checkpoint)?;
     }
+    super::events::zone_results_in(
+        tx,
+        &commit.session_id,
+        &commit.zone_events,
+        &commit.occupancy,
+    )?;
     let last_frame = match commit.frames.last() {
         Some(frame) => {
             Some(serde_json::to_string(frame).map_err(|e| StoreError::Corrupt(e.to_string()))?)

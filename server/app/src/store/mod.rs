@@ -12,6 +12,7 @@
 
 pub mod calibrations;
 pub mod checkpoints;
+pub mod events;
 pub mod journal;
 pub mod maps;
 pub mod results;
@@ -20,9 +21,11 @@ pub mod scans;
 pub mod sensors;
 pub mod sessions;
 pub mod tokens;
+pub mod zones;
 
 pub use calibrations::CalibrationRow;
 pub use checkpoints::Checkpoint;
+pub use events::{EventCursor, EventQuery, Occupancy, StatsBucket};
 pub use results::{ResultsCommit, TrackCursor, TrackPointRow, TrackQuery, TrackRow, TrackScope};
 pub use scans::{AppendRequest, JournalRow, JournalScan, RecordedScan};
 pub use sessions::SessionRow;
