@@ -23,6 +23,7 @@ pub mod client;
 pub mod config;
 pub mod demo;
 pub mod gateway;
+pub mod gateway_cmd;
 pub mod import;
 pub mod metrics;
 pub mod replay;

@@ -28,6 +28,12 @@ enum Command {
         #[command(subcommand)]
         format: ImportFormat,
     },
+    /// Read real sensors (Hokuyo SCIP 2.0) and post their scans, spooled on disk, to a server.
+    Gateway {
+        /// The gateway's configuration (see README "Connecting real sensors").
+        #[arg(long)]
+        config: std::path::PathBuf,
+    },
     /// Manage room-bound tokens directly in the database.
     Token {
         #[command(subcommand)]
@@ -276,6 +282,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             );
             Ok(())
         }
+        Command::Gateway { config } => lidarspace::gateway_cmd::run(&config).await,
         Command::Demo(args) => {
             lidarspace::demo::run(lidarspace::demo::DemoOptions {
                 bind: args.bind,

@@ -15,20 +15,11 @@ use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 use tokio::net::TcpStream;
 use tokio::sync::watch;
 
+use lidarspace_model::wire::ScanIn;
+
 use crate::clock::{ClockMapper, ClockSettings};
 use crate::emulator::host_now;
 use crate::scip::{self, MAX_BLOCK_BYTES, ScanRequest, ScipError, Specs};
-
-/// One scan as the gateway posts it (ROS `LaserScan` semantics, REP 117 for no return).
-#[derive(Clone, Debug, PartialEq)]
-pub struct SensorScan {
-    pub sensor_id: String,
-    /// Host time of beam 0, seconds since the Unix epoch.
-    pub stamp: f64,
-    /// Metres, one per beam; NaN = the device's error code, +Inf = beyond `DMAX`.
-    pub ranges: Vec<f32>,
-    pub intensities: Option<Vec<f32>>,
-}
 
 /// Metrics of one sensor's driver (handles into the gateway's registry).
 #[derive(Clone, Debug, Default)]
@@ -64,7 +55,8 @@ pub trait ScanSink: Send + Sync {
     /// The device's geometry, after every (re)connect.
     fn specs(&self, sensor_id: &str, specs: &Specs);
     /// One good scan.
-    fn scan(&self, scan: SensorScan);
+    /// A scan with its host stamp; ranges in metres, NaN = the device's error code, +Inf = beyond `DMAX`.
+    fn scan(&self, scan: ScanIn);
 }
 
 /// Why a session ended.
@@ -271,15 +263,16 @@ fn handle_scan(
     clock: &mut ClockMapper,
     received: f64,
     sensor_id: &str,
-) -> Result<SensorScan, ScipError> {
+) -> Result<ScanIn, ScipError> {
     let parsed = scip::parse_block(block)?;
     let raw = scip::decode_scan(&parsed, request)?;
-    Ok(SensorScan {
+    Ok(ScanIn {
         sensor_id: sensor_id.to_string(),
         stamp: clock.stamp(raw.timestamp_ms, received),
         ranges: raw.ranges_mm.iter().map(|&mm| specs.range_m(mm)).collect(),
         intensities: raw
             .intensities
             .map(|i| i.iter().map(|&v| v as f32).collect()),
+        pose: None,
     })
 }

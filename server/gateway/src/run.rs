@@ -16,26 +16,15 @@ use tokio::net::TcpListener;
 use tokio::sync::{Notify, mpsc, watch};
 
 use crate::config::{GatewayConfig, SensorConfig};
-use crate::driver::{self, DriverConfig, DriverStats, ScanSink, SensorScan};
+use lidarspace_model::wire::{BINARY_CONTENT_TYPE, ScanIn, encode_binary};
+
+use crate::driver::{self, DriverConfig, DriverStats, ScanSink};
 use crate::scip::Specs;
 use crate::spool::Spool;
 use crate::uploader::{self, UploadStats, UploaderConfig};
 
 /// Segment size of the spool.
 const SPOOL_SEGMENT_BYTES: u64 = 16 << 20;
-
-/// Encodes one scan as a one-scan binary batch.
-pub type EncodeOne = dyn Fn(&SensorScan) -> Result<Vec<u8>, String> + Send + Sync;
-
-/// How scans become the server's binary batches (the shared codec, passed in by the
-/// binary so this crate needs neither the server nor its types).
-#[derive(Clone)]
-pub struct Wire {
-    /// One scan as a one-scan binary batch.
-    pub encode_one: Arc<EncodeOne>,
-    /// Its media type.
-    pub content_type: String,
-}
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct SensorLabel {
@@ -46,7 +35,6 @@ struct SensorLabel {
 struct SpoolSink {
     spool: Arc<Mutex<Spool>>,
     pushed: Arc<Notify>,
-    wire: Wire,
     registrations: mpsc::Sender<(String, Specs)>,
     spool_errors: Counter,
 }
@@ -59,8 +47,9 @@ impl ScanSink for SpoolSink {
             .try_send((sensor_id.to_string(), specs.clone()));
     }
 
-    fn scan(&self, scan: SensorScan) {
-        let record = match (self.wire.encode_one)(&scan) {
+    fn scan(&self, scan: ScanIn) {
+        // The spool's record is a one-scan binary batch: the uploader concatenates them.
+        let record = match encode_binary(std::slice::from_ref(&scan)) {
             Ok(r) => r,
             Err(e) => {
                 tracing::error!(sensor = %scan.sensor_id, "scan not encodable: {e}");
@@ -83,7 +72,7 @@ impl ScanSink for SpoolSink {
 }
 
 /// Runs the gateway until SIGTERM or SIGINT.
-pub async fn run(config: GatewayConfig, wire: Wire) -> Result<(), String> {
+pub async fn run(config: GatewayConfig) -> Result<(), String> {
     let token = config.token()?;
     let spool = Spool::open(
         &config.spool_dir,
@@ -163,7 +152,6 @@ pub async fn run(config: GatewayConfig, wire: Wire) -> Result<(), String> {
     let sink: Arc<dyn ScanSink> = Arc::new(SpoolSink {
         spool: spool.clone(),
         pushed: pushed.clone(),
-        wire: wire.clone(),
         registrations: reg_tx,
         spool_errors,
     });
@@ -198,7 +186,7 @@ pub async fn run(config: GatewayConfig, wire: Wire) -> Result<(), String> {
         max_scans_per_post: config.max_scans_per_post,
         max_bytes_per_post: 4 << 20,
         drain_timeout: Duration::from_secs_f64(config.drain_timeout_s),
-        content_type: wire.content_type.clone(),
+        content_type: BINARY_CONTENT_TYPE.to_string(),
     };
     uploader::run(
         spool.clone(),
