@@ -12,6 +12,7 @@ const APP_TARGETS: &[(&str, Target)] = &[
     ("scan_json", lidarspace::api::decode::fuzz_scan_json),
     ("scan_binary", lidarspace::api::decode::fuzz_scan_binary),
     ("scip_decode", lidarspace_gateway::scip::fuzz_scip_decode),
+    ("cola_decode", lidarspace_gateway::cola::fuzz_cola_decode),
 ];
 const CORE_TARGETS: &[&str] = &["carmen_parse", "pipeline_geometry"];
 

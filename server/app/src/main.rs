@@ -28,7 +28,7 @@ enum Command {
         #[command(subcommand)]
         format: ImportFormat,
     },
-    /// Read real sensors (Hokuyo SCIP 2.0) and post their scans, spooled on disk, to a server.
+    /// Read real sensors (Hokuyo SCIP 2.0, SICK CoLa-A/B) and post their scans, spooled on disk, to a server.
     Gateway {
         /// The gateway's configuration (see README "Connecting real sensors").
         #[arg(long)]
@@ -143,6 +143,10 @@ struct DemoArgs {
     /// Playback speed of the simulated gateway (1 = real time).
     #[arg(long, default_value_t = 1.0)]
     speed: f64,
+    /// Carry the scans through emulated devices of this protocol (scip, cola-a, cola-b) and
+    /// the real gateway instead of posting them directly.
+    #[arg(long, value_parser = ["direct", "scip", "cola-a", "cola-b"], default_value = "direct")]
+    via: String,
 }
 
 #[derive(Args)]
@@ -290,6 +294,12 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                 scenario: args.scenario,
                 sessions: args.sessions,
                 speed: args.speed,
+                via: match args.via.as_str() {
+                    "scip" => Some(lidarspace_gateway::config::DriverKind::Scip),
+                    "cola-a" => Some(lidarspace_gateway::config::DriverKind::ColaA),
+                    "cola-b" => Some(lidarspace_gateway::config::DriverKind::ColaB),
+                    _ => None,
+                },
             })
             .await
         }

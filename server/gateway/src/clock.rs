@@ -1,17 +1,20 @@
 //! Sensor time to host time (pure: the caller passes every host time in).
 //!
-//! A Hokuyo stamps each scan with a 24-bit millisecond counter that wraps every
-//! 4.66 h and runs at its own crystal's rate. [`ClockMapper`] turns it into host
-//! seconds in three steps:
+//! A Hokuyo stamps each scan with a 24-bit millisecond counter that wraps every 4.66 h; a
+//! SICK with a 32-bit microsecond counter that wraps every 71.6 min; both run at their own
+//! crystal's rate. [`ClockMapper`] turns such a counter into host seconds in three steps:
 //! 1. unwrap the counter (a step back of less than half the modulus is a reorder, not a wrap);
-//! 2. smooth the millisecond quantisation with the scan period: the motor turns at a steady
+//! 2. smooth the tick quantisation with the scan period: the motor turns at a steady
 //!    rate, so an alpha-beta filter on the scan sequence gives each scan's sensor time to a
 //!    few tens of microseconds;
 //! 3. map sensor time to host time with `offset(s) = a + drift * s`, fitted to the minima of
-//!    `host_received - sensor_time` over windows of a few seconds (the fastest deliveries
-//!    carry the least queueing delay). The `TM` handshake at connect gives the true offset;
-//!    the first window's minimum minus it is the fixed delivery latency, subtracted from
-//!    then on, so stamps are beam-0 times rather than arrival times.
+//!    `host_received - sensor_time_sent` over windows of a few seconds (the fastest
+//!    deliveries carry the least queueing delay). A Hokuyo's scan carries only its own
+//!    time: the `TM` handshake at connect gives the true offset and the first window's
+//!    minimum minus it is the fixed delivery latency, subtracted from then on. A SICK
+//!    telegram also carries the time it was handed to the interface, so the minimum needs no
+//!    correction beyond the LAN's own latency. Either way stamps are beam-0 times rather
+//!    than arrival times.
 
 use std::collections::VecDeque;
 
@@ -44,29 +47,60 @@ impl Default for ClockSettings {
     }
 }
 
-/// Unwraps the 24-bit millisecond counter into a monotonic count.
-#[derive(Clone, Debug, Default)]
+/// A device's free-running counter: how far it counts and how long one tick is.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DeviceClock {
+    /// The counter wraps to 0 here.
+    pub modulus: u64,
+    /// Seconds per tick.
+    pub tick_s: f64,
+}
+
+impl DeviceClock {
+    /// Hokuyo SCIP 2.0: 24-bit milliseconds.
+    pub const SCIP: DeviceClock = DeviceClock {
+        modulus: TIMESTAMP_MODULUS,
+        tick_s: 1.0e-3,
+    };
+    /// SICK CoLa: 32-bit microseconds since power-up.
+    pub const COLA: DeviceClock = DeviceClock {
+        modulus: crate::cola::CLOCK_MODULUS,
+        tick_s: 1.0e-6,
+    };
+}
+
+/// Unwraps a wrapping counter into a monotonic count.
+#[derive(Clone, Debug)]
 pub struct CounterUnwrap {
+    modulus: i64,
     /// The previous raw counter value.
-    last: Option<u32>,
-    /// Milliseconds since the first value.
-    total_ms: i64,
+    last: Option<i64>,
+    /// Ticks since the first value.
+    total: i64,
 }
 
 impl CounterUnwrap {
-    /// Milliseconds since the first value seen (may step back a little on a reorder).
-    pub fn unwrap(&mut self, raw_ms: u32) -> i64 {
-        let modulus = TIMESTAMP_MODULUS as i64;
-        let raw = raw_ms as i64 % modulus;
+    pub fn new(modulus: u64) -> CounterUnwrap {
+        CounterUnwrap {
+            modulus: modulus.clamp(2, 1 << 62) as i64,
+            last: None,
+            total: 0,
+        }
+    }
+
+    /// Ticks since the first value seen (may step back a little on a reorder).
+    pub fn unwrap(&mut self, raw: u64) -> i64 {
+        let modulus = self.modulus;
+        let raw = (raw % modulus as u64) as i64;
         if let Some(last) = self.last {
-            let mut delta = (raw - last as i64).rem_euclid(modulus);
+            let mut delta = (raw - last).rem_euclid(modulus);
             if delta >= modulus / 2 {
                 delta -= modulus;
             }
-            self.total_ms += delta;
+            self.total += delta;
         }
-        self.last = Some(raw as u32);
-        self.total_ms
+        self.last = Some(raw);
+        self.total
     }
 }
 
@@ -83,11 +117,13 @@ struct PeriodFilter {
 #[derive(Clone, Debug)]
 pub struct ClockMapper {
     settings: ClockSettings,
+    /// Seconds per counter tick.
+    tick_s: f64,
     /// The nominal scan period (from the device's motor speed), seconds.
     nominal_period: f64,
     unwrap: CounterUnwrap,
-    /// Raw counter of the first scan, so sensor seconds stay small and precise.
-    origin_ms: Option<i64>,
+    /// Unwrapped counter of the first value, so sensor seconds stay small and precise.
+    origin: Option<i64>,
     period: Option<PeriodFilter>,
     /// `host - sensor` from the `TM` exchange with the shortest round trip so far.
     sync_offset: Option<f64>,
@@ -106,13 +142,14 @@ pub struct ClockMapper {
 }
 
 impl ClockMapper {
-    /// A mapper for a device whose scans come every `nominal_period` seconds.
-    pub fn new(settings: ClockSettings, nominal_period: f64) -> Self {
+    /// A mapper for a device with `clock` whose scans come every `nominal_period` seconds.
+    pub fn new(settings: ClockSettings, clock: DeviceClock, nominal_period: f64) -> Self {
         ClockMapper {
             settings,
+            tick_s: clock.tick_s,
             nominal_period,
-            unwrap: CounterUnwrap::default(),
-            origin_ms: None,
+            unwrap: CounterUnwrap::new(clock.modulus),
+            origin: None,
             period: None,
             sync_offset: None,
             sync_round_trip: f64::INFINITY,
@@ -124,18 +161,18 @@ impl ClockMapper {
         }
     }
 
-    /// Sensor seconds of a raw counter value (the middle of its millisecond).
-    fn sensor_seconds(&mut self, raw_ms: u32) -> f64 {
-        let total = self.unwrap.unwrap(raw_ms);
-        let origin = *self.origin_ms.get_or_insert(total);
-        (total - origin) as f64 / 1000.0 + 0.0005
+    /// Sensor seconds of a raw counter value (the middle of its tick).
+    fn sensor_seconds(&mut self, raw: u64) -> f64 {
+        let total = self.unwrap.unwrap(raw);
+        let origin = *self.origin.get_or_insert(total);
+        (total - origin) as f64 * self.tick_s + self.tick_s / 2.0
     }
 
     /// One `TM1` exchange: the host times just before the request and just after the
     /// answer, and the counter the device answered. Call for several exchanges before the
     /// first scan; the one with the shortest round trip wins.
-    pub fn sync(&mut self, host_sent: f64, raw_ms: u32, host_received: f64) -> f64 {
-        let sensor = self.sensor_seconds(raw_ms);
+    pub fn sync(&mut self, host_sent: f64, raw: u64, host_received: f64) -> f64 {
+        let sensor = self.sensor_seconds(raw);
         let offset = (host_sent + host_received) / 2.0 - sensor;
         let round_trip = host_received - host_sent;
         if round_trip < self.sync_round_trip {
@@ -145,13 +182,28 @@ impl ClockMapper {
         round_trip
     }
 
-    /// Host time (seconds since the Unix epoch) of a scan the device stamped `raw_ms`, which
-    /// arrived complete at `host_received`.
-    pub fn stamp(&mut self, raw_ms: u32, host_received: f64) -> f64 {
-        let measured = self.sensor_seconds(raw_ms);
+    /// Host time (seconds since the Unix epoch) of a scan the device stamped `raw` (SCIP:
+    /// the scan's only time), which arrived complete at `host_received`.
+    pub fn stamp(&mut self, raw: u64, host_received: f64) -> f64 {
+        let measured = self.sensor_seconds(raw);
         let sensor = self.filter_period(measured);
         self.observe(sensor, host_received - sensor);
-        let offset = self.offset_at(sensor).unwrap_or(host_received - sensor);
+        self.monotonic(sensor, host_received - sensor)
+    }
+
+    /// Host time of a scan whose first beam the device stamped `raw_start` and which it sent
+    /// at `raw_sent` (CoLa), arriving complete at `host_received`.
+    pub fn stamp_sent(&mut self, raw_start: u64, raw_sent: u64, host_received: f64) -> f64 {
+        let measured = self.sensor_seconds(raw_start);
+        let sent = self.sensor_seconds(raw_sent);
+        let sensor = self.filter_period(measured);
+        self.observe(sensor, host_received - sent);
+        self.monotonic(sensor, host_received - sent)
+    }
+
+    /// `sensor` mapped to host time, never at or before the last stamp given.
+    fn monotonic(&mut self, sensor: f64, fallback_offset: f64) -> f64 {
+        let offset = self.offset_at(sensor).unwrap_or(fallback_offset);
         let mut stamp = sensor + offset;
         if let Some(last) = self.last_stamp
             && stamp <= last
@@ -228,12 +280,12 @@ impl ClockMapper {
         self.fit = Some((s_ref, mean, drift));
     }
 
-    /// `host - sensor` at sensor time `s`: the fitted line less the delivery latency, or the
-    /// sync's offset before the first window closes.
+    /// `host - sensor` at sensor time `s`: the fitted line less the delivery latency; before
+    /// the first window closes, the sync's offset, else the open window's minimum so far.
     fn offset_at(&self, s: f64) -> Option<f64> {
         match (self.fit, self.latency) {
             (Some((s_ref, a, drift)), Some(latency)) => Some(a + drift * (s - s_ref) - latency),
-            _ => self.sync_offset,
+            _ => self.sync_offset.or(self.window.map(|w| w.1.1)),
         }
     }
 
@@ -257,7 +309,7 @@ mod tests {
 
     #[test]
     fn the_counter_unwraps_across_the_24_bit_wrap_and_tolerates_a_reorder() {
-        let mut u = CounterUnwrap::default();
+        let mut u = CounterUnwrap::new(TIMESTAMP_MODULUS);
         assert_eq!(u.unwrap(0xFF_FFF0), 0);
         assert_eq!(u.unwrap(0x00_0005), 21);
         assert_eq!(u.unwrap(0x00_0003), 19);
@@ -276,11 +328,11 @@ mod tests {
         let drift = 50.0e-6;
         let host0 = 1.765e9;
         let counter0_ms = (TIMESTAMP_MODULUS - 30_000) as f64;
-        let raw_at = |host: f64| -> u32 {
+        let raw_at = |host: f64| -> u64 {
             let ms = counter0_ms + (host - host0) * 1000.0 * (1.0 + drift);
-            (ms.floor() as u64 % TIMESTAMP_MODULUS) as u32
+            ms.floor() as u64 % TIMESTAMP_MODULUS
         };
-        let mut mapper = ClockMapper::new(ClockSettings::default(), period);
+        let mut mapper = ClockMapper::new(ClockSettings::default(), DeviceClock::SCIP, period);
         for k in 0..5 {
             let sent = host0 - 1.0 + k as f64 * 0.01;
             let rtt = 0.0004 + rng.random::<f64>() * 0.002;
@@ -310,6 +362,44 @@ mod tests {
         assert!(worst < 1.0e-3, "worst stamp error {worst} s");
         let jitter = (jitter_sq / jitter_n as f64).sqrt();
         assert!(jitter < 2.0e-5, "jitter {jitter} s RMS");
+        assert!(
+            (mapper.drift() + drift).abs() < 10.0e-6,
+            "drift {}",
+            mapper.drift()
+        );
+    }
+
+    /// A SICK at 25 Hz whose microsecond clock wraps 3 s in and runs 30 ppm slow, each
+    /// telegram sent 2 ms after its sweep and delivered with exponential queueing: stamps
+    /// are the true first-beam times to well under a millisecond from the first window on,
+    /// strictly increasing across the wrap.
+    #[test]
+    fn transmission_times_anchor_a_microsecond_clock_across_its_wrap() {
+        let mut rng = Pcg64::seed_from_u64(11);
+        let period = 0.04;
+        let drift = -30.0e-6;
+        let host0 = 1.765e9;
+        let counter0_us = (DeviceClock::COLA.modulus - 3_000_000) as f64;
+        let raw_at = |host: f64| -> u64 {
+            let us = counter0_us + (host - host0) * 1.0e6 * (1.0 + drift);
+            us.floor() as u64 % DeviceClock::COLA.modulus
+        };
+        let mut mapper = ClockMapper::new(ClockSettings::default(), DeviceClock::COLA, period);
+        let mut last = f64::MIN;
+        let mut worst = 0.0f64;
+        for k in 0..(60.0 / period) as usize {
+            let truth = host0 + k as f64 * period;
+            let sent = truth + 0.75 * period + 0.002;
+            let received = sent + 0.0002 - 0.001 * (1.0 - rng.random::<f64>()).ln();
+            let stamp = mapper.stamp_sent(raw_at(truth), raw_at(sent), received);
+            assert!(stamp > last, "scan {k}: {stamp} after {last}");
+            last = stamp;
+            if k as f64 * period > 6.0 {
+                worst = worst.max((stamp - truth).abs());
+            }
+        }
+        // The 0.2 ms delivery floor plus the first windows' queueing stay under 0.8 ms.
+        assert!(worst < 0.8e-3, "worst stamp error {worst} s");
         assert!(
             (mapper.drift() + drift).abs() < 10.0e-6,
             "drift {}",

@@ -2,6 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
+use lidarspace_model::Pose;
 use serde::Deserialize;
 
 /// The whole configuration file.
@@ -42,24 +43,45 @@ pub struct GatewayConfig {
 pub struct SensorConfig {
     /// The sensor id in the room (1 to 64 of `A-Z a-z 0-9 . _ -`).
     pub id: String,
-    /// `scip` (Hokuyo SCIP 2.0 over TCP).
-    pub driver: String,
-    /// `host:port` (a UST-10LX listens on 192.168.0.10:10940).
+    /// The device's protocol.
+    pub driver: DriverKind,
+    /// `host:port` (a UST-10LX listens on 192.168.0.10:10940, a SICK on port 2111 for
+    /// CoLa-A and 2112 for CoLa-B).
     pub address: String,
-    /// Ask for intensities (`ME` instead of `MD`).
+    /// Ask for intensities (Hokuyo: `ME` instead of `MD`; SICK: post the `RSSI1` channel).
     #[serde(default)]
     pub intensities: bool,
+    /// Valid ranges of a SICK in metres (its telegrams do not carry them); by default from
+    /// the model (TiM5xx/7xx 0.05–25 m, LMS1xx 0.5–20 m).
+    pub range_min: Option<f64>,
+    pub range_max: Option<f64>,
     /// The sensor's pose in the room; without it a registered pose is kept.
-    pub pose: Option<PoseHint>,
+    pub pose: Option<Pose>,
 }
 
-/// A pose in the room frame: metres and radians.
-#[derive(Clone, Copy, Debug, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct PoseHint {
-    pub x: f64,
-    pub y: f64,
-    pub theta: f64,
+/// The protocol a sensor speaks.
+#[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
+pub enum DriverKind {
+    /// Hokuyo SCIP 2.0 (URG, UTM, UST series).
+    #[serde(rename = "scip")]
+    Scip,
+    /// SICK CoLa-A, ASCII (TiM5xx/7xx, LMS1xx; TCP 2111).
+    #[serde(rename = "cola-a")]
+    ColaA,
+    /// SICK CoLa-B, binary (TCP 2112).
+    #[serde(rename = "cola-b")]
+    ColaB,
+}
+
+impl DriverKind {
+    /// The name `gateway.toml` gives it.
+    pub fn name(self) -> &'static str {
+        match self {
+            DriverKind::Scip => "scip",
+            DriverKind::ColaA => "cola-a",
+            DriverKind::ColaB => "cola-b",
+        }
+    }
 }
 
 fn default_spool_bytes() -> u64 {
@@ -105,11 +127,21 @@ impl GatewayConfig {
                     s.id
                 ));
             }
-            if s.driver != "scip" {
+            if s.address.starts_with('/') {
                 return Err(format!(
-                    "sensor[{i}].driver {:?}: only \"scip\" is supported",
-                    s.driver
+                    "sensor[{i}].address {:?}: serial ports are not supported yet; give host:port",
+                    s.address
                 ));
+            }
+            match (s.range_min, s.range_max) {
+                (None, None) => {}
+                (Some(lo), Some(hi))
+                    if lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo < hi => {}
+                _ => {
+                    return Err(format!(
+                        "sensor[{i}].range_min/range_max: both, with 0 <= range_min < range_max"
+                    ));
+                }
             }
             if self.sensors[..i].iter().any(|o| o.id == s.id) {
                 return Err(format!("sensor[{i}].id {:?} appears twice", s.id));
@@ -167,6 +199,18 @@ address = "192.168.0.11:10940"
         let config: GatewayConfig = toml::from_str(text).expect("parses");
         assert!(config.check().is_ok());
         assert_eq!(config.sensors.len(), 2);
+        assert_eq!(config.sensors[0].driver, DriverKind::Scip);
+        let sick = text.replacen(
+            "\"scip\"",
+            "\"cola-b\"\nrange_min = 0.05\nrange_max = 25.0",
+            1,
+        );
+        let config: GatewayConfig = toml::from_str(&sick).expect("parses");
+        assert!(config.check().is_ok());
+        assert_eq!(config.sensors[0].driver, DriverKind::ColaB);
+        let err = toml::from_str::<GatewayConfig>(&text.replacen("\"scip\"", "\"urg\"", 1))
+            .expect_err("unknown driver");
+        assert!(err.to_string().contains("driver"), "{err}");
         assert_eq!(config.max_scans_per_post, 12);
         let bad = text.replace("\"ust-b\"", "\"ust a\"");
         let config: GatewayConfig = toml::from_str(&bad).expect("parses");

@@ -4,14 +4,16 @@
 //!
 //! Layout, in data-flow order:
 //! - [`scip`]: the Hokuyo SCIP 2.0 codec (pure).
-//! - [`clock`]: the sensor's 24-bit millisecond counter mapped to host time (pure).
-//! - [`driver`]: the SCIP 2.0 session with one sensor (connect, specs, clock sync, stream, recover).
+//! - [`cola`]: the SICK CoLa-A/CoLa-B codec and `LMDscandata` telegram (pure).
+//! - [`clock`]: the sensor's wrapping counter (SCIP: 24-bit ms, CoLa: 32-bit µs) mapped to host time (pure).
+//! - [`driver`]: the session with one sensor (connect, geometry, clock, stream, recover) for either protocol.
 //! - [`spool`]: the bounded on-disk store-and-forward queue.
 //! - [`uploader`]: posts the spool in order as binary batches, frees on 202.
 //! - [`config`], [`run`]: `gateway.toml` and the process tying them together (metrics, SIGTERM).
-//! - [`emulator`]: SCIP 2.0 devices streaming the simulator's scans, for tests and the demo.
+//! - [`emulator`]: SCIP 2.0 and CoLa devices streaming the simulator's scans, for tests and the demo.
 
 pub mod clock;
+pub mod cola;
 pub mod config;
 pub mod driver;
 pub mod emulator;

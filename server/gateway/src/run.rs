@@ -10,18 +10,18 @@ use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::registry::Registry;
-use serde_json::{Value, json};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpListener;
 use tokio::sync::{Notify, mpsc, watch};
 
 use crate::config::{GatewayConfig, SensorConfig};
 use lidarspace_model::wire::{BINARY_CONTENT_TYPE, ScanIn, encode_binary};
+use lidarspace_model::{Pose, Sensor};
 
 use crate::driver::{self, DriverConfig, DriverStats, ScanSink};
-use crate::scip::Specs;
 use crate::spool::Spool;
 use crate::uploader::{self, UploadStats, UploaderConfig};
+use lidarspace_core::sensor::SensorModel;
 
 /// Segment size of the spool.
 const SPOOL_SEGMENT_BYTES: u64 = 16 << 20;
@@ -35,16 +35,21 @@ struct SensorLabel {
 struct SpoolSink {
     spool: Arc<Mutex<Spool>>,
     pushed: Arc<Notify>,
-    registrations: mpsc::Sender<(String, Specs)>,
+    registrations: mpsc::Sender<Registration>,
     spool_errors: Counter,
 }
 
+/// A device's report after a connect: sensor id, model name, geometry.
+type Registration = (String, String, SensorModel);
+
 impl ScanSink for SpoolSink {
-    fn specs(&self, sensor_id: &str, specs: &Specs) {
+    fn geometry(&self, sensor_id: &str, model_name: &str, geometry: &SensorModel) {
         // Bounded: one registration per connect; a full queue only skips a re-check.
-        let _ = self
-            .registrations
-            .try_send((sensor_id.to_string(), specs.clone()));
+        let _ = self.registrations.try_send((
+            sensor_id.to_string(),
+            model_name.to_string(),
+            geometry.clone(),
+        ));
     }
 
     fn scan(&self, scan: ScanIn) {
@@ -73,6 +78,14 @@ impl ScanSink for SpoolSink {
 
 /// Runs the gateway until SIGTERM or SIGINT.
 pub async fn run(config: GatewayConfig) -> Result<(), String> {
+    run_until(config, wait_for_signal()).await
+}
+
+/// Runs the gateway until `stop` completes (then drains the spool for `drain_timeout_s`).
+pub async fn run_until(
+    config: GatewayConfig,
+    stop: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<(), String> {
     let token = config.token()?;
     let spool = Spool::open(
         &config.spool_dir,
@@ -140,7 +153,7 @@ pub async fn run(config: GatewayConfig) -> Result<(), String> {
         .map_err(|e| format!("metrics_bind {}: {e}", config.metrics_bind))?;
     let metrics_addr = listener.local_addr().map_err(|e| e.to_string())?;
     println!("metrics on http://{metrics_addr}/metrics");
-    tokio::spawn(serve_metrics(
+    let metrics_task = tokio::spawn(serve_metrics(
         listener,
         Arc::new(registry),
         spool.clone(),
@@ -148,7 +161,7 @@ pub async fn run(config: GatewayConfig) -> Result<(), String> {
     ));
 
     let (reg_tx, reg_rx) = mpsc::channel(64);
-    tokio::spawn(register_sensors(config.clone(), token.clone(), reg_rx));
+    let registration_task = tokio::spawn(register_sensors(config.clone(), token.clone(), reg_rx));
     let sink: Arc<dyn ScanSink> = Arc::new(SpoolSink {
         spool: spool.clone(),
         pushed: pushed.clone(),
@@ -166,7 +179,7 @@ pub async fn run(config: GatewayConfig) -> Result<(), String> {
         )));
     }
     let syncing = spool.clone();
-    tokio::spawn(async move {
+    let sync_task = tokio::spawn(async move {
         loop {
             tokio::time::sleep(Duration::from_secs(1)).await;
             if let Ok(Err(e)) = syncing.lock().map(|mut s| s.sync()) {
@@ -174,8 +187,8 @@ pub async fn run(config: GatewayConfig) -> Result<(), String> {
             }
         }
     });
-    tokio::spawn(async move {
-        wait_for_signal().await;
+    let stop_task = tokio::spawn(async move {
+        stop.await;
         tracing::info!("stopping: draining the spool");
         let _ = shutdown_tx.send(true);
     });
@@ -199,6 +212,10 @@ pub async fn run(config: GatewayConfig) -> Result<(), String> {
     for d in drivers {
         let _ = tokio::time::timeout(Duration::from_secs(2), d).await;
     }
+    // In-process callers (`lidarspace demo --via`) go on running: leave nothing behind.
+    for task in [metrics_task, registration_task, sync_task, stop_task] {
+        task.abort();
+    }
     let left = spool.lock().map(|mut s| {
         let _ = s.sync();
         s.depth()
@@ -210,9 +227,11 @@ pub async fn run(config: GatewayConfig) -> Result<(), String> {
 fn driver_config(sensor: &SensorConfig) -> DriverConfig {
     DriverConfig {
         sensor_id: sensor.id.clone(),
+        driver: sensor.driver,
         address: sensor.address.clone(),
         intensities: sensor.intensities,
         stall_timeout: Duration::from_secs(2),
+        range_limits: sensor.range_min.zip(sensor.range_max),
     }
 }
 
@@ -349,26 +368,32 @@ async fn serve_metrics(
     }
 }
 
-/// The API.md Sensor body of what a device reports.
-pub fn sensor_body(specs: &Specs, pose: (f64, f64, f64)) -> Value {
-    json!({
-        "model": specs.model,
-        "angle_min": specs.step_angle(specs.amin),
-        "angle_max": specs.step_angle(specs.amax),
-        "angle_increment": specs.angle_increment(),
-        "time_increment": specs.time_increment(),
-        "scan_time": specs.scan_time(),
-        "range_min": specs.dmin_mm as f64 / 1000.0,
-        "range_max": specs.dmax_mm as f64 / 1000.0,
-        "pose": {"x": pose.0, "y": pose.1, "theta": pose.2},
-    })
+/// The API.md Sensor body of what a device reports, at `pose`.
+pub fn sensor_body(
+    sensor_id: &str,
+    model_name: &str,
+    geometry: &SensorModel,
+    pose: Pose,
+) -> Sensor {
+    Sensor {
+        sensor_id: sensor_id.to_string(),
+        model: Some(model_name.to_string()),
+        angle_min: geometry.angle_min,
+        angle_max: geometry.beam_angle(geometry.beam_count.saturating_sub(1)),
+        angle_increment: geometry.angle_increment,
+        time_increment: Some(geometry.time_increment),
+        scan_time: Some(geometry.scan_time),
+        range_min: geometry.range_min,
+        range_max: geometry.range_max,
+        pose,
+    }
 }
 
 /// Registers (or, without the right, checks) each sensor's geometry as its device reports it.
 async fn register_sensors(
     config: GatewayConfig,
     token: String,
-    mut rx: mpsc::Receiver<(String, Specs)>,
+    mut rx: mpsc::Receiver<Registration>,
 ) {
     let Ok(client) = reqwest::Client::builder()
         .timeout(Duration::from_secs(10))
@@ -381,45 +406,57 @@ async fn register_sensors(
         config.server.trim_end_matches('/'),
         config.room_id
     );
-    while let Some((id, specs)) = rx.recv().await {
+    while let Some((id, model_name, geometry)) = rx.recv().await {
         let hint = config
             .sensors
             .iter()
             .find(|s| s.id == id)
             .and_then(|s| s.pose);
-        let registered = async {
-            let list: Value = client
+        #[derive(serde::Deserialize)]
+        struct SensorList {
+            sensors: Vec<Sensor>,
+        }
+        // Without read scope (an ingest token) the list is refused: the config's pose rules.
+        let registered_pose = async {
+            let list: SensorList = client
                 .get(&base)
                 .bearer_auth(&token)
                 .send()
                 .await
                 .ok()?
+                .error_for_status()
+                .ok()?
                 .json()
                 .await
                 .ok()?;
-            list.get("sensors")?
-                .as_array()?
-                .iter()
-                .find(|s| s.get("id").and_then(Value::as_str) == Some(&id))
-                .cloned()
+            list.sensors
+                .into_iter()
+                .find(|s| s.sensor_id == id)
+                .map(|s| s.pose)
         }
         .await;
-        let pose = match (hint, registered.as_ref().and_then(|s| s.get("pose"))) {
-            (Some(p), _) => (p.x, p.y, p.theta),
-            (None, Some(p)) => (
-                p["x"].as_f64().unwrap_or(0.0),
-                p["y"].as_f64().unwrap_or(0.0),
-                p["theta"].as_f64().unwrap_or(0.0),
-            ),
+        let pose = match (hint, registered_pose) {
+            (Some(p), _) => p,
+            (None, Some(p)) => p,
             (None, None) => {
                 tracing::warn!(sensor = %id, "no pose in the config and none registered: registering at the room's origin");
-                (0.0, 0.0, 0.0)
+                Pose {
+                    x: 0.0,
+                    y: 0.0,
+                    theta: 0.0,
+                }
             }
         };
         if !config.register_sensors {
             continue;
         }
-        let body = sensor_body(&specs, pose);
+        let body = match serde_json::to_value(sensor_body(&id, &model_name, &geometry, pose)) {
+            Ok(body) => body,
+            Err(e) => {
+                tracing::error!(sensor = %id, "sensor body: {e}");
+                continue;
+            }
+        };
         match client
             .put(format!("{base}/{id}"))
             .bearer_auth(&token)

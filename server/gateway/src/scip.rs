@@ -379,6 +379,19 @@ impl Specs {
         }
     }
 
+    /// The geometry of a full-field scan (`AMIN` to `AMAX`) as the pipeline's sensor model.
+    pub fn sensor_model(&self) -> lidarspace_core::sensor::SensorModel {
+        lidarspace_core::sensor::SensorModel {
+            angle_min: self.step_angle(self.amin),
+            angle_increment: self.angle_increment(),
+            beam_count: self.full_request(false).beam_count(),
+            time_increment: self.time_increment(),
+            scan_time: self.scan_time(),
+            range_min: self.dmin_mm as f64 / 1000.0,
+            range_max: self.dmax_mm as f64 / 1000.0,
+        }
+    }
+
     /// The whole field of view.
     pub fn full_request(&self, with_intensities: bool) -> ScanRequest {
         ScanRequest {
