@@ -65,6 +65,8 @@ const APP_TARGETS: &[(&str, Target)] = &[
     ),
     ("token_body", lidarspace::api::tokens::fuzz_token_body),
     ("ticket_body", lidarspace::api::live::fuzz_ticket_body),
+    ("scip_decode", lidarspace_gateway::scip::fuzz_scip_decode),
+    ("cola_decode", lidarspace_gateway::cola::fuzz_cola_decode),
 ];
 const CORE_TARGETS: &[&str] = &["carmen_parse", "pipeline_geometry"];
 

@@ -25,6 +25,7 @@ pub mod config;
 pub mod connections;
 pub mod demo;
 pub mod gateway;
+pub mod gateway_cmd;
 pub mod import;
 pub mod metrics;
 pub mod replay;
