@@ -328,7 +328,13 @@ async fn session_live(
             }
             match handle {
                 Some(handle) => {
-                    let _ = stream_session(&mut socket, &handle, Carries::Everything(mode), &mut keepalive).await;
+                    let _ = stream_session(
+                        &mut socket,
+                        &handle,
+                        Carries::Everything(mode),
+                        &mut keepalive,
+                    )
+                    .await;
                 }
                 None => {
                     let ended = LiveMessage::Session {
