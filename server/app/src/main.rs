@@ -18,7 +18,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Run the server.
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// The server plus a simulated room of walkers streaming through the REST API; prints the viewer URL.
     Demo(DemoArgs),
     /// Upload a recording (NDJSON from GET .../scans, or a CARMEN log) through the REST API like a gateway.
@@ -328,7 +328,7 @@ async fn main() -> std::process::ExitCode {
 
 async fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Serve(args) => serve(args).await,
+        Command::Serve(args) => serve(*args).await,
         Command::Token { action } => token(action).await,
         Command::Replay(args) => replay(args).await,
         Command::Import {

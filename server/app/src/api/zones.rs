@@ -3,8 +3,7 @@
 //! core's ([`ZoneDefinition::validate`]), its pointers answered as 422.
 
 use axum::Json;
-use axum::body::Bytes;
-use axum::extract::rejection::{BytesRejection, QueryRejection};
+use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, StatusCode};
 use lidarspace_core::zones::{ZoneDefinition, ZoneKind};
@@ -117,11 +116,11 @@ async fn create_zone(
     principal: Principal,
     Path(room_id): Path<String>,
     headers: HeaderMap,
-    raw: Result<Bytes, BytesRejection>,
+    raw: body::UnreadBody,
 ) -> ApiResult<(StatusCode, Json<Zone>)> {
     principal.require_admin()?;
     room_or_404(&state, &room_id).await?;
-    let zone: ZoneBody = body::json(&headers, &body::bytes(raw, state.config.max_body_bytes)?)?;
+    let zone: ZoneBody = body::json(&headers, &raw.read(state.config.max_body_bytes).await?)?;
     let definition = zone.definition(0)?;
     if state.store.count_zones(&room_id).await? >= MAX_ZONES_PER_ROOM {
         return Err(ApiError::Conflict(format!(
@@ -190,11 +189,11 @@ async fn put_zone(
     principal: Principal,
     Path((room_id, raw_id)): Path<(String, String)>,
     headers: HeaderMap,
-    raw: Result<Bytes, BytesRejection>,
+    raw: body::UnreadBody,
 ) -> ApiResult<Json<Zone>> {
     principal.require_admin()?;
     let id = zone_id(&raw_id)?;
-    let zone: ZoneBody = body::json(&headers, &body::bytes(raw, state.config.max_body_bytes)?)?;
+    let zone: ZoneBody = body::json(&headers, &raw.read(state.config.max_body_bytes).await?)?;
     let definition = zone.definition(id as u64)?;
     let zone = state
         .store
