@@ -11,6 +11,7 @@
 
 mod common;
 
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -38,18 +39,22 @@ struct Ack {
 }
 
 /// Posts every batch in order, each until it is acknowledged, following the
-/// server to its current address.
+/// server to its current address; batch `i` waits until `allowed` exceeds `i`.
 async fn gateway_run(
     batches: Arc<Vec<Value>>,
     session_id: String,
     mut base: watch::Receiver<String>,
     journal: Arc<Mutex<Vec<Option<Ack>>>>,
+    allowed: Arc<AtomicUsize>,
 ) {
     let client = reqwest::Client::builder()
         .timeout(Duration::from_secs(10))
         .build()
         .expect("client");
     for (i, body) in batches.iter().enumerate() {
+        while i >= allowed.load(Ordering::Acquire) {
+            tokio::time::sleep(Duration::from_millis(2)).await;
+        }
         let mut attempts = 0;
         loop {
             attempts += 1;
@@ -140,11 +145,15 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
     let session_b = server.open_session(&room_b).await;
     let (base_tx, base_rx) = watch::channel(server.base.clone());
     let journal = Arc::new(Mutex::new(vec![None; batches.len()]));
+    // The gateway may run only up to the next kill's share of the recording, so the
+    // kills spread over the whole of it however fast this machine posts.
+    let allowed = Arc::new(AtomicUsize::new(0));
     let generator = tokio::spawn(gateway_run(
         Arc::new(batches.clone()),
         session_b.clone(),
         base_rx,
         journal.clone(),
+        allowed.clone(),
     ));
     let mut rng = Pcg64::seed_from_u64(SEED);
     let mut kills = 0;
@@ -153,6 +162,7 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
     let mut checkpoint_at_kill = Vec::new();
     let mut resumed_from_checkpoint = 0;
     while kills < KILLS && !generator.is_finished() {
+        allowed.store((kills + 1) * batches.len() / KILLS, Ordering::Release);
         let uptime = Duration::from_millis(rng.random_range(10..300));
         tokio::time::sleep(uptime).await;
         if generator.is_finished() {
@@ -168,6 +178,7 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
         server = Server::start(&db_b, &CHECKPOINTS);
         base_tx.send_replace(server.base.clone());
     }
+    allowed.store(batches.len(), Ordering::Release);
     tokio::time::timeout(Duration::from_secs(120), generator)
         .await
         .expect("the gateway finishes")
