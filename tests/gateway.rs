@@ -270,7 +270,9 @@ async fn scans_match_direct_posts(options: Vec<DeviceOptions>, wrap_ticks: u64, 
     assert_eq!(ids(&via_gateway), ids(&direct), "tracks");
     let (mut worst_m, mut sum_m) = (0.0f64, 0.0);
     for (g, d) in via_gateway.iter().zip(&direct) {
-        assert!((g.1 - d.1).abs() < 2.0e-3, "point times {} vs {}", g.1, d.1);
+        // Two sensors' scans less than the mapping error apart can swap order, so a
+        // fused frame (and its track point) may come one scan period (25 ms) earlier or later.
+        assert!((g.1 - d.1).abs() < 0.026, "point times {} vs {}", g.1, d.1);
         let difference = ((g.2 - d.2).powi(2) + (g.3 - d.3).powi(2)).sqrt();
         worst_m = worst_m.max(difference);
         sum_m += difference;
