@@ -35,8 +35,9 @@ pub struct EventParams {
     #[serde(rename = "type")]
     #[param(rename = "type")]
     pub types: Option<String>,
-    /// Only this zone's or line's events.
-    pub zone: Option<u64>,
+    /// Only this zone's or line's events (ids are stored as signed 64-bit integers).
+    #[param(minimum = 0)]
+    pub zone: Option<i64>,
     /// Earliest event time, seconds (scan time).
     pub from: Option<f64>,
     /// Latest event time, seconds (scan time).
@@ -113,6 +114,13 @@ fn event_query(params: &EventParams) -> ApiResult<EventQuery> {
             }
         }
     }
+    let zone_id = match params.zone {
+        Some(id) => Some(
+            u64::try_from(id)
+                .map_err(|_| ApiError::invalid("/zone", "must be a zone id (0 or more)"))?,
+        ),
+        None => None,
+    };
     let limit = params.limit.unwrap_or(1000);
     if !(1..=10_000).contains(&limit) {
         return Err(ApiError::invalid("/limit", "must be 1 to 10000"));
@@ -126,7 +134,7 @@ fn event_query(params: &EventParams) -> ApiResult<EventQuery> {
     };
     Ok(EventQuery {
         types,
-        zone_id: params.zone,
+        zone_id,
         from: params.from,
         to: params.to,
         after,
