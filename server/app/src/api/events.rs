@@ -5,7 +5,7 @@ use axum::Json;
 use axum::body::Body;
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
-use axum::http::{HeaderMap, HeaderValue, header};
+use axum::http::HeaderMap;
 use axum::response::{IntoResponse, Response};
 use futures_util::stream;
 use lidarspace_core::zones::{EventKind, ZoneEvent};
@@ -17,7 +17,7 @@ use utoipa_axum::routes;
 use super::AppState;
 use super::auth::Principal;
 use super::error::{ApiError, ApiResult, Problem};
-use super::results::{Export, export_format};
+use super::results::{Export, export_format, export_response};
 use super::sessions::session_or_404;
 use crate::store::{EventCursor, EventQuery, StatsBucket};
 
@@ -223,15 +223,7 @@ fn export(state: AppState, session_id: String, query: EventQuery, format: Export
         }
     });
     use futures_util::StreamExt;
-    let mut response = Body::from_stream(head.chain(pages)).into_response();
-    let content_type = match format {
-        Export::Csv => "text/csv; charset=utf-8",
-        Export::Ndjson => "application/x-ndjson",
-    };
-    response
-        .headers_mut()
-        .insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
-    response
+    export_response(Body::from_stream(head.chain(pages)), format)
 }
 
 fn render_rows(events: &[ZoneEvent], format: Export) -> String {

@@ -402,7 +402,12 @@ fn export(
         }
     });
     use futures_util::StreamExt;
-    let mut response = Body::from_stream(head.chain(pages)).into_response();
+    export_response(Body::from_stream(head.chain(pages)), format)
+}
+
+/// A streamed export with its format's content type.
+pub(super) fn export_response(body: Body, format: Export) -> Response {
+    let mut response = body.into_response();
     let content_type = match format {
         Export::Csv => "text/csv; charset=utf-8",
         Export::Ndjson => "application/x-ndjson",
