@@ -875,38 +875,61 @@ async fn kmeans_maps_are_cached() {
     );
 }
 
-/// One room's ingest flood gives *that room* 503s; another room posting at its usual
-/// pace keeps getting 202 (before the fix the flood held every server-wide ingest slot
-/// and the other room got 503 too).
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn one_rooms_flood_leaves_another_room_served() {
+/// What the calm room saw while another room was flooded.
+struct Fairness {
+    /// The calm room's answers by status.
+    calm: std::collections::BTreeMap<u16, u32>,
+    /// The calm room's request latencies, seconds, sorted.
+    latencies: Vec<f64>,
+    /// The flooded room's 503s.
+    flood_refused: u64,
+}
+
+impl Fairness {
+    fn report(&self, what: &str) {
+        let latencies = &self.latencies;
+        eprintln!(
+            "{what}: calm room {:?}, latency p50 {:.3} s p95 {:.3} s; flooded room 503s: {}; load {}",
+            self.calm,
+            latencies[latencies.len() / 2],
+            latencies[latencies.len() * 95 / 100],
+            self.flood_refused,
+            std::fs::read_to_string("/proc/loadavg")
+                .unwrap_or_default()
+                .trim()
+        );
+    }
+
+    /// The calm room got 202 every time, and the flood was refused at least once.
+    fn assert_fair(&self) {
+        assert_eq!(self.calm.get(&202).copied(), Some(40), "{:?}", self.calm);
+        assert!(
+            self.flood_refused > 0,
+            "the flood was never refused: no overload to be fair about"
+        );
+    }
+}
+
+/// Floods one room with `flooders` concurrent posters of 50-scan batches while
+/// another room posts one scan every 25 ms, 40 times.
+async fn flood_one_room(server_args: &[&str], flooders: u32) -> Fairness {
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
     let (_dir, db) = temp_db();
-    let server = Arc::new(Server::start(
-        &db,
-        &[
-            "--max-concurrent-ingest",
-            "8",
-            "--room-ingest-share",
-            "0.5",
-            "--rate-limit",
-            "0",
-            "--max-concurrent-per-token",
-            "0",
-        ],
-    ));
+    let mut args = vec!["--rate-limit", "0", "--max-concurrent-per-token", "0"];
+    args.extend_from_slice(server_args);
+    let server = Arc::new(Server::start(&db, &args));
     let flooded = server.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
     let calm = server.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
     let flood_token = server.token("ingest", &flooded).await;
     let calm_token = server.token("ingest", &calm).await;
     let stop = Arc::new(AtomicBool::new(false));
     let flood_refused = Arc::new(AtomicU64::new(0));
-    let mut flooders = Vec::new();
-    for g in 0..24u32 {
+    let mut tasks = Vec::new();
+    for g in 0..flooders {
         let (server, room, token) = (server.clone(), flooded.clone(), flood_token.clone());
         let (stop, refused) = (stop.clone(), flood_refused.clone());
-        flooders.push(tokio::spawn(async move {
+        tasks.push(tokio::spawn(async move {
             let mut stamp = 1.0 + f64::from(g) * 1e4;
             while !stop.load(Ordering::Relaxed) {
                 let scans: Vec<Value> = (0..50)
@@ -930,7 +953,7 @@ async fn one_rooms_flood_leaves_another_room_served() {
     }
     tokio::time::sleep(Duration::from_millis(500)).await;
     let mut latencies = Vec::new();
-    let mut statuses = std::collections::BTreeMap::new();
+    let mut calm_statuses = std::collections::BTreeMap::new();
     for i in 0..40 {
         let scan = common::flat_scan("lrf-a", 1.0 + f64::from(i) * 0.025, 1081, 4.0);
         let started = Instant::now();
@@ -942,28 +965,57 @@ async fn one_rooms_flood_leaves_another_room_served() {
             )
             .await;
         latencies.push(started.elapsed().as_secs_f64());
-        *statuses.entry(status).or_insert(0) += 1;
+        *calm_statuses.entry(status).or_insert(0) += 1;
         tokio::time::sleep(Duration::from_millis(25)).await;
     }
     stop.store(true, Ordering::Relaxed);
-    for f in flooders {
-        let _ = f.await;
+    for task in tasks {
+        let _ = task.await;
     }
     latencies.sort_by(f64::total_cmp);
-    let refused = flood_refused.load(Ordering::Relaxed);
-    eprintln!(
-        "fairness: calm room {statuses:?}, latency p50 {:.3} s p95 {:.3} s; flooded room 503s: {refused}; load {}",
-        latencies[latencies.len() / 2],
-        latencies[latencies.len() * 95 / 100],
-        std::fs::read_to_string("/proc/loadavg")
-            .unwrap_or_default()
-            .trim()
-    );
-    assert_eq!(statuses.get(&202).copied(), Some(40), "{statuses:?}");
-    assert!(
-        refused > 0,
-        "the flood was never refused: no overload to be fair about"
-    );
+    Fairness {
+        calm: calm_statuses,
+        latencies,
+        flood_refused: flood_refused.load(Ordering::Relaxed),
+    }
+}
+
+/// One room's ingest flood gives *that room* 503s; another room posting at its usual
+/// pace keeps getting 202 (before the fix the flood held every server-wide ingest slot
+/// and the other room got 503 too).
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn one_rooms_flood_leaves_another_room_served() {
+    let fairness = flood_one_room(
+        &["--max-concurrent-ingest", "8", "--room-ingest-share", "0.5"],
+        24,
+    )
+    .await;
+    fairness.report("fairness (ingest concurrency)");
+    fairness.assert_fair();
+}
+
+/// With no server-wide ingest limit, the journal writer's queue is what one room's
+/// flood fills: each room may hold only its share of it, so the flooded room gets
+/// 503 and the other keeps getting 202 (before the fix the queue was shared, filled
+/// by the flood, and the other room's posts got "the journal writer queue is full").
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn one_rooms_flood_leaves_the_writer_queue_to_others() {
+    let fairness = flood_one_room(
+        &[
+            "--max-concurrent-ingest",
+            "0",
+            "--max-ingest-backlog",
+            "0",
+            "--writer-queue-jobs",
+            "8",
+            "--room-ingest-share",
+            "0.5",
+        ],
+        32,
+    )
+    .await;
+    fairness.report("fairness (writer queue)");
+    fairness.assert_fair();
 }
 
 /// A token without the scope is refused before its body is read: the 403 comes while
@@ -1002,4 +1054,263 @@ async fn the_scope_is_checked_before_the_body_is_read() {
         started.elapsed()
     );
     assert!(head.starts_with("HTTP/1.1 403"), "{head}");
+}
+
+/// A flood of scans at scattered poses, 2 ms apart in scan time, each leaving the arcs
+/// of its 4 m ranges as lines seen once: the moving sensors' line store stays at
+/// `--max-map-lines` (least-seen lines dropped, counted); before the fix every line
+/// younger than the 10 s transient timeout was kept, however many scans made them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_line_flood_keeps_the_line_store_at_its_cap() {
+    use rand::{Rng, SeedableRng};
+    let (_dir, db) = temp_db();
+    let server = Server::start(
+        &db,
+        &["--max-map-lines", "500", "--max-map-bytes", "8388608"],
+    );
+    let (status, room) = server
+        .post(
+            "/api/v1/rooms",
+            Some(ADMIN),
+            serde_json::json!({"name": "hangar", "width_m": 2000.0, "depth_m": 2000.0}),
+        )
+        .await;
+    assert_eq!(status, 201, "{room}");
+    let room = room["id"].as_str().expect("room id").to_string();
+    let (status, body) = server
+        .put(
+            &format!("/api/v1/rooms/{room}/sensors/lrf-a"),
+            Some(ADMIN),
+            common::utm30lx(0.0, 0.0, 0.0),
+        )
+        .await;
+    assert_eq!(status, 201, "{body}");
+    let session = server.open_session(&room).await;
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(18);
+    let mut stamp = 1.0;
+    for _ in 0..4 {
+        let scans: Vec<Value> = (0..250)
+            .map(|_| {
+                stamp += 0.002;
+                let mut scan = common::flat_scan("lrf-a", stamp, 1081, 4.0);
+                scan["pose"] = serde_json::json!({
+                    "x": rng.random_range(-2000.0..2000.0),
+                    "y": rng.random_range(-2000.0..2000.0),
+                    "theta": rng.random_range(-3.0..3.0),
+                });
+                scan
+            })
+            .collect();
+        let (status, body) = server
+            .post(
+                &format!("/api/v1/sessions/{session}/scans"),
+                Some(ADMIN),
+                serde_json::json!({ "scans": scans }),
+            )
+            .await;
+        assert_eq!(status, 202, "{body}");
+    }
+    server.wait_processed(&session).await;
+    let dropped = counter(&server, "lidarspace_map_lines_dropped_total").await;
+    eprintln!("line flood: 1000 scans in 2 s of scan time; {dropped} map lines dropped (cap 500)");
+    // Each scan's arc gives a few dozen lines, all within the transient timeout:
+    // without the cap the store would hold them all.
+    assert!(dropped >= 5000.0, "{dropped} lines dropped");
+}
+
+/// Rows of `session` in every table that holds a session's rows.
+fn stored_rows(
+    db: &std::path::Path,
+    session: &str,
+) -> std::collections::BTreeMap<&'static str, i64> {
+    let conn = rusqlite::Connection::open(db).expect("the database opens");
+    [
+        "sessions",
+        "scans",
+        "tracks",
+        "track_points",
+        "session_maps",
+        "checkpoints",
+        "zone_events",
+        "zone_occupancy",
+    ]
+    .into_iter()
+    .map(|table| {
+        let column = if table == "sessions" {
+            "id"
+        } else {
+            "session_id"
+        };
+        let n = conn
+            .query_row(
+                &format!("SELECT COUNT(*) FROM {table} WHERE {column} = ?"),
+                [session],
+                |r| r.get(0),
+            )
+            .expect("counts");
+        (table, n)
+    })
+    .collect()
+}
+
+/// `DELETE /api/v1/sessions/{id}` (admin) removes a closed session with its journal,
+/// tracks, map, checkpoints and zone rows; an open one is a 409 (before, stored
+/// sessions could not be deleted at all: 405).
+#[tokio::test]
+async fn closed_sessions_can_be_deleted_and_open_ones_cannot() {
+    let (_dir, db) = temp_db();
+    let server = Server::start(&db, &[]);
+    let mut scenario = lidarspace_core::sim::scenarios::face_to_face();
+    scenario.duration_s = 4.0;
+    let room = server.scenario_room(&scenario).await;
+    let (status, zone) = server
+        .post(
+            &format!("/api/v1/rooms/{room}/zones"),
+            Some(ADMIN),
+            serde_json::json!({"name": "all", "kind": "polygon",
+                "points": [[0.0, 0.0], [6.8, 0.0], [6.8, 5.2], [0.0, 5.2]]}),
+        )
+        .await;
+    assert_eq!(status, 201, "{zone}");
+    let doomed = server.open_session(&room).await;
+    let sensor_id = scenario.sensors[0].id.clone();
+    for batch in lidarspace::gateway::batches(scenario, 3, 8, 0.0) {
+        let (status, body) = server
+            .post(
+                &format!("/api/v1/sessions/{doomed}/scans"),
+                Some(ADMIN),
+                batch.body,
+            )
+            .await;
+        assert_eq!(status, 202, "{body}");
+    }
+    server.wait_processed(&doomed).await;
+    let path = format!("/api/v1/sessions/{doomed}");
+    let (status, problem) = server
+        .req(reqwest::Method::DELETE, &path, Some(ADMIN), None)
+        .await;
+    assert_eq!(status, 409, "{problem}");
+    assert!(
+        problem["detail"]
+            .as_str()
+            .unwrap_or_default()
+            .contains("open"),
+        "{problem}"
+    );
+    // Opening the next session closes this one.
+    let kept = server.open_session(&room).await;
+    let (status, _) = server
+        .post(
+            &format!("/api/v1/sessions/{kept}/scans"),
+            Some(ADMIN),
+            serde_json::json!({"scans": [common::flat_scan(&sensor_id, 1.0, 1081, 4.0)]}),
+        )
+        .await;
+    assert_eq!(status, 202);
+    let before = stored_rows(&server.db, &doomed);
+    eprintln!("session rows before the delete: {before:?}");
+    for table in ["sessions", "scans", "tracks", "track_points", "zone_events"] {
+        assert!(before[table] > 0, "{table}: {before:?}");
+    }
+    let ingest = server.token("ingest", &room).await;
+    let (status, _) = server
+        .req(reqwest::Method::DELETE, &path, Some(&ingest), None)
+        .await;
+    assert_eq!(status, 403, "only the admin deletes");
+    let (status, _) = server.req(reqwest::Method::DELETE, &path, None, None).await;
+    assert_eq!(status, 401);
+    let (status, body) = server
+        .req(reqwest::Method::DELETE, &path, Some(ADMIN), None)
+        .await;
+    assert_eq!(status, 204, "{body}");
+    let after = stored_rows(&server.db, &doomed);
+    assert!(after.values().all(|n| *n == 0), "left behind: {after:?}");
+    assert_eq!(server.get(&path, Some(ADMIN)).await.0, 404);
+    let (status, _) = server
+        .req(reqwest::Method::DELETE, &path, Some(ADMIN), None)
+        .await;
+    assert_eq!(status, 404);
+    // The room's other session is untouched.
+    assert_eq!(stored_rows(&server.db, &kept)["scans"], 1);
+    assert_eq!(
+        counter(&server, "lidarspace_sessions_deleted_total").await,
+        1.0
+    );
+}
+
+/// A room keeps at most `--max-sessions-per-room` sessions: beyond it the oldest
+/// closed ones are deleted (counted), the open one and other rooms' never (before,
+/// every session a room ever opened was kept).
+#[tokio::test]
+async fn a_room_keeps_at_most_its_cap_of_sessions() {
+    let (_dir, db) = temp_db();
+    let server = Server::start(
+        &db,
+        &[
+            "--max-sessions-per-room",
+            "3",
+            "--journal-prune-interval",
+            "100ms",
+        ],
+    );
+    let busy = server.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
+    let quiet = server.room_with_sensors(&[("lrf-a", 0.0, 0.0, 0.0)]).await;
+    let quiet_sessions = [
+        server.open_session(&quiet).await,
+        server.open_session(&quiet).await,
+    ];
+    let mut opened = Vec::new();
+    for i in 0..7 {
+        let session = server.open_session(&busy).await;
+        let scan = common::flat_scan("lrf-a", 1.0 + f64::from(i), 1081, 4.0);
+        let (status, _) = server
+            .post(
+                &format!("/api/v1/sessions/{session}/scans"),
+                Some(ADMIN),
+                serde_json::json!({ "scans": [scan] }),
+            )
+            .await;
+        assert_eq!(status, 202);
+        opened.push(session);
+    }
+    let listed = |room: String| {
+        let server = &server;
+        async move {
+            let (status, page) = server
+                .get(&format!("/api/v1/rooms/{room}/sessions"), Some(ADMIN))
+                .await;
+            assert_eq!(status, 200, "{page}");
+            page["sessions"]
+                .as_array()
+                .expect("sessions")
+                .iter()
+                .map(|s| s["id"].as_str().expect("id").to_string())
+                .collect::<Vec<_>>()
+        }
+    };
+    let started = Instant::now();
+    while listed(busy.clone()).await.len() > 3 {
+        assert!(
+            started.elapsed() < Duration::from_secs(20),
+            "the cap was never applied"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let newest: Vec<String> = opened.iter().rev().take(3).cloned().collect();
+    assert_eq!(listed(busy.clone()).await, newest);
+    for gone in &opened[..4] {
+        assert!(
+            stored_rows(&server.db, gone).values().all(|n| *n == 0),
+            "{gone}"
+        );
+    }
+    let mut quiet_listed = listed(quiet.clone()).await;
+    quiet_listed.sort();
+    let mut quiet_expected = quiet_sessions.to_vec();
+    quiet_expected.sort();
+    assert_eq!(quiet_listed, quiet_expected);
+    assert_eq!(
+        counter(&server, "lidarspace_sessions_capped_total").await,
+        4.0
+    );
 }

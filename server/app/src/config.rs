@@ -63,8 +63,14 @@ pub struct Config {
     pub pose_margin_m: f64,
     /// Memory of one session's map grid, bytes; beyond it the least-seen parts go.
     pub max_map_bytes: usize,
-    /// Most of the server's ingest concurrency and backlog one room may hold (0 to 1; 1 = no share).
+    /// Most of the server's ingest concurrency, backlog and writer queue one room may hold (0 to 1; 1 = no share).
     pub room_ingest_share: f64,
+    /// Jobs the journal writer's queue holds; a room may fill `room_ingest_share` of it.
+    pub writer_queue_jobs: usize,
+    /// Sessions a room keeps, its open one included; the oldest closed ones go beyond.
+    pub max_sessions_per_room: i64,
+    /// Lines one session's map keeps; the least-seen go beyond.
+    pub max_map_lines: usize,
     // --- end of the hostile-client block ---
     // --- Round-the-clock rooms (issue 16) ---
     /// Scan time between a worker's checkpoints of its whole state (> 0).
@@ -109,6 +115,9 @@ impl Config {
             pose_margin_m: 10.0,
             max_map_bytes: 128 * 1024 * 1024,
             room_ingest_share: 0.5,
+            writer_queue_jobs: 1024,
+            max_sessions_per_room: 10_000,
+            max_map_lines: 50_000,
             checkpoint_interval: Duration::from_secs(60),
             zone_event_retention: Duration::from_secs(30 * 24 * 3600),
             max_zone_events_per_session: 1_000_000,

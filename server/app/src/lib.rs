@@ -58,6 +58,9 @@ pub async fn build(mut config: Config) -> anyhow::Result<(axum::Router, AppState
         metrics.clone(),
         session::SessionLimits {
             max_map_bytes: config.max_map_bytes,
+            max_map_lines: config.max_map_lines,
+            writer_queue_jobs: config.writer_queue_jobs,
+            room_writer_share: config.room_ingest_share,
         },
         durability,
     )
@@ -66,6 +69,14 @@ pub async fn build(mut config: Config) -> anyhow::Result<(axum::Router, AppState
         store.clone(),
         session::retention::Retention {
             keep: config.journal_retention,
+            interval: config.journal_prune_interval,
+        },
+    );
+    session::deletion::spawn_cap(
+        store.clone(),
+        metrics.clone(),
+        session::deletion::SessionCap {
+            max_per_room: config.max_sessions_per_room,
             interval: config.journal_prune_interval,
         },
     );

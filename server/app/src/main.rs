@@ -159,9 +159,18 @@ struct HostileArgs {
     /// Memory of one session's map grid, bytes (at least one 192 KiB chunk); beyond it the least-seen parts go.
     #[arg(long, env = "LIDARSPACE_MAX_MAP_BYTES", default_value_t = 128 * 1024 * 1024)]
     max_map_bytes: usize,
-    /// Most of the server's ingest concurrency and backlog one room may hold (above 0, up to 1 = no share); 503 for that room beyond.
+    /// Most of the server's ingest concurrency, backlog and journal writer queue one room may hold (above 0, up to 1 = no share); 503 for that room beyond.
     #[arg(long, env = "LIDARSPACE_ROOM_INGEST_SHARE", default_value_t = 0.5)]
     room_ingest_share: f64,
+    /// Jobs the journal writer's queue holds (ingest requests and workers' results, at least 1); 503 when full.
+    #[arg(long, env = "LIDARSPACE_WRITER_QUEUE_JOBS", default_value_t = 1024, value_parser = clap::value_parser!(u32).range(1..))]
+    writer_queue_jobs: u32,
+    /// Sessions a room keeps, its open one included (at least 1); beyond it the oldest closed ones are deleted.
+    #[arg(long, env = "LIDARSPACE_MAX_SESSIONS_PER_ROOM", default_value_t = 10_000, value_parser = clap::value_parser!(i64).range(1..))]
+    max_sessions_per_room: i64,
+    /// Lines one session's map keeps (at least 1); beyond it the least-seen lines go.
+    #[arg(long, env = "LIDARSPACE_MAX_MAP_LINES", default_value_t = 50_000, value_parser = clap::value_parser!(u32).range(1..))]
+    max_map_lines: u32,
 }
 
 impl HostileArgs {
@@ -177,6 +186,9 @@ impl HostileArgs {
             "--room-ingest-share must be above 0 and at most 1"
         );
         config.room_ingest_share = self.room_ingest_share;
+        config.writer_queue_jobs = self.writer_queue_jobs as usize;
+        config.max_sessions_per_room = self.max_sessions_per_room;
+        config.max_map_lines = self.max_map_lines as usize;
         config.header_read_timeout = self.header_read_timeout;
         config.max_connections = self.max_connections;
         config.ws_ping_interval = self.ws_ping_interval;

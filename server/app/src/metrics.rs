@@ -62,6 +62,11 @@ pub struct Metrics {
     pub kmeans_cache_misses: Counter,
     /// Ingest requests refused because their room was over its share.
     pub room_share_refused: Counter,
+    /// Sessions deleted on request, and by the per-room session cap.
+    pub sessions_deleted: Counter,
+    pub sessions_capped: Counter,
+    /// Map lines dropped to keep sessions' line stores within their cap.
+    pub map_lines_dropped: Counter,
     // --- Checkpoints (issue 16) ---
     /// Worker checkpoints handed to the writer.
     pub checkpoints_written: Counter,
@@ -193,8 +198,26 @@ impl Metrics {
         let room_share_refused = Counter::default();
         registry.register(
             "room_share_refused",
-            "Ingest requests refused with 503 because their room held its share of the server's ingest",
+            "Ingest requests refused with 503 because their room held its share of the server's ingest or journal writer queue",
             room_share_refused.clone(),
+        );
+        let sessions_deleted = Counter::default();
+        registry.register(
+            "sessions_deleted",
+            "Closed sessions deleted by DELETE /api/v1/sessions/{id}",
+            sessions_deleted.clone(),
+        );
+        let sessions_capped = Counter::default();
+        registry.register(
+            "sessions_capped",
+            "Oldest closed sessions deleted to keep their room within --max-sessions-per-room",
+            sessions_capped.clone(),
+        );
+        let map_lines_dropped = Counter::default();
+        registry.register(
+            "map_lines_dropped",
+            "Map lines dropped to keep sessions' line stores within --max-map-lines",
+            map_lines_dropped.clone(),
         );
         let checkpoints_written = Counter::default();
         registry.register(
@@ -247,6 +270,9 @@ impl Metrics {
         Metrics {
             registry: Arc::new(registry),
             room_share_refused,
+            sessions_deleted,
+            sessions_capped,
+            map_lines_dropped,
             kmeans_cache_hits,
             kmeans_cache_misses,
             session_workers,

@@ -59,6 +59,9 @@ pub enum ApiError {
     TooManyRequests(u64),
     /// 503: temporarily unable (disk full, overloaded); retry after the given seconds.
     Unavailable(String, u64),
+    /// 503 from a load limit (a room over its share): counted in a metric, not logged,
+    /// since under a flood logging each would cost more than the refusal.
+    Shed(String, u64),
     /// 500: a bug or an unexpected failure; the cause is logged, not shown.
     Internal(String),
 }
@@ -112,7 +115,7 @@ impl ApiError {
                 "too-many-requests",
                 "Too many requests",
             ),
-            Unavailable(..) => (
+            Unavailable(..) | Shed(..) => (
                 StatusCode::SERVICE_UNAVAILABLE,
                 "unavailable",
                 "Service unavailable",
@@ -164,6 +167,10 @@ impl IntoResponse for ApiError {
                 tracing::warn!(detail = %d, "answering 503");
                 retry_after = Some(after);
                 "the service cannot take this request now; retry later".into()
+            }
+            ApiError::Shed(d, after) => {
+                retry_after = Some(after);
+                d
             }
             ApiError::Internal(cause) => {
                 tracing::error!(%cause, "internal error");

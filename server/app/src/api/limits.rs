@@ -55,7 +55,7 @@ pub struct Limits {
     /// Failed authentications: the negative cache and the per-address budget.
     pub auth_failures: super::auth_failures::AuthFailures,
     /// Ingest requests in flight per room (`room_shares`).
-    pub room_shares: super::room_shares::RoomShares,
+    pub room_shares: crate::session::room_counts::RoomCounts,
 }
 
 /// One token's bucket and its requests in flight.

@@ -156,6 +156,9 @@ async fn ingest(
             "the journal writer queue is full".into(),
             1,
         )),
+        Err(e @ IngestError::RoomOverloaded { .. }) => {
+            Err(ApiError::Shed(format!("{e}; retry later"), 1))
+        }
         Err(IngestError::Unavailable(cause)) => Err(ApiError::Unavailable(cause, 5)),
         Err(IngestError::Failed(cause)) => Err(ApiError::Internal(cause)),
     }

@@ -1,4 +1,4 @@
-//! Sessions: open, list, read, close.
+//! Sessions: open, list, read, close, delete.
 
 use axum::Json;
 use axum::extract::rejection::QueryRejection;
@@ -20,7 +20,7 @@ use crate::store::SessionRow;
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(open_session, list_sessions))
-        .routes(routes!(get_session))
+        .routes(routes!(get_session, delete_session))
         .routes(routes!(close_session))
 }
 
@@ -213,4 +213,36 @@ async fn close_session(
     principal.require_ingest(&row.room_id)?;
     state.sessions.close(&session_id, &row.room_id).await?;
     Ok(Json(session_or_404(&state, &session_id).await?.into()))
+}
+
+#[utoipa::path(delete, path = "/api/v1/sessions/{session_id}", tag = "sessions", security(("bearer" = [])),
+    params(("session_id" = String, Path)),
+    responses((status = 204, description = "Deleted with its journal, tracks, map, checkpoints and zone events"),
+        (status = 401, body = Problem), (status = 403, body = Problem, description = "Not the admin token"),
+        (status = 404, body = Problem), (status = 409, body = Problem, description = "The session is open: close it first")))]
+async fn delete_session(
+    State(state): State<AppState>,
+    principal: Principal,
+    Path(session_id): Path<String>,
+) -> ApiResult<StatusCode> {
+    principal.require_admin()?;
+    let row = session_or_404(&state, &session_id).await?;
+    if row.state == SessionState::Open {
+        return Err(ApiError::Conflict(format!(
+            "session `{session_id}` is open; close it first"
+        )));
+    }
+    // On its own task, so a client that goes away does not cut the deletion short.
+    let store = state.store.clone();
+    let id = session_id.clone();
+    let deleted =
+        tokio::spawn(async move { crate::session::deletion::delete_session(&store, &id).await })
+            .await
+            .map_err(|e| ApiError::Internal(format!("the deletion task failed: {e}")))??;
+    if !deleted {
+        // Another deletion (the cap's) finished it first.
+        return Err(ApiError::NotFound(format!("no session `{session_id}`")));
+    }
+    state.metrics.sessions_deleted.inc();
+    Ok(StatusCode::NO_CONTENT)
 }

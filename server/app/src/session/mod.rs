@@ -3,7 +3,9 @@
 //! the single journal [`writer`], one [`worker`] per open session, and [`retention`].
 //! How a scan moves through them is told in the README's Architecture section.
 
+pub mod deletion;
 pub mod retention;
+pub mod room_counts;
 pub mod worker;
 pub mod writer;
 pub mod zone_retention;
@@ -284,6 +286,11 @@ pub enum IngestError {
     Closed,
     #[error("the journal writer is overloaded")]
     Overloaded,
+    /// The room holds its whole share of the writer's queue (`held` jobs).
+    #[error(
+        "{held} ingest requests of this room wait for the journal writer (its share is {share})"
+    )]
+    RoomOverloaded { held: usize, share: usize },
     /// The database cannot take writes now (disk full, locked); retry later.
     #[error("the database is unavailable: {0}")]
     Unavailable(String),
@@ -317,6 +324,9 @@ struct Inner {
     /// Follows each room's open session, for room-level live streams.
     room_sessions: Mutex<HashMap<String, watch::Sender<Option<Arc<SessionHandle>>>>>,
     workers: Mutex<Vec<tokio::task::JoinHandle<()>>>,
+    /// Each room's scan jobs at the writer (queued, committing or syncing), capped
+    /// at its share of the queue so one room's flood cannot fill it for all.
+    writer_holds: room_counts::RoomCounts,
     limits: SessionLimits,
     /// How the workers keep their state (issue 16).
     durability: Durability,
@@ -327,12 +337,21 @@ struct Inner {
 pub struct SessionLimits {
     /// Memory of a session's map evidence grid, bytes; beyond it the least-seen parts go.
     pub max_map_bytes: usize,
+    /// Lines one session's map keeps; beyond it the least-seen go.
+    pub max_map_lines: usize,
+    /// Jobs the journal writer's queue holds (ingest requests and workers' results).
+    pub writer_queue_jobs: usize,
+    /// Most of the writer's queue one room's ingest requests may hold (0 to 1; 1 = no share).
+    pub room_writer_share: f64,
 }
 
 impl Default for SessionLimits {
     fn default() -> Self {
         SessionLimits {
             max_map_bytes: 128 * 1024 * 1024,
+            max_map_lines: 50_000,
+            writer_queue_jobs: 1024,
+            room_writer_share: 0.5,
         }
     }
 }
@@ -371,7 +390,7 @@ impl Sessions {
         limits: SessionLimits,
         durability: Durability,
     ) -> StoreResult<Sessions> {
-        let tx = writer::start(&store, metrics.clone())?;
+        let tx = writer::start(&store, metrics.clone(), limits.writer_queue_jobs.max(1))?;
         let sessions = Sessions {
             inner: Arc::new(Inner {
                 store: store.clone(),
@@ -381,6 +400,7 @@ impl Sessions {
                 room_locks: Mutex::new(HashMap::new()),
                 room_sessions: Mutex::new(HashMap::new()),
                 workers: Mutex::new(Vec::new()),
+                writer_holds: room_counts::RoomCounts::default(),
                 limits,
                 durability,
             }),
@@ -631,6 +651,21 @@ impl Sessions {
         if !handle.is_open() {
             return Err(IngestError::Closed);
         }
+        // Held until the answer: queued, being committed and waiting for the sync.
+        let share = room_counts::share_of(
+            self.inner.limits.writer_queue_jobs,
+            self.inner.limits.room_writer_share,
+        );
+        let _hold = match self.inner.writer_holds.try_hold(&handle.room_id, share) {
+            Ok(hold) => hold,
+            Err(held) => {
+                self.inner.metrics.room_share_refused.inc();
+                return Err(IngestError::RoomOverloaded {
+                    held,
+                    share: share.unwrap_or(held),
+                });
+            }
+        };
         let (reply, answer) = oneshot::channel();
         let job = writer::WriteJob::Scans {
             session: handle,

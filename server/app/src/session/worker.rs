@@ -345,21 +345,24 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
         session_id: handle.id.clone(),
     };
     let max_map_bytes = sessions.limits().max_map_bytes;
+    let max_map_lines = sessions.limits().max_map_lines;
     let mut cursor = row.processed_seq;
     // Wall-clock time, for the metric only: processing never looks at it.
     let restore_started = std::time::Instant::now();
     let (mut pipeline, checkpoint_seq) = restore_newest(&sessions, &handle, &row).await;
     pipeline.map.set_max_grid_bytes(max_map_bytes);
+    pipeline.map.set_max_lines(max_map_lines);
     pipeline.checkpoint_every_s = sessions.checkpoint_interval_s();
     // Zones before the rebuild: it evaluates them too, so their state is where it was.
     refresh_zones(&store, &handle, &mut pipeline).await;
     pipeline = rebuild(&store, &handle, pipeline, checkpoint_seq, cursor).await;
     pipeline.map.set_max_grid_bytes(max_map_bytes);
+    pipeline.map.set_max_lines(max_map_lines);
     metrics
         .restore_seconds
         .get_or_create(&labels)
         .set(restore_started.elapsed().as_secs_f64());
-    let mut map_chunks_dropped = 0;
+    let (mut map_chunks_dropped, mut map_lines_dropped) = (0, 0);
     publish_newest(&handle, &pipeline);
 
     // Rows come from the inbox once the journal has been read up to its end.
@@ -429,6 +432,14 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
                 .map_chunks_dropped
                 .inc_by(dropped - map_chunks_dropped);
             map_chunks_dropped = dropped;
+        }
+        let dropped = pipeline.map.dropped_lines();
+        if dropped > map_lines_dropped {
+            sessions
+                .metrics()
+                .map_lines_dropped
+                .inc_by(dropped - map_lines_dropped);
+            map_lines_dropped = dropped;
         }
         handle.processed(usize::try_from(out.processed).unwrap_or(0) + out.late_seqs.len());
         let map = out.map.map(Arc::new);

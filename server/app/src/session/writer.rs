@@ -53,11 +53,16 @@ const MAX_JOBS_PER_COMMIT: usize = 256;
 /// at 30 live rooms 10.8 ms at 250 ms, 12.1 ms at 100 ms, 12–19 ms at 50 ms).
 const CHECKPOINT_INTERVAL: std::time::Duration = std::time::Duration::from_millis(250);
 
-/// Starts the writer and checkpointer threads; they stop once every sender is dropped.
-pub fn start(store: &Store, metrics: Metrics) -> Result<mpsc::Sender<WriteJob>, StoreError> {
+/// Starts the writer and checkpointer threads, the writer's queue holding
+/// `queue_jobs` jobs; they stop once every sender is dropped.
+pub fn start(
+    store: &Store,
+    metrics: Metrics,
+    queue_jobs: usize,
+) -> Result<mpsc::Sender<WriteJob>, StoreError> {
     let journal = JournalWriter::open(store)?;
     let checkpointer = Checkpointer::open(store)?;
-    let (jobs_tx, jobs) = mpsc::channel(1024);
+    let (jobs_tx, jobs) = mpsc::channel(queue_jobs);
     // At most one pending nudge: a checkpoint covers every commit before it.
     let (committed, nudges) = std::sync::mpsc::sync_channel::<()>(1);
     let restart_due = Arc::new(AtomicBool::new(false));

@@ -119,6 +119,70 @@ impl Store {
     }
 }
 
+/// The tables holding a session's rows (every one but `sessions`), each with the key
+/// its batches delete by (the rowid, or the primary key after `session_id` in the
+/// `WITHOUT ROWID` ones), that key's columns, and its rows per batch (checkpoints are
+/// large blobs).
+const SESSION_TABLES: &[(&str, &str, &str, i64)] = &[
+    ("scans", "seq", "seq", 500),
+    ("track_points", "(t, track_id)", "t, track_id", 500),
+    ("zone_events", "rowid", "rowid", 500),
+    ("zone_occupancy", "rowid", "rowid", 500),
+    ("tracks", "track_id", "track_id", 500),
+    ("checkpoints", "seq", "seq", 2),
+    ("session_maps", "session_id", "session_id", 1),
+];
+
+impl Store {
+    /// Deletes one small batch of a session's rows, from the first of its tables that
+    /// has any; 0 when none is left. One short transaction, so ingest never waits long.
+    pub async fn delete_session_rows_batch(&self, session_id: &str) -> StoreResult<u64> {
+        for (table, key, columns, batch) in SESSION_TABLES {
+            let deleted = sqlx::query(AssertSqlSafe(format!(
+                "DELETE FROM {table} WHERE session_id = ?1 AND {key} IN \
+                 (SELECT {columns} FROM {table} WHERE session_id = ?1 LIMIT ?2)"
+            )))
+            .bind(session_id)
+            .bind(*batch)
+            .execute(&self.pool)
+            .await?
+            .rows_affected();
+            if deleted > 0 {
+                return Ok(deleted);
+            }
+        }
+        Ok(0)
+    }
+
+    /// Deletes a closed session's own row (and, by cascade, anything of it still left);
+    /// false when there was none. An open session is never deleted here.
+    pub async fn delete_closed_session_row(&self, session_id: &str) -> StoreResult<bool> {
+        let deleted = sqlx::query("DELETE FROM sessions WHERE id = ? AND state = 'closed'")
+            .bind(session_id)
+            .execute(&self.pool)
+            .await?
+            .rows_affected();
+        Ok(deleted > 0)
+    }
+
+    /// Closed sessions beyond the newest `keep` of their room (every room), oldest
+    /// first, at most `limit` of them.
+    pub async fn closed_sessions_beyond(&self, keep: i64, limit: i64) -> StoreResult<Vec<String>> {
+        let rows = sqlx::query(
+            "SELECT id FROM (SELECT id, state, seq, ROW_NUMBER() OVER \
+             (PARTITION BY room_id ORDER BY seq DESC) AS newer FROM sessions) \
+             WHERE newer > ? AND state = 'closed' ORDER BY seq LIMIT ?",
+        )
+        .bind(keep)
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| Ok(r.try_get::<String, _>(0)?))
+            .collect()
+    }
+}
+
 const SESSION_SELECT: &str = "SELECT id, room_id, state, opened_at, closed_at, settings, scans_accepted, \
     scans_processed, scans_duplicate, scans_late, processed_seq, last_frame FROM sessions";
 

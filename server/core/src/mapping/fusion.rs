@@ -316,6 +316,24 @@ impl LineStore {
         Some(line)
     }
 
+    /// Removes the `count` least-seen lines: the fewest contributing scans first,
+    /// then the longest unseen, then the lowest id, so the choice depends only on
+    /// the scans. Returns how many went.
+    pub fn drop_least_seen(&mut self, count: usize) -> usize {
+        let mut seen: Vec<(u32, f64, usize)> = self
+            .iter()
+            .map(|(id, l)| (l.scans, l.last_stamp, id))
+            .collect();
+        seen.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
+        let mut dropped = 0;
+        for (_, _, id) in seen.into_iter().take(count) {
+            if self.remove(id).is_some() {
+                dropped += 1;
+            }
+        }
+        dropped
+    }
+
     /// Counts a beam of scan `scan_id` from `origin` to its return `end` as
     /// seeing through every line it crosses at more than `min_sin` (sine of the
     /// angle between beam and line), more than `margin` before its return and

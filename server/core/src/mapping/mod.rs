@@ -191,6 +191,10 @@ pub struct MapBuilder {
     extracted: Vec<ExtractedLine>,
     /// Scratch: where one scan's beams saw through mapped lines.
     crossings: Vec<Point2<f64>>,
+    /// Most lines `store` keeps (see [`MapBuilder::set_max_lines`]).
+    max_lines: usize,
+    /// Lines dropped so far to stay within `max_lines`.
+    dropped_lines: u64,
 }
 
 impl MapBuilder {
@@ -215,6 +219,8 @@ impl MapBuilder {
             returns: Vec::new(),
             extracted: Vec::new(),
             crossings: Vec::new(),
+            max_lines: usize::MAX,
+            dropped_lines: 0,
         }
     }
 
@@ -306,6 +312,7 @@ impl MapBuilder {
         if scan_id.is_multiple_of(PRUNE_EVERY_SCANS) {
             self.prune();
         }
+        self.cap_lines();
         self.dirty = true;
         self.version += 1;
     }
@@ -491,6 +498,29 @@ impl MapBuilder {
     /// Grid chunks dropped so far to stay within [`MapBuilder::set_max_grid_bytes`].
     pub fn dropped_grid_chunks(&self) -> u64 {
         self.grid.dropped_chunks()
+    }
+
+    /// Caps the moving sensors' fused lines at `max` (at least one); beyond it the
+    /// least-seen lines go (fewest scans, then longest unseen), an eighth of the cap
+    /// at a time so the sort is rare.
+    pub fn set_max_lines(&mut self, max: usize) {
+        self.max_lines = max.max(1);
+        self.cap_lines();
+    }
+
+    /// Lines dropped so far to stay within [`MapBuilder::set_max_lines`].
+    pub fn dropped_lines(&self) -> u64 {
+        self.dropped_lines
+    }
+
+    fn cap_lines(&mut self) {
+        let len = self.store.len();
+        if len > self.max_lines {
+            let count = len - self.max_lines + self.max_lines / 8;
+            self.dropped_lines += self.store.drop_least_seen(count) as u64;
+            self.dirty = true;
+            self.version += 1;
+        }
     }
 
     /// Memory in use, roughly: (fused lines, allocated grid cells).

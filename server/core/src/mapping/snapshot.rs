@@ -96,6 +96,9 @@ impl MapBuilder {
             returns: Vec::new(),
             extracted: Vec::new(),
             crossings: Vec::new(),
+            // The caps are the caller's, like the grid's (set again after a restore).
+            max_lines: usize::MAX,
+            dropped_lines: 0,
         })
     }
 }

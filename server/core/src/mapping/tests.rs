@@ -135,6 +135,49 @@ fn a_walking_person_leaves_no_lines_and_walls_are_recovered() {
     assert_eq!(off, 0, "static points on the person's path");
 }
 
+/// A pose flood: the scans of a sensor in the room posted at scattered far-away poses
+/// (as a hostile client would), each leaving lines seen once. The line store stays at
+/// its cap, the lines that go are the flood's (seen by one scan each), so the walls
+/// seen for 30 s stay mapped, and the same input drops the same lines.
+#[test]
+fn a_pose_flood_keeps_the_line_store_at_its_cap() {
+    use rand::Rng;
+    let flood = |map: &mut MapBuilder| {
+        let model = SensorModel::utm30lx();
+        let walls = walls();
+        let mut rng = Pcg64::seed_from_u64(9);
+        for k in 0..400 {
+            let seen_from = pose(3.5, 2.5, rng.random_range(-3.0..3.0));
+            let ranges = cast(&model, &seen_from, &walls, None, &mut rng);
+            let claimed = pose(
+                rng.random_range(-5000.0..5000.0),
+                rng.random_range(-5000.0..5000.0),
+                0.0,
+            );
+            map.add_scan(&model, &claimed, 1030.0 + k as f64 * 0.025, &ranges);
+            assert!(map.footprint().0 <= 200, "{} lines", map.footprint().0);
+        }
+    };
+    // The grid's own cap keeps the flood's chunks from taking a gigabyte meanwhile.
+    let grid_cap = 200 * grid::CHUNK_BYTES;
+    let mut map = MapBuilder::new(MapSettings::default());
+    map.set_max_grid_bytes(grid_cap);
+    map.set_max_lines(200);
+    robot_with_walker(&mut map, 300, 1);
+    flood(&mut map);
+    let dropped = map.dropped_lines();
+    assert!(dropped > 400, "{dropped} lines dropped");
+    let (recall, _) = quality::match_segments(&map.segments(), &walls(), 0.03);
+    assert!(recall > 0.9, "recall {recall} after the flood");
+    let mut again = MapBuilder::new(MapSettings::default());
+    again.set_max_grid_bytes(grid_cap);
+    again.set_max_lines(200);
+    robot_with_walker(&mut again, 300, 1);
+    flood(&mut again);
+    assert_eq!(again.dropped_lines(), dropped);
+    assert_eq!(again.segments(), map.segments());
+}
+
 #[test]
 fn memory_stays_bounded_over_a_long_session() {
     let mut map = MapBuilder::new(MapSettings::default());
