@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use common::gateway::{Gateway, recorded, stamp_errors};
+use common::gateway::{Gateway, SerialBridge, recorded, stamp_errors};
 use common::{ADMIN, Server, temp_db};
 use lidarspace_core::sim::{Scenario, Simulator, scenarios};
 use lidarspace_gateway::config::DriverKind;
@@ -130,7 +130,12 @@ async fn wait_accepted(server: &Server, room: &str, expected: i64, seconds: u64)
 /// and never posted; the first device's counter (which `options[0]` starts just below its
 /// wrap) is crossed without a jump; and the tracks equal those of the same scans posted
 /// directly with their true stamps.
-async fn scans_match_direct_posts(options: Vec<DeviceOptions>, wrap_ticks: u64, label: &str) {
+async fn scans_match_direct_posts(
+    options: Vec<DeviceOptions>,
+    wrap_ticks: u64,
+    label: &str,
+    link: Link,
+) {
     let (_db_dir, db) = temp_db();
     let server = Server::start(&db, &[]);
     let scenario = scenario(8.0);
@@ -141,7 +146,27 @@ async fn scans_match_direct_posts(options: Vec<DeviceOptions>, wrap_ticks: u64, 
         .await
         .expect("emulators");
     let dir = tempfile::tempdir().expect("dir");
-    let gateway = Gateway::start(dir.path(), &server.base, &room, &token, &devices);
+    let bridges: Vec<SerialBridge> = match link {
+        Link::Tcp => Vec::new(),
+        Link::Serial => devices
+            .iter()
+            .map(|d| SerialBridge::to_device(d.addr))
+            .collect(),
+    };
+    let gateway = match link {
+        Link::Tcp => Gateway::start(dir.path(), &server.base, &room, &token, &devices),
+        Link::Serial => {
+            let addresses: Vec<String> = bridges.iter().map(SerialBridge::address).collect();
+            Gateway::start_at(
+                dir.path(),
+                &server.base,
+                &room,
+                &token,
+                &devices,
+                &addresses,
+            )
+        }
+    };
 
     tokio::time::sleep(Duration::from_secs_f64(
         host_start + scenario.duration_s - host_now() + 1.0,
@@ -290,11 +315,32 @@ async fn scans_match_direct_posts(options: Vec<DeviceOptions>, wrap_ticks: u64, 
     assert!(worst_m < 0.05, "positions differ by up to {worst_m} m");
 }
 
+/// How the gateway reaches the devices.
+#[derive(Clone, Copy, PartialEq)]
+enum Link {
+    Tcp,
+    /// A pseudo-terminal per device, as a Hokuyo on USB (CDC-ACM) would be.
+    Serial,
+}
+
 /// Hokuyo SCIP 2.0: the 24-bit millisecond counter wraps 4 s in; lines arrive in pieces;
 /// every 25th scan of the second device has a bad checksum.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn scip_scans_match_direct_posts_within_the_stamp_mapping() {
-    let options = vec![
+    scans_match_direct_posts(scip_options(), 1 << 24, "SCIP", Link::Tcp).await;
+}
+
+/// The same devices on USB serial (`serial:///dev/pts/N` addresses, opened with
+/// `serialport`): the same checks as over TCP.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn scip_over_serial_matches_direct_posts_within_the_stamp_mapping() {
+    scans_match_direct_posts(scip_options(), 1 << 24, "SCIP over serial", Link::Serial).await;
+}
+
+/// Three SCIP devices: the first's counter wraps 4 s in and its lines arrive in pieces,
+/// every 25th scan of the second has a bad checksum, the third drifts the other way.
+fn scip_options() -> Vec<DeviceOptions> {
+    vec![
         DeviceOptions {
             clock_start_s: ((1u64 << 24) - 4_000) as f64 / 1000.0,
             drift_ppm: 40.0,
@@ -315,8 +361,7 @@ async fn scip_scans_match_direct_posts_within_the_stamp_mapping() {
             drift_ppm: -25.0,
             ..DeviceOptions::default()
         },
-    ];
-    scans_match_direct_posts(options, 1 << 24, "SCIP").await;
+    ]
 }
 
 /// SICK CoLa-A and CoLa-B: the 32-bit microsecond clock wraps 4 s in and telegrams arrive
@@ -350,7 +395,7 @@ async fn cola_scans_match_direct_posts_within_the_stamp_mapping() {
             ..DeviceOptions::default()
         },
     ];
-    scans_match_direct_posts(options, 1 << 32, "CoLa").await;
+    scans_match_direct_posts(options, 1 << 32, "CoLa", Link::Tcp).await;
 }
 
 /// A 30 s server outage in the middle loses no scan; a gateway SIGKILL during the outage
@@ -452,4 +497,67 @@ async fn an_outage_and_a_gateway_sigkill_lose_nothing_spooled() {
         "outage {outage_s:.1} s, gateway SIGKILLed and restarted: {stored_count} scans stored, {missing} lost in the kill window"
     );
     assert!(gateway.sigterm().success());
+}
+
+/// `lidarspace demo --via scip` runs the demo's room through emulated SCIP devices and the
+/// real gateway: one session of the 26 s `line` scenario is recorded with (nearly) every
+/// scan and the walker's track.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_demo_runs_through_the_scip_gateway() {
+    use std::io::BufRead;
+    let (_db_dir, db) = temp_db();
+    let mut demo = std::process::Command::new(env!("CARGO_BIN_EXE_lidarspace"))
+        .args([
+            "demo",
+            "--via",
+            "scip",
+            "--sessions",
+            "1",
+            "--scenario",
+            "line",
+        ])
+        .args(["--bind", "127.0.0.1:0", "--database"])
+        .arg(format!("sqlite://{}", db.display()))
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::inherit())
+        .spawn()
+        .expect("the demo starts");
+    let stdout = demo.stdout.take().expect("stdout");
+    let lines = tokio::task::spawn_blocking(move || {
+        std::io::BufReader::new(stdout)
+            .lines()
+            .map_while(Result::ok)
+            .collect::<Vec<String>>()
+    });
+    let lines = tokio::time::timeout(Duration::from_secs(120), lines)
+        .await
+        .expect("the demo ends after its one session")
+        .expect("stdout read");
+    assert!(demo.wait().expect("exit status").success(), "{lines:?}");
+    let session = lines
+        .iter()
+        .find_map(|l| {
+            l.strip_prefix("session ")?
+                .strip_suffix(" recorded through the scip gateway and closed")
+        })
+        .unwrap_or_else(|| panic!("no session recorded: {lines:?}"))
+        .to_string();
+    let server = Server::start(&db, &[]);
+    let (status, recorded) = server
+        .get(&format!("/api/v1/sessions/{session}"), Some(ADMIN))
+        .await;
+    assert_eq!(status, 200, "{recorded}");
+    assert_eq!(recorded["state"], "closed", "{recorded}");
+    let expected = (scenarios::line().duration_s / 0.025) as i64 * 3;
+    let accepted = recorded["scans_accepted"].as_i64().unwrap_or(0);
+    println!("demo --via scip: {accepted} of {expected} scans recorded");
+    assert!(
+        accepted as f64 >= 0.95 * expected as f64,
+        "{accepted} of {expected} scans"
+    );
+    assert!(
+        !server.track_points(&session, 10_000).await.is_empty(),
+        "the walker's track"
+    );
 }

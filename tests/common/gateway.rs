@@ -217,3 +217,49 @@ pub fn stamp_errors(
     e.jitter = (jitter_sq / jitter_n.max(1) as f64).sqrt();
     e
 }
+
+/// A pseudo-terminal pair standing in for a Hokuyo's USB serial port (CDC-ACM): the
+/// gateway opens the slave side by its path as it would `/dev/ttyACM0`, and two
+/// threads carry the bytes between the master side and the emulated device's TCP
+/// port, so the same emulator speaks SCIP over the "serial line".
+pub struct SerialBridge {
+    /// The slave's path, e.g. `/dev/pts/7`.
+    pub path: String,
+    /// Held open so that the master never reads EIO while the gateway reconnects.
+    _slave: std::os::fd::OwnedFd,
+}
+
+impl SerialBridge {
+    pub fn to_device(device: std::net::SocketAddr) -> SerialBridge {
+        let pty = nix::pty::openpty(None, None).expect("a pseudo-terminal pair");
+        let path = nix::unistd::ttyname(&pty.slave)
+            .expect("the slave's name")
+            .display()
+            .to_string();
+        let master = std::fs::File::from(pty.master);
+        let tcp = std::net::TcpStream::connect(device).expect("the emulated device");
+        let _ = tcp.set_nodelay(true);
+        let (mut master_in, mut tcp_out) = (
+            master.try_clone().expect("master clone"),
+            tcp.try_clone().expect("tcp clone"),
+        );
+        std::thread::spawn(move || {
+            // The gateway's commands, to the device.
+            let _ = std::io::copy(&mut master_in, &mut tcp_out);
+        });
+        let (mut master_out, mut tcp_in) = (master, tcp);
+        std::thread::spawn(move || {
+            // The device's answers and scans, to the gateway.
+            let _ = std::io::copy(&mut tcp_in, &mut master_out);
+        });
+        SerialBridge {
+            path,
+            _slave: pty.slave,
+        }
+    }
+
+    /// The address `gateway.toml` gives the sensor.
+    pub fn address(&self) -> String {
+        format!("serial://{}", self.path)
+    }
+}

@@ -195,6 +195,7 @@ async fn via_gateway(
             id: d.sensor_id.clone(),
             driver: protocol,
             address: d.addr.to_string(),
+            baud: 115_200,
             intensities: false,
             range_min: (protocol != DriverKind::Scip).then_some(s.model.range_min),
             range_max: (protocol != DriverKind::Scip).then_some(s.model.range_max),

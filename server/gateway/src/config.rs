@@ -46,8 +46,12 @@ pub struct SensorConfig {
     /// The device's protocol.
     pub driver: DriverKind,
     /// `host:port` (a UST-10LX listens on 192.168.0.10:10940, a SICK on port 2111 for
-    /// CoLa-A and 2112 for CoLa-B).
+    /// CoLa-A and 2112 for CoLa-B), or a Hokuyo's USB serial port as
+    /// `serial:///dev/ttyACM0` (SCIP only).
     pub address: String,
+    /// Baud rate of a serial port (default 115200; a CDC-ACM device ignores it).
+    #[serde(default = "default_baud")]
+    pub baud: u32,
     /// Ask for intensities (Hokuyo: `ME` instead of `MD`; SICK: post the `RSSI1` channel).
     #[serde(default)]
     pub intensities: bool,
@@ -96,6 +100,9 @@ fn default_batch() -> usize {
 fn default_drain() -> f64 {
     5.0
 }
+fn default_baud() -> u32 {
+    115_200
+}
 fn default_true() -> bool {
     true
 }
@@ -127,11 +134,30 @@ impl GatewayConfig {
                     s.id
                 ));
             }
-            if s.address.starts_with('/') {
-                return Err(format!(
-                    "sensor[{i}].address {:?}: serial ports are not supported yet; give host:port",
-                    s.address
-                ));
+            match crate::serial::device_path(&s.address) {
+                Some(path) if !path.starts_with('/') => {
+                    return Err(format!(
+                        "sensor[{i}].address {:?}: a serial port is serial:// and an absolute path, e.g. serial:///dev/ttyACM0",
+                        s.address
+                    ));
+                }
+                Some(_) if s.driver != DriverKind::Scip => {
+                    return Err(format!(
+                        "sensor[{i}].address {:?}: serial ports are for driver = \"scip\"; a SICK is host:port",
+                        s.address
+                    ));
+                }
+                Some(_) if s.baud == 0 => {
+                    return Err(format!("sensor[{i}].baud: must be above 0"));
+                }
+                Some(_) => {}
+                None if s.address.starts_with('/') => {
+                    return Err(format!(
+                        "sensor[{i}].address {:?}: write a serial port as serial://{}",
+                        s.address, s.address
+                    ));
+                }
+                None => {}
             }
             match (s.range_min, s.range_max) {
                 (None, None) => {}
@@ -218,5 +244,39 @@ address = "192.168.0.11:10940"
         let err = toml::from_str::<GatewayConfig>(&text.replace("room_id", "room"))
             .expect_err("unknown field");
         assert!(err.to_string().contains("room"), "{err}");
+    }
+
+    #[test]
+    fn serial_ports_are_absolute_serial_addresses_of_scip_sensors() {
+        let text = |address: &str, driver: &str| {
+            format!(
+                "server = \"http://127.0.0.1:8080\"\nroom_id = \"r1\"\nspool_dir = \"/tmp/s\"\n\
+                 [[sensor]]\nid = \"utm\"\ndriver = \"{driver}\"\naddress = \"{address}\"\n"
+            )
+        };
+        let check = |address: &str, driver: &str| {
+            toml::from_str::<GatewayConfig>(&text(address, driver))
+                .expect("parses")
+                .check()
+        };
+        let config: GatewayConfig =
+            toml::from_str(&text("serial:///dev/ttyACM0", "scip")).expect("parses");
+        assert!(config.check().is_ok());
+        assert_eq!(config.sensors[0].baud, 115_200);
+        assert!(
+            check("/dev/ttyACM0", "scip")
+                .expect_err("bare path")
+                .contains("serial:///dev/ttyACM0")
+        );
+        assert!(
+            check("serial://ttyACM0", "scip")
+                .expect_err("relative")
+                .contains("absolute")
+        );
+        assert!(
+            check("serial:///dev/ttyACM0", "cola-a")
+                .expect_err("SICK")
+                .contains("scip")
+        );
     }
 }

@@ -1,4 +1,5 @@
-//! The sensor drivers: one task per sensor that connects over TCP, learns the device's geometry, streams its scans and hands each good one,
+//! The sensor drivers: one task per sensor that connects over TCP (or, for a Hokuyo,
+//! USB serial: [`crate::serial`]), learns the device's geometry, streams its scans and hands each good one,
 //! stamped in host time, to a sink. Hokuyo SCIP 2.0: `PP`/`VV` at connect, clock sync with
 //! `TM`, `BM` and a continuous `MD`/`ME`; SICK CoLa-A/B: `DeviceIdent`, `LMPscancfg`,
 //! `sEN LMDscandata 1`. Bad lines and telegrams are counted and the scan dropped; an error
@@ -46,8 +47,10 @@ pub struct DriverStats {
 pub struct DriverConfig {
     pub sensor_id: String,
     pub driver: DriverKind,
-    /// `host:port` of the device.
+    /// `host:port` of the device, or `serial:///dev/...`.
     pub address: String,
+    /// Baud rate of a serial port.
+    pub baud: u32,
     /// Ask for intensities (`ME`; a SICK sends `RSSI1` when it is configured to).
     pub intensities: bool,
     /// No data for this long ends the session.
@@ -86,9 +89,12 @@ enum SessionEnd {
 pub trait DeviceStream: AsyncRead + AsyncWrite + Unpin + Send {}
 impl<T: AsyncRead + AsyncWrite + Unpin + Send> DeviceStream for T {}
 
-/// Opens the link to the device at `host:port`.
-async fn connect(address: &str) -> std::io::Result<Box<dyn DeviceStream>> {
-    let stream = TcpStream::connect(address).await?;
+/// Opens the link to the device at `host:port` or its serial port.
+async fn connect(config: &DriverConfig) -> std::io::Result<Box<dyn DeviceStream>> {
+    if let Some(path) = crate::serial::device_path(&config.address) {
+        return Ok(Box::new(crate::serial::open(path, config.baud).await?));
+    }
+    let stream = TcpStream::connect(&config.address).await?;
     let _ = stream.set_nodelay(true);
     Ok(Box::new(stream))
 }
@@ -106,7 +112,7 @@ pub async fn run(
             return;
         }
         let started = std::time::Instant::now();
-        let end = match connect(&config.address).await {
+        let end = match connect(&config).await {
             Ok(stream) => match config.driver {
                 DriverKind::Scip => {
                     scip_session(stream, &config, sink.as_ref(), &stats, &mut shutdown).await

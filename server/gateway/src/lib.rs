@@ -6,6 +6,7 @@
 //! - [`scip`]: the Hokuyo SCIP 2.0 codec (pure).
 //! - [`cola`]: the SICK CoLa-A/CoLa-B codec and `LMDscandata` telegram (pure).
 //! - [`clock`]: the sensor's wrapping counter (SCIP: 24-bit ms, CoLa: 32-bit µs) mapped to host time (pure).
+//! - [`serial`]: a Hokuyo on USB serial (CDC-ACM) as a byte stream like a TCP connection.
 //! - [`driver`]: the session with one sensor (connect, geometry, clock, stream, recover) for either protocol.
 //! - [`spool`]: the bounded on-disk store-and-forward queue.
 //! - [`uploader`]: posts the spool in order as binary batches, frees on 202.
@@ -19,5 +20,6 @@ pub mod driver;
 pub mod emulator;
 pub mod run;
 pub mod scip;
+pub mod serial;
 pub mod spool;
 pub mod uploader;

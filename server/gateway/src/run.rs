@@ -229,6 +229,7 @@ fn driver_config(sensor: &SensorConfig) -> DriverConfig {
         sensor_id: sensor.id.clone(),
         driver: sensor.driver,
         address: sensor.address.clone(),
+        baud: sensor.baud,
         intensities: sensor.intensities,
         stall_timeout: Duration::from_secs(2),
         range_limits: sensor.range_min.zip(sensor.range_max),
