@@ -618,15 +618,8 @@ async fn counter(server: &Server, name: &str) -> f64 {
         .unwrap_or(0.0)
 }
 
-/// A pose flood over a large room: scans at scattered poses with 29 m ranges. The
-/// session's map stays within `--max-map-bytes` (least-seen chunks dropped and counted),
-/// so RSS grows by a few MiB; before the fix every place reached made a 192 KiB chunk
-/// (4.0 GB for the flood, never freed).
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_pose_flood_keeps_the_map_within_its_cap() {
-    use rand::{Rng, SeedableRng};
-    let (_dir, db) = temp_db();
-    let server = Server::start(&db, &["--max-map-bytes", "8388608"]);
+/// A 2 km square room with one UTM-30LX, and its open session.
+async fn hangar_session(server: &Server) -> String {
     let (status, room) = server
         .post(
             "/api/v1/rooms",
@@ -644,16 +637,27 @@ async fn a_pose_flood_keeps_the_map_within_its_cap() {
         )
         .await;
     assert_eq!(status, 201, "{body}");
-    let session = server.open_session(&room).await;
-    let pid = server.child.id();
-    let before = proc_status_bytes(pid, "VmRSS");
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(17);
+    server.open_session(&room).await
+}
+
+/// Posts `batches.0` batches of `batches.1` scans, `step_s` apart, every beam at
+/// `range_m`, each scan at its own pose scattered over the hangar (seeded).
+async fn post_pose_flood(
+    server: &Server,
+    session: &str,
+    seed: u64,
+    batches: (usize, usize),
+    step_s: f64,
+    range_m: f64,
+) {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
     let mut stamp = 1.0;
-    for _ in 0..8 {
-        let scans: Vec<Value> = (0..100)
+    for _ in 0..batches.0 {
+        let scans: Vec<Value> = (0..batches.1)
             .map(|_| {
-                stamp += 0.025;
-                let mut scan = common::flat_scan("lrf-a", stamp, 1081, 29.0);
+                stamp += step_s;
+                let mut scan = common::flat_scan("lrf-a", stamp, 1081, range_m);
                 scan["pose"] = serde_json::json!({
                     "x": rng.random_range(-2000.0..2000.0),
                     "y": rng.random_range(-2000.0..2000.0),
@@ -671,6 +675,20 @@ async fn a_pose_flood_keeps_the_map_within_its_cap() {
             .await;
         assert_eq!(status, 202, "{body}");
     }
+}
+
+/// A pose flood over a large room: scans at scattered poses with 29 m ranges. The
+/// session's map stays within `--max-map-bytes` (least-seen chunks dropped and counted),
+/// so RSS grows by a few MiB; before the fix every place reached made a 192 KiB chunk
+/// (4.0 GB for the flood, never freed).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pose_flood_keeps_the_map_within_its_cap() {
+    let (_dir, db) = temp_db();
+    let server = Server::start(&db, &["--max-map-bytes", "8388608"]);
+    let session = hangar_session(&server).await;
+    let pid = server.child.id();
+    let before = proc_status_bytes(pid, "VmRSS");
+    post_pose_flood(&server, &session, 17, (8, 100), 0.025, 29.0).await;
     server.wait_processed(&session).await;
     let after = proc_status_bytes(pid, "VmRSS");
     let dropped = counter(&server, "lidarspace_map_chunks_dropped_total").await;
@@ -1062,54 +1080,13 @@ async fn the_scope_is_checked_before_the_body_is_read() {
 /// younger than the 10 s transient timeout was kept, however many scans made them.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_line_flood_keeps_the_line_store_at_its_cap() {
-    use rand::{Rng, SeedableRng};
     let (_dir, db) = temp_db();
     let server = Server::start(
         &db,
         &["--max-map-lines", "500", "--max-map-bytes", "8388608"],
     );
-    let (status, room) = server
-        .post(
-            "/api/v1/rooms",
-            Some(ADMIN),
-            serde_json::json!({"name": "hangar", "width_m": 2000.0, "depth_m": 2000.0}),
-        )
-        .await;
-    assert_eq!(status, 201, "{room}");
-    let room = room["id"].as_str().expect("room id").to_string();
-    let (status, body) = server
-        .put(
-            &format!("/api/v1/rooms/{room}/sensors/lrf-a"),
-            Some(ADMIN),
-            common::utm30lx(0.0, 0.0, 0.0),
-        )
-        .await;
-    assert_eq!(status, 201, "{body}");
-    let session = server.open_session(&room).await;
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(18);
-    let mut stamp = 1.0;
-    for _ in 0..4 {
-        let scans: Vec<Value> = (0..250)
-            .map(|_| {
-                stamp += 0.002;
-                let mut scan = common::flat_scan("lrf-a", stamp, 1081, 4.0);
-                scan["pose"] = serde_json::json!({
-                    "x": rng.random_range(-2000.0..2000.0),
-                    "y": rng.random_range(-2000.0..2000.0),
-                    "theta": rng.random_range(-3.0..3.0),
-                });
-                scan
-            })
-            .collect();
-        let (status, body) = server
-            .post(
-                &format!("/api/v1/sessions/{session}/scans"),
-                Some(ADMIN),
-                serde_json::json!({ "scans": scans }),
-            )
-            .await;
-        assert_eq!(status, 202, "{body}");
-    }
+    let session = hangar_session(&server).await;
+    post_pose_flood(&server, &session, 18, (4, 250), 0.002, 4.0).await;
     server.wait_processed(&session).await;
     let dropped = counter(&server, "lidarspace_map_lines_dropped_total").await;
     eprintln!("line flood: 1000 scans in 2 s of scan time; {dropped} map lines dropped (cap 500)");
