@@ -928,9 +928,19 @@ impl Fairness {
     }
 }
 
-/// Floods one room with `flooders` concurrent posters of 50-scan batches while
-/// another room posts one scan every 25 ms, 40 times.
-async fn flood_one_room(server_args: &[&str], flooders: u32) -> Fairness {
+/// How the flood posts its batches.
+#[derive(Clone, Copy, PartialEq)]
+enum FloodBody {
+    /// 50-scan JSON batches.
+    Json,
+    /// 200-scan binary batches: cheap to decode, so a refused poster is back at once
+    /// and the journal writer's queue is what fills.
+    Binary,
+}
+
+/// Floods one room with `flooders` concurrent posters while another room posts one
+/// scan every 25 ms, 40 times.
+async fn flood_one_room(server_args: &[&str], flooders: u32, body: FloodBody) -> Fairness {
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
     let (_dir, db) = temp_db();
@@ -949,20 +959,43 @@ async fn flood_one_room(server_args: &[&str], flooders: u32) -> Fairness {
         let (stop, refused) = (stop.clone(), flood_refused.clone());
         tasks.push(tokio::spawn(async move {
             let mut stamp = 1.0 + f64::from(g) * 1e4;
+            let path = format!("/api/v1/rooms/{room}/scans");
             while !stop.load(Ordering::Relaxed) {
-                let scans: Vec<Value> = (0..50)
-                    .map(|_| {
-                        stamp += 0.025;
-                        common::flat_scan("lrf-a", stamp, 1081, 4.0)
-                    })
-                    .collect();
-                let (status, _) = server
-                    .post(
-                        &format!("/api/v1/rooms/{room}/scans"),
-                        Some(&token),
-                        serde_json::json!({ "scans": scans }),
-                    )
-                    .await;
+                // A connection error (the server busy accepting) counts as neither.
+                let request = server.client.post(server.url(&path)).bearer_auth(&token);
+                let request = match body {
+                    FloodBody::Json => {
+                        let scans: Vec<Value> = (0..50)
+                            .map(|_| {
+                                stamp += 0.025;
+                                common::flat_scan("lrf-a", stamp, 1081, 4.0)
+                            })
+                            .collect();
+                        request.json(&serde_json::json!({ "scans": scans }))
+                    }
+                    FloodBody::Binary => {
+                        let scans: Vec<lidarspace::wire::ScanIn> = (0..200)
+                            .map(|_| {
+                                stamp += 0.025;
+                                lidarspace::wire::ScanIn {
+                                    sensor_id: "lrf-a".into(),
+                                    stamp,
+                                    ranges: vec![4.0; 1081],
+                                    intensities: None,
+                                    pose: None,
+                                }
+                            })
+                            .collect();
+                        let bytes = lidarspace::wire::encode_binary(&scans).expect("encodes");
+                        request
+                            .header("content-type", lidarspace::wire::BINARY_CONTENT_TYPE)
+                            .body(bytes)
+                    }
+                };
+                let status = request
+                    .send()
+                    .await
+                    .map_or(0, |response| response.status().as_u16());
                 if status == 503 {
                     refused.fetch_add(1, Ordering::Relaxed);
                 }
@@ -1006,6 +1039,7 @@ async fn one_rooms_flood_leaves_another_room_served() {
     let fairness = flood_one_room(
         &["--max-concurrent-ingest", "8", "--room-ingest-share", "0.5"],
         24,
+        FloodBody::Json,
     )
     .await;
     fairness.report("fairness (ingest concurrency)");
@@ -1013,9 +1047,9 @@ async fn one_rooms_flood_leaves_another_room_served() {
 }
 
 /// With no server-wide ingest limit, the journal writer's queue is what one room's
-/// flood fills: each room may hold only its share of it, so the flooded room gets
-/// 503 and the other keeps getting 202 (before the fix the queue was shared, filled
-/// by the flood, and the other room's posts got "the journal writer queue is full").
+/// flood of binary batches fills: each room may hold only its share of it, so the
+/// flooded room gets 503 and the other keeps getting 202 (before the fix the queue was
+/// shared and the other room got "the journal writer queue is full": 8 of its 40 posts).
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn one_rooms_flood_leaves_the_writer_queue_to_others() {
     let fairness = flood_one_room(
@@ -1030,6 +1064,7 @@ async fn one_rooms_flood_leaves_the_writer_queue_to_others() {
             "0.5",
         ],
         32,
+        FloodBody::Binary,
     )
     .await;
     fairness.report("fairness (writer queue)");
