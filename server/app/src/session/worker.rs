@@ -338,6 +338,18 @@ impl Pipeline {
     }
 }
 
+/// Adds to `counter` what a running total gained since it was `counted`.
+fn count_since(
+    counter: &prometheus_client::metrics::counter::Counter,
+    total: u64,
+    counted: &mut u64,
+) {
+    if total > *counted {
+        counter.inc_by(total - *counted);
+        *counted = total;
+    }
+}
+
 pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow) {
     let store = sessions.store().clone();
     let metrics = sessions.metrics().clone();
@@ -425,22 +437,16 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             }
         };
         pipeline = returned;
-        let dropped = pipeline.map.dropped_grid_chunks();
-        if dropped > map_chunks_dropped {
-            sessions
-                .metrics()
-                .map_chunks_dropped
-                .inc_by(dropped - map_chunks_dropped);
-            map_chunks_dropped = dropped;
-        }
-        let dropped = pipeline.map.dropped_lines();
-        if dropped > map_lines_dropped {
-            sessions
-                .metrics()
-                .map_lines_dropped
-                .inc_by(dropped - map_lines_dropped);
-            map_lines_dropped = dropped;
-        }
+        count_since(
+            &metrics.map_chunks_dropped,
+            pipeline.map.dropped_grid_chunks(),
+            &mut map_chunks_dropped,
+        );
+        count_since(
+            &metrics.map_lines_dropped,
+            pipeline.map.dropped_lines(),
+            &mut map_lines_dropped,
+        );
         handle.processed(usize::try_from(out.processed).unwrap_or(0) + out.late_seqs.len());
         let map = out.map.map(Arc::new);
         let commit = ResultsCommit {
