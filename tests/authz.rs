@@ -133,6 +133,11 @@ const TABLE: &[(&str, &str, [Expect; 8])] = &[
         [U, U, U, U, F, A, F, A],
     ),
     (
+        "DELETE",
+        "/api/v1/sessions/{session_id}",
+        [U, U, U, U, F, F, F, A],
+    ),
+    (
         "POST",
         "/api/v1/sessions/{session_id}/close",
         [U, U, U, U, A, F, F, A],
@@ -440,6 +445,19 @@ async fn request_for(
                 .await;
             assert_eq!(status, 200, "{settings}");
             (format!("/api/v1/rooms/{room}/settings"), Some(settings))
+        }
+        ("DELETE", "/api/v1/sessions/{session_id}") => {
+            // A fresh closed session (a delete consumes it; an open one is a 409).
+            let fresh = s.open_session(&room).await;
+            let (status, closed) = s
+                .post(
+                    &format!("/api/v1/sessions/{fresh}/close"),
+                    Some(ADMIN),
+                    json!({}),
+                )
+                .await;
+            assert_eq!(status, 200, "{closed}");
+            (format!("/api/v1/sessions/{fresh}"), None)
         }
         ("POST", "/api/v1/sessions/{session_id}/close") => {
             let fresh = s.open_session(&room).await;
