@@ -1,7 +1,9 @@
 //! Disk trouble: the database on a tiny tmpfs. Once the disk is full, new
 //! scans get 503 problem+json with `Retry-After` (never a 202 for a scan that
 //! was not stored), reads keep working, and when the tmpfs is made bigger the
-//! server takes scans again and processes every acknowledged one.
+//! server takes scans again and processes every acknowledged one. With a
+//! free-space floor (`--min-free-disk`) the same happens before the disk is
+//! full: another file filling the filesystem stops ingest, deleting it resumes it.
 //!
 //! Needs root for `mount` (CI runs as root); without it the test fails saying so.
 
@@ -95,7 +97,8 @@ async fn a_full_disk_gives_503_and_ingest_recovers_when_space_returns() {
     let started = Instant::now();
     let fs = Tmpfs::mount("1536k");
     let db = db_in(&fs.path);
-    let s = Server::start(&db, &[]);
+    // No floor: this is about the disk really filling up.
+    let s = Server::start(&db, &["--min-free-disk", "0"]);
     let mut scenario = scenarios::line();
     scenario.duration_s = 30.0;
     let room_id = s.scenario_room(&scenario).await;
@@ -202,4 +205,123 @@ async fn a_full_disk_gives_503_and_ingest_recovers_when_space_returns() {
         batches.len(),
         started.elapsed().as_secs_f64()
     );
+}
+
+/// Posts one batch; the status and the response.
+async fn post_batch(s: &Server, path: &str, batch: &Value) -> reqwest::Response {
+    s.client
+        .post(s.url(path))
+        .bearer_auth(ADMIN)
+        .json(batch)
+        .send()
+        .await
+        .expect("sent")
+}
+
+#[tokio::test]
+async fn under_the_free_space_floor_ingest_gives_503_and_resumes_by_itself() {
+    const MIB: u64 = 1 << 20;
+    let fs = Tmpfs::mount("256m");
+    let db = db_in(&fs.path);
+    let floor = 128 * MIB;
+    let s = Server::start(&db, &["--min-free-disk", &floor.to_string()]);
+    let mut scenario = scenarios::line();
+    scenario.duration_s = 10.0;
+    let room_id = s.scenario_room(&scenario).await;
+    let session_id = s.open_session(&room_id).await;
+    let path = format!("/api/v1/sessions/{session_id}/scans");
+    let batches: Vec<Value> = gateway::batches(scenario, 1, 4, 0.0)
+        .into_iter()
+        .map(|b| b.body)
+        .collect();
+    let third = batches.len() / 3;
+    let mut acked = 0u64;
+    for batch in &batches[..third] {
+        let resp = post_batch(&s, &path, batch).await;
+        assert_eq!(resp.status(), 202);
+        acked += resp.json::<Value>().await.expect("ack")["accepted"]
+            .as_u64()
+            .expect("accepted");
+    }
+    let free = s.metric("lidarspace_disk_free_bytes").await;
+    assert!(free > floor as f64, "{free} free on a fresh 256 MiB tmpfs");
+    assert!(s.metric("lidarspace_database_bytes{file=\"main\"}").await > 0.0);
+
+    // Another file takes the space: free drops under the floor, the disk is far from full.
+    let filler = fs.path.join("filler");
+    std::fs::write(&filler, vec![1u8; (160 * MIB) as usize]).expect("filler written");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let mut next = third;
+    let refused = loop {
+        let resp = post_batch(&s, &path, &batches[next]).await;
+        match resp.status().as_u16() {
+            202 => {
+                acked += resp.json::<Value>().await.expect("ack")["accepted"]
+                    .as_u64()
+                    .expect("accepted");
+                next += 1;
+                assert!(Instant::now() < deadline, "ingest never stopped");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            503 => break resp,
+            other => panic!("{other} {}", resp.text().await.unwrap_or_default()),
+        }
+    };
+    assert_eq!(
+        refused.headers()["content-type"],
+        "application/problem+json"
+    );
+    assert_eq!(refused.headers()["retry-after"], "10");
+    let problem: Value = refused.json().await.expect("problem");
+    assert_eq!(problem["status"], 503);
+    assert!(
+        problem["detail"]
+            .as_str()
+            .unwrap_or("")
+            .contains("--min-free-disk"),
+        "{problem}"
+    );
+    assert!(s.metric("lidarspace_disk_free_bytes").await < floor as f64);
+    assert!(s.metric("lidarspace_low_disk_refused_total").await >= 1.0);
+    // Reads and what was accepted go on: every acknowledged scan is processed.
+    s.wait_processed(&session_id).await;
+    let (status, _) = s
+        .get(
+            &format!("/api/v1/sessions/{session_id}/people"),
+            Some(ADMIN),
+        )
+        .await;
+    assert_eq!(status, 200);
+
+    // The file goes: ingest resumes with no one doing anything else.
+    std::fs::remove_file(&filler).expect("filler removed");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while next < batches.len() {
+        let resp = post_batch(&s, &path, &batches[next]).await;
+        match resp.status().as_u16() {
+            202 => {
+                acked += resp.json::<Value>().await.expect("ack")["accepted"]
+                    .as_u64()
+                    .expect("accepted");
+                next += 1;
+            }
+            503 => {
+                assert!(Instant::now() < deadline, "ingest did not resume");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            other => panic!("{other} {}", resp.text().await.unwrap_or_default()),
+        }
+    }
+    let (status, closed) = s
+        .post(
+            &format!("/api/v1/sessions/{session_id}/close"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    assert_eq!(status, 200, "{closed}");
+    assert_eq!(closed["scans_accepted"], json!(acked), "{closed}");
+    assert_eq!(closed["scans_processed"], json!(acked), "{closed}");
+    s.kill();
+    assert_eq!(scans_stored(&db, &session_id).await, acked as i64);
 }

@@ -425,3 +425,120 @@ async fn the_session_summary_counts_people_and_their_walk() {
         .await;
     assert_eq!(status, 403);
 }
+
+/// Posts a scenario's scans into a new session of a new room; returns (room, session).
+async fn recorded_session(s: &Server, seconds: f64) -> (String, String) {
+    let mut scenario = scenarios::face_to_face();
+    scenario.duration_s = seconds;
+    let room_id = s.scenario_room(&scenario).await;
+    let session_id = s.open_session(&room_id).await;
+    for b in gateway::batches(scenario, 4, 4, 0.0) {
+        let (status, body) = s
+            .post(
+                &format!("/api/v1/sessions/{session_id}/scans"),
+                Some(ADMIN),
+                b.body,
+            )
+            .await;
+        assert_eq!(status, 202, "{body}");
+    }
+    s.wait_processed(&session_id).await;
+    (room_id, session_id)
+}
+
+#[tokio::test]
+async fn track_retention_prunes_closed_sessions_points_and_keeps_their_summary() {
+    let (_dir, db) = temp_db();
+    let s = Server::start(
+        &db,
+        &[
+            "--track-retention",
+            "3s",
+            "--journal-prune-interval",
+            "200ms",
+        ],
+    );
+    let (closed_room, closed) = recorded_session(&s, 6.0).await;
+    let (_, open) = recorded_session(&s, 3.0).await;
+    let (status, _) = s
+        .post(
+            &format!("/api/v1/sessions/{closed}/close"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    assert_eq!(status, 200);
+    let (status, before) = s
+        .get(&format!("/api/v1/sessions/{closed}/summary"), Some(ADMIN))
+        .await;
+    assert_eq!(status, 200, "{before}");
+    let points: u64 = before["tracks"]
+        .as_array()
+        .expect("tracks")
+        .iter()
+        .map(|t| t["points"].as_u64().expect("points"))
+        .sum();
+    assert!(points > 100, "the walkers left points: {before}");
+    let (status, _) = s
+        .get(&format!("/api/v1/sessions/{closed}/tracks"), Some(ADMIN))
+        .await;
+    assert_eq!(status, 200, "kept while younger than the retention");
+
+    // Pruned once closed for longer than the retention (wall clock).
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let gone = loop {
+        let (status, body) = s
+            .get(&format!("/api/v1/sessions/{closed}/tracks"), Some(ADMIN))
+            .await;
+        if status == 410 {
+            break body;
+        }
+        assert_eq!(status, 200, "{body}");
+        assert!(Instant::now() < deadline, "points never pruned");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    assert_eq!(gone["status"], json!(410));
+    assert!(
+        gone["detail"].as_str().unwrap_or("").contains("summary"),
+        "{gone}"
+    );
+    // Every point went, in batches, and is counted.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while s.metric("lidarspace_track_points_pruned_total").await < points as f64 {
+        assert!(Instant::now() < deadline, "not every point was pruned");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    assert_eq!(
+        s.metric("lidarspace_track_points_pruned_total").await,
+        points as f64
+    );
+    let (_, room_page) = s
+        .get(&format!("/api/v1/rooms/{closed_room}/tracks"), Some(ADMIN))
+        .await;
+    assert_eq!(room_page["tracks"], json!([]), "{room_page}");
+
+    // The summary is served the same, bit for bit, from what was stored before.
+    let (status, after) = s
+        .get(&format!("/api/v1/sessions/{closed}/summary"), Some(ADMIN))
+        .await;
+    assert_eq!(status, 200, "{after}");
+    assert_eq!(after, before);
+    // And after a restart (the stored figures are not walked again).
+    let db_path = s.db.clone();
+    s.kill();
+    let s = Server::start(&db_path, &["--track-retention", "3s"]);
+    let (_, again) = s
+        .get(&format!("/api/v1/sessions/{closed}/summary"), Some(ADMIN))
+        .await;
+    assert_eq!(again, before);
+
+    // An open session keeps its points, however old.
+    let (status, page) = s
+        .get(
+            &format!("/api/v1/sessions/{open}/tracks?limit=10"),
+            Some(ADMIN),
+        )
+        .await;
+    assert_eq!(status, 200, "{page}");
+    assert!(!page["tracks"].as_array().expect("tracks").is_empty());
+}

@@ -206,6 +206,23 @@ impl Server {
         body["token"].as_str().expect("token").to_string()
     }
 
+    /// The value of the metric `name` (with its labels, if any) in the server's Prometheus text.
+    pub async fn metric(&self, name: &str) -> f64 {
+        let text = self
+            .client
+            .get(self.url("/metrics"))
+            .bearer_auth(ADMIN)
+            .send()
+            .await
+            .expect("metrics")
+            .text()
+            .await
+            .expect("metrics text");
+        text.lines()
+            .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.trim().parse().ok())
+            .unwrap_or_else(|| panic!("no {name} in {text}"))
+    }
+
     /// Polls until the session has processed every accepted scan.
     pub async fn wait_processed(&self, session_id: &str) -> Value {
         for _ in 0..600 {

@@ -7,7 +7,9 @@
 //! restart to the first new scan processed.
 //!
 //! `cargo bench -p lidarspace --bench longrun -- --hours 3 --kill-at 1,3
-//! [--loop-seconds 60] [--retention 1h] [--checkpoint-interval 60s]`
+//! [--loop-seconds 60] [--retention 1h] [--checkpoint-interval 60s] [--dbstat]`
+//! (`--dbstat`: bytes per table and index after each hour, from SQLite's `dbstat`;
+//! `--hour-seconds 600`: a shorter "hour" of scan time, for a quick look).
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -28,6 +30,10 @@ struct Options {
     loop_seconds: usize,
     retention: String,
     checkpoint_interval: String,
+    /// Print bytes per table and index after each hour.
+    dbstat: bool,
+    /// Scan time of one reported "hour", seconds (3600; less for a quick look).
+    hour_seconds: usize,
 }
 
 fn options() -> anyhow::Result<Options> {
@@ -37,6 +43,8 @@ fn options() -> anyhow::Result<Options> {
         loop_seconds: 60,
         retention: "1h".into(),
         checkpoint_interval: "60s".into(),
+        dbstat: false,
+        hour_seconds: 3600,
     };
     let mut args = std::env::args().skip(1);
     while let Some(arg) = args.next() {
@@ -55,6 +63,8 @@ fn options() -> anyhow::Result<Options> {
             "--loop-seconds" => o.loop_seconds = value()?.parse()?,
             "--retention" => o.retention = value()?,
             "--checkpoint-interval" => o.checkpoint_interval = value()?,
+            "--dbstat" => o.dbstat = true,
+            "--hour-seconds" => o.hour_seconds = value()?.parse()?,
             // cargo bench passes --bench.
             _ => {}
         }
@@ -132,6 +142,53 @@ fn db_bytes(db: &Path) -> u64 {
             std::fs::metadata(PathBuf::from(path)).map_or(0, |m| m.len())
         })
         .sum()
+}
+
+/// Bytes per table and index (SQLite's `dbstat`: pages, and payload within them),
+/// largest first, with the WAL's file size; printed after each simulated hour.
+fn table_bytes(db: &Path, scans: usize) -> anyhow::Result<()> {
+    let conn = rusqlite::Connection::open_with_flags(
+        db,
+        rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY | rusqlite::OpenFlags::SQLITE_OPEN_NO_MUTEX,
+    )?;
+    let mut stmt = conn.prepare(
+        "SELECT name, SUM(pgsize), SUM(payload), COUNT(*) FROM dbstat GROUP BY name ORDER BY SUM(pgsize) DESC",
+    )?;
+    let rows = stmt.query_map([], |r| {
+        Ok((
+            r.get::<_, String>(0)?,
+            r.get::<_, i64>(1)?,
+            r.get::<_, i64>(2)?,
+            r.get::<_, i64>(3)?,
+        ))
+    })?;
+    let free: i64 = conn.query_row("PRAGMA freelist_count", [], |r| r.get(0))?;
+    let page: i64 = conn.query_row("PRAGMA page_size", [], |r| r.get(0))?;
+    println!(
+        "     {:<28} {:>12} {:>10} {:>12} {:>8}",
+        "table/index", "bytes", "B/scan", "payload B", "pages"
+    );
+    let per_scan = |b: i64| b as f64 / scans.max(1) as f64;
+    for row in rows {
+        let (name, bytes, payload, pages) = row?;
+        println!(
+            "     {name:<28} {bytes:>12} {:>10.1} {payload:>12} {pages:>8}",
+            per_scan(bytes)
+        );
+    }
+    let mut wal = db.as_os_str().to_owned();
+    wal.push("-wal");
+    let wal = std::fs::metadata(PathBuf::from(wal)).map_or(0, |m| m.len()) as i64;
+    println!(
+        "     {:<28} {:>12} {:>10.1}\n     {:<28} {:>12} {:>10.1}   (page size {page})",
+        "(free pages)",
+        free * page,
+        per_scan(free * page),
+        "(WAL file)",
+        wal,
+        per_scan(wal)
+    );
+    Ok(())
 }
 
 /// Journal rows kept in the database.
@@ -246,7 +303,7 @@ async fn main() -> anyhow::Result<()> {
         "{:>4} {:>10} {:>12} {:>10} {:>12} {:>10} {:>9} {:>10}",
         "hour", "scans", "db MB", "B/scan", "journal kept", "B/kept", "RSS MB", "wall s"
     );
-    let loops_per_hour = (3600 / o.loop_seconds).max(1);
+    let loops_per_hour = (o.hour_seconds / o.loop_seconds).max(1);
     let started = Instant::now();
     let mut accepted = 0usize;
     for hour in 1..=o.hours {
@@ -296,6 +353,9 @@ async fn main() -> anyhow::Result<()> {
             server.rss_bytes() / 1e6,
             started.elapsed().as_secs_f64()
         );
+        if o.dbstat {
+            table_bytes(&db, accepted)?;
+        }
         if o.kill_at.contains(&hour) {
             server.kill();
             let restart = Instant::now();

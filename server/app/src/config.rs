@@ -73,6 +73,12 @@ pub struct Config {
     pub zone_event_retention: Duration,
     /// Most zone events an open session keeps; its oldest go beyond.
     pub max_zone_events_per_session: i64,
+    /// How long track points of closed sessions are kept (wall clock); summaries stay.
+    pub track_retention: Duration,
+    /// Free space of the database's filesystem below which ingest answers 503, bytes (0 = off).
+    pub min_free_disk_bytes: u64,
+    /// How often free space and database size are looked at.
+    pub disk_check_interval: Duration,
 }
 
 impl Config {
@@ -112,6 +118,9 @@ impl Config {
             checkpoint_interval: Duration::from_secs(60),
             zone_event_retention: Duration::from_secs(30 * 24 * 3600),
             max_zone_events_per_session: 1_000_000,
+            track_retention: Duration::from_secs(90 * 24 * 3600),
+            min_free_disk_bytes: 2 << 30,
+            disk_check_interval: Duration::from_secs(1),
         }
     }
 }

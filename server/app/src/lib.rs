@@ -14,6 +14,7 @@
 //! - [`wire`]: the scan-batch codecs, re-exported from `lidarspace-model`.
 //! - [`metrics`]: the Prometheus registry of one server.
 //! - [`config`]: limits and settings of `lidarspace serve`.
+//! - [`disk`]: the disk guard (free space against `--min-free-disk`, database bytes).
 //! - [`connections`]: the accept loop (header-read timeout, connection cap, client address).
 //! - [`client`]: the REST client of the CLI commands below.
 //! - [`gateway`]: a simulated sensor gateway; [`demo`]: `lidarspace demo`;
@@ -24,6 +25,7 @@ pub mod client;
 pub mod config;
 pub mod connections;
 pub mod demo;
+pub mod disk;
 pub mod gateway;
 pub mod gateway_cmd;
 pub mod import;
@@ -78,6 +80,20 @@ pub async fn build(mut config: Config) -> anyhow::Result<(axum::Router, AppState
             interval: config.journal_prune_interval,
         },
     );
+    session::track_retention::spawn(
+        store.clone(),
+        metrics.clone(),
+        session::track_retention::TrackRetention {
+            keep: config.track_retention,
+            interval: config.journal_prune_interval,
+        },
+    );
+    let disk = disk::DiskGuard::spawn(
+        store.database_file(),
+        config.min_free_disk_bytes,
+        config.disk_check_interval,
+        metrics.clone(),
+    );
     let admin_hash = api::auth::hash_token(&config.admin_token);
     // Only the hash is kept: the running server holds no admin secret to leak.
     zeroize::Zeroize::zeroize(&mut config.admin_token);
@@ -89,6 +105,7 @@ pub async fn build(mut config: Config) -> anyhow::Result<(axum::Router, AppState
         admin_hash,
         limits: api::limits::Limits::new(),
         kmeans_cache: api::maps::KmeansCache::default(),
+        disk,
     });
     Ok((api::router(state.clone()), state))
 }

@@ -128,6 +128,12 @@ struct ServeArgs {
     /// Most zone events an open session keeps (its oldest are deleted beyond), at least 1.
     #[arg(long, env = "LIDARSPACE_MAX_ZONE_EVENTS_PER_SESSION", default_value_t = 1_000_000, value_parser = clap::value_parser!(i64).range(1..))]
     max_zone_events_per_session: i64,
+    /// How long track points of closed sessions are kept (e.g. 90d); their summaries stay.
+    #[arg(long, env = "LIDARSPACE_TRACK_RETENTION", default_value = "90d", value_parser = humantime::parse_duration)]
+    track_retention: std::time::Duration,
+    /// Free bytes of the database's filesystem below which ingest answers 503 (0 = off), checked every second.
+    #[arg(long, env = "LIDARSPACE_MIN_FREE_DISK", default_value_t = 2 << 30)]
+    min_free_disk: u64,
     #[command(flatten)]
     hostile: HostileArgs,
 }
@@ -428,6 +434,8 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     config.ticket_ttl = args.ticket_ttl;
     config.zone_event_retention = args.zone_event_retention;
     config.max_zone_events_per_session = args.max_zone_events_per_session;
+    config.track_retention = args.track_retention;
+    config.min_free_disk_bytes = args.min_free_disk;
     if let Some(dir) = args.web_dir {
         config.web_dir = dir;
     }

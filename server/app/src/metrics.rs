@@ -25,6 +25,12 @@ pub struct SessionLabels {
     pub session_id: String,
 }
 
+/// One file of the database (`main`, `wal`), for its size.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct DatabaseFileLabels {
+    pub file: String,
+}
+
 /// A gauge of seconds.
 pub type SecondsGauge = Gauge<f64, std::sync::atomic::AtomicU64>;
 
@@ -79,6 +85,15 @@ pub struct Metrics {
     pub zone_events: Counter,
     /// Zone event and occupancy rows deleted by retention.
     pub zone_rows_pruned: Counter,
+    // --- Bounded disk (issue 16) ---
+    /// Track points of closed sessions deleted by `--track-retention`.
+    pub track_points_pruned: Counter,
+    /// Free bytes (for unprivileged users) of the database's filesystem, at the last check.
+    pub disk_free_bytes: Gauge,
+    /// Bytes of the database's files (`main`, `wal`), at the last check.
+    pub database_bytes: Family<DatabaseFileLabels, Gauge>,
+    /// Ingest requests refused because free disk space was under `--min-free-disk`.
+    pub low_disk_refused: Counter,
 }
 
 impl Default for Metrics {
@@ -244,8 +259,36 @@ impl Metrics {
             "Zone event and occupancy rows deleted by retention",
             zone_rows_pruned.clone(),
         );
+        let track_points_pruned = Counter::default();
+        registry.register(
+            "track_points_pruned",
+            "Track points of closed sessions deleted by retention",
+            track_points_pruned.clone(),
+        );
+        let disk_free_bytes = Gauge::default();
+        registry.register(
+            "disk_free_bytes",
+            "Free bytes of the database's filesystem at the last check",
+            disk_free_bytes.clone(),
+        );
+        let database_bytes = Family::<DatabaseFileLabels, Gauge>::default();
+        registry.register(
+            "database_bytes",
+            "Bytes of the database's main file and WAL at the last check",
+            database_bytes.clone(),
+        );
+        let low_disk_refused = Counter::default();
+        registry.register(
+            "low_disk_refused",
+            "Ingest requests answered 503 because free disk space was under the floor",
+            low_disk_refused.clone(),
+        );
         Metrics {
             registry: Arc::new(registry),
+            track_points_pruned,
+            disk_free_bytes,
+            database_bytes,
+            low_disk_refused,
             room_share_refused,
             kmeans_cache_hits,
             kmeans_cache_misses,

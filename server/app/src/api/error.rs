@@ -59,6 +59,10 @@ pub enum ApiError {
     TooManyRequests(u64),
     /// 503: temporarily unable (disk full, overloaded); retry after the given seconds.
     Unavailable(String, u64),
+    /// 503: free disk space is under `--min-free-disk`; the detail is shown (it
+    /// tells the operator what to do) and not logged per request (the disk guard
+    /// logs the change once).
+    LowDisk(String, u64),
     /// 500: a bug or an unexpected failure; the cause is logged, not shown.
     Internal(String),
 }
@@ -117,6 +121,11 @@ impl ApiError {
                 "unavailable",
                 "Service unavailable",
             ),
+            LowDisk(..) => (
+                StatusCode::SERVICE_UNAVAILABLE,
+                "low-disk",
+                "Free disk space low",
+            ),
             Internal(_) => (
                 StatusCode::INTERNAL_SERVER_ERROR,
                 "internal",
@@ -164,6 +173,10 @@ impl IntoResponse for ApiError {
                 tracing::warn!(detail = %d, "answering 503");
                 retry_after = Some(after);
                 "the service cannot take this request now; retry later".into()
+            }
+            ApiError::LowDisk(d, after) => {
+                retry_after = Some(after);
+                d
             }
             ApiError::Internal(cause) => {
                 tracing::error!(%cause, "internal error");

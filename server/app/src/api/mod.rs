@@ -57,6 +57,8 @@ pub struct App {
     pub limits: limits::Limits,
     /// The k-means maps last computed.
     pub kmeans_cache: maps::KmeansCache,
+    /// Whether free disk space is under `--min-free-disk` (ingest answers 503).
+    pub disk: crate::disk::DiskGuard,
 }
 
 impl Deref for AppState {

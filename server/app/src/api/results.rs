@@ -6,7 +6,7 @@ use axum::Json;
 use axum::body::Body;
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
-use axum::http::{HeaderMap, HeaderValue, header};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use futures_util::stream;
 use lidarspace_core::pipeline::Frame;
@@ -17,7 +17,7 @@ use utoipa_axum::routes;
 
 use super::AppState;
 use super::auth::Principal;
-use super::error::{ApiError, ApiResult, Problem};
+use super::error::{ApiError, ApiResult, Problem, problem_response};
 use super::rooms::room_or_404;
 use super::sessions::session_or_404;
 use crate::store::{TrackCursor, TrackPointRow, TrackQuery, TrackScope};
@@ -147,7 +147,9 @@ pub struct TrackPage {
     responses((status = 200, description = "A page of track points; with `Accept: text/csv`: rows `track_id,t,x,y`; \
             with `Accept: application/x-ndjson`: one point per line",
             content((TrackPage = "application/json"), (String = "text/csv"), (String = "application/x-ndjson"))),
-        (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem), (status = 422, body = Problem)))]
+        (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem),
+        (status = 410, body = Problem, description = "The track points were pruned by `--track-retention` (the summary is kept)"),
+        (status = 422, body = Problem)))]
 async fn session_tracks(
     State(state): State<AppState>,
     principal: Principal,
@@ -158,6 +160,19 @@ async fn session_tracks(
     let row = session_or_404(&state, &session_id).await?;
     principal.require_read(&row.room_id)?;
     let params = track_params(params)?;
+    if let Some(at) = state.store.track_points_pruned_at(&session_id).await? {
+        return Ok(problem_response(
+            StatusCode::GONE,
+            "track-points-pruned",
+            "Track points pruned",
+            format!(
+                "the track points of session `{session_id}` were pruned by retention at {at}; \
+                 its summary (GET .../summary) is kept"
+            ),
+            Vec::new(),
+            None,
+        ));
+    }
     tracks(state, TrackOwner::Session(session_id), params, &headers).await
 }
 

@@ -62,6 +62,7 @@ async fn post_session_scans(
         None => session_or_404(&state, &session_id).await?.room_id,
     };
     principal.require_ingest(&room_id)?;
+    refuse_on_low_disk(&state)?;
     let raw = raw.read(state.config.max_body_bytes).await?;
     let batch = decode_batch(&state, &headers, &raw)?;
     let handle = active
@@ -85,6 +86,7 @@ async fn post_room_scans(
     raw: body::UnreadBody,
 ) -> ApiResult<(StatusCode, Json<IngestResult>)> {
     principal.require_ingest(&room_id)?;
+    refuse_on_low_disk(&state)?;
     let open = state.sessions.open_handle_of(&room_id);
     if open.is_none() {
         room_or_404(&state, &room_id).await?;
@@ -103,6 +105,27 @@ async fn post_room_scans(
         }
     };
     ingest(&state, handle, batch).await
+}
+
+/// How long a client refused for want of disk space should wait: the guard looks
+/// every second, but space seldom returns that fast.
+const LOW_DISK_RETRY_AFTER_S: u64 = 10;
+
+/// 503 while free disk space is under `--min-free-disk` (see [`crate::disk`]):
+/// refused before anything is read or stored, so nothing accepted is at risk.
+fn refuse_on_low_disk(state: &AppState) -> ApiResult<()> {
+    if state.disk.is_low() {
+        state.metrics.low_disk_refused.inc();
+        return Err(ApiError::LowDisk(
+            format!(
+                "free disk space is under the server's floor of {} bytes (--min-free-disk); \
+                 scans are taken again once space returns",
+                state.config.min_free_disk_bytes
+            ),
+            LOW_DISK_RETRY_AFTER_S,
+        ));
+    }
+    Ok(())
 }
 
 /// Decodes the body by its content type: JSON or the binary layout; anything else is 415.

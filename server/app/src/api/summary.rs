@@ -3,6 +3,8 @@
 //!
 //! The handler streams the session's stored points from the store in time order,
 //! a page at a time, into [`lidarspace_core::summary`], which owns the analytics.
+//! Once retention pruned a closed session's points (session::track_retention),
+//! the per-track distance and point count stored before they went are served.
 
 use axum::Json;
 use axum::extract::{Path, State};
@@ -17,15 +19,11 @@ use super::AppState;
 use super::auth::Principal;
 use super::error::{ApiResult, Problem};
 use super::sessions::session_or_404;
-use crate::store::{TrackCursor, TrackQuery, TrackScope};
 pub use lidarspace_core::summary::CountChange;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(session_summary))
 }
-
-/// Points read per store query.
-const PAGE_POINTS: i64 = 5_000;
 
 /// One person's track in numbers.
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
@@ -78,49 +76,45 @@ async fn session_summary(
 ) -> ApiResult<Json<SessionSummary>> {
     let row = session_or_404(&state, &session_id).await?;
     principal.require_read(&row.room_id)?;
-    // Walk every point once, in time order; per track only the last position is kept.
-    let mut walked = PathLengths::default();
-    let mut after: Option<TrackCursor> = None;
-    loop {
-        let query = TrackQuery {
-            from: None,
-            to: None,
-            after: after.as_ref(),
-            limit: PAGE_POINTS,
-        };
-        let points = state
-            .store
-            .track_points(TrackScope::Session(&session_id), &query)
-            .await?;
-        for p in &points {
-            walked.add(p.track_id, p.t, p.x, p.y);
-        }
-        if (points.len() as i64) < PAGE_POINTS {
-            break;
-        }
-        after = points.last().map(|p| TrackCursor {
-            t: p.t,
-            session_id: p.session_id.clone(),
-            track_id: p.track_id,
-        });
-    }
+    // Once retention pruned the points, each track's walk was stored before they went.
+    // The tracks are read after the walk: should retention store them meanwhile,
+    // the stored figures win over a walk of what was left.
+    let pruned = state
+        .store
+        .track_points_pruned_at(&session_id)
+        .await?
+        .is_some();
+    let walked = if pruned {
+        PathLengths::default()
+    } else {
+        state.store.session_path_lengths(&session_id).await?
+    };
     let rows = state.store.session_track_summaries(&session_id).await?;
     let people_count = count_over_time(rows.iter().map(|r| (r.first_seen, r.last_seen)));
     let tracks: Vec<TrackSummary> = rows
         .iter()
         .map(|r| {
-            let w = walked.track(r.track_id);
+            let (distance_m, points) = r.walked.unwrap_or_else(|| {
+                walked
+                    .track(r.track_id)
+                    .map_or((0.0, 0), |w| (w.distance_m, w.points))
+            });
             TrackSummary {
                 track_id: r.track_id as u64,
                 first_seen: r.first_seen,
                 last_seen: r.last_seen,
                 time_in_room_s: r.last_seen - r.first_seen,
-                distance_m: w.map_or(0.0, |w| w.distance_m),
-                points: w.map_or(0, |w| w.points),
+                distance_m,
+                points,
             }
         })
         .collect();
-    let span = walked.span();
+    // A track's first and last sighting are those of its points, so the tracks'
+    // span is the points' span (and stays once the points are pruned).
+    let span = rows
+        .iter()
+        .map(|r| (r.first_seen, r.last_seen))
+        .reduce(|a, b| (a.0.min(b.0), a.1.max(b.1)));
     Ok(Json(SessionSummary {
         session_id,
         state: row.state,

@@ -4,6 +4,7 @@
 //! How a scan moves through them is told in the README's Architecture section.
 
 pub mod retention;
+pub mod track_retention;
 pub mod worker;
 pub mod writer;
 pub mod zone_retention;

@@ -118,6 +118,13 @@ impl Store {
         &self.filename
     }
 
+    /// The database file on disk; None for an in-memory database.
+    pub fn database_file(&self) -> Option<PathBuf> {
+        let name = self.filename.to_string_lossy();
+        (!name.is_empty() && !name.starts_with("file:") && !name.contains(":memory:"))
+            .then(|| self.filename.clone())
+    }
+
     pub async fn ping(&self) -> StoreResult<()> {
         sqlx::query("SELECT 1").execute(&self.pool).await?;
         Ok(())

@@ -3,13 +3,17 @@
 use std::sync::Arc;
 
 use lidarspace_core::pipeline::Frame;
+use lidarspace_core::summary::PathLengths;
 use lidarspace_core::zones::ZoneEvent;
 use lidarspace_model::MapSnapshot;
 use serde::{Deserialize, Serialize};
 use sqlx::{AssertSqlSafe, Row};
 
 use super::events::Occupancy;
-use super::{Store, StoreResult};
+use super::{Store, StoreResult, now_rfc3339};
+
+/// Points read per query when walking a whole session.
+const WALK_PAGE_POINTS: i64 = 5_000;
 
 /// What a worker stores after processing journal rows up to `processed_seq`.
 /// Owned, so the journal writer can commit it in its group transaction.
@@ -63,6 +67,9 @@ pub struct TrackRow {
     pub track_id: i64,
     pub first_seen: f64,
     pub last_seen: f64,
+    /// Distance walked (metres) and points, stored once the track's points were
+    /// pruned by retention; None while the points are there to walk.
+    pub walked: Option<(f64, u64)>,
 }
 
 /// Whose track points to read.
@@ -74,19 +81,144 @@ pub enum TrackScope<'a> {
 
 impl Store {
     pub async fn session_track_summaries(&self, session_id: &str) -> StoreResult<Vec<TrackRow>> {
-        let rows = sqlx::query("SELECT track_id, first_seen, last_seen FROM tracks WHERE session_id = ? ORDER BY track_id")
-            .bind(session_id)
-            .fetch_all(&self.pool)
-            .await?;
+        let rows = sqlx::query(
+            "SELECT track_id, first_seen, last_seen, distance_m, points FROM tracks \
+             WHERE session_id = ? ORDER BY track_id",
+        )
+        .bind(session_id)
+        .fetch_all(&self.pool)
+        .await?;
         rows.iter()
             .map(|r| {
+                let distance: Option<f64> = r.try_get(3)?;
+                let points: Option<i64> = r.try_get(4)?;
                 Ok(TrackRow {
                     track_id: r.try_get(0)?,
                     first_seen: r.try_get(1)?,
                     last_seen: r.try_get(2)?,
+                    walked: distance.zip(points).map(|(d, n)| (d, n.max(0) as u64)),
                 })
             })
             .collect()
+    }
+
+    /// Walks every stored point of a session once, in time order, a page at a time:
+    /// per track the distance and point count (what the summary serves).
+    pub async fn session_path_lengths(&self, session_id: &str) -> StoreResult<PathLengths> {
+        let mut walked = PathLengths::default();
+        let mut after: Option<TrackCursor> = None;
+        loop {
+            let query = TrackQuery {
+                from: None,
+                to: None,
+                after: after.as_ref(),
+                limit: WALK_PAGE_POINTS,
+            };
+            let points = self
+                .track_points(TrackScope::Session(session_id), &query)
+                .await?;
+            for p in &points {
+                walked.add(p.track_id, p.t, p.x, p.y);
+            }
+            if (points.len() as i64) < WALK_PAGE_POINTS {
+                return Ok(walked);
+            }
+            after = points.last().map(|p| TrackCursor {
+                t: p.t,
+                session_id: p.session_id.clone(),
+                track_id: p.track_id,
+            });
+        }
+    }
+
+    /// When retention began pruning the session's track points (RFC 3339), if it has.
+    pub async fn track_points_pruned_at(&self, session_id: &str) -> StoreResult<Option<String>> {
+        let row = sqlx::query("SELECT track_points_pruned_at FROM sessions WHERE id = ?")
+            .bind(session_id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(row
+            .map(|r| r.try_get::<Option<String>, _>(0))
+            .transpose()?
+            .flatten())
+    }
+
+    /// Closed sessions, closed before `closed_before` (RFC 3339, the format of
+    /// `closed_at`), that still have track points; with whether their track
+    /// summaries were already stored (a pass that stopped half-way).
+    pub async fn sessions_with_old_track_points(
+        &self,
+        closed_before: &str,
+        limit: i64,
+    ) -> StoreResult<Vec<(String, bool)>> {
+        let rows = sqlx::query(
+            "SELECT s.id, s.track_points_pruned_at IS NOT NULL FROM sessions s \
+             WHERE s.state = 'closed' AND s.closed_at < ? \
+             AND EXISTS (SELECT 1 FROM track_points p WHERE p.session_id = s.id) ORDER BY s.seq LIMIT ?",
+        )
+        .bind(closed_before)
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| Ok((r.try_get::<String, _>(0)?, r.try_get::<bool, _>(1)?)))
+            .collect()
+    }
+
+    /// Stores each track's distance and point count from `walked` and marks the
+    /// closed session's points as being pruned, in one transaction: from then on
+    /// the summary reads these instead of the points.
+    pub async fn store_walked_tracks(
+        &self,
+        session_id: &str,
+        walked: &PathLengths,
+    ) -> StoreResult<()> {
+        let tracks = self.session_track_summaries(session_id).await?;
+        let mut tx = self.pool.begin().await?;
+        let marked = sqlx::query(
+            "UPDATE sessions SET track_points_pruned_at = ? \
+             WHERE id = ? AND state = 'closed' AND track_points_pruned_at IS NULL",
+        )
+        .bind(now_rfc3339())
+        .bind(session_id)
+        .execute(&mut *tx)
+        .await?;
+        if marked.rows_affected() == 0 {
+            // Open, or stored already: walking what is left would undercount.
+            return Ok(());
+        }
+        for track in &tracks {
+            let w = walked.track(track.track_id);
+            sqlx::query(
+                "UPDATE tracks SET distance_m = ?, points = ? WHERE session_id = ? AND track_id = ?",
+            )
+            .bind(w.map_or(0.0, |w| w.distance_m))
+            .bind(w.map_or(0, |w| w.points as i64))
+            .bind(session_id)
+            .bind(track.track_id)
+            .execute(&mut *tx)
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Deletes up to `limit` of the oldest track points of a session whose track
+    /// summaries are stored ([`Self::store_walked_tracks`]), in one short
+    /// transaction; returns how many went.
+    pub async fn prune_track_points_batch(&self, session_id: &str, limit: i64) -> StoreResult<u64> {
+        let done = sqlx::query(
+            "DELETE FROM track_points WHERE (session_id, t, track_id) IN \
+             (SELECT session_id, t, track_id FROM track_points WHERE session_id = ? \
+              AND EXISTS (SELECT 1 FROM sessions WHERE id = ? AND track_points_pruned_at IS NOT NULL) \
+              ORDER BY t LIMIT ?)",
+        )
+        .bind(session_id)
+        .bind(session_id)
+        .bind(limit)
+        .execute(&self.pool)
+        .await?;
+        Ok(done.rows_affected())
     }
 
     /// Track points of one session, or of every session of a room, in (t, session_id, track_id) order.

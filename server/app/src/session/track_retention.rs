@@ -1,0 +1,84 @@
+//! Retention of track points: the points of sessions closed longer ago than the
+//! retention are deleted, so a room recorded round the clock does not grow its
+//! results without bound. What stays: the session, its tracks (first and last
+//! sighting) and, stored just before the first point goes, each track's walked
+//! distance and point count, so the session summary is served as before. The
+//! map and last frame are one row per session and stay; zone events and
+//! occupancy have their own retention ([`super::zone_retention`]).
+//!
+//! Age is wall clock since the session closed (an operational policy, like the
+//! journal's for closed sessions); what is stored never depends on it. Deletes
+//! run in short batches with pauses, so the journal writer's group commits
+//! interleave. A pass stopped half-way (a restart) goes on deleting, and never
+//! walks the points again: the stored figures are of the whole session.
+
+use std::time::{Duration, SystemTime};
+
+use crate::metrics::Metrics;
+use crate::store::{Store, StoreResult};
+
+/// Points deleted per transaction.
+const BATCH_ROWS: i64 = 500;
+/// Sessions looked at per pass.
+const SESSIONS_PER_PASS: i64 = 64;
+/// Pause between two delete transactions, so writers get the database in between.
+const BETWEEN_BATCHES: Duration = Duration::from_millis(5);
+
+/// How long track points of closed sessions stay, and how often to look.
+#[derive(Clone, Copy, Debug)]
+pub struct TrackRetention {
+    pub keep: Duration,
+    pub interval: Duration,
+}
+
+/// Starts the pruning task of one server; it runs until the runtime stops.
+pub fn spawn(
+    store: Store,
+    metrics: Metrics,
+    retention: TrackRetention,
+) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(retention.interval);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tick.tick().await;
+            match prune_once(&store, &metrics, retention.keep).await {
+                Ok(0) => {}
+                Ok(deleted) => tracing::info!(deleted, "pruned old track points"),
+                Err(e) => {
+                    tracing::warn!(error = %e, "track point pruning failed; trying again later")
+                }
+            }
+        }
+    })
+}
+
+/// One pass; returns the points deleted (also counted in the metrics as they go).
+pub async fn prune_once(store: &Store, metrics: &Metrics, keep: Duration) -> StoreResult<u64> {
+    let Some(cutoff) = SystemTime::now().checked_sub(keep) else {
+        return Ok(0);
+    };
+    let cutoff = humantime::format_rfc3339_millis(cutoff).to_string();
+    let mut deleted = 0;
+    for (session_id, summarised) in store
+        .sessions_with_old_track_points(&cutoff, SESSIONS_PER_PASS)
+        .await?
+    {
+        if !summarised {
+            let walked = store.session_path_lengths(&session_id).await?;
+            store.store_walked_tracks(&session_id, &walked).await?;
+        }
+        loop {
+            let n = store
+                .prune_track_points_batch(&session_id, BATCH_ROWS)
+                .await?;
+            metrics.track_points_pruned.inc_by(n);
+            deleted += n;
+            if n < BATCH_ROWS as u64 {
+                break;
+            }
+            tokio::time::sleep(BETWEEN_BATCHES).await;
+        }
+    }
+    Ok(deleted)
+}
