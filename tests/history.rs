@@ -179,9 +179,9 @@ async fn a_csv_export_of_a_million_points_streams_with_flat_memory() {
         .await
         .expect("the test opens the database");
     sqlx::query(
-        "INSERT INTO track_points (session_id, t, track_id, x, y, vx, vy) \
+        "INSERT INTO track_points (session_id, t, track_id, x, y) \
          WITH RECURSIVE n(i) AS (SELECT 0 UNION ALL SELECT i + 1 FROM n WHERE i < ? - 1) \
-         SELECT ?, 1700000000.0 + (i / ?) * 0.04, i % ?, 1.0 + (i % 977) * 0.005, 2.0 + (i % 613) * 0.007, 0, 0 FROM n",
+         SELECT ?, 1700000000.0 + (i / ?) * 0.04, i % ?, 1.0 + (i % 977) * 0.005, 2.0 + (i % 613) * 0.007 FROM n",
     )
     .bind(POINTS)
     .bind(&session_id)

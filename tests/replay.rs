@@ -506,6 +506,18 @@ async fn journal_rows_of_earlier_builds_stay_readable_and_new_ones_are_compact()
         "{per_scan} bytes per scan of {beams} beams"
     );
     assert!(rows.iter().all(|r| r.3 == 1));
+    // On disk the rows fill their pages (a new database's 16 KiB pages hold about
+    // fifteen rows of ~1.1 kB; 4 KiB pages held three and left over a fifth empty).
+    let (page_bytes, payload_bytes): (i64, i64) = sqlx::query_as(
+        "SELECT SUM(pgsize), SUM(payload) FROM dbstat WHERE name = 'scans' AND pagetype = 'leaf'",
+    )
+    .fetch_one(&pool)
+    .await
+    .expect("dbstat");
+    assert!(
+        page_bytes as f64 <= 1.2 * payload_bytes as f64,
+        "{page_bytes} bytes of pages for {payload_bytes} bytes of journal rows"
+    );
     // Rewritten as an earlier build wrote them (little-endian f32, codec 0): they
     // read back the same, and the recording is the very same text.
     let raw = |bytes: &[u8]| -> Vec<u8> {

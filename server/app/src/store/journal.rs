@@ -50,11 +50,7 @@ impl JournalWriter {
         // A log that started over is cut back to this size, so a burst does not keep
         // its disk space. Above the restart length: under steady load the file is
         // written over in place rather than cut and grown again each time.
-        conn.pragma_update(
-            None,
-            "journal_size_limit",
-            WAL_RESTART_FRAMES * 4096 * 5 / 4,
-        )?;
+        conn.pragma_update(None, "journal_size_limit", WAL_RESTART_BYTES * 5 / 4)?;
         Ok(JournalWriter { conn })
     }
 
@@ -170,17 +166,18 @@ impl JournalWriter {
     }
 }
 
-/// WAL frames after which the log should start over: 256 MB of 4 KiB pages. Under
+/// WAL bytes after which the log should start over: 256 MB (in frames of the
+/// database's page size: 65536 of 4 KiB, 16384 of 16 KiB). Under
 /// constant commits it never does by itself (each commit finds frames not yet copied),
 /// so the [`Checkpointer`] catches up with the writer and then has the writer copy
 /// the last few frames itself ([`JournalWriter::restart_wal`]), which holds up
 /// commits for 15–40 ms on this disk. At 30 live rooms the WAL grows about 80 MB/s:
 /// a restart every 3.3 s.
-const WAL_RESTART_FRAMES: i64 = 65536;
+const WAL_RESTART_BYTES: i64 = 256 << 20;
 
-/// The Checkpointer's catch-up stops once a pass finds at most this many new frames
-/// (4 MB): what is left for the writer to copy between two commits.
-const CATCH_UP_FRAMES: i64 = 1024;
+/// The Checkpointer's catch-up stops once a pass finds at most this many new bytes
+/// of frames: what is left for the writer to copy between two commits.
+const CATCH_UP_BYTES: i64 = 4 << 20;
 
 /// Catch-up passes at most: under a write rate close to the disk's, the
 /// Checkpointer never gets closer and the writer copies what is left.
@@ -189,6 +186,9 @@ const CATCH_UP_PASSES: usize = 8;
 /// Checkpoints the WAL beside the writer (see the module doc).
 pub struct Checkpointer {
     conn: Connection,
+    /// [`WAL_RESTART_BYTES`] and [`CATCH_UP_BYTES`] in frames of this database's pages.
+    restart_frames: i64,
+    catch_up_frames: i64,
 }
 
 impl Checkpointer {
@@ -196,7 +196,14 @@ impl Checkpointer {
         let conn = open_connection(store.filename())?;
         conn.busy_timeout(Duration::from_secs(5))?;
         conn.pragma_update(None, "synchronous", "FULL")?;
-        Ok(Checkpointer { conn })
+        let page_bytes: i64 = conn
+            .query_row("PRAGMA page_size", [], |r| r.get::<_, i64>(0))?
+            .max(512);
+        Ok(Checkpointer {
+            conn,
+            restart_frames: WAL_RESTART_BYTES / page_bytes,
+            catch_up_frames: CATCH_UP_BYTES / page_bytes,
+        })
     }
 
     /// Copies what it can of the WAL into the database without blocking the writer.
@@ -206,14 +213,14 @@ impl Checkpointer {
     /// up with the writer first, so that the writer's own share is small.
     pub fn checkpoint(&self) -> StoreResult<bool> {
         let mut log = self.passive()?;
-        if log < WAL_RESTART_FRAMES {
+        if log < self.restart_frames {
             return Ok(false);
         }
         for _ in 0..CATCH_UP_PASSES {
             let now = self.passive()?;
             let grown = now - log;
             log = now;
-            if grown <= CATCH_UP_FRAMES {
+            if grown <= self.catch_up_frames {
                 break;
             }
         }
@@ -274,22 +281,14 @@ fn results_in(tx: &rusqlite::Transaction<'_>, commit: &ResultsCommit) -> StoreRe
     let mut seen: Vec<(i64, f64, f64)> = Vec::new();
     {
         let mut insert = tx.prepare_cached(
-            "INSERT INTO track_points (session_id, t, track_id, x, y, vx, vy) VALUES (?, ?, ?, ?, ?, ?, ?) \
+            "INSERT INTO track_points (session_id, t, track_id, x, y) VALUES (?, ?, ?, ?, ?) \
              ON CONFLICT DO NOTHING",
         )?;
         for frame in &commit.frames {
             let t = frame.stamp;
             for person in &frame.people {
                 let track_id = person.track_id as i64;
-                insert.execute(params![
-                    commit.session_id,
-                    t,
-                    track_id,
-                    person.x,
-                    person.y,
-                    person.vx,
-                    person.vy
-                ])?;
+                insert.execute(params![commit.session_id, t, track_id, person.x, person.y])?;
                 match seen.iter_mut().find(|(id, _, _)| *id == track_id) {
                     Some((_, first, last)) => {
                         *first = first.min(t);

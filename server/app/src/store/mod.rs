@@ -82,6 +82,11 @@ impl StoreError {
     }
 }
 
+/// Page size of a new database. A journal row is about 1.1 kB (a 1081-beam scan in
+/// the codec): 4 KiB pages hold three and leave a quarter of each page empty (about
+/// 300 B a scan); 16 KiB pages hold about fifteen and leave some 35 B a scan.
+const PAGE_BYTES: u32 = 16 * 1024;
+
 pub fn now_rfc3339() -> String {
     humantime::format_rfc3339_millis(std::time::SystemTime::now()).to_string()
 }
@@ -99,6 +104,8 @@ impl Store {
     pub async fn open(url: &str) -> StoreResult<Store> {
         let options = SqliteConnectOptions::from_str(url)?
             .create_if_missing(true)
+            // Takes effect for a new database only (an existing one in WAL mode keeps its own).
+            .page_size(PAGE_BYTES)
             .journal_mode(SqliteJournalMode::Wal)
             // FULL: a committed transaction survives power loss, which a 202 promises.
             .synchronous(SqliteSynchronous::Full)
