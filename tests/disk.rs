@@ -95,9 +95,10 @@ async fn scans_stored(db: &Path, session_id: &str) -> i64 {
 #[tokio::test]
 async fn a_full_disk_gives_503_and_ingest_recovers_when_space_returns() {
     let started = Instant::now();
-    let fs = Tmpfs::mount("1536k");
+    let fs = Tmpfs::mount("3m");
     let db = db_in(&fs.path);
-    // No floor: this is about the disk really filling up.
+    // No floor: this is about the disk really filling up. 3 MiB: a new database
+    // (16 KiB pages, about forty tables and indexes) and its WAL take half of it.
     let s = Server::start(&db, &["--min-free-disk", "0"]);
     let mut scenario = scenarios::line();
     scenario.duration_s = 30.0;
@@ -170,34 +171,7 @@ async fn a_full_disk_gives_503_and_ingest_recovers_when_space_returns() {
     // Space returns: the same batch is taken again (after a retry or two while the
     // writer notices), and the rest of the recording follows.
     fs.resize("64m");
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while next < batches.len() {
-        let (status, ack) = s.post(&path, Some(ADMIN), batches[next].clone()).await;
-        match status {
-            202 => {
-                acked += ack["accepted"].as_u64().expect("accepted");
-                next += 1;
-            }
-            503 => {
-                assert!(Instant::now() < deadline, "ingest did not recover: {ack}");
-                tokio::time::sleep(Duration::from_millis(100)).await;
-            }
-            other => panic!("{other} {ack}"),
-        }
-    }
-    let (status, closed) = s
-        .post(
-            &format!("/api/v1/sessions/{session_id}/close"),
-            Some(ADMIN),
-            json!({}),
-        )
-        .await;
-    assert_eq!(status, 200, "{closed}");
-    assert_eq!(closed["scans_accepted"], json!(acked), "{closed}");
-    assert_eq!(closed["scans_processed"], json!(acked), "{closed}");
-    s.kill();
-    // Every acknowledged scan is in the journal; none more.
-    assert_eq!(scans_stored(&db, &session_id).await, acked as i64);
+    let acked = post_rest_and_close(s, &db, &session_id, &batches[next..], acked).await;
     let max = latencies.iter().max().copied().unwrap_or_default();
     eprintln!(
         "disk: full after {full_after} batches of {}; 503 answered in at most {max:?}; \
@@ -295,21 +269,35 @@ async fn under_the_free_space_floor_ingest_gives_503_and_resumes_by_itself() {
 
     // The file goes: ingest resumes with no one doing anything else.
     std::fs::remove_file(&filler).expect("filler removed");
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while next < batches.len() {
-        let resp = post_batch(&s, &path, &batches[next]).await;
-        match resp.status().as_u16() {
-            202 => {
-                acked += resp.json::<Value>().await.expect("ack")["accepted"]
-                    .as_u64()
-                    .expect("accepted");
-                next += 1;
+    post_rest_and_close(s, &db, &session_id, &batches[next..], acked).await;
+}
+
+/// Posts `rest` in order, retrying 503s for up to 30 s each (until the server takes
+/// scans again), closes the session, and checks that every acknowledged scan (`acked`
+/// so far and these) was processed and is in the journal, none more. Returns the acked.
+async fn post_rest_and_close(
+    s: Server,
+    db: &Path,
+    session_id: &str,
+    rest: &[Value],
+    mut acked: u64,
+) -> u64 {
+    let path = format!("/api/v1/sessions/{session_id}/scans");
+    for batch in rest {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            let (status, ack) = s.post(&path, Some(ADMIN), batch.clone()).await;
+            match status {
+                202 => {
+                    acked += ack["accepted"].as_u64().expect("accepted");
+                    break;
+                }
+                503 => {
+                    assert!(Instant::now() < deadline, "ingest did not resume: {ack}");
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                }
+                other => panic!("{other} {ack}"),
             }
-            503 => {
-                assert!(Instant::now() < deadline, "ingest did not resume");
-                tokio::time::sleep(Duration::from_millis(100)).await;
-            }
-            other => panic!("{other} {}", resp.text().await.unwrap_or_default()),
         }
     }
     let (status, closed) = s
@@ -323,5 +311,6 @@ async fn under_the_free_space_floor_ingest_gives_503_and_resumes_by_itself() {
     assert_eq!(closed["scans_accepted"], json!(acked), "{closed}");
     assert_eq!(closed["scans_processed"], json!(acked), "{closed}");
     s.kill();
-    assert_eq!(scans_stored(&db, &session_id).await, acked as i64);
+    assert_eq!(scans_stored(db, session_id).await, acked as i64);
+    acked
 }

@@ -23,12 +23,12 @@ use std::time::{Duration, SystemTime};
 
 use crate::store::Store;
 
-/// Journal rows deleted per transaction.
-const BATCH_ROWS: i64 = 500;
+/// Journal rows (and, for the other retentions, rows) deleted per transaction.
+pub(super) const BATCH_ROWS: i64 = 500;
 /// Sessions looked at per pass.
-const SESSIONS_PER_PASS: i64 = 64;
+pub(super) const SESSIONS_PER_PASS: i64 = 64;
 /// Pause between two delete transactions, so writers get the database in between.
-const BETWEEN_BATCHES: Duration = Duration::from_millis(5);
+pub(super) const BETWEEN_BATCHES: Duration = Duration::from_millis(5);
 
 /// How long processed journal rows are kept, and how often to look for old ones.
 #[derive(Clone, Copy, Debug)]

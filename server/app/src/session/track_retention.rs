@@ -14,15 +14,9 @@
 
 use std::time::{Duration, SystemTime};
 
+use super::retention::{BATCH_ROWS, BETWEEN_BATCHES, SESSIONS_PER_PASS};
 use crate::metrics::Metrics;
 use crate::store::{Store, StoreResult};
-
-/// Points deleted per transaction.
-const BATCH_ROWS: i64 = 500;
-/// Sessions looked at per pass.
-const SESSIONS_PER_PASS: i64 = 64;
-/// Pause between two delete transactions, so writers get the database in between.
-const BETWEEN_BATCHES: Duration = Duration::from_millis(5);
 
 /// How long track points of closed sessions stay, and how often to look.
 #[derive(Clone, Copy, Debug)]
