@@ -62,6 +62,10 @@ pub enum ApiError {
     /// 503 from a load limit (a room over its share): counted in a metric, not logged,
     /// since under a flood logging each would cost more than the refusal.
     Shed(String, u64),
+    /// 503: free disk space is under `--min-free-disk`; the detail is shown (it
+    /// tells the operator what to do) and not logged per request (the disk guard
+    /// logs the change once).
+    LowDisk(String, u64),
     /// 500: a bug or an unexpected failure; the cause is logged, not shown.
     Internal(String),
 }
@@ -120,6 +124,11 @@ impl ApiError {
                 "unavailable",
                 "Service unavailable",
             ),
+            LowDisk(..) => (
+                StatusCode::SERVICE_UNAVAILABLE,
+                "low-disk",
+                "Free disk space low",
+            ),
             Internal(_) => (
                 StatusCode::INTERNAL_SERVER_ERROR,
                 "internal",
@@ -168,7 +177,7 @@ impl IntoResponse for ApiError {
                 retry_after = Some(after);
                 "the service cannot take this request now; retry later".into()
             }
-            ApiError::Shed(d, after) => {
+            ApiError::Shed(d, after) | ApiError::LowDisk(d, after) => {
                 retry_after = Some(after);
                 d
             }

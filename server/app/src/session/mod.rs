@@ -6,6 +6,7 @@
 pub mod deletion;
 pub mod retention;
 pub mod room_counts;
+pub mod track_retention;
 pub mod worker;
 pub mod writer;
 pub mod zone_retention;
