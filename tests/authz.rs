@@ -217,6 +217,26 @@ const TABLE: &[(&str, &str, [Expect; 8])] = &[
         "/api/v1/sessions/{session_id}/events",
         [U, U, U, U, F, A, F, A],
     ),
+    (
+        "GET",
+        "/api/v1/rooms/{room_id}/webhooks",
+        [U, U, U, U, F, F, F, A],
+    ),
+    (
+        "POST",
+        "/api/v1/rooms/{room_id}/webhooks",
+        [U, U, U, U, F, F, F, A],
+    ),
+    (
+        "DELETE",
+        "/api/v1/rooms/{room_id}/webhooks/{webhook_id}",
+        [U, U, U, U, F, F, F, A],
+    ),
+    (
+        "GET",
+        "/api/v1/rooms/{room_id}/webhooks/{webhook_id}/deliveries",
+        [U, U, U, U, F, F, F, A],
+    ),
     ("GET", "/api/v1/tokens", [U, U, U, U, F, F, F, A]),
     ("POST", "/api/v1/tokens", [U, U, U, U, F, F, F, A]),
     (
@@ -391,6 +411,20 @@ async fn request_for(
     let room = w.room_a.clone();
     let session = w.session_a.clone();
     let zone_body = json!({"name": "door", "kind": "line", "points": [[1.0, 1.0], [2.0, 1.0]]});
+    // Routes of one webhook act on a fresh one (a delete consumes it).
+    let template = &if template.contains("{webhook_id}") {
+        let (status, hook) = s
+            .post(
+                &format!("/api/v1/rooms/{room}/webhooks"),
+                Some(ADMIN),
+                json!({"url": "http://127.0.0.1:9/hook"}),
+            )
+            .await;
+        assert_eq!(status, 201, "{hook}");
+        template.replace("{webhook_id}", hook["id"].as_str().expect("id"))
+    } else {
+        template.to_string()
+    };
     // Routes of one zone act on a fresh one (a delete consumes it).
     let template = &if template.contains("{zone_id}") {
         let (status, zone) = s
@@ -406,6 +440,13 @@ async fn request_for(
         template.to_string()
     };
     match (method, template.as_str()) {
+        ("POST", "/api/v1/rooms/{room_id}/webhooks") => (
+            format!("/api/v1/rooms/{room}/webhooks"),
+            Some(json!({"url": "http://127.0.0.1:9/hook"})),
+        ),
+        ("DELETE", path) if path.starts_with("/api/v1/rooms/{room_id}/webhooks/") => {
+            (path.replace("{room_id}", &room), None)
+        }
         ("POST", "/api/v1/rooms/{room_id}/zones") => {
             (format!("/api/v1/rooms/{room}/zones"), Some(zone_body))
         }

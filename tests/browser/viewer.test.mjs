@@ -269,6 +269,51 @@ describe('lidarspace viewer against the real demo', () => {
     await page.waitForFunction(() => window.lidarspace.mode === 'live' && window.lidarspace.people.length > 0, null, { timeout: 20_000 });
   });
 
+  it('lets an admin draw a zone on the map and shows its live count change', async () => {
+    const admin = serverLog.match(/admin token: (\S+)/);
+    assert.ok(admin, 'the demo prints its admin token');
+    const before = await viewerState();
+    assert.equal(before.mode, 'live');
+    await page.fill('#admin-token', admin[1]);
+    await page.click('#admin-use');
+    await page.fill('#zone-name', 'left half');
+    await page.fill('#zone-capacity', '2');
+    await page.click('#draw-zone');
+    const { width_m: w, depth_m: d } = before.room;
+    const corners = [[0.05, 0.05], [w / 2, 0.05], [w / 2, d - 0.05], [0.05, d - 0.05]];
+    for (const corner of corners) {
+      const at = await page.evaluate(([x, y]) => window.lidarspace.pageOf(x, y), corner);
+      await page.mouse.click(at.x, at.y);
+    }
+    assert.deepEqual((await viewerState()).drafting, { kind: 'polygon', points: 4 });
+    await page.click('#finish-zone');
+    await page.waitForFunction(() => window.lidarspace.zones.some((z) => z.name === 'left half'), null, { timeout: 10_000 });
+    const drawn = await viewerState();
+    assert.equal(drawn.drafting, null);
+    const zone = drawn.zones.find((z) => z.name === 'left half');
+    assert.equal(zone.kind, 'polygon');
+    assert.equal(zone.points, 4);
+    // The server stored the corners that were clicked (within a pixel).
+    const stored = await page.evaluate(
+      async ([room, id, token]) => (await (await fetch(`/api/v1/rooms/${room}/zones/${id}`, { headers: { Authorization: `Bearer ${token}` } })).json()).points,
+      [before.room.id, zone.id, admin[1]],
+    );
+    const pixel = 1.5 / drawn.camera.scale;
+    stored.forEach(([x, y], i) => assert.ok(Math.hypot(x - corners[i][0], y - corners[i][1]) < pixel, `corner ${i}: ${x}, ${y}`));
+    // Live counts: walkers cross its border, so its entries and exits grow.
+    const moves = (id) => {
+      const z = window.lidarspace.zones.find((q) => q.id === id);
+      return z ? z.entries + z.exits : -1;
+    };
+    await page.waitForFunction(`(${moves})(${zone.id}) >= 1`, null, { timeout: 30_000 });
+    const first = await page.evaluate(`(${moves})(${zone.id})`);
+    await page.waitForFunction(`(${moves})(${zone.id}) > ${first}`, null, { timeout: 60_000 });
+    const listed = await page.textContent(`#zones-list li[data-zone-id="${zone.id}"]`);
+    assert.match(listed, /left half · \d+\/2 inside/);
+    assert.ok((await viewerState()).zone_events > 0, 'zone events are listed');
+    await page.screenshot({ path: path.join(screenshotDir, 'viewer-zones.png') });
+  });
+
   it('connects with a token pasted into the field', async () => {
     // A new tab has its own sessionStorage: no token until one is pasted.
     const tab = await context.newPage();

@@ -23,6 +23,11 @@ pub struct Server {
 impl Server {
     /// Starts the binary on `db` (a file path) with extra arguments.
     pub fn start(db: &Path, extra: &[&str]) -> Server {
+        Server::start_with_env(db, extra, &[])
+    }
+
+    /// [`Server::start`] with extra environment variables (secrets that never go on the command line).
+    pub fn start_with_env(db: &Path, extra: &[&str], env: &[(&str, &str)]) -> Server {
         let mut child = Command::new(env!("CARGO_BIN_EXE_lidarspace"))
             .arg("serve")
             .args(["--bind", "127.0.0.1:0", "--admin-token", ADMIN])
@@ -30,6 +35,7 @@ impl Server {
             .arg(format!("sqlite://{}", db.display()))
             .args(extra)
             .env("RUST_LOG", "warn")
+            .envs(env.iter().copied())
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
             .spawn()
@@ -127,6 +133,77 @@ impl Server {
             assert_eq!(status, 201, "{body}");
         }
         room_id
+    }
+
+    /// A metric's value from `/metrics` (the line `name value`); panics when absent.
+    pub async fn metric(&self, name: &str) -> f64 {
+        let text = self
+            .client
+            .get(self.url("/metrics"))
+            .send()
+            .await
+            .expect("metrics")
+            .text()
+            .await
+            .expect("text");
+        text.lines()
+            .find_map(|l| l.strip_prefix(&format!("{name} ")))
+            .and_then(|v| v.trim().parse().ok())
+            .unwrap_or_else(|| panic!("{name} in {text}"))
+    }
+
+    /// A room of the 8 s `enter_and_leave` scenario with the paper room's zones
+    /// and lines (`sim::paper_room_zones`), and the scenario.
+    pub async fn zoned_room(&self) -> (String, lidarspace_core::sim::Scenario) {
+        let mut scenario = lidarspace_core::sim::scenarios::enter_and_leave();
+        scenario.duration_s = 8.0;
+        let room = self.scenario_room(&scenario).await;
+        for zone in lidarspace_core::sim::paper_room_zones() {
+            let mut body = serde_json::to_value(&zone).expect("json");
+            body.as_object_mut().expect("object").remove("id");
+            let (status, answer) = self
+                .post(&format!("/api/v1/rooms/{room}/zones"), Some(ADMIN), body)
+                .await;
+            assert_eq!(status, 201, "{answer}");
+        }
+        (room, scenario)
+    }
+
+    /// Plays a scenario (seed 3) into a new session of the room, closes it, and
+    /// returns the session and its stored zone events (more than 5).
+    pub async fn play_closed(
+        &self,
+        room: &str,
+        scenario: lidarspace_core::sim::Scenario,
+    ) -> (String, Vec<Value>) {
+        let session = self.open_session(room).await;
+        for b in lidarspace::gateway::batches(scenario, 3, 4, 0.0) {
+            let (status, ack) = self
+                .post(
+                    &format!("/api/v1/sessions/{session}/scans"),
+                    Some(ADMIN),
+                    b.body,
+                )
+                .await;
+            assert_eq!(status, 202, "{ack}");
+        }
+        let (status, _) = self
+            .post(
+                &format!("/api/v1/sessions/{session}/close"),
+                Some(ADMIN),
+                json!({}),
+            )
+            .await;
+        assert_eq!(status, 200);
+        let (_, page) = self
+            .get(
+                &format!("/api/v1/sessions/{session}/events?limit=10000"),
+                Some(ADMIN),
+            )
+            .await;
+        let events = page["events"].as_array().expect("events").clone();
+        assert!(events.len() > 5, "only {} events", events.len());
+        (session, events)
     }
 
     /// A room with the sensors of a simulated scenario, returning its id.

@@ -25,9 +25,9 @@ export class Api {
     this.token = token;
   }
 
-  async request(method, path, body) {
+  /** `token` overrides the read token (the admin's, for changes). */
+  async request(method, path, body, token = this.token()) {
     const headers = { Accept: 'application/json' };
-    const token = this.token();
     if (token) headers.Authorization = `Bearer ${token}`;
     if (body !== undefined) headers['Content-Type'] = 'application/json';
     const abort = new AbortController();
@@ -116,6 +116,21 @@ export class Api {
       cursor = next;
     }
     return tracks;
+  }
+
+  /** `GET /api/v1/rooms/{id}/zones` → Zone[] (the current definitions). */
+  async zones(roomId) {
+    return listOf(await this.get(`/api/v1/rooms/${encodeURIComponent(roomId)}/zones`), 'zones');
+  }
+
+  /** `POST /api/v1/rooms/{id}/zones` with an admin token → Zone */
+  createZone(roomId, body, adminToken) {
+    return this.request('POST', `/api/v1/rooms/${encodeURIComponent(roomId)}/zones`, body, adminToken);
+  }
+
+  /** `DELETE /api/v1/rooms/{id}/zones/{zone_id}` with an admin token. */
+  deleteZone(roomId, zoneId, adminToken) {
+    return this.request('DELETE', `/api/v1/rooms/${encodeURIComponent(roomId)}/zones/${encodeURIComponent(zoneId)}`, undefined, adminToken);
   }
 
   /** `POST /api/v1/live-tickets` → {ticket, expires_at} */

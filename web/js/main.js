@@ -7,6 +7,7 @@ import { Camera } from './view.js';
 import { drawScene, trackColour } from './render.js';
 import { prepareTracks, peopleAt } from './playback.js';
 import { occupancy, heatmapImage } from './heatmap.js';
+import { addDraftPoint, draftBody, newDraft, zoneLabel } from './zones.js';
 
 /** sessionStorage keys. */
 const TOKEN_KEY = 'lidarspace.token';
@@ -19,6 +20,8 @@ const STAMP_RESET_S = 5.0;
 const MAX_ERRORS = 50;
 /** While the heatmap of a live session is shown, it is refreshed this often, milliseconds. */
 const LIVE_HEATMAP_REFRESH_MS = 15000;
+/** Most recent zone events listed. */
+const MAX_ZONE_EVENTS = 50;
 
 const $ = (id) => document.getElementById(id);
 
@@ -65,6 +68,14 @@ const state = {
   heatmapImage: null,
   heatmapSessionId: null,
   calibration: null,
+  /** The room's zones and lines (current definitions), their newest counts by id, recent events. */
+  zones: [],
+  zoneCounts: new Map(),
+  zoneEvents: [],
+  /** The zone an admin is drawing ({kind, points}), or null. */
+  draft: null,
+  /** The admin token for zone changes: kept in memory only, never stored. */
+  adminToken: '',
   errors: [],
   options: {
     trails: true,
@@ -142,6 +153,12 @@ function handleLiveMessage(msg) {
       break;
     case 'session':
       onSessionMessage(msg);
+      break;
+    case 'counts':
+      onCounts(msg);
+      break;
+    case 'event':
+      onZoneEvent(msg.event);
       break;
     default:
       // Newer servers may send more types; they are not errors.
@@ -240,6 +257,149 @@ async function loadLiveMap(sessionId) {
   }
 }
 
+// ---------------------------------------------------------------- zones
+
+function onCounts(msg) {
+  if (!Array.isArray(msg.zones)) return;
+  for (const c of msg.zones) if (c && Number.isFinite(c.zone_id)) state.zoneCounts.set(c.zone_id, c);
+  // Counts for a zone the viewer does not know yet: someone defined it meanwhile.
+  if (msg.zones.some((c) => c && !state.zones.some((z) => Number(z.id) === c.zone_id))) loadZones(roomGeneration);
+  renderZoneList();
+  dirty = true;
+}
+
+function onZoneEvent(event) {
+  if (!event || typeof event.type !== 'string') return;
+  state.zoneEvents.push(event);
+  if (state.zoneEvents.length > MAX_ZONE_EVENTS) state.zoneEvents.splice(0, state.zoneEvents.length - MAX_ZONE_EVENTS);
+  renderZoneEvents();
+}
+
+let zonesInFlight = false;
+async function loadZones(generation) {
+  if (zonesInFlight || !state.roomId) return;
+  zonesInFlight = true;
+  try {
+    const zones = await api.zones(state.roomId);
+    if (generation !== roomGeneration) return;
+    state.zones = zones;
+    renderZoneList();
+    dirty = true;
+  } catch (err) {
+    if (generation === roomGeneration) reportError(`zones: ${err.message}`);
+  } finally {
+    zonesInFlight = false;
+  }
+}
+
+function renderZoneList() {
+  const key = state.zones.map((z) => `${z.id}:${zoneLabel(z, state.zoneCounts.get(Number(z.id)))}`).join('|') + `|${Boolean(state.adminToken)}`;
+  const list = $('zones-list');
+  if (list.dataset.key === key) return;
+  list.dataset.key = key;
+  list.replaceChildren(
+    ...state.zones.map((z) => {
+      const li = document.createElement('li');
+      const count = state.zoneCounts.get(Number(z.id));
+      li.dataset.zoneId = String(z.id);
+      li.dataset.occupancy = String(count ? count.occupancy : 0);
+      const label = document.createElement('span');
+      label.textContent = zoneLabel(z, count);
+      li.append(label);
+      if (z.kind !== 'line' && count) {
+        const moves = document.createElement('span');
+        moves.className = 'muted';
+        moves.textContent = `${count.entries} in · ${count.exits} out`;
+        li.append(moves);
+      }
+      if (state.adminToken) {
+        const remove = document.createElement('button');
+        remove.type = 'button';
+        remove.textContent = 'Delete';
+        remove.className = 'zone-delete';
+        remove.addEventListener('click', () => deleteZone(z.id));
+        li.append(remove);
+      }
+      return li;
+    }),
+  );
+}
+
+function renderZoneEvents() {
+  const rows = state.zoneEvents.slice(-8).reverse().map((e) => {
+    const tr = document.createElement('tr');
+    const zone = state.zones.find((z) => Number(z.id) === e.zone_id);
+    const what = e.type === 'crossing' ? `crossing ${e.direction || ''}` : e.type;
+    for (const text of [Number.isFinite(e.stamp) ? e.stamp.toFixed(1) : '', zone ? zone.name : `#${e.zone_id}`, what, e.track_id === undefined || e.track_id === null ? '' : `#${e.track_id}`]) {
+      const td = document.createElement('td');
+      td.textContent = text;
+      tr.append(td);
+    }
+    return tr;
+  });
+  $('zone-events').replaceChildren(...rows);
+}
+
+function startDraft(kind) {
+  if (!state.adminToken) {
+    reportError('zones: paste an admin token to draw zones');
+    return;
+  }
+  state.draft = newDraft(kind);
+  updateDraftControls();
+  dirty = true;
+}
+
+function cancelDraft() {
+  state.draft = null;
+  updateDraftControls();
+  dirty = true;
+}
+
+async function finishDraft() {
+  const draft = state.draft;
+  if (!draft) return;
+  const name = $('zone-name').value.trim() || (draft.kind === 'line' ? 'line' : 'zone');
+  const capacity = Number($('zone-capacity').value);
+  const generation = roomGeneration;
+  try {
+    await api.createZone(state.roomId, draftBody(draft, name, capacity), state.adminToken);
+    if (generation !== roomGeneration) return;
+    state.draft = null;
+    updateDraftControls();
+    await loadZones(generation);
+  } catch (err) {
+    // Keep the draft, so a too-small or self-crossing shape can be fixed by cancelling and redrawing.
+    if (generation === roomGeneration) reportError(`zone: ${err.message}`);
+  }
+  dirty = true;
+}
+
+async function deleteZone(zoneId) {
+  const generation = roomGeneration;
+  try {
+    await api.deleteZone(state.roomId, zoneId, state.adminToken);
+    state.zoneCounts.delete(Number(zoneId));
+    await loadZones(generation);
+  } catch (err) {
+    if (generation === roomGeneration) reportError(`zone: ${err.message}`);
+  }
+}
+
+function updateDraftControls() {
+  const draft = state.draft;
+  document.body.dataset.drafting = draft ? draft.kind : '';
+  $('finish-zone').disabled = !draft || draft.kind !== 'polygon' || draft.points.length < 3;
+  $('cancel-zone').disabled = !draft;
+  $('draw-zone').disabled = !state.adminToken;
+  $('draw-line').disabled = !state.adminToken;
+  $('zone-hint').textContent = !draft
+    ? state.adminToken ? '' : 'an admin token lets you draw zones'
+    : draft.kind === 'line'
+      ? `click the line's two ends ("in" is its left side) · ${draft.points.length}/2`
+      : `click the corners, then Finish · ${draft.points.length} points`;
+}
+
 // ---------------------------------------------------------------- rooms and sessions
 
 function setRoom(room) {
@@ -285,6 +445,13 @@ async function start() {
   state.sessions = [];
   state.sensors = [];
   state.calibration = null;
+  state.zones = [];
+  state.zoneCounts = new Map();
+  state.zoneEvents = [];
+  state.draft = null;
+  renderZoneList();
+  renderZoneEvents();
+  updateDraftControls();
   state.heatmap = null;
   state.heatmapImage = null;
   state.heatmapSessionId = null;
@@ -334,7 +501,7 @@ async function start() {
   live.start(state.roomId, { points: state.options.points });
   // Calibrations are read when the calibration layer is on, not on every start.
   const calibration = state.options.calibration ? loadCalibration(generation) : Promise.resolve();
-  await Promise.all([loadSensors(generation), refreshSessions(), calibration]);
+  await Promise.all([loadSensors(generation), refreshSessions(), calibration, loadZones(generation)]);
 }
 
 async function loadSensors(generation) {
@@ -676,6 +843,9 @@ function draw() {
     points: visiblePoints(),
     heatmap: heatmapShown ? state.heatmapImage : null,
     calibration: state.calibration,
+    zones: state.zones,
+    zoneCounts: state.zoneCounts,
+    zoneDraft: state.draft,
     options: { ...state.options, heatmap: Boolean(heatmapShown) },
   });
   canvas.dataset.people = String(people.length);
@@ -813,6 +983,15 @@ function bindControls() {
   // Pan by dragging, zoom with the wheel around the cursor, double-click to fit.
   let drag = null;
   canvas.addEventListener('pointerdown', (e) => {
+    if (state.draft) {
+      const rect = canvas.getBoundingClientRect();
+      const [x, y] = camera.toRoom(e.clientX - rect.left, e.clientY - rect.top);
+      const complete = addDraftPoint(state.draft, x, y);
+      updateDraftControls();
+      dirty = true;
+      if (complete) finishDraft();
+      return;
+    }
     drag = { x: e.clientX, y: e.clientY, id: e.pointerId };
     canvas.setPointerCapture(e.pointerId);
     canvas.classList.add('dragging');
@@ -843,8 +1022,21 @@ function bindControls() {
     },
     { passive: false },
   );
-  canvas.addEventListener('dblclick', fitView);
+  canvas.addEventListener('dblclick', () => {
+    if (!state.draft) fitView();
+  });
+  $('admin-form').addEventListener('submit', (e) => {
+    e.preventDefault();
+    state.adminToken = $('admin-token').value.trim();
+    renderZoneList();
+    updateDraftControls();
+  });
+  $('draw-zone').addEventListener('click', () => startDraft('polygon'));
+  $('draw-line').addEventListener('click', () => startDraft('line'));
+  $('finish-zone').addEventListener('click', finishDraft);
+  $('cancel-zone').addEventListener('click', cancelDraft);
   window.addEventListener('keydown', (e) => {
+    if (e.key === 'Escape' && state.draft) cancelDraft();
     if (e.key === ' ' && e.target === document.body) {
       e.preventDefault();
       togglePlay();
@@ -912,6 +1104,28 @@ window.lidarspace = {
   },
   get camera() {
     return { cx: camera.cx, cy: camera.cy, scale: camera.scale };
+  },
+  get zones() {
+    return state.zones.map((z) => {
+      const c = state.zoneCounts.get(Number(z.id)) || {};
+      return {
+        id: z.id, name: z.name, kind: z.kind, points: z.points.length,
+        occupancy: c.occupancy ?? 0, entries: c.entries ?? 0, exits: c.exits ?? 0,
+        crossings_in: c.crossings_in ?? 0, crossings_out: c.crossings_out ?? 0,
+      };
+    });
+  },
+  get zone_events() {
+    return state.zoneEvents.length;
+  },
+  get drafting() {
+    return state.draft ? { kind: state.draft.kind, points: state.draft.points.length } : null;
+  },
+  /** The page point (CSS pixels, for mouse clicks) of the room point (x, y). */
+  pageOf(x, y) {
+    const rect = canvas.getBoundingClientRect();
+    const [sx, sy] = camera.toScreen(x, y);
+    return { x: rect.left + sx, y: rect.top + sy };
   },
   get errors() {
     return state.errors.map((e) => e.message);

@@ -1,6 +1,9 @@
 // Draws one picture of the room: outline, grid, heatmap, sensors with their
 // fields of view, the line map, foreground points, people with trails and
-// velocity arrows, calibration rod placements, and a scale bar.
+// velocity arrows, calibration rod placements, zones and counting lines with
+// their counts, and a scale bar.
+
+import { drawZones } from './zones.js';
 
 /** Drawn radius of a person, metres (about a torso). */
 const PERSON_RADIUS_M = 0.22;
@@ -62,6 +65,8 @@ export function drawScene(ctx, cam, scene) {
   scene.sensors.forEach((sensor, i) => drawSensorFov(ctx, cam, sensor, sensorColour(i), roomW, roomD));
 
   drawSegments(ctx, cam, scene.segments);
+
+  if (scene.zones) drawZones(ctx, cam, scene.zones, scene.zoneCounts || new Map(), scene.zoneDraft || null);
 
   if (scene.options.points) {
     scene.sensors.forEach((sensor, i) => {

@@ -73,6 +73,10 @@ pub struct Config {
     pub zone_event_retention: Duration,
     /// Most zone events an open session keeps; its oldest go beyond.
     pub max_zone_events_per_session: i64,
+    /// Retries and deadlines of webhook deliveries.
+    pub webhooks: crate::webhooks::WebhookSettings,
+    /// The MQTT broker zone events and counts go to (none: not published).
+    pub mqtt: Option<crate::mqtt::MqttSettings>,
 }
 
 impl Config {
@@ -112,6 +116,8 @@ impl Config {
             checkpoint_interval: Duration::from_secs(60),
             zone_event_retention: Duration::from_secs(30 * 24 * 3600),
             max_zone_events_per_session: 1_000_000,
+            webhooks: crate::webhooks::WebhookSettings::default(),
+            mqtt: None,
         }
     }
 }

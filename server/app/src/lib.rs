@@ -12,6 +12,8 @@
 //! - [`session`]: the writer, the workers and the registry of open sessions.
 //! - [`store`]: every SQL query, one module per resource, typed values out.
 //! - [`wire`]: the scan-batch codecs, re-exported from `lidarspace-model`.
+//! - [`webhooks`]: the dispatcher of the webhook outbox.
+//! - [`mqtt`]: the publisher of zone events and counts to an MQTT broker.
 //! - [`metrics`]: the Prometheus registry of one server.
 //! - [`config`]: limits and settings of `lidarspace serve`.
 //! - [`connections`]: the accept loop (header-read timeout, connection cap, client address).
@@ -28,9 +30,11 @@ pub mod gateway;
 pub mod gateway_cmd;
 pub mod import;
 pub mod metrics;
+pub mod mqtt;
 pub mod replay;
 pub mod session;
 pub mod store;
+pub mod webhooks;
 
 /// The scan-batch codecs, from [`lidarspace_model::wire`].
 pub use lidarspace_model::wire;
@@ -78,6 +82,10 @@ pub async fn build(mut config: Config) -> anyhow::Result<(axum::Router, AppState
             interval: config.journal_prune_interval,
         },
     );
+    webhooks::spawn(store.clone(), metrics.clone(), config.webhooks);
+    if let Some(mqtt) = config.mqtt.clone() {
+        mqtt::spawn(store.clone(), sessions.clone(), metrics.clone(), mqtt);
+    }
     let admin_hash = api::auth::hash_token(&config.admin_token);
     // Only the hash is kept: the running server holds no admin secret to leak.
     zeroize::Zeroize::zeroize(&mut config.admin_token);

@@ -130,6 +130,47 @@ struct ServeArgs {
     max_zone_events_per_session: i64,
     #[command(flatten)]
     hostile: HostileArgs,
+    #[command(flatten)]
+    outputs: OutputArgs,
+}
+
+/// Where zone events go besides the API (issue 19): webhooks and MQTT.
+#[derive(Args)]
+struct OutputArgs {
+    /// Attempts of a webhook delivery before it is dead (dead letters are listed in the API).
+    #[arg(long, env = "LIDARSPACE_WEBHOOK_MAX_ATTEMPTS", default_value_t = 8, value_parser = clap::value_parser!(i64).range(1..=100))]
+    webhook_max_attempts: i64,
+    /// Wait after a webhook delivery's first failure, doubled after each further one (up to 10 min).
+    #[arg(long, env = "LIDARSPACE_WEBHOOK_BACKOFF", default_value = "1s", value_parser = parse_positive_duration)]
+    webhook_backoff: std::time::Duration,
+    /// Deliveries one webhook may have waiting; its oldest are declared dead (`outbox full`) beyond.
+    #[arg(long, env = "LIDARSPACE_WEBHOOK_MAX_PENDING", default_value_t = 100_000, value_parser = clap::value_parser!(i64).range(1..))]
+    webhook_max_pending: i64,
+    /// How often the webhook outbox is pruned and its cap applied.
+    #[arg(long, env = "LIDARSPACE_WEBHOOK_PRUNE_INTERVAL", default_value = "10s", value_parser = parse_positive_duration, hide = true)]
+    webhook_prune_interval: std::time::Duration,
+    /// MQTT broker for zone events and counts, `mqtt://host[:port]` (no TLS); none: not published.
+    #[arg(long, env = "LIDARSPACE_MQTT_URL")]
+    mqtt_url: Option<String>,
+    /// Topic template: `{room}`, `{session}`, `{zone}` and `{type}` (an event's type or `counts`).
+    #[arg(
+        long,
+        env = "LIDARSPACE_MQTT_TOPIC",
+        default_value = "lidarspace/{room}/{zone}/{type}"
+    )]
+    mqtt_topic: String,
+    /// MQTT client id; it also names the broker's persistent session.
+    #[arg(long, env = "LIDARSPACE_MQTT_CLIENT_ID", default_value = "lidarspace")]
+    mqtt_client_id: String,
+    /// MQTT username (its password from LIDARSPACE_MQTT_PASSWORD, never the command line).
+    #[arg(long, env = "LIDARSPACE_MQTT_USERNAME")]
+    mqtt_username: Option<String>,
+    /// How often each open session's zone counts are published (retained).
+    #[arg(long, env = "LIDARSPACE_MQTT_COUNTS_INTERVAL", default_value = "10s", value_parser = parse_positive_duration)]
+    mqtt_counts_interval: std::time::Duration,
+    /// MQTT messages held before they are sent (the client's bounded queue).
+    #[arg(long, env = "LIDARSPACE_MQTT_QUEUE", default_value_t = 1000, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    mqtt_queue: u32,
 }
 
 /// The limits against hostile clients (issue #17), kept together.
@@ -185,6 +226,23 @@ impl HostileArgs {
         config.max_sockets = self.max_sockets;
         Ok(())
     }
+}
+
+/// The MQTT publisher's settings from the flags, when a broker is named.
+fn mqtt_settings(args: &OutputArgs) -> anyhow::Result<Option<lidarspace::mqtt::MqttSettings>> {
+    let Some(url) = &args.mqtt_url else {
+        return Ok(None);
+    };
+    let mut settings = lidarspace::mqtt::MqttSettings::parse(url, &args.mqtt_topic)
+        .map_err(|e| anyhow::anyhow!("--mqtt-url/--mqtt-topic: {e}"))?;
+    settings.client_id = args.mqtt_client_id.clone();
+    settings.counts_interval = args.mqtt_counts_interval;
+    settings.queue = args.mqtt_queue as usize;
+    if let Some(user) = &args.mqtt_username {
+        let password = std::env::var("LIDARSPACE_MQTT_PASSWORD").unwrap_or_default();
+        settings.credentials = Some((user.clone(), password));
+    }
+    Ok(Some(settings))
 }
 
 fn parse_positive_duration(s: &str) -> Result<std::time::Duration, String> {
@@ -428,6 +486,11 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     config.ticket_ttl = args.ticket_ttl;
     config.zone_event_retention = args.zone_event_retention;
     config.max_zone_events_per_session = args.max_zone_events_per_session;
+    config.webhooks.max_attempts = args.outputs.webhook_max_attempts;
+    config.webhooks.backoff = args.outputs.webhook_backoff;
+    config.webhooks.max_pending = args.outputs.webhook_max_pending;
+    config.webhooks.prune_interval = args.outputs.webhook_prune_interval;
+    config.mqtt = mqtt_settings(&args.outputs)?;
     if let Some(dir) = args.web_dir {
         config.web_dir = dir;
     }

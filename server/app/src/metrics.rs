@@ -79,6 +79,30 @@ pub struct Metrics {
     pub zone_events: Counter,
     /// Zone event and occupancy rows deleted by retention.
     pub zone_rows_pruned: Counter,
+    /// Webhook deliveries acknowledged.
+    pub webhook_delivered: Counter,
+    /// Webhook attempts that failed (answered other than 2xx, or not reached).
+    pub webhook_failed_attempts: Counter,
+    /// Webhook deliveries given up (dead letters), overflowed ones included.
+    pub webhook_dead: Counter,
+    /// Webhook deliveries declared dead unsent because their subscription's outbox was full.
+    pub webhook_overflowed: Counter,
+    /// Webhook deliveries waiting (at the last prune pass).
+    pub webhook_pending: Gauge,
+    /// Rows in the webhook outbox, every state (at the last prune pass).
+    pub webhook_outbox_rows: Gauge,
+    /// 1 while the MQTT publisher is connected to its broker.
+    pub mqtt_connected: Gauge,
+    /// MQTT messages handed to the client's bounded queue (events and counts).
+    pub mqtt_published: Counter,
+    /// MQTT publishes the broker acknowledged (QoS 1).
+    pub mqtt_acked: Counter,
+    /// MQTT connection attempts that failed or connections lost.
+    pub mqtt_reconnects: Counter,
+    /// Stored zone events not yet handed to the MQTT client.
+    pub mqtt_backlog: Gauge,
+    /// MQTT counts messages skipped because the queue was full.
+    pub mqtt_counts_skipped: Counter,
 }
 
 impl Default for Metrics {
@@ -244,6 +268,78 @@ impl Metrics {
             "Zone event and occupancy rows deleted by retention",
             zone_rows_pruned.clone(),
         );
+        let webhook_delivered = Counter::default();
+        registry.register(
+            "webhook_delivered",
+            "Webhook deliveries acknowledged with a 2xx",
+            webhook_delivered.clone(),
+        );
+        let webhook_failed_attempts = Counter::default();
+        registry.register(
+            "webhook_failed_attempts",
+            "Webhook attempts answered other than 2xx or not reached",
+            webhook_failed_attempts.clone(),
+        );
+        let webhook_dead = Counter::default();
+        registry.register(
+            "webhook_dead",
+            "Webhook deliveries given up after every attempt failed",
+            webhook_dead.clone(),
+        );
+        let webhook_overflowed = Counter::default();
+        registry.register(
+            "webhook_overflowed",
+            "Webhook deliveries declared dead unsent because the subscription's outbox was full",
+            webhook_overflowed.clone(),
+        );
+        let webhook_pending = Gauge::default();
+        registry.register(
+            "webhook_pending",
+            "Webhook deliveries waiting for an attempt",
+            webhook_pending.clone(),
+        );
+        let webhook_outbox_rows = Gauge::default();
+        registry.register(
+            "webhook_outbox_rows",
+            "Rows in the webhook outbox (pending, delivered and dead)",
+            webhook_outbox_rows.clone(),
+        );
+        let mqtt_connected = Gauge::default();
+        registry.register(
+            "mqtt_connected",
+            "1 while the MQTT publisher is connected to its broker",
+            mqtt_connected.clone(),
+        );
+        let mqtt_published = Counter::default();
+        registry.register(
+            "mqtt_published",
+            "MQTT messages handed to the client's bounded queue",
+            mqtt_published.clone(),
+        );
+        let mqtt_acked = Counter::default();
+        registry.register(
+            "mqtt_acked",
+            "MQTT publishes acknowledged by the broker",
+            mqtt_acked.clone(),
+        );
+        let mqtt_reconnects = Counter::default();
+        registry.register(
+            "mqtt_reconnects",
+            "MQTT connection attempts failed or connections lost",
+            mqtt_reconnects.clone(),
+        );
+        let mqtt_backlog = Gauge::default();
+        registry.register(
+            "mqtt_backlog",
+            "Stored zone events not yet handed to the MQTT client",
+            mqtt_backlog.clone(),
+        );
+        let mqtt_counts_skipped = Counter::default();
+        registry.register(
+            "mqtt_counts_skipped",
+            "MQTT counts messages skipped because the queue was full",
+            mqtt_counts_skipped.clone(),
+        );
         Metrics {
             registry: Arc::new(registry),
             room_share_refused,
@@ -273,6 +369,18 @@ impl Metrics {
             zone_changes,
             zone_events,
             zone_rows_pruned,
+            webhook_delivered,
+            webhook_failed_attempts,
+            webhook_dead,
+            webhook_overflowed,
+            webhook_pending,
+            webhook_outbox_rows,
+            mqtt_connected,
+            mqtt_published,
+            mqtt_acked,
+            mqtt_reconnects,
+            mqtt_backlog,
+            mqtt_counts_skipped,
         }
     }
 

@@ -21,6 +21,7 @@ pub mod service;
 pub mod sessions;
 pub mod summary;
 pub mod tokens;
+pub mod webhooks;
 pub mod zones;
 
 use std::ops::Deref;
@@ -123,6 +124,7 @@ fn documented_routes() -> OpenApiRouter<AppState> {
         .merge(summary::router())
         .merge(zones::router())
         .merge(events::router())
+        .merge(webhooks::router())
 }
 
 /// The OpenAPI document the server serves at `/api/v1/openapi.json`.

@@ -420,6 +420,12 @@ impl Sessions {
             .cloned()
     }
 
+    /// Every session open on this server.
+    pub fn open_handles(&self) -> Vec<Arc<SessionHandle>> {
+        let active = self.inner.active.lock().unwrap_or_else(recover);
+        active.values().filter(|h| h.is_open()).cloned().collect()
+    }
+
     /// Follows a room's open session (None while the room has none).
     pub fn watch_room(&self, room_id: &str) -> watch::Receiver<Option<Arc<SessionHandle>>> {
         let mut rooms = self.inner.room_sessions.lock().unwrap_or_else(recover);

@@ -57,6 +57,7 @@ pub(super) fn zone_results_in(
     events: &[ZoneEvent],
     occupancy: &Occupancy,
 ) -> StoreResult<()> {
+    let mut outbox = Vec::with_capacity(events.len());
     {
         let mut insert = tx.prepare_cached(
             "INSERT INTO zone_events (session_id, id, stamp, zone_id, track_id, type, direction, dwell_s, event) \
@@ -89,8 +90,10 @@ pub(super) fn zone_results_in(
                 dwell_s,
                 json
             ])?;
+            outbox.push((event.id.clone(), json));
         }
     }
+    super::webhooks::outbox_in(tx, session_id, &outbox)?;
     let mut upsert = tx.prepare_cached(
         "INSERT INTO zone_occupancy (session_id, zone_id, minute, frames, occupancy_sum, occupancy_max) \
          VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT (session_id, zone_id, minute) DO UPDATE SET \
@@ -328,4 +331,56 @@ impl Store {
             .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
             .collect()
     }
+
+    /// Stored zone events after the row `after` (SQLite rowid, ascending: commit order),
+    /// with their room and session, for publishers that follow the table.
+    pub async fn zone_events_after(
+        &self,
+        after: i64,
+        limit: i64,
+    ) -> StoreResult<Vec<StoredZoneEvent>> {
+        let rows = sqlx::query(
+            "SELECT e.rowid, s.room_id, e.session_id, e.zone_id, e.type, e.event FROM zone_events e \
+             JOIN sessions s ON s.id = e.session_id WHERE e.rowid > ? ORDER BY e.rowid LIMIT ?",
+        )
+        .bind(after)
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(StoredZoneEvent {
+                    row: r.try_get(0)?,
+                    room_id: r.try_get(1)?,
+                    session_id: r.try_get(2)?,
+                    zone_id: r.try_get(3)?,
+                    kind: r.try_get(4)?,
+                    event_json: r.try_get(5)?,
+                })
+            })
+            .collect()
+    }
+
+    /// The newest zone event's row (0 when there is none).
+    pub async fn newest_zone_event_row(&self) -> StoreResult<i64> {
+        Ok(
+            sqlx::query_scalar("SELECT COALESCE(MAX(rowid), 0) FROM zone_events")
+                .fetch_one(&self.pool)
+                .await?,
+        )
+    }
+}
+
+/// A stored zone event as publishers read it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StoredZoneEvent {
+    /// Its SQLite rowid: the order events were committed in.
+    pub row: i64,
+    pub room_id: String,
+    pub session_id: String,
+    pub zone_id: i64,
+    /// `enter`, `exit`, `crossing`, `loitering` or `over_capacity`.
+    pub kind: String,
+    /// The event as the API serves it.
+    pub event_json: String,
 }

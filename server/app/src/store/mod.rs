@@ -21,6 +21,7 @@ pub mod scans;
 pub mod sensors;
 pub mod sessions;
 pub mod tokens;
+pub mod webhooks;
 pub mod zones;
 
 pub use calibrations::CalibrationRow;
