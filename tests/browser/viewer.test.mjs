@@ -301,13 +301,13 @@ describe('lidarspace viewer against the real demo', () => {
     const pixel = 1.5 / drawn.camera.scale;
     stored.forEach(([x, y], i) => assert.ok(Math.hypot(x - corners[i][0], y - corners[i][1]) < pixel, `corner ${i}: ${x}, ${y}`));
     // Live counts: walkers cross its border, so its entries and exits grow.
-    const moves = (id) => {
+    const movesAbove = ([id, n]) => {
       const z = window.lidarspace.zones.find((q) => q.id === id);
-      return z ? z.entries + z.exits : -1;
+      return z !== undefined && z.entries + z.exits > n;
     };
-    await page.waitForFunction(`(${moves})(${zone.id}) >= 1`, null, { timeout: 30_000 });
-    const first = await page.evaluate(`(${moves})(${zone.id})`);
-    await page.waitForFunction(`(${moves})(${zone.id}) > ${first}`, null, { timeout: 60_000 });
+    await page.waitForFunction(movesAbove, [zone.id, 0], { timeout: 30_000 });
+    const first = (await viewerState()).zones.find((z) => z.id === zone.id);
+    await page.waitForFunction(movesAbove, [zone.id, first.entries + first.exits], { timeout: 60_000 });
     const listed = await page.textContent(`#zones-list li[data-zone-id="${zone.id}"]`);
     assert.match(listed, /left half · \d+\/2 inside/);
     assert.ok((await viewerState()).zone_events > 0, 'zone events are listed');

@@ -309,7 +309,7 @@ function renderZoneList() {
       if (z.kind !== 'line' && count) {
         const moves = document.createElement('span');
         moves.className = 'muted';
-        moves.textContent = `${count.entries} in · ${count.exits} out`;
+        moves.textContent = `${count.entries} entries · ${count.exits} exits`;
         li.append(moves);
       }
       if (state.adminToken) {
