@@ -85,6 +85,10 @@ pub struct Config {
     pub min_free_disk_bytes: u64,
     /// How often free space and database size are looked at.
     pub disk_check_interval: Duration,
+    /// Retries and deadlines of webhook deliveries.
+    pub webhooks: crate::webhooks::WebhookSettings,
+    /// The MQTT broker zone events and counts go to (none: not published).
+    pub mqtt: Option<crate::mqtt::MqttSettings>,
 }
 
 impl Config {
@@ -130,6 +134,8 @@ impl Config {
             track_retention: Duration::from_secs(90 * 24 * 3600),
             min_free_disk_bytes: 2 << 30,
             disk_check_interval: Duration::from_secs(1),
+            webhooks: crate::webhooks::WebhookSettings::default(),
+            mqtt: None,
         }
     }
 }
