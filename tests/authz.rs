@@ -88,6 +88,11 @@ const TABLE: &[(&str, &str, [Expect; 8])] = &[
         [U, U, U, U, F, A, F, A],
     ),
     (
+        "GET",
+        "/api/v1/rooms/{room_id}/foxglove",
+        [U, U, U, U, F, A, F, A],
+    ),
+    (
         "POST",
         "/api/v1/rooms/{room_id}/scans",
         [U, U, U, U, A, F, F, A],
@@ -169,6 +174,16 @@ const TABLE: &[(&str, &str, [Expect; 8])] = &[
     ),
     (
         "GET",
+        "/api/v1/sessions/{session_id}/recording.mcap",
+        [U, U, U, U, F, A, F, A],
+    ),
+    (
+        "GET",
+        "/api/v1/sessions/{session_id}/foxglove",
+        [U, U, U, U, F, A, F, A],
+    ),
+    (
+        "GET",
         "/api/v1/sessions/{session_id}/summary",
         [U, U, U, U, F, A, F, A],
     ),
@@ -227,10 +242,12 @@ const TABLE: &[(&str, &str, [Expect; 8])] = &[
 ];
 
 /// WebSocket routes (answered with 101, not with a body).
-const WEBSOCKETS: [&str; 3] = [
+const WEBSOCKETS: [&str; 5] = [
     "/api/v1/rooms/{room_id}/live",
     "/api/v1/rooms/{room_id}/zones/live",
+    "/api/v1/rooms/{room_id}/foxglove",
     "/api/v1/sessions/{session_id}/live",
+    "/api/v1/sessions/{session_id}/foxglove",
 ];
 
 struct World {
@@ -596,7 +613,9 @@ async fn every_route_admits_exactly_the_callers_the_table_allows() {
                 http(&s, &w, caller, method, &path, body).await
             };
             let good = match row[i] {
-                A if WEBSOCKETS.contains(template) => status == 101 && text.contains("\"hello\""),
+                A if WEBSOCKETS.contains(template) => {
+                    status == 101 && (text.contains("\"hello\"") || text.contains("\"serverInfo\""))
+                }
                 A => (200..300).contains(&status),
                 U => status == 401 && text.contains("\"status\":401"),
                 F => status == 403 && text.contains("\"status\":403"),

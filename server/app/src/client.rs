@@ -37,6 +37,13 @@ pub enum ClientError {
     /// A 2xx answer that is not what the API promises.
     #[error("{path}: unexpected answer: {detail}")]
     Unexpected { path: String, detail: String },
+    /// A downloaded body could not be written.
+    #[error("{file}: {source}")]
+    File {
+        file: String,
+        #[source]
+        source: std::io::Error,
+    },
     /// Gave up on a scan batch after retrying.
     #[error("{path}: giving up after {retries} retries: {last}")]
     GaveUp {
@@ -150,6 +157,41 @@ impl ApiClient {
             return Err(ClientError::from_answer(path, status, &text));
         }
         Ok(serde_json::from_str(&text).unwrap_or(Value::Null))
+    }
+
+    /// Streams a GET's body into `file` (created or truncated); returns the bytes written.
+    /// No overall timeout: an export of a long session takes as long as it takes.
+    pub async fn download(&self, path: &str, file: &std::path::Path) -> Result<u64, ClientError> {
+        use std::io::Write;
+        let transport = |source| ClientError::Transport {
+            path: path.to_string(),
+            source,
+        };
+        let io = |source| ClientError::File {
+            file: file.display().to_string(),
+            source,
+        };
+        let mut answer = self
+            .http
+            .get(format!("{}{path}", self.base))
+            .bearer_auth(&self.token)
+            .timeout(Duration::from_secs(7 * 24 * 3600))
+            .send()
+            .await
+            .map_err(transport)?;
+        let status = answer.status();
+        if !status.is_success() {
+            let text = answer.text().await.map_err(transport)?;
+            return Err(ClientError::from_answer(path, status, &text));
+        }
+        let mut out = std::io::BufWriter::new(std::fs::File::create(file).map_err(io)?);
+        let mut written = 0u64;
+        while let Some(piece) = answer.chunk().await.map_err(transport)? {
+            out.write_all(&piece).map_err(io)?;
+            written += piece.len() as u64;
+        }
+        out.flush().map_err(io)?;
+        Ok(written)
     }
 
     /// Posts one scan batch, retrying connection errors, 5xx and 429 with backoff

@@ -17,16 +17,20 @@
 //! - [`connections`]: the accept loop (header-read timeout, connection cap, client address).
 //! - [`client`]: the REST client of the CLI commands below.
 //! - [`gateway`]: a simulated sensor gateway; [`demo`]: `lidarspace demo`;
-//!   [`import`]: `lidarspace import carmen`; [`replay`]: `lidarspace replay`.
+//!   [`import`]: `lidarspace import carmen|mcap|rosbag`; [`replay`]: `lidarspace replay`.
+//! - [`mcap_out`]: a session as an MCAP file for Foxglove (scans, people, map);
+//!   [`foxglove`]: the Foxglove messages it and the live Foxglove WebSocket send.
 
 pub mod api;
 pub mod client;
 pub mod config;
 pub mod connections;
 pub mod demo;
+pub mod foxglove;
 pub mod gateway;
 pub mod gateway_cmd;
 pub mod import;
+pub mod mcap_out;
 pub mod metrics;
 pub mod replay;
 pub mod session;

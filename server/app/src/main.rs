@@ -28,6 +28,11 @@ enum Command {
         #[command(subcommand)]
         format: ImportFormat,
     },
+    /// Export a session to a file through the REST API.
+    Export {
+        #[command(subcommand)]
+        format: ExportFormat,
+    },
     /// Read real sensors (Hokuyo SCIP 2.0, SICK CoLa-A/B) and post their scans, spooled on disk, to a server.
     Gateway {
         /// The gateway's configuration (see README "Connecting real sensors").
@@ -260,26 +265,82 @@ struct ReplayArgs {
     binary: bool,
 }
 
+#[derive(Args)]
+struct ImportArgs {
+    file: std::path::PathBuf,
+    /// Base URL of the server.
+    #[arg(long, default_value = "http://127.0.0.1:8080")]
+    server: String,
+    /// Bearer token (admin, to make the room and register the sensors).
+    #[arg(long, env = "LIDARSPACE_TOKEN")]
+    token: String,
+    /// An existing room to import into (default: a new room named after the file).
+    #[arg(long)]
+    room: Option<String>,
+    /// Scans of one sensor per request (default: 50 for CARMEN's one laser; 4 for ROS files,
+    /// whose sensors' scans must reach the server within the fusion lag of each other).
+    #[arg(long)]
+    batch: Option<usize>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+impl ImportArgs {
+    fn options(self, default_batch: usize) -> lidarspace::import::ImportOptions {
+        lidarspace::import::ImportOptions {
+            file: self.file,
+            server: self.server,
+            token: self.token,
+            room: self.room,
+            batch: self.batch.unwrap_or(default_batch),
+            quiet: self.quiet,
+        }
+    }
+}
+
+#[derive(Args)]
+struct RosImportArgs {
+    #[command(flatten)]
+    import: ImportArgs,
+    /// A LaserScan topic and the sensor id its scans go to, e.g. `/scan=lrf-a`; repeatable
+    /// (default: every LaserScan topic, named after its frame id).
+    #[arg(long = "topic", value_parser = lidarspace::import::parse_topic_mapping)]
+    topics: Vec<(String, String)>,
+    /// The room-frame pose of a sensor the room does not have yet, `lrf-a=X,Y,THETA` (metres,
+    /// radians); repeatable (default: the origin).
+    #[arg(long = "pose", value_parser = lidarspace::import::parse_pose_mapping)]
+    poses: Vec<(String, lidarspace_model::Pose)>,
+}
+
 #[derive(Subcommand)]
 enum ImportFormat {
     /// A CARMEN log (`FLASER` lines with their poses), e.g. the Intel Research Lab log.
-    Carmen {
+    Carmen(ImportArgs),
+    /// A ROS 2 MCAP file with `sensor_msgs/msg/LaserScan` (CDR) topics.
+    Mcap(RosImportArgs),
+    /// A ROS 1 bag with `sensor_msgs/LaserScan` topics.
+    Rosbag(RosImportArgs),
+}
+
+#[derive(Subcommand)]
+enum ExportFormat {
+    /// A session as an MCAP file for Foxglove (scans, people, the line map).
+    Mcap {
+        /// The session to export.
+        #[arg(long)]
+        session: String,
+        /// The file to write.
         file: std::path::PathBuf,
+        /// Scans as `foxglove` (foxglove.LaserScan, JSON) or `ros2` (sensor_msgs/msg/LaserScan, CDR).
+        #[arg(long, value_parser = ["foxglove", "ros2"], default_value = "foxglove")]
+        scans: String,
         /// Base URL of the server.
         #[arg(long, default_value = "http://127.0.0.1:8080")]
         server: String,
-        /// Bearer token (admin, to make the room and register the sensor).
+        /// Bearer token (read scope of the session's room, or admin).
         #[arg(long, env = "LIDARSPACE_TOKEN")]
         token: String,
-        /// An existing room to import into (default: a new room named after the file).
-        #[arg(long)]
-        room: Option<String>,
-        /// Scans per request.
-        #[arg(long, default_value_t = 50)]
-        batch: usize,
-        /// No progress bar.
-        #[arg(long)]
-        quiet: bool,
     },
 }
 
@@ -331,26 +392,16 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Serve(args) => serve(*args).await,
         Command::Token { action } => token(action).await,
         Command::Replay(args) => replay(args).await,
-        Command::Import {
-            format:
-                ImportFormat::Carmen {
-                    file,
-                    server,
-                    token,
-                    room,
-                    batch,
-                    quiet,
-                },
-        } => {
-            let summary = lidarspace::import::carmen(lidarspace::import::ImportOptions {
-                file,
-                server,
-                token,
-                room,
-                batch,
-                quiet,
-            })
-            .await?;
+        Command::Import { format } => {
+            let summary = match format {
+                ImportFormat::Carmen(args) => lidarspace::import::carmen(args.options(50)).await?,
+                ImportFormat::Mcap(args) => {
+                    ros_import(lidarspace::import::RosContainer::Mcap, args).await?
+                }
+                ImportFormat::Rosbag(args) => {
+                    ros_import(lidarspace::import::RosContainer::Rosbag, args).await?
+                }
+            };
             println!(
                 "imported {} scans ({} accepted, {} late) into room {} session {}; map: {} segments",
                 summary.scans,
@@ -360,6 +411,26 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                 summary.session_id,
                 summary.segments
             );
+            Ok(())
+        }
+        Command::Export {
+            format:
+                ExportFormat::Mcap {
+                    session,
+                    file,
+                    scans,
+                    server,
+                    token,
+                },
+        } => {
+            let api = lidarspace::client::ApiClient::new(&server, &token)?;
+            let bytes = api
+                .download(
+                    &format!("/api/v1/sessions/{session}/recording.mcap?scans={scans}"),
+                    &file,
+                )
+                .await?;
+            println!("wrote {} ({bytes} bytes)", file.display());
             Ok(())
         }
         Command::Gateway { config } => lidarspace::gateway_cmd::run(&config).await,
@@ -536,4 +607,19 @@ async fn token(action: TokenAction) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+async fn ros_import(
+    container: lidarspace::import::RosContainer,
+    args: RosImportArgs,
+) -> anyhow::Result<lidarspace::import::ImportSummary> {
+    lidarspace::import::ros(
+        container,
+        lidarspace::import::RosImportOptions {
+            import: args.import.options(4),
+            topics: args.topics,
+            poses: args.poses,
+        },
+    )
+    .await
 }

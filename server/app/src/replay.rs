@@ -191,26 +191,9 @@ struct IngestAck {
 
 /// Uploads the file; returns the counts.
 pub async fn run(options: ReplayOptions) -> anyhow::Result<ReplaySummary> {
-    ensure!(options.batch >= 1, "--batch must be at least 1");
     let format = match options.format {
         Format::Auto => detect_format(&options.file)?,
         f => f,
-    };
-    let api = ApiClient::new(&options.server, &options.token)?;
-    let bar = progress_bar(options.quiet);
-    let mut uploader = Uploader {
-        api: &api,
-        url: match &options.target {
-            Target::Room(id) => format!("/api/v1/rooms/{id}/scans"),
-            Target::Session(id) => format!("/api/v1/sessions/{id}/scans"),
-        },
-        options: &options,
-        bar: bar.clone(),
-        started: Instant::now(),
-        first_stamp: None,
-        pending: HashMap::new(),
-        order: Vec::new(),
-        summary: ReplaySummary::default(),
     };
     match format {
         Format::Carmen => {
@@ -223,18 +206,49 @@ pub async fn run(options: ReplayOptions) -> anyhow::Result<ReplaySummary> {
                 options.file.display()
             );
             if let Target::Room(room_id) = &options.target {
+                let api = ApiClient::new(&options.server, &options.token)?;
                 ensure_carmen_sensor(&api, room_id, &log.model).await?;
             }
-            bar.set_length(log.scans.len() as u64);
+            let total = log.scans.len() as u64;
             let scans = log.scans.into_iter().map(|s| Ok(carmen_record(&s)));
-            uploader.upload(scans).await?;
+            upload_scans(&options, Some(total), scans).await
         }
         Format::Ndjson | Format::Auto => {
             let file = std::fs::File::open(&options.file)
                 .with_context(|| format!("opening {}", options.file.display()))?;
-            uploader.upload(ndjson_scans(BufReader::new(file))).await?;
+            upload_scans(&options, None, ndjson_scans(BufReader::new(file))).await
         }
     }
+}
+
+/// Uploads scans from any source to the options' target, in stamp order within a window,
+/// batched per sensor, paced by `speed`, with retries; `total` sizes the progress bar.
+pub async fn upload_scans(
+    options: &ReplayOptions,
+    total: Option<u64>,
+    scans: impl Iterator<Item = anyhow::Result<ScanRecord>>,
+) -> anyhow::Result<ReplaySummary> {
+    ensure!(options.batch >= 1, "--batch must be at least 1");
+    let api = ApiClient::new(&options.server, &options.token)?;
+    let bar = progress_bar(options.quiet);
+    if let Some(total) = total {
+        bar.set_length(total);
+    }
+    let mut uploader = Uploader {
+        api: &api,
+        url: match &options.target {
+            Target::Room(id) => format!("/api/v1/rooms/{id}/scans"),
+            Target::Session(id) => format!("/api/v1/sessions/{id}/scans"),
+        },
+        options,
+        bar: bar.clone(),
+        started: Instant::now(),
+        first_stamp: None,
+        pending: HashMap::new(),
+        order: Vec::new(),
+        summary: ReplaySummary::default(),
+    };
+    uploader.upload(scans).await?;
     bar.finish_and_clear();
     let mut summary = uploader.summary;
     summary.elapsed = uploader.started.elapsed();

@@ -17,6 +17,7 @@
 //! - [`codec`]: the journal's compact, lossless codec for ranges and
 //!   intensities (whole millimetres as zig-zag deltas in zstd, raw `f32` otherwise).
 //! - [`carmen`]: parsing CARMEN laser logs (text in, scans out).
+//! - [`ros`]: `sensor_msgs/LaserScan` bytes in ROS 1 and ROS 2 (CDR) layouts, both ways.
 //! - [`sim`]: a ray-casting simulator of rooms, sensors and walking people,
 //!   used by tests, benchmarks and the demo.
 //! - [`settings`]: the settings tables of the pipeline, the map and calibration,
@@ -38,6 +39,7 @@ pub mod eval;
 pub mod fuzzing;
 pub mod mapping;
 pub mod pipeline;
+pub mod ros;
 pub mod sensor;
 pub mod settings;
 pub mod sim;

@@ -57,7 +57,10 @@ pub struct EventPage {
 }
 
 /// A query string that does not parse is a 422 naming the parameter when the parser does.
-fn query_or_422<T>(query: Result<Query<T>, QueryRejection>, fields: &[&str]) -> ApiResult<T> {
+pub(super) fn query_or_422<T>(
+    query: Result<Query<T>, QueryRejection>,
+    fields: &[&str],
+) -> ApiResult<T> {
     query.map(|Query(params)| params).map_err(|e| {
         let text = e.body_text();
         // serde_urlencoded names the field either as `name` or as a `name: ` prefix.

@@ -22,8 +22,8 @@ use axum::extract::{FromRequestParts, Path, Query, State};
 use axum::http::request::Parts;
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::Response;
-use lidarspace_model::SessionState;
 use lidarspace_model::live::LiveMessage;
+use lidarspace_model::{Room, Sensor, SessionState};
 use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
 use utoipa::{IntoParams, ToSchema};
@@ -39,8 +39,12 @@ use super::rooms::room_or_404;
 use super::sessions::session_or_404;
 use crate::session::{LiveEvent, SessionHandle, ZoneCounts};
 
+mod foxglove;
+
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
+        .routes(routes!(foxglove::room_foxglove))
+        .routes(routes!(foxglove::session_foxglove))
         .routes(routes!(create_ticket))
         .routes(routes!(session_live))
         .routes(routes!(room_live))
@@ -54,6 +58,76 @@ enum Carries {
     Everything(PointsMode),
     /// Zone events and counts only (the integrators' stream).
     ZoneEvents,
+}
+
+/// What a live socket makes of a session's events: our JSON messages ([`Carries`]) or the
+/// Foxglove protocol's ([`foxglove::FoxgloveOutput`]).
+trait LiveOutput: Send + 'static {
+    /// The WebSocket subprotocol the socket speaks, when it is not our own JSON.
+    fn subprotocol(&self) -> Option<&'static str> {
+        None
+    }
+    /// The first messages: the room, its sensors and the session followed (none yet for a room's stream).
+    fn opening(
+        &mut self,
+        room: Room,
+        sensors: Vec<Sensor>,
+        session_id: Option<&str>,
+    ) -> Vec<Message>;
+    /// Whether the socket needs each scan (the worker only makes them while someone watches).
+    fn wants_scans(&self) -> bool;
+    /// Messages when a session opens or closes.
+    fn session(&mut self, session_id: &str, state: SessionState) -> Vec<Message>;
+    /// Messages for one event of the session.
+    fn event(&mut self, event: &LiveEvent) -> Vec<Message>;
+    /// Messages for the zone counts as they stand when a session's stream begins.
+    fn counts(&mut self, counts: &ZoneCounts) -> Vec<Message>;
+    /// The replies to a text or binary message from the client.
+    fn client(&mut self, message: &Message) -> Vec<Message>;
+}
+
+impl LiveOutput for Carries {
+    fn opening(
+        &mut self,
+        room: Room,
+        sensors: Vec<Sensor>,
+        session_id: Option<&str>,
+    ) -> Vec<Message> {
+        let hello = LiveMessage::Hello {
+            session_id: session_id.map(str::to_string),
+            room,
+            sensors,
+        };
+        vec![text(hello.to_json())]
+    }
+
+    fn wants_scans(&self) -> bool {
+        matches!(self, Carries::Everything(mode) if *mode != PointsMode::None)
+    }
+
+    fn session(&mut self, session_id: &str, state: SessionState) -> Vec<Message> {
+        let message = LiveMessage::Session {
+            session_id: session_id.to_string(),
+            state,
+        };
+        vec![text(message.to_json())]
+    }
+
+    fn event(&mut self, event: &LiveEvent) -> Vec<Message> {
+        render(event, *self).map(text).into_iter().collect()
+    }
+
+    fn counts(&mut self, counts: &ZoneCounts) -> Vec<Message> {
+        vec![text(counts_message(counts).to_json())]
+    }
+
+    fn client(&mut self, _: &Message) -> Vec<Message> {
+        Vec::new()
+    }
+}
+
+fn text(json: String) -> Message {
+    Message::Text(json.into())
 }
 
 /// How long a client may take to accept one message before it is dropped.
@@ -304,8 +378,32 @@ async fn session_live(
 ) -> ApiResult<Response> {
     check_origin(&state, &parts.headers)?;
     let mode = points_mode(&params)?;
+    session_stream(
+        state,
+        session_id,
+        params,
+        parts,
+        upgrade,
+        Carries::Everything(mode),
+    )
+    .await
+}
+
+/// A socket following one session until it closes.
+async fn session_stream(
+    state: AppState,
+    session_id: String,
+    params: LiveParams,
+    parts: Parts,
+    upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+    mut out: impl LiveOutput,
+) -> ApiResult<Response> {
+    check_origin(&state, &parts.headers)?;
     // Credentials before any lookup (401 before 404), and a ticket only spent by an upgrade.
-    let upgrade = upgrade_or_problem(upgrade, state.config.ws_max_message_bytes)?;
+    let mut upgrade = upgrade_or_problem(upgrade, state.config.ws_max_message_bytes)?;
+    if let Some(protocol) = out.subprotocol() {
+        upgrade = upgrade.protocols([protocol]);
+    }
     let viewer = viewer(&state, &parts, &params).await?;
     let row = session_or_404(&state, &session_id).await?;
     viewer.require_read(&row.room_id)?;
@@ -313,7 +411,7 @@ async fn session_live(
         Ok(slot) => slot,
         Err(refused) => return Ok(refused),
     };
-    let hello = hello(&state, &row.room_id, Some(&row.id)).await?;
+    let hello = hello(&state, &row.room_id, Some(&row.id), &mut out).await?;
     spend_ticket(&state, &params, &viewer).await?;
     let handle = state.sessions.handle(&session_id);
     let revoked = token_revoked(state.clone(), viewer.token_id());
@@ -323,25 +421,15 @@ async fn session_live(
         let _held = (slot, token_slot);
         let mut socket = socket;
         let streaming = async {
-            if send(&mut socket, hello).await.is_err() {
+            if send_all(&mut socket, hello).await.is_err() {
                 return;
             }
             match handle {
                 Some(handle) => {
-                    let _ = stream_session(
-                        &mut socket,
-                        &handle,
-                        Carries::Everything(mode),
-                        &mut keepalive,
-                    )
-                    .await;
+                    let _ = stream_session(&mut socket, &handle, &mut out, &mut keepalive).await;
                 }
                 None => {
-                    let ended = LiveMessage::Session {
-                        session_id: row.id,
-                        state: row.state,
-                    };
-                    let _ = send(&mut socket, ended.to_json()).await;
+                    let _ = send_all(&mut socket, out.session(&row.id, row.state)).await;
                 }
             }
             let _ = socket.send(Message::Close(None)).await;
@@ -390,11 +478,14 @@ async fn room_stream(
     params: LiveParams,
     parts: Parts,
     upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
-    carries: Carries,
+    mut out: impl LiveOutput,
 ) -> ApiResult<Response> {
     check_origin(&state, &parts.headers)?;
     // Credentials before any lookup (401 before 404), and a ticket only spent by an upgrade.
-    let upgrade = upgrade_or_problem(upgrade, state.config.ws_max_message_bytes)?;
+    let mut upgrade = upgrade_or_problem(upgrade, state.config.ws_max_message_bytes)?;
+    if let Some(protocol) = out.subprotocol() {
+        upgrade = upgrade.protocols([protocol]);
+    }
     let viewer = viewer(&state, &parts, &params).await?;
     viewer.require_read(&room_id)?;
     room_or_404(&state, &room_id).await?;
@@ -404,7 +495,13 @@ async fn room_stream(
     };
     let mut current = state.sessions.watch_room(&room_id);
     let open = state.store.open_session_of(&room_id).await?;
-    let hello = hello(&state, &room_id, open.as_ref().map(|s| s.id.as_str())).await?;
+    let hello = hello(
+        &state,
+        &room_id,
+        open.as_ref().map(|s| s.id.as_str()),
+        &mut out,
+    )
+    .await?;
     spend_ticket(&state, &params, &viewer).await?;
     let revoked = token_revoked(state.clone(), viewer.token_id());
     let token_slot = parts.extensions.get::<TokenSlot>().cloned();
@@ -413,10 +510,10 @@ async fn room_stream(
         let _held = (slot, token_slot);
         let mut socket = socket;
         let streaming = async {
-            if send(&mut socket, hello).await.is_err() {
+            if send_all(&mut socket, hello).await.is_err() {
                 return;
             }
-            follow_room(&mut socket, &mut current, carries, &mut keepalive).await;
+            follow_room(&mut socket, &mut current, &mut out, &mut keepalive).await;
         };
         let was_revoked = tokio::select! {
             () = streaming => false,
@@ -482,19 +579,16 @@ async fn close_revoked(socket: &mut WebSocket) {
 async fn follow_room(
     socket: &mut WebSocket,
     current: &mut tokio::sync::watch::Receiver<Option<Arc<SessionHandle>>>,
-    carries: Carries,
+    out: &mut impl LiveOutput,
     keepalive: &mut Keepalive,
 ) {
     loop {
         let handle = current.borrow_and_update().clone();
         match handle {
             Some(handle) => {
-                let opened = LiveMessage::Session {
-                    session_id: handle.id().to_string(),
-                    state: SessionState::Open,
-                };
-                if send(socket, opened.to_json()).await.is_err()
-                    || stream_session(socket, &handle, carries, keepalive)
+                let opened = out.session(handle.id(), SessionState::Open);
+                if send_all(socket, opened).await.is_err()
+                    || stream_session(socket, &handle, out, keepalive)
                         .await
                         .is_err()
                 {
@@ -508,7 +602,12 @@ async fn follow_room(
                     msg = socket.recv() => match msg {
                         Some(Err(e)) => return close_if_too_big(socket, &e).await,
                         Some(Ok(Message::Close(_))) | None => return,
-                        _ => keepalive.heard(),
+                        Some(Ok(message)) => {
+                            keepalive.heard();
+                            if send_all(socket, out.client(&message)).await.is_err() {
+                                return;
+                            }
+                        }
                     },
                     _ = keepalive.ping.tick() => if keepalive.ping_or_close(socket).await.is_err() {
                         return;
@@ -519,13 +618,16 @@ async fn follow_room(
     }
 }
 
-async fn hello(state: &AppState, room_id: &str, session_id: Option<&str>) -> ApiResult<String> {
-    let hello = LiveMessage::Hello {
-        session_id: session_id.map(str::to_string),
-        room: room_or_404(state, room_id).await?,
-        sensors: state.store.list_sensors(room_id).await?,
-    };
-    Ok(hello.to_json())
+/// The opening messages of a socket on a room (and the session it follows).
+async fn hello(
+    state: &AppState,
+    room_id: &str,
+    session_id: Option<&str>,
+    out: &mut impl LiveOutput,
+) -> ApiResult<Vec<Message>> {
+    let room = room_or_404(state, room_id).await?;
+    let sensors = state.store.list_sensors(room_id).await?;
+    Ok(out.opening(room, sensors, session_id))
 }
 
 struct Gone;
@@ -610,33 +712,36 @@ impl Keepalive {
     }
 }
 
-async fn send(socket: &mut WebSocket, text: String) -> Result<(), Gone> {
-    match tokio::time::timeout(SEND_DEADLINE, socket.send(Message::Text(text.into()))).await {
+async fn send_message(socket: &mut WebSocket, message: Message) -> Result<(), Gone> {
+    match tokio::time::timeout(SEND_DEADLINE, socket.send(message)).await {
         Ok(Ok(())) => Ok(()),
         _ => Err(Gone),
     }
+}
+
+async fn send_all(socket: &mut WebSocket, messages: Vec<Message>) -> Result<(), Gone> {
+    for message in messages {
+        send_message(socket, message).await?;
+    }
+    Ok(())
 }
 
 /// Forwards a session's events until it closes (Ok) or the client goes (Err).
 async fn stream_session(
     socket: &mut WebSocket,
     handle: &Arc<SessionHandle>,
-    carries: Carries,
+    out: &mut impl LiveOutput,
     keepalive: &mut Keepalive,
 ) -> Result<(), Gone> {
     let mut events = handle.subscribe();
-    let _watching = matches!(carries, Carries::Everything(mode) if mode != PointsMode::None)
-        .then(|| handle.watch_points());
+    let _watching = out.wants_scans().then(|| handle.watch_points());
     if handle.is_closed() {
-        let closed = LiveMessage::Session {
-            session_id: handle.id().to_string(),
-            state: SessionState::Closed,
-        };
-        return send(socket, closed.to_json()).await;
+        let closed = out.session(handle.id(), SessionState::Closed);
+        return send_all(socket, closed).await;
     }
     // The counts as they stand, so a client need not wait for the next change.
     if let Some(counts) = handle.newest_counts() {
-        send(socket, counts_message(&counts).to_json()).await?;
+        send_all(socket, out.counts(&counts)).await?;
     }
     loop {
         let event = tokio::select! {
@@ -647,8 +752,9 @@ async fn stream_session(
                     return Err(Gone);
                 }
                 Some(Ok(Message::Close(_))) | None => return Err(Gone),
-                _ => {
+                Some(Ok(message)) => {
                     keepalive.heard();
+                    send_all(socket, out.client(&message)).await?;
                     continue;
                 }
             },
@@ -659,9 +765,7 @@ async fn stream_session(
         };
         match event {
             Ok(event) => {
-                if let Some(text) = render(&event, carries) {
-                    send(socket, text).await?;
-                }
+                send_all(socket, out.event(&event)).await?;
                 if let LiveEvent::Session {
                     state: SessionState::Closed,
                     ..
@@ -703,6 +807,7 @@ fn render(event: &LiveEvent, carries: Carries) -> Option<String> {
             sensor_id,
             foreground,
             all,
+            ..
         } => {
             let xy = match mode {
                 PointsMode::None => return None,

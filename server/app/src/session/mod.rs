@@ -26,11 +26,18 @@ use crate::store::{JournalRow, JournalScan, SessionRow, Store, StoreError, Store
 #[derive(Clone, Debug)]
 pub enum LiveEvent {
     Frame(Frame),
+    /// One scan while someone watches points (`SessionHandle::watch_points`).
     Points {
         stamp: f64,
         sensor_id: String,
+        /// Foreground points in the room frame, x0, y0, x1, … metres.
         foreground: Vec<f32>,
+        /// Every valid beam's point in the room frame.
         all: Vec<f32>,
+        /// The scan as received, metres per beam (NaN = no return), for Foxglove's LaserScan.
+        ranges: Vec<f32>,
+        /// The scan's own pose (moving sensors); else the sensor's registered one holds.
+        pose: Option<lidarspace_model::Pose>,
     },
     /// The line map changed.
     Map(Arc<MapSnapshot>),

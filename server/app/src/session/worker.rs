@@ -286,6 +286,8 @@ impl Pipeline {
                     sensor_id: row.sensor_id,
                     foreground: flat(&result.foreground),
                     all: flat(&self.pipeline.points_in_room(&scan)),
+                    ranges: scan.ranges.clone(),
+                    pose: row.pose,
                 });
             }
         }
