@@ -74,17 +74,27 @@ async fn posted_session(s: &Server) -> (lidarspace_core::sim::Scenario, String, 
     let room = s.scenario_room(&scenario).await;
     let session = s.open_session(&room).await;
     let mut sent = Vec::new();
+    let mut bodies = Vec::new();
     for mut batch in gateway::batches(scenario.clone(), 5, 4, 0.0) {
         for scan in batch.body["scans"].as_array_mut().expect("scans") {
             let (sec, nanosec) = stamp_parts(scan["stamp"].as_f64().expect("stamp"));
             scan["stamp"] = json!(stamp_seconds(sec, nanosec));
             sent.push(scan.clone());
         }
+        bodies.push(batch.body);
+    }
+    post_and_close(s, &session, bodies).await;
+    (scenario, session, sent)
+}
+
+/// Posts the scan batches into the session, then closes it.
+async fn post_and_close(s: &Server, session: &str, bodies: Vec<Value>) {
+    for body in bodies {
         let (status, ack) = s
             .post(
                 &format!("/api/v1/sessions/{session}/scans"),
                 Some(ADMIN),
-                batch.body,
+                body,
             )
             .await;
         assert_eq!(status, 202, "{ack}");
@@ -97,7 +107,6 @@ async fn posted_session(s: &Server) -> (lidarspace_core::sim::Scenario, String, 
         )
         .await;
     assert_eq!(status, 200, "{closed}");
-    (scenario, session, sent)
 }
 
 fn bits(points: Vec<(u64, f64, f64, f64)>) -> Vec<(u64, u64, u64, u64)> {
@@ -531,24 +540,11 @@ async fn the_foxglove_reference_client_sees_the_people_the_tracks_api_stores() {
     let mut lines = BufReader::new(node.stdout.take().expect("stdout")).lines();
     assert_eq!(lines.next().and_then(Result::ok).as_deref(), Some("ready"));
 
-    for batch in gateway::batches(scenario.clone(), 5, 4, 0.0) {
-        let (status, ack) = s
-            .post(
-                &format!("/api/v1/sessions/{session}/scans"),
-                Some(ADMIN),
-                batch.body,
-            )
-            .await;
-        assert_eq!(status, 202, "{ack}");
-    }
-    let (status, closed) = s
-        .post(
-            &format!("/api/v1/sessions/{session}/close"),
-            Some(ADMIN),
-            json!({}),
-        )
-        .await;
-    assert_eq!(status, 200, "{closed}");
+    let bodies = gateway::batches(scenario.clone(), 5, 4, 0.0)
+        .into_iter()
+        .map(|b| b.body)
+        .collect();
+    post_and_close(&s, &session, bodies).await;
     let report: Value = tokio::task::spawn_blocking(move || {
         let line = lines
             .next()

@@ -88,14 +88,7 @@ pub async fn carmen(options: ImportOptions) -> anyhow::Result<ImportSummary> {
     };
     // The laser before the session: a session knows the sensors registered when it opened.
     replay::ensure_carmen_sensor(&api, &room_id, &log.model).await?;
-    let session = api
-        .call(
-            reqwest::Method::POST,
-            &format!("/api/v1/rooms/{room_id}/sessions"),
-            Some(json!({})),
-        )
-        .await?;
-    let session_id = session["id"].as_str().context("session id")?.to_string();
+    let session_id = open_session(&api, &room_id).await?;
     drop(text);
     let replayed = replay::run(ReplayOptions {
         file: options.file.clone(),
@@ -111,6 +104,18 @@ pub async fn carmen(options: ImportOptions) -> anyhow::Result<ImportSummary> {
     })
     .await?;
     finish_import(&api, room_id, session_id, replayed.scans).await
+}
+
+/// Opens the import's session in the room.
+async fn open_session(api: &ApiClient, room_id: &str) -> anyhow::Result<String> {
+    let session = api
+        .call(
+            reqwest::Method::POST,
+            &format!("/api/v1/rooms/{room_id}/sessions"),
+            Some(json!({})),
+        )
+        .await?;
+    Ok(session["id"].as_str().context("session id")?.to_string())
 }
 
 /// Closes the import's session and reports what the server made of it.
@@ -467,14 +472,7 @@ pub async fn ros(
         }
     }
     // The sensors before the session: a session knows the sensors registered when it opened.
-    let session = api
-        .call(
-            reqwest::Method::POST,
-            &format!("/api/v1/rooms/{room_id}/sessions"),
-            Some(json!({})),
-        )
-        .await?;
-    let session_id = session["id"].as_str().context("session id")?.to_string();
+    let session_id = open_session(&api, &room_id).await?;
     let sensor_of: HashMap<String, String> = topics
         .iter()
         .map(|(topic, t)| (topic.clone(), t.sensor_id.clone()))

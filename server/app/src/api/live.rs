@@ -345,6 +345,23 @@ fn upgrade_or_problem(
         })
 }
 
+/// The origin rule and the upgrade (size-limited, with the output's subprotocol), before any
+/// credential or lookup: credentials come before lookups (401 before 404), and a ticket is only
+/// spent by an upgrade.
+fn accept_upgrade(
+    state: &AppState,
+    parts: &Parts,
+    upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+    out: &impl LiveOutput,
+) -> ApiResult<WebSocketUpgrade> {
+    check_origin(state, &parts.headers)?;
+    let upgrade = upgrade_or_problem(upgrade, state.config.ws_max_message_bytes)?;
+    Ok(match out.subprotocol() {
+        Some(protocol) => upgrade.protocols([protocol]),
+        None => upgrade,
+    })
+}
+
 /// A client sent a message over the size limit: tell it so (1009) before hanging up.
 async fn close_if_too_big(socket: &mut WebSocket, error: &axum::Error) {
     use tokio_tungstenite::tungstenite::Error as WsError;
@@ -398,12 +415,7 @@ async fn session_stream(
     upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
     mut out: impl LiveOutput,
 ) -> ApiResult<Response> {
-    check_origin(&state, &parts.headers)?;
-    // Credentials before any lookup (401 before 404), and a ticket only spent by an upgrade.
-    let mut upgrade = upgrade_or_problem(upgrade, state.config.ws_max_message_bytes)?;
-    if let Some(protocol) = out.subprotocol() {
-        upgrade = upgrade.protocols([protocol]);
-    }
+    let upgrade = accept_upgrade(&state, &parts, upgrade, &out)?;
     let viewer = viewer(&state, &parts, &params).await?;
     let row = session_or_404(&state, &session_id).await?;
     viewer.require_read(&row.room_id)?;
@@ -480,12 +492,7 @@ async fn room_stream(
     upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
     mut out: impl LiveOutput,
 ) -> ApiResult<Response> {
-    check_origin(&state, &parts.headers)?;
-    // Credentials before any lookup (401 before 404), and a ticket only spent by an upgrade.
-    let mut upgrade = upgrade_or_problem(upgrade, state.config.ws_max_message_bytes)?;
-    if let Some(protocol) = out.subprotocol() {
-        upgrade = upgrade.protocols([protocol]);
-    }
+    let upgrade = accept_upgrade(&state, &parts, upgrade, &out)?;
     let viewer = viewer(&state, &parts, &params).await?;
     viewer.require_read(&room_id)?;
     room_or_404(&state, &room_id).await?;
