@@ -5,54 +5,26 @@
 //! and map as the same scans posted directly.
 //!
 //! The Python packages live in a virtual environment made by `.ci/interop-clients`
-//! (`target/interop-venv`, or the interpreter `LIDARSPACE_INTEROP_PYTHON` names).
+//! (`target/interop-venv`, or the interpreter `LIDARSPACE_INTEROP_PYTHON` names); see
+//! `common::ros`.
 
 mod common;
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
-use common::{ADMIN, Server, temp_db};
+use common::{ADMIN, Server, ros, temp_db};
 use lidarspace::gateway;
 use lidarspace_core::ros::{stamp_parts, stamp_seconds};
 use lidarspace_core::sim::scenarios;
 use serde_json::{Value, json};
 
-fn python() -> PathBuf {
-    if let Ok(path) = std::env::var("LIDARSPACE_INTEROP_PYTHON") {
-        return PathBuf::from(path);
-    }
-    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/interop-venv/bin/python");
-    assert!(
-        venv.exists(),
-        "{} is missing: run `bash .ci/interop-clients` (PyPI mcap, mcap-ros2-support, rosbags)",
-        venv.display()
-    );
-    venv
-}
-
-fn script(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../tests/interop")
-        .join(name)
-}
-
-/// Runs a command to success and gives its stdout.
-fn run(command: &mut std::process::Command) -> String {
-    let out = command.output().expect("the command runs");
-    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
-    assert!(
-        out.status.success(),
-        "{command:?}: {stdout}{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    stdout
-}
-
 fn lidarspace(s: &Server, args: &[&str]) -> String {
-    run(std::process::Command::new(env!("CARGO_BIN_EXE_lidarspace"))
-        .args(args)
-        .args(["--server", &s.base, "--token", ADMIN]))
+    ros::run(
+        std::process::Command::new(env!("CARGO_BIN_EXE_lidarspace"))
+            .args(args)
+            .args(["--server", &s.base, "--token", ADMIN]),
+    )
 }
 
 /// The session id an import printed (`... session ID; map: ...`).
@@ -73,16 +45,7 @@ async fn posted_session(s: &Server) -> (lidarspace_core::sim::Scenario, String, 
     scenario.duration_s = 5.0;
     let room = s.scenario_room(&scenario).await;
     let session = s.open_session(&room).await;
-    let mut sent = Vec::new();
-    let mut bodies = Vec::new();
-    for mut batch in gateway::batches(scenario.clone(), 5, 4, 0.0) {
-        for scan in batch.body["scans"].as_array_mut().expect("scans") {
-            let (sec, nanosec) = stamp_parts(scan["stamp"].as_f64().expect("stamp"));
-            scan["stamp"] = json!(stamp_seconds(sec, nanosec));
-            sent.push(scan.clone());
-        }
-        bodies.push(batch.body);
-    }
+    let (bodies, sent) = ros::nanosecond_batches(&scenario, 5);
     post_and_close(s, &session, bodies).await;
     (scenario, session, sent)
 }
@@ -131,9 +94,11 @@ fn ranges_bits(ranges: &Value) -> Vec<Option<u32>> {
 
 /// The summary line and the messages `read_mcap.py` printed.
 fn read_mcap(file: &Path) -> (Value, Vec<Value>) {
-    let out = run(std::process::Command::new(python())
-        .arg(script("read_mcap.py"))
-        .arg(file));
+    let out = ros::run(
+        std::process::Command::new(ros::python())
+            .arg(ros::script("read_mcap.py"))
+            .arg(file),
+    );
     let mut lines = out
         .lines()
         .map(|l| serde_json::from_str::<Value>(l).expect("a JSON line"));
@@ -357,37 +322,8 @@ async fn ros_bags_and_mcap_files_import_to_the_same_tracks_as_the_scans_posted()
     let expected_map = map_segments(&s, &direct).await;
 
     // The same scans as ROS messages, one topic per sensor, written by `rosbags`.
-    let geometry: HashMap<&str, Value> = scenario
-        .sensors
-        .iter()
-        .map(|sensor| (sensor.id.as_str(), gateway::sensor_body(sensor)))
-        .collect();
-    let mut lines = String::new();
-    for scan in &sent {
-        let id = scan["sensor_id"].as_str().expect("id");
-        let g = &geometry[id];
-        let (sec, nanosec) = stamp_parts(scan["stamp"].as_f64().expect("stamp"));
-        let message = json!({"topic": format!("/{id}/scan"), "sec": sec, "nanosec": nanosec,
-            "frame_id": id, "angle_min": g["angle_min"], "angle_max": g["angle_max"],
-            "angle_increment": g["angle_increment"], "time_increment": g["time_increment"].as_f64().unwrap_or(0.0),
-            "scan_time": g["scan_time"].as_f64().unwrap_or(0.0), "range_min": g["range_min"],
-            "range_max": g["range_max"], "ranges": scan["ranges"]});
-        lines.push_str(&message.to_string());
-        lines.push('\n');
-    }
-    let scans_file = dir.path().join("scans.ndjson");
-    std::fs::write(&scans_file, lines).expect("written");
-    let bag = dir.path().join("scans.bag");
-    let bag2 = dir.path().join("scans-ros2");
-    run(std::process::Command::new(python())
-        .arg(script("write_ros.py"))
-        .args([&scans_file, &bag, &bag2]));
-    let mcap = std::fs::read_dir(&bag2)
-        .expect("the ROS 2 bag directory")
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .find(|p| p.extension().is_some_and(|e| e == "mcap"))
-        .expect("an .mcap file in the ROS 2 bag");
+    let (bag, mcap) = ros::write_bags(dir.path(), &scenario, &sent);
+    let geometry = ros::geometry(&scenario);
 
     // ROS 1 bag, sensors named after the frame ids, into a room with the same sensors.
     let room = s.scenario_room(&scenario).await;

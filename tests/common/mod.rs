@@ -10,6 +10,7 @@ use std::time::Duration;
 use serde_json::{Value, json};
 
 pub mod gateway;
+pub mod ros;
 
 pub const ADMIN: &str = "test-admin-7f3a9c1e5b2d8064a1f9e3c7b5d2";
 
