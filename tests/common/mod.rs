@@ -136,23 +136,6 @@ impl Server {
         room_id
     }
 
-    /// A metric's value from `/metrics` (the line `name value`); panics when absent.
-    pub async fn metric(&self, name: &str) -> f64 {
-        let text = self
-            .client
-            .get(self.url("/metrics"))
-            .send()
-            .await
-            .expect("metrics")
-            .text()
-            .await
-            .expect("text");
-        text.lines()
-            .find_map(|l| l.strip_prefix(&format!("{name} ")))
-            .and_then(|v| v.trim().parse().ok())
-            .unwrap_or_else(|| panic!("{name} in {text}"))
-    }
-
     /// A room of the 8 s `enter_and_leave` scenario with the paper room's zones
     /// and lines (`sim::paper_room_zones`), and the scenario.
     pub async fn zoned_room(&self) -> (String, lidarspace_core::sim::Scenario) {
