@@ -11,7 +11,7 @@
 mod common;
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use common::{ADMIN, Server, ros, temp_db};
 use lidarspace::gateway;
