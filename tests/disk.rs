@@ -18,6 +18,9 @@ use lidarspace::gateway;
 use lidarspace_core::sim::scenarios;
 use serde_json::{Value, json};
 
+/// The tests here fill filesystems and time how the server copes: one at a time.
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 /// A tmpfs mounted on a fresh directory, unmounted on drop.
 struct Tmpfs {
     _dir: tempfile::TempDir,
@@ -95,10 +98,12 @@ async fn scans_stored(db: &Path, session_id: &str) -> i64 {
 #[tokio::test]
 async fn a_full_disk_gives_503_and_ingest_recovers_when_space_returns() {
     let started = Instant::now();
-    let fs = Tmpfs::mount("3m");
+    let _alone = ONE_AT_A_TIME.lock().await;
+    let fs = Tmpfs::mount("4m");
     let db = db_in(&fs.path);
-    // No floor: this is about the disk really filling up. 3 MiB: a new database
-    // (16 KiB pages, about forty tables and indexes) and its WAL take half of it.
+    // No floor: this is about the disk really filling up. 4 MiB: a new database
+    // (16 KiB pages, about fifty tables and indexes) and its WAL take a third of it,
+    // so the disk fills while scans are journaled.
     let s = Server::start(&db, &["--min-free-disk", "0"]);
     let mut scenario = scenarios::line();
     scenario.duration_s = 30.0;
@@ -194,6 +199,7 @@ async fn post_batch(s: &Server, path: &str, batch: &Value) -> reqwest::Response 
 
 #[tokio::test]
 async fn under_the_free_space_floor_ingest_gives_503_and_resumes_by_itself() {
+    let _alone = ONE_AT_A_TIME.lock().await;
     const MIB: u64 = 1 << 20;
     let fs = Tmpfs::mount("256m");
     let db = db_in(&fs.path);
