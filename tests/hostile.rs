@@ -1005,16 +1005,23 @@ async fn flood_one_room(server_args: &[&str], flooders: u32, body: FloodBody) ->
     tokio::time::sleep(Duration::from_millis(500)).await;
     let mut latencies = Vec::new();
     let mut calm_statuses = std::collections::BTreeMap::new();
+    // A connection of its own per post: a pooled one the server let go of under the
+    // flood would fail as a broken pipe, which says nothing about the room's share.
+    let calm_client = reqwest::Client::builder()
+        .pool_max_idle_per_host(0)
+        .timeout(Duration::from_secs(30))
+        .build()
+        .expect("client");
     for i in 0..40 {
         let scan = common::flat_scan("lrf-a", 1.0 + f64::from(i) * 0.025, 1081, 4.0);
         let started = Instant::now();
-        let (status, _) = server
-            .post(
-                &format!("/api/v1/rooms/{calm}/scans"),
-                Some(&calm_token),
-                serde_json::json!({ "scans": [scan] }),
-            )
-            .await;
+        let status = calm_client
+            .post(server.url(&format!("/api/v1/rooms/{calm}/scans")))
+            .bearer_auth(&calm_token)
+            .json(&serde_json::json!({ "scans": [scan] }))
+            .send()
+            .await
+            .map_or(0, |response| response.status().as_u16());
         latencies.push(started.elapsed().as_secs_f64());
         *calm_statuses.entry(status).or_insert(0) += 1;
         tokio::time::sleep(Duration::from_millis(25)).await;
