@@ -393,7 +393,6 @@ async fn session_live(
     RequestParts(parts): RequestParts,
     upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> ApiResult<Response> {
-    check_origin(&state, &parts.headers)?;
     let mode = points_mode(&params)?;
     session_stream(
         state,
