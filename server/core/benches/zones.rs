@@ -9,7 +9,8 @@
 //! every line count within 1 % and occupancy exact in ≥ 99 % of frames; exits
 //! with status 1 when one is missed. `-- <name>` runs one scenario;
 //! `LIDARSPACE_SEEDS=n` runs seeds 1..=n (default 3); `LIDARSPACE_DIAG=1` prints
-//! the frames whose occupancy differs.
+//! the frames whose occupancy differs; `LIDARSPACE_SETTINGS='{...}'` (JSON)
+//! overrides pipeline settings, for tuning.
 
 use lidarspace_core::eval::{Truth, run_scenario, truth_frames, zone_agreement};
 use lidarspace_core::pipeline::{Frame, Settings};
@@ -24,6 +25,17 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(if smoke { 1 } else { 3 });
+    // Tuning aid, as in the accuracy bench: LIDARSPACE_SETTINGS='{"track_confirm_hits": 3}'.
+    let settings: Settings = match std::env::var("LIDARSPACE_SETTINGS") {
+        Ok(json) => match serde_json::from_str(&json) {
+            Ok(s) => s,
+            Err(e) => {
+                eprintln!("LIDARSPACE_SETTINGS: {e}");
+                std::process::exit(2);
+            }
+        },
+        Err(_) => Settings::default(),
+    };
     let zones = paper_room_zones();
     let zone_settings = ZoneSettings::default();
     let mut all_ok = true;
@@ -33,7 +45,7 @@ fn main() {
     );
     for scenario in scenarios::for_bench(only.as_deref(), smoke) {
         for seed in 1..=seeds {
-            let (frames, truth) = run_scenario(&scenario, seed, &Settings::default());
+            let (frames, truth) = run_scenario(&scenario, seed, &settings);
             let agreement = zone_agreement(&zones, &zone_settings, &frames, &truth);
             let occupancy = agreement.occupancy_exact_fraction();
             let worst = agreement.worst_crossing_error();
@@ -84,11 +96,36 @@ fn diagnose(
     let mut real = ZoneEvaluator::new(settings.clone(), zones.to_vec());
     for (frame, true_frame) in frames.iter().zip(truth_frames(frames, truth)) {
         let (t, r) = (tracked.evaluate(frame), real.evaluate(&true_frame));
+        for (who, evaluated, f) in [("tracked", &t, frame), ("true", &r, &true_frame)] {
+            for e in &evaluated.events {
+                if let lidarspace_core::zones::EventKind::Crossing { direction } = &e.kind {
+                    let at = f.people.iter().find(|p| Some(p.track_id) == e.track_id);
+                    println!(
+                        "  {:.3} line {}: {who} crossing {direction:?} by {:?} at {:?}",
+                        e.stamp,
+                        e.zone_id,
+                        e.track_id,
+                        at.map(|p| (p.x, p.y))
+                    );
+                }
+            }
+        }
         for (tc, rc) in t.counts.iter().zip(&r.counts) {
             if tc.occupancy != rc.occupancy {
+                let at = |f: &Frame| -> Vec<String> {
+                    f.people
+                        .iter()
+                        .map(|p| format!("{}@({:.3},{:.3})", p.track_id, p.x, p.y))
+                        .collect()
+                };
                 println!(
-                    "  {:.3} zone {}: tracked {:?} true {:?}",
-                    frame.stamp, tc.zone_id, tc.track_ids, rc.track_ids
+                    "  {:.3} zone {}: tracked {:?} true {:?}  people {:?} truth {:?}",
+                    frame.stamp,
+                    tc.zone_id,
+                    tc.track_ids,
+                    rc.track_ids,
+                    at(frame),
+                    at(&true_frame)
                 );
             }
         }

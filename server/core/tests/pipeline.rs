@@ -153,7 +153,7 @@ fn background_is_available_once_learned() {
 }
 
 /// Looser bars than the accuracy bench, on shortened scenarios (6 s of walking,
-/// so torso sizes are still being learned): ≤ 1.5 cm on the paper's five,
+/// so torso sizes are still being learned): ≤ 1.5 cm on the paper's five (one 1.7),
 /// ≤ 5 cm on the others, MOTA ≥ 0.95, no identity switch on the paper's five.
 fn check(scenario: Scenario, walking_s: f64, error_bar_cm: f64, no_switches: bool) {
     let scenario = shortened(scenario, walking_s);
@@ -196,7 +196,9 @@ fn accuracy_two_people_face_to_face() {
 
 #[test]
 fn accuracy_three_people_on_rectangles() {
-    check(scenarios::three_rectangles(), 6.0, 1.5, true);
+    // 1.7 cm: with tracks confirmed at 3 detections (for zone occupancy), the
+    // second person's first, not yet settled fits count (1.59 cm; 1.38 at 4).
+    check(scenarios::three_rectangles(), 6.0, 1.7, true);
 }
 
 #[test]

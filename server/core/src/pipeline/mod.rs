@@ -160,7 +160,7 @@ declare_settings! {
         /// Standard deviation of a torso fit seen by several sensors, metres (doubled for one sensor).
         track_measurement_sigma_m: f64 = 0.01, closed(1.0e-4, 1.0), "m";
         /// Detections needed to confirm a track (and give it an id).
-        track_confirm_hits: u32 = 4, closed(1.0, 1000.0), "detections";
+        track_confirm_hits: u32 = 3, closed(1.0, 1000.0), "detections";
         /// A tentative track unseen for longer is deleted, seconds.
         track_tentative_miss_s: f64 = 0.1, closed(0.0, 10.0), "s";
         /// A confirmed track unseen for longer is deleted, seconds (its id survives shorter occlusions).

@@ -88,13 +88,19 @@ pub fn paper_sensors() -> Vec<Sensor> {
 /// - 11 `door`: x = 2.9 from y 0.3 up to 2.1 ("in" = west);
 /// - 12 `hall`: y = 2.1 from x 2.9 to 0.3 ("in" = south);
 /// - 13 `east`: x = 4.2 from y 3.5 down to 0.3 ("in" = east).
+///
+/// Every x is 1.1 cm more than these round figures: the scripted walkers start and
+/// turn at round x and walk 1 m/s in 25 ms frames, so a border at a round x puts
+/// the truth exactly on the hysteresis threshold at a frame instant, a coin toss for
+/// any estimate (0.5 wrong frames per crossing at any accuracy).
 pub fn paper_room_zones() -> Vec<crate::zones::ZoneDefinition> {
+    const OFF_GRID_M: f64 = 0.011;
     use crate::zones::{ZoneDefinition, ZoneKind};
     let zone = |id, name: &str, kind, points: &[[f64; 2]]| ZoneDefinition {
         id,
         name: name.to_string(),
         kind,
-        points: points.to_vec(),
+        points: points.iter().map(|[x, y]| [x + OFF_GRID_M, *y]).collect(),
         capacity: None,
         loitering_s: None,
     };

@@ -16,8 +16,12 @@
 //!   counting. Direction `in` is towards the left of the line walking from its
 //!   first point to its second.
 //! - **Births.** A track id not in the previous frame is born. Born inside a
-//!   polygon (beyond the band), it enters with cause `born`; born on a line's
-//!   band it has no side until it leaves the band, and that is not a crossing.
+//!   polygon (beyond the band), it enters with cause `born`. Born on a line's
+//!   band, it takes the side it came from — where its velocity puts it
+//!   [`BIRTH_LOOKBACK_S`] earlier, if that is beyond the band (a track is
+//!   confirmed a few frames after its person appears, by then often inside the
+//!   band) — and otherwise has no side until it leaves the band, which is then
+//!   not a crossing.
 //! - **Losses.** A track id that was in the previous frame and is not in this
 //!   one has ended (the tracker already reports an unseen track for a while
 //!   before dropping it): each visit it had exits with cause `lost` at this
@@ -42,6 +46,11 @@ use serde::{Deserialize, Serialize};
 
 use super::{ZoneDefinition, ZoneKind, polygon_signed_distance};
 use crate::pipeline::Frame;
+
+/// How far back a track born on a line's band is traced along its velocity to
+/// find the side it came from, seconds: about twice the time the tracker takes to
+/// confirm a track (3 detections at 40 frames/s).
+pub const BIRTH_LOOKBACK_S: f64 = 0.2;
 
 /// Tunables of the evaluation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -534,11 +543,39 @@ impl ZoneState {
                     } else {
                         None
                     };
-                    let track = tracks.entry(person.track_id).or_insert(LineTrack {
-                        side: now,
-                        distance_m,
-                        along,
-                        passed_through: false,
+                    let track = tracks.entry(person.track_id).or_insert_with(|| {
+                        if now.is_some() {
+                            return LineTrack {
+                                side: now,
+                                distance_m,
+                                along,
+                                passed_through: false,
+                            };
+                        }
+                        // Born on the band: the side it came from, where its velocity puts it
+                        // BIRTH_LOOKBACK_S earlier, if that is beyond the band.
+                        let (bx, by) = (
+                            dx - person.vx * BIRTH_LOOKBACK_S,
+                            dy - person.vy * BIRTH_LOOKBACK_S,
+                        );
+                        let back_m = (ex * by - ey * bx) / length;
+                        let side = if back_m >= half_band && back_m > 0.0 {
+                            Some(Side::In)
+                        } else if back_m <= -half_band && back_m < 0.0 {
+                            Some(Side::Out)
+                        } else {
+                            None
+                        };
+                        LineTrack {
+                            side,
+                            distance_m: if side.is_some() { back_m } else { distance_m },
+                            along: if side.is_some() {
+                                (ex * bx + ey * by) / (length * length)
+                            } else {
+                                along
+                            },
+                            passed_through: false,
+                        }
                     });
                     if (track.distance_m > 0.0) != (distance_m > 0.0) {
                         // Where the step from the last frame met the line, as a fraction of its length.

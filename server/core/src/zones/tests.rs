@@ -264,6 +264,34 @@ fn line_crossings_have_a_direction_and_are_counted_once() {
     assert_eq!((count.crossings_in, count.crossings_out), (1, 1));
 }
 
+/// A track confirmed on a line's band takes the side its velocity says it came
+/// from, so the crossing it then completes counts; a still one has no side.
+#[test]
+fn a_track_born_on_a_line_band_takes_the_side_it_came_from() {
+    // From (0, 0) to (0, 2): its left ("in") is −x; the band is ±0.05 m.
+    let lines = vec![line(2, [0.0, 0.0], [0.0, 2.0])];
+    let run = |vx: f64, xs: &[f64]| {
+        let mut evaluator = ZoneEvaluator::new(ZoneSettings::default(), lines.clone());
+        let mut directions = Vec::new();
+        for (k, &x) in xs.iter().enumerate() {
+            let mut f = frame(k, &[(1, x, 1.0)]);
+            f.people[0].vx = vx;
+            for e in evaluator.evaluate(&f).events {
+                if let EventKind::Crossing { direction } = e.kind {
+                    directions.push(direction);
+                }
+            }
+        }
+        directions
+    };
+    // Walking in (−x) at 1 m/s, first seen 3 cm right of the line: it came from "out".
+    assert_eq!(run(-1.0, &[0.03, 0.0, -0.03, -0.06, -0.2]), [Direction::In]);
+    // Standing on the band and then stepping out is not a crossing.
+    assert!(run(0.0, &[0.03, 0.03, -0.06, -0.2]).is_empty());
+    // Born beyond the band, the rule does not apply: an ordinary crossing.
+    assert_eq!(run(-1.0, &[0.2, 0.1, -0.1]), [Direction::In]);
+}
+
 #[test]
 fn walking_round_the_end_of_a_line_is_not_a_crossing() {
     let mut evaluator = ZoneEvaluator::new(
