@@ -443,6 +443,166 @@ async fn ros_bags_and_mcap_files_import_to_the_same_tracks_as_the_scans_posted()
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nope"));
 }
 
+/// A planar pose: x, y metres, yaw radians.
+type Planar = (f64, f64, f64);
+
+fn compose(a: Planar, b: Planar) -> Planar {
+    let (sin, cos) = a.2.sin_cos();
+    (
+        a.0 + cos * b.0 - sin * b.1,
+        a.1 + sin * b.0 + cos * b.1,
+        a.2 + b.2,
+    )
+}
+
+fn inverse(a: Planar) -> Planar {
+    let (sin, cos) = a.2.sin_cos();
+    (-(cos * a.0 + sin * a.1), sin * a.0 - cos * a.1, -a.2)
+}
+
+/// The scans a session stored (`GET .../scans`, NDJSON), in order.
+async fn stored_scans(s: &Server, session: &str) -> Vec<Value> {
+    let (status, body) = s
+        .get(&format!("/api/v1/sessions/{session}/scans"), Some(ADMIN))
+        .await;
+    assert_eq!(status, 200, "{body}");
+    let text = match body {
+        Value::String(text) => text,
+        // A single line parses as JSON.
+        one => one.to_string(),
+    };
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .flat_map(|l| {
+            let line: Value = serde_json::from_str(l).expect("an NDJSON line");
+            line["scans"].as_array().expect("scans").clone()
+        })
+        .collect()
+}
+
+#[tokio::test]
+async fn moving_sensors_import_with_poses_from_odometry_and_tf() {
+    let (dir, db) = temp_db();
+    let s = Server::start(&db, &[]);
+    let mut scenario = scenarios::face_to_face();
+    scenario.duration_s = 3.0;
+    let (_, sent) = ros::nanosecond_batches(&scenario, 7);
+    let mover = scenario.sensors[0].id.clone();
+    let start = scenario.sensors[0].room_from_sensor;
+    let stamps: Vec<f64> = sent
+        .iter()
+        .filter(|scan| scan["sensor_id"] == mover.as_str())
+        .filter_map(|scan| scan["stamp"].as_f64())
+        .collect();
+    let (first, last) = (stamps[0], stamps[stamps.len() - 1]);
+    // The sensor drives and turns at constant rates, so interpolating its poses is exact; the
+    // poses begin 0.1 s after its first scan, so the scans before are left out.
+    let poses_from = first + 0.1;
+    let room_from_sensor = |t: f64| -> Planar {
+        let dt = t - poses_from;
+        (
+            start.translation.x + 0.05 * dt,
+            start.translation.y - 0.03 * dt,
+            start.rotation.angle() + 0.02 * dt,
+        )
+    };
+    // The laser on the robot's base: odom → base_link (/tf) and base_link → laser (/tf_static).
+    let base_from_laser: Planar = (0.3, -0.1, 0.4);
+    let laser_from_base = inverse(base_from_laser);
+    let pose_json = |frame: &str, child: &str, p: Planar| json!({"frame_id": frame, "child_frame_id": child, "x": p.0, "y": p.1, "yaw": p.2});
+    let mut other = Vec::new();
+    let (sec, nanosec) = stamp_parts(poses_from);
+    other.push(
+        json!({"type": "tf", "topic": "/tf_static", "sec": sec, "nanosec": nanosec,
+        "transforms": [pose_json("base_link", &mover, base_from_laser)]}),
+    );
+    let mut t = poses_from;
+    while t < last + 0.5 {
+        let (sec, nanosec) = stamp_parts(t);
+        let at = stamp_seconds(sec, nanosec);
+        let sensor = room_from_sensor(at);
+        let mut odometry = pose_json("odom", &mover, sensor);
+        odometry["type"] = json!("odometry");
+        odometry["topic"] = json!("/odom");
+        odometry["sec"] = json!(sec);
+        odometry["nanosec"] = json!(nanosec);
+        other.push(odometry);
+        other.push(
+            json!({"type": "tf", "topic": "/tf", "sec": sec, "nanosec": nanosec,
+            "transforms": [pose_json("odom", "base_link", compose(sensor, laser_from_base))]}),
+        );
+        t += 0.02;
+    }
+    let (bag, mcap) = ros::write_bags_with(dir.path(), &scenario, &sent, &other);
+    let left_out = stamps.iter().filter(|t| **t < poses_from).count();
+    assert!(left_out > 0);
+
+    for (file, container, source) in [
+        (&bag, "rosbag", &["--pose-topic", "/odom"][..]),
+        (&mcap, "mcap", &["--tf"][..]),
+    ] {
+        let room = s.scenario_room(&scenario).await;
+        let mut args = vec![
+            "import",
+            container,
+            file.to_str().expect("utf-8"),
+            "--room",
+            &room,
+        ];
+        args.extend(source);
+        args.push("--quiet");
+        let out = lidarspace(&s, &args);
+        assert!(
+            out.contains(&format!("left out {left_out} scans outside")),
+            "{container}: {out}"
+        );
+        let imported = imported_session(&out);
+        let stored = stored_scans(&s, &imported).await;
+        assert_eq!(stored.len(), sent.len() - left_out, "{container}");
+        for scan in &stored {
+            if scan["sensor_id"] != mover.as_str() {
+                assert!(scan.get("pose").is_none(), "{container}: {scan}");
+                continue;
+            }
+            let t = scan["stamp"].as_f64().expect("stamp");
+            let (x, y, yaw) = room_from_sensor(t);
+            let pose = &scan["pose"];
+            let got = |k: &str| pose[k].as_f64().unwrap_or(f64::NAN);
+            let turn = (got("theta") - yaw).rem_euclid(std::f64::consts::TAU);
+            assert!(
+                (got("x") - x).abs() < 1e-6
+                    && (got("y") - y).abs() < 1e-6
+                    && turn.min(std::f64::consts::TAU - turn) < 1e-6,
+                "{container}: {scan} vs ({x}, {y}, {yaw})"
+            );
+        }
+        // The same scans with those poses posted directly give the same tracks and map.
+        let direct_room = s.scenario_room(&scenario).await;
+        let direct = s.open_session(&direct_room).await;
+        let bodies = stored
+            .chunks(12)
+            .map(|scans| json!({"scans": scans}))
+            .collect();
+        post_and_close(&s, &direct, bodies).await;
+        let tracked = bits(s.track_points(&imported, 5000).await);
+        assert!(
+            tracked.len() > 50,
+            "{container}: {} track points",
+            tracked.len()
+        );
+        assert_eq!(
+            tracked,
+            bits(s.track_points(&direct, 5000).await),
+            "{container}"
+        );
+        assert_eq!(
+            map_segments(&s, &imported).await,
+            map_segments(&s, &direct).await,
+            "{container}"
+        );
+    }
+}
+
 #[tokio::test]
 async fn the_foxglove_reference_client_sees_the_people_the_tracks_api_stores() {
     use std::io::{BufRead, BufReader};
@@ -451,6 +611,20 @@ async fn the_foxglove_reference_client_sees_the_people_the_tracks_api_stores() {
     let mut scenario = scenarios::face_to_face();
     scenario.duration_s = 5.0;
     let room = s.scenario_room(&scenario).await;
+    // A zone over the whole room (so people are counted in it), a counting line and a zone
+    // that is deleted while the client watches.
+    let mut zone_ids = Vec::new();
+    for body in [
+        json!({"name": "floor", "kind": "polygon", "points": [[-20, -20], [20, -20], [20, 20], [-20, 20]]}),
+        json!({"name": "door", "kind": "line", "points": [[3.4, 0.0], [3.4, 5.2]]}),
+        json!({"name": "corner", "kind": "polygon", "points": [[0, 0], [1, 0], [0, 1]], "capacity": 1}),
+    ] {
+        let (status, zone) = s
+            .post(&format!("/api/v1/rooms/{room}/zones"), Some(ADMIN), body)
+            .await;
+        assert_eq!(status, 201, "{zone}");
+        zone_ids.push(zone["id"].as_u64().expect("zone id"));
+    }
     let session = s.open_session(&room).await;
     let token = s.token("read", &room).await;
 
@@ -475,6 +649,26 @@ async fn the_foxglove_reference_client_sees_the_people_the_tracks_api_stores() {
         .expect("node runs");
     let mut lines = BufReader::new(node.stdout.take().expect("stdout")).lines();
     assert_eq!(lines.next().and_then(Result::ok).as_deref(), Some("ready"));
+    assert_eq!(lines.next().and_then(Result::ok).as_deref(), Some("zones"));
+    // Changed while the client watches: a new version of the floor, the corner deleted.
+    let (status, floor) = s
+        .put(
+            &format!("/api/v1/rooms/{room}/zones/{}", zone_ids[0]),
+            Some(ADMIN),
+            json!({"name": "floor", "kind": "polygon",
+                   "points": [[-20, -20], [20, -20], [20, 20], [0, 25], [-20, 20]]}),
+        )
+        .await;
+    assert_eq!(status, 200, "{floor}");
+    let (status, _) = s
+        .req(
+            reqwest::Method::DELETE,
+            &format!("/api/v1/rooms/{room}/zones/{}", zone_ids[2]),
+            Some(ADMIN),
+            None,
+        )
+        .await;
+    assert_eq!(status, 204);
 
     let bodies = gateway::batches(scenario.clone(), 5, 4, 0.0)
         .into_iter()
@@ -504,7 +698,10 @@ async fn the_foxglove_reference_client_sees_the_people_the_tracks_api_stores() {
             "{topics:?}"
         );
     }
-    assert!(topics.contains(&"/people") && topics.contains(&"/map") && topics.contains(&"/tf"));
+    for topic in ["/people", "/map", "/tf", "/zones"] {
+        assert!(topics.contains(&topic), "{topics:?}");
+    }
+    check_foxglove_zones(&s, &room, &zone_ids, &report["zones"]).await;
     // Unsubscribed after 20 scans: no more came.
     let first_scans = report["channels"]
         .as_array()
@@ -568,4 +765,75 @@ async fn the_foxglove_reference_client_sees_the_people_the_tracks_api_stores() {
             "{p}"
         );
     }
+}
+
+/// The `/zones` updates the Foxglove client saw: first the three zones as created, then (with
+/// the corner deleted) the zones API's current geometry, versions and names; the floor's
+/// occupancy counted people; the line's arrow points to its left ("in") side.
+async fn check_foxglove_zones(s: &Server, room: &str, zone_ids: &[u64], updates: &Value) {
+    let updates = updates.as_array().expect("zones updates");
+    let ids = |u: &Value| -> Vec<String> {
+        u["entities"]
+            .as_array()
+            .expect("entities")
+            .iter()
+            .filter_map(|e| e["id"].as_str().map(str::to_string))
+            .collect()
+    };
+    let all: Vec<String> = zone_ids.iter().map(u64::to_string).collect();
+    assert_eq!(ids(&updates[0]), all, "{}", updates[0]);
+    let deleted_at = updates
+        .iter()
+        .position(|u| u["deleted"].as_array().is_some_and(|d| !d.is_empty()))
+        .expect("an update deletes the corner");
+    assert_eq!(updates[deleted_at]["deleted"], json!([all[2]]));
+    let (status, listed) = s
+        .get(&format!("/api/v1/rooms/{room}/zones"), Some(ADMIN))
+        .await;
+    assert_eq!(status, 200, "{listed}");
+    let listed = listed["zones"].as_array().expect("zones").clone();
+    assert_eq!(listed.len(), 2);
+    let last = updates.last().expect("an update");
+    assert_eq!(ids(last), all[..2].to_vec(), "{last}");
+    for (zone, entity) in listed
+        .iter()
+        .zip(last["entities"].as_array().expect("entities"))
+    {
+        let points: Vec<[f64; 2]> = serde_json::from_value(zone["points"].clone()).expect("points");
+        let drawn: Vec<[f64; 2]> =
+            serde_json::from_value(entity["points"].clone()).expect("drawn points");
+        assert_eq!(drawn, points, "{entity}");
+        let (kind, line_type) = match zone["kind"].as_str() {
+            Some("polygon") => ("polygon", 1),
+            _ => ("line", 0),
+        };
+        assert_eq!(entity["type"], line_type, "{entity}");
+        assert_eq!(entity["metadata"]["kind"], kind);
+        assert_eq!(entity["metadata"]["name"], zone["name"]);
+        assert_eq!(
+            entity["metadata"]["version"],
+            zone["version"].to_string().as_str()
+        );
+        assert!(
+            entity["label"]
+                .as_str()
+                .is_some_and(|l| l.starts_with(zone["name"].as_str().unwrap_or("?"))),
+            "{entity}"
+        );
+    }
+    assert_eq!(last["entities"][0]["metadata"]["version"], "2");
+    // The door runs +y, so its "in" side is -x: the arrow's yaw is π.
+    let yaw = last["entities"][1]["arrowYaw"][0]
+        .as_f64()
+        .expect("an arrow");
+    assert!((yaw.abs() - std::f64::consts::PI).abs() < 1e-9, "{yaw}");
+    let most_inside = updates
+        .iter()
+        .filter_map(|u| u["entities"][0]["metadata"]["occupancy"].as_str())
+        .filter_map(|o| o.parse::<u32>().ok())
+        .max();
+    assert!(
+        most_inside.is_some_and(|n| n > 0),
+        "the floor counted people: {most_inside:?}"
+    );
 }

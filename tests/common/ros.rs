@@ -68,6 +68,16 @@ pub fn geometry(scenario: &Scenario) -> HashMap<&str, Value> {
 /// The scans as `sensor_msgs/LaserScan` on `/{sensor_id}/scan` (frame id = sensor id), in a ROS 1
 /// bag and a ROS 2 MCAP file under `dir`; returns their paths.
 pub fn write_bags(dir: &Path, scenario: &Scenario, sent: &[Value]) -> (PathBuf, PathBuf) {
+    write_bags_with(dir, scenario, sent, &[])
+}
+
+/// As [`write_bags`], and `other` messages too (odometry, tf: see `write_ros.py`) in both files.
+pub fn write_bags_with(
+    dir: &Path,
+    scenario: &Scenario,
+    sent: &[Value],
+    other: &[Value],
+) -> (PathBuf, PathBuf) {
     let geometry = geometry(scenario);
     let mut lines = String::new();
     for scan in sent {
@@ -79,6 +89,10 @@ pub fn write_bags(dir: &Path, scenario: &Scenario, sent: &[Value]) -> (PathBuf, 
             "angle_increment": g["angle_increment"], "time_increment": g["time_increment"].as_f64().unwrap_or(0.0),
             "scan_time": g["scan_time"].as_f64().unwrap_or(0.0), "range_min": g["range_min"],
             "range_max": g["range_max"], "ranges": scan["ranges"]});
+        lines.push_str(&message.to_string());
+        lines.push('\n');
+    }
+    for message in other {
         lines.push_str(&message.to_string());
         lines.push('\n');
     }

@@ -2,8 +2,10 @@
 // Usage: node client.mjs WS_URL TOKEN
 // Subscribes to every advertised channel, prints `ready` once subscribed, unsubscribes from the
 // first scan channel after its 20th message, and when the server says the session closed prints one
-// JSON line: the channels, message counts per topic, the scan count at the unsubscription, and the
-// people of each /people update as [stamp_sec, stamp_nsec, track_id, x, y].
+// JSON line: the channels, message counts per topic, the scan count at the unsubscription, the
+// people of each /people update as [stamp_sec, stamp_nsec, track_id, x, y], and each /zones update
+// (deleted ids; per entity its id, line type, points [x, y], arrow yaw, label and metadata). Prints
+// `zones` when the first /zones update has come.
 import protocol from "@foxglove/ws-protocol";
 import WebSocket from "ws";
 
@@ -18,6 +20,7 @@ const channels = new Map();
 const bySubscription = new Map();
 const counts = {};
 const people = [];
+const zones = [];
 const statuses = [];
 let firstScanSubscription = null;
 let scansAtUnsubscribe = null;
@@ -47,6 +50,22 @@ client.on("message", ({ subscriptionId, data }) => {
       people.push([entity.timestamp.sec, entity.timestamp.nsec, Number(entity.id.replace("track-", "")), at.x, at.y]);
     }
   }
+  if (channel.topic === "/zones") {
+    zones.push({
+      deleted: body.deletions.map((d) => d.id),
+      entities: body.entities.map((e) => ({
+        id: e.id,
+        type: e.lines[0].type,
+        points: e.lines[0].points.map((p) => [p.x, p.y]),
+        arrowYaw: e.arrows.map((a) => 2 * Math.atan2(a.pose.orientation.z, a.pose.orientation.w)),
+        label: e.texts[0].text,
+        metadata: Object.fromEntries(e.metadata.map((m) => [m.key, m.value])),
+      })),
+    });
+    if (zones.length === 1) {
+      console.log("zones");
+    }
+  }
   if (subscriptionId === firstScanSubscription && counts[channel.topic] === 20) {
     client.unsubscribe(subscriptionId);
     scansAtUnsubscribe = 20;
@@ -58,7 +77,7 @@ client.on("status", (status) => {
     console.log(JSON.stringify({
       serverInfo,
       channels: [...channels.values()].map((c) => ({ id: c.id, topic: c.topic, schemaName: c.schemaName, encoding: c.encoding })),
-      counts, scansAtUnsubscribe, people, statuses,
+      counts, scansAtUnsubscribe, people, zones, statuses,
     }));
     client.close();
     process.exit(0);

@@ -6,14 +6,17 @@
 //!   return is `null` (JSON has no NaN; the ROS bridge convention).
 //! - `foxglove.FrameTransform`: room → sensor.
 //! - `foxglove.SceneUpdate`: people (one entity `track-{id}` per track: a cylinder and its id
-//!   as text, deleted when the track ends) and the line map (one line list).
+//!   as text, deleted when the track ends), the line map (one line list) and the zones (one
+//!   entity per zone, id = the zone's id: a polygon as a line loop, a counting line as a line
+//!   with an arrow to its "in" side, the name and counts as text and metadata).
 //!
 //! Stamps are scan time, split into whole seconds and nanoseconds.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 
 use lidarspace_core::ros::stamp_parts;
-use lidarspace_model::{MapSnapshot, Pose, Sensor};
+use lidarspace_core::zones::{ZoneCount, ZoneKind};
+use lidarspace_model::{MapSnapshot, Pose, Sensor, Zone};
 use serde_json::{Value, json};
 
 /// Radius and height of the cylinder drawn for a person, metres.
@@ -39,9 +42,7 @@ fn point(x: f64, y: f64, z: f64) -> Value {
 
 /// A planar pose as position and a quaternion about z.
 fn pose_json(pose: &Pose) -> Value {
-    let half = pose.theta / 2.0;
-    json!({"position": point(pose.x, pose.y, 0.0),
-           "orientation": {"x": 0.0, "y": 0.0, "z": half.sin(), "w": half.cos()}})
+    pose_at(pose.x, pose.y, 0.0, pose.theta)
 }
 
 /// A scan as `foxglove.LaserScan` in the room frame.
@@ -127,6 +128,136 @@ pub fn map_update(map: &MapSnapshot) -> Value {
     }]})
 }
 
+/// Height of the zone outlines above the floor, metres (drawn over the map's lines).
+const ZONE_OUTLINE_Z_M: f64 = 0.02;
+/// Length of the arrow that points to a counting line's "in" side, metres.
+const IN_ARROW_M: f64 = 0.4;
+
+/// The zones as a `foxglove.SceneUpdate`, with the newest counts where known (by zone id).
+/// `shown` holds the zone ids of the previous update; those missing now are deleted.
+pub fn zones_update(
+    stamp: f64,
+    zones: &[Zone],
+    counts: &BTreeMap<u64, ZoneCount>,
+    shown: &mut BTreeSet<u64>,
+) -> Value {
+    let now: BTreeSet<u64> = zones.iter().map(|z| z.definition.id).collect();
+    let deletions: Vec<Value> = shown
+        .difference(&now)
+        .map(|id| json!({"timestamp": time(stamp), "type": 0, "id": id.to_string()}))
+        .collect();
+    let entities: Vec<Value> = zones
+        .iter()
+        .map(|z| zone_entity(stamp, z, counts.get(&z.definition.id)))
+        .collect();
+    *shown = now;
+    json!({"deletions": deletions, "entities": entities})
+}
+
+fn zone_entity(stamp: f64, zone: &Zone, count: Option<&ZoneCount>) -> Value {
+    let d = &zone.definition;
+    let outline: Vec<Value> = d
+        .points
+        .iter()
+        .map(|[x, y]| point(*x, *y, ZONE_OUTLINE_Z_M))
+        .collect();
+    let mut metadata = vec![
+        ("zone_id", d.id.to_string()),
+        ("name", d.name.clone()),
+        ("version", zone.version.to_string()),
+    ];
+    let (line_type, color, label, arrows) = match d.kind {
+        ZoneKind::Polygon => {
+            metadata.push(("kind", "polygon".into()));
+            if let Some(capacity) = d.capacity {
+                metadata.push(("capacity", capacity.to_string()));
+            }
+            let label = match count {
+                Some(c) => {
+                    metadata.extend([
+                        ("occupancy", c.occupancy.to_string()),
+                        ("entries", c.entries.to_string()),
+                        ("exits", c.exits.to_string()),
+                    ]);
+                    match d.capacity {
+                        Some(capacity) => format!("{}: {}/{capacity}", d.name, c.occupancy),
+                        None => format!("{}: {}", d.name, c.occupancy),
+                    }
+                }
+                None => d.name.clone(),
+            };
+            // LINE_LOOP: the outline closes back to the first vertex.
+            (
+                1,
+                json!({"r": 0.95, "g": 0.6, "b": 0.1, "a": 1.0}),
+                label,
+                Vec::new(),
+            )
+        }
+        ZoneKind::Line => {
+            metadata.push(("kind", "line".into()));
+            let label = match count {
+                Some(c) => {
+                    metadata.extend([
+                        ("crossings_in", c.crossings_in.to_string()),
+                        ("crossings_out", c.crossings_out.to_string()),
+                    ]);
+                    format!("{}: in {} out {}", d.name, c.crossings_in, c.crossings_out)
+                }
+                None => d.name.clone(),
+            };
+            let arrow = match d.points[..] {
+                [[x1, y1], [x2, y2]] => {
+                    // "In" is the left of walking from the first point to the second.
+                    let yaw = (x2 - x1).atan2(-(y2 - y1));
+                    vec![
+                        json!({"pose": pose_at((x1 + x2) / 2.0, (y1 + y2) / 2.0, ZONE_OUTLINE_Z_M, yaw),
+                        "shaft_length": IN_ARROW_M * 0.6, "shaft_diameter": 0.03,
+                        "head_length": IN_ARROW_M * 0.4, "head_diameter": 0.09,
+                        "color": {"r": 0.2, "g": 0.8, "b": 0.3, "a": 1.0}}),
+                    ]
+                }
+                _ => Vec::new(),
+            };
+            // LINE_STRIP from the first point to the second.
+            (
+                0,
+                json!({"r": 0.2, "g": 0.8, "b": 0.3, "a": 1.0}),
+                label,
+                arrow,
+            )
+        }
+    };
+    let (label_x, label_y) = centroid(&d.points);
+    json!({
+        "timestamp": time(stamp), "frame_id": ROOM_FRAME, "id": d.id.to_string(),
+        // Until replaced by the next update or deleted with the zone.
+        "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": false,
+        "metadata": metadata.into_iter().map(|(k, v)| json!({"key": k, "value": v})).collect::<Vec<_>>(),
+        "lines": [{"type": line_type, "pose": pose_at(0.0, 0.0, 0.0, 0.0), "thickness": 0.05,
+            "scale_invariant": false, "points": outline, "color": color, "colors": [], "indices": []}],
+        "arrows": arrows,
+        "texts": [{"pose": pose_at(label_x, label_y, 0.3, 0.0), "billboard": true, "font_size": 14.0,
+            "scale_invariant": true, "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0}, "text": label}],
+    })
+}
+
+/// The mean of the vertices: where a zone's label goes.
+fn centroid(points: &[[f64; 2]]) -> (f64, f64) {
+    let n = points.len().max(1) as f64;
+    let (x, y) = points
+        .iter()
+        .fold((0.0, 0.0), |(x, y), p| (x + p[0], y + p[1]));
+    (x / n, y / n)
+}
+
+/// A position and a quaternion about z (yaw, radians).
+fn pose_at(x: f64, y: f64, z: f64, yaw: f64) -> Value {
+    let half = yaw / 2.0;
+    json!({"position": point(x, y, z),
+           "orientation": {"x": 0.0, "y": 0.0, "z": half.sin(), "w": half.cos()}})
+}
+
 /// JSON Schemas of the message types above (the fields lidarspace fills).
 pub const LASER_SCAN_SCHEMA: &str = r#"{"title":"foxglove.LaserScan","type":"object","properties":{
 "timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},
@@ -142,7 +273,7 @@ pub const FRAME_TRANSFORM_SCHEMA: &str = r#"{"title":"foxglove.FrameTransform","
 "rotation":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}}}}}"#;
 pub const SCENE_UPDATE_SCHEMA: &str = r#"{"title":"foxglove.SceneUpdate","type":"object","properties":{
 "deletions":{"type":"array","items":{"type":"object","properties":{"timestamp":{"type":"object"},"type":{"type":"integer"},"id":{"type":"string"}}}},
-"entities":{"type":"array","items":{"type":"object","properties":{"timestamp":{"type":"object"},"frame_id":{"type":"string"},"id":{"type":"string"},"lifetime":{"type":"object"},"frame_locked":{"type":"boolean"},"metadata":{"type":"array"},"cylinders":{"type":"array"},"texts":{"type":"array"},"lines":{"type":"array"}}}}}}"#;
+"entities":{"type":"array","items":{"type":"object","properties":{"timestamp":{"type":"object"},"frame_id":{"type":"string"},"id":{"type":"string"},"lifetime":{"type":"object"},"frame_locked":{"type":"boolean"},"metadata":{"type":"array"},"cylinders":{"type":"array"},"texts":{"type":"array"},"lines":{"type":"array"},"arrows":{"type":"array"}}}}}}"#;
 
 #[cfg(test)]
 mod tests {
@@ -169,5 +300,64 @@ mod tests {
         assert_eq!(second["entities"][0]["id"], "track-2");
         let third = people_update(1.2, &[(2, 1.0, 1.2)], &mut shown);
         assert_eq!(third["deletions"].as_array().map(Vec::len), Some(0));
+    }
+
+    fn zone(id: u64, kind: ZoneKind, points: Vec<[f64; 2]>) -> Zone {
+        Zone {
+            definition: lidarspace_core::zones::ZoneDefinition {
+                id,
+                name: format!("z{id}"),
+                kind,
+                points,
+                capacity: None,
+                loitering_s: None,
+            },
+            room_id: "r".into(),
+            version: 1,
+            valid_from: "2026-01-01T00:00:00.000Z".into(),
+            valid_to: None,
+        }
+    }
+
+    #[test]
+    fn a_counting_line_points_to_its_in_side_and_a_removed_zone_is_deleted() {
+        let zones = vec![
+            zone(
+                1,
+                ZoneKind::Polygon,
+                vec![[0.0, 0.0], [2.0, 0.0], [2.0, 1.0]],
+            ),
+            // Walking +x, "in" is +y (left): the arrow's yaw is π/2.
+            zone(2, ZoneKind::Line, vec![[0.0, 0.0], [1.0, 0.0]]),
+        ];
+        let mut shown = BTreeSet::new();
+        let counts = BTreeMap::from([(
+            1,
+            ZoneCount {
+                zone_id: 1,
+                occupancy: 2,
+                track_ids: vec![3, 4],
+                entries: 2,
+                exits: 0,
+                crossings_in: 0,
+                crossings_out: 0,
+            },
+        )]);
+        let update = zones_update(1.0, &zones, &counts, &mut shown);
+        let polygon = &update["entities"][0];
+        assert_eq!(polygon["id"], "1");
+        assert_eq!(polygon["lines"][0]["type"], 1);
+        assert_eq!(polygon["lines"][0]["points"][1]["x"], 2.0);
+        assert_eq!(polygon["texts"][0]["text"], "z1: 2");
+        let arrow = &update["entities"][1]["arrows"][0]["pose"];
+        let yaw = 2.0
+            * arrow["orientation"]["z"]
+                .as_f64()
+                .unwrap_or(0.0)
+                .atan2(arrow["orientation"]["w"].as_f64().unwrap_or(1.0));
+        assert!((yaw - std::f64::consts::FRAC_PI_2).abs() < 1e-12, "{yaw}");
+        let update = zones_update(2.0, &zones[1..], &counts, &mut shown);
+        assert_eq!(update["deletions"][0]["id"], "1");
+        assert_eq!(update["entities"].as_array().map(Vec::len), Some(1));
     }
 }

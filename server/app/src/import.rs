@@ -7,6 +7,12 @@
 //! `rosbag` crates, and the file is read twice (topics first, then the scans) so it is
 //! never held decoded in memory.
 //!
+//! Moving sensors: with `--pose-topic` (`nav_msgs/Odometry`) and/or `--tf` (`tf2_msgs/TFMessage`
+//! on `/tf` and `/tf_static`) the first pass also collects the transforms into a
+//! [`ros::FrameTree`] (bounded by [`MAX_POSES`]); each scan whose frame is in it gets the pose of
+//! its frame in the root frame (the room) at its stamp, interpolated. A scan outside the poses'
+//! time span is left out (never extrapolated) and counted.
+//!
 //! A thin wrapper of [`crate::replay`]: it makes the room (unless given) and the
 //! laser, opens a session, replays the log into it at full speed, closes it and
 //! reports the line map. `lidarspace replay FILE --format carmen --room R` does
@@ -16,7 +22,7 @@ use std::collections::HashMap;
 
 use anyhow::{Context, ensure};
 use lidarspace_core::carmen;
-use lidarspace_core::ros::{self, LaserScanMsg};
+use lidarspace_core::ros::{self, ChainPose, FrameTree, LaserScanMsg, TransformMsg};
 use lidarspace_model::Pose;
 use serde_json::json;
 
@@ -40,6 +46,8 @@ pub struct ImportSummary {
     pub room_id: String,
     pub session_id: String,
     pub scans: usize,
+    /// Scans left out because their moving frame had no pose at their stamp.
+    pub without_pose: u64,
     pub accepted: i64,
     pub late: i64,
     pub segments: usize,
@@ -106,6 +114,65 @@ pub async fn carmen(options: ImportOptions) -> anyhow::Result<ImportSummary> {
     finish_import(&api, room_id, session_id, replayed.scans).await
 }
 
+/// The sensors whose scans' frames are in the transforms (all in one root frame, the room).
+/// An error when a pose source was asked for and gave nothing, or moves none of the scans.
+fn moving_sensors(
+    sources: &PoseSources,
+    frames: &FrameTree,
+    messages: u64,
+    topics: &[(String, ScanTopic)],
+) -> anyhow::Result<std::collections::HashSet<String>> {
+    let mut moving = std::collections::HashSet::new();
+    if !sources.any() {
+        return Ok(moving);
+    }
+    ensure!(
+        messages > 0,
+        "no pose messages ({}{}{})",
+        sources
+            .odometry_topic
+            .as_deref()
+            .map(|t| format!("nav_msgs/Odometry on {t}"))
+            .unwrap_or_default(),
+        if sources.odometry_topic.is_some() && sources.tf {
+            ", "
+        } else {
+            ""
+        },
+        if sources.tf {
+            "tf2_msgs/TFMessage on /tf or /tf_static"
+        } else {
+            ""
+        }
+    );
+    let mut root: Option<(&str, &str)> = None;
+    for (_, t) in topics {
+        let frame = t.first.frame_id.as_str();
+        if !frames.contains(frame) {
+            continue;
+        }
+        let frame_root = frames.root_of(frame)?;
+        if let Some((other_frame, other_root)) = root {
+            ensure!(
+                other_root == frame_root,
+                "the scan frames `{other_frame}` and `{frame}` are in different trees (roots `{other_root}` and `{frame_root}`); import their topics separately with --topic"
+            );
+        }
+        root = Some((frame, frame_root));
+        moving.insert(t.sensor_id.clone());
+    }
+    ensure!(
+        !moving.is_empty(),
+        "the transforms move none of the scan frames ({})",
+        topics
+            .iter()
+            .map(|(_, t)| t.first.frame_id.as_str())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(moving)
+}
+
 /// Opens the import's session in the room.
 async fn open_session(api: &ApiClient, room_id: &str) -> anyhow::Result<String> {
     let session = api
@@ -143,6 +210,7 @@ async fn finish_import(
         room_id,
         session_id,
         scans: scans as usize,
+        without_pose: 0,
         accepted: closed["scans_accepted"].as_i64().unwrap_or(0),
         late: closed["scans_late"].as_i64().unwrap_or(0),
         segments: map["segments"].as_array().map_or(0, Vec::len),
@@ -171,7 +239,28 @@ pub struct RosImportOptions {
     pub topics: Vec<(String, String)>,
     /// Sensor id → pose in the room frame for sensors the room does not have yet (default: the origin).
     pub poses: Vec<(String, Pose)>,
+    /// Where moving sensors' poses come from.
+    pub pose_sources: PoseSources,
 }
+
+/// The messages that give moving sensors' poses.
+#[derive(Clone, Debug, Default)]
+pub struct PoseSources {
+    /// A `nav_msgs/Odometry` topic: the pose of its `child_frame_id` in its `header.frame_id`.
+    pub odometry_topic: Option<String>,
+    /// `tf2_msgs/TFMessage` on `/tf` (moving) and `/tf_static` (fixed).
+    pub tf: bool,
+}
+
+impl PoseSources {
+    fn any(&self) -> bool {
+        self.odometry_topic.is_some() || self.tf
+    }
+}
+
+/// Most moving poses an import holds (32 bytes each: 128 MiB), an hour of 100 Hz `/tf` for
+/// ten frames.
+pub const MAX_POSES: usize = 4_000_000;
 
 /// One LaserScan topic of the file and the sensor its scans go to.
 struct ScanTopic {
@@ -242,8 +331,74 @@ enum RosFile {
     Rosbag(rosbag::RosBag),
 }
 
-/// One LaserScan message and its topic.
-type TopicScan = anyhow::Result<(String, LaserScanMsg)>;
+/// One message the import reads.
+enum RosMessage {
+    /// A LaserScan and its topic.
+    Scan(String, LaserScanMsg),
+    /// Transforms of a pose source; `fixed` when from `/tf_static`.
+    Transforms {
+        transforms: Vec<TransformMsg>,
+        fixed: bool,
+    },
+}
+
+type ReadMessage = anyhow::Result<RosMessage>;
+
+/// What a channel or connection carries, by its type and topic.
+#[derive(Clone, Copy)]
+enum Carries {
+    Scans,
+    Odometry,
+    Tf { fixed: bool },
+}
+
+fn carries(type_name: &str, topic: &str, poses: &PoseSources) -> Option<Carries> {
+    let odometry = poses.odometry_topic.as_deref() == Some(topic);
+    let tf = poses.tf && matches!(topic, "/tf" | "/tf_static");
+    match type_name {
+        "sensor_msgs/msg/LaserScan" | "sensor_msgs/LaserScan" => Some(Carries::Scans),
+        "nav_msgs/msg/Odometry" | "nav_msgs/Odometry" if odometry => Some(Carries::Odometry),
+        "tf2_msgs/msg/TFMessage" | "tf2_msgs/TFMessage" if tf => Some(Carries::Tf {
+            fixed: topic == "/tf_static",
+        }),
+        _ => None,
+    }
+}
+
+/// Decodes one message of a channel (`cdr`: ROS 2, else ROS 1).
+fn decode(
+    what: Carries,
+    topic: &str,
+    data: &[u8],
+    cdr: bool,
+) -> Result<RosMessage, ros::RosDecodeError> {
+    Ok(match what {
+        Carries::Scans => RosMessage::Scan(
+            topic.to_string(),
+            if cdr {
+                ros::decode_cdr(data)?
+            } else {
+                ros::decode_ros1(data)?
+            },
+        ),
+        Carries::Odometry => RosMessage::Transforms {
+            transforms: vec![if cdr {
+                ros::decode_odometry_cdr(data)?
+            } else {
+                ros::decode_odometry_ros1(data)?
+            }],
+            fixed: false,
+        },
+        Carries::Tf { fixed } => RosMessage::Transforms {
+            transforms: if cdr {
+                ros::decode_tf_cdr(data)?
+            } else {
+                ros::decode_tf_ros1(data)?
+            },
+            fixed,
+        },
+    })
+}
 
 impl RosFile {
     fn open(container: RosContainer, path: &std::path::Path) -> anyhow::Result<RosFile> {
@@ -261,10 +416,13 @@ impl RosFile {
         })
     }
 
-    /// Every LaserScan message with its topic, in file order, decoded one chunk at a time.
-    /// Messages of other types are skipped; a LaserScan that does not decode is an error that
-    /// names its topic and position.
-    fn scans(&self) -> anyhow::Result<Box<dyn Iterator<Item = TopicScan> + '_>> {
+    /// Every LaserScan message with its topic, and the messages of the pose sources, in file
+    /// order, decoded one chunk at a time. Messages of other types are skipped; one that does
+    /// not decode is an error that names its topic and position.
+    fn messages<'a>(
+        &'a self,
+        poses: &'a PoseSources,
+    ) -> anyhow::Result<Box<dyn Iterator<Item = ReadMessage> + 'a>> {
         match self {
             RosFile::Mcap(bytes) => {
                 let messages = mcap::MessageStream::new(bytes)?.enumerate();
@@ -278,27 +436,25 @@ impl RosFile {
                         }
                     };
                     let channel = &message.channel;
-                    let is_scan = channel.message_encoding == "cdr"
-                        && channel
-                            .schema
-                            .as_ref()
-                            .is_some_and(|s| s.name == "sensor_msgs/msg/LaserScan");
-                    is_scan.then(|| {
-                        let scan = ros::decode_cdr(&message.data).with_context(|| {
+                    if channel.message_encoding != "cdr" {
+                        return None;
+                    }
+                    let what = carries(&channel.schema.as_ref()?.name, &channel.topic, poses)?;
+                    Some(
+                        decode(what, &channel.topic, &message.data, true).with_context(|| {
                             format!(
                                 "message {index} on {} (sequence {})",
                                 channel.topic, message.sequence
                             )
-                        })?;
-                        Ok((channel.topic.clone(), scan))
-                    })
+                        }),
+                    )
                 })))
             }
             RosFile::Rosbag(bag) => {
                 // Connections are declared inside the chunks, before their first message.
-                let mut topics: HashMap<u32, Option<String>> = HashMap::new();
+                let mut topics: HashMap<u32, Option<(String, Carries)>> = HashMap::new();
                 Ok(Box::new(bag.chunk_records().flat_map(
-                    move |record| -> Vec<TopicScan> {
+                    move |record| -> Vec<ReadMessage> {
                         let chunk = match record {
                             Ok(rosbag::ChunkRecord::Chunk(chunk)) => chunk,
                             Ok(_) => return Vec::new(),
@@ -308,22 +464,20 @@ impl RosFile {
                         for message in chunk.messages() {
                             match message {
                                 Ok(rosbag::MessageRecord::Connection(c)) => {
-                                    let topic = (c.tp == "sensor_msgs/LaserScan")
-                                        .then(|| c.topic.to_string());
-                                    topics.insert(c.id, topic);
+                                    let what = carries(c.tp, c.topic, poses)
+                                        .map(|what| (c.topic.to_string(), what));
+                                    topics.insert(c.id, what);
                                 }
                                 Ok(rosbag::MessageRecord::MessageData(m)) => {
-                                    if let Some(Some(topic)) = topics.get(&m.conn_id) {
-                                        out.push(
-                                            ros::decode_ros1(m.data)
-                                                .with_context(|| {
-                                                    format!(
-                                                        "message on {topic} logged at {} ns",
-                                                        m.time
-                                                    )
-                                                })
-                                                .map(|scan| (topic.clone(), scan)),
-                                        );
+                                    if let Some(Some((topic, what))) = topics.get(&m.conn_id) {
+                                        out.push(decode(*what, topic, m.data, false).with_context(
+                                            || {
+                                                format!(
+                                                    "message on {topic} logged at {} ns",
+                                                    m.time
+                                                )
+                                            },
+                                        ));
                                     }
                                 }
                                 Err(e) => out.push(Err(anyhow::anyhow!("bag message: {e}"))),
@@ -380,10 +534,26 @@ pub async fn ros(
         .iter()
         .map(|(t, s)| (t.as_str(), s.as_str()))
         .collect();
-    // First pass: the topics, their sensors and counts.
+    // First pass: the topics, their sensors and counts, and the moving frames' poses.
     let mut topics: Vec<(String, ScanTopic)> = Vec::new();
-    for scan in file.scans()? {
-        let (topic, scan) = scan?;
+    let mut frames = FrameTree::new(MAX_POSES);
+    let mut pose_messages = 0u64;
+    for message in file.messages(&options.pose_sources)? {
+        let (topic, scan) = match message? {
+            RosMessage::Scan(topic, scan) => (topic, scan),
+            RosMessage::Transforms { transforms, fixed } => {
+                pose_messages += 1;
+                for t in &transforms {
+                    frames.add(t, fixed).with_context(|| {
+                        format!(
+                            "the transform of `{}` in `{}`",
+                            t.child_frame_id, t.frame_id
+                        )
+                    })?;
+                }
+                continue;
+            }
+        };
         if !wanted.is_empty() && !wanted.contains_key(topic.as_str()) {
             continue;
         }
@@ -416,6 +586,9 @@ pub async fn ros(
         "{} has no sensor_msgs LaserScan messages",
         import.file.display()
     );
+    frames.finish();
+    let moving = moving_sensors(&options.pose_sources, &frames, pose_messages, &topics)
+        .with_context(|| format!("the poses in {}", import.file.display()))?;
     let api = ApiClient::new(&import.server, &import.token)?;
     let pose_of = |sensor: &str| {
         options.poses.iter().find(|(s, _)| s == sensor).map_or(
@@ -435,7 +608,14 @@ pub async fn ros(
                 .iter()
                 .map(|(_, t)| {
                     let p = pose_of(&t.sensor_id);
-                    p.x.abs().max(p.y.abs()) + f64::from(t.first.range_max).clamp(1.0, 100.0)
+                    let moves = if moving.contains(&t.sensor_id) {
+                        frames.reach()
+                    } else {
+                        0.0
+                    };
+                    p.x.abs().max(p.y.abs())
+                        + moves
+                        + f64::from(t.first.range_max).clamp(1.0, 100.0)
                 })
                 .fold(1.0, f64::max);
             let name = import
@@ -478,13 +658,39 @@ pub async fn ros(
         .map(|(topic, t)| (topic.clone(), t.sensor_id.clone()))
         .collect();
     let total: u64 = topics.iter().map(|(_, t)| t.count).sum();
-    // Second pass: the scans, streamed from the file to the uploader.
-    let records = file.scans()?.filter_map(|scan| match scan {
-        Ok((topic, scan)) => sensor_of
-            .get(&topic)
-            .map(|sensor| Ok(ros_record(sensor, scan))),
-        Err(e) => Some(Err(e)),
-    });
+    // Second pass: the scans, streamed from the file to the uploader, with their poses.
+    let no_poses = PoseSources::default();
+    let without_pose = std::cell::Cell::new(0u64);
+    let records = file
+        .messages(&no_poses)?
+        .filter_map(|message| match message {
+            Ok(RosMessage::Scan(topic, scan)) => {
+                let sensor = sensor_of.get(&topic)?;
+                let pose = if moving.contains(sensor) {
+                    match frames.pose_in_root(&scan.frame_id, scan.stamp()) {
+                        Ok(ChainPose::Pose { pose, .. }) => Some(Pose {
+                            x: pose.x,
+                            y: pose.y,
+                            theta: pose.yaw,
+                        }),
+                        Ok(ChainPose::OutsideTime) => {
+                            without_pose.set(without_pose.get() + 1);
+                            return None;
+                        }
+                        // Its frame is not in the tree: the registered pose holds.
+                        Ok(ChainPose::NotInTree) => None,
+                        Err(e) => return Some(Err(e.into())),
+                    }
+                } else {
+                    None
+                };
+                let mut record = ros_record(sensor, scan);
+                record.pose = pose;
+                Some(Ok(record))
+            }
+            Ok(RosMessage::Transforms { .. }) => None,
+            Err(e) => Some(Err(e)),
+        });
     let replayed = replay::upload_scans(
         &ReplayOptions {
             file: import.file.clone(),
@@ -502,5 +708,7 @@ pub async fn ros(
         records,
     )
     .await?;
-    finish_import(&api, room_id, session_id, replayed.scans).await
+    let mut summary = finish_import(&api, room_id, session_id, replayed.scans).await?;
+    summary.without_pose = without_pose.get();
+    Ok(summary)
 }

@@ -387,6 +387,14 @@ struct RosImportArgs {
     /// radians); repeatable (default: the origin).
     #[arg(long = "pose", value_parser = lidarspace::import::parse_pose_mapping)]
     poses: Vec<(String, lidarspace_model::Pose)>,
+    /// A `nav_msgs/Odometry` topic, e.g. `/odom`: moving sensors' poses (the pose of its
+    /// `child_frame_id` in its `header.frame_id`, the room frame), interpolated at each scan.
+    #[arg(long)]
+    pose_topic: Option<String>,
+    /// Moving sensors' poses from `tf2_msgs/TFMessage` on `/tf` and `/tf_static`: each scan
+    /// frame's pose in the root of its tree (the room frame), interpolated at each scan.
+    #[arg(long)]
+    tf: bool,
 }
 
 #[derive(Subcommand)]
@@ -487,6 +495,12 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                 summary.session_id,
                 summary.segments
             );
+            if summary.without_pose > 0 {
+                println!(
+                    "left out {} scans outside the poses' time span (poses are interpolated, never extrapolated)",
+                    summary.without_pose
+                );
+            }
             Ok(())
         }
         Command::Export {
@@ -702,6 +716,10 @@ async fn ros_import(
             import: args.import.options(4),
             topics: args.topics,
             poses: args.poses,
+            pose_sources: lidarspace::import::PoseSources {
+                odometry_topic: args.pose_topic,
+                tf: args.tf,
+            },
         },
     )
     .await

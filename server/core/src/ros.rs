@@ -1,9 +1,14 @@
-//! `sensor_msgs/LaserScan` as ROS stores it: ROS 1 serialisation (bags) and ROS 2 CDR (MCAP).
+//! ROS messages as ROS stores them: ROS 1 serialisation (bags) and ROS 2 CDR (MCAP), for
+//! `sensor_msgs/LaserScan` (read and written) and the poses of moving sensors (read):
+//! `nav_msgs/Odometry` and `tf2_msgs/TFMessage`, and the planar pose track made of them
+//! ([`PoseTrack`]: interpolation at a scan's stamp, composition along a frame chain).
 //!
-//! Owns the byte layout of the one ROS message lidarspace reads and writes, nothing of the
-//! containers around it (bags and MCAP files are read and written with their crates in the
-//! app). Both layouts hold the same fields: a header (stamp, frame id), seven `float32`
-//! geometry values and two `float32` arrays.
+//! Owns the byte layout of these messages, nothing of the containers around them (bags and
+//! MCAP files are read and written with their crates in the app). A LaserScan holds a header
+//! (stamp, frame id), seven `float32` geometry values and two `float32` arrays; an Odometry a
+//! header, the child frame id and a pose (`float64` position and quaternion, then covariances
+//! and a twist, not read); a TFMessage an array of transforms (header, child frame id, `float64`
+//! translation and quaternion).
 //! - ROS 1: little-endian, packed; the header starts with a `uint32` sequence number, the
 //!   stamp is two `uint32`, a string is a `uint32` length and its bytes.
 //! - ROS 2 (CDR, XCDR1): a 4-byte encapsulation header (`00 01` little-endian, `00 00`
@@ -125,6 +130,60 @@ impl<'a> Reader<'a> {
         self.u32(field).map(f32::from_bits)
     }
 
+    fn f64(&mut self, field: &'static str) -> Result<f64, RosDecodeError> {
+        let b: [u8; 8] = self
+            .take(8, field)?
+            .try_into()
+            .map_err(|_| RosDecodeError::Truncated { field, at: self.at })?;
+        Ok(f64::from_bits(if self.little_endian {
+            u64::from_le_bytes(b)
+        } else {
+            u64::from_be_bytes(b)
+        }))
+    }
+
+    /// A header: stamp and frame id (ROS 1 with its sequence number first).
+    fn header(&mut self, ros1: bool) -> Result<(i64, u32, String), RosDecodeError> {
+        if ros1 {
+            let _seq = self.u32("header.seq")?;
+            let sec = self.u32("header.stamp.secs")?;
+            let nanosec = self.u32("header.stamp.nsecs")?;
+            let frame_id = self.string("header.frame_id", false)?;
+            Ok((i64::from(sec), nanosec, frame_id))
+        } else {
+            let sec = self.u32("header.stamp.sec")? as i32;
+            let nanosec = self.u32("header.stamp.nanosec")?;
+            let frame_id = self.string("header.frame_id", true)?;
+            Ok((i64::from(sec), nanosec, frame_id))
+        }
+    }
+
+    /// A header, a child frame id and a translation and rotation (`float64`): a
+    /// `TransformStamped`, and how an Odometry begins.
+    fn transform(&mut self, ros1: bool) -> Result<TransformMsg, RosDecodeError> {
+        let (stamp_sec, stamp_nanosec, frame_id) = self.header(ros1)?;
+        if stamp_nanosec >= 1_000_000_000 {
+            return Err(RosDecodeError::Nanoseconds(stamp_nanosec));
+        }
+        let child_frame_id = self.string("child_frame_id", !ros1)?;
+        let mut translation = [0.0; 3];
+        for v in &mut translation {
+            *v = self.f64("translation")?;
+        }
+        let mut rotation = [0.0; 4];
+        for v in &mut rotation {
+            *v = self.f64("rotation")?;
+        }
+        Ok(TransformMsg {
+            stamp_sec,
+            stamp_nanosec,
+            frame_id,
+            child_frame_id,
+            translation,
+            rotation,
+        })
+    }
+
     /// A string of `len` bytes (CDR: the length counts a trailing NUL, dropped here).
     fn string(
         &mut self,
@@ -197,15 +256,19 @@ pub fn decode_ros1(bytes: &[u8]) -> Result<LaserScanMsg, RosDecodeError> {
         little_endian: true,
         aligned: false,
     };
-    let _seq = r.u32("header.seq")?;
-    let sec = r.u32("header.stamp.secs")?;
-    let nanosec = r.u32("header.stamp.nsecs")?;
-    let frame_id = r.string("header.frame_id", false)?;
-    r.geometry_and_arrays(i64::from(sec), nanosec, frame_id)
+    let (sec, nanosec, frame_id) = r.header(true)?;
+    r.geometry_and_arrays(sec, nanosec, frame_id)
 }
 
 /// A ROS 2 `sensor_msgs/msg/LaserScan` in CDR (as stored in MCAP with encoding `cdr`).
 pub fn decode_cdr(bytes: &[u8]) -> Result<LaserScanMsg, RosDecodeError> {
+    let mut r = cdr_reader(bytes)?;
+    let (sec, nanosec, frame_id) = r.header(false)?;
+    r.geometry_and_arrays(sec, nanosec, frame_id)
+}
+
+/// A reader after the CDR encapsulation header.
+fn cdr_reader(bytes: &[u8]) -> Result<Reader<'_>, RosDecodeError> {
     let header = bytes.get(..4).ok_or(RosDecodeError::Truncated {
         field: "encapsulation",
         at: bytes.len(),
@@ -216,17 +279,228 @@ pub fn decode_cdr(bytes: &[u8]) -> Result<LaserScanMsg, RosDecodeError> {
         0x0001 => true,
         other => return Err(RosDecodeError::Encapsulation(other)),
     };
-    let mut r = Reader {
+    Ok(Reader {
         bytes,
         at: 4,
         origin: 4,
         little_endian,
         aligned: true,
-    };
-    let sec = r.u32("header.stamp.sec")? as i32;
-    let nanosec = r.u32("header.stamp.nanosec")?;
-    let frame_id = r.string("header.frame_id", true)?;
-    r.geometry_and_arrays(i64::from(sec), nanosec, frame_id)
+    })
+}
+
+fn ros1_reader(bytes: &[u8]) -> Reader<'_> {
+    Reader {
+        bytes,
+        at: 0,
+        origin: 0,
+        little_endian: true,
+        aligned: false,
+    }
+}
+
+/// The pose of `child_frame_id` in `frame_id` at the stamp: one transform of a TFMessage, or
+/// an Odometry's pose (its twist and covariances are not read).
+#[derive(Clone, Debug, PartialEq)]
+pub struct TransformMsg {
+    pub stamp_sec: i64,
+    /// Below 10⁹.
+    pub stamp_nanosec: u32,
+    /// The parent frame (an Odometry's `header.frame_id`, e.g. `odom`).
+    pub frame_id: String,
+    /// The frame whose pose this is (e.g. `base_link`).
+    pub child_frame_id: String,
+    /// x, y, z, metres.
+    pub translation: [f64; 3],
+    /// Quaternion x, y, z, w.
+    pub rotation: [f64; 4],
+}
+
+impl TransformMsg {
+    /// The header stamp as seconds since the Unix epoch.
+    pub fn stamp(&self) -> f64 {
+        stamp_seconds(self.stamp_sec, self.stamp_nanosec)
+    }
+
+    /// The planar part: x, y and the rotation about z (yaw, radians, in (-π, π]); roll, pitch
+    /// and z are dropped. None when a value is not finite or the quaternion is zero.
+    pub fn planar(&self) -> Option<PlanarPose> {
+        let [qx, qy, qz, qw] = self.rotation;
+        let norm = qx * qx + qy * qy + qz * qz + qw * qw;
+        let values = [self.translation[0], self.translation[1], norm];
+        if !values.iter().all(|v| v.is_finite()) || norm <= 0.0 {
+            return None;
+        }
+        let yaw = (2.0 * (qw * qz + qx * qy)).atan2(norm - 2.0 * (qy * qy + qz * qz));
+        Some(PlanarPose {
+            x: self.translation[0],
+            y: self.translation[1],
+            yaw,
+        })
+    }
+}
+
+/// Bytes of an Odometry after its pose: pose covariance, twist and twist covariance (`float64`).
+const ODOMETRY_TAIL_F64: usize = 36 + 6 + 36;
+
+/// A ROS 1 `nav_msgs/Odometry`.
+pub fn decode_odometry_ros1(bytes: &[u8]) -> Result<TransformMsg, RosDecodeError> {
+    let mut r = ros1_reader(bytes);
+    let pose = r.transform(true)?;
+    r.take(8 * ODOMETRY_TAIL_F64, "pose.covariance")?;
+    Ok(pose)
+}
+
+/// A ROS 2 `nav_msgs/msg/Odometry` in CDR.
+pub fn decode_odometry_cdr(bytes: &[u8]) -> Result<TransformMsg, RosDecodeError> {
+    let mut r = cdr_reader(bytes)?;
+    let pose = r.transform(false)?;
+    // Still aligned to 8 after the rotation, and packed from there.
+    r.take(8 * ODOMETRY_TAIL_F64, "pose.covariance")?;
+    Ok(pose)
+}
+
+/// Fewest bytes a transform takes in a TFMessage (an empty frame id and child frame id): so a
+/// count the bytes cannot hold is refused before anything is reserved.
+const TRANSFORM_MIN_BYTES: usize = 4 + 4 + 4 + 4 + 7 * 8;
+
+fn transforms(r: &mut Reader<'_>, ros1: bool) -> Result<Vec<TransformMsg>, RosDecodeError> {
+    let count = r.u32("transforms")? as usize;
+    if count > (r.bytes.len() - r.at.min(r.bytes.len())) / TRANSFORM_MIN_BYTES {
+        return Err(RosDecodeError::Truncated {
+            field: "transforms",
+            at: r.bytes.len(),
+        });
+    }
+    (0..count).map(|_| r.transform(ros1)).collect()
+}
+
+/// A ROS 1 `tf2_msgs/TFMessage` (`/tf`, `/tf_static`).
+pub fn decode_tf_ros1(bytes: &[u8]) -> Result<Vec<TransformMsg>, RosDecodeError> {
+    transforms(&mut ros1_reader(bytes), true)
+}
+
+/// A ROS 2 `tf2_msgs/msg/TFMessage` in CDR.
+pub fn decode_tf_cdr(bytes: &[u8]) -> Result<Vec<TransformMsg>, RosDecodeError> {
+    transforms(&mut cdr_reader(bytes)?, false)
+}
+
+/// A pose in the plane: metres and radians.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PlanarPose {
+    pub x: f64,
+    pub y: f64,
+    pub yaw: f64,
+}
+
+impl PlanarPose {
+    /// `self ∘ child`: the pose of a frame given in `self`'s frame, in `self`'s parent frame.
+    pub fn compose(&self, child: &PlanarPose) -> PlanarPose {
+        let (sin, cos) = self.yaw.sin_cos();
+        PlanarPose {
+            x: self.x + cos * child.x - sin * child.y,
+            y: self.y + sin * child.x + cos * child.y,
+            yaw: wrap_angle(self.yaw + child.yaw),
+        }
+    }
+}
+
+/// An angle in (-π, π].
+pub fn wrap_angle(angle: f64) -> f64 {
+    let wrapped = angle.rem_euclid(std::f64::consts::TAU);
+    if wrapped > std::f64::consts::PI {
+        wrapped - std::f64::consts::TAU
+    } else {
+        wrapped
+    }
+}
+
+/// Why a pose track refused a sample.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PoseTrackError {
+    #[error("more than {0} poses for one frame")]
+    Full(usize),
+    #[error("a pose at stamp {0} is not finite")]
+    NotFinite(f64),
+}
+
+/// One frame's poses in its parent frame over time, for interpolation at scan stamps.
+/// Bounded: at most `capacity` samples.
+#[derive(Clone, Debug)]
+pub struct PoseTrack {
+    samples: Vec<(f64, PlanarPose)>,
+    capacity: usize,
+    sorted: bool,
+}
+
+impl PoseTrack {
+    pub fn new(capacity: usize) -> PoseTrack {
+        PoseTrack {
+            samples: Vec::new(),
+            capacity,
+            sorted: true,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.samples.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.samples.is_empty()
+    }
+
+    /// Adds the pose at `stamp` (seconds); samples may come in any order.
+    pub fn push(&mut self, stamp: f64, pose: PlanarPose) -> Result<(), PoseTrackError> {
+        if ![stamp, pose.x, pose.y, pose.yaw]
+            .iter()
+            .all(|v| v.is_finite())
+        {
+            return Err(PoseTrackError::NotFinite(stamp));
+        }
+        if self.samples.len() >= self.capacity {
+            return Err(PoseTrackError::Full(self.capacity));
+        }
+        if self.samples.last().is_some_and(|(t, _)| *t > stamp) {
+            self.sorted = false;
+        }
+        self.samples.push((stamp, pose));
+        Ok(())
+    }
+
+    /// Sorts by stamp; of samples with the same stamp the last pushed is kept.
+    pub fn finish(&mut self) {
+        if !self.sorted {
+            // Stable, so equal stamps keep their order and the dedup below keeps the last.
+            self.samples.sort_by(|a, b| a.0.total_cmp(&b.0));
+            self.sorted = true;
+        }
+        let mut kept: Vec<(f64, PlanarPose)> = Vec::with_capacity(self.samples.len());
+        for sample in self.samples.drain(..) {
+            match kept.last_mut() {
+                Some(last) if last.0 == sample.0 => *last = sample,
+                _ => kept.push(sample),
+            }
+        }
+        self.samples = kept;
+    }
+
+    /// The pose at `stamp`: linear in x and y and along the shorter way round in yaw between
+    /// the samples around it. None before the first sample or after the last (never
+    /// extrapolated). Call [`PoseTrack::finish`] after the last push.
+    pub fn at(&self, stamp: f64) -> Option<PlanarPose> {
+        let after = self.samples.partition_point(|(t, _)| *t < stamp);
+        let (t1, p1) = *self.samples.get(after)?;
+        if t1 == stamp {
+            return Some(p1);
+        }
+        let (t0, p0) = *self.samples.get(after.checked_sub(1)?)?;
+        let f = (stamp - t0) / (t1 - t0);
+        Some(PlanarPose {
+            x: p0.x + f * (p1.x - p0.x),
+            y: p0.y + f * (p1.y - p0.y),
+            yaw: wrap_angle(p0.yaw + f * wrap_angle(p1.yaw - p0.yaw)),
+        })
+    }
 }
 
 /// A scan as little-endian CDR; the inverse of [`decode_cdr`]. Seconds beyond `int32` saturate.
@@ -265,6 +539,207 @@ pub fn encode_cdr(msg: &LaserScanMsg) -> Vec<u8> {
         }
     }
     out
+}
+
+/// Most links a chain from a frame up to its root may have (a cycle would be endless).
+pub const MAX_CHAIN_LINKS: usize = 32;
+
+/// Why transforms do not make a tree.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FrameTreeError {
+    #[error("frame `{child}` has two parents, `{first}` and `{second}`")]
+    TwoParents {
+        child: String,
+        first: String,
+        second: String,
+    },
+    #[error("frame `{0}` is both static (/tf_static) and moving")]
+    StaticAndMoving(String),
+    #[error(
+        "the pose of `{child}` in `{parent}` at stamp {stamp} is not finite or its quaternion is zero"
+    )]
+    BadPose {
+        child: String,
+        parent: String,
+        stamp: f64,
+    },
+    #[error("more than {0} poses in all (the limit keeps an import's memory bounded)")]
+    Full(usize),
+    #[error("the frames above `{0}` form a cycle or a chain of more than {MAX_CHAIN_LINKS} links")]
+    Cycle(String),
+}
+
+/// A frame's pose in its parent frame.
+#[derive(Clone, Debug)]
+enum Link {
+    /// From `/tf_static`: the same at every stamp.
+    Fixed(PlanarPose),
+    /// From `/tf` or odometry: interpolated at each stamp.
+    Moving(PoseTrack),
+}
+
+/// Where a frame is at a stamp, by [`FrameTree::pose_in_root`].
+#[derive(Clone, Debug, PartialEq)]
+pub enum ChainPose<'a> {
+    /// The frame has no parent in the tree.
+    NotInTree,
+    /// A moving link on the way up has no pose at the stamp (before its first or after its last).
+    OutsideTime,
+    /// The pose of the frame in the root of its chain.
+    Pose { root: &'a str, pose: PlanarPose },
+}
+
+/// Frames linked to their parents by transforms (tf2's tree, or odometry's one link), for the
+/// pose of a scan's frame in the root frame at the scan's stamp. Frame names are compared
+/// without leading slashes (ROS 1 `tf` wrote `/odom`, tf2 writes `odom`). Bounded: at most
+/// `max_samples` moving poses in all.
+#[derive(Clone, Debug)]
+pub struct FrameTree {
+    /// Child frame → (parent frame, link).
+    links: std::collections::HashMap<String, (String, Link)>,
+    samples: usize,
+    max_samples: usize,
+}
+
+fn frame_name(frame: &str) -> &str {
+    frame.trim_start_matches('/')
+}
+
+impl FrameTree {
+    pub fn new(max_samples: usize) -> FrameTree {
+        FrameTree {
+            links: std::collections::HashMap::new(),
+            samples: 0,
+            max_samples,
+        }
+    }
+
+    /// Moving poses held.
+    pub fn samples(&self) -> usize {
+        self.samples
+    }
+
+    /// Adds a transform: `fixed` for `/tf_static` (the newest one holds), else one pose of a
+    /// moving link.
+    pub fn add(&mut self, t: &TransformMsg, fixed: bool) -> Result<(), FrameTreeError> {
+        let child = frame_name(&t.child_frame_id);
+        let parent = frame_name(&t.frame_id);
+        let pose = t.planar().ok_or_else(|| FrameTreeError::BadPose {
+            child: child.to_string(),
+            parent: parent.to_string(),
+            stamp: t.stamp(),
+        })?;
+        if let Some((known, _)) = self.links.get(child)
+            && known != parent
+        {
+            return Err(FrameTreeError::TwoParents {
+                child: child.to_string(),
+                first: known.clone(),
+                second: parent.to_string(),
+            });
+        }
+        let entry = self.links.entry(child.to_string()).or_insert_with(|| {
+            let link = if fixed {
+                Link::Fixed(pose)
+            } else {
+                Link::Moving(PoseTrack::new(usize::MAX))
+            };
+            (parent.to_string(), link)
+        });
+        match (&mut entry.1, fixed) {
+            (Link::Fixed(held), true) => *held = pose,
+            (Link::Moving(track), false) => {
+                if self.samples >= self.max_samples {
+                    return Err(FrameTreeError::Full(self.max_samples));
+                }
+                track
+                    .push(t.stamp(), pose)
+                    .map_err(|_| FrameTreeError::BadPose {
+                        child: child.to_string(),
+                        parent: parent.to_string(),
+                        stamp: t.stamp(),
+                    })?;
+                self.samples += 1;
+            }
+            _ => return Err(FrameTreeError::StaticAndMoving(child.to_string())),
+        }
+        Ok(())
+    }
+
+    /// Sorts the moving poses; call after the last [`FrameTree::add`].
+    pub fn finish(&mut self) {
+        for (_, link) in self.links.values_mut() {
+            if let Link::Moving(track) = link {
+                track.finish();
+            }
+        }
+    }
+
+    /// Whether the frame has a parent here.
+    pub fn contains(&self, frame: &str) -> bool {
+        self.links.contains_key(frame_name(frame))
+    }
+
+    /// The root above a frame (the frame itself when it has no parent).
+    pub fn root_of<'a>(&'a self, frame: &'a str) -> Result<&'a str, FrameTreeError> {
+        let mut at = frame_name(frame);
+        for _ in 0..=MAX_CHAIN_LINKS {
+            match self.links.get(at) {
+                Some((parent, _)) => at = parent,
+                None => return Ok(at),
+            }
+        }
+        Err(FrameTreeError::Cycle(frame.to_string()))
+    }
+
+    /// The pose of `frame` in the root above it at `stamp`: each link's pose at the stamp
+    /// ([`PoseTrack::at`] for moving ones), composed from the root down.
+    pub fn pose_in_root<'a>(
+        &'a self,
+        frame: &'a str,
+        stamp: f64,
+    ) -> Result<ChainPose<'a>, FrameTreeError> {
+        let mut at = frame_name(frame);
+        if !self.links.contains_key(at) {
+            return Ok(ChainPose::NotInTree);
+        }
+        let mut pose = PlanarPose {
+            x: 0.0,
+            y: 0.0,
+            yaw: 0.0,
+        };
+        for _ in 0..=MAX_CHAIN_LINKS {
+            let Some((parent, link)) = self.links.get(at) else {
+                return Ok(ChainPose::Pose { root: at, pose });
+            };
+            let parent_from_at = match link {
+                Link::Fixed(p) => *p,
+                Link::Moving(track) => match track.at(stamp) {
+                    Some(p) => p,
+                    None => return Ok(ChainPose::OutsideTime),
+                },
+            };
+            pose = parent_from_at.compose(&pose);
+            at = parent;
+        }
+        Err(FrameTreeError::Cycle(frame.to_string()))
+    }
+
+    /// An upper bound of how far from its root any frame gets, metres: the sum over the links
+    /// of their longest translation (to size a room that holds the poses).
+    pub fn reach(&self) -> f64 {
+        self.links
+            .values()
+            .map(|(_, link)| match link {
+                Link::Fixed(p) => p.x.hypot(p.y),
+                Link::Moving(track) => track
+                    .samples
+                    .iter()
+                    .map(|(_, p)| p.x.hypot(p.y))
+                    .fold(0.0, f64::max),
+            })
+            .sum()
+    }
 }
 
 /// The `ros2msg` schema text of `sensor_msgs/msg/LaserScan` with the types it uses, as MCAP
@@ -375,6 +850,232 @@ mod tests {
             decode_cdr(&[0, 3, 0, 0]),
             Err(RosDecodeError::Encapsulation(3))
         );
+    }
+
+    /// Writes messages in either layout, aligning CDR values as a ROS 2 writer does.
+    struct Writer {
+        out: Vec<u8>,
+        cdr: bool,
+    }
+
+    impl Writer {
+        fn new(cdr: bool) -> Writer {
+            Writer {
+                out: if cdr { vec![0, 1, 0, 0] } else { Vec::new() },
+                cdr,
+            }
+        }
+        fn align(&mut self, n: usize) {
+            while self.cdr && (self.out.len() - 4) % n != 0 {
+                self.out.push(0);
+            }
+        }
+        fn u32(&mut self, v: u32) {
+            self.align(4);
+            self.out.extend_from_slice(&v.to_le_bytes());
+        }
+        fn f64(&mut self, v: f64) {
+            self.align(8);
+            self.out.extend_from_slice(&v.to_le_bytes());
+        }
+        fn string(&mut self, v: &str) {
+            self.u32(v.len() as u32 + u32::from(self.cdr));
+            self.out.extend_from_slice(v.as_bytes());
+            if self.cdr {
+                self.out.push(0);
+            }
+        }
+        fn transform(&mut self, t: &TransformMsg) {
+            if !self.cdr {
+                self.u32(3);
+            }
+            self.u32(t.stamp_sec as u32);
+            self.u32(t.stamp_nanosec);
+            self.string(&t.frame_id);
+            self.string(&t.child_frame_id);
+            for v in t.translation.iter().chain(&t.rotation) {
+                self.f64(*v);
+            }
+        }
+    }
+
+    fn transform(child: &str, x: f64, yaw: f64) -> TransformMsg {
+        TransformMsg {
+            stamp_sec: 1_700_000_000,
+            stamp_nanosec: 5,
+            frame_id: "odom".into(),
+            child_frame_id: child.into(),
+            translation: [x, -2.0, 0.1],
+            rotation: [0.0, 0.0, (yaw / 2.0).sin(), (yaw / 2.0).cos()],
+        }
+    }
+
+    #[test]
+    fn odometry_decodes_in_both_layouts_and_every_cut_is_an_error() {
+        for cdr in [false, true] {
+            for child in ["", "b", "base_link"] {
+                let pose = transform(child, 1.5, 2.5);
+                let mut w = Writer::new(cdr);
+                w.transform(&pose);
+                for i in 0..ODOMETRY_TAIL_F64 {
+                    w.f64(i as f64);
+                }
+                let decode = if cdr {
+                    decode_odometry_cdr
+                } else {
+                    decode_odometry_ros1
+                };
+                assert_eq!(decode(&w.out), Ok(pose.clone()), "cdr {cdr}, {child}");
+                let planar = pose.planar().expect("finite");
+                assert!((planar.yaw - 2.5).abs() < 1e-12 && planar.x == 1.5 && planar.y == -2.0);
+                for cut in 0..w.out.len() {
+                    assert!(decode(&w.out[..cut]).is_err(), "cdr {cdr}, cut at {cut}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn tf_messages_decode_in_both_layouts_and_lying_counts_are_errors() {
+        for cdr in [false, true] {
+            let sent = vec![transform("base", 1.0, 0.5), transform("laser_a", 0.2, -3.0)];
+            let mut w = Writer::new(cdr);
+            w.u32(sent.len() as u32);
+            for t in &sent {
+                w.transform(t);
+            }
+            let decode = if cdr { decode_tf_cdr } else { decode_tf_ros1 };
+            assert_eq!(decode(&w.out), Ok(sent.clone()), "cdr {cdr}");
+            for cut in 0..w.out.len() {
+                assert!(decode(&w.out[..cut]).is_err(), "cdr {cdr}, cut at {cut}");
+            }
+            let at = if cdr { 4 } else { 0 };
+            w.out[at..at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+            assert!(matches!(
+                decode(&w.out),
+                Err(RosDecodeError::Truncated {
+                    field: "transforms",
+                    ..
+                })
+            ));
+        }
+        let mut bad = transform("b", 0.0, 0.0);
+        bad.rotation = [0.0; 4];
+        assert_eq!(bad.planar(), None);
+    }
+
+    #[test]
+    fn a_pose_track_interpolates_the_short_way_round_and_never_extrapolates() {
+        let mut track = PoseTrack::new(3);
+        let pose = |x: f64, yaw: f64| PlanarPose { x, y: -x, yaw };
+        // Out of order: sorted by finish.
+        track.push(2.0, pose(2.0, -3.0)).expect("room");
+        track.push(1.0, pose(1.0, 3.0)).expect("room");
+        track.push(3.0, pose(4.0, -3.0)).expect("room");
+        assert_eq!(
+            track.push(4.0, pose(0.0, 0.0)),
+            Err(PoseTrackError::Full(3))
+        );
+        track.finish();
+        assert_eq!(track.at(0.5), None);
+        assert_eq!(track.at(3.5), None);
+        assert_eq!(track.at(1.0), Some(pose(1.0, 3.0)));
+        assert_eq!(track.at(3.0), Some(pose(4.0, -3.0)));
+        let mid = track.at(1.5).expect("inside");
+        assert_eq!((mid.x, mid.y), (1.5, -1.5));
+        // From 3 to -3 rad the short way is through ±π (0.28 rad), not through 0.
+        let short = std::f64::consts::TAU - 6.0;
+        assert!(
+            (wrap_angle(mid.yaw - (3.0 + short / 2.0))).abs() < 1e-12,
+            "{}",
+            mid.yaw
+        );
+        assert!(mid.yaw.abs() > 3.0);
+        let late = track.at(2.25).expect("inside");
+        assert_eq!((late.x, late.yaw), (2.5, -3.0));
+        assert!(matches!(
+            PoseTrack::new(1).push(f64::NAN, pose(0.0, 0.0)),
+            Err(PoseTrackError::NotFinite(_))
+        ));
+    }
+
+    #[test]
+    fn composed_poses_chain_frames() {
+        let odom_from_base = PlanarPose {
+            x: 1.0,
+            y: 2.0,
+            yaw: std::f64::consts::FRAC_PI_2,
+        };
+        let base_from_laser = PlanarPose {
+            x: 0.5,
+            y: 0.0,
+            yaw: std::f64::consts::FRAC_PI_2,
+        };
+        let odom_from_laser = odom_from_base.compose(&base_from_laser);
+        assert!((odom_from_laser.x - 1.0).abs() < 1e-12);
+        assert!((odom_from_laser.y - 2.5).abs() < 1e-12);
+        assert!((odom_from_laser.yaw - std::f64::consts::PI).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_frame_tree_composes_a_moving_and_a_static_link() {
+        let mut tree = FrameTree::new(2);
+        let mut odom = transform("base_link", 0.0, 0.0);
+        odom.frame_id = "/odom".into();
+        odom.translation = [1.0, 0.0, 0.0];
+        tree.add(&odom, false).expect("added");
+        odom.stamp_sec += 1;
+        odom.translation = [3.0, 0.0, 0.0];
+        tree.add(&odom, false).expect("added");
+        let mut mount = transform("laser", 0.0, std::f64::consts::FRAC_PI_2);
+        mount.frame_id = "base_link".into();
+        mount.translation = [0.5, 0.25, 0.0];
+        tree.add(&mount, true).expect("added");
+        // The cap counts moving poses only.
+        assert_eq!(tree.add(&odom, false), Err(FrameTreeError::Full(2)));
+        tree.finish();
+        let mid = odom.stamp() - 0.5;
+        match tree.pose_in_root("laser", mid).expect("a tree") {
+            ChainPose::Pose { root, pose } => {
+                assert_eq!(root, "odom");
+                assert!(
+                    (pose.x - 2.5).abs() < 1e-9 && (pose.y - 0.25).abs() < 1e-12,
+                    "{pose:?}"
+                );
+                assert!((pose.yaw - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+            }
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(
+            tree.pose_in_root("laser", mid + 2.0),
+            Ok(ChainPose::OutsideTime)
+        );
+        assert_eq!(tree.pose_in_root("camera", mid), Ok(ChainPose::NotInTree));
+        assert_eq!(tree.root_of("/laser"), Ok("odom"));
+        assert!((tree.reach() - (3.0 + 0.5f64.hypot(0.25))).abs() < 1e-12);
+        let mut other_parent = mount.clone();
+        other_parent.frame_id = "map".into();
+        assert!(matches!(
+            tree.add(&other_parent, true),
+            Err(FrameTreeError::TwoParents { .. })
+        ));
+        let mut moving_mount = mount.clone();
+        moving_mount.child_frame_id = "laser".into();
+        assert_eq!(
+            tree.add(&moving_mount, false),
+            Err(FrameTreeError::StaticAndMoving("laser".into()))
+        );
+        let mut cycle = FrameTree::new(8);
+        for (parent, child) in [("a", "b"), ("b", "a")] {
+            let mut t = transform(child, 0.0, 0.0);
+            t.frame_id = parent.into();
+            cycle.add(&t, true).expect("added");
+        }
+        assert!(matches!(cycle.root_of("a"), Err(FrameTreeError::Cycle(_))));
+        assert!(matches!(
+            cycle.pose_in_root("a", 0.0),
+            Err(FrameTreeError::Cycle(_))
+        ));
     }
 
     #[test]

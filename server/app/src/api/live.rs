@@ -23,7 +23,7 @@ use axum::http::request::Parts;
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::Response;
 use lidarspace_model::live::LiveMessage;
-use lidarspace_model::{Room, Sensor, SessionState};
+use lidarspace_model::{Room, Sensor, SessionState, Zone};
 use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
 use utoipa::{IntoParams, ToSchema};
@@ -82,6 +82,15 @@ trait LiveOutput: Send + 'static {
     fn event(&mut self, event: &LiveEvent) -> Vec<Message>;
     /// Messages for the zone counts as they stand when a session's stream begins.
     fn counts(&mut self, counts: &ZoneCounts) -> Vec<Message>;
+    /// Whether the socket shows the room's zones (read from the store when it opens).
+    fn wants_zones(&self) -> bool {
+        false
+    }
+    /// Messages for the room's zones as they stand: when the socket opens, when a session's
+    /// stream begins or skips ahead, and on each [`LiveEvent::Zones`].
+    fn zones(&mut self, _zones: &Arc<Vec<Zone>>) -> Vec<Message> {
+        Vec::new()
+    }
     /// The replies to a text or binary message from the client.
     fn client(&mut self, message: &Message) -> Vec<Message>;
 }
@@ -633,7 +642,12 @@ async fn hello(
 ) -> ApiResult<Vec<Message>> {
     let room = room_or_404(state, room_id).await?;
     let sensors = state.store.list_sensors(room_id).await?;
-    Ok(out.opening(room, sensors, session_id))
+    let mut messages = out.opening(room, sensors, session_id);
+    if out.wants_zones() {
+        let zones = Arc::new(state.store.zones(room_id, None).await?);
+        messages.extend(out.zones(&zones));
+    }
+    Ok(messages)
 }
 
 struct Gone;
@@ -749,6 +763,9 @@ async fn stream_session(
     if let Some(counts) = handle.newest_counts() {
         send_all(socket, out.counts(&counts)).await?;
     }
+    if let Some(zones) = handle.newest_zones() {
+        send_all(socket, out.zones(&zones)).await?;
+    }
     loop {
         let event = tokio::select! {
             event = events.recv() => event,
@@ -780,8 +797,13 @@ async fn stream_session(
                     return Ok(());
                 }
             }
-            // Too slow: skip to the newest events rather than queue.
-            Err(broadcast::error::RecvError::Lagged(_)) => continue,
+            // Too slow: skip to the newest events rather than queue; a zone change skipped
+            // is caught up with here.
+            Err(broadcast::error::RecvError::Lagged(_)) => {
+                if let Some(zones) = handle.newest_zones() {
+                    send_all(socket, out.zones(&zones)).await?;
+                }
+            }
             Err(broadcast::error::RecvError::Closed) => return Ok(()),
         }
     }
@@ -838,6 +860,7 @@ fn render(event: &LiveEvent, carries: Carries) -> Option<String> {
             event: event.clone(),
         },
         LiveEvent::Counts(counts) => counts_message(counts),
+        LiveEvent::Zones(_) => return None,
     };
     Some(message.to_json())
 }

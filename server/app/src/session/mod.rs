@@ -20,7 +20,7 @@ use lidarspace_core::pipeline::{Frame, Settings};
 use lidarspace_core::zones::{ZoneCount, ZoneEvent};
 use tokio::sync::{Notify, broadcast, mpsc, oneshot, watch};
 
-use lidarspace_model::{MapSnapshot, Pose, Sensor, SessionState};
+use lidarspace_model::{MapSnapshot, Pose, Sensor, SessionState, Zone};
 
 use crate::metrics::Metrics;
 use crate::store::{JournalRow, JournalScan, SessionRow, Store, StoreError, StoreResult};
@@ -52,6 +52,9 @@ pub enum LiveEvent {
     Zone(ZoneEvent),
     /// Every zone's counts after a frame, when they changed.
     Counts(Arc<ZoneCounts>),
+    /// The room's current zones and lines, each time the worker reads them (when the session
+    /// starts and after each change); for Foxglove's `/zones` (our JSON stream has no such message).
+    Zones(Arc<Vec<Zone>>),
 }
 
 /// Every zone's occupancy and counters after the frame at `stamp`.
@@ -114,6 +117,9 @@ pub struct SessionHandle {
     zones_stale: AtomicBool,
     /// The newest zone counts sent to live clients, for clients that join later.
     newest_counts: Mutex<Option<Arc<ZoneCounts>>>,
+    /// The zones the worker read last, for clients that join later (at most
+    /// `MAX_ZONES_PER_ROOM` of at most 256 points).
+    newest_zones: Mutex<Option<Arc<Vec<Zone>>>>,
 }
 
 /// Journal rows on their way from the writer to the worker, so the worker need
@@ -255,6 +261,11 @@ impl SessionHandle {
     /// The newest zone counts sent to live clients.
     pub fn newest_counts(&self) -> Option<Arc<ZoneCounts>> {
         self.newest_counts.lock().unwrap_or_else(recover).clone()
+    }
+
+    /// The zones the worker read last (None before it first read them).
+    pub fn newest_zones(&self) -> Option<Arc<Vec<Zone>>> {
+        self.newest_zones.lock().unwrap_or_else(recover).clone()
     }
 }
 
@@ -514,6 +525,7 @@ impl Sessions {
             backlog: std::sync::atomic::AtomicUsize::new(0),
             zones_stale: AtomicBool::new(true),
             newest_counts: Mutex::new(None),
+            newest_zones: Mutex::new(None),
         });
         self.inner
             .active
@@ -731,6 +743,8 @@ impl Sessions {
     pub fn zones_changed(&self, room_id: &str) {
         if let Some(handle) = self.open_handle_of(room_id) {
             handle.zones_stale.store(true, Ordering::Release);
+            // So the worker reads them now, not with the next scans (live `/zones` at once).
+            handle.wake.notify_one();
         }
     }
 

@@ -579,8 +579,13 @@ async fn refresh_zones(store: &Store, handle: &SessionHandle, pipeline: &mut Pip
     {
         return;
     }
-    match store.zone_definitions(&handle.room_id).await {
-        Ok(definitions) => pipeline.set_zones(definitions),
+    match store.zones(&handle.room_id, None).await {
+        Ok(zones) => {
+            pipeline.set_zones(zones.iter().map(|z| z.definition.clone()).collect());
+            let zones = Arc::new(zones);
+            *handle.newest_zones.lock().unwrap_or_else(recover) = Some(zones.clone());
+            let _ = handle.live.send(Arc::new(LiveEvent::Zones(zones)));
+        }
         Err(e) => {
             // Kept stale, so the next chunk tries again.
             tracing::warn!(session = %handle.id, error = %e, "reading the zones failed; retrying");

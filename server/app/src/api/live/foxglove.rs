@@ -8,19 +8,23 @@
 //! - `/map`: `foxglove.SceneUpdate` with the line map, when it changes;
 //! - `/tf`: `foxglove.FrameTransform` room → sensor, when subscribed and with each scan that
 //!   carries its own pose;
-//! - `/scans/{sensor_id}`: each scan as `foxglove.LaserScan` in the room frame.
+//! - `/scans/{sensor_id}`: each scan as `foxglove.LaserScan` in the room frame;
+//! - `/zones`: `foxglove.SceneUpdate` with the room's zones and counting lines, on subscribe,
+//!   when they change and when their counts change (occupancy and crossings in the labels).
 //!
 //! A client subscribes and unsubscribes by channel; one subscription per channel, so its
 //! subscriptions are bounded by the channels. A slow client skips to the newest messages like
 //! any live socket: nothing queues per client.
 
 use std::collections::{BTreeMap, BTreeSet};
+use std::sync::Arc;
 
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{Message, WebSocketUpgrade};
 use axum::extract::{Path, Query, State};
 use axum::response::Response;
-use lidarspace_model::{Room, Sensor, SessionState};
+use lidarspace_core::zones::ZoneCount;
+use lidarspace_model::{Room, Sensor, SessionState, Zone};
 use serde::Deserialize;
 use serde_json::{Value, json};
 
@@ -37,6 +41,7 @@ pub const SUBPROTOCOL: &str = "foxglove.websocket.v1";
 const PEOPLE: u32 = 1;
 const MAP: u32 = 2;
 const TF: u32 = 3;
+const ZONES: u32 = 4;
 /// Channel of the room's first sensor's scans; the others follow in sensor order.
 const FIRST_SCAN_CHANNEL: u32 = 16;
 
@@ -50,8 +55,9 @@ const ERROR: u8 = 2;
 #[utoipa::path(get, path = "/api/v1/rooms/{room_id}/foxglove", tag = "live", security(("bearer" = [])),
     params(("room_id" = String, Path), ("ticket" = Option<String>, Query, description = "A ticket from `POST /api/v1/live-tickets`, for browsers")),
     description = "WebSocket in the Foxglove WebSocket protocol (subprotocol `foxglove.websocket.v1`), following the room's \
-        open session from session to session: channels `/people` and `/map` (`foxglove.SceneUpdate`), `/tf` \
-        (`foxglove.FrameTransform` room → sensor) and `/scans/{sensor_id}` (`foxglove.LaserScan` in the room frame), JSON.",
+        open session from session to session: channels `/people`, `/map` and `/zones` (`foxglove.SceneUpdate`; zones sent on subscribe and when they \
+        or their counts change), `/tf` (`foxglove.FrameTransform` room → sensor) and `/scans/{sensor_id}` \
+        (`foxglove.LaserScan` in the room frame), JSON.",
     responses((status = 101, description = "Switching to the WebSocket protocol"), (status = 400, body = Problem),
         (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem),
         (status = 429, body = Problem, description = "The token has as many live sockets open as it may (`--max-sockets-per-token`)"),
@@ -110,6 +116,12 @@ pub(super) struct FoxgloveOutput {
     /// Scan time of the newest frame or scan seen: the time of messages sent for no frame of
     /// their own (a deletion only removes entities stamped before it).
     newest_stamp: f64,
+    /// The room's zones as last read.
+    zones: Arc<Vec<Zone>>,
+    /// The session's newest counts by zone id (empty between sessions).
+    zone_counts: BTreeMap<u64, ZoneCount>,
+    /// Zones in the last `/zones` update sent.
+    shown_zones: BTreeSet<u64>,
 }
 
 /// A client's JSON message (the operations this server offers).
@@ -155,6 +167,11 @@ impl FoxgloveOutput {
                 "/tf".to_string(),
                 schema("foxglove.FrameTransform", foxglove::FRAME_TRANSFORM_SCHEMA),
             ),
+            (
+                ZONES,
+                "/zones".to_string(),
+                schema("foxglove.SceneUpdate", foxglove::SCENE_UPDATE_SCHEMA),
+            ),
         ];
         for (index, sensor) in self.sensors.iter().enumerate() {
             channels.push((
@@ -173,7 +190,7 @@ impl FoxgloveOutput {
     }
 
     fn known_channel(&self, channel: u32) -> bool {
-        matches!(channel, PEOPLE | MAP | TF)
+        matches!(channel, PEOPLE | MAP | TF | ZONES)
             || (FIRST_SCAN_CHANNEL..FIRST_SCAN_CHANNEL + self.sensors.len() as u32)
                 .contains(&channel)
     }
@@ -224,9 +241,35 @@ impl FoxgloveOutput {
                 if channel_id == PEOPLE {
                     self.shown.clear();
                 }
+                if channel_id == ZONES {
+                    self.shown_zones.clear();
+                    replies.extend(self.publish_zones(self.newest_stamp));
+                }
             }
         }
         replies
+    }
+
+    /// The zones with their counts on `/zones`, if subscribed.
+    fn publish_zones(&mut self, stamp: f64) -> Option<Message> {
+        if !self.subscriptions.values().any(|c| *c == ZONES) {
+            return None;
+        }
+        let update =
+            foxglove::zones_update(stamp, &self.zones, &self.zone_counts, &mut self.shown_zones);
+        self.publish(ZONES, stamp, &update)
+    }
+
+    /// New counts: `/zones` again when any zone's changed.
+    fn set_counts(&mut self, stamp: f64, counts: &[ZoneCount]) -> Vec<Message> {
+        let stamp = stamp.max(self.newest_stamp);
+        let counts: BTreeMap<u64, ZoneCount> =
+            counts.iter().map(|c| (c.zone_id, c.clone())).collect();
+        if counts == self.zone_counts {
+            return Vec::new();
+        }
+        self.zone_counts = counts;
+        self.publish_zones(stamp).into_iter().collect()
     }
 }
 
@@ -261,6 +304,10 @@ impl LiveOutput for FoxgloveOutput {
         if state == SessionState::Closed && !self.shown.is_empty() {
             let clear = foxglove::people_update(self.newest_stamp, &[], &mut self.shown);
             out.extend(self.publish(PEOPLE, self.newest_stamp, &clear));
+        }
+        if state == SessionState::Closed {
+            // Counts are the session's: none until the next one has some.
+            out.extend(self.set_counts(self.newest_stamp, &[]));
         }
         out
     }
@@ -321,12 +368,26 @@ impl LiveOutput for FoxgloveOutput {
                 out
             }
             LiveEvent::Session { session_id, state } => self.session(session_id, *state),
-            LiveEvent::Zone(_) | LiveEvent::Counts(_) => Vec::new(),
+            LiveEvent::Counts(counts) => self.counts(counts),
+            LiveEvent::Zones(zones) => self.zones(zones),
+            LiveEvent::Zone(_) => Vec::new(),
         }
     }
 
-    fn counts(&mut self, _: &ZoneCounts) -> Vec<Message> {
-        Vec::new()
+    fn counts(&mut self, counts: &ZoneCounts) -> Vec<Message> {
+        self.set_counts(counts.stamp, &counts.zones)
+    }
+
+    fn wants_zones(&self) -> bool {
+        true
+    }
+
+    fn zones(&mut self, zones: &Arc<Vec<Zone>>) -> Vec<Message> {
+        if **zones == *self.zones {
+            return Vec::new();
+        }
+        self.zones = zones.clone();
+        self.publish_zones(self.newest_stamp).into_iter().collect()
     }
 
     fn client(&mut self, message: &Message) -> Vec<Message> {
