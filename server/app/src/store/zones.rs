@@ -139,16 +139,6 @@ impl Store {
         rows.iter().map(zone_from_row).collect()
     }
 
-    /// The definitions the room's pipeline evaluates now.
-    pub async fn zone_definitions(&self, room_id: &str) -> StoreResult<Vec<ZoneDefinition>> {
-        Ok(self
-            .zones(room_id, None)
-            .await?
-            .into_iter()
-            .map(|z| z.definition)
-            .collect())
-    }
-
     /// Every kept version of a zone of the room (also when deleted), oldest first.
     pub async fn zone_versions(&self, room_id: &str, zone_id: i64) -> StoreResult<Vec<Zone>> {
         let sql = format!("{ZONE_COLUMNS} WHERE z.id = ? AND z.room_id = ? ORDER BY v.version");
