@@ -866,7 +866,7 @@ mod tests {
             }
         }
         fn align(&mut self, n: usize) {
-            while self.cdr && (self.out.len() - 4) % n != 0 {
+            while self.cdr && !(self.out.len() - 4).is_multiple_of(n) {
                 self.out.push(0);
             }
         }
