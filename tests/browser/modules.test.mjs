@@ -1,12 +1,15 @@
 // Unit tests of the viewer's pure modules (no DOM): playback interpolation,
-// the occupancy grid, the camera and the answer normalisation.
+// the occupancy grid, the camera, the answer normalisation, zone editing and
+// the session's occupancy series.
 
 import { describe, it } from 'node:test';
 import assert from 'node:assert/strict';
 import { prepareTracks, peopleAt } from '../../web/js/playback.js';
 import { occupancy, ramp } from '../../web/js/heatmap.js';
 import { Camera } from '../../web/js/view.js';
-import { listOf, normalizeSensors } from '../../web/js/api.js';
+import { fieldErrors, listOf, normalizeSensors } from '../../web/js/api.js';
+import { draftBody, editDraft, fieldOfPointer, moveDraftPoint, vertexAt } from '../../web/js/zones.js';
+import { occupancySeries } from '../../web/js/chart.js';
 
 const near = (a, b, eps = 1e-9) => Math.abs(a - b) <= eps;
 
@@ -167,5 +170,76 @@ describe('answers', () => {
     assert.deepEqual(normalizeSensors({ sensors: [{ sensor_id: 'a', pose: {} }] }).map((s) => s.sensor_id), ['a']);
     assert.deepEqual(normalizeSensors({ b: { pose: {} } }).map((s) => s.sensor_id), ['b']);
     assert.deepEqual(normalizeSensors([{ pose: {} }, null]).map((s) => s.sensor_id), ['sensor-0']);
+  });
+});
+
+describe('zone editing', () => {
+  const zone = { id: 7, version: 3, name: 'queue', kind: 'polygon', points: [[0, 0], [2, 0], [2, 1]], capacity: 4 };
+
+  it('edits a copy of the zone and grabs the nearest vertex within the radius', () => {
+    const draft = editDraft(zone);
+    assert.equal(draft.id, 7);
+    assert.equal(draft.version, 3);
+    const cam = new Camera();
+    cam.width = 800;
+    cam.height = 600;
+    cam.fit(0, 0, 4, 3, 0);
+    const [sx, sy] = cam.toScreen(2, 0);
+    assert.equal(vertexAt(draft, cam, sx + 3, sy - 3), 1);
+    assert.equal(vertexAt(draft, cam, sx + 30, sy), -1);
+    moveDraftPoint(draft, 1, 3.12345, -0.5);
+    assert.deepEqual(draft.points[1], [3.123, -0.5]);
+    assert.deepEqual(zone.points[1], [2, 0], 'the stored definition is untouched');
+    moveDraftPoint(draft, 1, NaN, 0);
+    moveDraftPoint(draft, 9, 1, 1);
+    assert.deepEqual(draft.points[1], [3.123, -0.5]);
+  });
+
+  it('sends the fields given, so the server judges them; lines carry neither', () => {
+    const draft = editDraft(zone);
+    assert.deepEqual(draftBody(draft, 'q', 0, 30), { name: 'q', kind: 'polygon', points: draft.points, capacity: 0, loitering_s: 30 });
+    assert.deepEqual(draftBody(draft, 'q', NaN, NaN), { name: 'q', kind: 'polygon', points: draft.points });
+    const line = editDraft({ id: 1, version: 1, name: 'door', kind: 'line', points: [[0, 0], [1, 0]] });
+    assert.deepEqual(draftBody(line, 'door', 3, 5), { name: 'door', kind: 'line', points: [[0, 0], [1, 0]] });
+  });
+
+  it('maps problem pointers to the form fields', () => {
+    assert.equal(fieldOfPointer('/points'), 'points');
+    assert.equal(fieldOfPointer('/points/2/0'), 'points');
+    assert.equal(fieldOfPointer('/capacity'), 'capacity');
+    assert.equal(fieldOfPointer('/loitering_s'), 'loitering_s');
+    assert.equal(fieldOfPointer('/name'), 'name');
+    assert.equal(fieldOfPointer(''), 'other');
+    assert.equal(fieldOfPointer(undefined), 'other');
+    assert.deepEqual(fieldErrors({ errors: [{ pointer: '/points', detail: 'crosses itself' }, { detail: 'no pointer' }, null] }), [
+      { pointer: '/points', detail: 'crosses itself' },
+    ]);
+    assert.deepEqual(fieldErrors(null), []);
+  });
+});
+
+describe('session occupancy series', () => {
+  it('steps up and down with enter and exit, one step per frame, from t0 to t1', () => {
+    const series = occupancySeries(
+      [
+        { type: 'enter', stamp: 11, zone_id: 1 },
+        { type: 'enter', stamp: 11, zone_id: 1 },
+        { type: 'crossing', stamp: 12, zone_id: 2 },
+        { type: 'over_capacity', stamp: 11, zone_id: 1 },
+        { type: 'exit', stamp: 13, zone_id: 1 },
+        { type: 'enter', stamp: 14, zone_id: 3 },
+        { type: 'exit', stamp: 'x', zone_id: 3 },
+      ],
+      10,
+      20,
+    );
+    assert.deepEqual([...series.keys()], [1, 3]);
+    assert.deepEqual(series.get(1), [[10, 0], [11, 2], [13, 1], [20, 1]]);
+    assert.deepEqual(series.get(3), [[10, 0], [14, 1], [20, 1]]);
+  });
+
+  it('never counts below zero when early events were pruned', () => {
+    const series = occupancySeries([{ type: 'exit', stamp: 5, zone_id: 1 }, { type: 'enter', stamp: 6, zone_id: 1 }], 0, 6);
+    assert.deepEqual(series.get(1), [[0, 0], [5, 0], [6, 1]]);
   });
 });

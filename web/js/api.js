@@ -3,13 +3,15 @@
 
 /** An HTTP answer that was not 2xx, carrying the RFC 9457 problem if any. */
 export class ApiError extends Error {
-  constructor(status, title, detail, path) {
+  constructor(status, title, detail, path, errors = []) {
     super(`${status} ${title}${detail ? `: ${detail}` : ''} (${path})`);
     this.name = 'ApiError';
     /** HTTP status code, or 0 when the request never got an answer. */
     this.status = status;
     /** The request path, for the status line. */
     this.path = path;
+    /** The problem's invalid fields (`pointer`, `detail`), for a 422. */
+    this.errors = errors;
   }
 }
 
@@ -58,7 +60,7 @@ export class Api {
     if (!response.ok) {
       const title = (json && typeof json.title === 'string' && json.title) || response.statusText || 'error';
       const detail = json && typeof json.detail === 'string' ? json.detail : '';
-      throw new ApiError(response.status, title, detail, path);
+      throw new ApiError(response.status, title, detail, path, fieldErrors(json));
     }
     return json;
   }
@@ -128,6 +130,47 @@ export class Api {
     return this.request('POST', `/api/v1/rooms/${encodeURIComponent(roomId)}/zones`, body, adminToken);
   }
 
+  /** `PUT /api/v1/rooms/{id}/zones/{zone_id}` with an admin token → Zone (its next version) */
+  updateZone(roomId, zoneId, body, adminToken) {
+    return this.request('PUT', `/api/v1/rooms/${encodeURIComponent(roomId)}/zones/${encodeURIComponent(zoneId)}`, body, adminToken);
+  }
+
+  /** `GET /api/v1/rooms/{id}/zones/{zone_id}/stats?bucket=&from=&to=` → {zone_id, bucket_s, buckets} */
+  zoneStats(roomId, zoneId, bucket, from, to) {
+    const query = new URLSearchParams({ bucket });
+    if (Number.isFinite(from)) query.set('from', String(from));
+    if (Number.isFinite(to)) query.set('to', String(to));
+    return this.get(`/api/v1/rooms/${encodeURIComponent(roomId)}/zones/${encodeURIComponent(zoneId)}/stats?${query}`);
+  }
+
+  /**
+   * One page of a session's zone events, `GET /api/v1/sessions/{id}/events`
+   * (`types`: comma-separated, `zone`: an id, `limit`, `cursor`) → {events, next_cursor}
+   */
+  eventsPage(sessionId, { types = '', zone = null, limit = 100, cursor = null } = {}) {
+    const query = new URLSearchParams({ limit: String(limit) });
+    if (types) query.set('type', types);
+    if (zone !== null && zone !== undefined && zone !== '') query.set('zone', String(zone));
+    if (cursor) query.set('cursor', cursor);
+    return this.get(`/api/v1/sessions/${encodeURIComponent(sessionId)}/events?${query}`);
+  }
+
+  /**
+   * Every event of a session that matches, following `next_cursor`, at most
+   * `maxPages` pages; `complete` is false when the cap cut it short.
+   */
+  async allEvents(sessionId, filter, maxPages) {
+    const events = [];
+    let cursor = null;
+    for (let page = 0; page < maxPages; page++) {
+      const answer = await this.eventsPage(sessionId, { ...filter, cursor });
+      for (const e of listOf(answer, 'events')) events.push(e);
+      cursor = answer && typeof answer.next_cursor === 'string' ? answer.next_cursor : null;
+      if (cursor === null) return { events, complete: true };
+    }
+    return { events, complete: false };
+  }
+
   /** `DELETE /api/v1/rooms/{id}/zones/{zone_id}` with an admin token. */
   deleteZone(roomId, zoneId, adminToken) {
     return this.request('DELETE', `/api/v1/rooms/${encodeURIComponent(roomId)}/zones/${encodeURIComponent(zoneId)}`, undefined, adminToken);
@@ -137,6 +180,14 @@ export class Api {
   liveTicket(roomId) {
     return this.request('POST', '/api/v1/live-tickets', { room_id: roomId });
   }
+}
+
+/** The `errors` of a problem+json answer, each with a string `pointer` and `detail`. */
+export function fieldErrors(problem) {
+  if (!problem || !Array.isArray(problem.errors)) return [];
+  return problem.errors
+    .filter((e) => e && typeof e.pointer === 'string')
+    .map((e) => ({ pointer: e.pointer, detail: typeof e.detail === 'string' ? e.detail : '' }));
 }
 
 /** The array in `answer[key]`, or `answer` itself when the server sends a bare array. */

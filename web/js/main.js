@@ -7,7 +7,8 @@ import { Camera } from './view.js';
 import { drawScene, trackColour } from './render.js';
 import { prepareTracks, peopleAt } from './playback.js';
 import { occupancy, heatmapImage } from './heatmap.js';
-import { addDraftPoint, draftBody, newDraft, zoneLabel } from './zones.js';
+import { addDraftPoint, draftBody, editDraft, fieldOfPointer, moveDraftPoint, newDraft, vertexAt, zoneLabel } from './zones.js';
+import { drawOccupancyChart, occupancySeries, ZONE_COLOURS } from './chart.js';
 
 /** sessionStorage keys. */
 const TOKEN_KEY = 'lidarspace.token';
@@ -22,6 +23,12 @@ const MAX_ERRORS = 50;
 const LIVE_HEATMAP_REFRESH_MS = 15000;
 /** Most recent zone events listed. */
 const MAX_ZONE_EVENTS = 50;
+/** Rows per page of a session's events table, and most rows it keeps ("More" stops there). */
+const EVENTS_PAGE = 50;
+const MAX_EVENT_ROWS = 5000;
+/** The chart reads at most this many pages of 10000 enter/exit events, and the stats of this many zones. */
+const CHART_EVENT_PAGES = 20;
+const CHART_MAX_ZONES = 16;
 
 const $ = (id) => document.getElementById(id);
 
@@ -72,8 +79,14 @@ const state = {
   zones: [],
   zoneCounts: new Map(),
   zoneEvents: [],
-  /** The zone an admin is drawing ({kind, points}), or null. */
+  /** The zone an admin is drawing ({kind, points, errors}), or editing (also its `id`, `version`), or null. */
   draft: null,
+  /** The problem pointers of the last refused zone change, shown next to their fields. */
+  zoneErrors: [],
+  /** The played-back session's occupancy chart: {sessionId, loading, complete, t0, t1, zones, points}. */
+  chart: null,
+  /** The played-back session's events table: {sessionId, type, zone, events, nextCursor, loading}. */
+  sessionEvents: null,
   /** The admin token for zone changes: kept in memory only, never stored. */
   adminToken: '',
   errors: [],
@@ -97,6 +110,8 @@ let dirty = true;
 let fitted = false;
 let lastFrameTime = null;
 let heatmapTimer = null;
+/** The draft vertex being dragged ({index, id: pointer id}), or null. */
+let vertexDrag = null;
 /** Bumped on each room change so answers for an older room are dropped. */
 let roomGeneration = 0;
 
@@ -293,7 +308,8 @@ async function loadZones(generation) {
 }
 
 function renderZoneList() {
-  const key = state.zones.map((z) => `${z.id}:${zoneLabel(z, state.zoneCounts.get(Number(z.id)))}`).join('|') + `|${Boolean(state.adminToken)}`;
+  const editing = state.draft && state.draft.id !== undefined ? state.draft.id : '';
+  const key = state.zones.map((z) => `${z.id}.${z.version}:${zoneLabel(z, state.zoneCounts.get(Number(z.id)))}`).join('|') + `|${Boolean(state.adminToken)}|${editing}`;
   const list = $('zones-list');
   if (list.dataset.key === key) return;
   list.dataset.key = key;
@@ -302,7 +318,9 @@ function renderZoneList() {
       const li = document.createElement('li');
       const count = state.zoneCounts.get(Number(z.id));
       li.dataset.zoneId = String(z.id);
+      li.dataset.version = String(z.version ?? '');
       li.dataset.occupancy = String(count ? count.occupancy : 0);
+      if (String(editing) === String(z.id)) li.classList.add('editing');
       const label = document.createElement('span');
       label.textContent = zoneLabel(z, count);
       li.append(label);
@@ -313,6 +331,12 @@ function renderZoneList() {
         li.append(moves);
       }
       if (state.adminToken) {
+        const edit = document.createElement('button');
+        edit.type = 'button';
+        edit.textContent = 'Edit';
+        edit.className = 'zone-edit';
+        edit.addEventListener('click', () => startEdit(z.id));
+        li.append(edit);
         const remove = document.createElement('button');
         remove.type = 'button';
         remove.textContent = 'Delete';
@@ -345,34 +369,93 @@ function startDraft(kind) {
     reportError('zones: paste an admin token to draw zones');
     return;
   }
+  if (state.draft && state.draft.id !== undefined) clearZoneForm();
   state.draft = newDraft(kind);
+  showZoneErrors([]);
   updateDraftControls();
+  renderZoneList();
   dirty = true;
+}
+
+/** Edits zone `zoneId`: its vertices become draggable handles and its fields fill the form. */
+function startEdit(zoneId) {
+  const zone = state.zones.find((z) => String(z.id) === String(zoneId));
+  if (!zone || !state.adminToken || !Array.isArray(zone.points)) return;
+  state.draft = editDraft(zone);
+  $('zone-name').value = zone.name || '';
+  $('zone-capacity').value = Number.isFinite(zone.capacity) ? String(zone.capacity) : '';
+  $('zone-loitering').value = Number.isFinite(zone.loitering_s) ? String(zone.loitering_s) : '';
+  showZoneErrors([]);
+  updateDraftControls();
+  renderZoneList();
+  dirty = true;
+}
+
+function clearZoneForm() {
+  $('zone-name').value = '';
+  $('zone-capacity').value = '';
+  $('zone-loitering').value = '';
 }
 
 function cancelDraft() {
+  if (state.draft && state.draft.id !== undefined) clearZoneForm();
   state.draft = null;
+  vertexDrag = null;
+  showZoneErrors([]);
   updateDraftControls();
+  renderZoneList();
   dirty = true;
 }
 
+/** A number field's value, or NaN when it is empty (no capacity, no threshold). */
+function numberField(id) {
+  const raw = $(id).value.trim();
+  return raw === '' ? NaN : Number(raw);
+}
+
+/** Saves the draft: a new zone (POST) or the edited zone's next version (PUT). */
 async function finishDraft() {
   const draft = state.draft;
   if (!draft) return;
-  const name = $('zone-name').value.trim() || (draft.kind === 'line' ? 'line' : 'zone');
-  const capacity = Number($('zone-capacity').value);
+  const name = $('zone-name').value.trim() || (draft.id !== undefined ? '' : draft.kind === 'line' ? 'line' : 'zone');
+  const body = draftBody(draft, name, numberField('zone-capacity'), numberField('zone-loitering'));
   const generation = roomGeneration;
   try {
-    await api.createZone(state.roomId, draftBody(draft, name, capacity), state.adminToken);
-    if (generation !== roomGeneration) return;
+    if (draft.id !== undefined) await api.updateZone(state.roomId, draft.id, body, state.adminToken);
+    else await api.createZone(state.roomId, body, state.adminToken);
+    if (generation !== roomGeneration || state.draft !== draft) return;
+    if (draft.id !== undefined) clearZoneForm();
     state.draft = null;
+    vertexDrag = null;
+    showZoneErrors([]);
     updateDraftControls();
     await loadZones(generation);
   } catch (err) {
-    // Keep the draft, so a too-small or self-crossing shape can be fixed by cancelling and redrawing.
-    if (generation === roomGeneration) reportError(`zone: ${err.message}`);
+    // Keep the draft, so the shape or the fields can be fixed where the pointers say.
+    if (generation !== roomGeneration) return;
+    if (err.errors && err.errors.length > 0) {
+      draft.errors = err.errors;
+      showZoneErrors(err.errors);
+    } else reportError(`zone: ${err.message}`);
   }
   dirty = true;
+}
+
+/** Puts each problem pointer and its detail next to the field it is about. */
+function showZoneErrors(errors) {
+  state.zoneErrors = errors.slice();
+  const byField = new Map();
+  for (const e of errors) {
+    const field = fieldOfPointer(e.pointer);
+    if (!byField.has(field)) byField.set(field, []);
+    byField.get(field).push(`${e.pointer || '(body)'}: ${e.detail}`);
+  }
+  for (const el of document.querySelectorAll('#zones .field-error')) {
+    el.textContent = (byField.get(el.dataset.field) || []).join(' · ');
+  }
+  for (const [field, input] of [['name', 'zone-name'], ['capacity', 'zone-capacity'], ['loitering_s', 'zone-loitering']]) {
+    $(input).setAttribute('aria-invalid', String(byField.has(field)));
+  }
 }
 
 async function deleteZone(zoneId) {
@@ -389,13 +472,17 @@ async function deleteZone(zoneId) {
 function updateDraftControls() {
   const draft = state.draft;
   document.body.dataset.drafting = draft ? draft.kind : '';
-  $('finish-zone').disabled = !draft || draft.kind !== 'polygon' || draft.points.length < 3;
+  const editing = Boolean(draft) && draft.id !== undefined;
+  $('finish-zone').disabled = !draft || (!editing && (draft.kind !== 'polygon' || draft.points.length < 3));
+  $('finish-zone').textContent = editing ? 'Save' : 'Finish';
   $('cancel-zone').disabled = !draft;
   $('draw-zone').disabled = !state.adminToken;
   $('draw-line').disabled = !state.adminToken;
   $('zone-hint').textContent = !draft
-    ? state.adminToken ? '' : 'an admin token lets you draw zones'
-    : draft.kind === 'line'
+    ? state.adminToken ? '' : 'an admin token lets you draw and edit zones'
+    : editing
+      ? `editing ${draft.kind === 'line' ? 'line' : 'zone'} #${draft.id} (version ${draft.version}): drag its ${draft.kind === 'line' ? 'ends' : 'corners'}, change its fields, then Save`
+      : draft.kind === 'line'
       ? `click the line's two ends ("in" is its left side) · ${draft.points.length}/2`
       : `click the corners, then Finish · ${draft.points.length} points`;
 }
@@ -449,8 +536,14 @@ async function start() {
   state.zoneCounts = new Map();
   state.zoneEvents = [];
   state.draft = null;
+  vertexDrag = null;
+  state.chart = null;
+  state.sessionEvents = null;
+  showZoneErrors([]);
   renderZoneList();
   renderZoneEvents();
+  renderSessionZones();
+  renderSessionEvents();
   updateDraftControls();
   state.heatmap = null;
   state.heatmapImage = null;
@@ -623,10 +716,14 @@ function formatTime(value) {
 // ---------------------------------------------------------------- playback
 
 async function selectSession(sessionId) {
+  state.chart = null;
+  state.sessionEvents = null;
+  renderSessionZones();
   if (!sessionId) {
     stopPlayback();
     state.mode = 'live';
     document.body.dataset.mode = 'live';
+    renderSessionZones();
     updatePlaybackControls();
     updateSessionInfo();
     if (state.options.heatmap) loadHeatmap();
@@ -685,6 +782,7 @@ async function selectSession(sessionId) {
   pb.loading = false;
   updatePlaybackControls();
   dirty = true;
+  await Promise.all([loadChart(sessionId, stillWanted), loadSessionEvents(sessionId)]);
 }
 
 function stopPlayback() {
@@ -741,6 +839,212 @@ function updatePlaybackTime() {
   const rel = pb.t - pb.t0;
   $('scrubber').value = String(rel);
   label.textContent = `${rel.toFixed(1)} s / ${(pb.t1 - pb.t0).toFixed(1)} s · ${formatTime(pb.t)}`;
+}
+
+// ---------------------------------------------------------------- a session's zones: chart and events
+
+/** The name of zone `id` for the chart and the table: the current definition's, else its id. */
+function zoneName(id) {
+  const zone = state.zones.find((z) => Number(z.id) === Number(id));
+  return zone ? zone.name : `#${id}`;
+}
+
+/**
+ * Loads the played-back session's occupancy chart: every enter/exit event of
+ * the session (for the step lines) and each polygon zone's per-minute stats
+ * over the session's time range.
+ */
+async function loadChart(sessionId, stillWanted) {
+  const pb = state.playback;
+  const chart = { sessionId, loading: true, complete: true, t0: pb.t0, t1: pb.t1, zones: [], points: 0 };
+  state.chart = chart;
+  renderSessionZones();
+  const wanted = () => stillWanted() && state.chart === chart;
+  try {
+    const { events, complete } = await api.allEvents(sessionId, { types: 'enter,exit', limit: 10000 }, CHART_EVENT_PAGES);
+    if (!wanted()) return;
+    // The events may reach past the stored tracks (a track's last point is kept less often).
+    for (const e of events) {
+      if (!Number.isFinite(e.stamp)) continue;
+      if (chart.t1 <= chart.t0) chart.t0 = chart.t1 = e.stamp;
+      chart.t0 = Math.min(chart.t0, e.stamp);
+      chart.t1 = Math.max(chart.t1, e.stamp);
+    }
+    const series = occupancySeries(events, chart.t0, chart.t1);
+    const ids = new Set(series.keys());
+    for (const z of state.zones) if (z.kind !== 'line') ids.add(Number(z.id));
+    const zoneIds = [...ids].sort((a, b) => a - b).slice(0, CHART_MAX_ZONES);
+    const stats = await Promise.all(
+      zoneIds.map((id) =>
+        api.zoneStats(state.roomId, id, '1m', chart.t0, chart.t1).catch((err) => {
+          // A zone deleted and pruned since has no stats: its line from the events still stands.
+          if (err.status !== 404) reportError(`zone stats: ${err.message}`);
+          return null;
+        }),
+      ),
+    );
+    if (!wanted()) return;
+    chart.complete = complete;
+    chart.zones = zoneIds.map((id, i) => ({
+      zone_id: id,
+      name: zoneName(id),
+      steps: series.get(id) || [],
+      buckets: stats[i] && Array.isArray(stats[i].buckets) ? stats[i].buckets : [],
+      bucket_s: stats[i] && Number.isFinite(stats[i].bucket_s) ? stats[i].bucket_s : 60,
+    }));
+  } catch (err) {
+    if (wanted()) reportError(`session events: ${err.message}`);
+  }
+  if (!wanted()) return;
+  chart.loading = false;
+  renderSessionZones();
+  dirty = true;
+}
+
+/** (Re)loads the first page of the session's events table with the chosen filters. */
+async function loadSessionEvents(sessionId) {
+  const table = {
+    sessionId,
+    type: $('events-type').value,
+    zone: $('events-zone').value,
+    events: [],
+    nextCursor: null,
+    loading: false,
+  };
+  state.sessionEvents = table;
+  await moreSessionEvents();
+}
+
+/** Appends the next page of the events table. */
+async function moreSessionEvents() {
+  const table = state.sessionEvents;
+  if (!table || table.loading) return;
+  if (table.events.length > 0 && table.nextCursor === null) return;
+  table.loading = true;
+  renderSessionEvents();
+  try {
+    const page = await api.eventsPage(table.sessionId, {
+      types: table.type,
+      zone: table.zone,
+      limit: EVENTS_PAGE,
+      cursor: table.nextCursor,
+    });
+    if (state.sessionEvents !== table) return;
+    const events = Array.isArray(page && page.events) ? page.events : [];
+    table.events.push(...events.slice(0, MAX_EVENT_ROWS - table.events.length));
+    table.nextCursor = page && typeof page.next_cursor === 'string' && table.events.length < MAX_EVENT_ROWS ? page.next_cursor : null;
+  } catch (err) {
+    if (state.sessionEvents === table) reportError(`session events: ${err.message}`);
+  }
+  table.loading = false;
+  renderSessionEvents();
+}
+
+function renderSessionZones() {
+  const section = $('session-zones');
+  section.hidden = state.mode !== 'playback';
+  const chart = state.chart;
+  const legend = $('chart-legend');
+  if (!chart) {
+    legend.textContent = '';
+    drawChart();
+    return;
+  }
+  if (chart.loading) legend.textContent = 'loading zone events…';
+  else if (chart.zones.length === 0) legend.textContent = 'no zones in this session';
+  else {
+    legend.replaceChildren(
+      ...chart.zones.map((z, i) => {
+        const item = document.createElement('span');
+        item.style.color = ZONE_COLOURS[i % ZONE_COLOURS.length];
+        item.textContent = `■ ${z.name} `;
+        return item;
+      }),
+      document.createTextNode(`— people inside (events); dashes: per-minute mean (stats)${chart.complete ? '' : ' · first events only'}`),
+    );
+  }
+  // The zone filter lists the chart's zones and the room's current ones.
+  const select = $('events-zone');
+  const ids = new Set(chart.zones.map((z) => z.zone_id));
+  for (const z of state.zones) ids.add(Number(z.id));
+  const chosen = select.value;
+  const all = document.createElement('option');
+  all.value = '';
+  all.textContent = 'all zones';
+  select.replaceChildren(
+    all,
+    ...[...ids].sort((a, b) => a - b).map((id) => {
+      const o = document.createElement('option');
+      o.value = String(id);
+      o.textContent = zoneName(id);
+      return o;
+    }),
+  );
+  select.value = [...select.options].some((o) => o.value === chosen) ? chosen : '';
+  drawChart();
+}
+
+/** Redraws the chart (with the playback cursor); the canvas carries the number of points drawn. */
+function drawChart() {
+  const el = $('occupancy-chart');
+  const chartCtx = el.getContext('2d');
+  const chart = state.chart;
+  const dpr = window.devicePixelRatio || 1;
+  const w = el.clientWidth || 256;
+  const h = el.clientHeight || 140;
+  if (el.width !== Math.round(w * dpr)) el.width = Math.round(w * dpr);
+  if (el.height !== Math.round(h * dpr)) el.height = Math.round(h * dpr);
+  chartCtx.setTransform(dpr, 0, 0, dpr, 0, 0);
+  if (!chart || chart.loading) {
+    chartCtx.clearRect(0, 0, w, h);
+    el.dataset.points = '0';
+    return;
+  }
+  const cursor = state.mode === 'playback' ? state.playback.t : null;
+  chart.points = drawOccupancyChart(chartCtx, w, h, chart.zones, chart.t0, chart.t1, cursor);
+  el.dataset.points = String(chart.points);
+}
+
+function renderSessionEvents() {
+  const table = state.sessionEvents;
+  const rows = table
+    ? table.events.map((e) => {
+        const tr = document.createElement('tr');
+        tr.dataset.eventId = e.id;
+        const rel = Number.isFinite(e.stamp) ? (e.stamp - state.playback.t0).toFixed(1) : '';
+        for (const text of [rel, zoneName(e.zone_id), eventText(e), e.track_id === undefined || e.track_id === null ? '' : `#${e.track_id}`]) {
+          const td = document.createElement('td');
+          td.textContent = text;
+          tr.append(td);
+        }
+        return tr;
+      })
+    : [];
+  $('session-events').replaceChildren(...rows);
+  $('events-more').disabled = !table || table.loading || table.nextCursor === null;
+  $('events-info').textContent = !table
+    ? ''
+    : table.loading
+      ? 'loading…'
+      : `${table.events.length} event${table.events.length === 1 ? '' : 's'}${table.nextCursor === null ? '' : ', more to load'}`;
+}
+
+/** An event as the tables show it: its type and what it carries. */
+function eventText(e) {
+  switch (e.type) {
+    case 'crossing':
+      return `crossing ${e.direction || ''}`;
+    case 'enter':
+      return `enter (${e.cause || '?'})`;
+    case 'exit':
+      return `exit (${e.cause || '?'}) ${Number.isFinite(e.dwell_s) ? `${e.dwell_s.toFixed(1)} s` : ''}`;
+    case 'loitering':
+      return `loitering ${Number.isFinite(e.dwell_s) ? `${e.dwell_s.toFixed(0)} s` : ''}`;
+    case 'over_capacity':
+      return `over capacity ${e.occupancy}/${e.capacity}`;
+    default:
+      return String(e.type);
+  }
 }
 
 // ---------------------------------------------------------------- heatmap and calibration
@@ -852,6 +1156,7 @@ function draw() {
   canvas.dataset.frames = String(state.framesReceived);
   canvas.dataset.segments = String(segments.length);
   canvas.dataset.playbackT = state.mode === 'playback' ? String(state.playback.t) : '';
+  if (state.mode === 'playback' && state.chart && !state.chart.loading) drawChart();
   updateStats(people, segments);
 }
 
@@ -981,22 +1286,41 @@ function bindControls() {
   });
 
   // Pan by dragging, zoom with the wheel around the cursor, double-click to fit.
+  // A draft's vertex under the pointer is dragged; elsewhere a new draft gains a
+  // corner and an edited zone's map pans.
   let drag = null;
   canvas.addEventListener('pointerdown', (e) => {
     if (state.draft) {
       const rect = canvas.getBoundingClientRect();
-      const [x, y] = camera.toRoom(e.clientX - rect.left, e.clientY - rect.top);
-      const complete = addDraftPoint(state.draft, x, y);
-      updateDraftControls();
-      dirty = true;
-      if (complete) finishDraft();
-      return;
+      const sx = e.clientX - rect.left;
+      const sy = e.clientY - rect.top;
+      const index = vertexAt(state.draft, camera, sx, sy);
+      if (index >= 0) {
+        vertexDrag = { index, id: e.pointerId };
+        canvas.setPointerCapture(e.pointerId);
+        return;
+      }
+      if (state.draft.id === undefined) {
+        const [x, y] = camera.toRoom(sx, sy);
+        const complete = addDraftPoint(state.draft, x, y);
+        updateDraftControls();
+        dirty = true;
+        if (complete) finishDraft();
+        return;
+      }
     }
     drag = { x: e.clientX, y: e.clientY, id: e.pointerId };
     canvas.setPointerCapture(e.pointerId);
     canvas.classList.add('dragging');
   });
   canvas.addEventListener('pointermove', (e) => {
+    if (vertexDrag && vertexDrag.id === e.pointerId && state.draft) {
+      const rect = canvas.getBoundingClientRect();
+      const [x, y] = camera.toRoom(e.clientX - rect.left, e.clientY - rect.top);
+      moveDraftPoint(state.draft, vertexDrag.index, x, y);
+      dirty = true;
+      return;
+    }
     if (!drag || drag.id !== e.pointerId) return;
     camera.pan(e.clientX - drag.x, e.clientY - drag.y);
     drag.x = e.clientX;
@@ -1004,6 +1328,7 @@ function bindControls() {
     dirty = true;
   });
   const endDrag = (e) => {
+    if (vertexDrag && vertexDrag.id === e.pointerId) vertexDrag = null;
     if (drag && drag.id === e.pointerId) {
       drag = null;
       canvas.classList.remove('dragging');
@@ -1035,6 +1360,12 @@ function bindControls() {
   $('draw-line').addEventListener('click', () => startDraft('line'));
   $('finish-zone').addEventListener('click', finishDraft);
   $('cancel-zone').addEventListener('click', cancelDraft);
+  const refilter = () => {
+    if (state.mode === 'playback' && state.playback.sessionId) loadSessionEvents(state.playback.sessionId);
+  };
+  $('events-type').addEventListener('change', refilter);
+  $('events-zone').addEventListener('change', refilter);
+  $('events-more').addEventListener('click', moreSessionEvents);
   window.addEventListener('keydown', (e) => {
     if (e.key === 'Escape' && state.draft) cancelDraft();
     if (e.key === ' ' && e.target === document.body) {
@@ -1109,7 +1440,7 @@ window.lidarspace = {
     return state.zones.map((z) => {
       const c = state.zoneCounts.get(Number(z.id)) || {};
       return {
-        id: z.id, name: z.name, kind: z.kind, points: z.points.length,
+        id: z.id, name: z.name, kind: z.kind, points: z.points.length, version: z.version,
         occupancy: c.occupancy ?? 0, entries: c.entries ?? 0, exits: c.exits ?? 0,
         crossings_in: c.crossings_in ?? 0, crossings_out: c.crossings_out ?? 0,
       };
@@ -1119,7 +1450,24 @@ window.lidarspace = {
     return state.zoneEvents.length;
   },
   get drafting() {
-    return state.draft ? { kind: state.draft.kind, points: state.draft.points.length } : null;
+    const d = state.draft;
+    return d ? { kind: d.kind, points: d.points.length, ...(d.id !== undefined ? { id: d.id } : {}) } : null;
+  },
+  get zone_errors() {
+    return state.zoneErrors.map((e) => ({ pointer: e.pointer, detail: e.detail }));
+  },
+  get session_chart() {
+    const c = state.chart;
+    if (!c) return null;
+    return {
+      session: c.sessionId, loading: c.loading, complete: c.complete, points: c.points,
+      zones: c.zones.map((z) => ({ zone_id: z.zone_id, steps: z.steps.length, buckets: z.buckets.length })),
+    };
+  },
+  get session_events() {
+    const t = state.sessionEvents;
+    if (!t) return null;
+    return { session: t.sessionId, type: t.type, zone: t.zone, loading: t.loading, ids: t.events.map((e) => e.id), next_cursor: t.nextCursor };
   },
   /** The page point (CSS pixels, for mouse clicks) of the room point (x, y). */
   pageOf(x, y) {

@@ -1,10 +1,13 @@
 // Zones and counting lines on the map: their drawing with live counts and
-// occupancy colouring, and the draft an admin draws by clicking on the map.
+// occupancy colouring, and the draft an admin draws by clicking on the map or
+// edits by dragging an existing zone's vertices (a draft with the zone's `id`).
 // Definitions come from `GET /rooms/{id}/zones`, counts from live `counts`
 // messages (`zone_id, occupancy, entries, exits, crossings_in, crossings_out`).
 
 /** Drafts keep at most this many vertices (the server takes up to 256). */
 export const MAX_DRAFT_POINTS = 256;
+/** A press this close to a draft's vertex drags it, CSS pixels. */
+export const VERTEX_GRAB_PX = 10;
 
 /**
  * Fill and stroke of a polygon zone by how full it is: grey when empty, then
@@ -41,6 +44,8 @@ export function drawZones(ctx, cam, zones, counts, draft) {
   ctx.font = '12px system-ui, sans-serif';
   for (const zone of zones) {
     if (!Array.isArray(zone.points) || zone.points.length < 2) continue;
+    // The zone being edited is drawn as the draft.
+    if (draft && draft.id !== undefined && Number(draft.id) === Number(zone.id)) continue;
     const count = counts.get(Number(zone.id));
     const screen = zone.points.map(([x, y]) => cam.toScreen(x, y));
     if (zone.kind === 'line') drawLine(ctx, screen);
@@ -72,12 +77,13 @@ export function drawZones(ctx, cam, zones, counts, draft) {
     if (draft.kind === 'polygon' && screen.length > 2) ctx.closePath();
     ctx.stroke();
     ctx.setLineDash([]);
-    ctx.fillStyle = '#ffd54f';
-    for (const [sx, sy] of screen) {
+    const bad = badVertices(draft.errors);
+    screen.forEach(([sx, sy], i) => {
+      ctx.fillStyle = bad.has(i) ? '#ff5252' : '#ffd54f';
       ctx.beginPath();
-      ctx.arc(sx, sy, 4, 0, 2 * Math.PI);
+      ctx.arc(sx, sy, draft.id !== undefined ? 6 : 4, 0, 2 * Math.PI);
       ctx.fill();
-    }
+    });
   }
   ctx.restore();
 }
@@ -117,7 +123,58 @@ function labelAt(screen) {
 
 /** A new draft of `kind` (`polygon` or `line`). */
 export function newDraft(kind) {
-  return { kind, points: [] };
+  return { kind, points: [], errors: [] };
+}
+
+/** A draft editing `zone` (a stored definition): its points copied, its id and version kept. */
+export function editDraft(zone) {
+  return {
+    id: zone.id,
+    version: zone.version,
+    kind: zone.kind,
+    points: zone.points.map(([x, y]) => [x, y]),
+    errors: [],
+  };
+}
+
+/** The index of the draft vertex within `radiusPx` of the screen point, the nearest; -1 if none. */
+export function vertexAt(draft, cam, sx, sy, radiusPx = VERTEX_GRAB_PX) {
+  let best = -1;
+  let bestDistance = radiusPx;
+  draft.points.forEach(([x, y], i) => {
+    const [px, py] = cam.toScreen(x, y);
+    const distance = Math.hypot(px - sx, py - sy);
+    if (distance <= bestDistance) {
+      best = i;
+      bestDistance = distance;
+    }
+  });
+  return best;
+}
+
+/** Moves vertex `index` of the draft to the room point (x, y). */
+export function moveDraftPoint(draft, index, x, y) {
+  if (!Number.isFinite(x) || !Number.isFinite(y) || index < 0 || index >= draft.points.length) return;
+  draft.points[index] = [round(x), round(y)];
+}
+
+/**
+ * Which field of the zone form a problem's pointer is about: `name`,
+ * `capacity`, `loitering_s` or `points` (also `/points/3/0`); `other` else.
+ */
+export function fieldOfPointer(pointer) {
+  const top = typeof pointer === 'string' ? pointer.split('/')[1] || '' : '';
+  return ['name', 'capacity', 'loitering_s', 'points'].includes(top) ? top : 'other';
+}
+
+/** The vertex indices that `/points/N...` pointers name. */
+function badVertices(errors) {
+  const out = new Set();
+  for (const e of errors || []) {
+    const m = /^\/points\/(\d+)/.exec(e.pointer);
+    if (m) out.add(Number(m[1]));
+  }
+  return out;
 }
 
 /**
@@ -130,10 +187,15 @@ export function addDraftPoint(draft, x, y) {
   return draft.kind === 'line' && draft.points.length >= 2;
 }
 
-/** The body of `POST /rooms/{id}/zones` for a draft. */
-export function draftBody(draft, name, capacity) {
+/**
+ * The body of `POST /rooms/{id}/zones` (or `PUT .../zones/{zone_id}`) for a
+ * draft. A capacity or loitering threshold that is not a number is left out
+ * (none); any number is sent, so the server says what is wrong with it.
+ */
+export function draftBody(draft, name, capacity, loiteringS) {
   const body = { name, kind: draft.kind, points: draft.points };
-  if (draft.kind === 'polygon' && Number.isFinite(capacity) && capacity > 0) body.capacity = capacity;
+  if (draft.kind === 'polygon' && Number.isFinite(capacity)) body.capacity = capacity;
+  if (draft.kind === 'polygon' && Number.isFinite(loiteringS)) body.loitering_s = loiteringS;
   return body;
 }
 
