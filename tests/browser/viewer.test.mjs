@@ -32,6 +32,8 @@ let workDir = null;
 let viewerUrl = null;
 /** Console errors and uncaught page errors seen during the whole test. */
 const consoleErrors = [];
+/** Console errors a test provoked on purpose (the browser logs every refused request). */
+const expectedConsoleErrors = [];
 
 /** Starts the demo and resolves with the viewer URL it prints (the one with the token in the fragment). */
 function startDemo() {
@@ -314,6 +316,150 @@ describe('lidarspace viewer against the real demo', () => {
     await page.screenshot({ path: path.join(screenshotDir, 'viewer-zones.png') });
   });
 
+  it('lets an admin edit a zone: a self-crossing shape shows the pointer, a good one is a new version the count follows', async () => {
+    const admin = serverLog.match(/admin token: (\S+)/)[1];
+    const before = await viewerState();
+    const { width_m: w, depth_m: d } = before.room;
+    const zone = before.zones.find((z) => z.name === 'left half');
+    assert.equal(zone.version, 1);
+    const stored = () =>
+      page.evaluate(
+        async ([room, id, token]) => (await fetch(`/api/v1/rooms/${room}/zones/${id}`, { headers: { Authorization: `Bearer ${token}` } })).json(),
+        [before.room.id, zone.id, admin],
+      );
+    /** Drags the draft's vertex at room point `from` to room point `to`. */
+    const dragVertex = async (from, to) => {
+      const a = await page.evaluate(([x, y]) => window.lidarspace.pageOf(x, y), from);
+      const b = await page.evaluate(([x, y]) => window.lidarspace.pageOf(x, y), to);
+      await page.mouse.move(a.x, a.y);
+      await page.mouse.down();
+      await page.mouse.move(b.x, b.y, { steps: 4 });
+      await page.mouse.up();
+    };
+    const edit = `#zones-list li[data-zone-id="${zone.id}"] .zone-edit`;
+
+    // Corner 0 dragged across the far edge: the polygon crosses itself, the server refuses it.
+    await page.click(edit);
+    assert.deepEqual((await viewerState()).drafting, { kind: 'polygon', points: 4, id: zone.id });
+    assert.equal(await page.inputValue('#zone-name'), 'left half');
+    assert.equal(await page.inputValue('#zone-capacity'), '2');
+    await dragVertex([0.05, 0.05], [w / 2 + 0.5, d / 2]);
+    expectedConsoleErrors.push(new RegExp(`status of 422 .*/api/v1/rooms/${before.room.id}/zones/${zone.id}"`));
+    await page.click('#finish-zone');
+    await page.waitForFunction(() => window.lidarspace.zone_errors.length > 0, null, { timeout: 10_000 });
+    const refused = (await viewerState()).zone_errors;
+    assert.ok(refused.some((e) => e.pointer === '/points' && /intersects itself/.test(e.detail)), JSON.stringify(refused));
+    assert.match(await page.textContent('#zone-error-points'), /^\/points: the polygon intersects itself/);
+    assert.equal((await viewerState()).drafting.id, zone.id, 'the refused draft stays for fixing');
+    assert.equal((await stored()).version, 1, 'nothing stored');
+    await page.click('#cancel-zone');
+    assert.equal((await viewerState()).drafting, null);
+    assert.equal(await page.textContent('#zone-error-points'), '');
+
+    // The right-hand corners dragged to the far wall: the zone covers the room.
+    await page.click(edit);
+    await dragVertex([w / 2, 0.05], [w - 0.05, 0.05]);
+    await dragVertex([w / 2, d - 0.05], [w - 0.05, d - 0.05]);
+    await page.fill('#zone-name', 'whole room');
+    await page.fill('#zone-loitering', '60');
+    await page.click('#finish-zone');
+    await page.waitForFunction((id) => window.lidarspace.zones.some((z) => z.id === id && z.version === 2), zone.id, { timeout: 10_000 });
+    const now = await stored();
+    assert.equal(now.version, 2);
+    assert.equal(now.name, 'whole room');
+    assert.equal(now.capacity, 2);
+    assert.equal(now.loitering_s, 60);
+    const pixel = 1.5 / before.camera.scale;
+    const expected = [[0.05, 0.05], [w - 0.05, 0.05], [w - 0.05, d - 0.05], [0.05, d - 0.05]];
+    now.points.forEach(([x, y], i) => assert.ok(Math.hypot(x - expected[i][0], y - expected[i][1]) < pixel, `corner ${i}: ${x}, ${y}`));
+    assert.equal((await viewerState()).drafting, null);
+    // The count follows the new border: everyone in the room is inside, also those right of the old one.
+    await page.waitForFunction(
+      ([id, w, d]) => {
+        const s = window.lidarspace;
+        const z = s.zones.find((q) => q.id === id);
+        const inside = s.people.filter((p) => p.x > 0.2 && p.x < w - 0.2 && p.y > 0.2 && p.y < d - 0.2);
+        return z && s.people.length > 0 && inside.length === s.people.length && z.occupancy === s.people.length && s.people.some((p) => p.x > w / 2 + 0.2);
+      },
+      [zone.id, w, d],
+      { timeout: 20_000 },
+    );
+    assert.match(await page.textContent(`#zones-list li[data-zone-id="${zone.id}"]`), /whole room · \d+\/2 inside/);
+    await page.screenshot({ path: path.join(screenshotDir, 'viewer-zone-edit.png') });
+  });
+
+  it('shows a recorded session\'s occupancy chart and its events, as the API has them', async () => {
+    const admin = serverLog.match(/admin token: (\S+)/)[1];
+    const start = await viewerState();
+    const sessionId = start.live_session;
+    const zone = start.zones.find((z) => z.name === 'whole room');
+    // The session the zone was edited in closes within the demo's 27 s cycle.
+    await page.waitForFunction((id) => window.lidarspace.sessions.some((s) => s.id === id && s.state === 'closed'), sessionId, { timeout: 60_000 });
+    await page.selectOption('#session-select', sessionId);
+    await page.waitForFunction(
+      (id) => {
+        const s = window.lidarspace;
+        return s.session === id && s.session_chart && !s.session_chart.loading && s.session_events && !s.session_events.loading;
+      },
+      sessionId,
+      { timeout: 30_000 },
+    );
+    const api = (url) =>
+      page.evaluate(async ([url, token]) => (await fetch(url, { headers: { Authorization: `Bearer ${token}` } })).json(), [url, admin]);
+    const apiIds = async (query) => {
+      const ids = [];
+      let cursor = null;
+      do {
+        const page = await api(`/api/v1/sessions/${sessionId}/events?limit=1000${query}${cursor ? `&cursor=${encodeURIComponent(cursor)}` : ''}`);
+        ids.push(...page.events.map((e) => e.id));
+        cursor = page.next_cursor;
+      } while (cursor);
+      return ids;
+    };
+    /** Clicks More until the table has every page, and returns its ids (the state's and the rows'). */
+    const tableIds = async () => {
+      while (!(await page.isDisabled('#events-more'))) {
+        const n = (await viewerState()).session_events.ids.length;
+        await page.click('#events-more');
+        await page.waitForFunction((n) => !window.lidarspace.session_events.loading && window.lidarspace.session_events.ids.length > n, n, { timeout: 10_000 });
+      }
+      const rows = await page.$$eval('#session-events tr', (trs) => trs.map((tr) => tr.dataset.eventId));
+      const { ids } = (await viewerState()).session_events;
+      assert.deepEqual(rows, ids);
+      return ids;
+    };
+
+    // The chart: the zone's line from its enter/exit events, and its per-minute stats over the session.
+    const chart = (await viewerState()).session_chart;
+    assert.ok(chart.complete);
+    assert.ok(chart.points > 0 && Number(await page.getAttribute('#occupancy-chart', 'data-points')) === chart.points);
+    const charted = chart.zones.find((z) => z.zone_id === zone.id);
+    assert.ok(charted, `zone ${zone.id} charted: ${JSON.stringify(chart.zones)}`);
+    const movesIds = await apiIds(`&zone=${zone.id}&type=enter,exit`);
+    assert.ok(movesIds.length > 0, 'people entered and left the zone');
+    assert.ok(charted.steps > 2, `steps: ${charted.steps}`);
+    const stats = await api(`/api/v1/rooms/${start.room.id}/zones/${zone.id}/stats?bucket=1m&from=${chart.t0}&to=${chart.t1}`);
+    assert.ok(stats.buckets.length > 0);
+    assert.equal(charted.buckets, stats.buckets.length);
+
+    // The table lists every event the API has for the session, in its order; filters are the API's.
+    const all = await tableIds();
+    assert.ok(all.length > 0);
+    assert.deepEqual(all, await apiIds(''));
+    await page.selectOption('#events-type', 'enter');
+    await page.waitForFunction(() => window.lidarspace.session_events.type === 'enter' && !window.lidarspace.session_events.loading, null, { timeout: 10_000 });
+    const enters = await tableIds();
+    assert.deepEqual(enters, await apiIds('&type=enter'));
+    assert.ok(enters.length > 0 && enters.length < all.length);
+    await page.selectOption('#events-type', '');
+    await page.selectOption('#events-zone', String(zone.id));
+    await page.waitForFunction((id) => window.lidarspace.session_events.zone === String(id) && !window.lidarspace.session_events.loading, zone.id, { timeout: 10_000 });
+    assert.deepEqual(await tableIds(), await apiIds(`&zone=${zone.id}`));
+    await page.screenshot({ path: path.join(screenshotDir, 'viewer-session-zones.png') });
+    await page.selectOption('#session-select', '');
+    await page.waitForFunction(() => window.lidarspace.mode === 'live', null, { timeout: 10_000 });
+  });
+
   it('connects with a token pasted into the field', async () => {
     // A new tab has its own sessionStorage: no token until one is pasted.
     const tab = await context.newPage();
@@ -338,6 +484,6 @@ describe('lidarspace viewer against the real demo', () => {
   it('logged no console errors and no viewer errors', async () => {
     const s = await viewerState();
     assert.deepEqual(s.errors, []);
-    assert.deepEqual(consoleErrors, []);
+    assert.deepEqual(consoleErrors.filter((e) => !expectedConsoleErrors.some((re) => re.test(e))), []);
   });
 });

@@ -299,6 +299,8 @@ async function loadZones(generation) {
     if (generation !== roomGeneration) return;
     state.zones = zones;
     renderZoneList();
+    // The events list names zones by their current definitions.
+    renderZoneEvents();
     dirty = true;
   } catch (err) {
     if (generation === roomGeneration) reportError(`zones: ${err.message}`);
@@ -1460,7 +1462,7 @@ window.lidarspace = {
     const c = state.chart;
     if (!c) return null;
     return {
-      session: c.sessionId, loading: c.loading, complete: c.complete, points: c.points,
+      session: c.sessionId, loading: c.loading, complete: c.complete, points: c.points, t0: c.t0, t1: c.t1,
       zones: c.zones.map((z) => ({ zone_id: z.zone_id, steps: z.steps.length, buckets: z.buckets.length })),
     };
   },
