@@ -30,6 +30,8 @@ let context = null;
 let page = null;
 let workDir = null;
 let viewerUrl = null;
+/** The live session while a zone was edited: its chart and events are checked once it is closed. */
+let editedSession = null;
 /** Console errors and uncaught page errors seen during the whole test. */
 const consoleErrors = [];
 /** Console errors a test provoked on purpose (the browser logs every refused request). */
@@ -213,64 +215,6 @@ describe('lidarspace viewer against the real demo', () => {
     assert.ok(Math.abs(fitted.scale - before.scale) < 1e-6, 'double-click fits the room again');
   });
 
-  it('plays back a closed session with its tracks', async () => {
-    // The demo closes sessions as it goes; wait until the picker lists a closed one.
-    await page.waitForFunction(() => window.lidarspace.sessions.some((s) => s.state === 'closed'), null, { timeout: 90_000 });
-    const { sessions } = await viewerState();
-    const opened = sessions.map((s) => Date.parse(s.opened_at));
-    for (let i = 1; i < opened.length; i++) assert.ok(opened[i - 1] >= opened[i], 'sessions newest first');
-    const closed = sessions.find((s) => s.state === 'closed');
-    await page.selectOption('#session-select', String(closed.id));
-    await page.waitForFunction(
-      (id) => window.lidarspace.mode === 'playback' && window.lidarspace.session === id && !window.lidarspace.playback.loading,
-      String(closed.id),
-      { timeout: 30_000 },
-    );
-    const loaded = (await viewerState()).playback;
-    assert.ok(loaded.tracks > 0, `session ${closed.id} has tracks`);
-    assert.ok(loaded.t1 > loaded.t0, 'the session spans some time');
-    await page.selectOption('#speed', '8');
-    await page.click('#play');
-    await page.waitForFunction(() => window.lidarspace.playback.playing, null, { timeout: 5_000 });
-    await page.waitForFunction(
-      (t0) => window.lidarspace.playback.t > t0 + 1 && window.lidarspace.people.length > 0,
-      loaded.t0,
-      { timeout: 30_000 },
-    );
-    const playing = await viewerState();
-    assert.equal(playing.mode, 'playback');
-    assert.ok(playing.map_segments >= 0);
-    // The scrubber follows playback time.
-    const scrub = Number(await page.inputValue('#scrubber'));
-    assert.ok(scrub > 0, `scrubber at ${scrub}`);
-    await page.screenshot({ path: path.join(screenshotDir, 'viewer-playback.png') });
-
-    // Pause, then seek with the scrubber.
-    await page.click('#play');
-    await page.waitForFunction(() => !window.lidarspace.playback.playing, null, { timeout: 5_000 });
-    await page.locator('#scrubber').evaluate((el) => {
-      el.value = el.max;
-      el.dispatchEvent(new Event('input', { bubbles: true }));
-    });
-    const end = (await viewerState()).playback;
-    assert.ok(Math.abs(end.t - end.t1) < 0.02, `seeked to the end: ${end.t} vs ${end.t1}`);
-  });
-
-  it('draws the occupancy heatmap of the session', async () => {
-    await page.check('#layer-heatmap');
-    await page.waitForFunction(() => window.lidarspace.heatmap && window.lidarspace.heatmap.occupied_cells > 0, null, { timeout: 30_000 });
-    const h = (await viewerState()).heatmap;
-    assert.equal(h.cell_m, 0.1);
-    assert.ok(h.total_s > 0 && h.max_s > 0 && h.max_s <= h.total_s);
-    await page.screenshot({ path: path.join(screenshotDir, 'viewer-heatmap.png') });
-    await page.uncheck('#layer-heatmap');
-  });
-
-  it('goes back to live', async () => {
-    await page.selectOption('#session-select', '');
-    await page.waitForFunction(() => window.lidarspace.mode === 'live' && window.lidarspace.people.length > 0, null, { timeout: 20_000 });
-  });
-
   it('lets an admin draw a zone on the map and shows its live count change', async () => {
     const admin = serverLog.match(/admin token: (\S+)/);
     assert.ok(admin, 'the demo prints its admin token');
@@ -385,15 +329,75 @@ describe('lidarspace viewer against the real demo', () => {
       { timeout: 20_000 },
     );
     assert.match(await page.textContent(`#zones-list li[data-zone-id="${zone.id}"]`), /whole room · \d+\/2 inside/);
+    editedSession = (await viewerState()).live_session;
     await page.screenshot({ path: path.join(screenshotDir, 'viewer-zone-edit.png') });
+  });
+
+  it('plays back a closed session with its tracks', async () => {
+    // The demo closes sessions as it goes; wait until the picker lists a closed one.
+    await page.waitForFunction(() => window.lidarspace.sessions.some((s) => s.state === 'closed'), null, { timeout: 90_000 });
+    const { sessions } = await viewerState();
+    const opened = sessions.map((s) => Date.parse(s.opened_at));
+    for (let i = 1; i < opened.length; i++) assert.ok(opened[i - 1] >= opened[i], 'sessions newest first');
+    const closed = sessions.find((s) => s.state === 'closed');
+    await page.selectOption('#session-select', String(closed.id));
+    await page.waitForFunction(
+      (id) => window.lidarspace.mode === 'playback' && window.lidarspace.session === id && !window.lidarspace.playback.loading,
+      String(closed.id),
+      { timeout: 30_000 },
+    );
+    const loaded = (await viewerState()).playback;
+    assert.ok(loaded.tracks > 0, `session ${closed.id} has tracks`);
+    assert.ok(loaded.t1 > loaded.t0, 'the session spans some time');
+    await page.selectOption('#speed', '8');
+    await page.click('#play');
+    await page.waitForFunction(() => window.lidarspace.playback.playing, null, { timeout: 5_000 });
+    await page.waitForFunction(
+      (t0) => window.lidarspace.playback.t > t0 + 1 && window.lidarspace.people.length > 0,
+      loaded.t0,
+      { timeout: 30_000 },
+    );
+    const playing = await viewerState();
+    assert.equal(playing.mode, 'playback');
+    assert.ok(playing.map_segments >= 0);
+    // The scrubber follows playback time.
+    const scrub = Number(await page.inputValue('#scrubber'));
+    assert.ok(scrub > 0, `scrubber at ${scrub}`);
+    await page.screenshot({ path: path.join(screenshotDir, 'viewer-playback.png') });
+
+    // Pause, then seek with the scrubber.
+    await page.click('#play');
+    await page.waitForFunction(() => !window.lidarspace.playback.playing, null, { timeout: 5_000 });
+    await page.locator('#scrubber').evaluate((el) => {
+      el.value = el.max;
+      el.dispatchEvent(new Event('input', { bubbles: true }));
+    });
+    const end = (await viewerState()).playback;
+    assert.ok(Math.abs(end.t - end.t1) < 0.02, `seeked to the end: ${end.t} vs ${end.t1}`);
+  });
+
+  it('draws the occupancy heatmap of the session', async () => {
+    await page.check('#layer-heatmap');
+    await page.waitForFunction(() => window.lidarspace.heatmap && window.lidarspace.heatmap.occupied_cells > 0, null, { timeout: 30_000 });
+    const h = (await viewerState()).heatmap;
+    assert.equal(h.cell_m, 0.1);
+    assert.ok(h.total_s > 0 && h.max_s > 0 && h.max_s <= h.total_s);
+    await page.screenshot({ path: path.join(screenshotDir, 'viewer-heatmap.png') });
+    await page.uncheck('#layer-heatmap');
+  });
+
+  it('goes back to live', async () => {
+    await page.selectOption('#session-select', '');
+    await page.waitForFunction(() => window.lidarspace.mode === 'live' && window.lidarspace.people.length > 0, null, { timeout: 20_000 });
   });
 
   it('shows a recorded session\'s occupancy chart and its events, as the API has them', async () => {
     const admin = serverLog.match(/admin token: (\S+)/)[1];
     const start = await viewerState();
-    const sessionId = start.live_session;
+    const sessionId = editedSession;
+    assert.ok(sessionId, 'a zone was edited in a live session');
     const zone = start.zones.find((z) => z.name === 'whole room');
-    // The session the zone was edited in closes within the demo's 27 s cycle.
+    // The session the zone was edited in closes within the demo's 27 s cycle (the playback test waited for it).
     await page.waitForFunction((id) => window.lidarspace.sessions.some((s) => s.id === id && s.state === 'closed'), sessionId, { timeout: 60_000 });
     await page.selectOption('#session-select', sessionId);
     await page.waitForFunction(
@@ -458,6 +462,39 @@ describe('lidarspace viewer against the real demo', () => {
     await page.screenshot({ path: path.join(screenshotDir, 'viewer-session-zones.png') });
     await page.selectOption('#session-select', '');
     await page.waitForFunction(() => window.lidarspace.mode === 'live', null, { timeout: 10_000 });
+  });
+
+  it('lets an admin draw a counting line, move its end and delete it', async () => {
+    const { room } = await viewerState();
+    const { width_m: w, depth_m: d } = room;
+    await page.fill('#zone-name', 'door');
+    await page.click('#draw-line');
+    for (const end of [[w / 2, 0.5], [w / 2, d - 0.5]]) {
+      const at = await page.evaluate(([x, y]) => window.lidarspace.pageOf(x, y), end);
+      await page.mouse.click(at.x, at.y);
+    }
+    await page.waitForFunction(() => window.lidarspace.zones.some((z) => z.name === 'door'), null, { timeout: 10_000 });
+    const line = (await viewerState()).zones.find((z) => z.name === 'door');
+    assert.deepEqual([line.kind, line.points, line.version], ['line', 2, 1]);
+    await page.click(`#zones-list li[data-zone-id="${line.id}"] .zone-edit`);
+    const a = await page.evaluate(([x, y]) => window.lidarspace.pageOf(x, y), [w / 2, d - 0.5]);
+    const b = await page.evaluate(([x, y]) => window.lidarspace.pageOf(x, y), [w / 2 + 1, d - 0.5]);
+    await page.mouse.move(a.x, a.y);
+    await page.mouse.down();
+    await page.mouse.move(b.x, b.y, { steps: 4 });
+    await page.mouse.up();
+    await page.click('#finish-zone');
+    await page.waitForFunction((id) => window.lidarspace.zones.some((z) => z.id === id && z.version === 2), line.id, { timeout: 10_000 });
+    const admin = serverLog.match(/admin token: (\S+)/)[1];
+    const stored = await page.evaluate(
+      async ([room, id, token]) => (await (await fetch(`/api/v1/rooms/${room}/zones/${id}`, { headers: { Authorization: `Bearer ${token}` } })).json()).points,
+      [room.id, line.id, admin],
+    );
+    const pixel = 1.5 / (await viewerState()).camera.scale;
+    assert.ok(Math.hypot(stored[1][0] - (w / 2 + 1), stored[1][1] - (d - 0.5)) < pixel, `moved end: ${stored[1]}`);
+    assert.ok(Math.hypot(stored[0][0] - w / 2, stored[0][1] - 0.5) < pixel, `kept end: ${stored[0]}`);
+    await page.click(`#zones-list li[data-zone-id="${line.id}"] .zone-delete`);
+    await page.waitForFunction((id) => !window.lidarspace.zones.some((z) => z.id === id), line.id, { timeout: 10_000 });
   });
 
   it('connects with a token pasted into the field', async () => {
