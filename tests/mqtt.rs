@@ -3,7 +3,8 @@
 //! real subscriber gets every stored zone event once on its topic
 //! (`lidarspace/{room}/{zone}/{type}`), retained counts per zone, and the events
 //! stored while the broker was down after it is back (reconnect with backoff,
-//! QoS 1 on persistent sessions).
+//! QoS 1 on persistent sessions); and over TLS (`mqtts://`) to a listener with a
+//! certificate the `openssl` CLI signs at test time with a CA of its own.
 
 mod common;
 
@@ -25,12 +26,17 @@ struct Broker {
 
 impl Broker {
     fn start(dir: &Path, port: u16) -> Broker {
+        Broker::start_with(dir, port, "")
+    }
+
+    /// `extra` is appended to the configuration (e.g. another listener).
+    fn start_with(dir: &Path, port: u16, extra: &str) -> Broker {
         let conf = dir.join("mosquitto.conf");
         std::fs::write(
             &conf,
             format!(
                 "listener {port} 127.0.0.1\nallow_anonymous false\npassword_file {pw}\n\
-                 persistence true\npersistence_location {dir}/\n",
+                 persistence true\npersistence_location {dir}/\n{extra}",
                 pw = dir.join("passwd").display(),
                 dir = dir.display()
             ),
@@ -186,10 +192,9 @@ fn assert_every_event_once(inbox: &Inbox, room: &str, session: &str, events: &[V
     }
 }
 
-#[tokio::test]
-async fn zone_events_and_counts_reach_a_real_broker_also_after_an_outage() {
-    let broker_dir = tempfile::tempdir().expect("dir");
-    let passwd = broker_dir.path().join("passwd");
+/// The broker's password file in `dir`: the server's and the watcher's users.
+fn write_passwords(dir: &Path) {
+    let passwd = dir.join("passwd");
     for (i, (user, password)) in [("lidarspace", "server-pw"), ("watcher", "watcher-pw")]
         .into_iter()
         .enumerate()
@@ -206,6 +211,163 @@ async fn zone_events_and_counts_reach_a_real_broker_also_after_an_outage() {
             .expect("mosquitto_passwd runs");
         assert!(status.success());
     }
+}
+
+/// Runs the `openssl` CLI in `dir`.
+fn openssl(dir: &Path, args: &[&str]) {
+    let out = Command::new("openssl")
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .expect("the openssl CLI runs");
+    assert!(
+        out.status.success(),
+        "openssl {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// A self-signed CA (`ca.pem`) and a server certificate it signs for 127.0.0.1
+/// (`server.pem`, `server.key`) in `dir`, made by the `openssl` CLI.
+fn make_certificates(dir: &Path) {
+    let ec = [
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:prime256v1",
+        "-nodes",
+    ];
+    let mut ca = vec![
+        "req",
+        "-x509",
+        "-days",
+        "2",
+        "-subj",
+        "/CN=lidarspace test CA",
+    ];
+    ca.extend(ec);
+    ca.extend(["-keyout", "ca.key", "-out", "ca.pem"]);
+    openssl(dir, &ca);
+    let mut csr = vec!["req", "-new", "-subj", "/CN=127.0.0.1"];
+    csr.extend(ec);
+    csr.extend(["-keyout", "server.key", "-out", "server.csr"]);
+    openssl(dir, &csr);
+    std::fs::write(
+        dir.join("server.ext"),
+        "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature\nextendedKeyUsage=serverAuth\n\
+         subjectAltName=IP:127.0.0.1\n",
+    )
+    .expect("extensions");
+    openssl(
+        dir,
+        &[
+            "x509",
+            "-req",
+            "-in",
+            "server.csr",
+            "-CA",
+            "ca.pem",
+            "-CAkey",
+            "ca.key",
+            "-CAcreateserial",
+            "-days",
+            "2",
+            "-extfile",
+            "server.ext",
+            "-out",
+            "server.pem",
+        ],
+    );
+    // mosquitto started as root drops to its own user, which must read these (test-only keys).
+    use std::os::unix::fs::PermissionsExt;
+    for (path, mode) in [(dir.to_path_buf(), 0o755), (dir.join("server.key"), 0o644)] {
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(mode)).expect("chmod");
+    }
+}
+
+#[tokio::test]
+async fn zone_events_reach_a_broker_over_tls_that_is_checked() {
+    let broker_dir = tempfile::tempdir().expect("dir");
+    write_passwords(broker_dir.path());
+    make_certificates(broker_dir.path());
+    let (plain, tls) = (free_port(), free_port());
+    let dir = broker_dir.path().display();
+    let _broker = Broker::start_with(
+        broker_dir.path(),
+        plain,
+        &format!(
+            "listener {tls} 127.0.0.1\ncafile {dir}/ca.pem\ncertfile {dir}/server.pem\n\
+             keyfile {dir}/server.key\n"
+        ),
+    );
+    for _ in 0..100 {
+        if std::net::TcpStream::connect(("127.0.0.1", tls)).is_ok() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // The watcher listens on the plain listener; the server publishes over TLS.
+    let inbox = subscriber(plain);
+    wait_for("the subscriber", || inbox.lock().unwrap().subscribed >= 1).await;
+    let url = format!("mqtts://127.0.0.1:{tls}");
+    let ca = format!("{dir}/ca.pem");
+    let password = [("LIDARSPACE_MQTT_PASSWORD", "server-pw")];
+
+    // Without the test CA (the platform's roots only) the handshake fails: the certificate is checked.
+    let (_untrusting_dir, untrusting_db) = temp_db();
+    let untrusting = Server::start_with_env(
+        &untrusting_db,
+        &[
+            "--mqtt-url",
+            &url,
+            "--mqtt-username",
+            "lidarspace",
+            "--mqtt-client-id",
+            "untrusting",
+        ],
+        &password,
+    );
+    assert!(
+        metric_when(&untrusting, "lidarspace_mqtt_reconnects_total", |v| v
+            >= 2.0)
+        .await
+            >= 2.0
+    );
+    assert_eq!(untrusting.metric("lidarspace_mqtt_connected").await, 0.0);
+    drop(untrusting);
+
+    let (_dir, db) = temp_db();
+    let s = Server::start_with_env(
+        &db,
+        &[
+            "--mqtt-url",
+            &url,
+            "--mqtt-ca-file",
+            &ca,
+            "--mqtt-username",
+            "lidarspace",
+        ],
+        &password,
+    );
+    assert_eq!(
+        metric_when(&s, "lidarspace_mqtt_connected", |v| v == 1.0).await,
+        1.0,
+        "logged in over TLS"
+    );
+    let (room, scenario) = s.zoned_room().await;
+    let (session, events) = s.play_closed(&room, scenario).await;
+    assert!(!events.is_empty());
+    wait_for("the session's events", || {
+        received(&inbox.lock().unwrap(), &room, &session).len() >= events.len()
+    })
+    .await;
+    assert_every_event_once(&inbox.lock().unwrap(), &room, &session, &events);
+}
+
+#[tokio::test]
+async fn zone_events_and_counts_reach_a_real_broker_also_after_an_outage() {
+    let broker_dir = tempfile::tempdir().expect("dir");
+    write_passwords(broker_dir.path());
     let port = free_port();
     let broker = Broker::start(broker_dir.path(), port);
     let inbox = subscriber(port);

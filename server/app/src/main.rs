@@ -160,7 +160,7 @@ struct OutputArgs {
     /// How often the webhook outbox is pruned and its cap applied.
     #[arg(long, env = "LIDARSPACE_WEBHOOK_PRUNE_INTERVAL", default_value = "10s", value_parser = parse_positive_duration, hide = true)]
     webhook_prune_interval: std::time::Duration,
-    /// MQTT broker for zone events and counts, `mqtt://host[:port]` (no TLS); none: not published.
+    /// MQTT broker for zone events and counts, `mqtt://host[:port]` or `mqtts://host[:port]` (TLS); none: not published.
     #[arg(long, env = "LIDARSPACE_MQTT_URL")]
     mqtt_url: Option<String>,
     /// Topic template: `{room}`, `{session}`, `{zone}` and `{type}` (an event's type or `counts`).
@@ -173,6 +173,9 @@ struct OutputArgs {
     /// MQTT client id; it also names the broker's persistent session.
     #[arg(long, env = "LIDARSPACE_MQTT_CLIENT_ID", default_value = "lidarspace")]
     mqtt_client_id: String,
+    /// PEM file of the CA certificates an `mqtts://` broker's certificate must chain to (default: the platform's roots).
+    #[arg(long, env = "LIDARSPACE_MQTT_CA_FILE")]
+    mqtt_ca_file: Option<std::path::PathBuf>,
     /// MQTT username (its password from LIDARSPACE_MQTT_PASSWORD, never the command line).
     #[arg(long, env = "LIDARSPACE_MQTT_USERNAME")]
     mqtt_username: Option<String>,
@@ -261,6 +264,11 @@ fn mqtt_settings(args: &OutputArgs) -> anyhow::Result<Option<lidarspace::mqtt::M
     settings.client_id = args.mqtt_client_id.clone();
     settings.counts_interval = args.mqtt_counts_interval;
     settings.queue = args.mqtt_queue as usize;
+    if let Some(ca_file) = &args.mqtt_ca_file {
+        settings
+            .trust(ca_file)
+            .map_err(|e| anyhow::anyhow!("--mqtt-ca-file: {e}"))?;
+    }
     if let Some(user) = &args.mqtt_username {
         let password = std::env::var("LIDARSPACE_MQTT_PASSWORD").unwrap_or_default();
         settings.credentials = Some((user.clone(), password));

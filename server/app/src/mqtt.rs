@@ -13,8 +13,10 @@
 //! The session is persistent (clean session off, fixed client id), so what was
 //! in flight at a disconnect is sent again on resume when the broker kept the
 //! session. Lost connections are retried with exponential backoff (0.1 s doubling
-//! to 10 s). TLS is not built in (it would add a second TLS stack); plain TCP with
-//! an optional username and password.
+//! to 10 s). `mqtts://` connects over TLS (rustls with the `ring` provider; the
+//! broker's certificate is checked against `--mqtt-ca-file` or the platform's
+//! roots, and its name against the URL's host); an optional username and password
+//! either way.
 //!
 //! Topics come from a template with `{room}`, `{session}`, `{zone}` and `{type}`
 //! (`enter`, `exit`, `crossing`, `loitering`, `over_capacity`, or `counts`).
@@ -23,7 +25,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS};
+use rumqttc::tokio_rustls::rustls;
+use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS, TlsConfiguration, Transport};
 
 use crate::metrics::Metrics;
 use crate::session::Sessions;
@@ -46,6 +49,8 @@ pub struct MqttSettings {
     pub counts_interval: Duration,
     /// Messages the client holds before it has sent them (its request queue).
     pub queue: usize,
+    /// TLS (an `mqtts://` URL): whom to trust, set by [`MqttSettings::trust`].
+    pub tls: Option<Arc<rustls::ClientConfig>>,
 }
 
 /// The placeholders a topic template may use.
@@ -58,33 +63,88 @@ const BACKOFF_FIRST: Duration = Duration::from_millis(100);
 const BACKOFF_MAX: Duration = Duration::from_secs(10);
 
 impl MqttSettings {
-    /// Settings from a `mqtt://host[:port]` URL (port 1883 by default) and a topic
-    /// template; an error says what is wrong.
+    /// Settings from a `mqtt://host[:port]` URL (port 1883 by default) or an
+    /// `mqtts://host[:port]` one (TLS, port 8883, trusting the platform's roots
+    /// until [`MqttSettings::trust`] names a CA file) and a topic template; an
+    /// error says what is wrong.
     pub fn parse(url: &str, topic: &str) -> Result<MqttSettings, String> {
         let parsed = reqwest::Url::parse(url).map_err(|e| format!("`{url}` is not a URL: {e}"))?;
-        match parsed.scheme() {
-            "mqtt" | "tcp" => {}
-            "mqtts" | "ssl" => {
-                return Err("TLS to the MQTT broker is not built in; use mqtt://".into());
-            }
-            other => return Err(format!("scheme `{other}` is not mqtt://")),
-        }
+        let tls = match parsed.scheme() {
+            "mqtt" | "tcp" => false,
+            "mqtts" | "ssl" => true,
+            other => return Err(format!("scheme `{other}` is not mqtt:// or mqtts://")),
+        };
         let host = parsed
             .host_str()
             .filter(|h| !h.is_empty())
             .ok_or_else(|| format!("`{url}` names no host"))?
             .to_string();
         check_topic(topic)?;
+        let tls = if tls { Some(tls_config(None)?) } else { None };
         Ok(MqttSettings {
+            port: parsed
+                .port()
+                .unwrap_or(if tls.is_some() { 8883 } else { 1883 }),
             host,
-            port: parsed.port().unwrap_or(1883),
             client_id: "lidarspace".into(),
             credentials: None,
             topic: topic.to_string(),
             counts_interval: Duration::from_secs(10),
             queue: 1000,
+            tls,
         })
     }
+
+    /// Trusts only the CA certificates of the PEM file `ca_file` for the broker's
+    /// certificate; an error when the URL was not `mqtts://` or the file has none.
+    pub fn trust(&mut self, ca_file: &std::path::Path) -> Result<(), String> {
+        if self.tls.is_none() {
+            return Err("a CA file is for mqtts:// URLs".into());
+        }
+        self.tls = Some(tls_config(Some(ca_file))?);
+        Ok(())
+    }
+}
+
+/// A TLS client configuration (ring, TLS 1.2 and 1.3, no client certificate)
+/// trusting the certificates of `ca_file`, or the platform's roots.
+fn tls_config(ca_file: Option<&std::path::Path>) -> Result<Arc<rustls::ClientConfig>, String> {
+    use rustls::pki_types::CertificateDer;
+    use rustls::pki_types::pem::PemObject;
+    let mut roots = rustls::RootCertStore::empty();
+    match ca_file {
+        Some(path) => {
+            let certs = CertificateDer::pem_file_iter(path)
+                .and_then(|certs| certs.collect::<Result<Vec<_>, _>>())
+                .map_err(|e| format!("CA file `{}`: {e}", path.display()))?;
+            let (added, _) = roots.add_parsable_certificates(certs);
+            if added == 0 {
+                return Err(format!(
+                    "CA file `{}` holds no usable certificate",
+                    path.display()
+                ));
+            }
+        }
+        None => {
+            // Unreadable platform certificates are skipped: a broker they would have vouched
+            // for then fails its handshake, which the log and `lidarspace_mqtt_connected` tell.
+            let found = rustls_native_certs::load_native_certs();
+            for e in &found.errors {
+                tracing::warn!(error = %e, "a platform CA certificate could not be read");
+            }
+            roots.add_parsable_certificates(found.certs);
+        }
+    }
+    // ring, deliberately: rustls deprecates its provider for lacking post-quantum key
+    // exchange, but the other one (aws-lc-rs) is a long cmake C build.
+    #[allow(deprecated)]
+    let provider = rustls::crypto::ring::default_provider();
+    let config = rustls::ClientConfig::builder_with_provider(Arc::new(provider))
+        .with_safe_default_protocol_versions()
+        .map_err(|e| format!("TLS: {e}"))?
+        .with_root_certificates(roots)
+        .with_no_client_auth();
+    Ok(Arc::new(config))
 }
 
 /// A template is a valid topic name once filled: no wildcards, no empty template.
@@ -126,6 +186,11 @@ pub fn spawn(store: Store, sessions: Sessions, metrics: Metrics, settings: MqttS
         .set_clean_session(false);
     if let Some((user, password)) = &settings.credentials {
         options.set_credentials(user, password);
+    }
+    if let Some(config) = &settings.tls {
+        options.set_transport(Transport::tls_with_config(TlsConfiguration::Rustls(
+            config.clone(),
+        )));
     }
     let (client, mut eventloop) = AsyncClient::new(options, settings.queue.max(1));
     let connected = Arc::new(AtomicBool::new(false));
@@ -266,7 +331,16 @@ mod tests {
                 .port,
             1999
         );
-        assert!(MqttSettings::parse("mqtts://b", "x").is_err());
+        let mut tls = MqttSettings::parse("mqtts://b", "x").expect("TLS");
+        assert_eq!(tls.port, 8883);
+        assert!(tls.tls.is_some());
+        assert!(
+            tls.trust(std::path::Path::new("/nonexistent/ca.pem"))
+                .is_err()
+        );
+        let mut plain = MqttSettings::parse("mqtt://b", "x").expect("plain");
+        assert!(plain.tls.is_none());
+        assert!(plain.trust(std::path::Path::new("/etc/hostname")).is_err());
         assert!(MqttSettings::parse("http://b", "x").is_err());
         assert!(MqttSettings::parse("mqtt://b", "x/#").is_err());
         assert!(MqttSettings::parse("mqtt://b", "x/{zone_name}").is_err());
