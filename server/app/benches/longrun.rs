@@ -132,16 +132,11 @@ impl Drop for Server {
     }
 }
 
-/// The database's bytes on disk: the file, its WAL and shared memory.
-fn db_bytes(db: &Path) -> u64 {
-    ["", "-wal", "-shm"]
-        .iter()
-        .map(|suffix| {
-            let mut path = db.as_os_str().to_owned();
-            path.push(suffix);
-            std::fs::metadata(PathBuf::from(path)).map_or(0, |m| m.len())
-        })
-        .sum()
+/// Bytes on disk of the database file, or of its `-wal` or `-shm` companion.
+fn file_bytes(db: &Path, suffix: &str) -> u64 {
+    let mut path = db.as_os_str().to_owned();
+    path.push(suffix);
+    std::fs::metadata(PathBuf::from(path)).map_or(0, |m| m.len())
 }
 
 /// Bytes per table and index (SQLite's `dbstat`: pages, and payload within them),
@@ -299,9 +294,23 @@ async fn main() -> anyhow::Result<()> {
          retention {}, checkpoint interval {}",
         o.retention, o.checkpoint_interval
     );
+    // B/scan: all bytes over the scans accepted so far; B/kept: over the journal
+    // rows kept (the steady state once the retention is reached), in total and
+    // for the main file and the WAL (with its shared memory) apart.
     println!(
-        "{:>4} {:>10} {:>12} {:>10} {:>12} {:>10} {:>9} {:>10}",
-        "hour", "scans", "db MB", "B/scan", "journal kept", "B/kept", "RSS MB", "wall s"
+        "{:>4} {:>10} {:>12} {:>9} {:>9} {:>9} {:>7} {:>7} {:>7} {:>7} {:>7} {:>8}",
+        "hour",
+        "scans",
+        "journal kept",
+        "db MB",
+        "main MB",
+        "WAL MB",
+        "B/scan",
+        "B/kept",
+        "main/kp",
+        "WAL/kp",
+        "RSS MB",
+        "wall s"
     );
     let loops_per_hour = (o.hour_seconds / o.loop_seconds).max(1);
     let started = Instant::now();
@@ -343,13 +352,20 @@ async fn main() -> anyhow::Result<()> {
             }
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
-        let bytes = db_bytes(&db) as f64;
+        let main_bytes = file_bytes(&db, "") as f64;
+        let wal_bytes = (file_bytes(&db, "-wal") + file_bytes(&db, "-shm")) as f64;
+        let bytes = main_bytes + wal_bytes;
         let kept = journal_rows(&db)?;
+        let per_kept = |b: f64| b / kept.max(1) as f64;
         println!(
-            "{hour:>4} {accepted:>10} {:>12.1} {:>10.0} {kept:>12} {:>10.0} {:>9.1} {:>10.1}",
+            "{hour:>4} {accepted:>10} {kept:>12} {:>9.1} {:>9.1} {:>9.1} {:>7.0} {:>7.0} {:>7.0} {:>7.0} {:>7.1} {:>8.1}",
             bytes / 1e6,
+            main_bytes / 1e6,
+            wal_bytes / 1e6,
             bytes / accepted as f64,
-            bytes / kept.max(1) as f64,
+            per_kept(bytes),
+            per_kept(main_bytes),
+            per_kept(wal_bytes),
             server.rss_bytes() / 1e6,
             started.elapsed().as_secs_f64()
         );
