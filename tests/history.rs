@@ -544,3 +544,65 @@ async fn track_retention_prunes_closed_sessions_points_and_keeps_their_summary()
     assert_eq!(status, 200, "{page}");
     assert!(!page["tracks"].as_array().expect("tracks").is_empty());
 }
+
+#[tokio::test]
+async fn open_track_retention_prunes_old_points_of_an_open_session_and_keeps_its_summary() {
+    let (_dir, db) = temp_db();
+    let s = Server::start(&db, &[]);
+    let (_, open) = recorded_session(&s, 6.0).await;
+    let (status, before) = s
+        .get(&format!("/api/v1/sessions/{open}/summary"), Some(ADMIN))
+        .await;
+    assert_eq!(status, 200, "{before}");
+    let all = s.track_points(&open, 1000).await;
+    // The retention counts back from the newest frame's stamp.
+    let (_, people) = s
+        .get(&format!("/api/v1/sessions/{open}/people"), Some(ADMIN))
+        .await;
+    let newest = people["stamp"].as_f64().expect("a newest frame");
+    let old = all.iter().filter(|p| p.1 < newest - 2.0).count();
+    assert!(old > 100, "{old} of {} points older than 2 s", all.len());
+
+    // With a 2 s retention in scan time, the older points go, in batches, and are counted.
+    let db_path = s.db.clone();
+    s.kill();
+    let retention = [
+        "--open-track-retention",
+        "2s",
+        "--journal-prune-interval",
+        "200ms",
+    ];
+    let s = Server::start(&db_path, &retention);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while s.metric("lidarspace_track_points_pruned_total").await < old as f64 {
+        assert!(Instant::now() < deadline, "old points never pruned");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    let kept = s.track_points(&open, 1000).await;
+    assert_eq!(kept.len(), all.len() - old);
+    assert!(
+        kept.iter().all(|p| p.1 >= newest - 2.0),
+        "an old point stayed"
+    );
+    assert_eq!(kept[..], all[old..], "the newer points stay as they were");
+    assert_eq!(
+        s.metric("lidarspace_track_points_pruned_total").await,
+        old as f64
+    );
+    // The summary (walked distance, points, spans) is served the same, bit for bit.
+    let (_, after) = s
+        .get(&format!("/api/v1/sessions/{open}/summary"), Some(ADMIN))
+        .await;
+    assert_eq!(after, before);
+
+    // A restart replays the journal: the pruned points are not stored again.
+    let db_path = s.db.clone();
+    s.kill();
+    let s = Server::start(&db_path, &retention);
+    s.wait_processed(&open).await;
+    let (_, again) = s
+        .get(&format!("/api/v1/sessions/{open}/summary"), Some(ADMIN))
+        .await;
+    assert_eq!(again, before);
+    assert_eq!(s.track_points(&open, 1000).await, kept);
+}

@@ -8,8 +8,9 @@
 //!
 //! `cargo bench -p lidarspace --bench longrun -- --hours 3 --kill-at 1,3
 //! [--loop-seconds 60] [--retention 1h] [--checkpoint-interval 60s] [--dbstat]`
-//! (`--dbstat`: bytes per table and index after each hour, from SQLite's `dbstat`;
-//! `--hour-seconds 600`: a shorter "hour" of scan time, for a quick look).
+//! [--rooms 1]` (`--dbstat`: bytes per table and index after each hour, from SQLite's
+//! `dbstat`; `--hour-seconds 600`: a shorter "hour" of scan time, for a quick look;
+//! `--rooms N`: N rooms fed at once, each its own session, with per-room lines).
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -34,6 +35,8 @@ struct Options {
     dbstat: bool,
     /// Scan time of one reported "hour", seconds (3600; less for a quick look).
     hour_seconds: usize,
+    /// Rooms fed at once, each its own open session.
+    rooms: usize,
 }
 
 fn options() -> anyhow::Result<Options> {
@@ -45,6 +48,7 @@ fn options() -> anyhow::Result<Options> {
         checkpoint_interval: "60s".into(),
         dbstat: false,
         hour_seconds: 3600,
+        rooms: 1,
     };
     let mut args = std::env::args().skip(1);
     while let Some(arg) = args.next() {
@@ -65,6 +69,7 @@ fn options() -> anyhow::Result<Options> {
             "--checkpoint-interval" => o.checkpoint_interval = value()?,
             "--dbstat" => o.dbstat = true,
             "--hour-seconds" => o.hour_seconds = value()?.parse()?,
+            "--rooms" => o.rooms = value()?.parse::<usize>()?.max(1),
             // cargo bench passes --bench.
             _ => {}
         }
@@ -186,13 +191,67 @@ fn table_bytes(db: &Path, scans: usize) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Journal rows kept in the database.
-fn journal_rows(db: &Path) -> anyhow::Result<i64> {
+/// Journal rows kept in the database, per session.
+fn journal_rows(db: &Path) -> anyhow::Result<std::collections::HashMap<String, i64>> {
     let conn = rusqlite::Connection::open_with_flags(
         db,
         rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY | rusqlite::OpenFlags::SQLITE_OPEN_NO_MUTEX,
     )?;
-    Ok(conn.query_row("SELECT COUNT(*) FROM scans", [], |r| r.get(0))?)
+    let mut stmt = conn.prepare("SELECT session_id, COUNT(*) FROM scans GROUP BY session_id")?;
+    let rows = stmt.query_map([], |r| Ok((r.get::<_, String>(0)?, r.get::<_, i64>(1)?)))?;
+    Ok(rows.collect::<Result<_, _>>()?)
+}
+
+/// Waits until every scan accepted into the session is processed.
+async fn drained(client: &reqwest::Client, base: &str, session: &str) -> anyhow::Result<()> {
+    loop {
+        let (acc, done) = session_counts(client, base, session).await?;
+        if done >= acc {
+            return Ok(());
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+}
+
+/// Posts `loops` loops of the recording into one session, the first shifted by
+/// `first_loop` loop lengths, two requests in flight (as a gateway with a small
+/// window would keep); returns the scans posted.
+async fn feed(
+    client: reqwest::Client,
+    url: String,
+    batches: std::sync::Arc<Vec<Vec<ScanIn>>>,
+    first_loop: usize,
+    loops: usize,
+    loop_span: f64,
+) -> anyhow::Result<usize> {
+    let mut posted = 0;
+    for l in first_loop..first_loop + loops {
+        let shift = l as f64 * loop_span;
+        let mut in_flight = Vec::new();
+        for scans in batches.iter() {
+            let shifted: Vec<ScanIn> = scans
+                .iter()
+                .map(|s| ScanIn {
+                    stamp: s.stamp + shift,
+                    ..s.clone()
+                })
+                .collect();
+            let body =
+                Bytes::from(wire::encode_binary(&shifted).map_err(|e| anyhow::anyhow!("{e}"))?);
+            in_flight.push(tokio::spawn({
+                let (client, url) = (client.clone(), url.clone());
+                async move { post(&client, &url, body).await }
+            }));
+            if in_flight.len() >= 2 {
+                in_flight.remove(0).await??;
+            }
+            posted += shifted.len();
+        }
+        for task in in_flight {
+            task.await??;
+        }
+    }
+    Ok(posted)
 }
 
 async fn session_counts(
@@ -255,44 +314,48 @@ async fn main() -> anyhow::Result<()> {
         );
     }
     let scans_per_loop: usize = batches.iter().map(Vec::len).sum();
+    let batches = std::sync::Arc::new(batches);
     let loop_span = o.loop_seconds as f64;
 
     let base = server.base.clone();
-    let room: Value = client
-        .post(format!("{base}/api/v1/rooms"))
-        .bearer_auth(ADMIN)
-        .json(&json!({"name": "longrun", "width_m": 6.8, "depth_m": 5.2}))
-        .send()
-        .await?
-        .json()
-        .await?;
-    let room_id = room["id"].as_str().unwrap_or_default().to_string();
-    for sensor in &scenario.sensors {
-        client
-            .put(format!(
-                "{base}/api/v1/rooms/{room_id}/sensors/{}",
-                sensor.id
-            ))
+    let mut sessions: Vec<String> = Vec::new();
+    for r in 0..o.rooms {
+        let room: Value = client
+            .post(format!("{base}/api/v1/rooms"))
             .bearer_auth(ADMIN)
-            .json(&gateway::sensor_body(sensor))
+            .json(&json!({"name": format!("longrun-{r}"), "width_m": 6.8, "depth_m": 5.2}))
             .send()
             .await?
-            .error_for_status()?;
+            .json()
+            .await?;
+        let room_id = room["id"].as_str().unwrap_or_default().to_string();
+        for sensor in &scenario.sensors {
+            client
+                .put(format!(
+                    "{base}/api/v1/rooms/{room_id}/sensors/{}",
+                    sensor.id
+                ))
+                .bearer_auth(ADMIN)
+                .json(&gateway::sensor_body(sensor))
+                .send()
+                .await?
+                .error_for_status()?;
+        }
+        let session: Value = client
+            .post(format!("{base}/api/v1/rooms/{room_id}/sessions"))
+            .bearer_auth(ADMIN)
+            .json(&json!({}))
+            .send()
+            .await?
+            .json()
+            .await?;
+        sessions.push(session["id"].as_str().unwrap_or_default().to_string());
     }
-    let session: Value = client
-        .post(format!("{base}/api/v1/rooms/{room_id}/sessions"))
-        .bearer_auth(ADMIN)
-        .json(&json!({}))
-        .send()
-        .await?
-        .json()
-        .await?;
-    let session_id = session["id"].as_str().unwrap_or_default().to_string();
 
     println!(
-        "longrun: 1 room, 3 sensors at 40 Hz, {scans_per_loop} scans per {loop_span} s loop, \
+        "longrun: {} room(s), 3 sensors at 40 Hz each, {scans_per_loop} scans per {loop_span} s loop, \
          retention {}, checkpoint interval {}",
-        o.retention, o.checkpoint_interval
+        o.rooms, o.retention, o.checkpoint_interval
     );
     // B/scan: all bytes over the scans accepted so far; B/kept: over the journal
     // rows kept (the steady state once the retention is reached), in total and
@@ -314,70 +377,63 @@ async fn main() -> anyhow::Result<()> {
     );
     let loops_per_hour = (o.hour_seconds / o.loop_seconds).max(1);
     let started = Instant::now();
-    let mut accepted = 0usize;
+    let mut accepted = vec![0usize; o.rooms];
     for hour in 1..=o.hours {
-        for l in 0..loops_per_hour {
-            let shift = (((hour - 1) * loops_per_hour + l) as f64) * loop_span;
-            let url = format!("{}/api/v1/sessions/{session_id}/scans", server.base);
-            // Two requests in flight, as a gateway with a small window would keep.
-            let mut in_flight = Vec::new();
-            for scans in &batches {
-                let shifted: Vec<ScanIn> = scans
-                    .iter()
-                    .map(|s| ScanIn {
-                        stamp: s.stamp + shift,
-                        ..s.clone()
-                    })
-                    .collect();
-                let body =
-                    Bytes::from(wire::encode_binary(&shifted).map_err(|e| anyhow::anyhow!("{e}"))?);
-                in_flight.push(tokio::spawn({
-                    let (client, url) = (client.clone(), url.clone());
-                    async move { post(&client, &url, body).await }
-                }));
-                if in_flight.len() >= 2 {
-                    in_flight.remove(0).await??;
-                }
-                accepted += shifted.len();
-            }
-            for task in in_flight {
-                task.await??;
-            }
+        let mut feeders = Vec::new();
+        for session_id in &sessions {
+            feeders.push(tokio::spawn(feed(
+                client.clone(),
+                format!("{}/api/v1/sessions/{session_id}/scans", server.base),
+                batches.clone(),
+                (hour - 1) * loops_per_hour,
+                loops_per_hour,
+                loop_span,
+            )));
         }
-        // Let the worker catch up, so the figures are of a drained room.
-        loop {
-            let (acc, done) = session_counts(&client, &server.base, &session_id).await?;
-            if done >= acc {
-                break;
-            }
-            tokio::time::sleep(Duration::from_millis(50)).await;
+        for (r, feeder) in feeders.into_iter().enumerate() {
+            accepted[r] += feeder.await??;
+        }
+        // Let the workers catch up, so the figures are of drained rooms.
+        for session_id in &sessions {
+            drained(&client, &server.base, session_id).await?;
         }
         let main_bytes = file_bytes(&db, "") as f64;
         let wal_bytes = (file_bytes(&db, "-wal") + file_bytes(&db, "-shm")) as f64;
         let bytes = main_bytes + wal_bytes;
-        let kept = journal_rows(&db)?;
+        let kept_by_session = journal_rows(&db)?;
+        let kept: i64 = kept_by_session.values().sum();
+        let total: usize = accepted.iter().sum();
         let per_kept = |b: f64| b / kept.max(1) as f64;
         println!(
-            "{hour:>4} {accepted:>10} {kept:>12} {:>9.1} {:>9.1} {:>9.1} {:>7.0} {:>7.0} {:>7.0} {:>7.0} {:>7.1} {:>8.1}",
+            "{hour:>4} {total:>10} {kept:>12} {:>9.1} {:>9.1} {:>9.1} {:>7.0} {:>7.0} {:>7.0} {:>7.0} {:>7.1} {:>8.1}",
             bytes / 1e6,
             main_bytes / 1e6,
             wal_bytes / 1e6,
-            bytes / accepted as f64,
+            bytes / total as f64,
             per_kept(bytes),
             per_kept(main_bytes),
             per_kept(wal_bytes),
             server.rss_bytes() / 1e6,
             started.elapsed().as_secs_f64()
         );
+        if o.rooms > 1 {
+            for (r, session_id) in sessions.iter().enumerate() {
+                println!(
+                    "     room {r}: {} scans, {} journal rows kept",
+                    accepted[r],
+                    kept_by_session.get(session_id).copied().unwrap_or(0)
+                );
+            }
+        }
         if o.dbstat {
-            table_bytes(&db, accepted)?;
+            table_bytes(&db, total)?;
         }
         if o.kill_at.contains(&hour) {
             server.kill();
             let restart = Instant::now();
             server = Server::start(&db, &o)?;
             let listening = restart.elapsed().as_secs_f64();
-            // The first new scan: one sensor's next batch after everything sent so far.
+            // The first new scans: one sensor's next batch per room after everything sent so far.
             let shift = (hour * loops_per_hour) as f64 * loop_span;
             let first: Vec<ScanIn> = batches[0]
                 .iter()
@@ -386,26 +442,42 @@ async fn main() -> anyhow::Result<()> {
                     ..s.clone()
                 })
                 .collect();
-            let body = wire::encode_binary(&first).map_err(|e| anyhow::anyhow!("{e}"))?;
-            post(
-                &client,
-                &format!("{}/api/v1/sessions/{session_id}/scans", server.base),
-                Bytes::from(body),
-            )
-            .await?;
-            accepted += first.len();
-            loop {
-                let (acc, done) = session_counts(&client, &server.base, &session_id).await?;
-                if done >= acc {
-                    break;
-                }
-                tokio::time::sleep(Duration::from_millis(5)).await;
+            let body =
+                Bytes::from(wire::encode_binary(&first).map_err(|e| anyhow::anyhow!("{e}"))?);
+            let mut firsts = Vec::new();
+            for session_id in &sessions {
+                let (client, base, session_id, body) = (
+                    client.clone(),
+                    server.base.clone(),
+                    session_id.clone(),
+                    body.clone(),
+                );
+                firsts.push(tokio::spawn(async move {
+                    post(
+                        &client,
+                        &format!("{base}/api/v1/sessions/{session_id}/scans"),
+                        body,
+                    )
+                    .await?;
+                    drained(&client, &base, &session_id).await?;
+                    anyhow::Ok(restart.elapsed().as_secs_f64())
+                }));
             }
+            let mut seconds = Vec::new();
+            for (r, task) in firsts.into_iter().enumerate() {
+                seconds.push(task.await??);
+                accepted[r] += first.len();
+            }
+            let slowest = seconds.iter().copied().fold(0.0, f64::max);
             println!(
                 "     SIGKILL after hour {hour}: listening {listening:.2} s, first new scan processed \
-                 {:.2} s after the restart",
-                restart.elapsed().as_secs_f64()
+                 {slowest:.2} s after the restart{}",
+                if o.rooms > 1 { " (slowest room)" } else { "" }
             );
+            if o.rooms > 1 {
+                let each: Vec<String> = seconds.iter().map(|s| format!("{s:.2}")).collect();
+                println!("     per room, s: {}", each.join(" "));
+            }
         }
     }
     Ok(())

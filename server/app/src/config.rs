@@ -81,6 +81,8 @@ pub struct Config {
     pub max_zone_events_per_session: i64,
     /// How long track points of closed sessions are kept (wall clock); summaries stay.
     pub track_retention: Duration,
+    /// How long track points of open sessions are kept (scan time before the newest frame).
+    pub open_track_retention: Duration,
     /// Free space of the database's filesystem below which ingest answers 503, bytes (0 = off).
     pub min_free_disk_bytes: u64,
     /// How often free space and database size are looked at.
@@ -132,6 +134,7 @@ impl Config {
             zone_event_retention: Duration::from_secs(30 * 24 * 3600),
             max_zone_events_per_session: 1_000_000,
             track_retention: Duration::from_secs(90 * 24 * 3600),
+            open_track_retention: Duration::from_secs(7 * 24 * 3600),
             min_free_disk_bytes: 2 << 30,
             disk_check_interval: Duration::from_secs(1),
             webhooks: crate::webhooks::WebhookSettings::default(),

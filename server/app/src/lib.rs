@@ -104,6 +104,7 @@ pub async fn build(mut config: Config) -> anyhow::Result<(axum::Router, AppState
         metrics.clone(),
         session::track_retention::TrackRetention {
             keep: config.track_retention,
+            keep_open: config.open_track_retention,
             interval: config.journal_prune_interval,
         },
     );

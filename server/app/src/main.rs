@@ -136,6 +136,10 @@ struct ServeArgs {
     /// How long track points of closed sessions are kept (e.g. 90d); their summaries stay.
     #[arg(long, env = "LIDARSPACE_TRACK_RETENTION", default_value = "90d", value_parser = humantime::parse_duration)]
     track_retention: std::time::Duration,
+    /// How long track points of open sessions are kept, in scan time before their newest
+    /// frame (e.g. 7d); the summary stays the same.
+    #[arg(long, env = "LIDARSPACE_OPEN_TRACK_RETENTION", default_value = "7d", value_parser = parse_positive_duration)]
+    open_track_retention: std::time::Duration,
     /// Free bytes of the database's filesystem below which ingest answers 503 (0 = off), checked every second.
     #[arg(long, env = "LIDARSPACE_MIN_FREE_DISK", default_value_t = 2 << 30)]
     min_free_disk: u64,
@@ -576,6 +580,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     config.zone_event_retention = args.zone_event_retention;
     config.max_zone_events_per_session = args.max_zone_events_per_session;
     config.track_retention = args.track_retention;
+    config.open_track_retention = args.open_track_retention;
     config.min_free_disk_bytes = args.min_free_disk;
     config.webhooks.max_attempts = args.outputs.webhook_max_attempts;
     config.webhooks.backoff = args.outputs.webhook_backoff;

@@ -91,7 +91,7 @@ pub struct Metrics {
     /// Zone event and occupancy rows deleted by retention.
     pub zone_rows_pruned: Counter,
     // --- Bounded disk (issue 16) ---
-    /// Track points of closed sessions deleted by `--track-retention`.
+    /// Track points deleted by `--track-retention` (closed sessions) and `--open-track-retention`.
     pub track_points_pruned: Counter,
     /// Free bytes (for unprivileged users) of the database's filesystem, at the last check.
     pub disk_free_bytes: Gauge,
@@ -309,7 +309,7 @@ impl Metrics {
         let track_points_pruned = Counter::default();
         registry.register(
             "track_points_pruned",
-            "Track points of closed sessions deleted by retention",
+            "Track points deleted by retention (closed and open sessions)",
             track_points_pruned.clone(),
         );
         let disk_free_bytes = Gauge::default();

@@ -53,6 +53,13 @@ pub struct Walked {
     last: (f64, f64),
 }
 
+impl Walked {
+    /// Position of the latest point fed, room frame metres.
+    pub fn last(&self) -> (f64, f64) {
+        self.last
+    }
+}
+
 /// Distances walked per track, fed with the track points in time order.
 #[derive(Debug, Default)]
 pub struct PathLengths {
@@ -73,6 +80,19 @@ impl PathLengths {
         w.distance_m += (x - w.last.0).hypot(y - w.last.1);
         w.last = (x, y);
         w.points += 1;
+    }
+
+    /// Goes on from a track's walk so far (of points no longer fed: pruned ones),
+    /// `last` the position of its latest point; call before feeding the track.
+    pub fn resume(&mut self, track_id: i64, distance_m: f64, points: u64, last: (f64, f64)) {
+        self.tracks.insert(
+            track_id,
+            Walked {
+                distance_m,
+                points,
+                last,
+            },
+        );
     }
 
     /// The track's distance and point count, if it had points.
@@ -112,5 +132,30 @@ mod tests {
         assert_eq!(lengths.track(2).map(|w| w.distance_m), Some(0.0));
         assert_eq!(lengths.track(3), None);
         assert_eq!(lengths.span(), Some((0.0, 2.0)));
+    }
+
+    #[test]
+    fn a_resumed_walk_equals_the_whole_walk() {
+        let points = [
+            (0.0, 0.0, 0.0),
+            (1.0, 3.0, 4.0),
+            (2.0, 3.0, 5.0),
+            (3.0, 0.0, 1.0),
+        ];
+        let mut whole = PathLengths::default();
+        for (t, x, y) in points {
+            whole.add(7, t, x, y);
+        }
+        let mut prefix = PathLengths::default();
+        for (t, x, y) in &points[..2] {
+            prefix.add(7, *t, *x, *y);
+        }
+        let p = prefix.track(7).expect("prefix");
+        let mut rest = PathLengths::default();
+        rest.resume(7, p.distance_m, p.points, p.last());
+        for (t, x, y) in &points[2..] {
+            rest.add(7, *t, *x, *y);
+        }
+        assert_eq!(rest.track(7), whole.track(7));
     }
 }

@@ -11,6 +11,13 @@
 //! run in short batches with pauses, so the journal writer's group commits
 //! interleave. A pass stopped half-way (a restart) goes on deleting, and never
 //! walks the points again: the stored figures are of the whole session.
+//!
+//! Open sessions (a room recorded for months) lose the points stamped more than
+//! `keep_open` before their newest frame, in scan time, oldest first. Each batch
+//! is one transaction that adds what its points walked to their tracks' pruned
+//! prefix (distance, points, last position) and deletes them, so the summary,
+//! which walks the kept points on from that prefix, stays the same. The session
+//! records the cutoff, and a replay after a restart stores no point before it.
 
 use std::time::{Duration, SystemTime};
 
@@ -18,10 +25,13 @@ use super::retention::{BATCH_ROWS, BETWEEN_BATCHES, SESSIONS_PER_PASS};
 use crate::metrics::Metrics;
 use crate::store::{Store, StoreResult};
 
-/// How long track points of closed sessions stay, and how often to look.
+/// How long track points stay, and how often to look.
 #[derive(Clone, Copy, Debug)]
 pub struct TrackRetention {
+    /// Closed sessions: wall clock since they closed.
     pub keep: Duration,
+    /// Open sessions: scan time before their newest frame.
+    pub keep_open: Duration,
     pub interval: Duration,
 }
 
@@ -36,7 +46,13 @@ pub fn spawn(
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         loop {
             tick.tick().await;
-            match prune_once(&store, &metrics, retention.keep).await {
+            let pass = match prune_once(&store, &metrics, retention.keep).await {
+                Ok(closed) => prune_open_once(&store, &metrics, retention.keep_open)
+                    .await
+                    .map(|open| closed + open),
+                Err(e) => Err(e),
+            };
+            match pass {
                 Ok(0) => {}
                 Ok(deleted) => tracing::info!(deleted, "pruned old track points"),
                 Err(e) => {
@@ -65,6 +81,32 @@ pub async fn prune_once(store: &Store, metrics: &Metrics, keep: Duration) -> Sto
         loop {
             let n = store
                 .prune_track_points_batch(&session_id, BATCH_ROWS)
+                .await?;
+            metrics.track_points_pruned.inc_by(n);
+            deleted += n;
+            if n < BATCH_ROWS as u64 {
+                break;
+            }
+            tokio::time::sleep(BETWEEN_BATCHES).await;
+        }
+    }
+    Ok(deleted)
+}
+
+/// One pass over open sessions; returns the points deleted (also counted in the metrics).
+pub async fn prune_open_once(
+    store: &Store,
+    metrics: &Metrics,
+    keep_open: Duration,
+) -> StoreResult<u64> {
+    let mut deleted = 0;
+    for (session_id, before_t) in store
+        .open_sessions_with_old_track_points(keep_open.as_secs_f64(), SESSIONS_PER_PASS)
+        .await?
+    {
+        loop {
+            let n = store
+                .prune_open_track_points_batch(&session_id, before_t, BATCH_ROWS)
                 .await?;
             metrics.track_points_pruned.inc_by(n);
             deleted += n;

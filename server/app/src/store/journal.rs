@@ -277,6 +277,14 @@ fn results_in(tx: &rusqlite::Transaction<'_>, commit: &ResultsCommit) -> StoreRe
         tx.prepare_cached("UPDATE scans SET late = 1 WHERE seq = ?")?
             .execute([seq])?;
     }
+    // Points before this stamp were pruned (open-session track retention) and are
+    // in their tracks' pruned prefix: a replay after a restart must not add them again.
+    let pruned_before: f64 = tx
+        .prepare_cached("SELECT track_points_pruned_before FROM sessions WHERE id = ?")?
+        .query_row([&commit.session_id], |r| r.get::<_, Option<f64>>(0))
+        .optional()?
+        .flatten()
+        .unwrap_or(f64::NEG_INFINITY);
     // Each track's first and last sighting in this commit, for one upsert per track.
     let mut seen: Vec<(i64, f64, f64)> = Vec::new();
     {
@@ -288,7 +296,9 @@ fn results_in(tx: &rusqlite::Transaction<'_>, commit: &ResultsCommit) -> StoreRe
             let t = frame.stamp;
             for person in &frame.people {
                 let track_id = person.track_id as i64;
-                insert.execute(params![commit.session_id, t, track_id, person.x, person.y])?;
+                if t >= pruned_before {
+                    insert.execute(params![commit.session_id, t, track_id, person.x, person.y])?;
+                }
                 match seen.iter_mut().find(|(id, _, _)| *id == track_id) {
                     Some((_, first, last)) => {
                         *first = first.min(t);

@@ -103,32 +103,179 @@ impl Store {
     }
 
     /// Walks every stored point of a session once, in time order, a page at a time:
-    /// per track the distance and point count (what the summary serves).
+    /// per track the distance and point count (what the summary serves), going on
+    /// from what the track's pruned points walked (open-session retention). One read
+    /// transaction, so a pruning batch committed meanwhile is seen entirely or not at all.
     pub async fn session_path_lengths(&self, session_id: &str) -> StoreResult<PathLengths> {
         let mut walked = PathLengths::default();
-        let mut after: Option<TrackCursor> = None;
+        let mut tx = self.pool.begin().await?;
+        let prefixes = sqlx::query(
+            "SELECT track_id, pruned_distance_m, pruned_points, pruned_last_x, pruned_last_y \
+             FROM tracks WHERE session_id = ? AND pruned_points IS NOT NULL",
+        )
+        .bind(session_id)
+        .fetch_all(&mut *tx)
+        .await?;
+        for r in &prefixes {
+            walked.resume(
+                r.try_get(0)?,
+                r.try_get(1)?,
+                r.try_get::<i64, _>(2)?.max(0) as u64,
+                (r.try_get(3)?, r.try_get(4)?),
+            );
+        }
+        let (mut after_t, mut after_track) = (f64::NEG_INFINITY, i64::MIN);
         loop {
-            let query = TrackQuery {
-                from: None,
-                to: None,
-                after: after.as_ref(),
-                limit: WALK_PAGE_POINTS,
-            };
-            let points = self
-                .track_points(TrackScope::Session(session_id), &query)
-                .await?;
-            for p in &points {
-                walked.add(p.track_id, p.t, p.x, p.y);
+            let rows = sqlx::query(
+                "SELECT track_id, t, x, y FROM track_points WHERE session_id = ? AND t >= ? \
+                 AND (t, track_id) > (?, ?) ORDER BY t, track_id LIMIT ?",
+            )
+            .bind(session_id)
+            .bind(after_t)
+            .bind(after_t)
+            .bind(after_track)
+            .bind(WALK_PAGE_POINTS)
+            .fetch_all(&mut *tx)
+            .await?;
+            for r in &rows {
+                after_track = r.try_get(0)?;
+                after_t = r.try_get(1)?;
+                walked.add(after_track, after_t, r.try_get(2)?, r.try_get(3)?);
             }
-            if (points.len() as i64) < WALK_PAGE_POINTS {
+            if (rows.len() as i64) < WALK_PAGE_POINTS {
+                tx.commit().await?;
                 return Ok(walked);
             }
-            after = points.last().map(|p| TrackCursor {
-                t: p.t,
-                session_id: p.session_id.clone(),
-                track_id: p.track_id,
-            });
         }
+    }
+
+    /// Open sessions whose newest frame is stamped more than `keep_s` (scan time)
+    /// after their oldest track point: with the cutoff (newest frame stamp minus
+    /// `keep_s`) before which their points go.
+    pub async fn open_sessions_with_old_track_points(
+        &self,
+        keep_s: f64,
+        limit: i64,
+    ) -> StoreResult<Vec<(String, f64)>> {
+        let rows = sqlx::query(
+            "SELECT id, cutoff FROM (SELECT s.id, s.seq, \
+             json_extract(s.last_frame, '$.stamp') - ? AS cutoff FROM sessions s \
+             WHERE s.state = 'open' AND s.last_frame IS NOT NULL) c \
+             WHERE cutoff IS NOT NULL AND EXISTS (SELECT 1 FROM track_points p \
+             WHERE p.session_id = c.id AND p.t < c.cutoff) ORDER BY seq LIMIT ?",
+        )
+        .bind(keep_s)
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| Ok((r.try_get::<String, _>(0)?, r.try_get::<f64, _>(1)?)))
+            .collect()
+    }
+
+    /// Deletes up to `limit` of the oldest track points of an open session stamped
+    /// before `before_t`, in one short transaction that first adds what they walked
+    /// to their tracks' pruned prefix (so the summary stays the same) and records
+    /// the cutoff (so a replay does not store them again); returns how many went.
+    pub async fn prune_open_track_points_batch(
+        &self,
+        session_id: &str,
+        before_t: f64,
+        limit: i64,
+    ) -> StoreResult<u64> {
+        // IMMEDIATE: this transaction reads before it writes, and a deferred one would fail
+        // to upgrade should the journal writer commit in between.
+        let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
+        let marked = sqlx::query(
+            "UPDATE sessions SET track_points_pruned_before = \
+             MAX(COALESCE(track_points_pruned_before, ?), ?) WHERE id = ? AND state = 'open'",
+        )
+        .bind(before_t)
+        .bind(before_t)
+        .bind(session_id)
+        .execute(&mut *tx)
+        .await?;
+        if marked.rows_affected() == 0 {
+            // Closed meanwhile: the closed sessions' retention takes it from here.
+            return Ok(0);
+        }
+        let rows = sqlx::query(
+            "SELECT track_id, t, x, y FROM track_points WHERE session_id = ? AND t < ? \
+             ORDER BY t, track_id LIMIT ?",
+        )
+        .bind(session_id)
+        .bind(before_t)
+        .bind(limit)
+        .fetch_all(&mut *tx)
+        .await?;
+        let mut points = Vec::with_capacity(rows.len());
+        for r in &rows {
+            points.push((
+                r.try_get::<i64, _>(0)?,
+                r.try_get::<f64, _>(1)?,
+                r.try_get::<f64, _>(2)?,
+                r.try_get::<f64, _>(3)?,
+            ));
+        }
+        let Some(&(last_track, last_t, _, _)) = points.last() else {
+            tx.commit().await?;
+            return Ok(0);
+        };
+        let mut track_ids: Vec<i64> = points.iter().map(|p| p.0).collect();
+        track_ids.sort_unstable();
+        track_ids.dedup();
+        let mut walked = PathLengths::default();
+        for &track_id in &track_ids {
+            let prefix = sqlx::query(
+                "SELECT pruned_distance_m, pruned_points, pruned_last_x, pruned_last_y FROM tracks \
+                 WHERE session_id = ? AND track_id = ? AND pruned_points IS NOT NULL",
+            )
+            .bind(session_id)
+            .bind(track_id)
+            .fetch_optional(&mut *tx)
+            .await?;
+            if let Some(r) = prefix {
+                walked.resume(
+                    track_id,
+                    r.try_get(0)?,
+                    r.try_get::<i64, _>(1)?.max(0) as u64,
+                    (r.try_get(2)?, r.try_get(3)?),
+                );
+            }
+        }
+        for &(track_id, t, x, y) in &points {
+            walked.add(track_id, t, x, y);
+        }
+        for &track_id in &track_ids {
+            let Some(w) = walked.track(track_id) else {
+                continue;
+            };
+            let (x, y) = w.last();
+            sqlx::query(
+                "UPDATE tracks SET pruned_distance_m = ?, pruned_points = ?, pruned_last_x = ?, \
+                 pruned_last_y = ? WHERE session_id = ? AND track_id = ?",
+            )
+            .bind(w.distance_m)
+            .bind(w.points as i64)
+            .bind(x)
+            .bind(y)
+            .bind(session_id)
+            .bind(track_id)
+            .execute(&mut *tx)
+            .await?;
+        }
+        // Exactly the points read: the first `limit` in (t, track_id) order.
+        let done = sqlx::query(
+            "DELETE FROM track_points WHERE session_id = ? AND t <= ? AND (t, track_id) <= (?, ?)",
+        )
+        .bind(session_id)
+        .bind(last_t)
+        .bind(last_t)
+        .bind(last_track)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(done.rows_affected())
     }
 
     /// When retention began pruning the session's track points (RFC 3339), if it has.
