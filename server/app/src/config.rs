@@ -134,7 +134,7 @@ impl Config {
             zone_event_retention: Duration::from_secs(30 * 24 * 3600),
             max_zone_events_per_session: 1_000_000,
             track_retention: Duration::from_secs(90 * 24 * 3600),
-            open_track_retention: Duration::from_secs(7 * 24 * 3600),
+            open_track_retention: Duration::from_secs(5 * 24 * 3600),
             min_free_disk_bytes: 2 << 30,
             disk_check_interval: Duration::from_secs(1),
             webhooks: crate::webhooks::WebhookSettings::default(),

@@ -137,8 +137,8 @@ struct ServeArgs {
     #[arg(long, env = "LIDARSPACE_TRACK_RETENTION", default_value = "90d", value_parser = humantime::parse_duration)]
     track_retention: std::time::Duration,
     /// How long track points of open sessions are kept, in scan time before their newest
-    /// frame (e.g. 7d); the summary stays the same.
-    #[arg(long, env = "LIDARSPACE_OPEN_TRACK_RETENTION", default_value = "7d", value_parser = parse_positive_duration)]
+    /// frame (e.g. 5d); the summary stays the same.
+    #[arg(long, env = "LIDARSPACE_OPEN_TRACK_RETENTION", default_value = "5d", value_parser = parse_positive_duration)]
     open_track_retention: std::time::Duration,
     /// Free bytes of the database's filesystem below which ingest answers 503 (0 = off), checked every second.
     #[arg(long, env = "LIDARSPACE_MIN_FREE_DISK", default_value_t = 2 << 30)]
