@@ -13,8 +13,9 @@
 //! errors come from, `LIDARSPACE_NO_ARMS=1` / `LIDARSPACE_NO_SWAY=1` simplify the walkers.
 
 use lidarspace_core::eval::{evaluate, run_scenario};
-use lidarspace_core::pipeline::Settings;
 use lidarspace_core::sim::scenarios;
+
+mod common;
 
 /// The paper's Table 2 (distributed LRF system), cm, per scenario and person.
 fn paper_error_cm(name: &str) -> &'static [f64] {
@@ -33,21 +34,7 @@ fn main() {
     // `cargo bench` passes --bench; `cargo test --all-targets` does not: then
     // this is a smoke run (one short scenario, no bars), as criterion does.
     let smoke = !std::env::args().any(|a| a == "--bench");
-    // Tuning aid: LIDARSPACE_SETTINGS='{"track_gate_m": 0.6}' overrides defaults.
-    let settings: Settings = match std::env::var("LIDARSPACE_SETTINGS") {
-        Ok(json) => match serde_json::from_str(&json) {
-            Ok(s) => s,
-            Err(e) => {
-                eprintln!("LIDARSPACE_SETTINGS: {e}");
-                std::process::exit(2);
-            }
-        },
-        Err(_) => Settings::default(),
-    };
-    if let Err(errors) = settings.validate() {
-        eprintln!("invalid settings: {errors:?}");
-        std::process::exit(2);
-    }
+    let settings = common::settings_from_env();
     let paper_five = [
         "line",
         "rectangle",

@@ -13,9 +13,11 @@
 //! overrides pipeline settings, for tuning.
 
 use lidarspace_core::eval::{Truth, run_scenario, truth_frames, zone_agreement};
-use lidarspace_core::pipeline::{Frame, Settings};
+use lidarspace_core::pipeline::Frame;
 use lidarspace_core::sim::{paper_room_zones, scenarios};
 use lidarspace_core::zones::{ZoneEvaluator, ZoneSettings};
+
+mod common;
 
 fn main() {
     let only: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with('-'));
@@ -25,17 +27,7 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(if smoke { 1 } else { 3 });
-    // Tuning aid, as in the accuracy bench: LIDARSPACE_SETTINGS='{"track_confirm_hits": 3}'.
-    let settings: Settings = match std::env::var("LIDARSPACE_SETTINGS") {
-        Ok(json) => match serde_json::from_str(&json) {
-            Ok(s) => s,
-            Err(e) => {
-                eprintln!("LIDARSPACE_SETTINGS: {e}");
-                std::process::exit(2);
-            }
-        },
-        Err(_) => Settings::default(),
-    };
+    let settings = common::settings_from_env();
     let zones = paper_room_zones();
     let zone_settings = ZoneSettings::default();
     let mut all_ok = true;

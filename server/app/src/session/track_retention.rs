@@ -78,17 +78,10 @@ pub async fn prune_once(store: &Store, metrics: &Metrics, keep: Duration) -> Sto
             let walked = store.session_path_lengths(&session_id).await?;
             store.store_walked_tracks(&session_id, &walked).await?;
         }
-        loop {
-            let n = store
-                .prune_track_points_batch(&session_id, BATCH_ROWS)
-                .await?;
-            metrics.track_points_pruned.inc_by(n);
-            deleted += n;
-            if n < BATCH_ROWS as u64 {
-                break;
-            }
-            tokio::time::sleep(BETWEEN_BATCHES).await;
-        }
+        deleted += in_batches(metrics, || {
+            store.prune_track_points_batch(&session_id, BATCH_ROWS)
+        })
+        .await?;
     }
     Ok(deleted)
 }
@@ -104,17 +97,29 @@ pub async fn prune_open_once(
         .open_sessions_with_old_track_points(keep_open.as_secs_f64(), SESSIONS_PER_PASS)
         .await?
     {
-        loop {
-            let n = store
-                .prune_open_track_points_batch(&session_id, before_t, BATCH_ROWS)
-                .await?;
-            metrics.track_points_pruned.inc_by(n);
-            deleted += n;
-            if n < BATCH_ROWS as u64 {
-                break;
-            }
-            tokio::time::sleep(BETWEEN_BATCHES).await;
-        }
+        deleted += in_batches(metrics, || {
+            store.prune_open_track_points_batch(&session_id, before_t, BATCH_ROWS)
+        })
+        .await?;
     }
     Ok(deleted)
+}
+
+/// Runs `batch` until one deletes fewer than a full batch, pausing between them
+/// so the journal writer's commits interleave; returns the points deleted.
+async fn in_batches<F, Fut>(metrics: &Metrics, mut batch: F) -> StoreResult<u64>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = StoreResult<u64>>,
+{
+    let mut deleted = 0;
+    loop {
+        let n = batch().await?;
+        metrics.track_points_pruned.inc_by(n);
+        deleted += n;
+        if n < BATCH_ROWS as u64 {
+            return Ok(deleted);
+        }
+        tokio::time::sleep(BETWEEN_BATCHES).await;
+    }
 }
