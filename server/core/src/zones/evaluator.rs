@@ -536,13 +536,7 @@ impl ZoneState {
                     // Left of from→to is positive ("in").
                     let distance_m = (ex * dy - ey * dx) / length;
                     let along = (ex * dx + ey * dy) / (length * length);
-                    let now = if distance_m >= half_band && distance_m > 0.0 {
-                        Some(Side::In)
-                    } else if distance_m <= -half_band && distance_m < 0.0 {
-                        Some(Side::Out)
-                    } else {
-                        None
-                    };
+                    let now = side_of(distance_m, half_band);
                     let track = tracks.entry(person.track_id).or_insert_with(|| {
                         if now.is_some() {
                             return LineTrack {
@@ -559,13 +553,7 @@ impl ZoneState {
                             dy - person.vy * BIRTH_LOOKBACK_S,
                         );
                         let back_m = (ex * by - ey * bx) / length;
-                        let side = if back_m >= half_band && back_m > 0.0 {
-                            Some(Side::In)
-                        } else if back_m <= -half_band && back_m < 0.0 {
-                            Some(Side::Out)
-                        } else {
-                            None
-                        };
+                        let side = side_of(back_m, half_band);
                         LineTrack {
                             side,
                             distance_m: if side.is_some() { back_m } else { distance_m },
@@ -608,5 +596,17 @@ impl ZoneState {
                 }
             }
         }
+    }
+}
+
+/// The side of a line a signed distance (left positive) is on, once it is at
+/// least half the band beyond it; `None` on the band.
+fn side_of(distance_m: f64, half_band: f64) -> Option<Side> {
+    if distance_m >= half_band && distance_m > 0.0 {
+        Some(Side::In)
+    } else if distance_m <= -half_band && distance_m < 0.0 {
+        Some(Side::Out)
+    } else {
+        None
     }
 }
