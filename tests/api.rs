@@ -1,6 +1,6 @@
 //! End-to-end tests of the REST contract (API.md) against the real binary.
 
-mod common;
+use crate::common;
 
 use common::{ADMIN, Server, flat_scan, pointers, temp_db, utm30lx};
 use reqwest::Method;

@@ -8,7 +8,7 @@
 //! hidden behind 404: their ids are random and the caller is authenticated).
 //! Also here: `lidarspace token create|list|revoke` on the command line.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeSet;
 use std::process::Command;

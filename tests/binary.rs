@@ -2,7 +2,7 @@
 //! processed exactly like the same JSON batch, REP 117 non-finite ranges as no return,
 //! byte offsets for malformed bodies, JSON pointers for invalid ones, 415 otherwise.
 
-mod common;
+use crate::common;
 
 use common::{ADMIN, Server, pointers, temp_db};
 use lidarspace::gateway;

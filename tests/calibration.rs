@@ -4,7 +4,7 @@
 //! poses, while the room's sensors are registered at wrong poses: a calibration must
 //! find the truth from the scans alone.
 
-mod common;
+use crate::common;
 
 use common::{ADMIN, Server, pointers, temp_db};
 use lidarspace_core::sim::{NoiseModel, Obstacle, Room, SensorCaster, paper_sensors, rod};

@@ -1,7 +1,7 @@
 //! The Intel Research Lab log replayed through the CLI and the REST API gives an accurate line map;
 //! `lidarspace import carmen` (replay into a new room and session) still works.
 
-mod common;
+use crate::common;
 
 use common::{ADMIN, Server};
 use lidarspace_core::carmen;

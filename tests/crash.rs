@@ -9,7 +9,7 @@
 //! uninterrupted run never checkpoints. A checkpoint the server cannot read
 //! falls back to an older one or to the whole journal, with the same tracks.
 
-mod common;
+use crate::common;
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};

@@ -7,7 +7,7 @@
 //!
 //! Needs root for `mount` (CI runs as root); without it the test fails saying so.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

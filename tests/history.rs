@@ -2,7 +2,7 @@
 //! posting, a CSV export of a million points streams with flat server memory,
 //! and the per-session summary adds up.
 
-mod common;
+use crate::common;
 
 use std::collections::HashMap;
 use std::sync::Arc;

@@ -2,7 +2,7 @@
 //! anyone else. Each test runs the real binary on port 0 and attacks it the way the issue
 //! did; memory is read from `/proc/<pid>/status` (`VmRSS`, and `VmHWM` for the peak).
 
-mod common;
+use crate::common;
 
 use std::time::{Duration, Instant};
 

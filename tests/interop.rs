@@ -8,7 +8,7 @@
 //! (`target/interop-venv`, or the interpreter `LIDARSPACE_INTEROP_PYTHON` names); see
 //! `common::ros`.
 
-mod common;
+use crate::common;
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;

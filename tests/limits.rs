@@ -4,7 +4,7 @@
 //! size (close 1009), sensors per room, beams per sensor, scans per batch and
 //! body size.
 
-mod common;
+use crate::common;
 
 use std::time::{Duration, Instant};
 

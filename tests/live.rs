@@ -1,6 +1,6 @@
 //! The live stream over a real WebSocket client.
 
-mod common;
+use crate::common;
 
 use std::time::Duration;
 

@@ -6,7 +6,7 @@
 //! QoS 1 on persistent sessions); and over TLS (`mqtts://`) to a listener with a
 //! certificate the `openssl` CLI signs at test time with a CA of its own.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

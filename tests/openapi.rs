@@ -13,6 +13,6 @@ fn checked_in_openapi_document_is_current() {
     let checked_in = std::fs::read_to_string(path).unwrap_or_default();
     assert!(
         checked_in == generated,
-        "openapi/openapi.json is out of date; run `UPDATE_OPENAPI=1 cargo test --test openapi` and commit it"
+        "openapi/openapi.json is out of date; run `UPDATE_OPENAPI=1 cargo test -p lidarspace --test e2e openapi` and commit it"
     );
 }

@@ -1,7 +1,7 @@
 //! People localization end to end: a simulated gateway posts through the REST API,
 //! and the stored tracks match the simulator's ground truth — also across a crash.
 
-mod common;
+use crate::common;
 
 use common::{ADMIN, Server, temp_db};
 use lidarspace::gateway;

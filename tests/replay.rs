@@ -2,7 +2,7 @@
 //! with `lidarspace replay` (the real binary) gives identical tracks; the
 //! retention task prunes old raw scans of closed sessions and nothing else.
 
-mod common;
+use crate::common;
 
 use std::time::{Duration, Instant};
 

@@ -1,7 +1,7 @@
 //! Live tickets: single-use, expiring (`--ticket-ttl`), bound to their room, and no
 //! substitute for a bearer token.
 
-mod common;
+use crate::common;
 
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 

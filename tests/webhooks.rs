@@ -4,7 +4,7 @@
 //! the whole time ends with every delivery dead, visible in the API and metrics,
 //! and a subscription's outbox holds at most its cap of waiting deliveries.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};

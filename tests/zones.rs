@@ -2,7 +2,7 @@
 //! (validation with pointers, versions and history, caps), events made from the
 //! frames (stored, paged, exported, live, in stats) and their determinism on replay.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeMap;
 use std::time::Duration;
