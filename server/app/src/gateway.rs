@@ -1,10 +1,12 @@
-//! A simulated sensor gateway: the simulator's scans as the API's JSON batches.
+//! A simulated sensor gateway: the simulator's scans as the API's JSON batches
+//! ([`RecordBatch`]).
 //!
 //! Used by `lidarspace demo`, the load benchmark and the end-to-end tests, so
 //! they all speak the public REST API exactly like a real gateway.
 
 use lidarspace_core::sensor::Sensor;
 use lidarspace_core::sim::{Scenario, Simulator};
+use lidarspace_model::wire::{RecordBatch, ScanRecord};
 use serde_json::{Value, json};
 
 /// One batch for one sensor, ready to POST.
@@ -29,7 +31,7 @@ pub fn sensor_body(sensor: &Sensor) -> Value {
 /// `stamp_offset` shifts every stamp (e.g. to start at the present).
 pub fn batches(scenario: Scenario, seed: u64, per_batch: usize, stamp_offset: f64) -> Vec<Batch> {
     let sensors = scenario.sensors.clone();
-    let mut pending: Vec<Vec<Value>> = vec![Vec::new(); sensors.len()];
+    let mut pending: Vec<Vec<ScanRecord>> = vec![Vec::new(); sensors.len()];
     let mut out = Vec::new();
     let mut last = vec![0.0; sensors.len()];
     for sim_scan in Simulator::new(scenario, seed) {
@@ -43,14 +45,19 @@ pub fn batches(scenario: Scenario, seed: u64, per_batch: usize, stamp_offset: f6
             .iter()
             .map(|r| r.is_finite().then_some(*r))
             .collect();
-        pending[scan.sensor]
-            .push(json!({"sensor_id": sensor.id, "stamp": stamp, "ranges": ranges}));
+        pending[scan.sensor].push(ScanRecord {
+            sensor_id: sensor.id.clone(),
+            stamp,
+            ranges,
+            intensities: None,
+            pose: None,
+        });
         last[scan.sensor] = stamp;
         if pending[scan.sensor].len() >= per_batch {
             let scans = std::mem::take(&mut pending[scan.sensor]);
             out.push(Batch {
                 last_stamp: stamp,
-                body: json!({"scans": scans}),
+                body: batch_body(scans),
             });
         }
     }
@@ -58,9 +65,15 @@ pub fn batches(scenario: Scenario, seed: u64, per_batch: usize, stamp_offset: f6
         if !scans.is_empty() {
             out.push(Batch {
                 last_stamp: last[i],
-                body: json!({"scans": scans}),
+                body: batch_body(scans),
             });
         }
     }
     out
+}
+
+/// The JSON body of a batch (as a value, for tests that look into it).
+fn batch_body(scans: Vec<ScanRecord>) -> Value {
+    // A struct of strings, numbers and options always converts.
+    serde_json::to_value(RecordBatch { scans }).unwrap_or(Value::Null)
 }

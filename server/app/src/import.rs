@@ -27,7 +27,8 @@ use lidarspace_model::Pose;
 use serde_json::json;
 
 use crate::client::ApiClient;
-use crate::replay::{self, Encoding, Format, ReplayOptions, ScanRecord, Speed, Target};
+use crate::replay::{self, Encoding, Format, ReplayOptions, Speed, Target};
+use crate::wire::ScanRecord;
 
 pub struct ImportOptions {
     pub file: std::path::PathBuf,

@@ -25,6 +25,7 @@
 //!   [`foxglove`]: the Foxglove messages it and the live Foxglove WebSocket send.
 
 pub mod api;
+pub mod calibrate;
 pub mod client;
 pub mod config;
 pub mod connections;
@@ -33,6 +34,7 @@ pub mod disk;
 pub mod foxglove;
 pub mod gateway;
 pub mod gateway_cmd;
+pub mod ids;
 pub mod import;
 pub mod mcap_out;
 pub mod metrics;
@@ -56,7 +58,7 @@ use store::Store;
 
 /// Opens the database, resumes open sessions and builds the application.
 pub async fn build(mut config: Config) -> anyhow::Result<(axum::Router, AppState)> {
-    let store = Store::open(&config.database_url).await?;
+    let store = Store::open(&config.database.url).await?;
     let metrics = Metrics::new();
     // The workers about to resume count down from what the last run left unprocessed.
     metrics.journal_depth.set(store.journal_backlog().await?);
@@ -115,7 +117,7 @@ pub async fn build(mut config: Config) -> anyhow::Result<(axum::Router, AppState
         metrics.clone(),
     );
     webhooks::spawn(store.clone(), metrics.clone(), config.webhooks);
-    if let Some(mqtt) = config.mqtt.clone() {
+    if let Some(mqtt) = config.mqtt.settings.clone() {
         mqtt::spawn(store.clone(), sessions.clone(), metrics.clone(), mqtt);
     }
     let admin_hash = api::auth::hash_token(&config.admin_token);

@@ -53,6 +53,91 @@ pub struct MqttSettings {
     pub tls: Option<Arc<rustls::ClientConfig>>,
 }
 
+/// The `--mqtt-*` flags as given.
+#[derive(clap::Args, Clone, Debug)]
+struct MqttFlags {
+    /// MQTT broker for zone events and counts, `mqtt://host[:port]` or `mqtts://host[:port]` (TLS); none: not published.
+    #[arg(long, env = "LIDARSPACE_MQTT_URL")]
+    mqtt_url: Option<String>,
+    /// Topic template: `{room}`, `{session}`, `{zone}` and `{type}` (an event's type or `counts`).
+    #[arg(
+        long,
+        env = "LIDARSPACE_MQTT_TOPIC",
+        default_value = "lidarspace/{room}/{zone}/{type}"
+    )]
+    mqtt_topic: String,
+    /// MQTT client id; it also names the broker's persistent session.
+    #[arg(long, env = "LIDARSPACE_MQTT_CLIENT_ID", default_value = "lidarspace")]
+    mqtt_client_id: String,
+    /// PEM file of the CA certificates an `mqtts://` broker's certificate must chain to (default: the platform's roots).
+    #[arg(long, env = "LIDARSPACE_MQTT_CA_FILE")]
+    mqtt_ca_file: Option<std::path::PathBuf>,
+    /// MQTT username (its password from LIDARSPACE_MQTT_PASSWORD, never the command line).
+    #[arg(long, env = "LIDARSPACE_MQTT_USERNAME")]
+    mqtt_username: Option<String>,
+    /// How often each open session's zone counts are published (retained).
+    #[arg(long, env = "LIDARSPACE_MQTT_COUNTS_INTERVAL", default_value = "10s", value_parser = crate::config::positive_duration)]
+    mqtt_counts_interval: Duration,
+    /// MQTT messages held before they are sent (the client's bounded queue).
+    #[arg(long, env = "LIDARSPACE_MQTT_QUEUE", default_value_t = 1000, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    mqtt_queue: u32,
+}
+
+impl MqttFlags {
+    fn settings(self) -> Result<Option<MqttSettings>, String> {
+        let Some(url) = &self.mqtt_url else {
+            return Ok(None);
+        };
+        let mut settings = MqttSettings::parse(url, &self.mqtt_topic)
+            .map_err(|e| format!("--mqtt-url/--mqtt-topic: {e}"))?;
+        settings.client_id = self.mqtt_client_id;
+        settings.counts_interval = self.mqtt_counts_interval;
+        settings.queue = self.mqtt_queue as usize;
+        if let Some(ca_file) = &self.mqtt_ca_file {
+            settings
+                .trust(ca_file)
+                .map_err(|e| format!("--mqtt-ca-file: {e}"))?;
+        }
+        if let Some(user) = self.mqtt_username {
+            let password = std::env::var("LIDARSPACE_MQTT_PASSWORD").unwrap_or_default();
+            settings.credentials = Some((user, password));
+        }
+        Ok(Some(settings))
+    }
+}
+
+/// Where zone events and counts are published: the `--mqtt-*` flags, checked (URL, topic,
+/// CA file) while the command line is parsed.
+#[derive(Clone, Debug)]
+pub struct MqttOutput {
+    /// None: no broker named, nothing published.
+    pub settings: Option<MqttSettings>,
+}
+
+impl clap::FromArgMatches for MqttOutput {
+    fn from_arg_matches(matches: &clap::ArgMatches) -> Result<Self, clap::Error> {
+        let settings = <MqttFlags as clap::FromArgMatches>::from_arg_matches(matches)?
+            .settings()
+            .map_err(|e| clap::Error::raw(clap::error::ErrorKind::ValueValidation, e))?;
+        Ok(MqttOutput { settings })
+    }
+
+    fn update_from_arg_matches(&mut self, matches: &clap::ArgMatches) -> Result<(), clap::Error> {
+        *self = Self::from_arg_matches(matches)?;
+        Ok(())
+    }
+}
+
+impl clap::Args for MqttOutput {
+    fn augment_args(command: clap::Command) -> clap::Command {
+        <MqttFlags as clap::Args>::augment_args(command)
+    }
+
+    fn augment_args_for_update(command: clap::Command) -> clap::Command {
+        <MqttFlags as clap::Args>::augment_args_for_update(command)
+    }
+}
+
 /// The placeholders a topic template may use.
 const PLACEHOLDERS: [&str; 4] = ["{room}", "{session}", "{zone}", "{type}"];
 /// Rows read per pass.

@@ -28,10 +28,10 @@ use indicatif::{ProgressBar, ProgressStyle};
 use lidarspace_core::carmen;
 use lidarspace_core::sensor::SensorModel;
 use lidarspace_model::Pose;
-use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use crate::client::ApiClient;
+use crate::wire::{IngestResult, RecordBatch, ScanIn, ScanRecord};
 
 /// The sensor id CARMEN scans are uploaded under (the front laser).
 pub const CARMEN_SENSOR_ID: &str = "carmen-front";
@@ -89,22 +89,11 @@ impl Encoding {
         }
     }
 
-    pub fn encode(self, scans: &[ScanRecord]) -> anyhow::Result<Vec<u8>> {
+    pub fn encode(self, batch: &RecordBatch) -> anyhow::Result<Vec<u8>> {
         match self {
-            Encoding::Json => Ok(serde_json::to_vec(&BatchRef { scans })?),
+            Encoding::Json => Ok(serde_json::to_vec(batch)?),
             Encoding::Binary => {
-                // JSON `null` is NaN on the wire (REP 117: no valid measurement).
-                let beams = |v: &[Option<f32>]| v.iter().map(|r| r.unwrap_or(f32::NAN)).collect();
-                let scans: Vec<crate::wire::ScanIn> = scans
-                    .iter()
-                    .map(|s| crate::wire::ScanIn {
-                        sensor_id: s.sensor_id.clone(),
-                        stamp: s.stamp,
-                        ranges: beams(&s.ranges),
-                        intensities: s.intensities.as_deref().map(beams),
-                        pose: s.pose,
-                    })
-                    .collect();
+                let scans: Vec<ScanIn> = batch.scans.iter().map(ScanIn::from).collect();
                 Ok(crate::wire::encode_binary(&scans)?)
             }
         }
@@ -152,41 +141,6 @@ pub struct ReplaySummary {
     /// The session the scans went into (the last one, should the room's session change).
     pub session_id: Option<String>,
     pub elapsed: Duration,
-}
-
-/// One scan as the API takes it. `f32` ranges, so a recording's values go back
-/// unchanged (serde_json prints the shortest text that reads back to the same `f32`).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ScanRecord {
-    pub sensor_id: String,
-    pub stamp: f64,
-    pub ranges: Vec<Option<f32>>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub intensities: Option<Vec<Option<f32>>>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub pose: Option<Pose>,
-}
-
-/// One line of an NDJSON recording.
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct BatchLine {
-    scans: Vec<ScanRecord>,
-}
-
-#[derive(Serialize)]
-struct BatchRef<'a> {
-    scans: &'a [ScanRecord],
-}
-
-/// The server's answer to a batch (API.md IngestResult).
-#[derive(Deserialize)]
-struct IngestAck {
-    session_id: String,
-    accepted: u64,
-    duplicates: u64,
-    late: u64,
 }
 
 /// Uploads the file; returns the counts.
@@ -344,7 +298,7 @@ fn ndjson_scans(reader: impl BufRead) -> impl Iterator<Item = anyhow::Result<Sca
                     if line.trim().is_empty() {
                         return Ok(Vec::new());
                     }
-                    Ok(serde_json::from_str::<BatchLine>(&line)?.scans)
+                    Ok(serde_json::from_str::<RecordBatch>(&line)?.scans)
                 })
                 .with_context(|| format!("line {}", i + 1));
             match parsed {
@@ -471,8 +425,9 @@ impl Uploader<'_> {
                 tokio::time::sleep_until(at.into()).await;
             }
         }
-        let body = self.options.encoding.encode(&scans)?;
-        let (ack, retries): (IngestAck, u32) = self
+        let batch = RecordBatch { scans };
+        let body = self.options.encoding.encode(&batch)?;
+        let (ack, retries): (IngestResult, u32) = self
             .api
             .post_scans(
                 &self.url,
@@ -483,13 +438,13 @@ impl Uploader<'_> {
             .await?;
         self.summary.requests += 1;
         self.summary.retries += u64::from(retries);
-        self.summary.accepted += ack.accepted;
-        self.summary.duplicates += ack.duplicates;
-        self.summary.late += ack.late;
+        self.summary.accepted += ack.accepted as u64;
+        self.summary.duplicates += ack.duplicates as u64;
+        self.summary.late += ack.late as u64;
         self.summary.session_id = Some(ack.session_id);
         self.bar
             .set_length(self.bar.length().unwrap_or(0).max(self.summary.scans));
-        self.bar.inc(scans.len() as u64);
+        self.bar.inc(batch.scans.len() as u64);
         Ok(())
     }
 }

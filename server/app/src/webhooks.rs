@@ -27,33 +27,32 @@ use crate::metrics::Metrics;
 use crate::store::Store;
 use crate::store::webhooks::DeliveryRow;
 
-/// How the dispatcher retries and how much it keeps.
-#[derive(Clone, Copy, Debug)]
+/// How the dispatcher retries and how much it keeps (the `--webhook-*` flags).
+#[derive(Clone, Copy, Debug, clap::Args)]
 pub struct WebhookSettings {
-    /// Attempts before a delivery is dead.
+    /// Attempts of a webhook delivery before it is dead (dead letters are listed in the API).
+    #[arg(long = "webhook-max-attempts", value_name = "WEBHOOK_MAX_ATTEMPTS", env = "LIDARSPACE_WEBHOOK_MAX_ATTEMPTS", default_value_t = 8, value_parser = clap::value_parser!(i64).range(1..=100))]
     pub max_attempts: i64,
-    /// Wait after the first failure; doubled after each further one.
+    /// Wait after a webhook delivery's first failure, doubled after each further one (up to 10 min).
+    #[arg(long = "webhook-backoff", value_name = "WEBHOOK_BACKOFF", env = "LIDARSPACE_WEBHOOK_BACKOFF", default_value = "1s", value_parser = crate::config::positive_duration)]
     pub backoff: Duration,
     /// Longest wait between attempts.
+    #[arg(skip = Duration::from_secs(600))]
     pub max_backoff: Duration,
     /// Deadline of one request.
+    #[arg(skip = Duration::from_secs(5))]
     pub timeout: Duration,
-    /// Deliveries one subscription may have waiting; its oldest die beyond.
+    /// Deliveries one webhook may have waiting; its oldest are declared dead (`outbox full`) beyond.
+    #[arg(long = "webhook-max-pending", value_name = "WEBHOOK_MAX_PENDING", env = "LIDARSPACE_WEBHOOK_MAX_PENDING", default_value_t = 100_000, value_parser = clap::value_parser!(i64).range(1..))]
     pub max_pending: i64,
-    /// How often the outbox is pruned and its cap applied.
+    /// How often the webhook outbox is pruned and its cap applied.
+    #[arg(long = "webhook-prune-interval", value_name = "WEBHOOK_PRUNE_INTERVAL", env = "LIDARSPACE_WEBHOOK_PRUNE_INTERVAL", default_value = "10s", value_parser = crate::config::positive_duration, hide = true)]
     pub prune_interval: Duration,
 }
 
 impl Default for WebhookSettings {
     fn default() -> Self {
-        Self {
-            max_attempts: 8,
-            backoff: Duration::from_secs(1),
-            max_backoff: Duration::from_secs(600),
-            timeout: Duration::from_secs(5),
-            max_pending: 100_000,
-            prune_interval: Duration::from_secs(10),
-        }
+        crate::config::defaults()
     }
 }
 

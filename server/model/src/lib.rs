@@ -4,12 +4,14 @@
 //! each written once: a sensor's [`Pose`] in the room and its [`Sensor`] spec (with
 //! the core [`SensorModel`] it stands for), a [`Room`], a session's [`SessionState`],
 //! the scan batch and its two codecs ([`wire`]), the messages of the live
-//! stream ([`live::LiveMessage`]) and a room's [`Zone`] versions. Pure data and
+//! stream ([`live::LiveMessage`]), a room's [`Zone`] versions, a rod [`calibration`]'s
+//! request and result, and the [`FieldError`] a refused request points at. Pure data and
 //! codecs: no I/O, no async, no server framework, so a gateway can depend on it alone.
 //!
 //! Where these values travel is told once, in the Architecture section of the
 //! repository's README.
 
+pub mod calibration;
 pub mod live;
 pub mod wire;
 pub mod zone;
@@ -20,6 +22,16 @@ use lidarspace_core::mapping::Segment;
 use lidarspace_core::sensor::SensorModel;
 use nalgebra::{Isometry2, Point2};
 use serde::{Deserialize, Serialize};
+
+/// One invalid field of a request.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct FieldError {
+    /// JSON Pointer (RFC 6901) into the request body, e.g. `/scans/3/ranges`.
+    pub pointer: String,
+    /// What is wrong with it.
+    pub detail: String,
+}
 
 /// A sensor's pose in the room frame: metres, and radians counter-clockwise from +x.
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]

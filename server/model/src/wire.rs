@@ -1,5 +1,7 @@
 //! Scan-batch codecs: the JSON body of API.md and the compact binary body
-//! [`BINARY_CONTENT_TYPE`], both decoded into the same typed [`ScanBatch`].
+//! [`BINARY_CONTENT_TYPE`], both decoded into the same typed [`ScanBatch`]; the same
+//! batch value for value as clients and recordings write it ([`RecordBatch`]), and the
+//! server's answer ([`IngestResult`]).
 //!
 //! Pure functions over bytes (no I/O, no server state), so the ingest route,
 //! the replay tool, the load benchmark and fuzz targets share them. The decoders
@@ -78,6 +80,80 @@ pub struct ScanIn {
     /// The sensor's pose at this scan (a moving sensor); overrides the registered pose.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pose: Option<Pose>,
+}
+
+/// One scan as JSON text carries it, value for value: `null` is a beam without a value
+/// where the decoded [`ScanIn`] has NaN. A recording's lines (`GET .../scans`), the
+/// replay tool and the simulated gateway read and write it; `f32` ranges, so a
+/// recording's values go back unchanged (serde_json prints the shortest text that reads
+/// back to the same `f32`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct ScanRecord {
+    pub sensor_id: String,
+    /// Time of beam 0, seconds since the Unix epoch.
+    pub stamp: f64,
+    /// Metres, one per beam; `null` = no return.
+    pub ranges: Vec<Option<f32>>,
+    /// When the gateway sent them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub intensities: Option<Vec<Option<f32>>>,
+    /// When the scan carried its own sensor pose.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pose: Option<Pose>,
+}
+
+/// A scan batch of [`ScanRecord`]s: one line of a recording, or a client's JSON body
+/// (the same JSON as [`ScanBatch`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct RecordBatch {
+    pub scans: Vec<ScanRecord>,
+}
+
+impl From<ScanIn> for ScanRecord {
+    fn from(scan: ScanIn) -> ScanRecord {
+        // JSON has no NaN: a beam without a value is `null`.
+        let beams = |v: Vec<f32>| -> Vec<Option<f32>> {
+            v.into_iter().map(|r| r.is_finite().then_some(r)).collect()
+        };
+        ScanRecord {
+            sensor_id: scan.sensor_id,
+            stamp: scan.stamp,
+            ranges: beams(scan.ranges),
+            intensities: scan.intensities.map(beams),
+            pose: scan.pose,
+        }
+    }
+}
+
+impl From<&ScanRecord> for ScanIn {
+    fn from(scan: &ScanRecord) -> ScanIn {
+        // `null` is NaN once decoded (REP 117: no valid measurement).
+        let beams = |v: &[Option<f32>]| v.iter().map(|r| r.unwrap_or(f32::NAN)).collect();
+        ScanIn {
+            sensor_id: scan.sensor_id.clone(),
+            stamp: scan.stamp,
+            ranges: beams(&scan.ranges),
+            intensities: scan.intensities.as_deref().map(beams),
+            pose: scan.pose,
+        }
+    }
+}
+
+/// What happened to a batch (the answer to `POST .../scans`).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct IngestResult {
+    pub session_id: String,
+    /// Scans journaled (durable).
+    pub accepted: usize,
+    /// Scans ignored as repeats of a journaled (sensor_id, stamp).
+    pub duplicates: usize,
+    /// Scans older than one already processed for their sensor; not processed.
+    pub late: usize,
 }
 
 /// The binary scan batch, `Content-Type: application/vnd.lidarspace.scans.v1`: the same
@@ -484,6 +560,34 @@ fn json_opt_f32s_out<S: serde::Serializer>(
         Some(v) => json_f32s_out(v, s),
         None => s.serialize_none(),
     }
+}
+
+/// Beam values read as `f64` and narrowed to `f32`: a number beyond `f32` becomes
+/// infinite, which validation then reports at its pointer together with every other
+/// problem of the body. (Read as `f32` directly, exact float parsing would stop the
+/// whole body at the first such number.)
+pub fn beams_f32<'de, D>(deserializer: D) -> Result<Vec<Option<f32>>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+{
+    struct Beams;
+    impl<'de> serde::de::Visitor<'de> for Beams {
+        type Value = Vec<Option<f32>>;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("an array of numbers or nulls")
+        }
+        fn visit_seq<A: serde::de::SeqAccess<'de>>(
+            self,
+            mut seq: A,
+        ) -> Result<Self::Value, A::Error> {
+            let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(1 << 16));
+            while let Some(v) = seq.next_element::<Option<f64>>()? {
+                out.push(v.map(|v| v as f32));
+            }
+            Ok(out)
+        }
+    }
+    deserializer.deserialize_seq(Beams)
 }
 
 /// Reads the binary layout front to back, naming the byte offset of any problem.

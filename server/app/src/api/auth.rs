@@ -98,11 +98,9 @@ pub fn new_secret() -> Result<String, ApiError> {
     Ok(format!("lds_{}", random_hex(32)?))
 }
 
-/// Random hex from the operating system's generator.
+/// Random hex from the operating system's generator (see [`crate::ids`]).
 pub fn random_hex(bytes: usize) -> Result<String, ApiError> {
-    let mut buf = vec![0u8; bytes];
-    getrandom::fill(&mut buf).map_err(|e| ApiError::Internal(format!("random: {e}")))?;
-    Ok(buf.iter().map(|b| format!("{b:02x}")).collect())
+    crate::ids::random_hex(bytes).map_err(|e| ApiError::Internal(format!("random: {e}")))
 }
 
 /// Checks a presented secret against the admin token and the stored tokens; an

@@ -7,6 +7,8 @@ use serde::de::DeserializeOwned;
 use super::error::{ApiError, FieldError};
 use crate::wire::WireError;
 
+pub use lidarspace_model::wire::beams_f32;
+
 /// Whether the request declares a JSON body (`application/json` or any `+json`).
 pub fn is_json(headers: &HeaderMap) -> bool {
     content_type(headers).is_some_and(|ct| ct == "application/json" || ct.ends_with("+json"))
@@ -121,34 +123,6 @@ impl From<WireError> for ApiError {
             ),
         }
     }
-}
-
-/// Beam values read as `f64` and narrowed to `f32`: a number beyond `f32` becomes
-/// infinite, which validation then reports at its pointer together with every other
-/// problem of the body. (Read as `f32` directly, exact float parsing would stop the
-/// whole body at the first such number.)
-pub fn beams_f32<'de, D>(deserializer: D) -> Result<Vec<Option<f32>>, D::Error>
-where
-    D: serde::Deserializer<'de>,
-{
-    struct Beams;
-    impl<'de> serde::de::Visitor<'de> for Beams {
-        type Value = Vec<Option<f32>>;
-        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-            f.write_str("an array of numbers or nulls")
-        }
-        fn visit_seq<A: serde::de::SeqAccess<'de>>(
-            self,
-            mut seq: A,
-        ) -> Result<Self::Value, A::Error> {
-            let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(1 << 16));
-            while let Some(v) = seq.next_element::<Option<f64>>()? {
-                out.push(v.map(|v| v as f32));
-            }
-            Ok(out)
-        }
-    }
-    deserializer.deserialize_seq(Beams)
 }
 
 #[cfg(test)]

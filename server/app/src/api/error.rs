@@ -9,14 +9,7 @@ use utoipa::ToSchema;
 
 use crate::store::StoreError;
 
-/// One invalid field of the request.
-#[derive(Clone, Debug, Serialize, ToSchema)]
-pub struct FieldError {
-    /// JSON Pointer (RFC 6901) into the request body, e.g. `/scans/3/ranges`.
-    pub pointer: String,
-    /// What is wrong with it.
-    pub detail: String,
-}
+pub use lidarspace_model::FieldError;
 
 /// RFC 9457 problem details.
 #[derive(Clone, Debug, Serialize, ToSchema)]

@@ -21,9 +21,8 @@ use axum::extract::{Path, Query, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use futures_util::stream;
-use lidarspace_model::Pose;
-use serde::{Deserialize, Serialize};
-use utoipa::ToSchema;
+use lidarspace_model::wire::{ScanIn, ScanRecord};
+use serde::Deserialize;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
@@ -46,26 +45,7 @@ const PAGE_ROWS: i64 = 400;
 const SCANS_PER_LINE: usize = 40;
 
 /// One line of a recording: a scan batch as `POST .../scans` takes it.
-#[derive(Debug, Serialize, Deserialize, ToSchema)]
-pub struct RecordedBatch {
-    pub scans: Vec<RecordedScanOut>,
-}
-
-/// One journaled scan.
-#[derive(Debug, Serialize, Deserialize, ToSchema)]
-pub struct RecordedScanOut {
-    pub sensor_id: String,
-    /// Time of beam 0, seconds since the Unix epoch.
-    pub stamp: f64,
-    /// Metres, one per beam; `null` = no return.
-    pub ranges: Vec<Option<f32>>,
-    /// When the gateway sent them.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub intensities: Option<Vec<Option<f32>>>,
-    /// When the scan carried its own sensor pose.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub pose: Option<Pose>,
-}
+pub use crate::wire::RecordBatch as RecordedBatch;
 
 #[utoipa::path(get, path = "/api/v1/sessions/{session_id}/scans", tag = "sessions", security(("bearer" = [])),
     params(("session_id" = String, Path)),
@@ -352,16 +332,13 @@ fn render_lines(rows: Vec<RecordedScan>) -> Result<Vec<u8>, String> {
     Ok(out)
 }
 
-fn scan_out(row: RecordedScan) -> RecordedScanOut {
-    // JSON has no NaN: a beam without a value is `null`.
-    let beams = |v: Vec<f32>| -> Vec<Option<f32>> {
-        v.into_iter().map(|r| r.is_finite().then_some(r)).collect()
-    };
-    RecordedScanOut {
-        ranges: beams(row.ranges),
-        intensities: row.intensities.map(beams),
-        pose: row.pose,
+fn scan_out(row: RecordedScan) -> ScanRecord {
+    ScanIn {
         sensor_id: row.sensor_id,
         stamp: row.stamp,
+        ranges: row.ranges,
+        intensities: row.intensities,
+        pose: row.pose,
     }
+    .into()
 }

@@ -5,8 +5,6 @@ use std::sync::Arc;
 use axum::Json;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, StatusCode};
-use serde::{Deserialize, Serialize};
-use utoipa::ToSchema;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
@@ -15,8 +13,8 @@ use super::auth::Principal;
 use super::body;
 use super::decode;
 use super::error::{ApiError, ApiResult, Problem};
-use super::rooms::{room_or_404, room_settings};
-use super::sessions::{new_session_id, session_or_404};
+use super::rooms::room_or_404;
+use super::sessions::session_or_404;
 use crate::session::{IngestError, SessionHandle};
 use crate::wire::{self, BINARY_CONTENT_TYPE, BinaryScanBatch};
 
@@ -26,19 +24,7 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(post_room_scans))
 }
 
-pub use crate::wire::{ScanBatch, ScanIn};
-
-/// What happened to a batch.
-#[derive(Debug, Serialize, Deserialize, ToSchema)]
-pub struct IngestResult {
-    pub session_id: String,
-    /// Scans journaled (durable).
-    pub accepted: usize,
-    /// Scans ignored as repeats of a journaled (sensor_id, stamp).
-    pub duplicates: usize,
-    /// Scans older than one already processed for their sensor; not processed.
-    pub late: usize,
-}
+pub use crate::wire::{IngestResult, ScanBatch, ScanIn};
 
 #[utoipa::path(post, path = "/api/v1/sessions/{session_id}/scans", tag = "scans", security(("bearer" = [])),
     params(("session_id" = String, Path)), request_body(description = "A JSON batch, or the same batch in the binary layout of `BinaryScanBatch`",
@@ -96,13 +82,11 @@ async fn post_room_scans(
     let batch = decode_batch(&state, &headers, &raw)?;
     let handle = match open {
         Some(handle) => handle,
-        None => {
-            let settings = room_settings(&state, &room_id).await?;
-            state
-                .sessions
-                .open_or_create(&room_id, new_session_id, &settings)
-                .await?
-        }
+        None => state
+            .sessions
+            .open_or_create(&room_id)
+            .await?
+            .ok_or_else(|| ApiError::NotFound(format!("no room `{room_id}`")))?,
     };
     ingest(&state, handle, batch).await
 }

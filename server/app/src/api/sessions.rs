@@ -11,10 +11,10 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::AppState;
-use super::auth::{Principal, random_hex};
+use super::auth::Principal;
 use super::body;
 use super::error::{ApiError, ApiResult, Problem};
-use super::rooms::{room_or_404, room_settings};
+use super::rooms::room_or_404;
 use crate::store::SessionRow;
 
 pub fn router() -> OpenApiRouter<AppState> {
@@ -89,12 +89,6 @@ const MAX_SESSIONS_PER_PAGE: i64 = 1000;
 #[serde(deny_unknown_fields)]
 pub struct SessionCreate {}
 
-pub fn new_session_id() -> String {
-    random_hex(10)
-        .map(|h| format!("ses_{h}"))
-        .unwrap_or_else(|_| format!("ses_{:x}", std::process::id()))
-}
-
 /// The session, or 404.
 pub async fn session_or_404(state: &AppState, session_id: &str) -> ApiResult<SessionRow> {
     state
@@ -123,11 +117,11 @@ async fn open_session(
     if !raw.is_empty() {
         let _: SessionCreate = body::json(&headers, &raw)?;
     }
-    let settings = room_settings(&state, &room_id).await?;
     let row = state
         .sessions
-        .open(&room_id, new_session_id(), &settings)
-        .await?;
+        .open_in_room(&room_id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("no room `{room_id}`")))?;
     Ok((StatusCode::CREATED, Json(row.into())))
 }
 

@@ -16,7 +16,7 @@ use std::sync::atomic::AtomicBool;
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
 
-use lidarspace_core::pipeline::{Frame, Settings};
+use lidarspace_core::pipeline::Frame;
 use lidarspace_core::zones::{ZoneCount, ZoneEvent};
 use tokio::sync::{Notify, broadcast, mpsc, oneshot, watch};
 
@@ -547,52 +547,50 @@ impl Sessions {
         Ok(handle)
     }
 
-    /// Opens a new session in a room, closing the room's open one first.
-    pub async fn open(
-        &self,
-        room_id: &str,
-        session_id: String,
-        settings: &Settings,
-    ) -> StoreResult<SessionRow> {
+    /// Opens a new session in a room with the room's stored settings, closing the room's
+    /// open one first; `None` when there is no such room.
+    pub async fn open_in_room(&self, room_id: &str) -> StoreResult<Option<SessionRow>> {
         let lock = self.room_lock(room_id);
         let _guard = lock.lock().await;
+        let Some(settings) = self.inner.store.room_settings(room_id).await? else {
+            return Ok(None);
+        };
         if let Some(previous) = self.inner.store.open_session_of(room_id).await? {
             self.close_locked(&previous.id).await?;
         }
         let row = self
             .inner
             .store
-            .create_session(&session_id, room_id, settings)
+            .create_session(&crate::ids::new_session_id(), room_id, &settings)
             .await?;
         let handle = self.activate(row.clone()).await?;
         let _ = handle.live.send(Arc::new(LiveEvent::Session {
             session_id: row.id.clone(),
             state: SessionState::Open,
         }));
-        Ok(row)
+        Ok(Some(row))
     }
 
-    /// The room's open session, opening one when there is none.
-    pub async fn open_or_create(
-        &self,
-        room_id: &str,
-        new_id: impl FnOnce() -> String,
-        settings: &Settings,
-    ) -> StoreResult<Arc<SessionHandle>> {
+    /// The room's open session, opening one with the room's stored settings when there is
+    /// none; `None` when there is no such room.
+    pub async fn open_or_create(&self, room_id: &str) -> StoreResult<Option<Arc<SessionHandle>>> {
         if let Some(handle) = self.open_handle_of(room_id) {
-            return Ok(handle);
+            return Ok(Some(handle));
         }
         let lock = self.room_lock(room_id);
         let _guard = lock.lock().await;
         if let Some(handle) = self.open_handle_of(room_id) {
-            return Ok(handle);
+            return Ok(Some(handle));
         }
+        let Some(settings) = self.inner.store.room_settings(room_id).await? else {
+            return Ok(None);
+        };
         let row = self
             .inner
             .store
-            .create_session(&new_id(), room_id, settings)
+            .create_session(&crate::ids::new_session_id(), room_id, &settings)
             .await?;
-        self.activate(row).await
+        self.activate(row).await.map(Some)
     }
 
     /// The room's open session on this server, if any (no database access).

@@ -1,30 +1,14 @@
-//! The `calibrations` table; applying one writes the sensors' poses in the same transaction.
+//! The `calibrations` table (inputs, settings, poses and placements as JSON columns);
+//! applying one writes the sensors' poses in the same transaction.
 
 use lidarspace_model::Pose;
+use lidarspace_model::calibration::Calibration;
+use serde::Serialize;
+use serde::de::DeserializeOwned;
 use sqlx::Row;
 
 use super::sensors::insert_pose_history;
-use super::{Store, StoreResult};
-
-/// A calibration as stored; the JSON columns are written and read by `api::calibrations`.
-#[derive(Clone, Debug, PartialEq)]
-pub struct CalibrationRow {
-    pub id: String,
-    pub room_id: String,
-    pub created_at: String,
-    /// Whether the poses were written to the room's sensors.
-    pub applied: bool,
-    /// RMS distance of the rod sightings to their solved spots, metres.
-    pub rms_m: f64,
-    /// Summary of the inputs (frame, sensors, scans per placement, known positions).
-    pub inputs_json: String,
-    /// The calibration settings used.
-    pub settings_json: String,
-    /// The solved pose per sensor id.
-    pub poses_json: String,
-    /// The rod centre per placement.
-    pub placements_json: String,
-}
+use super::{Store, StoreError, StoreResult};
 
 impl Store {
     /// Stores a calibration and writes `poses` (empty unless it is applied) to the room's
@@ -33,7 +17,7 @@ impl Store {
     /// ones enter it with source `calibration:<id>`.
     pub async fn insert_calibration(
         &self,
-        calibration: &CalibrationRow,
+        calibration: &Calibration,
         poses: &[(String, Pose)],
     ) -> StoreResult<()> {
         let mut tx = self.pool.begin().await?;
@@ -46,10 +30,10 @@ impl Store {
         .bind(&calibration.created_at)
         .bind(calibration.applied)
         .bind(calibration.rms_m)
-        .bind(&calibration.inputs_json)
-        .bind(&calibration.settings_json)
-        .bind(&calibration.poses_json)
-        .bind(&calibration.placements_json)
+        .bind(to_json(&calibration.inputs)?)
+        .bind(to_json(&calibration.settings)?)
+        .bind(to_json(&calibration.poses)?)
+        .bind(to_json(&calibration.placements)?)
         .execute(&mut *tx)
         .await?;
         let source = format!("calibration:{}", calibration.id);
@@ -78,7 +62,7 @@ impl Store {
     }
 
     /// A room's calibrations, newest first.
-    pub async fn list_calibrations(&self, room_id: &str) -> StoreResult<Vec<CalibrationRow>> {
+    pub async fn list_calibrations(&self, room_id: &str) -> StoreResult<Vec<Calibration>> {
         let rows = sqlx::query(
             "SELECT id, room_id, created_at, applied, rms_m, inputs, settings, poses, placements \
              FROM calibrations WHERE room_id = ? ORDER BY seq DESC",
@@ -88,18 +72,29 @@ impl Store {
         .await?;
         rows.iter()
             .map(|r| {
-                Ok(CalibrationRow {
-                    id: r.try_get(0)?,
+                let id: String = r.try_get(0)?;
+                let column = |i: usize| -> StoreResult<String> { Ok(r.try_get(i)?) };
+                Ok(Calibration {
+                    inputs: from_json(&id, &column(5)?)?,
+                    settings: from_json(&id, &column(6)?)?,
+                    poses: from_json(&id, &column(7)?)?,
+                    placements: from_json(&id, &column(8)?)?,
                     room_id: r.try_get(1)?,
                     created_at: r.try_get(2)?,
                     applied: r.try_get(3)?,
                     rms_m: r.try_get(4)?,
-                    inputs_json: r.try_get(5)?,
-                    settings_json: r.try_get(6)?,
-                    poses_json: r.try_get(7)?,
-                    placements_json: r.try_get(8)?,
+                    id,
                 })
             })
             .collect()
     }
+}
+
+fn to_json<T: Serialize>(value: &T) -> StoreResult<String> {
+    serde_json::to_string(value).map_err(|e| StoreError::Corrupt(format!("calibration JSON: {e}")))
+}
+
+fn from_json<T: DeserializeOwned>(id: &str, json: &str) -> StoreResult<T> {
+    serde_json::from_str(json)
+        .map_err(|e| StoreError::Corrupt(format!("stored calibration {id}: {e}")))
 }

@@ -24,7 +24,6 @@ pub mod tokens;
 pub mod webhooks;
 pub mod zones;
 
-pub use calibrations::CalibrationRow;
 pub use checkpoints::Checkpoint;
 pub use events::{EventCursor, EventQuery, Occupancy, StatsBucket};
 pub use results::{ResultsCommit, TrackCursor, TrackPointRow, TrackQuery, TrackRow, TrackScope};
