@@ -21,7 +21,6 @@
 use std::collections::HashMap;
 
 use anyhow::{Context, ensure};
-use lidarspace_core::carmen;
 use lidarspace_core::ros::{self, ChainPose, FrameTree, LaserScanMsg, TransformMsg};
 use lidarspace_model::Pose;
 use serde_json::json;
@@ -59,14 +58,7 @@ pub const SENSOR_ID: &str = replay::CARMEN_SENSOR_ID;
 
 pub async fn carmen(options: ImportOptions) -> anyhow::Result<ImportSummary> {
     ensure!(options.batch >= 1, "--batch must be at least 1");
-    let text = std::fs::read_to_string(&options.file)
-        .with_context(|| format!("reading {}", options.file.display()))?;
-    let log = carmen::parse_str(&text).map_err(|e| anyhow::anyhow!("{e}"))?;
-    ensure!(
-        !log.scans.is_empty(),
-        "{} has no FLASER scans",
-        options.file.display()
-    );
+    let log = replay::read_carmen(&options.file)?;
     let api = ApiClient::new(&options.server, &options.token)?;
     let room_id = match &options.room {
         Some(room) => room.clone(),
@@ -98,7 +90,6 @@ pub async fn carmen(options: ImportOptions) -> anyhow::Result<ImportSummary> {
     // The laser before the session: a session knows the sensors registered when it opened.
     replay::ensure_carmen_sensor(&api, &room_id, &log.model).await?;
     let session_id = open_session(&api, &room_id).await?;
-    drop(text);
     let replayed = replay::run(ReplayOptions {
         file: options.file.clone(),
         server: options.server.clone(),

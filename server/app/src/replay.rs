@@ -143,6 +143,19 @@ pub struct ReplaySummary {
     pub elapsed: Duration,
 }
 
+/// A CARMEN log with at least one scan.
+pub fn read_carmen(file: &std::path::Path) -> anyhow::Result<carmen::CarmenLog> {
+    let text =
+        std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+    let log = carmen::parse_str(&text).map_err(|e| anyhow::anyhow!("{e}"))?;
+    ensure!(
+        !log.scans.is_empty(),
+        "{} has no FLASER scans",
+        file.display()
+    );
+    Ok(log)
+}
+
 /// Uploads the file; returns the counts.
 pub async fn run(options: ReplayOptions) -> anyhow::Result<ReplaySummary> {
     let format = match options.format {
@@ -151,14 +164,7 @@ pub async fn run(options: ReplayOptions) -> anyhow::Result<ReplaySummary> {
     };
     match format {
         Format::Carmen => {
-            let text = std::fs::read_to_string(&options.file)
-                .with_context(|| format!("reading {}", options.file.display()))?;
-            let log = carmen::parse_str(&text).map_err(|e| anyhow::anyhow!("{e}"))?;
-            ensure!(
-                !log.scans.is_empty(),
-                "{} has no FLASER scans",
-                options.file.display()
-            );
+            let log = read_carmen(&options.file)?;
             if let Target::Room(room_id) = &options.target {
                 let api = ApiClient::new(&options.server, &options.token)?;
                 ensure_carmen_sensor(&api, room_id, &log.model).await?;

@@ -164,14 +164,7 @@ impl Store {
     /// Where the kept part of a session's journal starts (scan time), once pruning
     /// behind its checkpoints has begun.
     pub async fn journal_kept_from(&self, session_id: &str) -> StoreResult<Option<f64>> {
-        let row = sqlx::query("SELECT journal_kept_from FROM sessions WHERE id = ?")
-            .bind(session_id)
-            .fetch_optional(&self.pool)
-            .await?;
-        Ok(row
-            .map(|r| r.try_get::<Option<f64>, _>(0))
-            .transpose()?
-            .flatten())
+        self.session_field(session_id, "journal_kept_from").await
     }
 
     /// Processed, non-late journal rows with `after_seq < seq <= up_to_seq`, in stamp

@@ -277,18 +277,14 @@ impl Store {
         closed_before: &str,
         limit: i64,
     ) -> StoreResult<Vec<String>> {
-        let rows = sqlx::query(
+        self.session_ids(
             "SELECT s.id FROM sessions s WHERE s.state = 'closed' AND s.closed_at < ? AND \
              (EXISTS (SELECT 1 FROM zone_events e WHERE e.session_id = s.id) \
               OR EXISTS (SELECT 1 FROM zone_occupancy o WHERE o.session_id = s.id)) ORDER BY s.seq LIMIT ?",
+            closed_before,
+            limit,
         )
-        .bind(closed_before)
-        .bind(limit)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter()
-            .map(|r| Ok(r.try_get::<String, _>(0)?))
-            .collect()
+        .await
     }
 
     /// Deletes up to `limit` of a session's zone events (oldest first) and, once they

@@ -280,14 +280,8 @@ impl Store {
 
     /// When retention began pruning the session's track points (RFC 3339), if it has.
     pub async fn track_points_pruned_at(&self, session_id: &str) -> StoreResult<Option<String>> {
-        let row = sqlx::query("SELECT track_points_pruned_at FROM sessions WHERE id = ?")
-            .bind(session_id)
-            .fetch_optional(&self.pool)
-            .await?;
-        Ok(row
-            .map(|r| r.try_get::<Option<String>, _>(0))
-            .transpose()?
-            .flatten())
+        self.session_field(session_id, "track_points_pruned_at")
+            .await
     }
 
     /// Closed sessions, closed before `closed_before` (RFC 3339, the format of

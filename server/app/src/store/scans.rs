@@ -202,14 +202,7 @@ impl Store {
 
     /// When pruning of the session's journal began (RFC 3339), if it has.
     pub async fn journal_pruned_at(&self, session_id: &str) -> StoreResult<Option<String>> {
-        let row = sqlx::query("SELECT journal_pruned_at FROM sessions WHERE id = ?")
-            .bind(session_id)
-            .fetch_optional(&self.pool)
-            .await?;
-        Ok(row
-            .map(|r| r.try_get::<Option<String>, _>(0))
-            .transpose()?
-            .flatten())
+        self.session_field(session_id, "journal_pruned_at").await
     }
 
     /// Closed sessions, closed before `closed_before` (RFC 3339, the format of
@@ -219,17 +212,13 @@ impl Store {
         closed_before: &str,
         limit: i64,
     ) -> StoreResult<Vec<String>> {
-        let rows = sqlx::query(
+        self.session_ids(
             "SELECT s.id FROM sessions s WHERE s.state = 'closed' AND s.closed_at < ? \
              AND EXISTS (SELECT 1 FROM scans j WHERE j.session_id = s.id) ORDER BY s.seq LIMIT ?",
+            closed_before,
+            limit,
         )
-        .bind(closed_before)
-        .bind(limit)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter()
-            .map(|r| Ok(r.try_get::<String, _>(0)?))
-            .collect()
+        .await
     }
 
     /// Deletes up to `limit` processed journal rows of a closed session in one short

@@ -168,15 +168,54 @@ impl Store {
     /// Closed sessions beyond the newest `keep` of their room (every room), oldest
     /// first, at most `limit` of them.
     pub async fn closed_sessions_beyond(&self, keep: i64, limit: i64) -> StoreResult<Vec<String>> {
-        let rows = sqlx::query(
+        self.session_ids(
             "SELECT id FROM (SELECT id, state, seq, ROW_NUMBER() OVER \
              (PARTITION BY room_id ORDER BY seq DESC) AS newer FROM sessions) \
              WHERE newer > ? AND state = 'closed' ORDER BY seq LIMIT ?",
+            keep,
+            limit,
         )
-        .bind(keep)
-        .bind(limit)
-        .fetch_all(&self.pool)
+        .await
+    }
+
+    /// One column of a session's row (`None` when the session or the value is missing);
+    /// `column` is one of this module's constants, never outside text.
+    pub(super) async fn session_field<T>(
+        &self,
+        session_id: &str,
+        column: &'static str,
+    ) -> StoreResult<Option<T>>
+    where
+        T: for<'r> sqlx::Decode<'r, sqlx::Sqlite> + sqlx::Type<sqlx::Sqlite> + Send + Unpin,
+    {
+        let row = sqlx::query(AssertSqlSafe(format!(
+            "SELECT {column} FROM sessions WHERE id = ?"
+        )))
+        .bind(session_id)
+        .fetch_optional(&self.pool)
         .await?;
+        Ok(row
+            .map(|r| r.try_get::<Option<T>, _>(0))
+            .transpose()?
+            .flatten())
+    }
+
+    /// The session ids (first column) of a query of retention's, bound to a cutoff and a
+    /// limit.
+    pub(super) async fn session_ids<'q, A>(
+        &self,
+        sql: &'static str,
+        cutoff: A,
+        limit: i64,
+    ) -> StoreResult<Vec<String>>
+    where
+        A: 'q + Send + sqlx::Encode<'q, sqlx::Sqlite> + sqlx::Type<sqlx::Sqlite>,
+    {
+        let rows = sqlx::query(sql)
+            .bind(cutoff)
+            .bind(limit)
+            .fetch_all(&self.pool)
+            .await?;
         rows.iter()
             .map(|r| Ok(r.try_get::<String, _>(0)?))
             .collect()
