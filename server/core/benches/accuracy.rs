@@ -7,13 +7,23 @@
 //! IDF1 and identity switches, and whether each bar is met:
 //! every person ≤ 2.0 cm on the paper's five scenarios, ≤ 3.5 cm on the others;
 //! MOTA ≥ 0.98 everywhere; no identity switch on the paper's five.
-//! Exits with status 1 when a bar is missed. `-- <name>` runs one scenario;
+//! Exits with status 1 when one of these is missed.
+//!
+//! Then the harder real-room scenarios (`scenarios::harder`, issue #21), each
+//! with the share of its frames each person was tracked in and its own bars,
+//! reported but not (yet) failing the run: `crowd_of_twelve` MOTA ≥ 0.97 and
+//! every person ≤ 3 cm; `running` no lost track (no identity switch, every
+//! runner tracked in ≥ 99 % of their frames) and ≤ 3 cm; `standing_from_start`
+//! the still person tracked in ≥ 98 % of their frames at ≤ 2 cm, no false
+//! positive after they left, MOTA ≥ 0.98; `child` and `sensor_goes_silent` the
+//! others' ≤ 3.5 cm and MOTA ≥ 0.98. `-- <name>` runs one scenario;
 //! `LIDARSPACE_SETTINGS='{...}'` (JSON) overrides settings and `LIDARSPACE_SEED=n`
 //! the simulator seed (default 1), for tuning; `LIDARSPACE_DIAG=1` prints where
 //! errors come from, `LIDARSPACE_NO_ARMS=1` / `LIDARSPACE_NO_SWAY=1` simplify the walkers.
 
-use lidarspace_core::eval::{evaluate, run_scenario};
-use lidarspace_core::sim::scenarios;
+use lidarspace_core::eval::{Evaluation, Truth, evaluate, run_scenario};
+use lidarspace_core::pipeline::Frame;
+use lidarspace_core::sim::{Scenario, scenarios};
 
 mod common;
 
@@ -43,11 +53,20 @@ fn main() {
         "three_rectangles",
     ];
     let mut all_ok = true;
+    let mut harder_missed = Vec::new();
     println!(
         "{:<18} {:>6} {:>12} {:>10} {:>7} {:>7} {:>5} {:>6}",
         "scenario", "person", "error_cm", "paper_cm", "MOTA", "IDF1", "IDSW", "bars"
     );
-    for mut scenario in scenarios::for_bench(only.as_deref(), smoke) {
+    let harder: Vec<&str> = scenarios::harder().iter().map(|s| s.name).collect();
+    let list = scenarios::for_bench(only.as_deref(), smoke)
+        .into_iter()
+        .chain(scenarios::for_bench_of(
+            scenarios::harder(),
+            only.as_deref(),
+            smoke,
+        ));
+    for mut scenario in list {
         // Tuning aids: remove the walkers' sway or arms to see what they cost.
         for w in &mut scenario.walkers {
             if std::env::var("LIDARSPACE_NO_SWAY").is_ok() {
@@ -74,8 +93,17 @@ fn main() {
             .mean_error_cm
             .iter()
             .all(|m| m.is_some_and(|m| m <= error_bar));
-        let ok = errors_ok && e.mota >= 0.98 && (!is_paper || e.id_switches == 0);
-        all_ok &= ok;
+        let is_harder = harder.contains(&scenario.name);
+        let ok = if is_harder {
+            let ok = harder_bars_met(&scenario, &frames, &truth, &e);
+            if !ok {
+                harder_missed.push(scenario.name);
+            }
+            ok
+        } else {
+            errors_ok && e.mota >= 0.98 && (!is_paper || e.id_switches == 0)
+        };
+        all_ok &= ok || is_harder;
         for (p, m) in e.mean_error_cm.iter().enumerate() {
             let paper_cm = paper
                 .get(p)
@@ -110,6 +138,25 @@ fn main() {
             "{:<18} misses {} false positives {} of {} truths over {} frames, MOTP {:.3} cm",
             "", e.misses, e.false_positives, e.truths, e.frames, e.motp_cm
         );
+        if is_harder {
+            let shares: Vec<String> = tracked_shares(&e)
+                .iter()
+                .enumerate()
+                .map(|(p, share)| format!("P{} {:.1} %", p + 1, 100.0 * share))
+                .collect();
+            println!(
+                "{:<18} tracked in: {}; false positives after someone left: {}",
+                "",
+                shares.join(", "),
+                false_positives_after_leaving(&scenario, &frames, &truth)
+            );
+        }
+    }
+    if !harder_missed.is_empty() {
+        println!(
+            "harder scenarios' bars missed: {}",
+            harder_missed.join(", ")
+        );
     }
     if smoke {
         println!("smoke run (no --bench): bars not checked");
@@ -120,6 +167,52 @@ fn main() {
         std::process::exit(1);
     }
     println!("all bars met");
+}
+
+/// Share of each person's frames in which they were matched to a track.
+fn tracked_shares(e: &Evaluation) -> Vec<f64> {
+    e.present_frames
+        .iter()
+        .zip(&e.matched_frames)
+        .map(|(&n, &m)| if n > 0 { m as f64 / n as f64 } else { 0.0 })
+        .collect()
+}
+
+/// Reported people not matched to anyone in the frames after a walker left
+/// (ghosts where they were, or anywhere), summed over those frames.
+fn false_positives_after_leaving(scenario: &Scenario, frames: &[Frame], truth: &[Truth]) -> usize {
+    let left_at = scenario
+        .walkers
+        .iter()
+        .map(|w| scenario.entered_stamp() + w.appears_after_s + w.stays_for_s)
+        .filter(|t| t.is_finite())
+        .fold(f64::INFINITY, f64::min);
+    let after: Vec<usize> = (0..frames.len())
+        .filter(|&k| frames[k].stamp >= left_at)
+        .collect();
+    let Some(&first) = after.first() else {
+        return 0;
+    };
+    evaluate(&frames[first..], &truth[first..], 0.3).false_positives
+}
+
+/// The bars of the harder scenarios (see the module doc).
+fn harder_bars_met(scenario: &Scenario, frames: &[Frame], truth: &[Truth], e: &Evaluation) -> bool {
+    let errors_within = |bar: f64| e.mean_error_cm.iter().all(|m| m.is_some_and(|m| m <= bar));
+    let shares = tracked_shares(e);
+    match scenario.name {
+        "crowd_of_twelve" => e.mota >= 0.97 && errors_within(3.0),
+        "running" => e.id_switches == 0 && shares.iter().all(|&s| s >= 0.99) && errors_within(3.0),
+        "standing_from_start" => {
+            shares.first().is_some_and(|&s| s >= 0.98)
+                && e.mean_error_cm
+                    .first()
+                    .is_some_and(|m| m.is_some_and(|m| m <= 2.0))
+                && false_positives_after_leaving(scenario, frames, truth) == 0
+                && e.mota >= 0.98
+        }
+        _ => e.mota >= 0.98 && errors_within(3.5),
+    }
 }
 
 /// Mean signed error along and across each person's velocity (tuning aid).

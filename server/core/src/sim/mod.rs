@@ -219,9 +219,31 @@ pub struct Scenario {
     /// (a walker may appear later still: [`Walker::appears_after_s`]); 0 =
     /// present from the first scan.
     pub empty_lead_s: f64,
+    /// Spans of scan time in which a sensor sends nothing (unplugged, crashed).
+    pub sensor_outages: Vec<SensorOutage>,
+}
+
+/// A sensor that goes silent for a while: it sends no scan stamped in
+/// `[start_stamp + from_s, start_stamp + until_s)`, then resumes on its own clock.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SensorOutage {
+    /// Index of the sensor in [`Scenario::sensors`].
+    pub sensor: usize,
+    /// Start of the silence, seconds after the scenario's start stamp.
+    pub from_s: f64,
+    /// End of the silence, seconds after the start stamp (infinite = never comes back).
+    pub until_s: f64,
 }
 
 impl Scenario {
+    /// Whether sensor `sensor` is silent at `stamp` (see [`SensorOutage`]).
+    pub fn sensor_silent_at(&self, sensor: usize, stamp: f64) -> bool {
+        let t = stamp - self.start_stamp;
+        self.sensor_outages
+            .iter()
+            .any(|o| o.sensor == sensor && t >= o.from_s && t < o.until_s)
+    }
+
     /// Stamp at which the walkers appear (walker time 0).
     pub fn entered_stamp(&self) -> f64 {
         self.start_stamp + self.empty_lead_s
@@ -378,14 +400,32 @@ impl Simulator {
     }
 
     /// The next scan of any sensor, in stamp order (ties go to the lower sensor
-    /// index); None when every sensor has reached the end of the session.
+    /// index); None when every sensor has reached the end of the session. A
+    /// sensor in an outage ([`Scenario::sensor_outages`]) skips its scans; the
+    /// other sensors' scans are the same as without the outage.
     pub fn next_scan(&mut self) -> Option<SimScan> {
+        loop {
+            let scan = self.next_cast_or_skip()?;
+            if let Some(scan) = scan {
+                return Some(scan);
+            }
+        }
+    }
+
+    /// The next scan in stamp order, or `Some(None)` when it fell in an outage.
+    fn next_cast_or_skip(&mut self) -> Option<Option<SimScan>> {
         let (i, stamp) = self
             .clocks
             .iter()
             .enumerate()
             .filter_map(|(i, c)| c.next_stamp.map(|s| (i, s)))
             .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)))?;
+        if self.scenario.sensor_silent_at(i, stamp) {
+            let clock = &mut self.clocks[i];
+            clock.next_index += 1;
+            clock.next_stamp = Self::stamp_of(&self.scenario, &self.noise, clock);
+            return Some(None);
+        }
         let entered = self.scenario.entered_stamp();
         let clock = &mut self.clocks[i];
         let ranges = clock.caster.cast_walkers(
@@ -398,7 +438,7 @@ impl Simulator {
         clock.next_index += 1;
         let (truth_walkers, truth) = self.scenario.present_at(stamp).into_iter().unzip();
         clock.next_stamp = Self::stamp_of(&self.scenario, &self.noise, clock);
-        Some(SimScan {
+        Some(Some(SimScan {
             scan: Scan {
                 sensor: i,
                 stamp,
@@ -407,7 +447,7 @@ impl Simulator {
             },
             truth,
             truth_walkers,
-        })
+        }))
     }
 
     /// Walkers' torso centres at stamp `t` (see [`Scenario::truth_at`]: empty
@@ -453,6 +493,7 @@ pub fn moving_sensor_scans(
         start_stamp,
         duration_s,
         empty_lead_s: 0.0,
+        sensor_outages: Vec::new(),
     };
     (0..count)
         .map(|k| {

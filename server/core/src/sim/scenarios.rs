@@ -8,12 +8,16 @@
 //!
 //! Paths keep every torso at least ~0.6 m (centre to centre) from every other
 //! (except `side_by_side`, by design) and clear of the furniture.
+//!
+//! [`harder`] lists the real-room scenarios of issue #21, kept apart so the
+//! benches that score [`all`] keep their figures: twelve people, two runners,
+//! a person standing from the first scan, a child, a sensor that goes silent.
 
 use nalgebra::Point2;
 
 use super::geometry::Room;
 use super::people::{Path, Walker};
-use super::{DEFAULT_START_STAMP, Scenario, paper_sensors};
+use super::{DEFAULT_START_STAMP, Scenario, SensorOutage, paper_sensors};
 
 /// Empty-room lead of the paper scenarios, seconds.
 pub const PAPER_EMPTY_LEAD_S: f64 = 2.0;
@@ -38,6 +42,7 @@ fn scenario(
         start_stamp: DEFAULT_START_STAMP,
         duration_s: empty_lead_s + walking_s,
         empty_lead_s,
+        sensor_outages: Vec::new(),
     }
 }
 
@@ -57,12 +62,27 @@ pub fn all() -> Vec<Scenario> {
     ]
 }
 
-/// The scenarios a benchmark runs: every one, or only the one called `only`;
-/// a smoke run (a benchmark built as a test) gets just the first 3 s of `line`
-/// after its empty-room lead.
+/// The harder real-room scenarios (issue #21), in the accuracy bench after [`all`].
+pub fn harder() -> Vec<Scenario> {
+    vec![
+        crowd_of_twelve(),
+        running(),
+        standing_from_start(),
+        child(),
+        sensor_goes_silent(),
+    ]
+}
+
+/// The scenarios a benchmark runs: every one of `list`, or only the one called
+/// `only`; a smoke run (a benchmark built as a test) gets just the first 3 s of
+/// `line` after its empty-room lead.
 pub fn for_bench(only: Option<&str>, smoke: bool) -> Vec<Scenario> {
-    all()
-        .into_iter()
+    for_bench_of(all(), only, smoke)
+}
+
+/// [`for_bench`] over a given list of scenarios.
+pub fn for_bench_of(list: Vec<Scenario>, only: Option<&str>, smoke: bool) -> Vec<Scenario> {
+    list.into_iter()
         .filter(|s| only.is_none_or(|o| o == s.name) && (!smoke || s.name == "line"))
         .map(|mut s| {
             if smoke {
@@ -73,9 +93,9 @@ pub fn for_bench(only: Option<&str>, smoke: bool) -> Vec<Scenario> {
         .collect()
 }
 
-/// The built-in scenario called `name`, if any.
+/// The built-in scenario called `name` (of [`all`] or [`harder`]), if any.
 pub fn by_name(name: &str) -> Option<Scenario> {
-    all().into_iter().find(|s| s.name == name)
+    all().into_iter().chain(harder()).find(|s| s.name == name)
 }
 
 /// Paper: one person walking back and forth on a 3.6 m line at 1.0 m/s; 2 s + 24 s.
@@ -367,14 +387,178 @@ pub fn enter_and_leave() -> Scenario {
     )
 }
 
+/// Harder: twelve people at once: seven spaced evenly round a 3.2 × 3.1 m
+/// rectangle at 0.9 m/s, four round an inner circle the other way at 0.7 m/s, one
+/// on a line by the east furniture at 1.1 m/s; 2 s + 25 s.
+pub fn crowd_of_twelve() -> Scenario {
+    let outer = Path::Rectangle {
+        min: p(0.9, 0.9),
+        max: p(4.1, 4.0),
+        speed: 0.9,
+        clockwise: false,
+    };
+    // Equal speeds at equal spacing keep the gaps along each loop constant.
+    let outer_lap_s = outer.length() / 0.9;
+    let inner = Path::Circle {
+        centre: p(2.5, 2.45),
+        radius: 0.8,
+        speed: 0.7,
+        start_angle: 0.0,
+        clockwise: true,
+    };
+    let inner_lap_s = inner.length() / 0.7;
+    let torsos = [
+        (0.45, 0.26),
+        (0.42, 0.25),
+        (0.48, 0.28),
+        (0.40, 0.23),
+        (0.50, 0.30),
+        (0.44, 0.24),
+        (0.46, 0.27),
+        (0.43, 0.25),
+        (0.47, 0.26),
+        (0.41, 0.22),
+        (0.49, 0.29),
+        (0.44, 0.26),
+    ];
+    let mut walkers = Vec::new();
+    for k in 0..7 {
+        walkers.push(Walker::new(outer.clone()).with_path_offset(k as f64 * outer_lap_s / 7.0));
+    }
+    for k in 0..4 {
+        walkers.push(Walker::new(inner.clone()).with_path_offset(k as f64 * inner_lap_s / 4.0));
+    }
+    walkers.push(Walker::new(Path::Line {
+        a: p(5.0, 0.8),
+        b: p(5.0, 2.9),
+        speed: 1.1,
+    }));
+    for (w, (width, depth)) in walkers.iter_mut().zip(torsos) {
+        w.torso_width_m = width;
+        w.torso_depth_m = depth;
+    }
+    scenario(
+        "crowd_of_twelve",
+        "Twelve people walk at once on a rectangle, a circle and a line.",
+        walkers,
+        PAPER_EMPTY_LEAD_S,
+        25.0,
+    )
+}
+
+/// Harder: two people running at 3 m/s on opposite sides of a circle of radius
+/// 1.5 m (6 m/s² towards its centre), longer strides and wider arm swing; 2 s + 20 s.
+pub fn running() -> Scenario {
+    let runner = |start_angle: f64, width: f64, depth: f64| {
+        let mut w = Walker::new(Path::Circle {
+            centre: p(2.9, 2.3),
+            radius: 1.5,
+            speed: 3.0,
+            start_angle,
+            clockwise: false,
+        })
+        .with_torso(width, depth);
+        w.gait_cycle_m = 2.6;
+        w.arm_swing_m = 0.2;
+        w.sway_m = 0.025;
+        w
+    };
+    scenario(
+        "running",
+        "Two people run round a circle at 3 m/s.",
+        vec![
+            runner(0.0, 0.44, 0.25),
+            runner(std::f64::consts::PI, 0.42, 0.24),
+        ],
+        PAPER_EMPTY_LEAD_S,
+        20.0,
+    )
+}
+
+/// Harder: one person already standing still at the first scan (through the
+/// whole background learning time) who leaves after 12 s, while another walks
+/// a line from the first scan; nobody stands there afterwards; 20 s.
+pub fn standing_from_start() -> Scenario {
+    scenario(
+        "standing_from_start",
+        "One person stands still from the first scan and leaves after 12 s; another walks throughout.",
+        vec![
+            Walker::new(Path::Stand {
+                at: p(2.6, 2.0),
+                heading: 0.5,
+            })
+            .with_torso(0.46, 0.27)
+            .with_presence(0.0, 12.0),
+            Walker::new(Path::Line {
+                a: p(1.4, 3.4),
+                b: p(4.0, 3.4),
+                speed: 1.0,
+            })
+            .with_torso(0.42, 0.24),
+        ],
+        0.0,
+        20.0,
+    )
+}
+
+/// Harder: a child (0.30 × 0.18 m torso, thin arms, short steps) walking a
+/// rectangle at 0.8 m/s while an adult walks a line; 2 s + 25 s.
+pub fn child() -> Scenario {
+    let mut child = Walker::new(Path::Rectangle {
+        min: p(1.2, 1.0),
+        max: p(3.6, 2.6),
+        speed: 0.8,
+        clockwise: false,
+    })
+    .with_torso(0.30, 0.18);
+    child.arm_radius_m = 0.03;
+    child.arm_swing_m = 0.08;
+    child.gait_cycle_m = 1.0;
+    child.sway_m = 0.015;
+    scenario(
+        "child",
+        "A child-size person walks a rectangle while an adult walks a line.",
+        vec![
+            child,
+            Walker::new(Path::Line {
+                a: p(1.4, 3.6),
+                b: p(4.2, 3.6),
+                speed: 1.0,
+            })
+            .with_torso(0.46, 0.27),
+        ],
+        PAPER_EMPTY_LEAD_S,
+        25.0,
+    )
+}
+
+/// Harder: `three_rectangles` with `lrf-b` silent from 12 s to 22 s after the
+/// start (10 s down mid-run, then back); 2 s + 28 s.
+pub fn sensor_goes_silent() -> Scenario {
+    let mut s = scenario(
+        "sensor_goes_silent",
+        "Three people walk their rectangles; one sensor goes silent for 10 s mid-run.",
+        three_rectangle_walkers(),
+        PAPER_EMPTY_LEAD_S,
+        28.0,
+    );
+    s.sensor_outages.push(SensorOutage {
+        sensor: 1,
+        from_s: 12.0,
+        until_s: 22.0,
+    });
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
     fn names_are_unique_and_found() {
-        let all = all();
-        assert_eq!(all.len(), 10);
+        assert_eq!(super::all().len(), 10);
+        assert_eq!(harder().len(), 5);
+        let all: Vec<Scenario> = super::all().into_iter().chain(harder()).collect();
         for (i, s) in all.iter().enumerate() {
             assert!(all[i + 1..].iter().all(|o| o.name != s.name));
             assert_eq!(by_name(s.name).as_ref(), Some(s));
@@ -390,13 +574,49 @@ mod tests {
             assert!((20.0..=30.0).contains(&walking), "{}", s.name);
         }
         assert_eq!(present_at_start().empty_lead_s, 0.0);
+        assert_eq!(standing_from_start().empty_lead_s, 0.0);
+    }
+
+    /// A silent sensor sends nothing in its outage and resumes after; the
+    /// other sensors' scans are those of the run without the outage.
+    #[test]
+    fn a_silent_sensor_skips_its_outage_only() {
+        let mut silent = sensor_goes_silent();
+        silent.duration_s = 24.0;
+        let mut normal = silent.clone();
+        normal.sensor_outages.clear();
+        let t0 = silent.start_stamp;
+        let a: Vec<_> = crate::sim::Simulator::new(silent, 3).collect();
+        let b: Vec<_> = crate::sim::Simulator::new(normal, 3).collect();
+        let in_outage = |t: f64| (12.0..22.0).contains(&(t - t0));
+        assert!(
+            a.iter()
+                .all(|s| s.scan.sensor != 1 || !in_outage(s.scan.stamp))
+        );
+        assert!(
+            a.iter()
+                .any(|s| s.scan.sensor == 1 && s.scan.stamp - t0 >= 22.0)
+        );
+        // Bit patterns: a NaN (no return) is not equal to itself.
+        let others = |v: &[crate::sim::SimScan]| -> Vec<(u64, Vec<u32>)> {
+            v.iter()
+                .filter(|s| s.scan.sensor != 1)
+                .map(|s| {
+                    let ranges = s.scan.ranges.iter().map(|r| r.to_bits()).collect();
+                    (s.scan.stamp.to_bits(), ranges)
+                })
+                .collect()
+        };
+        assert_eq!(others(&a), others(&b));
+        let silent_scans = b.len() - a.len();
+        assert!((395..=405).contains(&silent_scans), "{silent_scans}");
     }
 
     /// Every torso stays in free space clear of furniture and walls, people keep
     /// apart (side_by_side by design at 0.5 m), speeds are human and sizes in range.
     #[test]
     fn walkers_keep_clear_of_furniture_and_each_other() {
-        for s in all() {
+        for s in all().into_iter().chain(harder()) {
             let mut min_gap = f64::INFINITY;
             for k in 0..((s.duration_s - s.empty_lead_s) / 0.05) as usize {
                 let t = k as f64 * 0.05;
@@ -427,9 +647,15 @@ mod tests {
             }
             for w in &s.walkers {
                 let v = w.path.speed();
-                assert!(v == 0.0 || (0.5..=1.3).contains(&v), "{}", s.name);
-                assert!((0.40..=0.50).contains(&w.torso_width_m));
-                assert!((0.22..=0.30).contains(&w.torso_depth_m));
+                let fastest = if s.name == "running" { 3.0 } else { 1.3 };
+                assert!(v == 0.0 || (0.5..=fastest).contains(&v), "{}", s.name);
+                let (widths, depths) = if s.name == "child" {
+                    (0.30..=0.50, 0.18..=0.30)
+                } else {
+                    (0.40..=0.50, 0.22..=0.30)
+                };
+                assert!(widths.contains(&w.torso_width_m), "{}", s.name);
+                assert!(depths.contains(&w.torso_depth_m), "{}", s.name);
             }
         }
     }
