@@ -15,7 +15,8 @@
 //! every person ≤ 3 cm; `running` no lost track (no identity switch, every
 //! runner tracked in ≥ 99 % of their frames) and ≤ 3 cm; `standing_from_start`
 //! the still person tracked in ≥ 98 % of their frames at ≤ 2 cm, no false
-//! positive after they left, MOTA ≥ 0.98; `child` and `sensor_goes_silent` the
+//! positive (ghost) once their track's report coast (`track_report_coast_s`, the
+//! same for anyone who vanishes) after they left is over, MOTA ≥ 0.98; `child` and `sensor_goes_silent` the
 //! others' ≤ 3.5 cm and MOTA ≥ 0.98. `-- <name>` runs one scenario;
 //! `LIDARSPACE_SETTINGS='{...}'` (JSON) overrides settings and `LIDARSPACE_SEED=n`
 //! the simulator seed (default 1), for tuning; `LIDARSPACE_DIAG=1` prints where
@@ -94,8 +95,10 @@ fn main() {
             .iter()
             .all(|m| m.is_some_and(|m| m <= error_bar));
         let is_harder = harder.contains(&scenario.name);
+        // A track still reports a vanished person this long (as through an occlusion).
+        let coast_s = settings.track_report_coast_s + settings.frame_interval_s;
         let ok = if is_harder {
-            let ok = harder_bars_met(&scenario, &frames, &truth, &e);
+            let ok = harder_bars_met(&scenario, &frames, &truth, &e, coast_s);
             if !ok {
                 harder_missed.push(scenario.name);
             }
@@ -145,10 +148,11 @@ fn main() {
                 .map(|(p, share)| format!("P{} {:.1} %", p + 1, 100.0 * share))
                 .collect();
             println!(
-                "{:<18} tracked in: {}; false positives after someone left: {}",
+                "{:<18} tracked in: {}; false positives after someone left: {} (from {coast_s} s after: {})",
                 "",
                 shares.join(", "),
-                false_positives_after_leaving(&scenario, &frames, &truth)
+                false_positives_after_leaving(&scenario, &frames, &truth, 0.0),
+                false_positives_after_leaving(&scenario, &frames, &truth, coast_s)
             );
         }
     }
@@ -178,15 +182,21 @@ fn tracked_shares(e: &Evaluation) -> Vec<f64> {
         .collect()
 }
 
-/// Reported people not matched to anyone in the frames after a walker left
-/// (ghosts where they were, or anywhere), summed over those frames.
-fn false_positives_after_leaving(scenario: &Scenario, frames: &[Frame], truth: &[Truth]) -> usize {
-    let left_at = scenario
-        .walkers
-        .iter()
-        .map(|w| scenario.entered_stamp() + w.appears_after_s + w.stays_for_s)
-        .filter(|t| t.is_finite())
-        .fold(f64::INFINITY, f64::min);
+/// Reported people not matched to anyone in the frames from `after_s` after a
+/// walker left (ghosts where they were, or anywhere), summed over those frames.
+fn false_positives_after_leaving(
+    scenario: &Scenario,
+    frames: &[Frame],
+    truth: &[Truth],
+    after_s: f64,
+) -> usize {
+    let left_at = after_s
+        + scenario
+            .walkers
+            .iter()
+            .map(|w| scenario.entered_stamp() + w.appears_after_s + w.stays_for_s)
+            .filter(|t| t.is_finite())
+            .fold(f64::INFINITY, f64::min);
     let after: Vec<usize> = (0..frames.len())
         .filter(|&k| frames[k].stamp >= left_at)
         .collect();
@@ -197,7 +207,13 @@ fn false_positives_after_leaving(scenario: &Scenario, frames: &[Frame], truth: &
 }
 
 /// The bars of the harder scenarios (see the module doc).
-fn harder_bars_met(scenario: &Scenario, frames: &[Frame], truth: &[Truth], e: &Evaluation) -> bool {
+fn harder_bars_met(
+    scenario: &Scenario,
+    frames: &[Frame],
+    truth: &[Truth],
+    e: &Evaluation,
+    coast_s: f64,
+) -> bool {
     let errors_within = |bar: f64| e.mean_error_cm.iter().all(|m| m.is_some_and(|m| m <= bar));
     let shares = tracked_shares(e);
     match scenario.name {
@@ -208,7 +224,7 @@ fn harder_bars_met(scenario: &Scenario, frames: &[Frame], truth: &[Truth], e: &E
                 && e.mean_error_cm
                     .first()
                     .is_some_and(|m| m.is_some_and(|m| m <= 2.0))
-                && false_positives_after_leaving(scenario, frames, truth) == 0
+                && false_positives_after_leaving(scenario, frames, truth, coast_s) == 0
                 && e.mota >= 0.98
         }
         _ => e.mota >= 0.98 && errors_within(3.5),

@@ -42,7 +42,9 @@ struct Candidates {
     near_since: f64,
 }
 
-/// The background state of every beam of one sensor.
+/// The background state of every beam of one sensor. Beams may be *held*
+/// ([`Background::hold`]): a person stands there from the first scan, so their
+/// returns are foreground until the surface behind them shows and replaces them.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Background {
     /// Background range per beam, metres; NaN = no return seen yet (anything is foreground).
@@ -53,6 +55,10 @@ pub struct Background {
     first_stamp: f64,
     /// Stamp of the last scan, seconds.
     last_stamp: f64,
+    /// Per beam, the range of the person standing there (NaN = not held), metres.
+    held: Vec<f32>,
+    /// Per held beam, the last stamp its return was on a protecting track (or it was held), seconds.
+    held_seen: Vec<f64>,
 }
 
 impl Background {
@@ -71,7 +77,38 @@ impl Background {
             ],
             first_stamp: f64::NAN,
             last_stamp: f64::NAN,
+            held: vec![f32::NAN; beam_count],
+            held_seen: vec![f64::NAN; beam_count],
         }
+    }
+
+    /// Holds beams `first..=last` at `ranges` (a person standing there, see
+    /// [`super::standing`]) from `stamp` on: returns up to the margin behind
+    /// that range are foreground, until a farther range holds for the stable
+    /// time (the person stepped away: the hole is repaired) or they are off
+    /// every protecting track for the absorb time (furniture after all).
+    pub fn hold(&mut self, first: usize, last: usize, ranges: &[f32], stamp: f64) {
+        let n = self.range.len();
+        self.held.resize(n, f32::NAN);
+        self.held_seen.resize(n, f64::NAN);
+        for i in first..=last.min(n.saturating_sub(1)) {
+            if let Some(&r) = ranges.get(i)
+                && r.is_finite()
+            {
+                self.held[i] = r;
+                self.held_seen[i] = stamp;
+            }
+        }
+    }
+
+    /// Number of beams held.
+    pub fn held_count(&self) -> usize {
+        self.held.iter().filter(|h| h.is_finite()).count()
+    }
+
+    /// Whether beam `i` is held.
+    pub fn is_held(&self, i: usize) -> bool {
+        self.held.get(i).is_some_and(|h| h.is_finite())
     }
 
     /// Whether the learning period has passed.
@@ -89,6 +126,11 @@ impl Background {
     pub fn is_foreground(&self, i: usize, range: f32, params: &BackgroundParams) -> bool {
         if !range.is_finite() {
             return false;
+        }
+        if let Some(&held) = self.held.get(i)
+            && held.is_finite()
+        {
+            return range < held + params.margin_m as f32;
         }
         match self.range.get(i) {
             Some(bg) if bg.is_finite() => range < bg - params.margin_m as f32,
@@ -119,6 +161,9 @@ impl Background {
         let alpha = (dt / params.tau_s.max(1e-6)).min(1.0) as f32;
         let margin = params.margin_m as f32;
         let same = params.same_surface_m as f32;
+        let n = self.range.len();
+        self.held.resize(n, f32::NAN);
+        self.held_seen.resize(n, f64::NAN);
         let beams = self
             .range
             .iter_mut()
@@ -126,6 +171,36 @@ impl Background {
             .zip(ranges.iter());
         for (i, ((bg, c), &z)) in beams.enumerate() {
             if !z.is_finite() {
+                continue;
+            }
+            if let Some(held) = self.held.get_mut(i)
+                && held.is_finite()
+            {
+                let Some(seen) = self.held_seen.get_mut(i) else {
+                    continue;
+                };
+                if z > *held + margin {
+                    // Past the person: once it holds, the hole they leave is repaired.
+                    if (z - c.far).abs() <= same {
+                        if stamp - c.far_since >= params.stable_s {
+                            *bg = z;
+                            *held = f32::NAN;
+                            c.far = f32::NAN;
+                            c.near = f32::NAN;
+                        }
+                    } else {
+                        c.far = z;
+                        c.far_since = stamp;
+                    }
+                } else {
+                    c.far = f32::NAN;
+                    if is_tracked(i, z) {
+                        *seen = stamp;
+                    } else if stamp - *seen >= params.absorb_s {
+                        *bg = *held;
+                        *held = f32::NAN;
+                    }
+                }
                 continue;
             }
             if !bg.is_finite() {
@@ -234,6 +309,37 @@ mod tests {
             t += 0.025;
         }
         assert!((bg.ranges()[0] - 3.0).abs() < 1e-3);
+    }
+
+    #[test]
+    fn a_held_person_is_foreground_until_the_wall_behind_shows() {
+        let mut bg = Background::new(2);
+        // Both beams see a person at 2 m from the first scan; beam 0 is held.
+        let t = feed(&mut bg, 0.0, 0.1, &[2.0, 2.0], false);
+        bg.hold(0, 0, &[2.0, 2.0], t);
+        assert_eq!(bg.held_count(), 1);
+        assert!(bg.is_foreground(0, 2.0, &params()));
+        assert!(!bg.is_foreground(1, 2.0, &params()));
+        let t = feed(&mut bg, t, 5.0, &[2.004, 2.0], true);
+        assert!(bg.is_foreground(0, 2.0, &params()));
+        // The person leaves: the wall behind is never foreground and replaces them.
+        assert!(!bg.is_foreground(0, 4.0, &params()));
+        let _ = feed(&mut bg, t, 0.5, &[4.0, 4.0], false);
+        assert_eq!(bg.held_count(), 0);
+        assert!((bg.ranges()[0] - 4.0).abs() < 1e-3);
+        assert!(bg.is_foreground(0, 2.0, &params()));
+    }
+
+    #[test]
+    fn a_held_object_off_every_track_becomes_background_after_the_absorb_time() {
+        let mut bg = Background::new(1);
+        let t = feed(&mut bg, 0.0, 0.1, &[2.0], false);
+        bg.hold(0, 0, &[2.0], t);
+        let t = feed(&mut bg, t, 9.0, &[2.0], false);
+        assert!(bg.is_foreground(0, 2.0, &params()));
+        let _ = feed(&mut bg, t, 1.5, &[2.0], false);
+        assert_eq!(bg.held_count(), 0);
+        assert!(!bg.is_foreground(0, 2.0, &params()));
     }
 
     #[test]

@@ -134,9 +134,12 @@ impl Fusion {
         }
         let mut frame = self.pending.pop_front()?;
         self.last_emitted = Some(frame.slot);
-        // Each sensor's points already come in time order (its scans arrive in
-        // stamp order, beams in order): a stable sort by sensor is enough.
-        frame.points.sort_by_key(|p| p.sensor);
+        // Each sensor's points come in time order (its scans arrive in stamp
+        // order, beams in order), except those a standing-person search adds
+        // late: by sensor, then by beam time.
+        frame
+            .points
+            .sort_by(|a, b| a.sensor.cmp(&b.sensor).then(a.t.total_cmp(&b.t)));
         Some(frame)
     }
 

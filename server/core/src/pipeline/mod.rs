@@ -3,7 +3,8 @@
 //! The stages, in data-flow order, each in its own module:
 //! 1. [`beam_filter`]: per-beam Kalman filter with the abrupt-change reset;
 //! 2. [`background`]: per-beam static background (farthest stable range),
-//!    absorbing only untracked static objects;
+//!    absorbing only untracked static objects; [`standing`] finds people
+//!    standing in it from the first scan;
 //! 3. [`foreground`]: foreground returns into the room frame, each with its beam time;
 //! 4. [`cluster`]: area-divided grid (default) or mean shift representatives,
 //!    segmented into person candidates;
@@ -28,6 +29,14 @@
 //! in place and never moves at all is taken for furniture after about twice
 //! `furniture_absorb_s`.
 //!
+//! Standing from the first scan: with `standing_start = people` (the default),
+//! the first `standing_start_s` of scans are searched once for people already
+//! standing still ([`standing`]: torso-sized, elliptic, curved to every sensor
+//! that sees them), whose beams are then held in the background and tracked
+//! from the start; the background behind them is repaired when they step away.
+//! `standing_start = furniture` takes everything present at the start for
+//! background (a person standing there is found once they move).
+//!
 //! Settings: [`Settings`] is one table (doc, name, type, default, range, unit per
 //! field, see [`crate::settings`]); the torso size rules are its cross-field checks.
 //!
@@ -43,6 +52,7 @@ pub mod ellipse;
 pub mod foreground;
 pub mod fusion;
 mod snapshot;
+pub mod standing;
 pub mod tracker;
 
 use std::collections::VecDeque;
@@ -62,6 +72,24 @@ use ellipse::TorsoModel;
 use foreground::{BeamDirections, ForegroundPoint};
 use fusion::{Fusion, PendingFrame};
 use tracker::{Detection, TrackStatus, Tracker, TrackerParams};
+
+/// What the pipeline makes of what stands still in the room from the first scan.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum StandingStart {
+    /// Person-like shapes are tracked from the start (see [`standing`]).
+    #[default]
+    People,
+    /// Everything is background until it moves (the furniture rule).
+    Furniture,
+}
+
+impl SettingValue for StandingStart {
+    fn checked(&self) -> Checked {
+        Checked::Choice
+    }
+}
 
 /// How foreground points become representatives.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -103,6 +131,21 @@ declare_settings! {
         /// `furniture_absorb_s` old, so such an object becomes background after at most twice
         /// `furniture_absorb_s`, metres.
         furniture_still_m: f64 = 0.3, closed(0.0, 10.0), "m";
+        /// What stands still in the room from the first scan: `people` (default) tracks what
+        /// looks like a person (torso-sized, elliptic, curved to every sensor; see
+        /// [`standing`]) from the start; `furniture` takes everything present at the start
+        /// for background.
+        standing_start: StandingStart = StandingStart::People, Bounds::Any, "";
+        /// Scan time after a sensor's first scan at which its ranges are searched for people
+        /// standing still (a few scans, to smooth the noise), seconds.
+        standing_start_s: f64 = 0.075, closed(0.0, 10.0), "s";
+        /// A standing person must be seen by at least this many sensors.
+        standing_min_sensors: usize = 2, closed(1.0, 64.0), "sensors";
+        /// Largest RMS distance of a standing person's returns to the fitted torso, metres.
+        standing_fit_rms_m: f64 = 0.03, closed(0.001, 1.0), "m";
+        /// Returns of one sensor within this RMS of a straight line, or of two meeting at a
+        /// corner, are a flat face: furniture, not a person, metres.
+        standing_flat_rms_m: f64 = 0.012, closed(0.0, 1.0), "m";
         /// Returns within this of a confirmed track are never absorbed into the background, metres.
         track_protect_radius_m: f64 = 0.5, closed(0.0, 5.0), "m";
         /// Side of the square cells of the area-divided clustering, metres (the paper's 10 cm).
@@ -233,6 +276,23 @@ impl Settings {
         }
     }
 
+    /// The standing-person search's parameters from these settings.
+    pub fn standing_params(&self) -> standing::StandingParams {
+        standing::StandingParams {
+            continuity_m: 0.08,
+            margin_m: self.background_margin_m,
+            beside_m: self.arm_reach_m + 0.05,
+            width_range_m: (
+                2.0 * self.torso_half_depth_min_m,
+                2.0 * (self.torso_half_width_max_m + self.arm_reach_m),
+            ),
+            min_points: self.segment_min_points,
+            min_sensors: self.standing_min_sensors,
+            max_fit_rms_m: self.standing_fit_rms_m,
+            flat_rms_m: self.standing_flat_rms_m,
+        }
+    }
+
     /// The torso fit's parameters from these settings.
     pub fn torso_model(&self) -> TorsoModel {
         TorsoModel {
@@ -358,6 +418,8 @@ pub struct RoomPipeline {
     tracker: Tracker,
     /// Reported track positions of recent frames, oldest first.
     snapshots: VecDeque<TrackSnapshot>,
+    /// The search for people standing from the first scan.
+    standing: standing::StandingSearch,
     /// Per-frame buffers.
     scratch: FrameScratch,
 }
@@ -381,6 +443,10 @@ impl RoomPipeline {
             settings.frame_interval_s,
             settings.fusion_lag_s,
         );
+        let standing = standing::StandingSearch::new(
+            sensors.len(),
+            settings.standing_start == StandingStart::People,
+        );
         Self {
             sensors,
             settings,
@@ -388,6 +454,7 @@ impl RoomPipeline {
             fusion,
             tracker: Tracker::new(),
             snapshots: VecDeque::new(),
+            standing,
             scratch: FrameScratch::default(),
         }
     }
@@ -450,6 +517,19 @@ impl RoomPipeline {
             _ => sensor.room_from_sensor,
         };
         self.fusion.note_scan(s, stamp);
+        let window_s = self.settings.standing_start_s;
+        let in_window = self.standing.note_scan(s, stamp, &scan.ranges, window_s);
+        let last_stamps: Vec<f64> = (0..self.sensors.len())
+            .map(|k| self.fusion.last_stamp(k))
+            .collect();
+        if self.standing.is_ready(
+            &last_stamps,
+            self.fusion.newest(),
+            window_s,
+            self.settings.fusion_lag_s,
+        ) {
+            self.find_standing_people();
+        }
         self.emit_ready(false, &mut out.frames);
 
         // Stages 1–3 for this sensor.
@@ -467,6 +547,14 @@ impl RoomPipeline {
             return out;
         };
         state.filter.update(&model, &scan.ranges, &filter_params);
+        if self.standing.is_pending() && !in_window {
+            let pose = [
+                room_from_sensor.translation.vector.x,
+                room_from_sensor.translation.vector.y,
+                room_from_sensor.rotation.angle(),
+            ];
+            self.standing.keep(s, stamp, pose, state.filter.estimate());
+        }
         let directions = &state.directions;
         state
             .background
@@ -503,6 +591,78 @@ impl RoomPipeline {
         self.fusion.add(stamp, &state.foreground);
         self.emit_ready(false, &mut out.frames);
         out
+    }
+
+    /// People standing still from the first scan (see [`standing`]), found once:
+    /// their beams are held in the background, and the returns they gave in the
+    /// kept scans join those scans' frames.
+    fn find_standing_people(&mut self) {
+        let window_s = self.settings.standing_start_s;
+        let ends: Vec<f64> = (0..self.sensors.len())
+            .map(|k| self.standing.window_end(k, window_s))
+            .collect();
+        let (means, kept) = self.standing.finish();
+        let views: Vec<standing::SensorView> = self
+            .sensors
+            .iter()
+            .zip(&self.states)
+            .zip(&means)
+            .map(|((sensor, state), ranges)| standing::SensorView {
+                room_from_sensor: &sensor.room_from_sensor,
+                directions: &state.directions,
+                ranges,
+            })
+            .collect();
+        let found = standing::find(
+            &views,
+            &self.settings.torso_model(),
+            &self.settings.standing_params(),
+        );
+        self.standing.set_found(found.len());
+        for run in found.iter().flat_map(|c| &c.runs) {
+            if let (Some(state), Some(ranges)) =
+                (self.states.get_mut(run.sensor), means.get(run.sensor))
+            {
+                state
+                    .background
+                    .hold(run.first, run.last, ranges, ends[run.sensor]);
+            }
+        }
+        if found.is_empty() {
+            return;
+        }
+        let bg_params = self.settings.background_params();
+        let neighbour_m = self.settings.foreground_neighbour_m as f32;
+        let mut points = Vec::new();
+        for (s, scans) in kept.into_iter().enumerate() {
+            let (Some(sensor), Some(state)) = (self.sensors.get(s), self.states.get(s)) else {
+                continue;
+            };
+            for (stamp, [x, y, angle], estimate) in scans {
+                let pose = crate::sensor::pose(x, y, angle);
+                points.clear();
+                foreground::extract(
+                    &sensor.model,
+                    &state.directions,
+                    &pose,
+                    s,
+                    stamp,
+                    &estimate,
+                    |i, r| {
+                        state.background.is_held(i)
+                            && state.background.is_foreground(i, r, &bg_params)
+                            && foreground::has_close_neighbour(&estimate, i, neighbour_m)
+                    },
+                    &mut points,
+                );
+                self.fusion.add(stamp, &points);
+            }
+        }
+    }
+
+    /// People found standing still from the first scan (0 until the search ran).
+    pub fn standing_people_found(&self) -> usize {
+        self.standing.found()
     }
 
     /// Emits every frame still waiting (at session close).
@@ -744,5 +904,76 @@ mod tests {
         let e = crate::eval::evaluate(&frames, &truth, 0.3);
         assert!(e.mota > 0.9, "{e:?}");
         assert!(e.mean_error_cm[0].is_some_and(|m| m < 5.0), "{e:?}");
+    }
+
+    /// A person standing still from the first scan is tracked from the start and
+    /// leaves no ghost; with the furniture rule they are never tracked.
+    #[test]
+    fn a_person_standing_from_the_first_scan_is_tracked_and_leaves_no_ghost() {
+        let mut scenario = crate::sim::scenarios::standing_from_start();
+        scenario.duration_s = 15.0;
+        let settings = Settings::default();
+        let (frames, truth) = crate::eval::run_scenario(&scenario, 4, &settings);
+        let e = crate::eval::evaluate(&frames, &truth, 0.3);
+        let share = e.matched_frames[0] as f64 / e.present_frames[0] as f64;
+        assert!(share >= 0.98, "{e:?}");
+        assert!(e.mean_error_cm[0].is_some_and(|m| m <= 2.0), "{e:?}");
+        // Once the vanished person's track has stopped coasting, nobody is at their place.
+        let left = scenario.start_stamp + 12.0 + settings.track_report_coast_s + 0.025;
+        let ghosts = frames
+            .iter()
+            .filter(|f| f.stamp >= left)
+            .flat_map(|f| &f.people)
+            .filter(|p| (p.x - 2.6).powi(2) + (p.y - 2.0).powi(2) < 0.25)
+            .count();
+        assert_eq!(ghosts, 0);
+        let furniture = Settings {
+            standing_start: StandingStart::Furniture,
+            ..Settings::default()
+        };
+        let (frames, truth) = crate::eval::run_scenario(&scenario, 4, &furniture);
+        let e = crate::eval::evaluate(&frames, &truth, 0.3);
+        assert_eq!(e.matched_frames[0], 0, "{e:?}");
+    }
+
+    /// The search's held returns reach the same frames whichever sensor's scans
+    /// come first (within the fusion lag): here each sensor's scans in chunks
+    /// of four, one sensor after the other.
+    #[test]
+    fn standing_people_do_not_depend_on_how_sensors_interleave() {
+        let mut scenario = crate::sim::scenarios::standing_from_start();
+        scenario.duration_s = 2.0;
+        let scans: Vec<Scan> = crate::sim::Simulator::new(scenario.clone(), 5)
+            .map(|s| s.scan)
+            .collect();
+        let run = |order: &[&Scan]| {
+            let mut p = RoomPipeline::new(scenario.sensors.clone(), Settings::default());
+            let mut frames = Vec::new();
+            for scan in order {
+                frames.extend(p.process(scan).frames);
+            }
+            frames.extend(p.finish());
+            assert_eq!(p.standing_people_found(), 1);
+            frames
+        };
+        let in_order: Vec<&Scan> = scans.iter().collect();
+        let mut chunked: Vec<&Scan> = Vec::new();
+        let period = 0.025;
+        let t0 = scenario.start_stamp;
+        let chunk_of = |s: &Scan| ((s.stamp - t0) / (4.0 * period)).floor() as i64;
+        let last_chunk = scans.iter().map(chunk_of).max().unwrap_or(0);
+        for chunk in 0..=last_chunk {
+            for sensor in 0..scenario.sensors.len() {
+                chunked.extend(
+                    scans
+                        .iter()
+                        .filter(|s| s.sensor == sensor && chunk_of(s) == chunk),
+                );
+            }
+        }
+        let a = run(&in_order);
+        let b = run(&chunked);
+        assert_eq!(a, b);
+        assert!(a.iter().filter(|f| !f.people.is_empty()).count() > 60);
     }
 }

@@ -3,8 +3,9 @@
 //!
 //! The state is every stage's memory: each sensor's beam filter and
 //! background, the fusion's pending frames and stamps, the tracker (tracks
-//! with their covariances, the next id) and the recent track positions that
-//! protect the background. Buffers that are only reused capacity, and what
+//! with their covariances, the next id), the recent track positions that
+//! protect the background, and the search for people standing from the first
+//! scan while it is pending. Buffers that are only reused capacity, and what
 //! follows from the sensors (beam direction tables), are rebuilt. The
 //! settings and the sensors' ids and models are not restored from the bytes:
 //! they come from the caller, and a snapshot taken with others is refused
@@ -18,6 +19,7 @@ use super::background::Background;
 use super::beam_filter::BeamFilter;
 use super::foreground::BeamDirections;
 use super::fusion::Fusion;
+use super::standing::StandingSearch;
 use super::tracker::Tracker;
 use super::{FrameScratch, RoomPipeline, SensorState, Settings, TrackSnapshot, sanitize};
 use crate::sensor::{Sensor, SensorModel};
@@ -27,7 +29,7 @@ const KIND: Kind = Kind {
     name: "room pipeline",
     magic: *b"LSRP",
     // Bump when any serialised state type changes its fields or their order.
-    version: 1,
+    version: 2,
 };
 
 /// What the state was computed for, as postcard bytes: the settings, and each
@@ -52,7 +54,7 @@ struct SensorMemory<F, B> {
 
 /// The serialised state; written from borrows, read into owned values.
 #[derive(Serialize, Deserialize)]
-struct State<C, S, F, T, R> {
+struct State<C, S, F, T, R, P> {
     /// [`settings_bytes`].
     settings: C,
     /// [`sensors_bytes`].
@@ -61,6 +63,7 @@ struct State<C, S, F, T, R> {
     fusion: F,
     tracker: T,
     recent_tracks: R,
+    standing: P,
 }
 
 type Written<'a> = State<
@@ -69,6 +72,7 @@ type Written<'a> = State<
     &'a Fusion,
     &'a Tracker,
     &'a VecDeque<TrackSnapshot>,
+    &'a StandingSearch,
 >;
 
 type Read = State<
@@ -77,6 +81,7 @@ type Read = State<
     Fusion,
     Tracker,
     VecDeque<TrackSnapshot>,
+    StandingSearch,
 >;
 
 impl RoomPipeline {
@@ -100,6 +105,7 @@ impl RoomPipeline {
             fusion: &self.fusion,
             tracker: &self.tracker,
             recent_tracks: &self.snapshots,
+            standing: &self.standing,
         };
         snapshot::encode(KIND, &state)
     }
@@ -155,6 +161,7 @@ impl RoomPipeline {
             fusion: state.fusion,
             tracker: state.tracker,
             snapshots: state.recent_tracks,
+            standing: state.standing,
             scratch: FrameScratch::default(),
         })
     }
