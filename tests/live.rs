@@ -344,3 +344,72 @@ async fn clients_that_never_read_do_not_hold_up_ingest() {
         assert!(ended.is_ok(), "an idle client was never closed");
     }
 }
+
+/// A sensor that goes silent mid-session is announced down once it has been
+/// silent for `sensor_down_s` (and counted in `lidarspace_sensors_down`), and up
+/// again with its next scan.
+#[tokio::test]
+async fn a_silent_sensor_is_announced_down_then_up() {
+    let (_dir, db) = temp_db();
+    let s = Server::start(&db, &[]);
+    let (_room_id, session_id, _) = setup(&s).await;
+    let mut scenario = scenarios::line();
+    scenario.duration_s = 6.0;
+    scenario
+        .sensor_outages
+        .push(lidarspace_core::sim::SensorOutage {
+            sensor: 1,
+            from_s: 2.0,
+            until_s: 4.0,
+        });
+    let start = scenario.start_stamp;
+    let batches = gateway::batches(scenario, 5, 4, 0.0);
+    let mut request = ws_url(&s, &format!("/api/v1/sessions/{session_id}/live"))
+        .into_client_request()
+        .expect("request");
+    request.headers_mut().insert(
+        "authorization",
+        format!("Bearer {ADMIN}").parse().expect("header"),
+    );
+    let (mut ws, _) = tokio_tungstenite::connect_async(request)
+        .await
+        .expect("connects");
+    assert_eq!(next_json(&mut ws).await["type"], "hello");
+    let scans_path = format!("/api/v1/sessions/{session_id}/scans");
+    let post = |b: &gateway::Batch| s.post(&scans_path, Some(ADMIN), b.body.clone());
+    // Up to 3.9 s: lrf-b has been silent for 1.9 s, longer than the default 1 s.
+    let (before, after): (Vec<_>, Vec<_>) =
+        batches.iter().partition(|b| b.last_stamp - start < 3.9);
+    for b in &before {
+        assert_eq!(post(b).await.0, 202);
+    }
+    s.wait_processed(&session_id).await;
+    let gauge = format!("lidarspace_sensors_down{{session_id=\"{session_id}\"}}");
+    assert_eq!(s.metric(&gauge).await, 1.0);
+    let down = loop {
+        let msg = next_json(&mut ws).await;
+        if msg["type"] == "sensor" {
+            break msg;
+        }
+    };
+    assert_eq!(down["sensor_id"], "lrf-b");
+    assert_eq!(down["state"], "down");
+    let down_at = down["stamp"].as_f64().expect("stamp") - start;
+    assert!((2.97..3.0).contains(&down_at), "{down}");
+    for b in &after {
+        assert_eq!(post(b).await.0, 202);
+    }
+    s.wait_processed(&session_id).await;
+    let up = loop {
+        let msg = next_json(&mut ws).await;
+        if msg["type"] == "sensor" {
+            break msg;
+        }
+    };
+    assert_eq!(
+        (up["sensor_id"].as_str(), up["state"].as_str()),
+        (Some("lrf-b"), Some("up"))
+    );
+    assert!(up["stamp"].as_f64().expect("stamp") - start >= 4.0, "{up}");
+    assert_eq!(s.metric(&gauge).await, 0.0);
+}

@@ -175,6 +175,13 @@ function handleLiveMessage(msg) {
     case 'event':
       onZoneEvent(msg.event);
       break;
+    case 'sensor':
+      // A sensor declared down (silent: frames no longer wait for it) or back up.
+      for (const sensor of state.sensors) {
+        if (sensor.sensor_id === msg.sensor_id) sensor.down = msg.state === 'down';
+      }
+      dirty = true;
+      break;
     default:
       // Newer servers may send more types; they are not errors.
       break;

@@ -210,6 +210,16 @@ function drawSensorBody(ctx, cam, sensor, colour) {
   ctx.moveTo(sx, sy);
   ctx.lineTo(fx, fy);
   ctx.stroke();
+  if (sensor.down) {
+    // Declared down by the server (its live `sensor` message): a red ring and badge.
+    ctx.strokeStyle = '#ff4d4d';
+    ctx.lineWidth = 3;
+    ctx.beginPath();
+    ctx.arc(sx, sy, 11, 0, 2 * Math.PI);
+    ctx.stroke();
+    label(ctx, `${sensor.sensor_id} down`, sx + 9, sy + 16, '#ff4d4d');
+    return;
+  }
   label(ctx, sensor.sensor_id, sx + 9, sy + 16, colour);
 }
 

@@ -84,6 +84,8 @@ pub struct Metrics {
     pub checkpoint_age_seconds: Family<SessionLabels, SecondsGauge>,
     /// Per open session: wall-clock time its worker took to restore and replay after the start.
     pub restore_seconds: Family<SessionLabels, SecondsGauge>,
+    /// Per open session: sensors declared down (silent for the room's `sensor_down_s`).
+    pub sensors_down: Family<SessionLabels, Gauge>,
     /// Zone definitions created, changed or deleted.
     pub zone_changes: Counter,
     /// Zone events made by the workers (each once, live and stored).
@@ -288,6 +290,12 @@ impl Metrics {
             "Time an open session's worker took at start to restore its checkpoint and replay the journal after it",
             restore_seconds.clone(),
         );
+        let sensors_down = Family::<SessionLabels, Gauge>::default();
+        registry.register(
+            "sensors_down",
+            "Sensors of an open session declared down: silent for the room's sensor_down_s of scan time, so frames no longer wait for them",
+            sensors_down.clone(),
+        );
         let zone_changes = Counter::default();
         registry.register(
             "zone_changes",
@@ -435,6 +443,7 @@ impl Metrics {
             checkpoint_restore_failures,
             checkpoint_age_seconds,
             restore_seconds,
+            sensors_down,
             zone_changes,
             zone_events,
             zone_rows_pruned,

@@ -39,6 +39,23 @@ pub enum LiveMessage {
     /// Every zone's occupancy and counters after the frame at `stamp`: sent when any of
     /// them changed, and once after `hello` while a session is open.
     Counts { stamp: f64, zones: Vec<ZoneCount> },
+    /// A sensor was declared down (silent for the room's `sensor_down_s` of scan time:
+    /// frames no longer wait for it) or is back up (its next scan), at scan time `stamp`.
+    Sensor {
+        stamp: f64,
+        sensor_id: String,
+        state: SensorStatus,
+    },
+}
+
+/// Whether a sensor is sending scans.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SensorStatus {
+    /// Sending: its scans are fused.
+    Up,
+    /// Silent for longer than the room's `sensor_down_s`.
+    Down,
 }
 
 impl LiveMessage {
@@ -53,6 +70,23 @@ impl LiveMessage {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sensor_messages_name_the_sensor_and_its_state() {
+        let down = LiveMessage::Sensor {
+            stamp: 12.5,
+            sensor_id: "lrf-b".into(),
+            state: SensorStatus::Down,
+        };
+        let value: serde_json::Value = serde_json::from_str(&down.to_json()).expect("JSON");
+        assert_eq!(value["type"], "sensor");
+        assert_eq!(value["sensor_id"], "lrf-b");
+        assert_eq!(value["state"], "down");
+        assert_eq!(
+            serde_json::from_str::<LiveMessage>(&down.to_json()).expect("reads back"),
+            down
+        );
+    }
 
     #[test]
     fn messages_are_tagged_by_type_and_read_back() {

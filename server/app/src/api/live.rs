@@ -22,7 +22,7 @@ use axum::extract::{FromRequestParts, Path, Query, State};
 use axum::http::request::Parts;
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::Response;
-use lidarspace_model::live::LiveMessage;
+use lidarspace_model::live::{LiveMessage, SensorStatus};
 use lidarspace_model::{Room, Sensor, SessionState, Zone};
 use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
@@ -860,6 +860,19 @@ fn render(event: &LiveEvent, carries: Carries) -> Option<String> {
             event: event.clone(),
         },
         LiveEvent::Counts(counts) => counts_message(counts),
+        LiveEvent::Sensor {
+            stamp,
+            sensor_id,
+            down,
+        } => LiveMessage::Sensor {
+            stamp: *stamp,
+            sensor_id: sensor_id.clone(),
+            state: if *down {
+                SensorStatus::Down
+            } else {
+                SensorStatus::Up
+            },
+        },
         LiveEvent::Zones(_) => return None,
     };
     Some(message.to_json())

@@ -52,6 +52,12 @@ pub enum LiveEvent {
     Zone(ZoneEvent),
     /// Every zone's counts after a frame, when they changed.
     Counts(Arc<ZoneCounts>),
+    /// A sensor declared down (silent for `sensor_down_s`) or back up, in scan time.
+    Sensor {
+        stamp: f64,
+        sensor_id: String,
+        down: bool,
+    },
     /// The room's current zones and lines, each time the worker reads them (when the session
     /// starts and after each change); for Foxglove's `/zones` (our JSON stream has no such message).
     Zones(Arc<Vec<Zone>>),

@@ -39,6 +39,8 @@ struct ChunkOutput {
     late_seqs: Vec<i64>,
     processed: i64,
     points: Vec<LiveEvent>,
+    /// Sensors declared down or back up ([`LiveEvent::Sensor`]).
+    sensor_changes: Vec<LiveEvent>,
     /// The map, when it changed and is due to be published.
     map: Option<MapSnapshot>,
     /// The state after this chunk, when a checkpoint was due.
@@ -270,6 +272,15 @@ impl Pipeline {
                 room_from_sensor: row.pose.map(|p| p.room_from_sensor()),
             };
             let result = self.pipeline.process(&scan);
+            for change in &result.sensor_changes {
+                if let Some(sensor) = self.pipeline.sensors().get(change.sensor) {
+                    out.sensor_changes.push(LiveEvent::Sensor {
+                        stamp: change.stamp,
+                        sensor_id: sensor.id.clone(),
+                        down: !change.up,
+                    });
+                }
+            }
             self.feed_map(&scan);
             out.processed += 1;
             self.evaluate_zones(&result.frames, &mut out.zones);
@@ -482,6 +493,13 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
         for event in out.points {
             let _ = handle.live.send(Arc::new(event));
         }
+        for event in out.sensor_changes {
+            let _ = handle.live.send(Arc::new(event));
+        }
+        metrics
+            .sensors_down
+            .get_or_create(&labels)
+            .set(i64::try_from(pipeline.pipeline.sensors_down()).unwrap_or(i64::MAX));
         publish_frames(&handle, &commit.frames);
         publish_zones(&sessions, &handle, &commit.zone_events, out.zones.counts);
         unstored.add(commit);
@@ -536,6 +554,7 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
     }
     metrics.checkpoint_age_seconds.remove(&labels);
     metrics.restore_seconds.remove(&labels);
+    metrics.sensors_down.remove(&labels);
 }
 
 fn publish_frames(handle: &SessionHandle, frames: &[Frame]) {

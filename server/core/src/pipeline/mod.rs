@@ -9,7 +9,8 @@
 //! 4. [`cluster`]: area-divided grid (default) or mean shift representatives,
 //!    segmented into person candidates;
 //! 5. [`ellipse`]: torso centre by incomplete-ellipse fit;
-//! 6. [`fusion`]: scans of all sensors gathered into frames on a grid of scan time;
+//! 6. [`fusion`]: scans of all sensors gathered into frames on a grid of scan time
+//!    (a sensor silent for `sensor_down_s` is declared down and not waited for);
 //! 7. [`tracker`]: constant-velocity Kalman tracks with Hungarian assignment
 //!    ([`assignment`]).
 //!
@@ -70,6 +71,7 @@ use cluster::segment::{Segment, Segmenter};
 use cluster::{ClusterPoint, Representative};
 use ellipse::TorsoModel;
 use foreground::{BeamDirections, ForegroundPoint};
+pub use fusion::SensorChange;
 use fusion::{Fusion, PendingFrame};
 use tracker::{Detection, TrackStatus, Tracker, TrackerParams};
 
@@ -192,6 +194,9 @@ declare_settings! {
         fit_iterations: usize = 8, closed(1.0, 200.0), "iterations";
         /// Longest a frame waits for a silent sensor, seconds of scan time.
         fusion_lag_s: f64 = 0.25, above(0.0, 10.0), "s";
+        /// A sensor whose newest scan is this much older than the newest scan of any sensor is
+        /// declared down: frames stop waiting for it until its next scan, seconds of scan time.
+        sensor_down_s: f64 = 1.0, above(0.0, 3600.0), "s";
         /// Spacing of the fused frames on the grid of scan time, seconds.
         frame_interval_s: f64 = 0.025, closed(0.001, 1.0), "s";
         /// Assignment gate around a freshly updated track, metres.
@@ -358,6 +363,8 @@ pub struct ScanOutput {
     pub frames: Vec<Frame>,
     /// The scan's foreground returns in the room frame.
     pub foreground: Vec<Point2<f64>>,
+    /// Sensors this scan showed to be down or brought back up.
+    pub sensor_changes: Vec<SensorChange>,
 }
 
 /// Per-sensor state of stages 1–3.
@@ -442,6 +449,7 @@ impl RoomPipeline {
             sensors.len(),
             settings.frame_interval_s,
             settings.fusion_lag_s,
+            settings.sensor_down_s,
         );
         let standing = standing::StandingSearch::new(
             sensors.len(),
@@ -516,7 +524,7 @@ impl RoomPipeline {
             }
             _ => sensor.room_from_sensor,
         };
-        self.fusion.note_scan(s, stamp);
+        self.fusion.note_scan(s, stamp, &mut out.sensor_changes);
         let window_s = self.settings.standing_start_s;
         let in_window = self.standing.note_scan(s, stamp, &scan.ranges, window_s);
         let last_stamps: Vec<f64> = (0..self.sensors.len())
@@ -658,6 +666,16 @@ impl RoomPipeline {
                 self.fusion.add(stamp, &points);
             }
         }
+    }
+
+    /// Number of sensors currently down (see [`fusion`]).
+    pub fn sensors_down(&self) -> usize {
+        self.fusion.down_count()
+    }
+
+    /// Whether sensor `sensor` is currently down.
+    pub fn is_sensor_down(&self, sensor: usize) -> bool {
+        self.fusion.is_down(sensor)
     }
 
     /// People found standing still from the first scan (0 until the search ran).
@@ -975,5 +993,38 @@ mod tests {
         let b = run(&chunked);
         assert_eq!(a, b);
         assert!(a.iter().filter(|f| !f.people.is_empty()).count() > 60);
+    }
+
+    /// The simulated sensor outage: declared down `sensor_down_s` after its last
+    /// scan, back up at its first scan after the outage, frames not held once down.
+    #[test]
+    fn a_sensor_going_silent_is_declared_down_and_comes_back() {
+        let mut scenario = crate::sim::scenarios::sensor_goes_silent();
+        scenario.duration_s = 25.0;
+        let settings = Settings::default();
+        let mut p = RoomPipeline::new(scenario.sensors.clone(), settings.clone());
+        let mut changes = Vec::new();
+        let mut worst_wait_down: f64 = 0.0;
+        let t0 = scenario.start_stamp;
+        for sim in crate::sim::Simulator::new(scenario.clone(), 6) {
+            let out = p.process(&sim.scan);
+            changes.extend(out.sensor_changes);
+            let t = sim.scan.stamp - t0;
+            if (14.0..21.9).contains(&t) {
+                assert!(p.is_sensor_down(1) && p.sensors_down() == 1, "{t}");
+                for f in &out.frames {
+                    worst_wait_down = worst_wait_down.max(sim.scan.stamp - f.stamp);
+                }
+            }
+        }
+        assert_eq!(changes.len(), 2, "{changes:?}");
+        assert_eq!((changes[0].sensor, changes[0].up), (1, false));
+        let down_at = changes[0].stamp - t0;
+        assert!((12.97..13.0).contains(&down_at), "{down_at}");
+        assert_eq!((changes[1].sensor, changes[1].up), (1, true));
+        assert!((22.0..22.03).contains(&(changes[1].stamp - t0)));
+        assert_eq!(p.sensors_down(), 0);
+        // Frames come as soon as the two live sensors have reported.
+        assert!(worst_wait_down < 0.06, "{worst_wait_down}");
     }
 }
