@@ -112,13 +112,14 @@ impl Server {
         Ok(Server { child, base })
     }
 
-    /// Resident memory, bytes.
-    fn rss_bytes(&self) -> f64 {
+    /// Resident memory, bytes: in total (`VmRSS`) or one part of it (`RssAnon`:
+    /// the heap; `RssFile`: mapped files, the binary's own pages among them).
+    fn rss_bytes(&self, field: &str) -> f64 {
         let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id()))
             .unwrap_or_default();
         status
             .lines()
-            .find_map(|l| l.strip_prefix("VmRSS:"))
+            .find_map(|l| l.strip_prefix(field)?.strip_prefix(':'))
             .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
             .unwrap_or(0.0)
             * 1024.0
@@ -361,7 +362,7 @@ async fn main() -> anyhow::Result<()> {
     // rows kept (the steady state once the retention is reached), in total and
     // for the main file and the WAL (with its shared memory) apart.
     println!(
-        "{:>4} {:>10} {:>12} {:>9} {:>9} {:>9} {:>7} {:>7} {:>7} {:>7} {:>7} {:>8}",
+        "{:>4} {:>10} {:>12} {:>9} {:>9} {:>9} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>8}",
         "hour",
         "scans",
         "journal kept",
@@ -373,6 +374,7 @@ async fn main() -> anyhow::Result<()> {
         "main/kp",
         "WAL/kp",
         "RSS MB",
+        "anon MB",
         "wall s"
     );
     let loops_per_hour = (o.hour_seconds / o.loop_seconds).max(1);
@@ -405,7 +407,7 @@ async fn main() -> anyhow::Result<()> {
         let total: usize = accepted.iter().sum();
         let per_kept = |b: f64| b / kept.max(1) as f64;
         println!(
-            "{hour:>4} {total:>10} {kept:>12} {:>9.1} {:>9.1} {:>9.1} {:>7.0} {:>7.0} {:>7.0} {:>7.0} {:>7.1} {:>8.1}",
+            "{hour:>4} {total:>10} {kept:>12} {:>9.1} {:>9.1} {:>9.1} {:>7.0} {:>7.0} {:>7.0} {:>7.0} {:>7.1} {:>7.1} {:>8.1}",
             bytes / 1e6,
             main_bytes / 1e6,
             wal_bytes / 1e6,
@@ -413,7 +415,8 @@ async fn main() -> anyhow::Result<()> {
             per_kept(bytes),
             per_kept(main_bytes),
             per_kept(wal_bytes),
-            server.rss_bytes() / 1e6,
+            server.rss_bytes("VmRSS") / 1e6,
+            server.rss_bytes("RssAnon") / 1e6,
             started.elapsed().as_secs_f64()
         );
         if o.rooms > 1 {
@@ -471,8 +474,10 @@ async fn main() -> anyhow::Result<()> {
             let slowest = seconds.iter().copied().fold(0.0, f64::max);
             println!(
                 "     SIGKILL after hour {hour}: listening {listening:.2} s, first new scan processed \
-                 {slowest:.2} s after the restart{}",
-                if o.rooms > 1 { " (slowest room)" } else { "" }
+                 {slowest:.2} s after the restart{}; RSS then {:.1} MB ({:.1} MB anon)",
+                if o.rooms > 1 { " (slowest room)" } else { "" },
+                server.rss_bytes("VmRSS") / 1e6,
+                server.rss_bytes("RssAnon") / 1e6,
             );
             if o.rooms > 1 {
                 let each: Vec<String> = seconds.iter().map(|s| format!("{s:.2}")).collect();
