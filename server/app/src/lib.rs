@@ -35,6 +35,7 @@ pub mod gateway;
 pub mod gateway_cmd;
 pub mod import;
 pub mod mcap_out;
+pub mod memory;
 pub mod metrics;
 pub mod mqtt;
 pub mod replay;
@@ -115,6 +116,7 @@ pub async fn build(mut config: Config) -> anyhow::Result<(axum::Router, AppState
         metrics.clone(),
     );
     webhooks::spawn(store.clone(), metrics.clone(), config.webhooks);
+    memory::spawn_trim();
     if let Some(mqtt) = config.mqtt.clone() {
         mqtt::spawn(store.clone(), sessions.clone(), metrics.clone(), mqtt);
     }

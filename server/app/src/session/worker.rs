@@ -370,9 +370,6 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
     // Zones before the rebuild: it evaluates them too, so their state is where it was.
     refresh_zones(&store, &handle, &mut pipeline).await;
     pipeline = rebuild(&store, &handle, pipeline, checkpoint_seq, cursor).await;
-    if row.processed_seq > 0 {
-        release_freed_heap();
-    }
     pipeline.map.set_max_grid_bytes(max_map_bytes);
     pipeline.map.set_max_lines(max_map_lines);
     metrics
@@ -384,6 +381,8 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
 
     // Rows come from the inbox once the journal has been read up to its end.
     let mut reading_journal = true;
+    // A restart's restore, rebuild and catch-up are over once that first happens.
+    let mut restarted = row.processed_seq > 0;
     let mut unstored = Unstored::default();
     loop {
         apply_pose_updates(&handle, &mut pipeline);
@@ -396,6 +395,11 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
                 continue;
             }
         };
+        if restarted && !reading_journal {
+            // The restore's peak (tens of MB) need not wait for the next periodic trim.
+            restarted = false;
+            crate::memory::release_freed_heap();
+        }
         if rows.is_empty() {
             // Not merely closing: a group commit of this session's scans may still
             // be under way then, and its rows would arrive after the worker left.
@@ -824,25 +828,6 @@ async fn rebuild(
     }
     tracing::info!(session = %handle.id, after_seq, replayed, "pipeline rebuilt from the journal");
     pipeline
-}
-
-/// Hands the heap pages freed since the start back to the system. The restore and
-/// the rebuild's journal reads peak at tens of MB for a moment; glibc's malloc keeps
-/// such freed pages in its arenas for good (they are free, not leaked: the bench's
-/// RSS after a restart was 53 MB anon, 14 MB once trimmed, as in a run never
-/// restarted), so without this a restarted server stays that much bigger.
-fn release_freed_heap() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    {
-        unsafe extern "C" {
-            fn malloc_trim(pad: usize) -> std::ffi::c_int;
-        }
-        // SAFETY: malloc_trim only returns free memory of glibc's own arenas to the
-        // system; it takes no pointers and is safe to call from any thread.
-        unsafe {
-            malloc_trim(0);
-        }
-    }
 }
 
 /// After the map is stored: keeps it for readers of the open session and tells live clients.
