@@ -392,6 +392,8 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
 
     // Rows come from the inbox once the journal has been read up to its end.
     let mut reading_journal = true;
+    // A restart's restore, rebuild and catch-up are over once that first happens.
+    let mut restarted = row.processed_seq > 0;
     let mut unstored = Unstored::default();
     loop {
         apply_pose_updates(&handle, &mut pipeline);
@@ -404,6 +406,11 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
                 continue;
             }
         };
+        if restarted && !reading_journal {
+            // The restore's peak (tens of MB) need not wait for the next periodic trim.
+            restarted = false;
+            crate::memory::release_freed_heap();
+        }
         if rows.is_empty() {
             // Not merely closing: a group commit of this session's scans may still
             // be under way then, and its rows would arrive after the worker left.
