@@ -49,6 +49,22 @@ fn ws_url(s: &Server, path: &str) -> String {
     format!("{}{}", s.base.replacen("http", "ws", 1), path)
 }
 
+type LiveSocket =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+/// A live stream at `path`, opened with the admin token in the `authorization` header.
+async fn connect_as_admin(s: &Server, path: &str) -> LiveSocket {
+    let mut request = ws_url(s, path).into_client_request().expect("request");
+    request.headers_mut().insert(
+        "authorization",
+        format!("Bearer {ADMIN}").parse().expect("header"),
+    );
+    tokio_tungstenite::connect_async(request)
+        .await
+        .expect("connects")
+        .0
+}
+
 async fn next_json<S>(ws: &mut S) -> Value
 where
     S: StreamExt<Item = Result<Message, tokio_tungstenite::tungstenite::Error>> + Unpin,
@@ -70,19 +86,11 @@ async fn hello_then_frames_matching_the_people_route() {
     let (_dir, db) = temp_db();
     let s = Server::start(&db, &[]);
     let (_room_id, session_id, batches) = setup(&s).await;
-    let mut request = ws_url(
+    let mut ws = connect_as_admin(
         &s,
         &format!("/api/v1/sessions/{session_id}/live?points=foreground"),
     )
-    .into_client_request()
-    .expect("request");
-    request.headers_mut().insert(
-        "authorization",
-        format!("Bearer {ADMIN}").parse().expect("header"),
-    );
-    let (mut ws, _) = tokio_tungstenite::connect_async(request)
-        .await
-        .expect("connects");
+    .await;
     let hello = next_json(&mut ws).await;
     assert_eq!(hello["type"], "hello");
     assert_eq!(hello["session_id"], session_id.as_str());
@@ -278,19 +286,7 @@ async fn clients_that_never_read_do_not_hold_up_ingest() {
     // 1081 × 2 coordinates per scan per client (tens of MB over this recording).
     let mut idle = Vec::new();
     for _ in 0..5 {
-        let mut request = ws_url(&s, &format!("/api/v1/rooms/{room_id}/live?points=all"))
-            .into_client_request()
-            .expect("request");
-        request.headers_mut().insert(
-            "authorization",
-            format!("Bearer {ADMIN}").parse().expect("header"),
-        );
-        idle.push(
-            tokio_tungstenite::connect_async(request)
-                .await
-                .expect("connects")
-                .0,
-        );
+        idle.push(connect_as_admin(&s, &format!("/api/v1/rooms/{room_id}/live?points=all")).await);
     }
     let (_, watched_s) = ingest_session(&s, &room_id, &batches).await;
     let rss_after = resident_bytes(s.child.id());
@@ -364,16 +360,7 @@ async fn a_silent_sensor_is_announced_down_then_up() {
         });
     let start = scenario.start_stamp;
     let batches = gateway::batches(scenario, 5, 4, 0.0);
-    let mut request = ws_url(&s, &format!("/api/v1/sessions/{session_id}/live"))
-        .into_client_request()
-        .expect("request");
-    request.headers_mut().insert(
-        "authorization",
-        format!("Bearer {ADMIN}").parse().expect("header"),
-    );
-    let (mut ws, _) = tokio_tungstenite::connect_async(request)
-        .await
-        .expect("connects");
+    let mut ws = connect_as_admin(&s, &format!("/api/v1/sessions/{session_id}/live")).await;
     assert_eq!(next_json(&mut ws).await["type"], "hello");
     let scans_path = format!("/api/v1/sessions/{session_id}/scans");
     let post = |b: &gateway::Batch| s.post(&scans_path, Some(ADMIN), b.body.clone());

@@ -42,6 +42,26 @@ struct Candidates {
     near_since: f64,
 }
 
+impl Candidates {
+    /// Follows a return `z` farther than the background: true once the same surface
+    /// has been seen for `stable_s` (then both candidates are cleared), false while
+    /// it is new or still settling.
+    fn farther_holds(&mut self, z: f32, stamp: f64, same: f32, stable_s: f64) -> bool {
+        // Written so that a NaN candidate (none yet) starts a new one.
+        if (z - self.far).abs() <= same {
+            let holds = stamp - self.far_since >= stable_s;
+            if holds {
+                self.far = f32::NAN;
+                self.near = f32::NAN;
+            }
+            return holds;
+        }
+        self.far = z;
+        self.far_since = stamp;
+        false
+    }
+}
+
 /// The background state of every beam of one sensor. Beams may be *held*
 /// ([`Background::hold`]): a person stands there from the first scan, so their
 /// returns are foreground until the surface behind them shows and replaces them.
@@ -181,16 +201,9 @@ impl Background {
                 };
                 if z > *held + margin {
                     // Past the person: once it holds, the hole they leave is repaired.
-                    if (z - c.far).abs() <= same {
-                        if stamp - c.far_since >= params.stable_s {
-                            *bg = z;
-                            *held = f32::NAN;
-                            c.far = f32::NAN;
-                            c.near = f32::NAN;
-                        }
-                    } else {
-                        c.far = z;
-                        c.far_since = stamp;
+                    if c.farther_holds(z, stamp, same, params.stable_s) {
+                        *bg = z;
+                        *held = f32::NAN;
                     }
                 } else {
                     c.far = f32::NAN;
@@ -211,15 +224,8 @@ impl Background {
             }
             if z > *bg + margin {
                 // Farther than the background: what stood there has moved away.
-                if (z - c.far).abs() <= same {
-                    if stamp - c.far_since >= params.stable_s {
-                        *bg = z;
-                        c.far = f32::NAN;
-                        c.near = f32::NAN;
-                    }
-                } else {
-                    c.far = z;
-                    c.far_since = stamp;
+                if c.farther_holds(z, stamp, same, params.stable_s) {
+                    *bg = z;
                 }
             } else if z < *bg - margin {
                 c.far = f32::NAN;
