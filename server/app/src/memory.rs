@@ -35,7 +35,8 @@ pub fn spawn_trim() -> tokio::task::JoinHandle<()> {
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         loop {
             tick.tick().await;
-            release_freed_heap();
+            // The trim walks every arena: off the async threads, so no request waits on it.
+            let _ = tokio::task::spawn_blocking(release_freed_heap).await;
         }
     })
 }
