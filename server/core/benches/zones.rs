@@ -1,7 +1,8 @@
 //! Counting accuracy of zones on the simulated scenarios.
 //!
 //! `cargo bench -p lidarspace-core --bench zones` (harness = false). Runs every
-//! built-in scenario through `RoomPipeline` with default settings, evaluates the
+//! built-in scenario, then the harder ones of `scenarios::harder` (issue #21),
+//! through `RoomPipeline` with default settings, evaluates the
 //! paper room's zones and lines (`sim::paper_room_zones`) on the tracks and, with
 //! the same evaluator, on the simulator's ground truth at the same stamps, and
 //! prints per scenario: frames, the share of (frame, polygon) pairs whose
@@ -35,7 +36,14 @@ fn main() {
         "{:<18} {:>4} {:>6} {:>10} {:>10}  lines: id tracked in/out vs true in/out",
         "scenario", "seed", "frames", "occ_exact", "occ_±1fr"
     );
-    for scenario in scenarios::for_bench(only.as_deref(), smoke) {
+    let list = scenarios::for_bench(only.as_deref(), smoke)
+        .into_iter()
+        .chain(scenarios::for_bench_of(
+            scenarios::harder(),
+            only.as_deref(),
+            smoke,
+        ));
+    for scenario in list {
         for seed in 1..=seeds {
             let (frames, truth) = run_scenario(&scenario, seed, &settings);
             let agreement = zone_agreement(&zones, &zone_settings, &frames, &truth);

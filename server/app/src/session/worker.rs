@@ -61,8 +61,9 @@ struct StateBytes {
 const WORKER_KIND: Kind = Kind {
     name: "worker",
     magic: *b"LSWK",
-    // Bump when the fields of WorkerState change.
-    version: 2,
+    // Bump when the fields of WorkerState (the zone evaluator's included) change;
+    // 3: counting lines remember unseen tracks.
+    version: 3,
 };
 
 /// What [`Pipeline`] holds besides the pipeline and the map builder.

@@ -25,7 +25,10 @@
 //! - **Losses.** A track id that was in the previous frame and is not in this
 //!   one has ended (the tracker already reports an unseen track for a while
 //!   before dropping it): each visit it had exits with cause `lost` at this
-//!   frame's stamp. An id that comes back later is a new birth.
+//!   frame's stamp. An id that comes back later is a new birth for polygons.
+//!   A counting line keeps an unseen track's side for [`UNSEEN_LINE_MEMORY_S`]
+//!   (the tracker keeps an id through occlusions that short): a person who
+//!   crossed while hidden behind another is counted when seen again beyond the band.
 //! - **Dwell** of a visit is the exit stamp minus the enter stamp.
 //! - **Loitering** is raised once per visit, at the first frame at which the
 //!   visit has lasted the zone's `loitering_s`.
@@ -51,6 +54,12 @@ use crate::pipeline::Frame;
 /// find the side it came from, seconds: about twice the time the tracker takes to
 /// confirm a track (3 detections at 40 frames/s).
 pub const BIRTH_LOOKBACK_S: f64 = 0.2;
+
+/// How long a counting line remembers the side of a track that is no longer
+/// reported, seconds: the pipeline's default `track_delete_s`, the longest an id
+/// stays unseen and then comes back. Ids are never reused, so a returning id is
+/// the same person.
+pub const UNSEEN_LINE_MEMORY_S: f64 = 2.0;
 
 /// Tunables of the evaluation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -272,6 +281,8 @@ struct LineTrack {
     along: f64,
     /// Whether its last pass over the line went through the segment.
     passed_through: bool,
+    /// Stamp of the first frame it was missing from, while it is unseen.
+    unseen_since: Option<f64>,
 }
 
 /// The per-zone state that lives from frame to frame.
@@ -520,8 +531,15 @@ impl ZoneState {
             }
             Presence::Line { tracks } => {
                 for track_id in lost {
-                    tracks.remove(track_id);
+                    if let Some(track) = tracks.get_mut(track_id) {
+                        track.unseen_since.get_or_insert(stamp);
+                    }
                 }
+                tracks.retain(|_, track| {
+                    track
+                        .unseen_since
+                        .is_none_or(|since| stamp - since <= UNSEEN_LINE_MEMORY_S)
+                });
                 let [from, to] = match self.definition.points.as_slice() {
                     [from, to] => [*from, *to],
                     _ => return, // validation guarantees two points
@@ -544,6 +562,7 @@ impl ZoneState {
                                 distance_m,
                                 along,
                                 passed_through: false,
+                                unseen_since: None,
                             };
                         }
                         // Born on the band: the side it came from, where its velocity puts it
@@ -563,8 +582,10 @@ impl ZoneState {
                                 along
                             },
                             passed_through: false,
+                            unseen_since: None,
                         }
                     });
+                    track.unseen_since = None;
                     if (track.distance_m > 0.0) != (distance_m > 0.0) {
                         // Where the step from the last frame met the line, as a fraction of its length.
                         let t = track.distance_m / (track.distance_m - distance_m);

@@ -292,6 +292,40 @@ fn a_track_born_on_a_line_band_takes_the_side_it_came_from() {
     assert_eq!(run(-1.0, &[0.2, 0.1, -0.1]), [Direction::In]);
 }
 
+/// A person hidden behind another while crossing keeps their id (the tracker
+/// coasts it); the line remembers their side, so the crossing counts when they
+/// are seen again, unless they stayed unseen longer than the tracker keeps ids.
+#[test]
+fn a_crossing_made_while_unseen_counts_when_the_track_is_seen_again() {
+    // From (0, 0) to (0, 2): its left ("in") is −x; the band is ±0.05 m.
+    let lines = vec![line(2, [0.0, 0.0], [0.0, 2.0])];
+    let run = |unseen_frames: usize| {
+        let mut evaluator = ZoneEvaluator::new(ZoneSettings::default(), lines.clone());
+        let mut frames: Vec<Vec<(u64, f64, f64)>> = [0.3, 0.15, 0.02]
+            .iter()
+            .map(|&x| vec![(1, x, 1.0), (2, 1.0, 1.5)])
+            .collect();
+        frames.extend((0..unseen_frames).map(|_| vec![(2, 1.0, 1.5)]));
+        frames.push(vec![(1, -0.2, 1.0), (2, 1.0, 1.5)]);
+        frames.push(vec![(1, -0.4, 1.0), (2, 1.0, 1.5)]);
+        let mut crossings = Vec::new();
+        for (k, people) in frames.iter().enumerate() {
+            for e in evaluator.evaluate(&frame(k, people)).events {
+                if let EventKind::Crossing { direction } = e.kind {
+                    crossings.push((e.track_id, direction));
+                }
+            }
+        }
+        crossings
+    };
+    // 8 frames (0.2 s) unseen, then beyond the band on the other side: one crossing in.
+    assert_eq!(run(8), [(Some(1), Direction::In)]);
+    // Unseen for longer than the memory: forgotten, so seen again it is a
+    // new track with no crossing.
+    let frames_forgotten = (evaluator::UNSEEN_LINE_MEMORY_S / 0.025) as usize + 2;
+    assert!(run(frames_forgotten).is_empty());
+}
+
 #[test]
 fn walking_round_the_end_of_a_line_is_not_a_crossing() {
     let mut evaluator = ZoneEvaluator::new(
