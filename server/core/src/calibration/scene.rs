@@ -3,7 +3,7 @@
 //! Every sensor's background (its per-beam view of the empty room) becomes a set
 //! of points with line normals, in the sensor's frame: a beam's normal is the
 //! line fitted through its neighbours within `normal_radius_m`, kept only where
-//! that fit is straight (`max_line_rms_m`) and has neighbours on both sides, so
+//! that fit is straight (`max_line_rms_m` plus the range noise) and has neighbours on both sides, so
 //! corners, depth edges and mixed pixels take no part; normals face the sensor.
 //!
 //! [`register`] then solves all poses together: one least squares over the
@@ -48,8 +48,8 @@ declare_settings! {
         huber_m: f64 = 0.01, closed(1e-4, 1.0), "m";
         /// Neighbours within this distance of a point fit its line, metres.
         normal_radius_m: f64 = 0.15, closed(0.01, 2.0), "m";
-        /// A point is used only where its neighbours lie on a line within this RMS, metres.
-        max_line_rms_m: f64 = 0.006, closed(1e-4, 0.5), "m";
+        /// A point is used only where its neighbours lie on a line within this RMS (plus the range noise), metres.
+        max_line_rms_m: f64 = 0.005, closed(1e-4, 0.5), "m";
         /// Fewest point pairs that make two views overlap.
         min_matches: usize = 50, closed(1.0, 1.0e6), "pairs";
         /// Most Gauss–Newton iterations.
@@ -266,14 +266,15 @@ fn surface_points(
         } else {
             (eig.eigenvalues[1], 1)
         };
-        if !(small.max(0.0).sqrt() <= settings.max_line_rms_m) {
+        // Straight within the model error plus the range noise (a short recording of a far wall is noisy).
+        let range = p.coords.norm();
+        if !(small.max(0.0).sqrt() <= settings.max_line_rms_m + model.range_sigma(range)) {
             continue;
         }
         let mut normal: Vector2<f64> = eig.eigenvectors.column(k).into_owned();
         if normal.dot(&p.coords) > 0.0 {
             normal = -normal;
         }
-        let range = p.coords.norm();
         // Grazing beams measure poorly (and drop out): keep incidence within 75°.
         if range <= 0.0 || (-normal.dot(&p.coords) / range) < 0.26 {
             continue;
