@@ -8,12 +8,20 @@
 //! 1 s of empty-room scans. Prints every sensor's position and angle error per
 //! trial; bar: ≤ 1 cm and ≤ 0.2° for every sensor in every trial.
 //!
+//! Bumped-sensor detection: `sensor_bumped` (the paper room, `lrf-b` knocked
+//! 3 cm / 1° at 12 s) through `RoomPipeline` with default settings, seeds 1–3:
+//! bar detected within 10 s of scan time, nothing else raised. Then normal scans
+//! (`three_rectangles`' people walking on, no bump) for `LIDARSPACE_NORMAL_S`
+//! seconds of scan time (default 3600): bar no warning raised; prints the largest
+//! offset any check found.
+//!
 //! Exits with status 1 when a bar is missed; a smoke run (built as a test, no
 //! `--bench`) runs one trial and checks nothing.
 
 use std::time::Instant;
 
 use lidarspace_core::calibration::scene::{SceneSettings, background_from_scans, register_room};
+use lidarspace_core::pipeline::{RoomPipeline, Settings};
 use lidarspace_core::sensor::{Sensor, SensorModel};
 use lidarspace_core::sim::{Room, Simulator, paper_sensors, scenarios};
 use nalgebra::{Isometry2, Vector2};
@@ -116,6 +124,8 @@ fn main() {
         );
     }
 
+    all_ok &= bump_detection(smoke);
+
     if smoke {
         println!("smoke run (no --bench): bars not checked");
         return;
@@ -125,4 +135,83 @@ fn main() {
         std::process::exit(1);
     }
     println!("all bars met");
+}
+
+/// The bump part (see the module doc); true when its bars are met.
+fn bump_detection(smoke: bool) -> bool {
+    let mut ok = true;
+    println!();
+    println!("bump detection (sensor_bumped: lrf-b 3 cm / 1° at 12 s)");
+    println!(
+        "{:>5} {:>10} {:>10} {:>10} {:>10} {:>7}",
+        "seed", "latency_s", "dx_mm", "dy_mm", "dtheta_deg", "others"
+    );
+    let seeds: u64 = if smoke { 1 } else { 3 };
+    for seed in 1..=seeds {
+        let scenario = scenarios::sensor_bumped();
+        let bump_at = scenario.start_stamp + scenario.sensor_bumps[0].at_s;
+        let mut pipeline = RoomPipeline::new(scenario.sensors.clone(), Settings::default());
+        let mut changes = Vec::new();
+        for s in Simulator::new(scenario, seed) {
+            changes.extend(pipeline.process(&s.scan).sensor_bumps);
+        }
+        let hit = changes.iter().find(|c| c.sensor == 1 && c.bumped);
+        let others = changes
+            .iter()
+            .filter(|c| c.sensor != 1 || !c.bumped)
+            .count();
+        match hit {
+            Some(c) => {
+                let latency = c.stamp - bump_at;
+                ok &= (0.0..=10.0).contains(&latency) && others == 0;
+                println!(
+                    "{seed:>5} {latency:>10.2} {:>10.1} {:>10.1} {:>10.3} {others:>7}",
+                    c.offset_m[0] * 1e3,
+                    c.offset_m[1] * 1e3,
+                    c.offset_rad.to_degrees()
+                );
+            }
+            None => {
+                ok = false;
+                println!("{seed:>5} not detected ({others} other changes)");
+            }
+        }
+    }
+    println!("truth: dx -21.2 mm, dy 21.2 mm, dtheta 1.000°; bar latency ≤ 10 s, no other warning");
+
+    let normal_s: f64 = std::env::var("LIDARSPACE_NORMAL_S")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(if smoke { 20.0 } else { 3600.0 });
+    let mut scenario = scenarios::three_rectangles();
+    scenario.duration_s = scenario.empty_lead_s + normal_s;
+    let mut pipeline = RoomPipeline::new(scenario.sensors.clone(), Settings::default());
+    let sensors = scenario.sensors.len();
+    let (mut raised, mut checks) = (0usize, 0usize);
+    let (mut worst_mm, mut worst_deg) = (0.0f64, 0.0f64);
+    let mut last: Vec<Option<[f64; 3]>> = vec![None; sensors];
+    let started = Instant::now();
+    for s in Simulator::new(scenario, 7) {
+        let out = pipeline.process(&s.scan);
+        raised += out.sensor_bumps.iter().filter(|c| c.bumped).count();
+        let k = s.scan.sensor;
+        let now = pipeline.sensor_bump_offset(k);
+        if now != last[k] {
+            if let Some([dx, dy, dt]) = now {
+                checks += 1;
+                worst_mm = worst_mm.max(dx.hypot(dy) * 1e3);
+                worst_deg = worst_deg.max(dt.abs().to_degrees());
+            }
+            last[k] = now;
+        }
+    }
+    let normal_ok = raised == 0 && checks > 0;
+    ok &= normal_ok;
+    println!(
+        "normal scans: {normal_s:.0} s of scan time, {checks} checks, {raised} warnings, largest offset \
+         {worst_mm:.2} mm / {worst_deg:.4}° (bounds 20 mm / 0.5°), {:.0} s wall: {}",
+        started.elapsed().as_secs_f64(),
+        if normal_ok { "met" } else { "MISSED" }
+    );
+    ok
 }

@@ -43,6 +43,7 @@ fn scenario(
         duration_s: empty_lead_s + walking_s,
         empty_lead_s,
         sensor_outages: Vec::new(),
+        sensor_bumps: Vec::new(),
     }
 }
 
@@ -550,6 +551,28 @@ pub fn sensor_goes_silent() -> Scenario {
     s
 }
 
+/// Extra (bumped-sensor detection, issue #21): `three_rectangles` with `lrf-b`
+/// knocked 3 cm (towards the room, along its view) and turned 1° at 12 s (its registered pose stays); 2 s + 28 s.
+pub fn sensor_bumped() -> Scenario {
+    let mut s = scenario(
+        "sensor_bumped",
+        "Three people walk their rectangles; one sensor is bumped by 3 cm / 1° mid-run.",
+        three_rectangle_walkers(),
+        PAPER_EMPTY_LEAD_S,
+        28.0,
+    );
+    let registered = s.sensors[1].room_from_sensor;
+    s.sensor_bumps.push(super::SensorBump {
+        sensor: 1,
+        at_s: 12.0,
+        room_from_sensor: nalgebra::Isometry2::new(
+            registered.translation.vector + nalgebra::Vector2::new(-0.0212, 0.0212),
+            registered.rotation.angle() + 1.0f64.to_radians(),
+        ),
+    });
+    s
+}
+
 /// A larger furnished room, 10 × 7 m: a cabinet and a shelf against the walls,
 /// two table boxes and a round pillar in the scan plane.
 pub fn large_room() -> Room {
@@ -616,6 +639,7 @@ pub fn large_room_four_sensors() -> Scenario {
         duration_s: PAPER_EMPTY_LEAD_S + 20.0,
         empty_lead_s: PAPER_EMPTY_LEAD_S,
         sensor_outages: Vec::new(),
+        sensor_bumps: Vec::new(),
     }
 }
 
