@@ -268,7 +268,8 @@ fn surface_points(
         };
         // Straight within the model error plus the range noise (a short recording of a far wall is noisy).
         let range = p.coords.norm();
-        if !(small.max(0.0).sqrt() <= settings.max_line_rms_m + model.range_sigma(range)) {
+        let line_rms = small.max(0.0).sqrt();
+        if line_rms.is_nan() || line_rms > settings.max_line_rms_m + model.range_sigma(range) {
             continue;
         }
         let mut normal: Vector2<f64> = eig.eigenvectors.column(k).into_owned();
@@ -611,7 +612,11 @@ fn check_constraints(
             .unwrap_or(0)
     };
     let sensor_of = |a: usize| slot.iter().position(|s| *s == Some(a)).unwrap_or(0);
-    if !(largest > 0.0) || smallest < settings.min_eigen_ratio * largest {
+    if largest.is_nan()
+        || smallest.is_nan()
+        || largest <= 0.0
+        || smallest < settings.min_eigen_ratio * largest
+    {
         let v: DVector<f64> = eig.eigenvectors.column(at).into_owned();
         let a = owner(&v);
         let (x, y, t) = (v[3 * a], v[3 * a + 1], v[3 * a + 2]);

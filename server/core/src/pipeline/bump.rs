@@ -162,7 +162,7 @@ impl BumpMonitor {
         is_static: impl Fn(usize, f32) -> bool,
         changes: &mut Vec<BumpChange>,
     ) {
-        if !(params.check_s > 0.0) || !stamp.is_finite() {
+        if params.check_s.is_nan() || params.check_s <= 0.0 || !stamp.is_finite() {
             return;
         }
         let window = (stamp / params.check_s).floor().clamp(-1.0e15, 1.0e15) as i64;
