@@ -13,11 +13,14 @@ use lidarspace_core::carmen;
 use lidarspace_core::codec::{self, Codec, RANGE_SCALE};
 use lidarspace_core::sim::{Simulator, scenarios};
 
-const CANDIDATES: [(&str, Codec); 8] = [
+const CANDIDATES: [(&str, Codec); 11] = [
     ("raw f32", Codec::Raw),
     ("f32 + zstd 1", Codec::RawZstd(1)),
     ("f32 + zstd 3", Codec::RawZstd(3)),
     ("mm deltas varint", Codec::Quantised),
+    ("mm deltas Rice", Codec::QuantisedRice),
+    ("mm deltas + zstd -5", Codec::QuantisedZstd(-5)),
+    ("mm deltas + zstd -1", Codec::QuantisedZstd(-1)),
     ("mm deltas + zstd 1", Codec::QuantisedZstd(1)),
     ("mm deltas + zstd 3", Codec::QuantisedZstd(3)),
     ("mm deltas + zstd 9", Codec::QuantisedZstd(9)),

@@ -23,6 +23,8 @@
 //! one zig-zag varint delta per value (0 at exceptions). The zstd layouts are
 //! the same bodies in one zstd frame.
 
+use std::cell::RefCell;
+
 /// Most values one encoded block may hold (the sensor model's beam limit).
 pub const MAX_VALUES: usize = 1_000_000;
 
@@ -42,6 +44,8 @@ pub enum Codec {
     Quantised,
     /// Quantised varint deltas with exceptions, in a zstd frame of this level.
     QuantisedZstd(i32),
+    /// Quantised deltas with exceptions, Rice-coded (one parameter per block).
+    QuantisedRice,
 }
 
 impl Codec {
@@ -56,6 +60,15 @@ const TAG_RAW: u8 = 1;
 const TAG_RAW_ZSTD: u8 = 2;
 const TAG_QUANTISED: u8 = 3;
 const TAG_QUANTISED_ZSTD: u8 = 4;
+const TAG_QUANTISED_RICE: u8 = 5;
+
+/// A Rice code's quotient from this on is an escape: this many one bits, then
+/// the zig-zagged delta in [`ESCAPE_BITS`] bits.
+const ESCAPE_Q: u64 = 16;
+/// Zig-zagged deltas of quanta below 2²⁴ are below 2²⁶.
+const ESCAPE_BITS: u32 = 26;
+/// Largest Rice parameter (deltas need no more bits than an escape's).
+const MAX_RICE_K: u32 = ESCAPE_BITS;
 
 /// Exception codes.
 const CANONICAL_NAN: u64 = 0;
@@ -98,10 +111,17 @@ pub fn encode(values: &[f32], scale: u32, codec: Codec) -> Vec<u8> {
     let scale = scale.max(1);
     let (body, quantised) = match codec {
         Codec::Raw | Codec::RawZstd(_) => (raw_body(values), false),
-        Codec::Quantised | Codec::QuantisedZstd(_) => match quantised_body(values, scale) {
+        Codec::Quantised | Codec::QuantisedZstd(_) => match quantised_body(values, scale, false)
+        {
             Some(body) => (body, true),
             None => (raw_body(values), false),
         },
+        Codec::QuantisedRice => {
+            return match quantised_body(values, scale, true) {
+                Some(body) => tagged(TAG_QUANTISED_RICE, &body),
+                None => tagged(TAG_RAW, &raw_body(values)),
+            };
+        }
     };
     let level = match codec {
         Codec::RawZstd(level) | Codec::QuantisedZstd(level) => Some(level),
@@ -113,20 +133,49 @@ pub fn encode(values: &[f32], scale: u32, codec: Codec) -> Vec<u8> {
         (true, false) => TAG_QUANTISED,
         (true, true) => TAG_QUANTISED_ZSTD,
     };
-    let mut out = vec![tag];
     match level {
         // Compressing into memory fails only on allocation failure; then the
         // body goes uncompressed, which decodes the same.
-        Some(level) => match zstd::bulk::compress(&body, level) {
-            Ok(compressed) => out.extend_from_slice(&compressed),
-            Err(_) => {
-                out[0] = if quantised { TAG_QUANTISED } else { TAG_RAW };
-                out.extend_from_slice(&body);
-            }
-        },
-        None => out.extend_from_slice(&body),
+        Some(level) => compress(tag, &body, level).unwrap_or_else(|| {
+            tagged(if quantised { TAG_QUANTISED } else { TAG_RAW }, &body)
+        }),
+        None => tagged(tag, &body),
     }
+}
+
+fn tagged(tag: u8, body: &[u8]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(1 + body.len());
+    out.push(tag);
+    out.extend_from_slice(body);
     out
+}
+
+thread_local! {
+    /// This thread's zstd contexts, set up once: creating a compression context
+    /// (its tables, hundreds of kB) cost more than compressing the scan in it
+    /// (`ZSTD_createCCtx` was the journal writer's third-largest symbol).
+    static COMPRESSOR: RefCell<Option<(i32, zstd::bulk::Compressor<'static>)>> =
+        const { RefCell::new(None) };
+    static DECOMPRESSOR: RefCell<Option<zstd::bulk::Decompressor<'static>>> =
+        const { RefCell::new(None) };
+}
+
+/// `tag` and `body` in one zstd frame of `level`, in this thread's context; None
+/// when zstd fails (allocation).
+fn compress(tag: u8, body: &[u8], level: i32) -> Option<Vec<u8>> {
+    COMPRESSOR.with(|slot| {
+        let mut slot = slot.try_borrow_mut().ok()?;
+        if slot.as_ref().is_none_or(|(l, _)| *l != level) {
+            *slot = Some((level, zstd::bulk::Compressor::new(level).ok()?));
+        }
+        let (_, compressor) = slot.as_mut()?;
+        let mut out = Vec::with_capacity(1 + zstd::zstd_safe::compress_bound(body.len()));
+        out.push(tag);
+        let mut cursor = std::io::Cursor::new(out);
+        cursor.set_position(1);
+        compressor.compress_to_buffer(body, &mut cursor).ok()?;
+        Some(cursor.into_inner())
+    })
 }
 
 /// The values encoded in `bytes` (any layout), bit for bit.
@@ -134,9 +183,10 @@ pub fn decode(bytes: &[u8]) -> Result<Vec<f32>, CodecError> {
     let (&tag, rest) = bytes.split_first().ok_or(CodecError::UnknownTag(None))?;
     match tag {
         TAG_RAW => decode_raw(rest),
-        TAG_QUANTISED => decode_quantised(rest),
+        TAG_QUANTISED => decode_quantised(rest, false),
+        TAG_QUANTISED_RICE => decode_quantised(rest, true),
         TAG_RAW_ZSTD => decode_raw(&decompress(rest, 4 * MAX_VALUES)?),
-        TAG_QUANTISED_ZSTD => decode_quantised(&decompress(rest, MAX_QUANTISED_BODY)?),
+        TAG_QUANTISED_ZSTD => decode_quantised(&decompress(rest, MAX_QUANTISED_BODY)?, false),
         other => Err(CodecError::UnknownTag(Some(other))),
     }
 }
@@ -147,7 +197,19 @@ pub fn decode(bytes: &[u8]) -> Result<Vec<f32>, CodecError> {
 const MAX_QUANTISED_BODY: usize = 30 + 20 * MAX_VALUES;
 
 fn decompress(bytes: &[u8], limit: usize) -> Result<Vec<u8>, CodecError> {
-    zstd::bulk::decompress(bytes, limit).map_err(|_| CodecError::Corrupt("zstd frame"))
+    const CORRUPT: CodecError = CodecError::Corrupt("zstd frame");
+    DECOMPRESSOR.with(|slot| {
+        let Ok(mut slot) = slot.try_borrow_mut() else {
+            return zstd::bulk::decompress(bytes, limit).map_err(|_| CORRUPT);
+        };
+        if slot.is_none() {
+            *slot = Some(zstd::bulk::Decompressor::new().map_err(|_| CORRUPT)?);
+        }
+        match slot.as_mut() {
+            Some(decompressor) => decompressor.decompress(bytes, limit).map_err(|_| CORRUPT),
+            None => Err(CORRUPT),
+        }
+    })
 }
 
 fn raw_body(values: &[f32]) -> Vec<u8> {
@@ -169,11 +231,15 @@ fn decode_raw(body: &[u8]) -> Result<Vec<f32>, CodecError> {
 
 /// The integer `k` with `k / scale` = `v` bit for bit, if any.
 fn quantum_of(v: f32, scale: u32) -> Option<i64> {
-    let k = (v as f64 * scale as f64).round();
-    if k.is_nan() || k.abs() >= K_LIMIT {
+    let x = v as f64 * scale as f64;
+    // Also false for NaN.
+    if !(x.abs() < K_LIMIT) {
         return None;
     }
-    let k = k as i64;
+    // Rounded by truncation (`f64::round` is a libm call per value here, the
+    // encoder's largest cost); a candidate off by one at a tie only costs an
+    // exception, since every candidate is checked below.
+    let k = (x + 0.5f64.copysign(x)) as i64;
     (dequantise(k, scale).to_bits() == v.to_bits()).then_some(k)
 }
 
@@ -181,19 +247,29 @@ fn dequantise(k: i64, scale: u32) -> f32 {
     k as f32 / scale as f32
 }
 
-/// The quantised body, or None when raw is smaller.
-fn quantised_body(values: &[f32], scale: u32) -> Option<Vec<u8>> {
+/// The quantised body (deltas as varints, or Rice-coded), or None when raw is smaller.
+fn quantised_body(values: &[f32], scale: u32, rice: bool) -> Option<Vec<u8>> {
     let mut exceptions = Vec::new();
     let mut deltas = Vec::with_capacity(values.len() * 2);
+    // Rice: the zig-zagged deltas, coded once their parameter is known.
+    let mut zigzags: Vec<u32> = Vec::with_capacity(if rice { values.len() } else { 0 });
+    let mut put = |deltas: &mut Vec<u8>, z: u64| {
+        if rice {
+            // Below 2²⁶ (quanta below 2²⁴).
+            zigzags.push(z as u32);
+        } else {
+            put_varint(deltas, z);
+        }
+    };
     let (mut previous_k, mut previous_exception, mut count) = (0i64, 0usize, 0u64);
     for (i, &v) in values.iter().enumerate() {
         match quantum_of(v, scale) {
             Some(k) => {
-                put_varint(&mut deltas, zigzag(k - previous_k));
+                put(&mut deltas, zigzag(k - previous_k));
                 previous_k = k;
             }
             None => {
-                put_varint(&mut deltas, 0);
+                put(&mut deltas, 0);
                 put_varint(&mut exceptions, (i - previous_exception) as u64);
                 previous_exception = i;
                 count += 1;
@@ -218,11 +294,130 @@ fn quantised_body(values: &[f32], scale: u32) -> Option<Vec<u8>> {
     put_varint(&mut body, scale as u64);
     put_varint(&mut body, count);
     body.extend_from_slice(&exceptions);
-    body.extend_from_slice(&deltas);
+    if rice {
+        put_rice(&mut body, &zigzags);
+    } else {
+        body.extend_from_slice(&deltas);
+    }
     (body.len() <= 4 * values.len()).then_some(body)
 }
 
-fn decode_quantised(body: &[u8]) -> Result<Vec<f32>, CodecError> {
+/// Bits of `z` Rice-coded with parameter `k`.
+fn rice_bits(z: u32, k: u32) -> u64 {
+    let q = (z >> k) as u64;
+    if q < ESCAPE_Q {
+        q + 1 + k as u64
+    } else {
+        ESCAPE_Q + ESCAPE_BITS as u64
+    }
+}
+
+/// The parameter byte, then the Rice codes of `zigzags` (bits low first, the last
+/// byte padded with zeros). The parameter is the cheapest of three around the
+/// mean's magnitude.
+fn put_rice(out: &mut Vec<u8>, zigzags: &[u32]) {
+    let mean = zigzags.iter().map(|z| *z as u64).sum::<u64>() / zigzags.len().max(1) as u64;
+    let guess = (64 - mean.leading_zeros()).min(MAX_RICE_K);
+    let cost = |k: u32| zigzags.iter().map(|z| rice_bits(*z, k)).sum::<u64>();
+    let k = [guess.saturating_sub(1), guess, (guess + 1).min(MAX_RICE_K)]
+        .into_iter()
+        .min_by_key(|k| (cost(*k), *k))
+        .unwrap_or(guess);
+    out.push(k as u8);
+    let mut bits = BitWriter {
+        out,
+        acc: 0,
+        filled: 0,
+    };
+    for &z in zigzags {
+        let q = (z >> k) as u64;
+        if q < ESCAPE_Q {
+            // q ones, a zero, then the k low bits.
+            bits.put((1 << q) - 1, q as u32 + 1);
+            bits.put(z as u64 & ((1 << k) - 1), k);
+        } else {
+            bits.put((1 << ESCAPE_Q) - 1, ESCAPE_Q as u32);
+            bits.put(z as u64, ESCAPE_BITS);
+        }
+    }
+    bits.finish();
+}
+
+struct BitWriter<'a> {
+    out: &'a mut Vec<u8>,
+    acc: u64,
+    filled: u32,
+}
+
+impl BitWriter<'_> {
+    /// The low `n` (≤ 32) bits of `v`.
+    fn put(&mut self, v: u64, n: u32) {
+        self.acc |= v << self.filled;
+        self.filled += n;
+        while self.filled >= 8 {
+            self.out.push(self.acc as u8);
+            self.acc >>= 8;
+            self.filled -= 8;
+        }
+    }
+    fn finish(self) {
+        if self.filled > 0 {
+            self.out.push(self.acc as u8);
+        }
+    }
+}
+
+/// Reads what [`BitWriter`] wrote, never past the end.
+struct BitReader<'a> {
+    bytes: &'a [u8],
+    /// Next byte to load.
+    at: usize,
+    acc: u64,
+    held: u32,
+}
+
+impl BitReader<'_> {
+    fn refill(&mut self) {
+        while self.held <= 56 && self.at < self.bytes.len() {
+            self.acc |= (self.bytes[self.at] as u64) << self.held;
+            self.at += 1;
+            self.held += 8;
+        }
+    }
+    /// `n` (≤ 32) bits.
+    fn get(&mut self, n: u32) -> Result<u64, CodecError> {
+        if self.held < n {
+            self.refill();
+            if self.held < n {
+                return Err(CodecError::Corrupt("truncated Rice code"));
+            }
+        }
+        let v = self.acc & ((1u64 << n) - 1);
+        self.acc >>= n;
+        self.held -= n;
+        Ok(v)
+    }
+    /// One Rice code of parameter `k`.
+    fn rice(&mut self, k: u32) -> Result<u64, CodecError> {
+        if self.held < 32 {
+            self.refill();
+        }
+        let ones = (self.acc.trailing_ones() as u64).min(ESCAPE_Q);
+        if ones == ESCAPE_Q {
+            self.get(ESCAPE_Q as u32)?;
+            return self.get(ESCAPE_BITS);
+        }
+        // The quotient's ones and their zero.
+        self.get(ones as u32 + 1)?;
+        Ok((ones << k) | self.get(k)?)
+    }
+    /// Whether everything was read but zero padding of the last byte.
+    fn at_end(&self) -> bool {
+        self.at == self.bytes.len() && self.held < 8 && self.acc == 0
+    }
+}
+
+fn decode_quantised(body: &[u8], rice: bool) -> Result<Vec<f32>, CodecError> {
     let mut at = 0usize;
     let n = get_varint(body, &mut at)?;
     if n > MAX_VALUES as u64 {
@@ -265,11 +460,33 @@ fn decode_quantised(body: &[u8]) -> Result<Vec<f32>, CodecError> {
         };
         exceptions.push((index as usize, value));
     }
+    let mut bits = if rice {
+        let k = *body.get(at).ok_or(CodecError::Corrupt("no Rice parameter"))? as u32;
+        if k > MAX_RICE_K {
+            return Err(CodecError::Corrupt("Rice parameter"));
+        }
+        at += 1;
+        Some((
+            k,
+            BitReader {
+                bytes: &body[at..],
+                at: 0,
+                acc: 0,
+                held: 0,
+            },
+        ))
+    } else {
+        None
+    };
     let mut values = Vec::with_capacity(n);
     let mut k = 0i64;
     let mut next_exception = exceptions.iter().peekable();
     for i in 0..n {
-        let delta = unzigzag(get_varint(body, &mut at)?);
+        let z = match &mut bits {
+            Some((rice_k, reader)) => reader.rice(*rice_k)?,
+            None => get_varint(body, &mut at)?,
+        };
+        let delta = unzigzag(z);
         k = k
             .checked_add(delta)
             .filter(|k| (*k as f64).abs() < K_LIMIT)
@@ -282,7 +499,11 @@ fn decode_quantised(body: &[u8]) -> Result<Vec<f32>, CodecError> {
             _ => values.push(dequantise(k, scale)),
         }
     }
-    if at != body.len() {
+    let ended = match &bits {
+        Some((_, reader)) => reader.at_end(),
+        None => at == body.len(),
+    };
+    if !ended {
         return Err(CodecError::Corrupt("bytes after the values"));
     }
     Ok(values)
@@ -325,8 +546,9 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
-    const CODECS: [Codec; 5] = [
+    const CODECS: [Codec; 6] = [
         Codec::Raw,
+        Codec::QuantisedRice,
         Codec::RawZstd(3),
         Codec::Quantised,
         Codec::QuantisedZstd(1),
@@ -399,10 +621,17 @@ mod tests {
         // A zstd bomb stops at the limit.
         let bomb = encode(&vec![0.0; MAX_VALUES + 1], 1, Codec::RawZstd(3));
         assert!(decode(&bomb).is_err());
-        let good = encode(&[1.0, 2.0, f32::NAN, 4.5], RANGE_SCALE, Codec::Quantised);
-        for cut in 1..good.len() {
-            assert!(decode(&good[..cut]).is_err(), "cut {cut}");
+        for codec in [Codec::Quantised, Codec::QuantisedRice] {
+            let good = encode(&[1.0, 2.0, f32::NAN, 4.5, 900.0], RANGE_SCALE, codec);
+            for cut in 1..good.len() {
+                assert!(decode(&good[..cut]).is_err(), "{codec:?} cut {cut}");
+            }
+            let mut longer = good.clone();
+            longer.push(0);
+            assert!(decode(&longer).is_err(), "{codec:?} trailing byte");
         }
+        // A Rice parameter beyond an escape's bits is refused.
+        assert!(decode(&[TAG_QUANTISED_RICE, 1, 1, 0, 27, 0]).is_err());
     }
 
     proptest! {
