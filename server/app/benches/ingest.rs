@@ -11,7 +11,10 @@
 //! (its file grows, and every sync also writes the inode) and several WAL restarts
 //! (one about every 3 s at 30 rooms, each holding up commits for 15–40 ms): the tail
 //! a live server has, not only its quiet stretches.
-//! (`ROOMS`, `SECONDS`, `RUNS`, `FORMAT` in the environment set the same defaults.)
+//! `--floats 17` (default) sends JSON ranges as the gateway's `serde_json::Value` prints
+//! them, each `f32` widened to `f64` (17 significant digits, e.g. `3.2149999141693115`);
+//! `--floats shortest` sends the shortest text that reads back to the same `f32` (`3.215`).
+//! (`ROOMS`, `SECONDS`, `RUNS`, `FORMAT`, `FLOATS` in the environment set the same defaults.)
 //!
 //! Modes:
 //! - `full`: every sensor posts its 4-scan batches (1081 beams) back to back, as fast
@@ -78,8 +81,24 @@ impl Format {
     }
 }
 
+/// The text of JSON floats (see the module doc).
+#[derive(Clone, Copy, PartialEq)]
+enum Floats {
+    Digits17,
+    Shortest,
+}
+
+fn parse_floats(s: &str) -> anyhow::Result<Floats> {
+    match s {
+        "17" => Ok(Floats::Digits17),
+        "shortest" => Ok(Floats::Shortest),
+        other => anyhow::bail!("unknown --floats `{other}` (17 or shortest)"),
+    }
+}
+
 struct Options {
     runs: usize,
+    floats: Floats,
     plans: Vec<(Mode, Format, usize, usize)>,
 }
 
@@ -111,6 +130,11 @@ fn options() -> anyhow::Result<Options> {
     let mut rooms = std::env::var("ROOMS").ok().and_then(|v| v.parse().ok());
     let mut seconds = std::env::var("SECONDS").ok().and_then(|v| v.parse().ok());
     let mut runs = env_or("RUNS", 3);
+    let mut floats = std::env::var("FLOATS")
+        .ok()
+        .map(|f| parse_floats(&f))
+        .transpose()?
+        .unwrap_or(Floats::Digits17);
     let mut it = args.iter();
     while let Some(arg) = it.next() {
         let mut value = || {
@@ -124,6 +148,7 @@ fn options() -> anyhow::Result<Options> {
             "--rooms" => rooms = Some(value()?.parse()?),
             "--seconds" => seconds = Some(value()?.parse()?),
             "--runs" => runs = value()?.parse()?,
+            "--floats" => floats = parse_floats(value()?)?,
             other => anyhow::bail!("unknown argument `{other}` (see the bench's doc)"),
         }
     }
@@ -141,6 +166,7 @@ fn options() -> anyhow::Result<Options> {
     };
     Ok(Options {
         runs: runs.max(1),
+        floats,
         plans,
     })
 }
@@ -237,7 +263,12 @@ impl Drop for Server {
 type Posts = Vec<(f64, Bytes)>;
 
 /// The scenario's scans as request bodies, per sensor index, `per_batch` scans per POST.
-fn bodies(scenario: &Scenario, per_batch: usize, format: Format) -> anyhow::Result<Vec<Posts>> {
+fn bodies(
+    scenario: &Scenario,
+    per_batch: usize,
+    format: Format,
+    floats: Floats,
+) -> anyhow::Result<Vec<Posts>> {
     let index: HashMap<String, usize> = scenario
         .sensors
         .iter()
@@ -252,6 +283,13 @@ fn bodies(scenario: &Scenario, per_batch: usize, format: Format) -> anyhow::Resu
             continue;
         };
         let body = match format {
+            Format::Json if floats == Floats::Shortest => serde_json::to_vec(&wire::RecordBatch {
+                scans: decoded
+                    .scans
+                    .into_iter()
+                    .map(wire::ScanRecord::from)
+                    .collect(),
+            })?,
             Format::Json => json,
             Format::Binary => {
                 wire::encode_binary(&decoded.scans).map_err(|e| anyhow::anyhow!("{e}"))?
@@ -353,6 +391,7 @@ impl Timeline {
 async fn run_once(
     mode: Mode,
     format: Format,
+    floats: Floats,
     n_rooms: usize,
     seconds: usize,
 ) -> anyhow::Result<Figures> {
@@ -364,7 +403,7 @@ async fn run_once(
     let mut scenario = scenarios::three_rectangles();
     scenario.duration_s = seconds as f64;
     let per_batch = if mode == Mode::Full { 4 } else { 1 };
-    let posts = Arc::new(bodies(&scenario, per_batch, format)?);
+    let posts = Arc::new(bodies(&scenario, per_batch, format, floats)?);
     let scans_per_room = posts.iter().map(Vec::len).sum::<usize>() * per_batch;
     let sensor_count = posts.len();
     let room_ids = rooms(&client, &base, &scenario, n_rooms).await?;
@@ -579,8 +618,13 @@ async fn main() -> anyhow::Result<()> {
         "refused"
     );
     for (mode, format, n_rooms, seconds) in options.plans {
+        let floats = match (format, options.floats) {
+            (Format::Json, Floats::Shortest) => " shortest",
+            (Format::Json, Floats::Digits17) => " 17-digit",
+            (Format::Binary, _) => "",
+        };
         let name = format!(
-            "{} {} {}x3",
+            "{} {}{floats} {}x3",
             if mode == Mode::Full {
                 "full"
             } else {
@@ -591,7 +635,7 @@ async fn main() -> anyhow::Result<()> {
         );
         let mut runs = Vec::new();
         for i in 0..options.runs {
-            let f = run_once(mode, format, n_rooms, seconds).await?;
+            let f = run_once(mode, format, options.floats, n_rooms, seconds).await?;
             row(&format!("{name} #{}", i + 1), &f);
             runs.push(f);
         }

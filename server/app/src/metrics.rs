@@ -46,6 +46,8 @@ pub struct Metrics {
     pub journal_depth: Gauge,
     /// Duration of one group commit of the journal.
     pub commit_seconds: Histogram,
+    /// How long the journal writer held up commits to let the WAL start over.
+    pub wal_restart_seconds: Histogram,
     /// TCP connections being served (issue #17: connection cap).
     pub connections_open: Gauge,
     /// TCP connections closed at accept because `max_connections` were open.
@@ -173,6 +175,12 @@ impl Metrics {
             "journal_commit_seconds",
             "Duration of one journal group commit",
             commit_seconds.clone(),
+        );
+        let wal_restart_seconds = Histogram::new(exponential_buckets(0.0005, 2.0, 14));
+        registry.register(
+            "wal_restart_seconds",
+            "How long the journal writer held up commits to let the WAL start over",
+            wal_restart_seconds.clone(),
         );
         let connections_open = Gauge::default();
         registry.register(
@@ -438,6 +446,7 @@ impl Metrics {
             scans_processed,
             journal_depth,
             commit_seconds,
+            wal_restart_seconds,
             checkpoints_written,
             checkpoint_restores,
             checkpoint_restore_failures,

@@ -111,8 +111,7 @@ pub fn encode(values: &[f32], scale: u32, codec: Codec) -> Vec<u8> {
     let scale = scale.max(1);
     let (body, quantised) = match codec {
         Codec::Raw | Codec::RawZstd(_) => (raw_body(values), false),
-        Codec::Quantised | Codec::QuantisedZstd(_) => match quantised_body(values, scale, false)
-        {
+        Codec::Quantised | Codec::QuantisedZstd(_) => match quantised_body(values, scale, false) {
             Some(body) => (body, true),
             None => (raw_body(values), false),
         },
@@ -136,9 +135,8 @@ pub fn encode(values: &[f32], scale: u32, codec: Codec) -> Vec<u8> {
     match level {
         // Compressing into memory fails only on allocation failure; then the
         // body goes uncompressed, which decodes the same.
-        Some(level) => compress(tag, &body, level).unwrap_or_else(|| {
-            tagged(if quantised { TAG_QUANTISED } else { TAG_RAW }, &body)
-        }),
+        Some(level) => compress(tag, &body, level)
+            .unwrap_or_else(|| tagged(if quantised { TAG_QUANTISED } else { TAG_RAW }, &body)),
         None => tagged(tag, &body),
     }
 }
@@ -232,8 +230,7 @@ fn decode_raw(body: &[u8]) -> Result<Vec<f32>, CodecError> {
 /// The integer `k` with `k / scale` = `v` bit for bit, if any.
 fn quantum_of(v: f32, scale: u32) -> Option<i64> {
     let x = v as f64 * scale as f64;
-    // Also false for NaN.
-    if !(x.abs() < K_LIMIT) {
+    if x.is_nan() || x.abs() >= K_LIMIT {
         return None;
     }
     // Rounded by truncation (`f64::round` is a libm call per value here, the
@@ -461,7 +458,9 @@ fn decode_quantised(body: &[u8], rice: bool) -> Result<Vec<f32>, CodecError> {
         exceptions.push((index as usize, value));
     }
     let mut bits = if rice {
-        let k = *body.get(at).ok_or(CodecError::Corrupt("no Rice parameter"))? as u32;
+        let k = *body
+            .get(at)
+            .ok_or(CodecError::Corrupt("no Rice parameter"))? as u32;
         if k > MAX_RICE_K {
             return Err(CodecError::Corrupt("Rice parameter"));
         }

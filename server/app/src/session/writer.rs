@@ -133,10 +133,15 @@ impl Writer {
                 tracing::error!("the WAL syncer has stopped; the writer stops");
                 return;
             }
-            if self.restart_due.swap(false, Ordering::Relaxed)
-                && let Err(e) = self.journal.restart_wal()
-            {
-                tracing::warn!(error = %e, "restarting the WAL failed; it is tried again later");
+            if self.restart_due.swap(false, Ordering::Relaxed) {
+                // The commit path's one stall: timed, since it is what the latency tail sees.
+                let started = Instant::now();
+                if let Err(e) = self.journal.restart_wal() {
+                    tracing::warn!(error = %e, "restarting the WAL failed; it is tried again later");
+                }
+                self.metrics
+                    .wal_restart_seconds
+                    .observe(started.elapsed().as_secs_f64());
             }
             // Full means a checkpoint is already due; it will see this commit too.
             let _ = self.committed.try_send(());

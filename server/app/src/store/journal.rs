@@ -170,9 +170,10 @@ impl JournalWriter {
 /// database's page size: 65536 of 4 KiB, 16384 of 16 KiB). Under
 /// constant commits it never does by itself (each commit finds frames not yet copied),
 /// so the [`Checkpointer`] catches up with the writer and then has the writer copy
-/// the last few frames itself ([`JournalWriter::restart_wal`]), which holds up
-/// commits for 15–40 ms on this disk. At 30 live rooms the WAL grows about 80 MB/s:
-/// a restart every 3.3 s.
+/// the last few frames itself ([`JournalWriter::restart_wal`]). That copy and its
+/// fsync of the database file hold up commits for 15–40 ms on this disk
+/// (`lidarspace_wal_restart_seconds` times it). At 30 live rooms the WAL grows
+/// about 80 MB/s: a restart every 3.3 s.
 const WAL_RESTART_BYTES: i64 = 256 << 20;
 
 /// The Checkpointer's catch-up stops once a pass finds at most this many new bytes
