@@ -2,14 +2,15 @@
 
 use crate::common;
 
-use common::{ADMIN, Server, flat_scan, pointers, temp_db, utm30lx};
+use crate::on_both_backends;
+use common::{ADMIN, Backend, Server, TestDb, flat_scan, pointers, utm30lx};
 use reqwest::Method;
 use serde_json::{Value, json};
 
-#[tokio::test]
-async fn service_routes_answer() {
-    let (_dir, db) = temp_db();
-    let s = Server::start(&db, &[]);
+on_both_backends!(#[tokio::test] service_routes_answer);
+async fn service_routes_answer(backend: Backend) {
+    let db = TestDb::new(backend);
+    let s = Server::start_on(&db, &[]);
     assert_eq!(s.get("/healthz", None).await.0, 200);
     assert_eq!(s.get("/readyz", None).await.0, 200);
     let metrics = s
@@ -45,10 +46,10 @@ async fn service_routes_answer() {
     assert_eq!(problem["status"], 404);
 }
 
-#[tokio::test]
-async fn rooms_and_sensors_follow_the_contract() {
-    let (_dir, db) = temp_db();
-    let s = Server::start(&db, &[]);
+on_both_backends!(#[tokio::test] rooms_and_sensors_follow_the_contract);
+async fn rooms_and_sensors_follow_the_contract(backend: Backend) {
+    let db = TestDb::new(backend);
+    let s = Server::start_on(&db, &[]);
     // 401 without a token and with a bad one.
     assert_eq!(s.get("/api/v1/rooms", None).await.0, 401);
     assert_eq!(s.get("/api/v1/rooms", Some("nope")).await.0, 401);
@@ -201,10 +202,10 @@ async fn rooms_and_sensors_follow_the_contract() {
     assert_eq!(stored["fusion_lag_s"], 0.5);
 }
 
-#[tokio::test]
-async fn sessions_open_close_and_refuse_scans_when_closed() {
-    let (_dir, db) = temp_db();
-    let s = Server::start(&db, &[]);
+on_both_backends!(#[tokio::test] sessions_open_close_and_refuse_scans_when_closed);
+async fn sessions_open_close_and_refuse_scans_when_closed(backend: Backend) {
+    let db = TestDb::new(backend);
+    let s = Server::start_on(&db, &[]);
     let room_id = s.room_with_sensors(&[("lrf-a", 0.25, 0.25, 0.8)]).await;
     let (status, first) = s
         .post(
@@ -307,10 +308,10 @@ async fn sessions_open_close_and_refuse_scans_when_closed() {
     assert!(people["people"].as_array().is_some());
 }
 
-#[tokio::test]
-async fn scans_are_validated_deduplicated_and_late_ones_counted() {
-    let (_dir, db) = temp_db();
-    let s = Server::start(
+on_both_backends!(#[tokio::test] scans_are_validated_deduplicated_and_late_ones_counted);
+async fn scans_are_validated_deduplicated_and_late_ones_counted(backend: Backend) {
+    let db = TestDb::new(backend);
+    let s = Server::start_on(
         &db,
         &["--max-body-bytes", "50000", "--max-scans-per-batch", "8"],
     );
@@ -446,10 +447,10 @@ async fn scans_are_validated_deduplicated_and_late_ones_counted() {
     assert_eq!(session["scans_accepted"], 5);
 }
 
-#[tokio::test]
-async fn tokens_are_scoped_to_a_room_and_revocable() {
-    let (_dir, db) = temp_db();
-    let s = Server::start(&db, &[]);
+on_both_backends!(#[tokio::test] tokens_are_scoped_to_a_room_and_revocable);
+async fn tokens_are_scoped_to_a_room_and_revocable(backend: Backend) {
+    let db = TestDb::new(backend);
+    let s = Server::start_on(&db, &[]);
     let room_a = s.room_with_sensors(&[("lrf-a", 0.25, 0.25, 0.0)]).await;
     let room_b = s.room_with_sensors(&[("lrf-a", 0.25, 0.25, 0.0)]).await;
     let (status, created) = s
@@ -581,10 +582,10 @@ async fn tokens_are_scoped_to_a_room_and_revocable() {
     );
 }
 
-#[tokio::test]
-async fn everything_survives_a_crash_and_open_sessions_resume() {
-    let (_dir, db) = temp_db();
-    let s = Server::start(&db, &[]);
+on_both_backends!(#[tokio::test] everything_survives_a_crash_and_open_sessions_resume);
+async fn everything_survives_a_crash_and_open_sessions_resume(backend: Backend) {
+    let db = TestDb::new(backend);
+    let s = Server::start_on(&db, &[]);
     let room_id = s.room_with_sensors(&[("lrf-a", 0.25, 0.25, 0.8)]).await;
     let read = s.token("read", &room_id).await;
     let t0 = 1765000000.0;
@@ -604,7 +605,7 @@ async fn everything_survives_a_crash_and_open_sessions_resume() {
         session_id = ack["session_id"].as_str().expect("session").to_string();
     }
     s.kill();
-    let s = Server::start(&db, &[]);
+    let s = Server::start_on(&db, &[]);
     let (_, room) = s
         .get(&format!("/api/v1/rooms/{room_id}"), Some(&read))
         .await;

@@ -10,6 +10,7 @@ use std::time::Duration;
 use serde_json::{Value, json};
 
 pub mod gateway;
+pub mod postgres;
 pub mod ros;
 
 pub const ADMIN: &str = "test-admin-7f3a9c1e5b2d8064a1f9e3c7b5d2";
@@ -29,11 +30,20 @@ impl Server {
 
     /// [`Server::start`] with extra environment variables (secrets that never go on the command line).
     pub fn start_with_env(db: &Path, extra: &[&str], env: &[(&str, &str)]) -> Server {
+        Server::start_url(&format!("sqlite://{}", db.display()), db, extra, env)
+    }
+
+    /// Starts the binary on a test database of either backend.
+    pub fn start_on(db: &TestDb, extra: &[&str]) -> Server {
+        Server::start_url(&db.url, &db.path, extra, &[])
+    }
+
+    fn start_url(url: &str, db: &Path, extra: &[&str], env: &[(&str, &str)]) -> Server {
         let mut child = Command::new(env!("CARGO_BIN_EXE_lidarspace"))
             .arg("serve")
             .args(["--bind", "127.0.0.1:0", "--admin-token", ADMIN])
             .arg("--database")
-            .arg(format!("sqlite://{}", db.display()))
+            .arg(url)
             .args(extra)
             .env("RUST_LOG", "warn")
             .envs(env.iter().copied())
@@ -317,6 +327,71 @@ pub fn utm30lx(x: f64, y: f64, theta: f64) -> Value {
 /// A scan of `n` beams all at `range`.
 pub fn flat_scan(sensor_id: &str, stamp: f64, n: usize, range: f64) -> Value {
     json!({"sensor_id": sensor_id, "stamp": stamp, "ranges": vec![range; n]})
+}
+
+/// Which store a test's server runs on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backend {
+    Sqlite,
+    Postgres,
+}
+
+/// A test's own database: a SQLite file in a temporary directory, or a fresh database
+/// on the test run's PostgreSQL ([`postgres`]).
+pub struct TestDb {
+    pub backend: Backend,
+    /// The server's `--database`.
+    pub url: String,
+    /// The SQLite file (empty on PostgreSQL).
+    pub path: PathBuf,
+    _dir: Option<tempfile::TempDir>,
+}
+
+impl TestDb {
+    pub fn new(backend: Backend) -> TestDb {
+        match backend {
+            Backend::Sqlite => {
+                let (dir, path) = temp_db();
+                TestDb {
+                    backend,
+                    url: format!("sqlite://{}", path.display()),
+                    path,
+                    _dir: Some(dir),
+                }
+            }
+            Backend::Postgres => TestDb {
+                backend,
+                url: postgres::fresh_database(),
+                path: PathBuf::new(),
+                _dir: None,
+            },
+        }
+    }
+
+    /// The store the server uses, opened beside it (for checks of what it holds).
+    pub async fn store(&self) -> lidarspace::store::Store {
+        lidarspace::store::Store::open(&self.url)
+            .await
+            .expect("the test database opens")
+    }
+}
+
+/// Runs a test written as `async fn name(backend: Backend)` once per backend, as the
+/// tests `name::sqlite` and `name::postgres`.
+#[macro_export]
+macro_rules! on_both_backends {
+    ($(#[$attr:meta])* $name:ident) => {
+        mod $name {
+            $(#[$attr])*
+            async fn sqlite() {
+                super::$name($crate::common::Backend::Sqlite).await
+            }
+            $(#[$attr])*
+            async fn postgres() {
+                super::$name($crate::common::Backend::Postgres).await
+            }
+        }
+    };
 }
 
 /// A database path in a fresh temporary directory (kept alive by the returned guard).

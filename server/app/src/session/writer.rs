@@ -67,24 +67,27 @@ pub fn start(
     let (committed, nudges) = std::sync::mpsc::sync_channel::<()>(1);
     let restart_due = Arc::new(AtomicBool::new(false));
     let restart_asked = restart_due.clone();
-    std::thread::Builder::new()
-        .name("wal-checkpoint".into())
-        .spawn(move || {
-            while nudges.recv().is_ok() {
-                match checkpointer.checkpoint() {
-                    Ok(due) => {
-                        if due {
-                            restart_asked.store(true, Ordering::Relaxed)
+    // PostgreSQL checkpoints by itself: no thread, and the nudges go nowhere.
+    if let Some(checkpointer) = checkpointer {
+        std::thread::Builder::new()
+            .name("wal-checkpoint".into())
+            .spawn(move || {
+                while nudges.recv().is_ok() {
+                    match checkpointer.checkpoint() {
+                        Ok(due) => {
+                            if due {
+                                restart_asked.store(true, Ordering::Relaxed)
+                            }
+                        }
+                        Err(e) => {
+                            tracing::warn!(error = %e, "WAL checkpoint failed; the next commit retries it")
                         }
                     }
-                    Err(e) => {
-                        tracing::warn!(error = %e, "WAL checkpoint failed; the next commit retries it")
-                    }
+                    std::thread::sleep(CHECKPOINT_INTERVAL);
                 }
-                std::thread::sleep(CHECKPOINT_INTERVAL);
-            }
-        })
-        .map_err(StoreError::Thread)?;
+            })
+            .map_err(StoreError::Thread)?;
+    }
     let wal = journal.wal_file()?;
     let (answers, synced) = std::sync::mpsc::channel::<Answers>();
     std::thread::Builder::new()

@@ -20,10 +20,11 @@ impl Store {
         calibration: &Calibration,
         poses: &[(String, Pose)],
     ) -> StoreResult<()> {
-        let mut tx = self.pool.begin().await?;
-        sqlx::query(
+        on_pool!(self, |pool| {
+            let mut tx = pool.begin().await?;
+            sqlx::query(
             "INSERT INTO calibrations (id, room_id, seq, created_at, applied, rms_m, inputs, settings, poses, placements) \
-             VALUES (?, ?, (SELECT COALESCE(MAX(seq), 0) + 1 FROM calibrations), ?, ?, ?, ?, ?, ?, ?)",
+             VALUES ($1, $2, (SELECT COALESCE(MAX(seq), 0) + 1 FROM calibrations), $3, $4, $5, $6, $7, $8, $9)",
         )
         .bind(&calibration.id)
         .bind(&calibration.room_id)
@@ -36,9 +37,9 @@ impl Store {
         .bind(to_json(&calibration.placements)?)
         .execute(&mut *tx)
         .await?;
-        let source = format!("calibration:{}", calibration.id);
-        for (sensor_id, pose) in poses {
-            sqlx::query("UPDATE sensors SET pose_x = ?, pose_y = ?, pose_theta = ?, updated_at = ? WHERE room_id = ? AND sensor_id = ?")
+            let source = format!("calibration:{}", calibration.id);
+            for (sensor_id, pose) in poses {
+                sqlx::query("UPDATE sensors SET pose_x = $1, pose_y = $2, pose_theta = $3, updated_at = $4 WHERE room_id = $5 AND sensor_id = $6")
                 .bind(pose.x)
                 .bind(pose.y)
                 .bind(pose.theta)
@@ -47,46 +48,48 @@ impl Store {
                 .bind(sensor_id)
                 .execute(&mut *tx)
                 .await?;
-            insert_pose_history(
-                &mut tx,
-                &calibration.room_id,
-                sensor_id,
-                *pose,
-                &source,
-                &calibration.created_at,
-            )
-            .await?;
-        }
-        tx.commit().await?;
-        Ok(())
+                insert_pose_history!(
+                    tx,
+                    &calibration.room_id,
+                    sensor_id,
+                    *pose,
+                    &source,
+                    &calibration.created_at
+                )?;
+            }
+            tx.commit().await?;
+            Ok(())
+        })
     }
 
     /// A room's calibrations, newest first.
     pub async fn list_calibrations(&self, room_id: &str) -> StoreResult<Vec<Calibration>> {
-        let rows = sqlx::query(
+        on_pool!(self, |pool| {
+            let rows = sqlx::query(
             "SELECT id, room_id, created_at, applied, rms_m, inputs, settings, poses, placements \
-             FROM calibrations WHERE room_id = ? ORDER BY seq DESC",
+             FROM calibrations WHERE room_id = $1 ORDER BY seq DESC",
         )
         .bind(room_id)
-        .fetch_all(&self.pool)
+        .fetch_all(pool)
         .await?;
-        rows.iter()
-            .map(|r| {
-                let id: String = r.try_get(0)?;
-                let column = |i: usize| -> StoreResult<String> { Ok(r.try_get(i)?) };
-                Ok(Calibration {
-                    inputs: from_json(&id, &column(5)?)?,
-                    settings: from_json(&id, &column(6)?)?,
-                    poses: from_json(&id, &column(7)?)?,
-                    placements: from_json(&id, &column(8)?)?,
-                    room_id: r.try_get(1)?,
-                    created_at: r.try_get(2)?,
-                    applied: r.try_get(3)?,
-                    rms_m: r.try_get(4)?,
-                    id,
+            rows.iter()
+                .map(|r| {
+                    let id: String = r.try_get(0)?;
+                    let column = |i: usize| -> StoreResult<String> { Ok(r.try_get(i)?) };
+                    Ok(Calibration {
+                        inputs: from_json(&id, &column(5)?)?,
+                        settings: from_json(&id, &column(6)?)?,
+                        poses: from_json(&id, &column(7)?)?,
+                        placements: from_json(&id, &column(8)?)?,
+                        room_id: r.try_get(1)?,
+                        created_at: r.try_get(2)?,
+                        applied: r.try_get(3)?,
+                        rms_m: r.try_get(4)?,
+                        id,
+                    })
                 })
-            })
-            .collect()
+                .collect()
+        })
     }
 }
 

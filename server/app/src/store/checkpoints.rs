@@ -7,10 +7,10 @@
 //! newest [`KEPT`] per session are kept; closing a session deletes them.
 
 use rusqlite::params;
-use sqlx::Row;
+use sqlx::{AssertSqlSafe, Row};
 
 use super::scans::journal_from_row;
-use super::{JournalRow, Store, StoreResult, now_rfc3339};
+use super::{Dialect, JournalRow, Store, StoreResult, now_rfc3339};
 
 /// Checkpoints kept per session: the newest, and the one before as a fallback.
 pub const KEPT: i64 = 2;
@@ -66,45 +66,52 @@ impl Store {
         session_id: &str,
         up_to_seq: i64,
     ) -> StoreResult<Vec<Checkpoint>> {
-        let rows = sqlx::query(
-            "SELECT seq, stamp, pipeline, map, worker FROM checkpoints \
-             WHERE session_id = ? AND seq <= ? ORDER BY seq DESC LIMIT ?",
-        )
-        .bind(session_id)
-        .bind(up_to_seq)
-        .bind(KEPT)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter()
-            .map(|r| {
-                Ok(Checkpoint {
-                    session_id: session_id.to_string(),
-                    seq: r.try_get(0)?,
-                    stamp: r.try_get(1)?,
-                    pipeline: r.try_get(2)?,
-                    map: r.try_get(3)?,
-                    worker: r.try_get(4)?,
+        on_pool!(self, |pool| {
+            let rows = sqlx::query(
+                "SELECT seq, stamp, pipeline, map, worker FROM checkpoints \
+             WHERE session_id = $1 AND seq <= $2 ORDER BY seq DESC LIMIT $3",
+            )
+            .bind(session_id)
+            .bind(up_to_seq)
+            .bind(KEPT)
+            .fetch_all(pool)
+            .await?;
+            rows.iter()
+                .map(|r| {
+                    Ok(Checkpoint {
+                        session_id: session_id.to_string(),
+                        seq: r.try_get(0)?,
+                        stamp: r.try_get(1)?,
+                        pipeline: r.try_get(2)?,
+                        map: r.try_get(3)?,
+                        worker: r.try_get(4)?,
+                    })
                 })
-            })
-            .collect()
+                .collect()
+        })
     }
 
     /// The seq of the session's newest checkpoint (0 when it has none).
     pub async fn newest_checkpoint_seq(&self, session_id: &str) -> StoreResult<i64> {
-        let row = sqlx::query("SELECT COALESCE(MAX(seq), 0) FROM checkpoints WHERE session_id = ?")
-            .bind(session_id)
-            .fetch_one(&self.pool)
-            .await?;
-        Ok(row.try_get(0)?)
+        on_pool!(self, |pool| {
+            let row =
+                sqlx::query("SELECT COALESCE(MAX(seq), 0) FROM checkpoints WHERE session_id = $1")
+                    .bind(session_id)
+                    .fetch_one(pool)
+                    .await?;
+            Ok(row.try_get(0)?)
+        })
     }
 
     /// Deletes a session's checkpoints (it closed: it is never rebuilt again).
     pub async fn delete_checkpoints(&self, session_id: &str) -> StoreResult<()> {
-        sqlx::query("DELETE FROM checkpoints WHERE session_id = ?")
-            .bind(session_id)
-            .execute(&self.pool)
-            .await?;
-        Ok(())
+        on_pool!(self, |pool| {
+            sqlx::query("DELETE FROM checkpoints WHERE session_id = $1")
+                .bind(session_id)
+                .execute(pool)
+                .await?;
+            Ok(())
+        })
     }
 
     /// Open sessions with checkpoints: (id, seq of the oldest kept checkpoint,
@@ -113,17 +120,19 @@ impl Store {
         &self,
         limit: i64,
     ) -> StoreResult<Vec<(String, i64, f64)>> {
-        let rows = sqlx::query(
-            "SELECT c.session_id, MIN(c.seq), MAX(c.stamp) FROM checkpoints c \
+        on_pool!(self, |pool| {
+            let rows = sqlx::query(
+                "SELECT c.session_id, MIN(c.seq), MAX(c.stamp) FROM checkpoints c \
              JOIN sessions s ON s.id = c.session_id WHERE s.state = 'open' \
-             GROUP BY c.session_id ORDER BY MIN(s.seq) LIMIT ?",
-        )
-        .bind(limit)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter()
-            .map(|r| Ok((r.try_get(0)?, r.try_get(1)?, r.try_get(2)?)))
-            .collect()
+             GROUP BY c.session_id ORDER BY MIN(s.seq) LIMIT $1",
+            )
+            .bind(limit)
+            .fetch_all(pool)
+            .await?;
+            rows.iter()
+                .map(|r| Ok((r.try_get(0)?, r.try_get(1)?, r.try_get(2)?)))
+                .collect()
+        })
     }
 
     /// Deletes up to `limit` journal rows of an open session stamped before
@@ -136,10 +145,11 @@ impl Store {
         up_to_seq: i64,
         limit: i64,
     ) -> StoreResult<u64> {
-        let mut tx = self.pool.begin().await?;
-        let done = sqlx::query(
-            "DELETE FROM scans WHERE seq IN (SELECT seq FROM scans WHERE session_id = ? AND stamp < ? \
-             AND seq <= ? LIMIT ?)",
+        on_pool!(self, |pool| {
+            let mut tx = pool.begin().await?;
+            let done = sqlx::query(
+            "DELETE FROM scans WHERE seq IN (SELECT seq FROM scans WHERE session_id = $1 AND stamp < $2 \
+             AND seq <= $3 LIMIT $4)",
         )
         .bind(session_id)
         .bind(before_stamp)
@@ -147,18 +157,20 @@ impl Store {
         .bind(limit)
         .execute(&mut *tx)
         .await?;
-        if done.rows_affected() > 0 {
-            sqlx::query(
-                "UPDATE sessions SET journal_kept_from = MAX(COALESCE(journal_kept_from, ?1), ?1) \
-                 WHERE id = ?2",
-            )
+            if done.rows_affected() > 0 {
+                sqlx::query(AssertSqlSafe(format!(
+                "UPDATE sessions SET journal_kept_from = {}(COALESCE(journal_kept_from, $1), $1) \
+                 WHERE id = $2",
+                pool.greatest()
+            )))
             .bind(before_stamp)
             .bind(session_id)
             .execute(&mut *tx)
             .await?;
-        }
-        tx.commit().await?;
-        Ok(done.rows_affected())
+            }
+            tx.commit().await?;
+            Ok(done.rows_affected())
+        })
     }
 
     /// Where the kept part of a session's journal starts (scan time), once pruning
@@ -178,25 +190,27 @@ impl Store {
         after: Option<(f64, i64)>,
         limit: i64,
     ) -> StoreResult<Vec<JournalRow>> {
-        // The range's oldest stamp, found on the primary key, lets SQLite seek
-        // scans_by_stamp there rather than walk the session's whole journal.
-        let oldest: Option<f64> = sqlx::query(
-            "SELECT MIN(stamp) FROM scans WHERE seq > ? AND seq <= ? AND +session_id = ?",
-        )
-        .bind(after_seq)
-        .bind(up_to_seq)
-        .bind(session_id)
-        .fetch_one(&self.pool)
-        .await?
-        .try_get(0)?;
-        let Some(oldest) = oldest else {
-            return Ok(Vec::new());
-        };
-        let (stamp, seq) = after.unwrap_or((f64::NEG_INFINITY, i64::MIN));
-        let rows = sqlx::query(
+        on_pool!(self, |pool| {
+            // The range's oldest stamp, found on the primary key, lets SQLite seek
+            // scans_by_stamp there rather than walk the session's whole journal.
+            let oldest: Option<f64> = sqlx::query(AssertSqlSafe(format!(
+                "SELECT MIN(stamp) FROM scans WHERE seq > $1 AND seq <= $2 AND {} = $3",
+                pool.session_id_unindexed()
+            )))
+            .bind(after_seq)
+            .bind(up_to_seq)
+            .bind(session_id)
+            .fetch_one(pool)
+            .await?
+            .try_get(0)?;
+            let Some(oldest) = oldest else {
+                return Ok(Vec::new());
+            };
+            let (stamp, seq) = after.unwrap_or((f64::NEG_INFINITY, i64::MIN));
+            let rows = sqlx::query(
             "SELECT seq, sensor_id, stamp, ranges, pose_x, pose_y, pose_theta, codec FROM scans \
-             WHERE session_id = ? AND stamp >= ? AND seq > ? AND seq <= ? AND late = 0 \
-             AND (stamp > ? OR (stamp = ? AND seq > ?)) ORDER BY stamp, seq LIMIT ?",
+             WHERE session_id = $1 AND stamp >= $2 AND seq > $3 AND seq <= $4 AND late = 0 \
+             AND (stamp > $5 OR (stamp = $6 AND seq > $7)) ORDER BY stamp, seq LIMIT $8",
         )
         .bind(session_id)
         .bind(oldest.max(stamp))
@@ -206,8 +220,9 @@ impl Store {
         .bind(stamp)
         .bind(seq)
         .bind(limit)
-        .fetch_all(&self.pool)
+        .fetch_all(pool)
         .await?;
-        rows.iter().map(journal_from_row).collect()
+            rows.iter().map(journal_from_row).collect()
+        })
     }
 }

@@ -26,9 +26,15 @@ use super::maps::encode_map;
 use super::scans::JOURNAL_CODEC;
 use super::{AppendRequest, ResultsCommit, StoreError, StoreResult};
 
-/// The journal writer's connection (see the module doc).
+/// The journal writer's connection (see the module doc), or on PostgreSQL its
+/// pool ([`super::journal_pg`]).
 pub struct JournalWriter {
-    conn: Connection,
+    backend: WriterBackend,
+}
+
+enum WriterBackend {
+    Sqlite(Connection),
+    Postgres(super::journal_pg::PgJournal),
 }
 
 /// Per request, per scan: the journal seq it got, or None for a duplicate.
@@ -37,7 +43,15 @@ pub type Appended = Vec<Vec<Option<i64>>>;
 impl JournalWriter {
     /// Opens the database file that `store` uses (migrated already by [`super::Store::open`]).
     pub fn open(store: &super::Store) -> StoreResult<JournalWriter> {
-        let conn = open_connection(store.filename())?;
+        let Some(filename) = store.filename() else {
+            let pool = store.postgres_pool().cloned().ok_or_else(|| {
+                StoreError::Corrupt("a store with neither a file nor a pool".into())
+            })?;
+            return Ok(JournalWriter {
+                backend: WriterBackend::Postgres(super::journal_pg::PgJournal::open(pool)?),
+            });
+        };
+        let conn = open_connection(filename)?;
         conn.busy_timeout(Duration::from_secs(5))?;
         // NORMAL: a commit writes the WAL without syncing it, so the writer can hand
         // the rows on at once; the syncer thread then syncs the WAL ([`Self::wal_file`])
@@ -51,7 +65,9 @@ impl JournalWriter {
         // its disk space. Above the restart length: under steady load the file is
         // written over in place rather than cut and grown again each time.
         conn.pragma_update(None, "journal_size_limit", WAL_RESTART_BYTES * 5 / 4)?;
-        Ok(JournalWriter { conn })
+        Ok(JournalWriter {
+            backend: WriterBackend::Sqlite(conn),
+        })
     }
 
     /// Copies the little the [`Checkpointer`] left of the WAL, between two group
@@ -60,21 +76,25 @@ impl JournalWriter {
     /// (The reset waits for no one: if a reader still holds an old snapshot, the
     /// log goes on growing and the Checkpointer asks again.)
     pub fn restart_wal(&self) -> StoreResult<()> {
-        self.conn
-            .query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |_| Ok(()))?;
+        if let WriterBackend::Sqlite(conn) = &self.backend {
+            conn.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |_| Ok(()))?;
+        }
         Ok(())
     }
 
     /// The WAL file, for syncing commits from another thread (`fdatasync` of any
-    /// handle of the file makes all of it durable); None for an in-memory database.
+    /// handle of the file makes all of it durable); None for an in-memory database
+    /// and on PostgreSQL, whose commits are durable when they return.
     /// The writer's connection keeps the WAL open, so the file stays the same one.
     pub fn wal_file(&self) -> StoreResult<Option<std::fs::File>> {
-        let Some(path) = self.conn.path().filter(|p| !p.is_empty()) else {
+        let WriterBackend::Sqlite(conn) = &self.backend else {
+            return Ok(None);
+        };
+        let Some(path) = conn.path().filter(|p| !p.is_empty()) else {
             return Ok(None);
         };
         // A read opens the WAL (and creates it, should every other connection be closed).
-        self.conn
-            .query_row("SELECT count(*) FROM sqlite_master", [], |_| Ok(()))?;
+        conn.query_row("SELECT count(*) FROM sqlite_master", [], |_| Ok(()))?;
         let wal = format!("{path}-wal");
         match std::fs::File::open(&wal) {
             Ok(file) => Ok(Some(file)),
@@ -89,7 +109,10 @@ impl JournalWriter {
     /// duplicate check: the writer is the only writer of scans, so a lookup
     /// before each insert is exact (and cheaper than a unique index's page).
     pub fn scan_exists(&self, session_id: &str, sensor_id: &str, stamp: f64) -> StoreResult<bool> {
-        scan_exists(&self.conn, session_id, sensor_id, stamp)
+        match &self.backend {
+            WriterBackend::Sqlite(conn) => scan_exists(conn, session_id, sensor_id, stamp),
+            WriterBackend::Postgres(pg) => pg.scan_exists(session_id, sensor_id, stamp),
+        }
     }
 
     /// The group commit: the scans of many requests and the results of many workers
@@ -100,9 +123,11 @@ impl JournalWriter {
         requests: &[AppendRequest<'_>],
         results: &[&ResultsCommit],
     ) -> StoreResult<Appended> {
-        let tx = self
-            .conn
-            .transaction_with_behavior(TransactionBehavior::Immediate)?;
+        let conn = match &mut self.backend {
+            WriterBackend::Sqlite(conn) => conn,
+            WriterBackend::Postgres(pg) => return pg.commit_group(requests, results),
+        };
+        let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
         let mut appended = Vec::with_capacity(requests.len());
         // (session, accepted, duplicates, late): one counter update per session and group.
         let mut counts: Vec<(&str, i64, i64, i64)> = Vec::new();
@@ -192,18 +217,22 @@ pub struct Checkpointer {
 }
 
 impl Checkpointer {
-    pub fn open(store: &super::Store) -> StoreResult<Checkpointer> {
-        let conn = open_connection(store.filename())?;
+    /// None on PostgreSQL, which checkpoints by itself.
+    pub fn open(store: &super::Store) -> StoreResult<Option<Checkpointer>> {
+        let Some(filename) = store.filename() else {
+            return Ok(None);
+        };
+        let conn = open_connection(filename)?;
         conn.busy_timeout(Duration::from_secs(5))?;
         conn.pragma_update(None, "synchronous", "FULL")?;
         let page_bytes: i64 = conn
             .query_row("PRAGMA page_size", [], |r| r.get::<_, i64>(0))?
             .max(512);
-        Ok(Checkpointer {
+        Ok(Some(Checkpointer {
             conn,
             restart_frames: WAL_RESTART_BYTES / page_bytes,
             catch_up_frames: CATCH_UP_BYTES / page_bytes,
-        })
+        }))
     }
 
     /// Copies what it can of the WAL into the database without blocking the writer.

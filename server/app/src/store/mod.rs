@@ -10,10 +10,23 @@
 //! Dynamic SQL here is only ever built from constant fragments, never from input
 //! (the only use of `sqlx::AssertSqlSafe`).
 
+/// Runs `$body` with `$pool` bound to the backend's pool. The body is written once
+/// and compiled for each driver, so one query text (`$1`-style parameters, which
+/// both accept) serves both; where the dialects differ, [`Dialect`] gives the fragment.
+macro_rules! on_pool {
+    ($store:expr, |$pool:ident| $body:expr) => {
+        match &$store.backend {
+            $crate::store::Backend::Sqlite { pool: $pool, .. } => $body,
+            $crate::store::Backend::Postgres { pool: $pool } => $body,
+        }
+    };
+}
+
 pub mod calibrations;
 pub mod checkpoints;
 pub mod events;
 pub mod journal;
+mod journal_pg;
 pub mod maps;
 pub mod results;
 pub mod rooms;
@@ -35,6 +48,7 @@ use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::time::Duration;
 
+use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::{Row, SqlitePool};
 
@@ -91,17 +105,153 @@ pub fn now_rfc3339() -> String {
     humantime::format_rfc3339_millis(std::time::SystemTime::now()).to_string()
 }
 
-/// The SQLite database of one server.
+/// The database of one server: an embedded SQLite file (the default), or a
+/// PostgreSQL database that several servers can share.
 #[derive(Clone)]
 pub struct Store {
-    pool: SqlitePool,
-    /// The database file (or sqlx's shared in-memory name), for the journal writer's connection.
-    filename: PathBuf,
+    backend: Backend,
+}
+
+#[derive(Clone)]
+enum Backend {
+    Sqlite {
+        pool: SqlitePool,
+        /// The database file (or sqlx's shared in-memory name), for the journal writer's connection.
+        filename: PathBuf,
+    },
+    Postgres {
+        pool: PgPool,
+    },
+}
+
+/// The few SQL fragments the two dialects spell differently, by pool.
+pub(crate) trait Dialect {
+    type Db: sqlx::Database;
+    /// The larger of two values (SQLite's scalar `MAX(a, b)`).
+    fn greatest(&self) -> &'static str;
+    /// `session_id` such that the planner uses no index for it (SQLite's unary `+`),
+    /// where walking another index is cheaper.
+    fn session_id_unindexed(&self) -> &'static str;
+    /// `LIMIT` with no bound, before an `OFFSET`.
+    fn no_limit(&self) -> &'static str;
+    /// The number at `key` of the JSON text in `column`.
+    fn json_number(&self, column: &str, key: &str) -> String;
+    /// `expr` truncated towards zero to a 64-bit integer (PostgreSQL's cast rounds).
+    fn truncated(&self, expr: &str) -> String;
+    /// A read-then-write transaction: SQLite takes the write lock at once (a deferred
+    /// one fails with SQLITE_BUSY when the journal writer commits in between).
+    async fn begin_writing(&self) -> Result<sqlx::Transaction<'static, Self::Db>, sqlx::Error>;
+}
+
+impl Dialect for SqlitePool {
+    type Db = sqlx::Sqlite;
+    fn greatest(&self) -> &'static str {
+        "MAX"
+    }
+    fn session_id_unindexed(&self) -> &'static str {
+        "+session_id"
+    }
+    fn no_limit(&self) -> &'static str {
+        "LIMIT -1"
+    }
+    fn json_number(&self, column: &str, key: &str) -> String {
+        format!("json_extract({column}, '$.{key}')")
+    }
+    fn truncated(&self, expr: &str) -> String {
+        format!("CAST({expr} AS INTEGER)")
+    }
+    async fn begin_writing(&self) -> Result<sqlx::Transaction<'static, sqlx::Sqlite>, sqlx::Error> {
+        self.begin_with("BEGIN IMMEDIATE").await
+    }
+}
+
+impl Dialect for PgPool {
+    type Db = sqlx::Postgres;
+    fn greatest(&self) -> &'static str {
+        "GREATEST"
+    }
+    fn session_id_unindexed(&self) -> &'static str {
+        "session_id"
+    }
+    fn no_limit(&self) -> &'static str {
+        "LIMIT ALL"
+    }
+    fn json_number(&self, column: &str, key: &str) -> String {
+        format!("CAST({column}::jsonb ->> '{key}' AS DOUBLE PRECISION)")
+    }
+    fn truncated(&self, expr: &str) -> String {
+        format!("CAST(TRUNC({expr}) AS BIGINT)")
+    }
+    async fn begin_writing(
+        &self,
+    ) -> Result<sqlx::Transaction<'static, sqlx::Postgres>, sqlx::Error> {
+        self.begin().await
+    }
+}
+
+/// A value both drivers decode (column types of the two schemas agree).
+pub(crate) trait Column:
+    for<'r> sqlx::Decode<'r, sqlx::Sqlite>
+    + sqlx::Type<sqlx::Sqlite>
+    + for<'r> sqlx::Decode<'r, sqlx::Postgres>
+    + sqlx::Type<sqlx::Postgres>
+{
+}
+impl<T> Column for T where
+    T: for<'r> sqlx::Decode<'r, sqlx::Sqlite>
+        + sqlx::Type<sqlx::Sqlite>
+        + for<'r> sqlx::Decode<'r, sqlx::Postgres>
+        + sqlx::Type<sqlx::Postgres>
+{
+}
+
+/// A value both drivers bind.
+pub(crate) trait Param:
+    for<'q> sqlx::Encode<'q, sqlx::Sqlite>
+    + sqlx::Type<sqlx::Sqlite>
+    + for<'q> sqlx::Encode<'q, sqlx::Postgres>
+    + sqlx::Type<sqlx::Postgres>
+    + Send
+{
+}
+impl<T> Param for T where
+    T: for<'q> sqlx::Encode<'q, sqlx::Sqlite>
+        + sqlx::Type<sqlx::Sqlite>
+        + for<'q> sqlx::Encode<'q, sqlx::Postgres>
+        + sqlx::Type<sqlx::Postgres>
+        + Send
+{
+}
+
+/// A row of either driver, read by column index, for the helpers that turn rows into values.
+pub(crate) trait StoreRow {
+    fn col<T: Column>(&self, index: usize) -> StoreResult<T>;
+}
+
+impl StoreRow for sqlx::sqlite::SqliteRow {
+    fn col<T: Column>(&self, index: usize) -> StoreResult<T> {
+        Ok(self.try_get(index)?)
+    }
+}
+
+impl StoreRow for sqlx::postgres::PgRow {
+    fn col<T: Column>(&self, index: usize) -> StoreResult<T> {
+        Ok(self.try_get(index)?)
+    }
+}
+
+/// Whether a database URL names PostgreSQL (anything else is SQLite's).
+pub fn is_postgres_url(url: &str) -> bool {
+    url.starts_with("postgres://") || url.starts_with("postgresql://")
 }
 
 impl Store {
-    /// Opens (creating when missing) and migrates the database at `url`.
+    /// Opens (creating when missing) and migrates the database at `url`: PostgreSQL
+    /// for `postgres://` URLs (the database must exist), SQLite otherwise.
     pub async fn open(url: &str) -> StoreResult<Store> {
+        if is_postgres_url(url) {
+            return Self::open_postgres(url).await;
+        }
         let options = SqliteConnectOptions::from_str(url)?
             .create_if_missing(true)
             // Takes effect for a new database only (an existing one in WAL mode keeps its own).
@@ -118,30 +268,81 @@ impl Store {
             .connect_with(options)
             .await?;
         sqlx::migrate!("../../migrations").run(&pool).await?;
-        Ok(Store { pool, filename })
+        Ok(Store {
+            backend: Backend::Sqlite { pool, filename },
+        })
     }
 
-    fn filename(&self) -> &Path {
-        &self.filename
+    async fn open_postgres(url: &str) -> StoreResult<Store> {
+        let options = PgConnectOptions::from_str(url)?;
+        let pool = PgPoolOptions::new()
+            .max_connections(16)
+            .acquire_timeout(Duration::from_secs(10))
+            .connect_with(options)
+            .await?;
+        // Several servers may start at once: the migrator serialises them with an advisory lock.
+        sqlx::migrate!("../../migrations/postgres")
+            .run(&pool)
+            .await?;
+        Ok(Store {
+            backend: Backend::Postgres { pool },
+        })
     }
 
-    /// The database file on disk; None for an in-memory database.
+    /// The PostgreSQL pool, when that is the backend (the journal writer's).
+    fn postgres_pool(&self) -> Option<&PgPool> {
+        match &self.backend {
+            Backend::Postgres { pool } => Some(pool),
+            Backend::Sqlite { .. } => None,
+        }
+    }
+
+    /// The SQLite file's name (None on PostgreSQL), for the journal writer's connection.
+    fn filename(&self) -> Option<&Path> {
+        match &self.backend {
+            Backend::Sqlite { filename, .. } => Some(filename),
+            Backend::Postgres { .. } => None,
+        }
+    }
+
+    /// Which backend this is, for logs and metrics: `sqlite` or `postgres`.
+    pub fn backend_name(&self) -> &'static str {
+        match &self.backend {
+            Backend::Sqlite { .. } => "sqlite",
+            Backend::Postgres { .. } => "postgres",
+        }
+    }
+
+    /// The SQLite database file on disk; None for an in-memory database or PostgreSQL.
     pub fn database_file(&self) -> Option<PathBuf> {
-        let name = self.filename.to_string_lossy();
+        let filename = self.filename()?;
+        let name = filename.to_string_lossy();
         (!name.is_empty() && !name.starts_with("file:") && !name.contains(":memory:"))
-            .then(|| self.filename.clone())
+            .then(|| filename.to_path_buf())
     }
 
     pub async fn ping(&self) -> StoreResult<()> {
-        sqlx::query("SELECT 1").execute(&self.pool).await?;
+        on_pool!(self, |pool| {
+            sqlx::query("SELECT 1").execute(pool).await?;
+        });
         Ok(())
     }
 
+    /// SQLite's `PRAGMA integrity_check` (`ok` when sound); PostgreSQL checks its own
+    /// pages (checksums), so there it is `ok` once the database answers.
     pub async fn integrity_check(&self) -> StoreResult<String> {
-        let row = sqlx::query("PRAGMA integrity_check")
-            .fetch_one(&self.pool)
-            .await?;
-        Ok(row.try_get::<String, _>(0)?)
+        match &self.backend {
+            Backend::Sqlite { pool, .. } => {
+                let row = sqlx::query("PRAGMA integrity_check")
+                    .fetch_one(pool)
+                    .await?;
+                Ok(row.try_get::<String, _>(0)?)
+            }
+            Backend::Postgres { pool } => {
+                sqlx::query("SELECT 1").execute(pool).await?;
+                Ok("ok".into())
+            }
+        }
     }
 }
 

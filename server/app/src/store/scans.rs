@@ -3,11 +3,11 @@
 //! the writes are [`super::journal`]'s.
 
 use lidarspace_model::Pose;
-use sqlx::Row;
+use sqlx::{AssertSqlSafe, Row};
 
 use lidarspace_core::codec;
 
-use super::{Store, StoreError, StoreResult, decode_f32s, now_rfc3339};
+use super::{Dialect, Store, StoreError, StoreResult, StoreRow, decode_f32s, now_rfc3339};
 
 /// One scan to append to a session's journal.
 #[derive(Clone, Debug)]
@@ -49,19 +49,22 @@ impl Store {
         after_seq: i64,
         limit: i64,
     ) -> StoreResult<Vec<JournalRow>> {
-        // `+session_id` keeps SQLite off scans_by_stamp, which would visit (and sort)
-        // every row of the session for each chunk; walking seq from `after_seq`
-        // reads only what came after, the other sessions' rows without their blobs.
-        let rows = sqlx::query(
+        on_pool!(self, |pool| {
+            // `+session_id` keeps SQLite off scans_by_stamp, which would visit (and sort)
+            // every row of the session for each chunk; walking seq from `after_seq`
+            // reads only what came after, the other sessions' rows without their blobs.
+            let rows = sqlx::query(AssertSqlSafe(format!(
             "SELECT seq, sensor_id, stamp, ranges, pose_x, pose_y, pose_theta, codec FROM scans \
-             WHERE +session_id = ? AND seq > ? ORDER BY seq LIMIT ?",
-        )
+             WHERE {} = $1 AND seq > $2 ORDER BY seq LIMIT $3",
+            pool.session_id_unindexed()
+        )))
         .bind(session_id)
         .bind(after_seq)
         .bind(limit)
-        .fetch_all(&self.pool)
+        .fetch_all(pool)
         .await?;
-        rows.iter().map(journal_from_row).collect()
+            rows.iter().map(journal_from_row).collect()
+        })
     }
 
     /// Already-processed, non-late journal rows in stamp order after `after` (stamp, seq),
@@ -90,15 +93,15 @@ impl Store {
     }
 }
 
-pub(super) fn journal_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<JournalRow> {
-    let x: Option<f64> = r.try_get(4)?;
-    let y: Option<f64> = r.try_get(5)?;
-    let theta: Option<f64> = r.try_get(6)?;
+pub(super) fn journal_from_row(r: &impl StoreRow) -> StoreResult<JournalRow> {
+    let x: Option<f64> = r.col(4)?;
+    let y: Option<f64> = r.col(5)?;
+    let theta: Option<f64> = r.col(6)?;
     Ok(JournalRow {
-        seq: r.try_get(0)?,
-        sensor_id: r.try_get(1)?,
-        stamp: r.try_get(2)?,
-        ranges: stored_values(r.try_get(3)?, r.try_get(7)?)?,
+        seq: r.col(0)?,
+        sensor_id: r.col(1)?,
+        stamp: r.col(2)?,
+        ranges: stored_values(r.col(3)?, r.col(7)?)?,
         pose: stored_pose(x, y, theta),
     })
 }
@@ -147,11 +150,13 @@ impl Store {
     /// The newest journal seq of a session (0 when it has none): a recording stops
     /// there, so scans arriving while it streams cannot slip in behind its position.
     pub async fn journal_last_seq(&self, session_id: &str) -> StoreResult<i64> {
-        let row = sqlx::query("SELECT COALESCE(MAX(seq), 0) FROM scans WHERE session_id = ?")
-            .bind(session_id)
-            .fetch_one(&self.pool)
-            .await?;
-        Ok(row.try_get(0)?)
+        on_pool!(self, |pool| {
+            let row = sqlx::query("SELECT COALESCE(MAX(seq), 0) FROM scans WHERE session_id = $1")
+                .bind(session_id)
+                .fetch_one(pool)
+                .await?;
+            Ok(row.try_get(0)?)
+        })
     }
 
     /// Journal rows of a session with seq <= `up_to_seq`, not found late, in
@@ -163,12 +168,13 @@ impl Store {
         after: Option<(f64, i64)>,
         limit: i64,
     ) -> StoreResult<Vec<RecordedScan>> {
-        let (stamp, seq) = after.unwrap_or((f64::NEG_INFINITY, i64::MIN));
-        let rows = sqlx::query(
+        on_pool!(self, |pool| {
+            let (stamp, seq) = after.unwrap_or((f64::NEG_INFINITY, i64::MIN));
+            let rows = sqlx::query(
             // `stamp >= ?` lets SQLite seek `scans_by_stamp` to the page start; the OR alone is no range.
             "SELECT seq, sensor_id, stamp, ranges, intensities, pose_x, pose_y, pose_theta, codec FROM scans \
-             WHERE session_id = ? AND stamp >= ? AND seq <= ? AND late = 0 AND (stamp > ? OR (stamp = ? AND seq > ?)) \
-             ORDER BY stamp, seq LIMIT ?",
+             WHERE session_id = $1 AND stamp >= $2 AND seq <= $3 AND late = 0 AND (stamp > $4 OR (stamp = $5 AND seq > $6)) \
+             ORDER BY stamp, seq LIMIT $7",
         )
         .bind(session_id)
         .bind(stamp)
@@ -177,27 +183,28 @@ impl Store {
         .bind(stamp)
         .bind(seq)
         .bind(limit)
-        .fetch_all(&self.pool)
+        .fetch_all(pool)
         .await?;
-        rows.iter()
-            .map(|r| {
-                let x: Option<f64> = r.try_get(5)?;
-                let y: Option<f64> = r.try_get(6)?;
-                let theta: Option<f64> = r.try_get(7)?;
-                let layout: i64 = r.try_get(8)?;
-                Ok(RecordedScan {
-                    seq: r.try_get(0)?,
-                    sensor_id: r.try_get(1)?,
-                    stamp: r.try_get(2)?,
-                    ranges: stored_values(r.try_get(3)?, layout)?,
-                    intensities: r
-                        .try_get::<Option<Vec<u8>>, _>(4)?
-                        .map(|bytes| stored_values(bytes, layout))
-                        .transpose()?,
-                    pose: stored_pose(x, y, theta),
+            rows.iter()
+                .map(|r| {
+                    let x: Option<f64> = r.try_get(5)?;
+                    let y: Option<f64> = r.try_get(6)?;
+                    let theta: Option<f64> = r.try_get(7)?;
+                    let layout: i64 = r.try_get(8)?;
+                    Ok(RecordedScan {
+                        seq: r.try_get(0)?,
+                        sensor_id: r.try_get(1)?,
+                        stamp: r.try_get(2)?,
+                        ranges: stored_values(r.try_get(3)?, layout)?,
+                        intensities: r
+                            .try_get::<Option<Vec<u8>>, _>(4)?
+                            .map(|bytes| stored_values(bytes, layout))
+                            .transpose()?,
+                        pose: stored_pose(x, y, theta),
+                    })
                 })
-            })
-            .collect()
+                .collect()
+        })
     }
 
     /// When pruning of the session's journal began (RFC 3339), if it has.
@@ -213,8 +220,8 @@ impl Store {
         limit: i64,
     ) -> StoreResult<Vec<String>> {
         self.session_ids(
-            "SELECT s.id FROM sessions s WHERE s.state = 'closed' AND s.closed_at < ? \
-             AND EXISTS (SELECT 1 FROM scans j WHERE j.session_id = s.id) ORDER BY s.seq LIMIT ?",
+            "SELECT s.id FROM sessions s WHERE s.state = 'closed' AND s.closed_at < $1 \
+             AND EXISTS (SELECT 1 FROM scans j WHERE j.session_id = s.id) ORDER BY s.seq LIMIT $2",
             closed_before,
             limit,
         )
@@ -225,25 +232,27 @@ impl Store {
     /// transaction, marking the session pruned first; returns how many went.
     /// Rows past the session's processed position are never deleted.
     pub async fn prune_journal_batch(&self, session_id: &str, limit: i64) -> StoreResult<u64> {
-        let mut tx = self.pool.begin().await?;
-        sqlx::query(
-            "UPDATE sessions SET journal_pruned_at = COALESCE(journal_pruned_at, ?) \
-             WHERE id = ? AND state = 'closed'",
-        )
-        .bind(now_rfc3339())
-        .bind(session_id)
-        .execute(&mut *tx)
-        .await?;
-        let done = sqlx::query(
-            "DELETE FROM scans WHERE seq IN (SELECT seq FROM scans WHERE session_id = ? \
-             AND seq <= (SELECT processed_seq FROM sessions WHERE id = ? AND state = 'closed') LIMIT ?)",
+        on_pool!(self, |pool| {
+            let mut tx = pool.begin().await?;
+            sqlx::query(
+                "UPDATE sessions SET journal_pruned_at = COALESCE(journal_pruned_at, $1) \
+             WHERE id = $2 AND state = 'closed'",
+            )
+            .bind(now_rfc3339())
+            .bind(session_id)
+            .execute(&mut *tx)
+            .await?;
+            let done = sqlx::query(
+            "DELETE FROM scans WHERE seq IN (SELECT seq FROM scans WHERE session_id = $1 \
+             AND seq <= (SELECT processed_seq FROM sessions WHERE id = $2 AND state = 'closed') LIMIT $3)",
         )
         .bind(session_id)
         .bind(session_id)
         .bind(limit)
         .execute(&mut *tx)
         .await?;
-        tx.commit().await?;
-        Ok(done.rows_affected())
+            tx.commit().await?;
+            Ok(done.rows_affected())
+        })
     }
 }

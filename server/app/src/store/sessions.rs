@@ -5,7 +5,7 @@ use lidarspace_model::SessionState;
 use sqlx::{AssertSqlSafe, Row};
 
 use super::rooms::{settings_json, stored_settings};
-use super::{Store, StoreError, StoreResult, now_rfc3339};
+use super::{Column, Param, Store, StoreError, StoreResult, StoreRow, now_rfc3339};
 
 /// A session as stored.
 #[derive(Clone, Debug)]
@@ -33,28 +33,32 @@ impl Store {
         room_id: &str,
         settings: &Settings,
     ) -> StoreResult<SessionRow> {
-        let opened_at = now_rfc3339();
-        sqlx::query(
-            "INSERT INTO sessions (id, room_id, seq, state, opened_at, settings) \
-             VALUES (?, ?, (SELECT COALESCE(MAX(seq), 0) + 1 FROM sessions), 'open', ?, ?)",
-        )
-        .bind(id)
-        .bind(room_id)
-        .bind(&opened_at)
-        .bind(settings_json(settings)?)
-        .execute(&self.pool)
-        .await?;
-        self.get_session(id)
-            .await?
-            .ok_or_else(|| StoreError::Corrupt(format!("session {id} vanished")))
+        on_pool!(self, |pool| {
+            let opened_at = now_rfc3339();
+            sqlx::query(
+                "INSERT INTO sessions (id, room_id, seq, state, opened_at, settings) \
+             VALUES ($1, $2, (SELECT COALESCE(MAX(seq), 0) + 1 FROM sessions), 'open', $3, $4)",
+            )
+            .bind(id)
+            .bind(room_id)
+            .bind(&opened_at)
+            .bind(settings_json(settings)?)
+            .execute(pool)
+            .await?;
+            self.get_session(id)
+                .await?
+                .ok_or_else(|| StoreError::Corrupt(format!("session {id} vanished")))
+        })
     }
 
     pub async fn get_session(&self, session_id: &str) -> StoreResult<Option<SessionRow>> {
-        let row = sqlx::query(AssertSqlSafe(format!("{SESSION_SELECT} WHERE id = ?")))
-            .bind(session_id)
-            .fetch_optional(&self.pool)
-            .await?;
-        row.as_ref().map(session_from_row).transpose()
+        on_pool!(self, |pool| {
+            let row = sqlx::query(AssertSqlSafe(format!("{SESSION_SELECT} WHERE id = $1")))
+                .bind(session_id)
+                .fetch_optional(pool)
+                .await?;
+            row.as_ref().map(session_from_row).transpose()
+        })
     }
 
     /// A page of a room's sessions, newest first: at most `limit` older than the session
@@ -65,57 +69,67 @@ impl Store {
         before: Option<i64>,
         limit: i64,
     ) -> StoreResult<Vec<(i64, SessionRow)>> {
-        let select = SESSION_SELECT.replace(" FROM sessions", ", seq FROM sessions");
-        let rows = sqlx::query(AssertSqlSafe(format!(
-            "{select} WHERE room_id = ? AND seq < ? ORDER BY seq DESC LIMIT ?"
-        )))
-        .bind(room_id)
-        .bind(before.unwrap_or(i64::MAX))
-        .bind(limit)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter()
-            .map(|r| Ok((r.try_get(12)?, session_from_row(r)?)))
-            .collect()
+        on_pool!(self, |pool| {
+            let select = SESSION_SELECT.replace(" FROM sessions", ", seq FROM sessions");
+            let rows = sqlx::query(AssertSqlSafe(format!(
+                "{select} WHERE room_id = $1 AND seq < $2 ORDER BY seq DESC LIMIT $3"
+            )))
+            .bind(room_id)
+            .bind(before.unwrap_or(i64::MAX))
+            .bind(limit)
+            .fetch_all(pool)
+            .await?;
+            rows.iter()
+                .map(|r| Ok((r.try_get(12)?, session_from_row(r)?)))
+                .collect()
+        })
     }
 
     pub async fn open_session_of(&self, room_id: &str) -> StoreResult<Option<SessionRow>> {
-        let row = sqlx::query(AssertSqlSafe(format!(
-            "{SESSION_SELECT} WHERE room_id = ? AND state = 'open'"
-        )))
-        .bind(room_id)
-        .fetch_optional(&self.pool)
-        .await?;
-        row.as_ref().map(session_from_row).transpose()
+        on_pool!(self, |pool| {
+            let row = sqlx::query(AssertSqlSafe(format!(
+                "{SESSION_SELECT} WHERE room_id = $1 AND state = 'open'"
+            )))
+            .bind(room_id)
+            .fetch_optional(pool)
+            .await?;
+            row.as_ref().map(session_from_row).transpose()
+        })
     }
 
     pub async fn open_sessions(&self) -> StoreResult<Vec<SessionRow>> {
-        let rows = sqlx::query(AssertSqlSafe(format!(
-            "{SESSION_SELECT} WHERE state = 'open' ORDER BY seq"
-        )))
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(session_from_row).collect()
+        on_pool!(self, |pool| {
+            let rows = sqlx::query(AssertSqlSafe(format!(
+                "{SESSION_SELECT} WHERE state = 'open' ORDER BY seq"
+            )))
+            .fetch_all(pool)
+            .await?;
+            rows.iter().map(session_from_row).collect()
+        })
     }
 
     /// Journal rows of open sessions not yet handed to the pipeline (the journal depth at start).
     pub async fn journal_backlog(&self) -> StoreResult<i64> {
-        let row = sqlx::query(
-            "SELECT COUNT(*) FROM scans JOIN sessions ON scans.session_id = sessions.id \
+        on_pool!(self, |pool| {
+            let row = sqlx::query(
+                "SELECT COUNT(*) FROM scans JOIN sessions ON scans.session_id = sessions.id \
              WHERE sessions.state = 'open' AND scans.seq > sessions.processed_seq",
-        )
-        .fetch_one(&self.pool)
-        .await?;
-        Ok(row.try_get::<i64, _>(0)?)
+            )
+            .fetch_one(pool)
+            .await?;
+            Ok(row.try_get::<i64, _>(0)?)
+        })
     }
 
     pub async fn mark_session_closed(&self, session_id: &str) -> StoreResult<()> {
-        sqlx::query("UPDATE sessions SET state = 'closed', closed_at = ? WHERE id = ?")
-            .bind(now_rfc3339())
-            .bind(session_id)
-            .execute(&self.pool)
-            .await?;
-        Ok(())
+        on_pool!(self, |pool| {
+            sqlx::query("UPDATE sessions SET state = 'closed', closed_at = $1 WHERE id = $2")
+                .bind(now_rfc3339())
+                .bind(session_id)
+                .execute(pool)
+                .await?;
+            Ok(())
+        })
     }
 }
 
@@ -137,32 +151,36 @@ impl Store {
     /// Deletes one small batch of a session's rows, from the first of its tables that
     /// has any; 0 when none is left. One short transaction, so ingest never waits long.
     pub async fn delete_session_rows_batch(&self, session_id: &str) -> StoreResult<u64> {
-        for (table, key, columns, batch) in SESSION_TABLES {
-            let deleted = sqlx::query(AssertSqlSafe(format!(
-                "DELETE FROM {table} WHERE session_id = ?1 AND {key} IN \
-                 (SELECT {columns} FROM {table} WHERE session_id = ?1 LIMIT ?2)"
-            )))
-            .bind(session_id)
-            .bind(*batch)
-            .execute(&self.pool)
-            .await?
-            .rows_affected();
-            if deleted > 0 {
-                return Ok(deleted);
+        on_pool!(self, |pool| {
+            for (table, key, columns, batch) in SESSION_TABLES {
+                let deleted = sqlx::query(AssertSqlSafe(format!(
+                    "DELETE FROM {table} WHERE session_id = $1 AND {key} IN \
+                 (SELECT {columns} FROM {table} WHERE session_id = $1 LIMIT $2)"
+                )))
+                .bind(session_id)
+                .bind(*batch)
+                .execute(pool)
+                .await?
+                .rows_affected();
+                if deleted > 0 {
+                    return Ok(deleted);
+                }
             }
-        }
-        Ok(0)
+            Ok(0)
+        })
     }
 
     /// Deletes a closed session's own row (and, by cascade, anything of it still left);
     /// false when there was none. An open session is never deleted here.
     pub async fn delete_closed_session_row(&self, session_id: &str) -> StoreResult<bool> {
-        let deleted = sqlx::query("DELETE FROM sessions WHERE id = ? AND state = 'closed'")
-            .bind(session_id)
-            .execute(&self.pool)
-            .await?
-            .rows_affected();
-        Ok(deleted > 0)
+        on_pool!(self, |pool| {
+            let deleted = sqlx::query("DELETE FROM sessions WHERE id = $1 AND state = 'closed'")
+                .bind(session_id)
+                .execute(pool)
+                .await?
+                .rows_affected();
+            Ok(deleted > 0)
+        })
     }
 
     /// Closed sessions beyond the newest `keep` of their room (every room), oldest
@@ -170,8 +188,8 @@ impl Store {
     pub async fn closed_sessions_beyond(&self, keep: i64, limit: i64) -> StoreResult<Vec<String>> {
         self.session_ids(
             "SELECT id FROM (SELECT id, state, seq, ROW_NUMBER() OVER \
-             (PARTITION BY room_id ORDER BY seq DESC) AS newer FROM sessions) \
-             WHERE newer > ? AND state = 'closed' ORDER BY seq LIMIT ?",
+             (PARTITION BY room_id ORDER BY seq DESC) AS newer FROM sessions) ranked \
+             WHERE newer > $1 AND state = 'closed' ORDER BY seq LIMIT $2",
             keep,
             limit,
         )
@@ -186,62 +204,63 @@ impl Store {
         column: &'static str,
     ) -> StoreResult<Option<T>>
     where
-        T: for<'r> sqlx::Decode<'r, sqlx::Sqlite> + sqlx::Type<sqlx::Sqlite> + Send + Unpin,
+        T: Column + Send + Unpin,
     {
-        let row = sqlx::query(AssertSqlSafe(format!(
-            "SELECT {column} FROM sessions WHERE id = ?"
-        )))
-        .bind(session_id)
-        .fetch_optional(&self.pool)
-        .await?;
-        Ok(row
-            .map(|r| r.try_get::<Option<T>, _>(0))
-            .transpose()?
-            .flatten())
+        on_pool!(self, |pool| {
+            let row = sqlx::query(AssertSqlSafe(format!(
+                "SELECT {column} FROM sessions WHERE id = $1"
+            )))
+            .bind(session_id)
+            .fetch_optional(pool)
+            .await?;
+            Ok(row
+                .map(|r| r.try_get::<Option<T>, _>(0))
+                .transpose()?
+                .flatten())
+        })
     }
 
     /// The session ids (first column) of a query of retention's, bound to a cutoff and a
     /// limit.
-    pub(super) async fn session_ids<'q, A>(
+    pub(super) async fn session_ids<A: Param>(
         &self,
         sql: &'static str,
         cutoff: A,
         limit: i64,
-    ) -> StoreResult<Vec<String>>
-    where
-        A: 'q + Send + sqlx::Encode<'q, sqlx::Sqlite> + sqlx::Type<sqlx::Sqlite>,
-    {
-        let rows = sqlx::query(sql)
-            .bind(cutoff)
-            .bind(limit)
-            .fetch_all(&self.pool)
-            .await?;
-        rows.iter()
-            .map(|r| Ok(r.try_get::<String, _>(0)?))
-            .collect()
+    ) -> StoreResult<Vec<String>> {
+        on_pool!(self, |pool| {
+            let rows = sqlx::query(sql)
+                .bind(cutoff)
+                .bind(limit)
+                .fetch_all(pool)
+                .await?;
+            rows.iter()
+                .map(|r| Ok(r.try_get::<String, _>(0)?))
+                .collect()
+        })
     }
 }
 
 const SESSION_SELECT: &str = "SELECT id, room_id, state, opened_at, closed_at, settings, scans_accepted, \
     scans_processed, scans_duplicate, scans_late, processed_seq, last_frame FROM sessions";
 
-fn session_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<SessionRow> {
+fn session_from_row(r: &impl StoreRow) -> StoreResult<SessionRow> {
     Ok(SessionRow {
-        id: r.try_get(0)?,
-        room_id: r.try_get(1)?,
+        id: r.col(0)?,
+        room_id: r.col(1)?,
         state: {
-            let text: String = r.try_get(2)?;
+            let text: String = r.col(2)?;
             SessionState::parse(&text)
                 .ok_or_else(|| StoreError::Corrupt(format!("session state `{text}`")))?
         },
-        opened_at: r.try_get(3)?,
-        closed_at: r.try_get(4)?,
-        settings: stored_settings(&r.try_get::<String, _>(5)?)?,
-        scans_accepted: r.try_get(6)?,
-        scans_processed: r.try_get(7)?,
-        scans_duplicate: r.try_get(8)?,
-        scans_late: r.try_get(9)?,
-        processed_seq: r.try_get(10)?,
-        last_frame: r.try_get(11)?,
+        opened_at: r.col(3)?,
+        closed_at: r.col(4)?,
+        settings: stored_settings(&r.col::<String>(5)?)?,
+        scans_accepted: r.col(6)?,
+        scans_processed: r.col(7)?,
+        scans_duplicate: r.col(8)?,
+        scans_late: r.col(9)?,
+        processed_seq: r.col(10)?,
+        last_frame: r.col(11)?,
     })
 }

@@ -2,7 +2,7 @@
 
 use sqlx::Row;
 
-use super::{Store, StoreResult, now_rfc3339};
+use super::{Store, StoreResult, StoreRow, now_rfc3339};
 
 /// A token as stored (never the secret).
 #[derive(Clone, Debug)]
@@ -27,20 +27,22 @@ impl Store {
         now: f64,
         expires_at: f64,
     ) -> StoreResult<()> {
-        sqlx::query("DELETE FROM live_tickets WHERE expires_at < ?")
-            .bind(now)
-            .execute(&self.pool)
-            .await?;
-        sqlx::query(
-            "INSERT INTO live_tickets (ticket_hash, room_id, token_id, expires_at) VALUES (?, ?, ?, ?)",
+        on_pool!(self, |pool| {
+            sqlx::query("DELETE FROM live_tickets WHERE expires_at < $1")
+                .bind(now)
+                .execute(pool)
+                .await?;
+            sqlx::query(
+            "INSERT INTO live_tickets (ticket_hash, room_id, token_id, expires_at) VALUES ($1, $2, $3, $4)",
         )
         .bind(ticket_hash)
         .bind(room_id)
         .bind(token_id)
         .bind(expires_at)
-        .execute(&self.pool)
+        .execute(pool)
         .await?;
-        Ok(())
+            Ok(())
+        })
     }
 
     /// A ticket's room and token, like [`Store::redeem_ticket`] but without spending it:
@@ -50,17 +52,19 @@ impl Store {
         ticket_hash: &[u8],
         now: f64,
     ) -> StoreResult<Option<(String, Option<String>)>> {
-        let row = sqlx::query(
-            "SELECT room_id, token_id FROM live_tickets WHERE ticket_hash = ? AND expires_at >= ?              AND (token_id IS NULL OR EXISTS (SELECT 1 FROM tokens t                  WHERE t.id = live_tickets.token_id AND t.revoked_at IS NULL))",
+        on_pool!(self, |pool| {
+            let row = sqlx::query(
+            "SELECT room_id, token_id FROM live_tickets WHERE ticket_hash = $1 AND expires_at >= $2              AND (token_id IS NULL OR EXISTS (SELECT 1 FROM tokens t                  WHERE t.id = live_tickets.token_id AND t.revoked_at IS NULL))",
         )
         .bind(ticket_hash)
         .bind(now)
-        .fetch_optional(&self.pool)
+        .fetch_optional(pool)
         .await?;
-        match row {
-            Some(r) => Ok(Some((r.try_get(0)?, r.try_get(1)?))),
-            None => Ok(None),
-        }
+            match row {
+                Some(r) => Ok(Some((r.try_get(0)?, r.try_get(1)?))),
+                None => Ok(None),
+            }
+        })
     }
 
     /// Redeems a ticket once: returns its room and token (None: the admin's) when it
@@ -70,75 +74,86 @@ impl Store {
         ticket_hash: &[u8],
         now: f64,
     ) -> StoreResult<Option<(String, Option<String>)>> {
-        let row = sqlx::query(
-            "DELETE FROM live_tickets WHERE ticket_hash = ? \
+        on_pool!(self, |pool| {
+            let row = sqlx::query(
+                "DELETE FROM live_tickets WHERE ticket_hash = $1 \
              RETURNING room_id, expires_at, token_id, \
              token_id IS NULL OR EXISTS (SELECT 1 FROM tokens t \
                  WHERE t.id = live_tickets.token_id AND t.revoked_at IS NULL)",
-        )
-        .bind(ticket_hash)
-        .fetch_optional(&self.pool)
-        .await?;
-        match row {
-            Some(r) => {
-                let expires_at: f64 = r.try_get(1)?;
-                let token_live: bool = r.try_get(3)?;
-                if expires_at < now || !token_live {
-                    return Ok(None);
+            )
+            .bind(ticket_hash)
+            .fetch_optional(pool)
+            .await?;
+            match row {
+                Some(r) => {
+                    let expires_at: f64 = r.try_get(1)?;
+                    let token_live: bool = r.try_get(3)?;
+                    if expires_at < now || !token_live {
+                        return Ok(None);
+                    }
+                    Ok(Some((r.try_get(0)?, r.try_get(2)?)))
                 }
-                Ok(Some((r.try_get(0)?, r.try_get(2)?)))
+                None => Ok(None),
             }
-            None => Ok(None),
-        }
+        })
     }
 
     /// Whether the token with this id exists and is not revoked.
     pub async fn token_is_live(&self, id: &str) -> StoreResult<bool> {
-        let row = sqlx::query("SELECT 1 FROM tokens WHERE id = ? AND revoked_at IS NULL")
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?;
-        Ok(row.is_some())
+        on_pool!(self, |pool| {
+            let row = sqlx::query("SELECT 1 FROM tokens WHERE id = $1 AND revoked_at IS NULL")
+                .bind(id)
+                .fetch_optional(pool)
+                .await?;
+            Ok(row.is_some())
+        })
     }
 
     // ---- tokens ----
 
     pub async fn create_token(&self, token: &TokenRow, token_hash: &[u8]) -> StoreResult<()> {
-        sqlx::query("INSERT INTO tokens (id, scope, room_id, name, token_hash, created_at) VALUES (?, ?, ?, ?, ?, ?)")
+        on_pool!(self, |pool| {
+            sqlx::query("INSERT INTO tokens (id, scope, room_id, name, token_hash, created_at) VALUES ($1, $2, $3, $4, $5, $6)")
             .bind(&token.id)
             .bind(&token.scope)
             .bind(&token.room_id)
             .bind(&token.name)
             .bind(token_hash)
             .bind(&token.created_at)
-            .execute(&self.pool)
+            .execute(pool)
             .await?;
-        Ok(())
+            Ok(())
+        })
     }
 
     pub async fn list_tokens(&self) -> StoreResult<Vec<TokenRow>> {
-        let rows = sqlx::query("SELECT id, scope, room_id, name, created_at, revoked_at FROM tokens ORDER BY created_at, id")
-            .fetch_all(&self.pool)
+        on_pool!(self, |pool| {
+            let rows = sqlx::query("SELECT id, scope, room_id, name, created_at, revoked_at FROM tokens ORDER BY created_at, id")
+            .fetch_all(pool)
             .await?;
-        rows.iter().map(token_from_row).collect()
+            rows.iter().map(token_from_row).collect()
+        })
     }
 
     /// Revokes a token; false when there is no such token.
     pub async fn revoke_token(&self, id: &str) -> StoreResult<bool> {
-        let mut tx = self.pool.begin().await?;
-        let done =
-            sqlx::query("UPDATE tokens SET revoked_at = COALESCE(revoked_at, ?) WHERE id = ?")
-                .bind(now_rfc3339())
-                .bind(id)
-                .execute(&mut *tx)
-                .await?;
-        // Its tickets die with it.
-        sqlx::query("DELETE FROM live_tickets WHERE token_id = ?")
+        on_pool!(self, |pool| {
+            let mut tx = pool.begin().await?;
+            let done = sqlx::query(
+                "UPDATE tokens SET revoked_at = COALESCE(revoked_at, $1) WHERE id = $2",
+            )
+            .bind(now_rfc3339())
             .bind(id)
             .execute(&mut *tx)
             .await?;
-        tx.commit().await?;
-        Ok(done.rows_affected() > 0)
+            // Its tickets die with it.
+            sqlx::query("DELETE FROM live_tickets WHERE token_id = $1")
+                .bind(id)
+                .execute(&mut *tx)
+                .await?;
+            tx.commit().await?;
+            Ok(done.rows_affected() > 0)
+        })
     }
 
     /// The live (not revoked) token with this hash, with its stored hash for a constant-time check.
@@ -146,27 +161,29 @@ impl Store {
         &self,
         token_hash: &[u8],
     ) -> StoreResult<Option<(TokenRow, Vec<u8>)>> {
-        let row = sqlx::query(
-            "SELECT id, scope, room_id, name, created_at, revoked_at, token_hash FROM tokens \
-             WHERE token_hash = ? AND revoked_at IS NULL",
-        )
-        .bind(token_hash)
-        .fetch_optional(&self.pool)
-        .await?;
-        match row {
-            Some(r) => Ok(Some((token_from_row(&r)?, r.try_get(6)?))),
-            None => Ok(None),
-        }
+        on_pool!(self, |pool| {
+            let row = sqlx::query(
+                "SELECT id, scope, room_id, name, created_at, revoked_at, token_hash FROM tokens \
+             WHERE token_hash = $1 AND revoked_at IS NULL",
+            )
+            .bind(token_hash)
+            .fetch_optional(pool)
+            .await?;
+            match row {
+                Some(r) => Ok(Some((token_from_row(&r)?, r.try_get(6)?))),
+                None => Ok(None),
+            }
+        })
     }
 }
 
-fn token_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<TokenRow> {
+fn token_from_row(r: &impl StoreRow) -> StoreResult<TokenRow> {
     Ok(TokenRow {
-        id: r.try_get(0)?,
-        scope: r.try_get(1)?,
-        room_id: r.try_get(2)?,
-        name: r.try_get(3)?,
-        created_at: r.try_get(4)?,
-        revoked_at: r.try_get(5)?,
+        id: r.col(0)?,
+        scope: r.col(1)?,
+        room_id: r.col(2)?,
+        name: r.col(3)?,
+        created_at: r.col(4)?,
+        revoked_at: r.col(5)?,
     })
 }

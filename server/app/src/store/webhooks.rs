@@ -2,9 +2,9 @@
 //! durable outbox the dispatcher ([`crate::webhooks`]) works off.
 
 use rusqlite::params;
-use sqlx::Row;
+use sqlx::{AssertSqlSafe, Row};
 
-use super::{Store, StoreResult};
+use super::{Dialect, Store, StoreResult, StoreRow};
 
 /// A subscription as stored (with its secret, which only the dispatcher reads).
 #[derive(Clone, Debug, PartialEq)]
@@ -95,11 +95,11 @@ pub(super) fn outbox_in(
     Ok(())
 }
 
-fn counts_from_rows(rows: &[sqlx::sqlite::SqliteRow]) -> StoreResult<DeliveryCounts> {
+fn counts_from_rows<R: StoreRow>(rows: &[R]) -> StoreResult<DeliveryCounts> {
     let mut counts = DeliveryCounts::default();
     for r in rows {
-        let state: String = r.try_get(0)?;
-        let n: i64 = r.try_get(1)?;
+        let state: String = r.col(0)?;
+        let n: i64 = r.col(1)?;
         match DeliveryState::parse(&state) {
             Some(DeliveryState::Pending) => counts.pending = n,
             Some(DeliveryState::Delivered) => counts.delivered = n,
@@ -110,18 +110,18 @@ fn counts_from_rows(rows: &[sqlx::sqlite::SqliteRow]) -> StoreResult<DeliveryCou
     Ok(counts)
 }
 
-fn delivery_from_row(r: &sqlx::sqlite::SqliteRow) -> StoreResult<DeliveryRow> {
-    let state: String = r.try_get(4)?;
+fn delivery_from_row(r: &impl StoreRow) -> StoreResult<DeliveryRow> {
+    let state: String = r.col(4)?;
     Ok(DeliveryRow {
-        id: r.try_get(0)?,
-        webhook_id: r.try_get(1)?,
-        event_id: r.try_get(2)?,
-        body: r.try_get(3)?,
+        id: r.col(0)?,
+        webhook_id: r.col(1)?,
+        event_id: r.col(2)?,
+        body: r.col(3)?,
         state: DeliveryState::parse(&state)
             .ok_or_else(|| super::StoreError::Corrupt(format!("delivery state `{state}`")))?,
-        attempts: r.try_get(5)?,
-        next_attempt_at: r.try_get(6)?,
-        last_error: r.try_get(7)?,
+        attempts: r.col(5)?,
+        next_attempt_at: r.col(6)?,
+        last_error: r.col(7)?,
     })
 }
 
@@ -130,38 +130,42 @@ const DELIVERY_COLUMNS: &str = "SELECT id, webhook_id, event_id, body, state, at
 
 impl Store {
     pub async fn create_webhook(&self, webhook: &WebhookRow) -> StoreResult<()> {
-        sqlx::query(
-            "INSERT INTO webhooks (id, room_id, url, secret, created_at) VALUES (?, ?, ?, ?, ?)",
+        on_pool!(self, |pool| {
+            sqlx::query(
+            "INSERT INTO webhooks (id, room_id, url, secret, created_at) VALUES ($1, $2, $3, $4, $5)",
         )
         .bind(&webhook.id)
         .bind(&webhook.room_id)
         .bind(&webhook.url)
         .bind(&webhook.secret)
         .bind(&webhook.created_at)
-        .execute(&self.pool)
+        .execute(pool)
         .await?;
-        Ok(())
+            Ok(())
+        })
     }
 
     /// The room's subscriptions, oldest first.
     pub async fn webhooks(&self, room_id: &str) -> StoreResult<Vec<WebhookRow>> {
-        let rows = sqlx::query(
-            "SELECT id, room_id, url, secret, created_at FROM webhooks WHERE room_id = ? ORDER BY created_at, id",
+        on_pool!(self, |pool| {
+            let rows = sqlx::query(
+            "SELECT id, room_id, url, secret, created_at FROM webhooks WHERE room_id = $1 ORDER BY created_at, id",
         )
         .bind(room_id)
-        .fetch_all(&self.pool)
+        .fetch_all(pool)
         .await?;
-        rows.iter()
-            .map(|r| {
-                Ok(WebhookRow {
-                    id: r.try_get(0)?,
-                    room_id: r.try_get(1)?,
-                    url: r.try_get(2)?,
-                    secret: r.try_get(3)?,
-                    created_at: r.try_get(4)?,
+            rows.iter()
+                .map(|r| {
+                    Ok(WebhookRow {
+                        id: r.try_get(0)?,
+                        room_id: r.try_get(1)?,
+                        url: r.try_get(2)?,
+                        secret: r.try_get(3)?,
+                        created_at: r.try_get(4)?,
+                    })
                 })
-            })
-            .collect()
+                .collect()
+        })
     }
 
     pub async fn webhook(&self, room_id: &str, id: &str) -> StoreResult<Option<WebhookRow>> {
@@ -174,22 +178,26 @@ impl Store {
 
     /// Deletes a subscription with its outbox; false when there was none.
     pub async fn delete_webhook(&self, room_id: &str, id: &str) -> StoreResult<bool> {
-        let done = sqlx::query("DELETE FROM webhooks WHERE id = ? AND room_id = ?")
-            .bind(id)
-            .bind(room_id)
-            .execute(&self.pool)
-            .await?;
-        Ok(done.rows_affected() > 0)
+        on_pool!(self, |pool| {
+            let done = sqlx::query("DELETE FROM webhooks WHERE id = $1 AND room_id = $2")
+                .bind(id)
+                .bind(room_id)
+                .execute(pool)
+                .await?;
+            Ok(done.rows_affected() > 0)
+        })
     }
 
     pub async fn delivery_counts(&self, webhook_id: &str) -> StoreResult<DeliveryCounts> {
-        let rows = sqlx::query(
-            "SELECT state, COUNT(*) FROM webhook_deliveries WHERE webhook_id = ? GROUP BY state",
+        on_pool!(self, |pool| {
+            let rows = sqlx::query(
+            "SELECT state, COUNT(*) FROM webhook_deliveries WHERE webhook_id = $1 GROUP BY state",
         )
         .bind(webhook_id)
-        .fetch_all(&self.pool)
+        .fetch_all(pool)
         .await?;
-        counts_from_rows(&rows)
+            counts_from_rows(&rows)
+        })
     }
 
     /// A subscription's deliveries, optionally of one state, newest first.
@@ -199,39 +207,43 @@ impl Store {
         state: Option<DeliveryState>,
         limit: i64,
     ) -> StoreResult<Vec<DeliveryRow>> {
-        let rows =
+        on_pool!(self, |pool| {
+            let rows =
             match state {
                 Some(state) => sqlx::query(sqlx::AssertSqlSafe(format!(
-                    "{DELIVERY_COLUMNS} WHERE webhook_id = ? AND state = ? ORDER BY id DESC LIMIT ?"
+                    "{DELIVERY_COLUMNS} WHERE webhook_id = $1 AND state = $2 ORDER BY id DESC LIMIT $3"
                 )))
                 .bind(webhook_id)
                 .bind(state.as_str())
                 .bind(limit)
-                .fetch_all(&self.pool)
+                .fetch_all(pool)
                 .await?,
                 None => {
                     sqlx::query(sqlx::AssertSqlSafe(format!(
-                        "{DELIVERY_COLUMNS} WHERE webhook_id = ? ORDER BY id DESC LIMIT ?"
+                        "{DELIVERY_COLUMNS} WHERE webhook_id = $1 ORDER BY id DESC LIMIT $2"
                     )))
                     .bind(webhook_id)
                     .bind(limit)
-                    .fetch_all(&self.pool)
+                    .fetch_all(pool)
                     .await?
                 }
             };
-        rows.iter().map(delivery_from_row).collect()
+            rows.iter().map(delivery_from_row).collect()
+        })
     }
 
     /// Subscriptions with a pending delivery due at `now` (Unix seconds).
     pub async fn webhooks_due(&self, now: f64) -> StoreResult<Vec<String>> {
-        let rows = sqlx::query(
-            "SELECT w.id FROM webhooks w WHERE EXISTS (SELECT 1 FROM webhook_deliveries d \
-             WHERE d.webhook_id = w.id AND d.state = 'pending' AND d.next_attempt_at <= ?)",
-        )
-        .bind(now)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(|r| Ok(r.try_get(0)?)).collect()
+        on_pool!(self, |pool| {
+            let rows = sqlx::query(
+                "SELECT w.id FROM webhooks w WHERE EXISTS (SELECT 1 FROM webhook_deliveries d \
+             WHERE d.webhook_id = w.id AND d.state = 'pending' AND d.next_attempt_at <= $1)",
+            )
+            .bind(now)
+            .fetch_all(pool)
+            .await?;
+            rows.iter().map(|r| Ok(r.try_get(0)?)).collect()
+        })
     }
 
     /// A subscription's pending deliveries due at `now` (Unix seconds), longest due first.
@@ -241,33 +253,39 @@ impl Store {
         now: f64,
         limit: i64,
     ) -> StoreResult<Vec<DeliveryRow>> {
-        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "{DELIVERY_COLUMNS} WHERE webhook_id = ? AND state = 'pending' AND next_attempt_at <= ? \
-             ORDER BY next_attempt_at, id LIMIT ?"
+        on_pool!(self, |pool| {
+            let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "{DELIVERY_COLUMNS} WHERE webhook_id = $1 AND state = 'pending' AND next_attempt_at <= $2 \
+             ORDER BY next_attempt_at, id LIMIT $3"
         )))
         .bind(webhook_id)
         .bind(now)
         .bind(limit)
-        .fetch_all(&self.pool)
+        .fetch_all(pool)
         .await?;
-        rows.iter().map(delivery_from_row).collect()
+            rows.iter().map(delivery_from_row).collect()
+        })
     }
 
     /// Deliveries per state over every subscription.
     pub async fn outbox_counts(&self) -> StoreResult<DeliveryCounts> {
-        let rows = sqlx::query("SELECT state, COUNT(*) FROM webhook_deliveries GROUP BY state")
-            .fetch_all(&self.pool)
-            .await?;
-        counts_from_rows(&rows)
+        on_pool!(self, |pool| {
+            let rows = sqlx::query("SELECT state, COUNT(*) FROM webhook_deliveries GROUP BY state")
+                .fetch_all(pool)
+                .await?;
+            counts_from_rows(&rows)
+        })
     }
 
     /// The secret and URL of a subscription, by id (None once deleted).
     pub async fn webhook_target(&self, webhook_id: &str) -> StoreResult<Option<(String, String)>> {
-        let row = sqlx::query("SELECT url, secret FROM webhooks WHERE id = ?")
-            .bind(webhook_id)
-            .fetch_optional(&self.pool)
-            .await?;
-        row.map(|r| Ok((r.try_get(0)?, r.try_get(1)?))).transpose()
+        on_pool!(self, |pool| {
+            let row = sqlx::query("SELECT url, secret FROM webhooks WHERE id = $1")
+                .bind(webhook_id)
+                .fetch_optional(pool)
+                .await?;
+            row.map(|r| Ok((r.try_get(0)?, r.try_get(1)?))).transpose()
+        })
     }
 
     /// Records an attempt: delivered, failed and due again at `retry_at`, or (None) dead.
@@ -279,23 +297,25 @@ impl Store {
         retry_at: Option<f64>,
         now: f64,
     ) -> StoreResult<()> {
-        let (state, error, next, finished) = match (outcome, retry_at) {
-            (Ok(()), _) => (DeliveryState::Delivered, None, 0.0, Some(now)),
-            (Err(e), Some(at)) => (DeliveryState::Pending, Some(e), at, None),
-            (Err(e), None) => (DeliveryState::Dead, Some(e), 0.0, Some(now)),
-        };
-        sqlx::query(
-            "UPDATE webhook_deliveries SET state = ?, attempts = attempts + 1, last_error = COALESCE(?, last_error), \
-             next_attempt_at = ?, finished_at = ? WHERE id = ? AND state = 'pending'",
+        on_pool!(self, |pool| {
+            let (state, error, next, finished) = match (outcome, retry_at) {
+                (Ok(()), _) => (DeliveryState::Delivered, None, 0.0, Some(now)),
+                (Err(e), Some(at)) => (DeliveryState::Pending, Some(e), at, None),
+                (Err(e), None) => (DeliveryState::Dead, Some(e), 0.0, Some(now)),
+            };
+            sqlx::query(
+            "UPDATE webhook_deliveries SET state = $1, attempts = attempts + 1, last_error = COALESCE($2, last_error), \
+             next_attempt_at = $3, finished_at = $4 WHERE id = $5 AND state = 'pending'",
         )
         .bind(state.as_str())
         .bind(error)
         .bind(next)
         .bind(finished)
         .bind(delivery_id)
-        .execute(&self.pool)
+        .execute(pool)
         .await?;
-        Ok(())
+            Ok(())
+        })
     }
 
     /// Applies the outbox's bounds: deletes delivered rows finished before `before`
@@ -309,42 +329,46 @@ impl Store {
         max_pending: i64,
         now: f64,
     ) -> StoreResult<Pruned> {
-        let mut pruned = Pruned::default();
-        pruned.deleted += sqlx::query(
-            "DELETE FROM webhook_deliveries WHERE state = 'delivered' AND finished_at < ?",
-        )
-        .bind(before)
-        .execute(&self.pool)
-        .await?
-        .rows_affected();
-        let ids: Vec<String> = sqlx::query_scalar("SELECT id FROM webhooks")
-            .fetch_all(&self.pool)
-            .await?;
-        for webhook_id in &ids {
-            pruned.overflowed += sqlx::query(
-                "UPDATE webhook_deliveries SET state = 'dead', finished_at = ?, \
-                 last_error = 'outbox full: dropped unsent' WHERE id IN (SELECT id FROM webhook_deliveries \
-                 WHERE webhook_id = ? AND state = 'pending' ORDER BY id DESC LIMIT -1 OFFSET ?)",
+        on_pool!(self, |pool| {
+            let mut pruned = Pruned::default();
+            pruned.deleted += sqlx::query(
+                "DELETE FROM webhook_deliveries WHERE state = 'delivered' AND finished_at < $1",
             )
+            .bind(before)
+            .execute(pool)
+            .await?
+            .rows_affected();
+            let ids: Vec<String> = sqlx::query_scalar("SELECT id FROM webhooks")
+                .fetch_all(pool)
+                .await?;
+            for webhook_id in &ids {
+                pruned.overflowed += sqlx::query(AssertSqlSafe(format!(
+                "UPDATE webhook_deliveries SET state = 'dead', finished_at = $1, \
+                 last_error = 'outbox full: dropped unsent' WHERE id IN (SELECT id FROM webhook_deliveries \
+                 WHERE webhook_id = $2 AND state = 'pending' ORDER BY id DESC {} OFFSET $3)",
+                pool.no_limit()
+            )))
             .bind(now)
             .bind(webhook_id)
             .bind(max_pending)
-            .execute(&self.pool)
+            .execute(pool)
             .await?
             .rows_affected();
-            for state in [DeliveryState::Delivered, DeliveryState::Dead] {
-                pruned.deleted += sqlx::query(
+                for state in [DeliveryState::Delivered, DeliveryState::Dead] {
+                    pruned.deleted += sqlx::query(AssertSqlSafe(format!(
                     "DELETE FROM webhook_deliveries WHERE id IN (SELECT id FROM webhook_deliveries \
-                     WHERE webhook_id = ? AND state = ? ORDER BY id DESC LIMIT -1 OFFSET ?)",
-                )
+                     WHERE webhook_id = $1 AND state = $2 ORDER BY id DESC {} OFFSET $3)",
+                    pool.no_limit()
+                )))
                 .bind(webhook_id)
                 .bind(state.as_str())
                 .bind(keep_finished)
-                .execute(&self.pool)
+                .execute(pool)
                 .await?
                 .rows_affected();
+                }
             }
-        }
-        Ok(pruned)
+            Ok(pruned)
+        })
     }
 }
