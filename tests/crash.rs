@@ -15,7 +15,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use common::{ADMIN, Server, temp_db};
+use crate::on_both_backends;
+use common::{ADMIN, Backend, Server, TestDb, temp_db};
 use lidarspace::gateway;
 use lidarspace_core::sim::scenarios;
 use rand::{Rng, SeedableRng};
@@ -95,8 +96,11 @@ async fn gateway_run(
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
+on_both_backends!(
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    acknowledged_scans_survive_many_sigkills_exactly_once
+);
+async fn acknowledged_scans_survive_many_sigkills_exactly_once(backend: Backend) {
     let started = Instant::now();
     let mut scenario = scenarios::face_to_face();
     scenario.duration_s = 30.0;
@@ -111,8 +115,8 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
     assert_eq!(scenario.sensors.len(), 3);
 
     // The uninterrupted run.
-    let (_dir_a, db_a) = temp_db();
-    let a = Server::start(&db_a, &[]);
+    let db_a = TestDb::new(backend);
+    let a = Server::start_on(&db_a, &[]);
     let room_a = a.scenario_room(&scenario).await;
     let session_a = a.open_session(&room_a).await;
     for body in &batches {
@@ -139,8 +143,8 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
     let reference_s = started.elapsed().as_secs_f64();
 
     // The same recording, killed again and again.
-    let (_dir_b, db_b) = temp_db();
-    let mut server = Server::start(&db_b, &CHECKPOINTS);
+    let db_b = TestDb::new(backend);
+    let mut server = Server::start_on(&db_b, &CHECKPOINTS);
     let room_b = server.scenario_room(&scenario).await;
     let session_b = server.open_session(&room_b).await;
     let (base_tx, base_rx) = watch::channel(server.base.clone());
@@ -169,13 +173,19 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
             break;
         }
         acked_at_kill.push(journal.lock().expect("journal").iter().flatten().count());
-        checkpoint_at_kill.push(newest_checkpoint(&db_b, &session_b).await);
+        checkpoint_at_kill.push(
+            db_b.store()
+                .await
+                .newest_checkpoint_seq(&session_b)
+                .await
+                .expect("newest checkpoint"),
+        );
         if counter(&server, "lidarspace_checkpoint_restores_total").await == Some(1) {
             resumed_from_checkpoint += 1;
         }
         server.kill();
         kills += 1;
-        server = Server::start(&db_b, &CHECKPOINTS);
+        server = Server::start_on(&db_b, &CHECKPOINTS);
         base_tx.send_replace(server.base.clone());
     }
     allowed.store(batches.len(), Ordering::Release);
@@ -247,12 +257,10 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once() {
     assert_eq!(got.len(), expected.len());
     assert!(got == expected, "tracks differ after {kills} kills");
     server.kill();
-    let store = lidarspace::store::Store::open(&format!("sqlite://{}", db_b.display()))
-        .await
-        .expect("the database opens");
+    let store = db_b.store().await;
     assert_eq!(store.integrity_check().await.expect("runs"), "ok");
     eprintln!(
-        "crash: {kills} SIGKILLs survived; {} batches ({total} scans), {retried} resent, \
+        "crash ({backend:?}): {kills} SIGKILLs survived; {} batches ({total} scans), {retried} resent, \
          {acked_twice} scans acknowledged as duplicates of a lost ack; acked at each kill {acked_at_kill:?}; \
          newest checkpoint seq at each kill {checkpoint_at_kill:?}; {resumed_from_checkpoint} restarts \
          resumed from a checkpoint; reference run {reference_s:.1} s, whole test {:.1} s",

@@ -23,6 +23,7 @@ mod mqtt;
 mod openapi;
 mod people;
 mod replay;
+mod store;
 mod tickets;
 mod webhooks;
 mod zones;

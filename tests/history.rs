@@ -3,13 +3,14 @@
 //! and the per-session summary adds up.
 
 use crate::common;
+use crate::on_both_backends;
 
 use std::collections::HashMap;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use common::{ADMIN, Server, temp_db};
+use common::{ADMIN, Backend, Server, TestDb, temp_db};
 use lidarspace::gateway;
 use lidarspace_core::sim::scenarios;
 use serde_json::{Value, json};
@@ -448,10 +449,10 @@ async fn recorded_session(s: &Server, seconds: f64) -> (String, String) {
     (room_id, session_id)
 }
 
-#[tokio::test]
-async fn track_retention_prunes_closed_sessions_points_and_keeps_their_summary() {
-    let (_dir, db) = temp_db();
-    let s = Server::start(
+on_both_backends!(#[tokio::test] track_retention_prunes_closed_sessions_points_and_keeps_their_summary);
+async fn track_retention_prunes_closed_sessions_points_and_keeps_their_summary(backend: Backend) {
+    let db = TestDb::new(backend);
+    let s = Server::start_on(
         &db,
         &[
             "--track-retention",
@@ -526,9 +527,8 @@ async fn track_retention_prunes_closed_sessions_points_and_keeps_their_summary()
     assert_eq!(status, 200, "{after}");
     assert_eq!(after, before);
     // And after a restart (the stored figures are not walked again).
-    let db_path = s.db.clone();
     s.kill();
-    let s = Server::start(&db_path, &["--track-retention", "3s"]);
+    let s = Server::start_on(&db, &["--track-retention", "3s"]);
     let (_, again) = s
         .get(&format!("/api/v1/sessions/{closed}/summary"), Some(ADMIN))
         .await;
@@ -545,10 +545,10 @@ async fn track_retention_prunes_closed_sessions_points_and_keeps_their_summary()
     assert!(!page["tracks"].as_array().expect("tracks").is_empty());
 }
 
-#[tokio::test]
-async fn open_track_retention_prunes_old_points_of_an_open_session_and_keeps_its_summary() {
-    let (_dir, db) = temp_db();
-    let s = Server::start(&db, &[]);
+on_both_backends!(#[tokio::test] open_track_retention_prunes_old_points_of_an_open_session_and_keeps_its_summary);
+async fn open_track_retention_prunes_old_points_of_an_open_session_and_keeps_its_summary(backend: Backend) {
+    let db = TestDb::new(backend);
+    let s = Server::start_on(&db, &[]);
     let (_, open) = recorded_session(&s, 6.0).await;
     let (status, before) = s
         .get(&format!("/api/v1/sessions/{open}/summary"), Some(ADMIN))
@@ -564,7 +564,6 @@ async fn open_track_retention_prunes_old_points_of_an_open_session_and_keeps_its
     assert!(old > 100, "{old} of {} points older than 2 s", all.len());
 
     // With a 2 s retention in scan time, the older points go, in batches, and are counted.
-    let db_path = s.db.clone();
     s.kill();
     let retention = [
         "--open-track-retention",
@@ -572,7 +571,7 @@ async fn open_track_retention_prunes_old_points_of_an_open_session_and_keeps_its
         "--journal-prune-interval",
         "200ms",
     ];
-    let s = Server::start(&db_path, &retention);
+    let s = Server::start_on(&db, &retention);
     let deadline = Instant::now() + Duration::from_secs(30);
     while s.metric("lidarspace_track_points_pruned_total").await < old as f64 {
         assert!(Instant::now() < deadline, "old points never pruned");
@@ -596,9 +595,8 @@ async fn open_track_retention_prunes_old_points_of_an_open_session_and_keeps_its
     assert_eq!(after, before);
 
     // A restart replays the journal: the pruned points are not stored again.
-    let db_path = s.db.clone();
     s.kill();
-    let s = Server::start(&db_path, &retention);
+    let s = Server::start_on(&db, &retention);
     s.wait_processed(&open).await;
     let (_, again) = s
         .get(&format!("/api/v1/sessions/{open}/summary"), Some(ADMIN))

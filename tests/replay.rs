@@ -3,10 +3,11 @@
 //! retention task prunes old raw scans of closed sessions and nothing else.
 
 use crate::common;
+use crate::on_both_backends;
 
 use std::time::{Duration, Instant};
 
-use common::{ADMIN, Server, temp_db};
+use common::{ADMIN, Backend, Server, TestDb, temp_db};
 use lidarspace::gateway;
 use lidarspace_core::sim::scenarios;
 use serde_json::{Value, json};
@@ -233,10 +234,10 @@ async fn replay_aborts_on_a_bad_batch_with_the_problem_detail() {
     assert!(stderr.contains("1081 beams"), "{stderr}");
 }
 
-#[tokio::test]
-async fn retention_prunes_raw_scans_of_closed_sessions_only() {
-    let (_dir, db) = temp_db();
-    let mut s = Server::start(
+on_both_backends!(#[tokio::test] retention_prunes_raw_scans_of_closed_sessions_only);
+async fn retention_prunes_raw_scans_of_closed_sessions_only(backend: Backend) {
+    let db = TestDb::new(backend);
+    let mut s = Server::start_on(
         &db,
         &[
             "--journal-retention",
@@ -300,9 +301,7 @@ async fn retention_prunes_raw_scans_of_closed_sessions_only() {
             .as_str()
             .is_some_and(|d| d.contains("pruned"))
     );
-    let store = lidarspace::store::Store::open(&format!("sqlite://{}", db.display()))
-        .await
-        .expect("db");
+    let store = db.store().await;
     let deadline = Instant::now() + Duration::from_secs(20);
     while store.journal_last_seq(closed).await.expect("query") != 0 {
         assert!(
@@ -332,7 +331,7 @@ async fn retention_prunes_raw_scans_of_closed_sessions_only() {
     // A restart after pruning: the closed session is not rebuilt, the open one resumes
     // from its whole journal.
     s.kill();
-    s = Server::start(
+    s = Server::start_on(
         &db,
         &[
             "--journal-retention",

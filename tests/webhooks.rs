@@ -5,6 +5,7 @@
 //! and a subscription's outbox holds at most its cap of waiting deliveries.
 
 use crate::common;
+use crate::on_both_backends;
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
@@ -12,7 +13,7 @@ use std::time::Duration;
 
 use axum::body::Bytes;
 use axum::http::{HeaderMap, StatusCode};
-use common::{ADMIN, Server, pointers, temp_db};
+use common::{ADMIN, Backend, Server, TestDb, pointers};
 use hmac::{Hmac, KeyInit, Mac};
 use serde_json::{Value, json};
 use sha2::Sha256;
@@ -89,10 +90,10 @@ fn down_url() -> String {
     format!("http://{}/hook", listener.local_addr().expect("addr"))
 }
 
-#[tokio::test]
-async fn flaky_receivers_get_every_event_once_and_dead_ones_end_in_dead_letters() {
-    let (_dir, db) = temp_db();
-    let s = Server::start(
+on_both_backends!(#[tokio::test] flaky_receivers_get_every_event_once_and_dead_ones_end_in_dead_letters);
+async fn flaky_receivers_get_every_event_once_and_dead_ones_end_in_dead_letters(backend: Backend) {
+    let db = TestDb::new(backend);
+    let s = Server::start_on(
         &db,
         &["--webhook-backoff", "50ms", "--webhook-max-attempts", "6"],
     );
@@ -241,10 +242,10 @@ async fn flaky_receivers_get_every_event_once_and_dead_ones_end_in_dead_letters(
     assert_eq!(status, 404);
 }
 
-#[tokio::test]
-async fn a_subscriptions_outbox_holds_at_most_its_cap_of_waiting_deliveries() {
-    let (_dir, db) = temp_db();
-    let s = Server::start(
+on_both_backends!(#[tokio::test] a_subscriptions_outbox_holds_at_most_its_cap_of_waiting_deliveries);
+async fn a_subscriptions_outbox_holds_at_most_its_cap_of_waiting_deliveries(backend: Backend) {
+    let db = TestDb::new(backend);
+    let s = Server::start_on(
         &db,
         &[
             "--webhook-max-pending",

@@ -3,11 +3,12 @@
 //! frames (stored, paged, exported, live, in stats) and their determinism on replay.
 
 use crate::common;
+use crate::on_both_backends;
 
 use std::collections::BTreeMap;
 use std::time::Duration;
 
-use common::{ADMIN, Server, pointers, temp_db};
+use common::{ADMIN, Backend, Server, TestDb, pointers, temp_db};
 use futures_util::StreamExt;
 use lidarspace::gateway;
 use lidarspace_core::eval::{run_scenario, truth_frames};
@@ -24,10 +25,10 @@ fn queue_area() -> Value {
            "capacity": 3, "loitering_s": 300.0})
 }
 
-#[tokio::test]
-async fn zones_are_validated_versioned_and_kept_in_history() {
-    let (_dir, db) = temp_db();
-    let s = Server::start(&db, &[]);
+on_both_backends!(#[tokio::test] zones_are_validated_versioned_and_kept_in_history);
+async fn zones_are_validated_versioned_and_kept_in_history(backend: Backend) {
+    let db = TestDb::new(backend);
+    let s = Server::start_on(&db, &[]);
     let room = s.room_with_sensors(&[("a", 0.0, 0.0, 0.0)]).await;
     let zones = format!("/api/v1/rooms/{room}/zones");
     let read = s.token("read", &room).await;
@@ -306,10 +307,11 @@ fn crossings(events: &[Value]) -> BTreeMap<u64, (u64, u64)> {
     out
 }
 
-#[tokio::test]
-async fn frames_give_stored_and_live_events_that_replay_identically() {
-    let (dir, db) = temp_db();
-    let s = Server::start(&db, &[]);
+on_both_backends!(#[tokio::test] frames_give_stored_and_live_events_that_replay_identically);
+async fn frames_give_stored_and_live_events_that_replay_identically(backend: Backend) {
+    let db = TestDb::new(backend);
+    let dir = tempfile::tempdir().expect("temp dir");
+    let s = Server::start_on(&db, &[]);
     let mut scenario = scenarios::enter_and_leave();
     scenario.duration_s = 12.0;
     let seed = 5;
@@ -609,10 +611,10 @@ async fn a_zone_change_applies_from_the_next_frame() {
     );
 }
 
-#[tokio::test]
-async fn an_open_session_keeps_at_most_its_cap_of_events() {
-    let (_dir, db) = temp_db();
-    let s = Server::start(
+on_both_backends!(#[tokio::test] an_open_session_keeps_at_most_its_cap_of_events);
+async fn an_open_session_keeps_at_most_its_cap_of_events(backend: Backend) {
+    let db = TestDb::new(backend);
+    let s = Server::start_on(
         &db,
         &[
             "--max-zone-events-per-session",
