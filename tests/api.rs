@@ -7,7 +7,10 @@ use common::{ADMIN, Backend, Server, TestDb, flat_scan, pointers, utm30lx};
 use reqwest::Method;
 use serde_json::{Value, json};
 
-on_both_backends!(#[tokio::test] service_routes_answer);
+on_both_backends!(
+    #[tokio::test]
+    service_routes_answer
+);
 async fn service_routes_answer(backend: Backend) {
     let db = TestDb::new(backend);
     let s = Server::start_on(&db, &[]);
@@ -46,7 +49,10 @@ async fn service_routes_answer(backend: Backend) {
     assert_eq!(problem["status"], 404);
 }
 
-on_both_backends!(#[tokio::test] rooms_and_sensors_follow_the_contract);
+on_both_backends!(
+    #[tokio::test]
+    rooms_and_sensors_follow_the_contract
+);
 async fn rooms_and_sensors_follow_the_contract(backend: Backend) {
     let db = TestDb::new(backend);
     let s = Server::start_on(&db, &[]);
@@ -202,7 +208,10 @@ async fn rooms_and_sensors_follow_the_contract(backend: Backend) {
     assert_eq!(stored["fusion_lag_s"], 0.5);
 }
 
-on_both_backends!(#[tokio::test] sessions_open_close_and_refuse_scans_when_closed);
+on_both_backends!(
+    #[tokio::test]
+    sessions_open_close_and_refuse_scans_when_closed
+);
 async fn sessions_open_close_and_refuse_scans_when_closed(backend: Backend) {
     let db = TestDb::new(backend);
     let s = Server::start_on(&db, &[]);
@@ -308,7 +317,10 @@ async fn sessions_open_close_and_refuse_scans_when_closed(backend: Backend) {
     assert!(people["people"].as_array().is_some());
 }
 
-on_both_backends!(#[tokio::test] scans_are_validated_deduplicated_and_late_ones_counted);
+on_both_backends!(
+    #[tokio::test]
+    scans_are_validated_deduplicated_and_late_ones_counted
+);
 async fn scans_are_validated_deduplicated_and_late_ones_counted(backend: Backend) {
     let db = TestDb::new(backend);
     let s = Server::start_on(
@@ -447,7 +459,10 @@ async fn scans_are_validated_deduplicated_and_late_ones_counted(backend: Backend
     assert_eq!(session["scans_accepted"], 5);
 }
 
-on_both_backends!(#[tokio::test] tokens_are_scoped_to_a_room_and_revocable);
+on_both_backends!(
+    #[tokio::test]
+    tokens_are_scoped_to_a_room_and_revocable
+);
 async fn tokens_are_scoped_to_a_room_and_revocable(backend: Backend) {
     let db = TestDb::new(backend);
     let s = Server::start_on(&db, &[]);
@@ -582,7 +597,10 @@ async fn tokens_are_scoped_to_a_room_and_revocable(backend: Backend) {
     );
 }
 
-on_both_backends!(#[tokio::test] everything_survives_a_crash_and_open_sessions_resume);
+on_both_backends!(
+    #[tokio::test]
+    everything_survives_a_crash_and_open_sessions_resume
+);
 async fn everything_survives_a_crash_and_open_sessions_resume(backend: Backend) {
     let db = TestDb::new(backend);
     let s = Server::start_on(&db, &[]);

@@ -202,7 +202,7 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once(backend: Backend)
     checkpoints_seen.dedup();
     assert!(
         checkpoints_seen.len() >= 6,
-        "kills between too few checkpoints: {checkpoint_at_kill:?}"
+        "kills between too few checkpoints: {checkpoint_at_kill:?}; acked at each kill {acked_at_kill:?}; {resumed_from_checkpoint} resumed"
     );
     assert!(
         resumed_from_checkpoint >= 5,

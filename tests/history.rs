@@ -449,7 +449,10 @@ async fn recorded_session(s: &Server, seconds: f64) -> (String, String) {
     (room_id, session_id)
 }
 
-on_both_backends!(#[tokio::test] track_retention_prunes_closed_sessions_points_and_keeps_their_summary);
+on_both_backends!(
+    #[tokio::test]
+    track_retention_prunes_closed_sessions_points_and_keeps_their_summary
+);
 async fn track_retention_prunes_closed_sessions_points_and_keeps_their_summary(backend: Backend) {
     let db = TestDb::new(backend);
     let s = Server::start_on(
@@ -545,8 +548,13 @@ async fn track_retention_prunes_closed_sessions_points_and_keeps_their_summary(b
     assert!(!page["tracks"].as_array().expect("tracks").is_empty());
 }
 
-on_both_backends!(#[tokio::test] open_track_retention_prunes_old_points_of_an_open_session_and_keeps_its_summary);
-async fn open_track_retention_prunes_old_points_of_an_open_session_and_keeps_its_summary(backend: Backend) {
+on_both_backends!(
+    #[tokio::test]
+    open_track_retention_prunes_old_points_of_an_open_session_and_keeps_its_summary
+);
+async fn open_track_retention_prunes_old_points_of_an_open_session_and_keeps_its_summary(
+    backend: Backend,
+) {
     let db = TestDb::new(backend);
     let s = Server::start_on(&db, &[]);
     let (_, open) = recorded_session(&s, 6.0).await;

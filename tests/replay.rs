@@ -234,7 +234,10 @@ async fn replay_aborts_on_a_bad_batch_with_the_problem_detail() {
     assert!(stderr.contains("1081 beams"), "{stderr}");
 }
 
-on_both_backends!(#[tokio::test] retention_prunes_raw_scans_of_closed_sessions_only);
+on_both_backends!(
+    #[tokio::test]
+    retention_prunes_raw_scans_of_closed_sessions_only
+);
 async fn retention_prunes_raw_scans_of_closed_sessions_only(backend: Backend) {
     let db = TestDb::new(backend);
     let mut s = Server::start_on(

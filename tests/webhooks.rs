@@ -90,7 +90,10 @@ fn down_url() -> String {
     format!("http://{}/hook", listener.local_addr().expect("addr"))
 }
 
-on_both_backends!(#[tokio::test] flaky_receivers_get_every_event_once_and_dead_ones_end_in_dead_letters);
+on_both_backends!(
+    #[tokio::test]
+    flaky_receivers_get_every_event_once_and_dead_ones_end_in_dead_letters
+);
 async fn flaky_receivers_get_every_event_once_and_dead_ones_end_in_dead_letters(backend: Backend) {
     let db = TestDb::new(backend);
     let s = Server::start_on(
@@ -242,7 +245,10 @@ async fn flaky_receivers_get_every_event_once_and_dead_ones_end_in_dead_letters(
     assert_eq!(status, 404);
 }
 
-on_both_backends!(#[tokio::test] a_subscriptions_outbox_holds_at_most_its_cap_of_waiting_deliveries);
+on_both_backends!(
+    #[tokio::test]
+    a_subscriptions_outbox_holds_at_most_its_cap_of_waiting_deliveries
+);
 async fn a_subscriptions_outbox_holds_at_most_its_cap_of_waiting_deliveries(backend: Backend) {
     let db = TestDb::new(backend);
     let s = Server::start_on(

@@ -25,7 +25,10 @@ fn queue_area() -> Value {
            "capacity": 3, "loitering_s": 300.0})
 }
 
-on_both_backends!(#[tokio::test] zones_are_validated_versioned_and_kept_in_history);
+on_both_backends!(
+    #[tokio::test]
+    zones_are_validated_versioned_and_kept_in_history
+);
 async fn zones_are_validated_versioned_and_kept_in_history(backend: Backend) {
     let db = TestDb::new(backend);
     let s = Server::start_on(&db, &[]);
@@ -307,7 +310,10 @@ fn crossings(events: &[Value]) -> BTreeMap<u64, (u64, u64)> {
     out
 }
 
-on_both_backends!(#[tokio::test] frames_give_stored_and_live_events_that_replay_identically);
+on_both_backends!(
+    #[tokio::test]
+    frames_give_stored_and_live_events_that_replay_identically
+);
 async fn frames_give_stored_and_live_events_that_replay_identically(backend: Backend) {
     let db = TestDb::new(backend);
     let dir = tempfile::tempdir().expect("temp dir");
@@ -611,7 +617,10 @@ async fn a_zone_change_applies_from_the_next_frame() {
     );
 }
 
-on_both_backends!(#[tokio::test] an_open_session_keeps_at_most_its_cap_of_events);
+on_both_backends!(
+    #[tokio::test]
+    an_open_session_keeps_at_most_its_cap_of_events
+);
 async fn an_open_session_keeps_at_most_its_cap_of_events(backend: Backend) {
     let db = TestDb::new(backend);
     let s = Server::start_on(

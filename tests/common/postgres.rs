@@ -78,7 +78,11 @@ fn start_cluster() -> Cluster {
     }
     // A directory the server's user owns.
     let dir = run(
-        as_pg_user(&["mktemp".into(), "-d".into(), "/tmp/lidarspace-pg.XXXXXX".into()]),
+        as_pg_user(&[
+            "mktemp".into(),
+            "-d".into(),
+            "/tmp/lidarspace-pg.XXXXXX".into(),
+        ]),
         "mktemp",
     );
     let data = format!("{dir}/data");
@@ -122,7 +126,11 @@ fn start_cluster() -> Cluster {
         "while kill -0 {pid} 2>/dev/null; do sleep 1; done; \
          {as_pg}{pg_ctl} -D {data} -m immediate stop >/dev/null 2>&1; rm -rf {dir}",
         pid = std::process::id(),
-        as_pg = if is_root() { "runuser -u postgres -- " } else { "" },
+        as_pg = if is_root() {
+            "runuser -u postgres -- "
+        } else {
+            ""
+        },
         pg_ctl = bin("pg_ctl").display(),
     );
     Command::new("setsid")

@@ -12,6 +12,9 @@
 //! (one about every 3 s at 30 rooms, each holding up commits for 15–40 ms): the tail
 //! a live server has, not only its quiet stretches.
 //! (`ROOMS`, `SECONDS`, `RUNS`, `FORMAT` in the environment set the same defaults.)
+//! `LIDARSPACE_BENCH_POSTGRES=postgres://user@host:port` runs the server on PostgreSQL
+//! instead of SQLite: a fresh database on that server per run (created with `psql`,
+//! dropped after it).
 //!
 //! Modes:
 //! - `full`: every sensor posts its 4-scan batches (1081 beams) back to back, as fast
@@ -165,16 +168,57 @@ struct Server {
     child: Child,
     base: String,
     _dir: tempfile::TempDir,
+    /// The PostgreSQL server and database of this run, dropped with it.
+    postgres: Option<(String, String)>,
+}
+
+/// The PostgreSQL server to bench on (`LIDARSPACE_BENCH_POSTGRES`), if any.
+fn bench_postgres() -> Option<String> {
+    std::env::var("LIDARSPACE_BENCH_POSTGRES")
+        .ok()
+        .filter(|u| !u.is_empty())
+        .map(|u| u.trim_end_matches('/').to_string())
+}
+
+/// Runs one SQL statement on the PostgreSQL server's `postgres` database.
+fn psql(base: &str, sql: &str) -> anyhow::Result<()> {
+    let status = Command::new("psql")
+        .args([
+            "-q",
+            "-v",
+            "ON_ERROR_STOP=1",
+            "-d",
+            &format!("{base}/postgres"),
+            "-c",
+            sql,
+        ])
+        .status()?;
+    anyhow::ensure!(status.success(), "psql {sql}: {status}");
+    Ok(())
 }
 
 impl Server {
     fn start() -> anyhow::Result<Server> {
         let dir = tempfile::tempdir()?;
         let db = dir.path().join("bench.db");
+        let postgres = match bench_postgres() {
+            Some(base) => {
+                static RUN: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+                let run = RUN.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let name = format!("lidarspace_bench_{}_{run}", std::process::id());
+                psql(&base, &format!("CREATE DATABASE {name}"))?;
+                Some((base, name))
+            }
+            None => None,
+        };
+        let url = match &postgres {
+            Some((base, name)) => format!("{base}/{name}"),
+            None => format!("sqlite://{}", db.display()),
+        };
         let mut child = Command::new(env!("CARGO_BIN_EXE_lidarspace"))
             .args(["serve", "--bind", "127.0.0.1:0", "--admin-token", ADMIN])
             .arg("--database")
-            .arg(format!("sqlite://{}", db.display()))
+            .arg(url)
             .env("RUST_LOG", "warn")
             .stdout(Stdio::piped())
             .spawn()?;
@@ -196,6 +240,7 @@ impl Server {
             child,
             base,
             _dir: dir,
+            postgres,
         })
     }
 
@@ -230,6 +275,14 @@ impl Drop for Server {
     fn drop(&mut self) {
         let _ = self.child.kill();
         let _ = self.child.wait();
+        if let Some((base, name)) = &self.postgres
+            && let Err(e) = psql(
+                base,
+                &format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"),
+            )
+        {
+            eprintln!("dropping the bench database {name}: {e}");
+        }
     }
 }
 
@@ -564,6 +617,13 @@ async fn main() -> anyhow::Result<()> {
         return Ok(()); // `cargo test --all-targets` probes bench binaries; this one only runs under `cargo bench`.
     }
     let options = options()?;
+    println!(
+        "store: {}",
+        match bench_postgres() {
+            Some(base) => format!("PostgreSQL at {base}"),
+            None => "SQLite".into(),
+        }
+    );
     println!(
         "{:<24} {:>7} {:>10} {:>10} {:>9} {:>8} {:>7} {:>7} {:>8} {:>7} {:>7}",
         "run",

@@ -10,7 +10,7 @@ use clap::builder::RangedU64ValueParser;
 /// The database, shared by `serve`, `demo` and `token`.
 #[derive(clap::Args, Clone, Debug)]
 pub struct Database {
-    /// SQLite URL; the file is created when missing.
+    /// SQLite URL (the file is created when missing), or a `postgres://` URL of an existing database.
     #[arg(
         long = "database",
         value_name = "DATABASE",

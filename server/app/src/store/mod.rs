@@ -3,8 +3,12 @@
 //! [`lidarspace_model::SessionState`]): blobs and JSON columns are encoded and decoded
 //! here and nowhere else.
 //!
-//! Handlers and workers call [`Store`] methods and never write SQL, so a
-//! PostgreSQL backend can take this module's place without touching them.
+//! Handlers and workers call [`Store`] methods and never write SQL. Two backends,
+//! chosen by the database URL: an embedded SQLite file (the default) and PostgreSQL.
+//! Each query is written once with `$1`-style parameters and compiled for both drivers
+//! ([`on_pool!`]); the fragments the dialects spell differently come from [`Dialect`];
+//! the journal writer has a group commit per backend ([`journal`], `journal_pg`).
+//! Both schemas have the same migration versions (`migrations/`, `migrations/postgres/`).
 //! Rooms share no rows, so they could be spread over several servers. Where the
 //! store sits in the data flow: the README's Architecture section.
 //! Dynamic SQL here is only ever built from constant fragments, never from input
@@ -276,6 +280,9 @@ impl Store {
     async fn open_postgres(url: &str) -> StoreResult<Store> {
         let options = PgConnectOptions::from_str(url)?;
         let pool = PgPoolOptions::new()
+            // Kept open: a PostgreSQL connection costs a backend process, which a
+            // restarted server's first requests would otherwise wait for.
+            .min_connections(4)
             .max_connections(16)
             .acquire_timeout(Duration::from_secs(10))
             .connect_with(options)
