@@ -167,7 +167,12 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once(backend: Backend)
     let mut resumed_from_checkpoint = 0;
     while kills < KILLS && !generator.is_finished() {
         allowed.store((kills + 1) * batches.len() / KILLS, Ordering::Release);
-        let uptime = Duration::from_millis(rng.random_range(10..300));
+        // A restarted server on PostgreSQL takes longer to restore (a backend process per
+        // connection), so its lives are longer for the kills to spread over the recording.
+        let uptime = Duration::from_millis(match backend {
+            Backend::Sqlite => rng.random_range(10..300),
+            Backend::Postgres => rng.random_range(100..600),
+        });
         tokio::time::sleep(uptime).await;
         if generator.is_finished() {
             break;

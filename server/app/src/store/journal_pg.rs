@@ -6,8 +6,9 @@
 //! handle. A group's scans go in one statement (arrays unnested in request order);
 //! duplicates are found by the unique index `scans_dedupe` (`ON CONFLICT DO
 //! NOTHING`), which stays exact when other servers append to the same session. A
-//! commit is durable when it returns (`synchronous_commit` on), so the syncer has no
-//! file to sync and a 202 follows the commit.
+//! commit with scans is durable when it returns (`synchronous_commit` on), so the
+//! syncer has no file to sync and a 202 follows the commit; one of workers' results
+//! alone does not wait for the disk.
 
 use std::collections::HashMap;
 
@@ -61,6 +62,15 @@ impl PgJournal {
     ) -> StoreResult<Appended> {
         self.runtime.block_on(async {
             let mut tx = self.pool.begin().await?;
+            if requests.is_empty() {
+                // Workers' results alone need not wait for the disk (as on SQLite, where
+                // only scans wait for the syncer): lost with it, they are made again from
+                // the journal, their journal position being lost with them. A later
+                // synchronous commit flushes them too.
+                sqlx::query("SET LOCAL synchronous_commit = off")
+                    .execute(&mut *tx)
+                    .await?;
+            }
             let appended = append_scans(&mut tx, requests).await?;
             for commit in results {
                 results_in(&mut tx, commit).await?;
