@@ -122,7 +122,7 @@ fn start_cluster() -> Cluster {
     );
     // Stops the server once this process has gone (the test harness runs no teardown).
     // It runs as this process's user (so that it may signal it), the stop as the server's.
-    let watcher = format!(
+    let script = format!(
         "while kill -0 {pid} 2>/dev/null; do sleep 1; done; \
          {as_pg}{pg_ctl} -D {data} -m immediate stop >/dev/null 2>&1; rm -rf {dir}",
         pid = std::process::id(),
@@ -133,13 +133,15 @@ fn start_cluster() -> Cluster {
         },
         pg_ctl = bin("pg_ctl").display(),
     );
-    Command::new("setsid")
-        .args(["sh", "-c", &watcher])
+    let mut watcher = Command::new("setsid")
+        .args(["sh", "-c", &script])
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
         .expect("the PostgreSQL watcher starts");
+    // It outlives this process; the thread only reaps it should it end first.
+    std::thread::spawn(move || watcher.wait());
     Cluster {
         base: format!("postgres://postgres@127.0.0.1:{port}"),
     }
