@@ -1,5 +1,4 @@
-//! Sensor poses from a slender rod (the localization paper's section 4.2), or
-//! from the static room alone ([`scene`]: markerless registration of the backgrounds).
+//! Sensor poses from a slender rod (the localization paper's section 4.2).
 //!
 //! The rod (1.6 cm across) is stood at a few spots that every sensor can see;
 //! each sensor scans the empty room once (the background) and each placement a
@@ -29,7 +28,6 @@
 //! keeps two placements).
 
 mod detect;
-pub mod scene;
 mod solve;
 
 #[cfg(test)]
