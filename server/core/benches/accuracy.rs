@@ -60,13 +60,7 @@ fn main() {
         "scenario", "person", "error_cm", "paper_cm", "MOTA", "IDF1", "IDSW", "bars"
     );
     let harder: Vec<&str> = scenarios::harder().iter().map(|s| s.name).collect();
-    let list = scenarios::for_bench(only.as_deref(), smoke)
-        .into_iter()
-        .chain(scenarios::for_bench_of(
-            scenarios::harder(),
-            only.as_deref(),
-            smoke,
-        ));
+    let list = scenarios::for_bench_with_harder(only.as_deref(), smoke);
     for mut scenario in list {
         // Tuning aids: remove the walkers' sway or arms to see what they cost.
         for w in &mut scenario.walkers {

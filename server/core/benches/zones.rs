@@ -36,14 +36,7 @@ fn main() {
         "{:<18} {:>4} {:>6} {:>10} {:>10}  lines: id tracked in/out vs true in/out",
         "scenario", "seed", "frames", "occ_exact", "occ_±1fr"
     );
-    let list = scenarios::for_bench(only.as_deref(), smoke)
-        .into_iter()
-        .chain(scenarios::for_bench_of(
-            scenarios::harder(),
-            only.as_deref(),
-            smoke,
-        ));
-    for scenario in list {
+    for scenario in scenarios::for_bench_with_harder(only.as_deref(), smoke) {
         for seed in 1..=seeds {
             let (frames, truth) = run_scenario(&scenario, seed, &settings);
             let agreement = zone_agreement(&zones, &zone_settings, &frames, &truth);

@@ -163,16 +163,7 @@ impl JournalWriter {
                     ])?;
                     seqs.push(Some(tx.last_insert_rowid()));
                 }
-                let accepted = seqs.iter().flatten().count() as i64;
-                let duplicates = seqs.len() as i64 - accepted + request.late_duplicates;
-                match counts.iter_mut().find(|c| c.0 == request.session_id) {
-                    Some(c) => {
-                        c.1 += accepted;
-                        c.2 += duplicates;
-                        c.3 += request.late;
-                    }
-                    None => counts.push((request.session_id, accepted, duplicates, request.late)),
-                }
+                request.tally(&seqs, &mut counts);
                 appended.push(seqs);
             }
         }

@@ -30,6 +30,24 @@ pub struct AppendRequest<'a> {
     pub late_duplicates: i64,
 }
 
+impl<'a> AppendRequest<'a> {
+    /// Adds this request's outcome to a group commit's per-session counters
+    /// `(session, accepted, duplicates, late)`; `seqs` holds each scan's journal
+    /// seq, None for a duplicate.
+    pub(super) fn tally(&self, seqs: &[Option<i64>], counts: &mut Vec<(&'a str, i64, i64, i64)>) {
+        let accepted = seqs.iter().flatten().count() as i64;
+        let duplicates = seqs.len() as i64 - accepted + self.late_duplicates;
+        match counts.iter_mut().find(|c| c.0 == self.session_id) {
+            Some(c) => {
+                c.1 += accepted;
+                c.2 += duplicates;
+                c.3 += self.late;
+            }
+            None => counts.push((self.session_id, accepted, duplicates, self.late)),
+        }
+    }
+}
+
 /// One journal row read back for processing.
 #[derive(Clone, Debug)]
 pub struct JournalRow {

@@ -80,6 +80,13 @@ pub fn for_bench(only: Option<&str>, smoke: bool) -> Vec<Scenario> {
     for_bench_of(all(), only, smoke)
 }
 
+/// [`for_bench`] followed by the [`harder`] real-room scenarios, filtered alike.
+pub fn for_bench_with_harder(only: Option<&str>, smoke: bool) -> Vec<Scenario> {
+    let mut list = for_bench(only, smoke);
+    list.extend(for_bench_of(harder(), only, smoke));
+    list
+}
+
 /// [`for_bench`] over a given list of scenarios.
 pub fn for_bench_of(list: Vec<Scenario>, only: Option<&str>, smoke: bool) -> Vec<Scenario> {
     list.into_iter()
