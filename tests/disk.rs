@@ -177,6 +177,13 @@ async fn a_full_disk_gives_503_and_ingest_recovers_when_space_returns() {
     // writer notices), and the rest of the recording follows.
     fs.resize("64m");
     let acked = post_rest_and_close(s, &db, &session_id, &batches[next..], acked).await;
+    // The log starts over well before it could take the disk again: a WAL that
+    // fills the disk can never be copied back, and ingest would stay refused.
+    let wal_bytes = std::fs::metadata(fs.path.join("lidarspace.db-wal")).map_or(0, |m| m.len());
+    assert!(
+        wal_bytes <= 32 << 20,
+        "the WAL grew to {wal_bytes} bytes on a 64 MiB disk"
+    );
     let max = latencies.iter().max().copied().unwrap_or_default();
     eprintln!(
         "disk: full after {full_after} batches of {}; 503 answered in at most {max:?}; \

@@ -192,6 +192,15 @@ impl JournalWriter {
 /// about 80 MB/s: a restart every 3.3 s.
 const WAL_RESTART_BYTES: i64 = 256 << 20;
 
+/// On a small or nearly full disk the log starts over once it holds this share of
+/// the space it could take (free space plus its own length), so that the WAL never
+/// takes the disk: a full disk would stop the checkpoint from growing the database,
+/// and so the log from ever starting over, even once space returns.
+const WAL_SHARE_OF_SPACE: i64 = 4;
+
+/// The log is never asked to start over below this length: restarts cost a sync.
+const WAL_RESTART_MIN_BYTES: i64 = 1 << 20;
+
 /// The Checkpointer's catch-up stops once a pass finds at most this many new bytes
 /// of frames: what is left for the writer to copy between two commits.
 const CATCH_UP_BYTES: i64 = 4 << 20;
@@ -203,8 +212,10 @@ const CATCH_UP_PASSES: usize = 8;
 /// Checkpoints the WAL beside the writer (see the module doc).
 pub struct Checkpointer {
     conn: Connection,
-    /// [`WAL_RESTART_BYTES`] and [`CATCH_UP_BYTES`] in frames of this database's pages.
-    restart_frames: i64,
+    /// The database file, whose filesystem's free space bounds the log.
+    path: std::path::PathBuf,
+    page_bytes: i64,
+    /// [`CATCH_UP_BYTES`] in frames of this database's pages.
     catch_up_frames: i64,
 }
 
@@ -222,9 +233,26 @@ impl Checkpointer {
             .max(512);
         Ok(Some(Checkpointer {
             conn,
-            restart_frames: WAL_RESTART_BYTES / page_bytes,
+            path: filename.to_path_buf(),
+            page_bytes,
             catch_up_frames: CATCH_UP_BYTES / page_bytes,
         }))
+    }
+
+    /// The log length in frames at which it should start over: [`WAL_RESTART_BYTES`],
+    /// or less when the disk has little room ([`WAL_SHARE_OF_SPACE`]).
+    fn restart_frames(&self, log_frames: i64) -> i64 {
+        let restart_bytes = match rustix::fs::statvfs(&self.path) {
+            Ok(stat) => {
+                let free =
+                    i64::try_from(stat.f_bavail.saturating_mul(stat.f_frsize)).unwrap_or(i64::MAX);
+                let room = free.saturating_add(log_frames.max(0) * self.page_bytes);
+                (room / WAL_SHARE_OF_SPACE).clamp(WAL_RESTART_MIN_BYTES, WAL_RESTART_BYTES)
+            }
+            // In memory (no file) or unreadable: the usual length.
+            Err(_) => WAL_RESTART_BYTES,
+        };
+        restart_bytes / self.page_bytes
     }
 
     /// Copies what it can of the WAL into the database without blocking the writer.
@@ -234,7 +262,7 @@ impl Checkpointer {
     /// up with the writer first, so that the writer's own share is small.
     pub fn checkpoint(&self) -> StoreResult<bool> {
         let mut log = self.passive()?;
-        if log < self.restart_frames {
+        if log < self.restart_frames(log) {
             return Ok(false);
         }
         for _ in 0..CATCH_UP_PASSES {
