@@ -191,29 +191,36 @@ impl Store {
         limit: i64,
     ) -> StoreResult<Vec<JournalRow>> {
         on_pool!(self, |pool| {
-            // The range's oldest stamp, found on the primary key, lets SQLite seek
-            // scans_by_stamp there rather than walk the session's whole journal.
-            let oldest: Option<f64> = sqlx::query(AssertSqlSafe(format!(
-                "SELECT MIN(stamp) FROM scans WHERE seq > $1 AND seq <= $2 AND {} = $3",
-                pool.session_id_unindexed()
-            )))
-            .bind(after_seq)
-            .bind(up_to_seq)
-            .bind(session_id)
-            .fetch_one(pool)
-            .await?
-            .try_get(0)?;
-            let Some(oldest) = oldest else {
-                return Ok(Vec::new());
+            // The first page seeks scans_by_stamp at the range's oldest stamp, found on
+            // the primary key, rather than walk the session's whole journal. That walk
+            // reads every session's rows in the range, so the later pages, which start
+            // at their previous page's last stamp, skip it.
+            let (stamp, seq) = match after {
+                Some(after) => after,
+                None => {
+                    let oldest: Option<f64> = sqlx::query(AssertSqlSafe(format!(
+                        "SELECT MIN(stamp) FROM scans WHERE seq > $1 AND seq <= $2 AND {} = $3",
+                        pool.session_id_unindexed()
+                    )))
+                    .bind(after_seq)
+                    .bind(up_to_seq)
+                    .bind(session_id)
+                    .fetch_one(pool)
+                    .await?
+                    .try_get(0)?;
+                    match oldest {
+                        Some(oldest) => (oldest, i64::MIN),
+                        None => return Ok(Vec::new()),
+                    }
+                }
             };
-            let (stamp, seq) = after.unwrap_or((f64::NEG_INFINITY, i64::MIN));
             let rows = sqlx::query(
             "SELECT seq, sensor_id, stamp, ranges, pose_x, pose_y, pose_theta, codec FROM scans \
              WHERE session_id = $1 AND stamp >= $2 AND seq > $3 AND seq <= $4 AND late = 0 \
              AND (stamp > $5 OR (stamp = $6 AND seq > $7)) ORDER BY stamp, seq LIMIT $8",
         )
         .bind(session_id)
-        .bind(oldest.max(stamp))
+        .bind(stamp)
         .bind(after_seq)
         .bind(up_to_seq)
         .bind(stamp)
