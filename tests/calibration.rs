@@ -405,3 +405,118 @@ async fn calibration_needs_the_admin_token_and_an_existing_room() {
         json!({"calibrations": []})
     );
 }
+
+/// The paper's sensors: `lrf-a` at its true pose (the scene's gauge), the others
+/// registered 6–8 cm and 2.3–2.6° off.
+const NEAR_POSES: [(&str, f64, f64, f64); 3] = [
+    ("lrf-a", 0.25, 0.25, std::f64::consts::FRAC_PI_4),
+    ("lrf-b", 6.49, 0.31, 2.401_194_490_192_345),
+    ("lrf-c", 3.46, 4.90, -1.610_796_326_794_896_6),
+];
+
+#[tokio::test]
+async fn scene_calibration_finds_the_poses_from_the_empty_room_alone() {
+    let (_dir, db) = temp_db();
+    let s = Server::start(&db, &[]);
+    let room_id = s.room_with_sensors(&NEAR_POSES).await;
+    let path = format!("/api/v1/rooms/{room_id}/calibrations");
+    let empty_room = record(&[], 10, 21);
+    let request = json!({"method": "scene", "background": empty_room.background, "apply": true});
+    let (status, applied) = s.post(&path, Some(ADMIN), request).await;
+    assert_eq!(status, 201, "{applied}");
+    assert_eq!(applied["inputs"]["method"], "scene");
+    assert_eq!(applied["inputs"]["frame"], "room");
+    assert_eq!(applied["placements"], json!([]));
+    for sensor in paper_sensors() {
+        let pose = &applied["poses"][&sensor.id];
+        let (dp, da) = pose_error(pose, &sensor.room_from_sensor);
+        println!(
+            "scene: {}: position error {:.2} mm, angle error {:.4}°, residual {:.2} mm, pairs {}",
+            sensor.id,
+            dp * 1e3,
+            da,
+            number(&pose["residual_m"]) * 1e3,
+            pose["scene_pairs"]
+        );
+        assert!(dp < 0.01, "{} position error {dp} m", sensor.id);
+        assert!(da < 0.2, "{} angle error {da}°", sensor.id);
+        assert_eq!(pose["placements_seen"], 0);
+        assert!(pose["scene_pairs"].as_u64().unwrap_or(0) >= 100, "{pose}");
+    }
+    let registered = sensor_poses(&s, &room_id).await;
+    for sensor in paper_sensors() {
+        assert_eq!(
+            registered[&sensor.id]["x"],
+            applied["poses"][&sensor.id]["x"]
+        );
+    }
+
+    // Placements with method scene are a mistake in the request.
+    let with_rod = record(&spots()[..2], 2, 22);
+    let mut request = body(&with_rod, &[], false);
+    request["method"] = json!("scene");
+    let (status, problem) = s.post(&path, Some(ADMIN), request).await;
+    assert_eq!(status, 422, "{problem}");
+    assert_eq!(pointers(&problem), vec!["/placements"], "{problem}");
+}
+
+#[tokio::test]
+async fn combined_calibration_refines_the_rod_poses_with_the_scene() {
+    let (_dir, db) = temp_db();
+    let s = Server::start(&db, &[]);
+    let room_id = s.room_with_sensors(&WRONG_POSES).await;
+    let path = format!("/api/v1/rooms/{room_id}/calibrations");
+    let spots = spots();
+    let recording = record(&spots, 10, 23);
+    let known: Vec<Option<Point2<f64>>> = spots.iter().copied().map(Some).collect();
+    let mut request = body(&recording, &known, false);
+    request["method"] = json!("combined");
+    let (status, combined) = s.post(&path, Some(ADMIN), request).await;
+    assert_eq!(status, 201, "{combined}");
+    assert_eq!(combined["inputs"]["method"], "combined");
+    assert_eq!(combined["inputs"]["frame"], "room");
+    assert_poses_within_bars("combined", &combined["poses"], &Isometry2::identity());
+    for sensor in paper_sensors() {
+        assert!(
+            combined["poses"][&sensor.id]["scene_pairs"]
+                .as_u64()
+                .unwrap_or(0)
+                >= 100
+        );
+    }
+    // A rod calibration (the default method) says so and has no scene pairs.
+    let (status, rod) = s
+        .post(&path, Some(ADMIN), body(&recording, &known, false))
+        .await;
+    assert_eq!(status, 201, "{rod}");
+    assert_eq!(rod["inputs"]["method"], "rod");
+    assert!(rod["poses"]["lrf-a"].get("scene_pairs").is_none(), "{rod}");
+}
+
+#[tokio::test]
+async fn a_scene_that_cannot_constrain_a_pose_is_422_pointing_at_the_sensor() {
+    let (_dir, db) = temp_db();
+    let s = Server::start(&db, &[]);
+    // lrf-c registered far outside the room: its view overlaps nobody's.
+    let mut poses = NEAR_POSES;
+    poses[2] = ("lrf-c", 30.0, 30.0, 0.0);
+    let room_id = s.room_with_sensors(&poses).await;
+    let path = format!("/api/v1/rooms/{room_id}/calibrations");
+    let before = sensor_poses(&s, &room_id).await;
+    let empty_room = record(&[], 4, 24);
+    let request = json!({"method": "scene", "background": empty_room.background, "apply": true});
+    let (status, problem) = s.post(&path, Some(ADMIN), request).await;
+    assert_eq!(status, 422, "{problem}");
+    // Background scans go a, b, c per sweep: lrf-c's first is number 2.
+    assert_eq!(pointers(&problem), vec!["/background/2"], "{problem}");
+    let detail = problem["detail"].as_str().unwrap_or("");
+    assert!(
+        detail.contains("lrf-c") && detail.contains("overlap"),
+        "{detail}"
+    );
+    assert_eq!(
+        s.get(&path, Some(ADMIN)).await.1,
+        json!({"calibrations": []})
+    );
+    assert_eq!(sensor_poses(&s, &room_id).await, before);
+}

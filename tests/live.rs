@@ -400,3 +400,55 @@ async fn a_silent_sensor_is_announced_down_then_up() {
     assert!(up["stamp"].as_f64().expect("stamp") - start >= 4.0, "{up}");
     assert_eq!(s.metric(&gauge).await, 0.0);
 }
+
+/// A sensor knocked 3 cm / 1° mid-session (scenario `sensor_bumped`) is announced
+/// with a `sensor_bump` message carrying the offset, counted in
+/// `lidarspace_sensors_bumped`, and listed with the session.
+#[tokio::test]
+async fn a_bumped_sensor_is_announced_counted_and_stored() {
+    let (_dir, db) = temp_db();
+    let s = Server::start(&db, &[]);
+    let (_room_id, session_id, _) = setup(&s).await;
+    let mut scenario = scenarios::sensor_bumped();
+    scenario.duration_s = 19.0;
+    let start = scenario.start_stamp;
+    let batches = gateway::batches(scenario, 5, 8, 0.0);
+    let mut ws = connect_as_admin(&s, &format!("/api/v1/sessions/{session_id}/live")).await;
+    assert_eq!(next_json(&mut ws).await["type"], "hello");
+    let scans_path = format!("/api/v1/sessions/{session_id}/scans");
+    for b in &batches {
+        assert_eq!(
+            s.post(&scans_path, Some(ADMIN), b.body.clone()).await.0,
+            202
+        );
+    }
+    s.wait_processed(&session_id).await;
+    let bump = loop {
+        let msg = next_json(&mut ws).await;
+        if msg["type"] == "sensor_bump" {
+            break msg;
+        }
+    };
+    assert_eq!(bump["sensor_id"], "lrf-b", "{bump}");
+    assert_eq!(bump["bumped"], true, "{bump}");
+    let after = bump["stamp"].as_f64().expect("stamp") - start - 12.0;
+    assert!((0.0..=10.0).contains(&after), "{bump}");
+    let dx = bump["offset_x_m"].as_f64().unwrap_or(f64::NAN);
+    let dtheta = bump["offset_theta_rad"].as_f64().unwrap_or(f64::NAN);
+    assert!((dx + 0.0212).abs() < 0.01, "{bump}");
+    assert!((dtheta.to_degrees() - 1.0).abs() < 0.2, "{bump}");
+    let gauge = format!("lidarspace_sensors_bumped{{session_id=\"{session_id}\"}}");
+    assert_eq!(s.metric(&gauge).await, 1.0);
+    let (status, list) = s
+        .get(
+            &format!("/api/v1/sessions/{session_id}/sensor-bumps"),
+            Some(ADMIN),
+        )
+        .await;
+    assert_eq!(status, 200, "{list}");
+    let entries = list["sensor_bumps"].as_array().expect("a list");
+    assert_eq!(entries.len(), 1, "{list}");
+    assert_eq!(entries[0]["sensor_id"], "lrf-b");
+    assert_eq!(entries[0]["stamp"], bump["stamp"]);
+    assert_eq!(entries[0]["offset_x_m"], bump["offset_x_m"]);
+}

@@ -182,6 +182,16 @@ function handleLiveMessage(msg) {
       }
       dirty = true;
       break;
+    case 'sensor_bump':
+      // The sensor's view no longer matches the others' (bumped), or matches again.
+      for (const sensor of state.sensors) {
+        if (sensor.sensor_id !== msg.sensor_id) continue;
+        sensor.bump = msg.bumped
+          ? { dx: Number(msg.offset_x_m), dy: Number(msg.offset_y_m), dtheta: Number(msg.offset_theta_rad) }
+          : null;
+      }
+      dirty = true;
+      break;
     default:
       // Newer servers may send more types; they are not errors.
       break;

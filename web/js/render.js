@@ -220,6 +220,19 @@ function drawSensorBody(ctx, cam, sensor, colour) {
     label(ctx, `${sensor.sensor_id} down`, sx + 9, sy + 16, '#ff4d4d');
     return;
   }
+  if (sensor.bump) {
+    // Bumped (the live `sensor_bump` message): an orange ring and the estimated offset.
+    const b = sensor.bump;
+    const cm = (Math.hypot(b.dx, b.dy) * 100).toFixed(1);
+    const deg = ((b.dtheta * 180) / Math.PI).toFixed(1);
+    ctx.strokeStyle = '#ff9f1a';
+    ctx.lineWidth = 3;
+    ctx.beginPath();
+    ctx.arc(sx, sy, 11, 0, 2 * Math.PI);
+    ctx.stroke();
+    label(ctx, `${sensor.sensor_id} bumped ${cm} cm ${deg}°`, sx + 9, sy + 16, '#ff9f1a');
+    return;
+  }
   label(ctx, sensor.sensor_id, sx + 9, sy + 16, colour);
 }
 

@@ -1,5 +1,8 @@
-//! Rod calibration of a room's sensors, the operation behind
-//! `POST /api/v1/rooms/{room_id}/calibrations`.
+//! Calibration of a room's sensors, the operation behind
+//! `POST /api/v1/rooms/{room_id}/calibrations`: by rod (the reference), by scene
+//! ([`lidarspace_core::calibration::scene`]: the backgrounds registered to each other
+//! from the registered poses, the first calibrated sensor the gauge), or combined (rod,
+//! then scene from the rod's poses with the first sensor at its rod pose).
 //!
 //! The request's sensor ids are mapped to the room's registered sensors and checked
 //! (every problem reported with a JSON Pointer), then handed to
@@ -11,16 +14,17 @@
 
 use std::collections::{BTreeMap, HashMap};
 
+use lidarspace_core::calibration::scene::{self, SceneError, SceneSettings};
 use lidarspace_core::calibration::{
     self, CalibrationError, CalibrationSettings, Placement, RodScan,
 };
 use lidarspace_core::sensor::SensorModel;
 use lidarspace_model::calibration::{
-    CalibratedPose, Calibration, CalibrationCreate, CalibrationInputs, MAX_PLACEMENTS,
-    PlacementSummary, Point, RawScan,
+    CalibratedPose, Calibration, CalibrationCreate, CalibrationInputs, CalibrationMethod,
+    MAX_PLACEMENTS, PlacementSummary, Point, RawScan,
 };
 use lidarspace_model::{FieldError, Pose, Sensor};
-use nalgebra::Point2;
+use nalgebra::{Isometry2, Point2};
 
 use crate::session::Sessions;
 use crate::store::{StoreError, now_rfc3339};
@@ -55,23 +59,22 @@ pub async fn calibrate_room(
     let store = sessions.store();
     let sensors = store.list_sensors(room_id).await?;
     let apply = create.apply;
+    let method = create.method;
     let problem = prepare(create, &sensors)?;
     let ids = problem.ids.clone();
     let settings = problem.settings.clone();
     // A few hundred sweeps of detection and a small dense solve: CPU work, off the async threads.
     let solved = tokio::task::spawn_blocking(move || {
-        let result = calibration::calibrate(
-            &problem.models,
-            &problem.background,
-            &problem.placements,
-            &problem.settings,
-        );
-        (result, problem.scanned_by)
+        let result = solve(&problem);
+        (result, problem.scanned_by, problem.first_background)
     })
     .await
     .map_err(|e| CalibrateError::Internal(format!("calibration task: {e}")))?;
-    let (result, scanned_by) = solved;
-    let result = result.map_err(|e| solver_problem(e, &ids, &scanned_by))?;
+    let (result, scanned_by, first_background) = solved;
+    let result = result.map_err(|e| match e {
+        Failure::Rod(e) => solver_problem(e, &ids, &scanned_by),
+        Failure::Scene(e) => scene_problem(e, &ids, &first_background),
+    })?;
 
     let poses: BTreeMap<String, CalibratedPose> = ids
         .iter()
@@ -86,6 +89,7 @@ pub async fn calibrate_room(
                     theta: pose.theta,
                     residual_m: s.residual_m,
                     placements_seen: s.placements_seen,
+                    scene_pairs: s.scene_pairs,
                 },
             )
         })
@@ -104,7 +108,7 @@ pub async fn calibrate_room(
             .iter()
             .map(|p| Point { x: p.x, y: p.y })
             .collect(),
-        inputs: problem_inputs(&ids, &scanned_by),
+        inputs: problem_inputs(method, &ids, &scanned_by),
         settings,
     };
     let new_poses: Vec<(String, Pose)> = if apply {
@@ -128,8 +132,128 @@ pub async fn calibrate_room(
     Ok(calibration)
 }
 
+/// One sensor's solved pose, whatever the method.
+struct SolvedSensor {
+    room_from_sensor: Isometry2<f64>,
+    residual_m: f64,
+    placements_seen: usize,
+    scene_pairs: Option<usize>,
+}
+
+/// A solved calibration, whatever the method.
+struct Solved {
+    sensors: Vec<SolvedSensor>,
+    rms_m: f64,
+    placements: Vec<Point2<f64>>,
+}
+
+/// Why a solve failed: the rod's or the scene's error.
+enum Failure {
+    Rod(CalibrationError),
+    Scene(SceneError),
+}
+
+/// Runs the request's method (CPU work: call off the async threads).
+fn solve(problem: &Prepared) -> Result<Solved, Failure> {
+    let rod = || {
+        calibration::calibrate(
+            &problem.models,
+            &problem.background,
+            &problem.placements,
+            &problem.settings,
+        )
+        .map_err(Failure::Rod)
+    };
+    let scene_from = |initial: &[Isometry2<f64>]| {
+        let backgrounds: Vec<Vec<f32>> = problem
+            .models
+            .iter()
+            .enumerate()
+            .map(|(s, model)| {
+                let scans: Vec<&[f32]> = problem
+                    .background
+                    .iter()
+                    .filter(|b| b.sensor == s)
+                    .map(|b| b.ranges.as_slice())
+                    .collect();
+                scene::background_from_scans(model, &scans)
+            })
+            .collect();
+        scene::register_room(
+            &problem.models,
+            &backgrounds,
+            initial,
+            &SceneSettings::default(),
+        )
+        .map_err(Failure::Scene)
+    };
+    match problem.method {
+        CalibrationMethod::Rod => {
+            let r = rod()?;
+            Ok(Solved {
+                sensors: r
+                    .sensors
+                    .iter()
+                    .map(|s| SolvedSensor {
+                        room_from_sensor: s.room_from_sensor,
+                        residual_m: s.residual_m,
+                        placements_seen: s.placements_seen,
+                        scene_pairs: None,
+                    })
+                    .collect(),
+                rms_m: r.rms_m,
+                placements: r.placements,
+            })
+        }
+        CalibrationMethod::Scene => {
+            let r = scene_from(&problem.initial)?;
+            Ok(Solved {
+                sensors: r
+                    .poses
+                    .iter()
+                    .map(|p| SolvedSensor {
+                        room_from_sensor: p.room_from_sensor,
+                        residual_m: p.residual_m,
+                        placements_seen: 0,
+                        scene_pairs: Some(p.matches),
+                    })
+                    .collect(),
+                rms_m: r.rms_m,
+                placements: Vec::new(),
+            })
+        }
+        CalibrationMethod::Combined => {
+            let rod = rod()?;
+            let initial: Vec<Isometry2<f64>> =
+                rod.sensors.iter().map(|s| s.room_from_sensor).collect();
+            let r = scene_from(&initial)?;
+            Ok(Solved {
+                sensors: r
+                    .poses
+                    .iter()
+                    .zip(&rod.sensors)
+                    .map(|(p, s)| SolvedSensor {
+                        room_from_sensor: p.room_from_sensor,
+                        residual_m: p.residual_m,
+                        placements_seen: s.placements_seen,
+                        scene_pairs: Some(p.matches),
+                    })
+                    .collect(),
+                rms_m: r.rms_m,
+                placements: rod.placements,
+            })
+        }
+    }
+}
+
 /// The solver's input, built from a checked request.
 pub struct Prepared {
+    /// Rod, scene or both.
+    method: CalibrationMethod,
+    /// The registered pose per solver index (the scene's initial guess and gauge).
+    initial: Vec<Isometry2<f64>>,
+    /// Per solver index, the request index of its first background scan (for pointers).
+    first_background: Vec<usize>,
     /// Sensor id per solver index, in the room's sensor order.
     ids: Vec<String>,
     /// Beam geometry per solver index.
@@ -158,6 +282,7 @@ struct Scanned {
 /// is reported at once, with a pointer.
 pub fn prepare(create: CalibrationCreate, sensors: &[Sensor]) -> Result<Prepared, CalibrateError> {
     let mut errors = Errors::default();
+    let method = create.method;
     let settings = create.settings.unwrap_or_default();
     for e in settings.validate().err().unwrap_or_default() {
         errors.push(e.pointer("/settings"), e.detail);
@@ -168,7 +293,14 @@ pub fn prepare(create: CalibrationCreate, sensors: &[Sensor]) -> Result<Prepared
             "must hold at least one scan of the empty room",
         );
     }
-    if create.placements.len() < 2 {
+    if method == CalibrationMethod::Scene {
+        if !create.placements.is_empty() {
+            errors.push(
+                "/placements",
+                "must be empty with method `scene` (use `combined` for rod and scene)",
+            );
+        }
+    } else if create.placements.len() < 2 {
         errors.push(
             "/placements",
             "must hold at least two placements of the rod",
@@ -230,13 +362,13 @@ pub fn prepare(create: CalibrationCreate, sensors: &[Sensor]) -> Result<Prepared
     };
 
     // Room indices first; they become solver indices once the used sensors are known.
-    let background: Vec<Indexed> = create
+    let background: Vec<(usize, Indexed)> = create
         .background
         .into_iter()
         .enumerate()
         .filter_map(|(k, scan)| {
             let i = check(&scan, &format!("/background/{k}"), &mut errors)?;
-            Some((i, ranges_of(scan)))
+            Some((k, (i, ranges_of(scan))))
         })
         .collect();
     let mut placements: Vec<(Option<Point2<f64>>, Vec<Indexed>)> = Vec::new();
@@ -280,17 +412,25 @@ pub fn prepare(create: CalibrationCreate, sensors: &[Sensor]) -> Result<Prepared
     let mut solver_index = vec![usize::MAX; sensors.len()];
     let mut ids = Vec::new();
     let mut models = Vec::new();
+    let mut initial = Vec::new();
     for (i, row) in sensors.iter().enumerate() {
         if let (true, Some(model)) = (used[i], row.sensor_model()) {
             solver_index[i] = ids.len();
             ids.push(row.sensor_id.clone());
             models.push(model);
+            initial.push(row.pose.room_from_sensor());
         }
     }
     let background_scans = background.len();
+    let mut first_background = vec![usize::MAX; ids.len()];
+    for (k, (i, _)) in &background {
+        if let Some(first) = first_background.get_mut(solver_index[*i]) {
+            *first = (*first).min(*k);
+        }
+    }
     let background = background
         .into_iter()
-        .map(|(i, ranges)| RodScan {
+        .map(|(_, (i, ranges))| RodScan {
             sensor: solver_index[i],
             ranges,
         })
@@ -316,6 +456,9 @@ pub fn prepare(create: CalibrationCreate, sensors: &[Sensor]) -> Result<Prepared
         })
         .collect();
     Ok(Prepared {
+        method,
+        initial,
+        first_background,
         ids,
         models,
         background,
@@ -455,9 +598,64 @@ fn name_sensors(text: &str, ids: &[String]) -> String {
     out
 }
 
-fn problem_inputs(ids: &[String], scanned: &Scanned) -> CalibrationInputs {
+/// A scene registration error as a 422 pointing at the sensor's first background scan.
+fn scene_problem(error: SceneError, ids: &[String], first_background: &[usize]) -> CalibrateError {
+    let id = |s: usize| ids.get(s).map_or_else(|| format!("#{s}"), Clone::clone);
+    let at = |s: usize| match first_background.get(s) {
+        Some(&k) if k != usize::MAX => format!("/background/{k}"),
+        _ => "/background".to_string(),
+    };
+    let (pointer, detail) = match &error {
+        SceneError::BadInput { detail } => (
+            "/background".to_string(),
+            format!("bad scene calibration input: {}", name_sensors(detail, ids)),
+        ),
+        SceneError::TooFewPoints {
+            sensor,
+            points,
+            needed,
+        } => (
+            at(*sensor),
+            format!(
+                "sensor {} sees {points} usable wall or furniture points in its background \
+                 (at least {needed} needed): is the room empty and within its range?",
+                id(*sensor)
+            ),
+        ),
+        SceneError::NoOverlap {
+            sensor,
+            matches,
+            needed,
+        } => (
+            at(*sensor),
+            format!(
+                "sensor {} shares {matches} surface point pairs with the other sensors' views \
+                 (at least {needed} needed): its view does not overlap theirs, or its registered \
+                 pose (the initial guess) is more than ~0.3 m / 5° off; use the rod",
+                id(*sensor)
+            ),
+        ),
+        SceneError::Unconstrained { sensor, detail } => (
+            at(*sensor),
+            format!(
+                "the scene cannot constrain sensor {}: {detail}; use the rod",
+                id(*sensor)
+            ),
+        ),
+    };
+    CalibrateError::Invalid(detail.clone(), vec![FieldError { pointer, detail }])
+}
+
+fn problem_inputs(
+    method: CalibrationMethod,
+    ids: &[String],
+    scanned: &Scanned,
+) -> CalibrationInputs {
     CalibrationInputs {
-        frame: if scanned.summary.iter().any(|p| p.position.is_some()) {
+        method,
+        frame: if method == CalibrationMethod::Scene
+            || scanned.summary.iter().any(|p| p.position.is_some())
+        {
             "room".into()
         } else {
             "placements".into()

@@ -88,6 +88,7 @@ pub struct Metrics {
     pub restore_seconds: Family<SessionLabels, SecondsGauge>,
     /// Per open session: sensors declared down (silent for the room's `sensor_down_s`).
     pub sensors_down: Family<SessionLabels, Gauge>,
+    pub sensors_bumped: Family<SessionLabels, Gauge>,
     /// Zone definitions created, changed or deleted.
     pub zone_changes: Counter,
     /// Zone events made by the workers (each once, live and stored).
@@ -304,6 +305,12 @@ impl Metrics {
             "Sensors of an open session declared down: silent for the room's sensor_down_s of scan time, so frames no longer wait for them",
             sensors_down.clone(),
         );
+        let sensors_bumped = Family::<SessionLabels, Gauge>::default();
+        registry.register(
+            "sensors_bumped",
+            "Sensors of an open session whose bump warning is raised: their static view is offset from their registered pose (bump_offset_m / bump_angle_rad)",
+            sensors_bumped.clone(),
+        );
         let zone_changes = Counter::default();
         registry.register(
             "zone_changes",
@@ -453,6 +460,7 @@ impl Metrics {
             checkpoint_age_seconds,
             restore_seconds,
             sensors_down,
+            sensors_bumped,
             zone_changes,
             zone_events,
             zone_rows_pruned,

@@ -1,5 +1,5 @@
-//! Sensor-pose calibration with a slender rod: the request and the stored result
-//! (`POST /api/v1/rooms/{room_id}/calibrations`).
+//! Sensor-pose calibration with a slender rod or from the static scene: the request
+//! and the stored result (`POST /api/v1/rooms/{room_id}/calibrations`).
 
 use std::collections::BTreeMap;
 
@@ -45,6 +45,24 @@ pub struct PlacementIn {
     pub scans: Vec<RawScan>,
 }
 
+/// How a calibration finds the poses.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum CalibrationMethod {
+    /// The rod placements alone (the reference method).
+    #[default]
+    Rod,
+    /// The static room alone: the sensors' backgrounds registered to each other (no
+    /// placements), from the registered poses as the initial guess (within ~10 cm / 3°).
+    /// The first calibrated sensor (in the room's order) keeps its registered pose: the
+    /// scene fixes where the sensors are relative to it, not where the room's origin is.
+    Scene,
+    /// The rod solve, then the scene registration from its poses with the first
+    /// calibrated sensor held at its rod pose (the rod fixes the frame).
+    Combined,
+}
+
 /// A calibration request.
 #[derive(Debug, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -52,10 +70,14 @@ pub struct PlacementIn {
 pub struct CalibrationCreate {
     /// Scans of the empty room (no rod), at least one per calibrated sensor.
     pub background: Vec<RawScan>,
-    /// Two or more rod placements (at most 100). With known positions they anchor the room
-    /// frame (give two or more, or none); with none, placement 0 is the origin and
-    /// placement 1 lies on the +x axis.
+    /// Two or more rod placements (at most 100); none with method `scene`. With known
+    /// positions they anchor the room frame (give two or more, or none); with none,
+    /// placement 0 is the origin and placement 1 lies on the +x axis.
+    #[serde(default)]
     pub placements: Vec<PlacementIn>,
+    /// `rod` (default), `scene` or `combined`.
+    #[serde(default)]
+    pub method: CalibrationMethod,
     /// Replace the calibrated sensors' poses with the result (old poses stay in the history).
     #[serde(default)]
     pub apply: bool,
@@ -74,10 +96,14 @@ pub struct CalibratedPose {
     pub y: f64,
     /// Radians counter-clockwise from +x, in (−π, π].
     pub theta: f64,
-    /// RMS distance between this sensor's rod sightings and the solved spots, metres.
+    /// RMS distance between this sensor's rod sightings and the solved spots (method
+    /// `rod`), or of its scene point pairs to their lines (`scene`, `combined`), metres.
     pub residual_m: f64,
-    /// Placements in which this sensor found the rod.
+    /// Placements in which this sensor found the rod (0 with method `scene`).
     pub placements_seen: usize,
+    /// Point pairs this sensor took part in during scene registration (`scene`, `combined`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scene_pairs: Option<usize>,
 }
 
 /// What one placement of the request held.
@@ -94,8 +120,12 @@ pub struct PlacementSummary {
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct CalibrationInputs {
-    /// `room` when known positions anchored the result in the room frame; `placements` when
-    /// none were known (placement 0 at the origin, placement 1 on the +x axis).
+    /// The method used (`rod` for calibrations stored before methods existed).
+    #[serde(default)]
+    pub method: CalibrationMethod,
+    /// `room` when known positions (or, with method `scene`, the first sensor's registered
+    /// pose) anchored the result in the room frame; `placements` when none were known
+    /// (placement 0 at the origin, placement 1 on the +x axis).
     pub frame: String,
     /// The calibrated sensors (those with scans in the request).
     pub sensors: Vec<String>,
@@ -117,7 +147,8 @@ pub struct Calibration {
     pub created_at: String,
     /// Whether the poses were written to the room's sensors.
     pub applied: bool,
-    /// RMS over every rod sighting of its distance to the solved spot, metres.
+    /// RMS over every rod sighting of its distance to the solved spot (scene: over every
+    /// point pair of its distance to the line), metres.
     pub rms_m: f64,
     /// Solved pose per sensor id.
     pub poses: BTreeMap<String, CalibratedPose>,

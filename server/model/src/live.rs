@@ -46,6 +46,20 @@ pub enum LiveMessage {
         sensor_id: String,
         state: SensorStatus,
     },
+    /// A sensor's view no longer matches the others' (it was bumped: `bumped` true), or
+    /// matches again (`false`), at scan time `stamp`: its static view registered against
+    /// the other sensors' is offset from its registered pose by `offset_x_m`,
+    /// `offset_y_m` (room frame) and `offset_theta_rad`, consistently over the room's
+    /// `bump_checks` windows of `bump_check_s`.
+    #[serde(rename = "sensor_bump")]
+    SensorBump {
+        stamp: f64,
+        sensor_id: String,
+        bumped: bool,
+        offset_x_m: f64,
+        offset_y_m: f64,
+        offset_theta_rad: f64,
+    },
 }
 
 /// Whether a sensor is sending scans.
@@ -85,6 +99,26 @@ mod tests {
         assert_eq!(
             serde_json::from_str::<LiveMessage>(&down.to_json()).expect("reads back"),
             down
+        );
+    }
+
+    #[test]
+    fn bump_messages_carry_the_offset() {
+        let bump = LiveMessage::SensorBump {
+            stamp: 14.0,
+            sensor_id: "lrf-b".into(),
+            bumped: true,
+            offset_x_m: -0.021,
+            offset_y_m: 0.021,
+            offset_theta_rad: 0.017,
+        };
+        let value: serde_json::Value = serde_json::from_str(&bump.to_json()).expect("JSON");
+        assert_eq!(value["type"], "sensor_bump");
+        assert_eq!(value["bumped"], true);
+        assert_eq!(value["offset_x_m"], -0.021);
+        assert_eq!(
+            serde_json::from_str::<LiveMessage>(&bump.to_json()).expect("reads back"),
+            bump
         );
     }
 

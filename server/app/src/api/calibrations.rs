@@ -1,4 +1,4 @@
-//! Sensor-pose calibration with a slender rod: the routes. The work (checks against the
+//! Sensor-pose calibration (rod, scene or both): the routes. The work (checks against the
 //! room's sensors, the solve, storing and applying) is [`crate::calibrate`]'s.
 
 use axum::Json;
@@ -50,7 +50,9 @@ impl From<CalibrateError> for ApiError {
         (status = 401, body = Problem), (status = 403, body = Problem, description = "Needs the admin token"),
         (status = 404, body = Problem), (status = 413, body = Problem), (status = 415, body = Problem),
         (status = 422, body = Problem, description = "Invalid scans (pointer to the field), or the rod could not be used: \
-            `errors[0].pointer` is the placement (`/placements/3`) or `/placements`, and the detail names the sensor")))]
+            `errors[0].pointer` is the placement (`/placements/3`) or `/placements`, and the detail names the sensor; \
+            or the scene cannot constrain a pose (method `scene`/`combined`: no overlap, a featureless corridor): \
+            the pointer is that sensor's first background scan (`/background/2`)")))]
 async fn create_calibration(
     State(state): State<AppState>,
     principal: Principal,

@@ -873,6 +873,19 @@ fn render(event: &LiveEvent, carries: Carries) -> Option<String> {
                 SensorStatus::Up
             },
         },
+        LiveEvent::SensorBump {
+            stamp,
+            sensor_id,
+            bumped,
+            offset,
+        } => LiveMessage::SensorBump {
+            stamp: *stamp,
+            sensor_id: sensor_id.clone(),
+            bumped: *bumped,
+            offset_x_m: offset[0],
+            offset_y_m: offset[1],
+            offset_theta_rad: offset[2],
+        },
         LiveEvent::Zones(_) => return None,
     };
     Some(message.to_json())

@@ -1,4 +1,4 @@
-//! Sessions: open, list, read, close, delete.
+//! Sessions: open, list, read, close, delete; their sensors' bump warnings.
 
 use axum::Json;
 use axum::extract::rejection::QueryRejection;
@@ -22,6 +22,30 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(open_session, list_sessions))
         .routes(routes!(get_session, delete_session))
         .routes(routes!(close_session))
+        .routes(routes!(list_sensor_bumps))
+}
+
+/// A session's bump warnings, oldest first.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct SensorBumpList {
+    /// Raised or cleared, oldest first (at most `MAX_SENSOR_BUMPS` = 1000 per session).
+    pub sensor_bumps: Vec<crate::store::sensor_bumps::SensorBump>,
+}
+
+#[utoipa::path(get, path = "/api/v1/sessions/{session_id}/sensor-bumps", tag = "sessions", security(("bearer" = [])),
+    params(("session_id" = String, Path)),
+    responses((status = 200, body = SensorBumpList, description = "Every bump warning of the session's sensors, raised or cleared \
+            (the live stream's `sensor_bump` messages), oldest first"),
+        (status = 401, body = Problem), (status = 403, body = Problem), (status = 404, body = Problem)))]
+async fn list_sensor_bumps(
+    State(state): State<AppState>,
+    principal: Principal,
+    Path(session_id): Path<String>,
+) -> ApiResult<Json<SensorBumpList>> {
+    let row = session_or_404(&state, &session_id).await?;
+    principal.require_read(&row.room_id)?;
+    let sensor_bumps = state.store.list_sensor_bumps(&session_id).await?;
+    Ok(Json(SensorBumpList { sensor_bumps }))
 }
 
 /// A recording of a room: scans in, people and tracks out.

@@ -58,6 +58,14 @@ pub enum LiveEvent {
         sensor_id: String,
         down: bool,
     },
+    /// A sensor's bump warning raised or cleared, in scan time (see `pipeline::bump`).
+    SensorBump {
+        stamp: f64,
+        sensor_id: String,
+        bumped: bool,
+        /// Estimated minus registered pose: x, y metres (room frame), θ radians.
+        offset: [f64; 3],
+    },
     /// The room's current zones and lines, each time the worker reads them (when the session
     /// starts and after each change); for Foxglove's `/zones` (our JSON stream has no such message).
     Zones(Arc<Vec<Zone>>),

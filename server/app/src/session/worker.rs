@@ -39,7 +39,8 @@ struct ChunkOutput {
     late_seqs: Vec<i64>,
     processed: i64,
     points: Vec<LiveEvent>,
-    /// Sensors declared down or back up ([`LiveEvent::Sensor`]).
+    /// Sensors declared down or back up ([`LiveEvent::Sensor`]), bump warnings
+    /// raised or cleared ([`LiveEvent::SensorBump`]).
     sensor_changes: Vec<LiveEvent>,
     /// The map, when it changed and is due to be published.
     map: Option<MapSnapshot>,
@@ -282,6 +283,16 @@ impl Pipeline {
                     });
                 }
             }
+            for bump in &result.sensor_bumps {
+                if let Some(sensor) = self.pipeline.sensors().get(bump.sensor) {
+                    out.sensor_changes.push(LiveEvent::SensorBump {
+                        stamp: bump.stamp,
+                        sensor_id: sensor.id.clone(),
+                        bumped: bump.bumped,
+                        offset: [bump.offset_m[0], bump.offset_m[1], bump.offset_rad],
+                    });
+                }
+            }
             self.feed_map(&scan);
             out.processed += 1;
             self.evaluate_zones(&result.frames, &mut out.zones);
@@ -502,12 +513,46 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             let _ = handle.live.send(Arc::new(event));
         }
         for event in out.sensor_changes {
+            if let LiveEvent::SensorBump {
+                stamp,
+                sensor_id,
+                bumped,
+                offset,
+            } = &event
+            {
+                // Stored with the session; rare (one per sensor per two check windows at most).
+                let entry = crate::store::sensor_bumps::SensorBump {
+                    stamp: *stamp,
+                    sensor_id: sensor_id.clone(),
+                    bumped: *bumped,
+                    offset_x_m: offset[0],
+                    offset_y_m: offset[1],
+                    offset_theta_rad: offset[2],
+                };
+                match sessions
+                    .store()
+                    .insert_sensor_bump(&handle.id, &entry)
+                    .await
+                {
+                    Ok(true) => {}
+                    Ok(false) => {
+                        tracing::debug!(session = %handle.id, "bump entry already stored or the session's cap reached")
+                    }
+                    Err(e) => {
+                        tracing::warn!(session = %handle.id, error = %e, "storing a bump entry failed")
+                    }
+                }
+            }
             let _ = handle.live.send(Arc::new(event));
         }
         metrics
             .sensors_down
             .get_or_create(&labels)
             .set(i64::try_from(pipeline.pipeline.sensors_down()).unwrap_or(i64::MAX));
+        metrics
+            .sensors_bumped
+            .get_or_create(&labels)
+            .set(i64::try_from(pipeline.pipeline.sensors_bumped()).unwrap_or(i64::MAX));
         publish_frames(&handle, &commit.frames);
         publish_zones(&sessions, &handle, &commit.zone_events, out.zones.counts);
         unstored.add(commit);
@@ -563,6 +608,7 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
     metrics.checkpoint_age_seconds.remove(&labels);
     metrics.restore_seconds.remove(&labels);
     metrics.sensors_down.remove(&labels);
+    metrics.sensors_bumped.remove(&labels);
 }
 
 fn publish_frames(handle: &SessionHandle, frames: &[Frame]) {

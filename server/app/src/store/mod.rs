@@ -35,6 +35,7 @@ pub mod maps;
 pub mod results;
 pub mod rooms;
 pub mod scans;
+pub mod sensor_bumps;
 pub mod sensors;
 pub mod sessions;
 pub mod tokens;

@@ -1,4 +1,5 @@
-//! Sensor poses from a slender rod (the localization paper's section 4.2).
+//! Sensor poses from a slender rod (the localization paper's section 4.2), or
+//! from the static room alone ([`scene`]: markerless registration of the backgrounds).
 //!
 //! The rod (1.6 cm across) is stood at a few spots that every sensor can see;
 //! each sensor scans the empty room once (the background) and each placement a
@@ -28,6 +29,7 @@
 //! keeps two placements).
 
 mod detect;
+pub mod scene;
 mod solve;
 
 #[cfg(test)]

@@ -41,6 +41,11 @@
 //! Settings: [`Settings`] is one table (doc, name, type, default, range, unit per
 //! field, see [`crate::settings`]); the torso size rules are its cross-field checks.
 //!
+//! Bumped sensors ([`bump`]): every `bump_check_s` of scan time each sensor's
+//! static view is registered against the other sensors' (scene registration);
+//! a consistent offset beyond `bump_offset_m` / `bump_angle_rad` raises a
+//! [`bump::BumpChange`] in [`ScanOutput::sensor_bumps`].
+//!
 //! Reported people: confirmed tracks; a confirmed track that is momentarily
 //! unseen is reported at its predicted position for `track_report_coast_s`,
 //! and keeps its id for `track_delete_s`.
@@ -48,6 +53,7 @@
 pub mod assignment;
 pub mod background;
 pub mod beam_filter;
+pub mod bump;
 pub mod cluster;
 pub mod ellipse;
 pub mod foreground;
@@ -219,6 +225,14 @@ declare_settings! {
         track_merge_m: f64 = 0.4, closed(0.0, 5.0), "m";
         /// Learning rate of a person's torso size from multi-sensor fits (0 to 1).
         track_shape_rate: f64 = 0.02, closed(0.0, 1.0), "";
+        /// Window of scan time over which each sensor's static view is averaged and checked for a bump (registered against the other sensors' views), seconds; 0 = no bump detection.
+        bump_check_s: f64 = 2.0, closed(0.0, 3600.0), "s";
+        /// A sensor whose view is offset by more than this from its registered position is bumped, metres.
+        bump_offset_m: f64 = 0.02, closed(0.001, 10.0), "m";
+        /// A sensor whose view is turned by more than this from its registered angle is bumped, radians (0.5°).
+        bump_angle_rad: f64 = 0.0087, closed(1.0e-5, 1.0), "rad";
+        /// Consecutive windows over (or within) the bounds that raise (or clear) a bump warning.
+        bump_checks: u32 = 2, closed(1.0, 1000.0), "windows";
     }
     cross_field: torso_range_errors;
 }
@@ -365,6 +379,8 @@ pub struct ScanOutput {
     pub foreground: Vec<Point2<f64>>,
     /// Sensors this scan showed to be down or brought back up.
     pub sensor_changes: Vec<SensorChange>,
+    /// Bump warnings this scan raised or cleared (see [`bump`]).
+    pub sensor_bumps: Vec<bump::BumpChange>,
 }
 
 /// Per-sensor state of stages 1–3.
@@ -427,6 +443,8 @@ pub struct RoomPipeline {
     snapshots: VecDeque<TrackSnapshot>,
     /// The search for people standing from the first scan.
     standing: standing::StandingSearch,
+    /// Bumped-sensor detection.
+    bump: bump::BumpMonitor,
     /// Per-frame buffers.
     scratch: FrameScratch,
 }
@@ -455,6 +473,7 @@ impl RoomPipeline {
             sensors.len(),
             settings.standing_start == StandingStart::People,
         );
+        let beam_counts: Vec<usize> = sensors.iter().map(|s| s.model.beam_count).collect();
         Self {
             sensors,
             settings,
@@ -463,6 +482,7 @@ impl RoomPipeline {
             tracker: Tracker::new(),
             snapshots: VecDeque::new(),
             standing,
+            bump: bump::BumpMonitor::new(&beam_counts),
             scratch: FrameScratch::default(),
         }
     }
@@ -481,6 +501,34 @@ impl RoomPipeline {
     pub fn set_room_from_sensor(&mut self, sensor: usize, room_from_sensor: Isometry2<f64>) {
         if let Some(s) = self.sensors.get_mut(sensor) {
             s.room_from_sensor = room_from_sensor;
+            // The references were taken at the old poses.
+            self.bump.reset();
+        }
+    }
+
+    /// Whether sensor `sensor`'s bump warning is raised (see [`bump`]).
+    pub fn is_sensor_bumped(&self, sensor: usize) -> bool {
+        self.bump.is_bumped(sensor)
+    }
+
+    /// The offset (x, y metres, θ radians) of sensor `sensor`'s last bump check, if any.
+    pub fn sensor_bump_offset(&self, sensor: usize) -> Option<[f64; 3]> {
+        self.bump.last_offset(sensor)
+    }
+
+    /// Number of sensors whose bump warning is raised.
+    pub fn sensors_bumped(&self) -> usize {
+        (0..self.sensors.len())
+            .filter(|&s| self.bump.is_bumped(s))
+            .count()
+    }
+
+    fn bump_params(&self) -> bump::BumpParams {
+        bump::BumpParams {
+            check_s: self.settings.bump_check_s,
+            offset_m: self.settings.bump_offset_m,
+            angle_rad: self.settings.bump_angle_rad,
+            checks: self.settings.bump_checks,
         }
     }
 
@@ -597,6 +645,22 @@ impl RoomPipeline {
         out.foreground
             .extend(state.foreground.iter().map(|p| Point2::new(p.x, p.y)));
         self.fusion.add(stamp, &state.foreground);
+        // A moving sensor (a pose per scan) has no fixed view to compare.
+        if scan.room_from_sensor.is_none() {
+            let bump_params = self.bump_params();
+            let background = &self.states[s].background;
+            self.bump.note(
+                s,
+                stamp,
+                &scan.ranges,
+                &model,
+                background.is_learned(&bg_params),
+                &self.sensors,
+                &bump_params,
+                |i, r| !background.is_foreground(i, r, &bg_params),
+                &mut out.sensor_bumps,
+            );
+        }
         self.emit_ready(false, &mut out.frames);
         out
     }

@@ -5,7 +5,7 @@
 //! background, the fusion's pending frames and stamps, the tracker (tracks
 //! with their covariances, the next id), the recent track positions that
 //! protect the background, and the search for people standing from the first
-//! scan while it is pending. Buffers that are only reused capacity, and what
+//! scan while it is pending, and the bump detection's windows and references. Buffers that are only reused capacity, and what
 //! follows from the sensors (beam direction tables), are rebuilt. The
 //! settings and the sensors' ids and models are not restored from the bytes:
 //! they come from the caller, and a snapshot taken with others is refused
@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use super::background::Background;
 use super::beam_filter::BeamFilter;
+use super::bump::BumpMonitor;
 use super::foreground::BeamDirections;
 use super::fusion::Fusion;
 use super::standing::StandingSearch;
@@ -29,7 +30,7 @@ const KIND: Kind = Kind {
     name: "room pipeline",
     magic: *b"LSRP",
     // Bump when any serialised state type changes its fields or their order.
-    version: 2,
+    version: 3,
 };
 
 /// What the state was computed for, as postcard bytes: the settings, and each
@@ -54,7 +55,7 @@ struct SensorMemory<F, B> {
 
 /// The serialised state; written from borrows, read into owned values.
 #[derive(Serialize, Deserialize)]
-struct State<C, S, F, T, R, P> {
+struct State<C, S, F, T, R, P, B> {
     /// [`settings_bytes`].
     settings: C,
     /// [`sensors_bytes`].
@@ -64,6 +65,7 @@ struct State<C, S, F, T, R, P> {
     tracker: T,
     recent_tracks: R,
     standing: P,
+    bump: B,
 }
 
 type Written<'a> = State<
@@ -73,6 +75,7 @@ type Written<'a> = State<
     &'a Tracker,
     &'a VecDeque<TrackSnapshot>,
     &'a StandingSearch,
+    &'a BumpMonitor,
 >;
 
 type Read = State<
@@ -82,6 +85,7 @@ type Read = State<
     Tracker,
     VecDeque<TrackSnapshot>,
     StandingSearch,
+    BumpMonitor,
 >;
 
 impl RoomPipeline {
@@ -106,6 +110,7 @@ impl RoomPipeline {
             tracker: &self.tracker,
             recent_tracks: &self.snapshots,
             standing: &self.standing,
+            bump: &self.bump,
         };
         snapshot::encode(KIND, &state)
     }
@@ -162,6 +167,7 @@ impl RoomPipeline {
             tracker: state.tracker,
             snapshots: state.recent_tracks,
             standing: state.standing,
+            bump: state.bump,
             scratch: FrameScratch::default(),
         })
     }

@@ -221,6 +221,20 @@ pub struct Scenario {
     pub empty_lead_s: f64,
     /// Spans of scan time in which a sensor sends nothing (unplugged, crashed).
     pub sensor_outages: Vec<SensorOutage>,
+    /// Sensors knocked to another pose mid-run (their registered pose stays in `sensors`).
+    pub sensor_bumps: Vec<SensorBump>,
+}
+
+/// A sensor bumped mid-run: from `start_stamp + at_s` on it scans from
+/// `room_from_sensor`, while [`Scenario::sensors`] keeps the registered pose.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SensorBump {
+    /// Index of the sensor in [`Scenario::sensors`].
+    pub sensor: usize,
+    /// When it is bumped, seconds after the scenario's start stamp.
+    pub at_s: f64,
+    /// Its true pose from then on.
+    pub room_from_sensor: Isometry2<f64>,
 }
 
 /// A sensor that goes silent for a while: it sends no scan stamped in
@@ -297,6 +311,8 @@ pub struct SimScan {
 struct SensorClock {
     /// Traces this sensor's beams.
     caster: SensorCaster,
+    /// From this stamp on, the bumped sensor's caster traces instead ([`SensorBump`]).
+    bumped: Option<(f64, SensorCaster)>,
     /// Offset of this sensor's scans within the scan period, seconds.
     phase_s: f64,
     /// Index of the next scan of this sensor.
@@ -333,8 +349,19 @@ impl Simulator {
         let clocks = scenario
             .sensors
             .iter()
-            .map(|s| {
+            .enumerate()
+            .map(|(i, s)| {
                 let caster = SensorCaster::new(&scenario.room, &s.model, &s.room_from_sensor);
+                let bumped = scenario
+                    .sensor_bumps
+                    .iter()
+                    .find(|b| b.sensor == i)
+                    .map(|b| {
+                        (
+                            scenario.start_stamp + b.at_s,
+                            SensorCaster::new(&scenario.room, &s.model, &b.room_from_sensor),
+                        )
+                    });
                 let period = s.model.scan_time;
                 let phase_s = if period.is_finite() && period > 0.0 {
                     master.random::<f64>() * period
@@ -343,6 +370,7 @@ impl Simulator {
                 };
                 let mut clock = SensorClock {
                     caster,
+                    bumped,
                     phase_s,
                     next_index: 0,
                     next_stamp: None,
@@ -428,7 +456,11 @@ impl Simulator {
         }
         let entered = self.scenario.entered_stamp();
         let clock = &mut self.clocks[i];
-        let ranges = clock.caster.cast_walkers(
+        let caster = match &clock.bumped {
+            Some((from, bumped)) if stamp >= *from => bumped,
+            _ => &clock.caster,
+        };
+        let ranges = caster.cast_walkers(
             stamp,
             &self.scenario.walkers,
             entered,
@@ -494,6 +526,7 @@ pub fn moving_sensor_scans(
         duration_s,
         empty_lead_s: 0.0,
         sensor_outages: Vec::new(),
+        sensor_bumps: Vec::new(),
     };
     (0..count)
         .map(|k| {

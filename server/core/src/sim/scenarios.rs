@@ -43,6 +43,7 @@ fn scenario(
         duration_s: empty_lead_s + walking_s,
         empty_lead_s,
         sensor_outages: Vec::new(),
+        sensor_bumps: Vec::new(),
     }
 }
 
@@ -555,6 +556,98 @@ pub fn sensor_goes_silent() -> Scenario {
         until_s: 22.0,
     });
     s
+}
+
+/// Extra (bumped-sensor detection, issue #21): `three_rectangles` with `lrf-b`
+/// knocked 3 cm (towards the room, along its view) and turned 1° at 12 s (its registered pose stays); 2 s + 28 s.
+pub fn sensor_bumped() -> Scenario {
+    let mut s = scenario(
+        "sensor_bumped",
+        "Three people walk their rectangles; one sensor is bumped by 3 cm / 1° mid-run.",
+        three_rectangle_walkers(),
+        PAPER_EMPTY_LEAD_S,
+        28.0,
+    );
+    let registered = s.sensors[1].room_from_sensor;
+    s.sensor_bumps.push(super::SensorBump {
+        sensor: 1,
+        at_s: 12.0,
+        room_from_sensor: nalgebra::Isometry2::new(
+            registered.translation.vector + nalgebra::Vector2::new(-0.0212, 0.0212),
+            registered.rotation.angle() + 1.0f64.to_radians(),
+        ),
+    });
+    s
+}
+
+/// A larger furnished room, 10 × 7 m: a cabinet and a shelf against the walls,
+/// two table boxes and a round pillar in the scan plane.
+pub fn large_room() -> Room {
+    use super::geometry::Obstacle;
+    let rect = |x0: f64, y0: f64, x1: f64, y1: f64| {
+        Obstacle::Polygon(vec![p(x0, y0), p(x1, y0), p(x1, y1), p(x0, y1)])
+    };
+    Room {
+        width_m: 10.0,
+        depth_m: 7.0,
+        obstacles: vec![
+            rect(1.0, 6.55, 2.2, 7.0),
+            rect(9.55, 2.5, 10.0, 4.0),
+            rect(3.0, 4.4, 4.4, 5.2),
+            rect(6.4, 1.2, 7.6, 1.9),
+            Obstacle::Circle {
+                centre: p(5.2, 3.0),
+                radius: 0.2,
+            },
+        ],
+    }
+}
+
+/// Four UTM-30LX in the corners of [`large_room`], 0.3 m from both walls, each
+/// looking along the room's diagonal (`lrf-a` … `lrf-d`, counter-clockwise from the origin).
+pub fn large_room_sensors() -> Vec<crate::sensor::Sensor> {
+    use crate::sensor::{Sensor, SensorModel, pose};
+    use std::f64::consts::FRAC_PI_4;
+    let model = SensorModel::utm30lx();
+    [
+        ("lrf-a", pose(0.3, 0.3, FRAC_PI_4)),
+        ("lrf-b", pose(9.7, 0.3, 3.0 * FRAC_PI_4)),
+        ("lrf-c", pose(9.7, 6.7, -3.0 * FRAC_PI_4)),
+        ("lrf-d", pose(0.3, 6.7, -FRAC_PI_4)),
+    ]
+    .into_iter()
+    .map(|(id, room_from_sensor)| Sensor {
+        id: id.to_string(),
+        model: model.clone(),
+        room_from_sensor,
+    })
+    .collect()
+}
+
+/// Extra (scene registration, issue #21): [`large_room`] with its four sensors;
+/// two people walk rectangles after the 2 s empty lead; 2 s + 20 s.
+pub fn large_room_four_sensors() -> Scenario {
+    let rect = |min: Point2<f64>, max: Point2<f64>, speed: f64| Path::Rectangle {
+        min,
+        max,
+        speed,
+        clockwise: false,
+    };
+    Scenario {
+        name: "large_room_four_sensors",
+        description: "A 10 × 7 m furnished room with four corner sensors; two people walk rectangles.",
+        room: large_room(),
+        sensors: large_room_sensors(),
+        walkers: vec![
+            Walker::new(rect(p(1.5, 1.5), p(4.5, 3.8), 1.0)),
+            Walker::new(rect(p(5.9, 2.6), p(8.6, 5.6), 0.9)).with_torso(0.42, 0.25),
+        ],
+        start_stamp: DEFAULT_START_STAMP,
+        duration_s: PAPER_EMPTY_LEAD_S + 20.0,
+        empty_lead_s: PAPER_EMPTY_LEAD_S,
+        sensor_outages: Vec::new(),
+        sensor_bumps: Vec::new(),
+    }
 }
 
 #[cfg(test)]

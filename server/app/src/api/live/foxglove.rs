@@ -370,7 +370,9 @@ impl LiveOutput for FoxgloveOutput {
             LiveEvent::Session { session_id, state } => self.session(session_id, *state),
             LiveEvent::Counts(counts) => self.counts(counts),
             LiveEvent::Zones(zones) => self.zones(zones),
-            LiveEvent::Zone(_) | LiveEvent::Sensor { .. } => Vec::new(),
+            LiveEvent::Zone(_) | LiveEvent::Sensor { .. } | LiveEvent::SensorBump { .. } => {
+                Vec::new()
+            }
         }
     }
 

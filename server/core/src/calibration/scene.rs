@@ -1,0 +1,887 @@
+//! Markerless (scene) registration: sensor poses from the static room alone.
+//!
+//! Every sensor's background (its per-beam view of the empty room) becomes a set
+//! of points with line normals, in the sensor's frame: a beam's normal is the
+//! line fitted through its neighbours within `normal_radius_m`, kept only where
+//! that fit is straight (`max_line_rms_m` plus the range noise) and has neighbours on both sides, so
+//! corners, depth edges and mixed pixels take no part; normals face the sensor.
+//!
+//! [`register`] then solves all poses together: one least squares over the
+//! point-to-line distances of every overlapping pair of views, in both
+//! directions (each point of one view against the line of its nearest
+//! compatible point of the other: within the gate, normals within 45°, so the
+//! two faces of a thin wall or cabinet never pair). Robust: Huber weights with
+//! a knee that shrinks with the gate, from `initial_gate_m` (the guesses may be
+//! off by ~10 cm / 3°) down to `final_gate_m`; Gauss–Newton steps re-pairing
+//! after each. Solving all pairs at once is the pose graph's least squares with
+//! the pair constraints written out point by point, so the result is globally
+//! consistent.
+//!
+//! Gauge: the views marked `fixed` keep their given pose (the room frame is
+//! theirs). [`register_room`] fixes the first sensor: the scene fixes where the
+//! sensors are relative to each other, never where the room's origin is.
+//!
+//! A pose the scene cannot constrain is an error, not a guess:
+//! [`SceneError::NoOverlap`] when a sensor shares fewer than `min_matches`
+//! point pairs with the views connected to the gauge, and
+//! [`SceneError::Unconstrained`] when the normal equations are nearly singular
+//! along a direction (a featureless corridor: its smallest eigenvalue below
+//! `min_eigen_ratio` of the largest, with rotations scaled by 1 m) or the
+//! predicted standard deviation of a pose (from the point noise
+//! [`SensorModel::range_sigma`]) exceeds the settings' bounds.
+
+use std::collections::HashMap;
+
+use nalgebra::{DMatrix, DVector, Isometry2, Point2, SymmetricEigen, Vector2};
+
+use crate::sensor::{SensorModel, point_in_sensor};
+use crate::settings::{closed, declare_settings};
+
+declare_settings! {
+    /// Tunables of scene registration.
+    pub struct SceneSettings {
+        /// Largest point-to-point distance of a pair at the first iteration, metres (the guesses' error).
+        initial_gate_m: f64 = 0.5, closed(0.01, 5.0), "m";
+        /// Largest point-to-point distance of a pair once converged, metres.
+        final_gate_m: f64 = 0.05, closed(0.005, 1.0), "m";
+        /// Knee of the Huber loss at the final gate, metres (residuals beyond count linearly).
+        huber_m: f64 = 0.01, closed(1e-4, 1.0), "m";
+        /// Neighbours within this distance of a point fit its line, metres.
+        normal_radius_m: f64 = 0.15, closed(0.01, 2.0), "m";
+        /// A point is used only where its neighbours lie on a line within this RMS (plus the range noise), metres.
+        max_line_rms_m: f64 = 0.005, closed(1e-4, 0.5), "m";
+        /// Fewest point pairs that make two views overlap.
+        min_matches: usize = 50, closed(1.0, 1.0e6), "pairs";
+        /// Most Gauss–Newton iterations.
+        max_iterations: usize = 80, closed(1.0, 10000.0), "iterations";
+        /// Smallest eigenvalue of the normal equations relative to the largest (rotation in 1 m units).
+        min_eigen_ratio: f64 = 1.0e-3, closed(0.0, 1.0), "";
+        /// Largest acceptable predicted standard deviation of a sensor's position, metres.
+        max_position_sigma_m: f64 = 0.005, closed(1e-6, 10.0), "m";
+        /// Largest acceptable predicted standard deviation of a sensor's angle, radians.
+        max_theta_sigma_rad: f64 = 0.002, closed(1e-6, 1.0), "rad";
+    }
+}
+
+/// One sensor's static view, as given to [`register`].
+#[derive(Clone, Copy, Debug)]
+pub struct SceneView<'a> {
+    /// The sensor's beam geometry.
+    pub model: &'a SensorModel,
+    /// Background range per beam, metres; NaN (or outside the model's limits) = none.
+    pub ranges: &'a [f32],
+    /// The initial guess (or, when `fixed`, the pose) in the room frame.
+    pub room_from_sensor: Isometry2<f64>,
+    /// Whether the pose is given (the gauge) rather than solved.
+    pub fixed: bool,
+}
+
+/// The registered pose of one view.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ScenePose {
+    /// Pose in the room frame (as given for a fixed view).
+    pub room_from_sensor: Isometry2<f64>,
+    /// RMS point-to-line distance of this view's pairs at the solution, metres.
+    pub residual_m: f64,
+    /// Point pairs this view takes part in at the solution.
+    pub matches: usize,
+    /// Predicted standard deviation of the position, metres (0 for a fixed view).
+    pub position_sigma_m: f64,
+    /// Predicted standard deviation of the angle, radians (0 for a fixed view).
+    pub theta_sigma_rad: f64,
+}
+
+/// The result of [`register`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct SceneRegistration {
+    /// One entry per view, in order.
+    pub poses: Vec<ScenePose>,
+    /// RMS point-to-line distance over every pair, metres.
+    pub rms_m: f64,
+    /// Gauss–Newton iterations run.
+    pub iterations: usize,
+}
+
+/// Why scene registration failed; each names the view (sensor index) to look at.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum SceneError {
+    /// Malformed input (no view, none fixed, beam count, non-finite pose or setting).
+    #[error("bad scene registration input: {detail}")]
+    BadInput {
+        /// What is wrong.
+        detail: String,
+    },
+    /// The view has too few straight-surface points to register.
+    #[error(
+        "sensor {sensor} sees {points} usable surface points in its background; at least {needed} are needed"
+    )]
+    TooFewPoints {
+        /// Index of the view.
+        sensor: usize,
+        /// Usable points found.
+        points: usize,
+        /// Points needed (`min_matches`).
+        needed: usize,
+    },
+    /// The view shares too little of the scene with the views tied to the gauge.
+    #[error(
+        "sensor {sensor} shares {matches} surface point pairs with the other sensors (at least {needed} needed): its view does not overlap theirs"
+    )]
+    NoOverlap {
+        /// Index of the view.
+        sensor: usize,
+        /// Pairs it has with views connected to the gauge.
+        matches: usize,
+        /// Pairs needed (`min_matches`).
+        needed: usize,
+    },
+    /// The scene leaves a pose (nearly) undetermined along some direction.
+    #[error("the scene cannot constrain sensor {sensor}: {detail}")]
+    Unconstrained {
+        /// Index of the view.
+        sensor: usize,
+        /// The direction and the predicted uncertainty.
+        detail: String,
+    },
+}
+
+/// Summarises repeated scans of the empty room beam by beam: the median of
+/// each beam's returns (NaN where it has none).
+pub fn background_from_scans(model: &SensorModel, scans: &[&[f32]]) -> Vec<f32> {
+    (0..model.beam_count)
+        .map(|i| {
+            let mut returns: Vec<f32> = scans
+                .iter()
+                .filter_map(|s| s.get(i).copied())
+                .filter(|&r| model.is_return(r))
+                .collect();
+            if returns.is_empty() {
+                return f32::NAN;
+            }
+            returns.sort_by(f32::total_cmp);
+            let n = returns.len();
+            if n % 2 == 1 {
+                returns[n / 2]
+            } else {
+                0.5 * (returns[n / 2 - 1] + returns[n / 2])
+            }
+        })
+        .collect()
+}
+
+/// Registers every sensor of a room from its background with sensor 0 as the
+/// gauge: `initial[0]` is kept, the others are solved from their guesses.
+pub fn register_room(
+    models: &[SensorModel],
+    backgrounds: &[Vec<f32>],
+    initial: &[Isometry2<f64>],
+    settings: &SceneSettings,
+) -> Result<SceneRegistration, SceneError> {
+    if models.len() != backgrounds.len() || models.len() != initial.len() {
+        return Err(SceneError::BadInput {
+            detail: format!(
+                "{} models, {} backgrounds and {} poses",
+                models.len(),
+                backgrounds.len(),
+                initial.len()
+            ),
+        });
+    }
+    let views: Vec<SceneView> = (0..models.len())
+        .map(|s| SceneView {
+            model: &models[s],
+            ranges: &backgrounds[s],
+            room_from_sensor: initial[s],
+            fixed: s == 0,
+        })
+        .collect();
+    register(&views, settings)
+}
+
+/// A surface point with its line normal, in the sensor frame.
+#[derive(Clone, Copy, Debug)]
+struct SurfacePoint {
+    at: Point2<f64>,
+    normal: Vector2<f64>,
+    /// Standard deviation of the range, metres.
+    sigma: f64,
+}
+
+/// The straight-surface points of a background (see the module doc).
+fn surface_points(
+    model: &SensorModel,
+    ranges: &[f32],
+    settings: &SceneSettings,
+) -> Vec<SurfacePoint> {
+    let points: Vec<Option<Point2<f64>>> = ranges
+        .iter()
+        .enumerate()
+        .map(|(i, &r)| {
+            model
+                .is_return(r)
+                .then(|| point_in_sensor(model, i, f64::from(r)))
+        })
+        .collect();
+    let radius = settings.normal_radius_m;
+    let mut out = Vec::new();
+    for (i, p) in points.iter().enumerate() {
+        let Some(p) = *p else { continue };
+        // Walk out on both sides while neighbours stay within the radius.
+        let mut near = vec![p];
+        let mut sides = [0usize; 2];
+        for (side, step) in [(0usize, -1isize), (1, 1)] {
+            let mut j = i as isize + step;
+            let mut gaps = 0;
+            while j >= 0 && (j as usize) < points.len() {
+                match points[j as usize] {
+                    Some(q) if (q - p).norm() <= radius => {
+                        near.push(q);
+                        sides[side] += 1;
+                    }
+                    Some(_) => break,
+                    None => {
+                        gaps += 1;
+                        if gaps > 2 {
+                            break;
+                        }
+                    }
+                }
+                j += step;
+            }
+        }
+        if sides[0] < 2 || sides[1] < 2 {
+            continue;
+        }
+        let n = near.len() as f64;
+        let mean = near.iter().fold(Vector2::zeros(), |a, q| a + q.coords) / n;
+        let mut cov = nalgebra::Matrix2::zeros();
+        for q in &near {
+            let d = q.coords - mean;
+            cov += d * d.transpose();
+        }
+        cov /= n;
+        let eig = SymmetricEigen::new(cov);
+        let (small, k) = if eig.eigenvalues[0] <= eig.eigenvalues[1] {
+            (eig.eigenvalues[0], 0)
+        } else {
+            (eig.eigenvalues[1], 1)
+        };
+        // Straight within the model error plus the range noise (a short recording of a far wall is noisy).
+        let range = p.coords.norm();
+        let line_rms = small.max(0.0).sqrt();
+        if line_rms.is_nan() || line_rms > settings.max_line_rms_m + model.range_sigma(range) {
+            continue;
+        }
+        let mut normal: Vector2<f64> = eig.eigenvectors.column(k).into_owned();
+        if normal.dot(&p.coords) > 0.0 {
+            normal = -normal;
+        }
+        // Grazing beams measure poorly (and drop out): keep incidence within 75°.
+        if range <= 0.0 || (-normal.dot(&p.coords) / range) < 0.26 {
+            continue;
+        }
+        out.push(SurfacePoint {
+            at: p,
+            normal,
+            sigma: model.range_sigma(range),
+        });
+    }
+    out
+}
+
+/// Target points of one view in the room frame, hashed on a grid for nearest-neighbour queries.
+struct Targets {
+    at: Vec<Point2<f64>>,
+    normal: Vec<Vector2<f64>>,
+    cell_m: f64,
+    cells: HashMap<(i64, i64), Vec<usize>>,
+}
+
+impl Targets {
+    fn new(points: &[SurfacePoint], pose: &Isometry2<f64>, cell_m: f64) -> Self {
+        let at: Vec<Point2<f64>> = points.iter().map(|p| pose * p.at).collect();
+        let normal = points.iter().map(|p| pose.rotation * p.normal).collect();
+        let mut cells: HashMap<(i64, i64), Vec<usize>> = HashMap::new();
+        for (k, p) in at.iter().enumerate() {
+            cells.entry(Self::cell(p, cell_m)).or_default().push(k);
+        }
+        Self {
+            at,
+            normal,
+            cell_m,
+            cells,
+        }
+    }
+
+    fn cell(p: &Point2<f64>, cell_m: f64) -> (i64, i64) {
+        // Clamped so an absurd coordinate cannot overflow; such points find no neighbours.
+        let c = |v: f64| (v / cell_m).floor().clamp(-1.0e12, 1.0e12) as i64;
+        (c(p.x), c(p.y))
+    }
+
+    /// The nearest point within `gate` whose normal is within 45° of `normal` (ties: lower index).
+    fn nearest(&self, p: &Point2<f64>, normal: &Vector2<f64>, gate: f64) -> Option<usize> {
+        let (cx, cy) = Self::cell(p, self.cell_m);
+        let mut best: Option<(f64, usize)> = None;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                let Some(list) = self.cells.get(&(cx + dx, cy + dy)) else {
+                    continue;
+                };
+                for &k in list {
+                    let d = (self.at[k] - p).norm();
+                    if d > gate || self.normal[k].dot(normal) < std::f64::consts::FRAC_1_SQRT_2 {
+                        continue;
+                    }
+                    if best.is_none_or(|(bd, bk)| d < bd || (d == bd && k < bk)) {
+                        best = Some((d, k));
+                    }
+                }
+            }
+        }
+        best.map(|(_, k)| k)
+    }
+}
+
+/// One point pair at the current poses: residual, Jacobian blocks and weight.
+struct Pair {
+    source: usize,
+    target: usize,
+    residual: f64,
+    /// d residual / d (x, y, θ) of the source view.
+    d_source: [f64; 3],
+    /// d residual / d (x, y, θ) of the target view.
+    d_target: [f64; 3],
+    /// 1 / σ² of the pair.
+    information: f64,
+}
+
+fn perp(v: &Vector2<f64>) -> Vector2<f64> {
+    Vector2::new(-v.y, v.x)
+}
+
+/// Every pair between views at `poses` within `gate`.
+fn pairs(
+    points: &[Vec<SurfacePoint>],
+    views: &[SceneView],
+    poses: &[Isometry2<f64>],
+    gate: f64,
+) -> Vec<Pair> {
+    let targets: Vec<Targets> = points
+        .iter()
+        .zip(poses)
+        .map(|(p, pose)| Targets::new(p, pose, gate))
+        .collect();
+    let mut out = Vec::new();
+    for (s, source) in points.iter().enumerate() {
+        for (t, target) in targets.iter().enumerate() {
+            if s == t || (views[s].fixed && views[t].fixed) {
+                continue;
+            }
+            let source_pose = &poses[s];
+            let target_pose = &poses[t];
+            for p in source {
+                let at = source_pose * p.at;
+                let normal = source_pose.rotation * p.normal;
+                let Some(k) = target.nearest(&at, &normal, gate) else {
+                    continue;
+                };
+                let q = target.at[k];
+                let n = target.normal[k];
+                let residual = n.dot(&(at - q));
+                let source_arm = at - source_pose.translation.vector;
+                let target_arm = q - target_pose.translation.vector;
+                let d_theta_target = perp(&n).dot(&(at - q)) - n.dot(&perp(&target_arm.coords));
+                let sigma_target = points[t][k].sigma;
+                out.push(Pair {
+                    source: s,
+                    target: t,
+                    residual,
+                    d_source: [n.x, n.y, n.dot(&perp(&source_arm.coords))],
+                    d_target: [-n.x, -n.y, d_theta_target],
+                    information: 1.0 / (p.sigma * p.sigma + sigma_target * sigma_target),
+                });
+            }
+        }
+    }
+    out
+}
+
+/// Solves the poses of the views not `fixed` (see the module doc).
+pub fn register(
+    views: &[SceneView],
+    settings: &SceneSettings,
+) -> Result<SceneRegistration, SceneError> {
+    validate(views, settings)?;
+    let points: Vec<Vec<SurfacePoint>> = views
+        .iter()
+        .map(|v| surface_points(v.model, v.ranges, settings))
+        .collect();
+    for (s, p) in points.iter().enumerate() {
+        if p.len() < settings.min_matches {
+            return Err(SceneError::TooFewPoints {
+                sensor: s,
+                points: p.len(),
+                needed: settings.min_matches,
+            });
+        }
+    }
+    // Parameter index of each free view (3 each).
+    let mut slot = vec![None; views.len()];
+    let mut free = 0;
+    for (s, v) in views.iter().enumerate() {
+        if !v.fixed {
+            slot[s] = Some(free);
+            free += 1;
+        }
+    }
+    let mut poses: Vec<Isometry2<f64>> = views.iter().map(|v| v.room_from_sensor).collect();
+    let gate_at = |iteration: usize| {
+        // Halve the gate every 3 iterations down to the final one.
+        let g = settings.initial_gate_m * 0.5f64.powi((iteration / 3) as i32);
+        g.max(settings.final_gate_m)
+    };
+    let mut iterations = 0;
+    let mut last: Vec<Pair> = Vec::new();
+    let mut normal_matrix = DMatrix::<f64>::zeros(3 * free, 3 * free);
+    while iterations < settings.max_iterations {
+        let gate = gate_at(iterations);
+        let knee = settings.huber_m.max(0.2 * gate);
+        iterations += 1;
+        let found = pairs(&points, views, &poses, gate);
+        let mut h = DMatrix::<f64>::zeros(3 * free, 3 * free);
+        let mut g = DVector::<f64>::zeros(3 * free);
+        for pair in &found {
+            let robust = if pair.residual.abs() <= knee {
+                1.0
+            } else {
+                knee / pair.residual.abs()
+            };
+            let w = robust * pair.information;
+            let blocks = [
+                (slot[pair.source], pair.d_source),
+                (slot[pair.target], pair.d_target),
+            ];
+            for (a, ja) in blocks {
+                let Some(a) = a else { continue };
+                for i in 0..3 {
+                    g[3 * a + i] += w * ja[i] * pair.residual;
+                }
+                for (b, jb) in blocks {
+                    let Some(b) = b else { continue };
+                    for i in 0..3 {
+                        for j in 0..3 {
+                            h[(3 * a + i, 3 * b + j)] += w * ja[i] * jb[j];
+                        }
+                    }
+                }
+            }
+        }
+        normal_matrix = h.clone();
+        last = found;
+        // Levenberg damping keeps a step finite while a view is (still) unconstrained;
+        // the constraint check below works on the undamped matrix.
+        for i in 0..3 * free {
+            h[(i, i)] += 1e-9 * h[(i, i)].abs().max(1.0);
+        }
+        let Some(step) = h.cholesky().map(|c| c.solve(&(-g))) else {
+            break;
+        };
+        let mut largest = 0.0f64;
+        for s in 0..views.len() {
+            let Some(a) = slot[s] else { continue };
+            let (dx, dy, dt) = (step[3 * a], step[3 * a + 1], step[3 * a + 2]);
+            if !(dx.is_finite() && dy.is_finite() && dt.is_finite()) {
+                continue;
+            }
+            // The derivatives above turn the view about its own position, then shift it.
+            let centre = poses[s].translation.vector;
+            let rotated = Isometry2::new(centre, 0.0)
+                * Isometry2::new(Vector2::zeros(), dt)
+                * Isometry2::new(-centre, 0.0);
+            poses[s] = Isometry2::new(Vector2::new(dx, dy), 0.0) * rotated * poses[s];
+            largest = largest.max(dx.abs().max(dy.abs())).max(dt.abs());
+        }
+        if gate <= settings.final_gate_m && largest < 1e-6 {
+            break;
+        }
+    }
+
+    check_constraints(views, &slot, &last, &normal_matrix, settings)?;
+    let covariance = normal_matrix.clone().try_inverse();
+    let poses = (0..views.len())
+        .map(|s| {
+            let own = last.iter().filter(|p| p.source == s || p.target == s);
+            let (sum, count) = own.fold((0.0, 0usize), |(a, n), p| {
+                (a + p.residual * p.residual, n + 1)
+            });
+            let (position_sigma_m, theta_sigma_rad) = match (slot[s], &covariance) {
+                (Some(a), Some(c)) => (
+                    (c[(3 * a, 3 * a)] + c[(3 * a + 1, 3 * a + 1)])
+                        .max(0.0)
+                        .sqrt(),
+                    c[(3 * a + 2, 3 * a + 2)].max(0.0).sqrt(),
+                ),
+                _ => (0.0, 0.0),
+            };
+            ScenePose {
+                room_from_sensor: poses[s],
+                residual_m: if count == 0 {
+                    0.0
+                } else {
+                    (sum / count as f64).sqrt()
+                },
+                matches: count,
+                position_sigma_m,
+                theta_sigma_rad,
+            }
+        })
+        .collect();
+    let rms_m = if last.is_empty() {
+        0.0
+    } else {
+        (last.iter().map(|p| p.residual * p.residual).sum::<f64>() / last.len() as f64).sqrt()
+    };
+    Ok(SceneRegistration {
+        poses,
+        rms_m,
+        iterations,
+    })
+}
+
+/// Overlap with the gauge, then the conditioning of the normal equations.
+fn check_constraints(
+    views: &[SceneView],
+    slot: &[Option<usize>],
+    pairs: &[Pair],
+    h: &DMatrix<f64>,
+    settings: &SceneSettings,
+) -> Result<(), SceneError> {
+    let n = views.len();
+    let mut between = vec![vec![0usize; n]; n];
+    for p in pairs {
+        between[p.source][p.target] += 1;
+        between[p.target][p.source] += 1;
+    }
+    // Views reachable from the gauge through overlapping pairs.
+    let mut reached: Vec<bool> = views.iter().map(|v| v.fixed).collect();
+    let mut changed = true;
+    while changed {
+        changed = false;
+        for s in 0..n {
+            if reached[s] {
+                continue;
+            }
+            if (0..n).any(|t| reached[t] && between[s][t] / 2 >= settings.min_matches) {
+                reached[s] = true;
+                changed = true;
+            }
+        }
+    }
+    if let Some(s) = (0..n).find(|&s| !reached[s]) {
+        let matches = (0..n)
+            .filter(|&t| reached[t])
+            .map(|t| between[s][t] / 2)
+            .sum();
+        return Err(SceneError::NoOverlap {
+            sensor: s,
+            matches,
+            needed: settings.min_matches,
+        });
+    }
+    let free = h.nrows() / 3;
+    if free == 0 {
+        return Ok(());
+    }
+    // Rotations in 1 m units, so metres and radians weigh alike.
+    let eig = SymmetricEigen::new(h.clone());
+    let (mut smallest, mut largest, mut at) = (f64::INFINITY, 0.0f64, 0);
+    for (k, &v) in eig.eigenvalues.iter().enumerate() {
+        if v < smallest {
+            smallest = v;
+            at = k;
+        }
+        largest = largest.max(v);
+    }
+    let owner = |vector: &DVector<f64>| {
+        (0..free)
+            .max_by(|&a, &b| {
+                let norm = |i: usize| vector.rows(3 * i, 3).norm();
+                norm(a).total_cmp(&norm(b)).then(b.cmp(&a))
+            })
+            .unwrap_or(0)
+    };
+    let sensor_of = |a: usize| slot.iter().position(|s| *s == Some(a)).unwrap_or(0);
+    if largest.is_nan()
+        || smallest.is_nan()
+        || largest <= 0.0
+        || smallest < settings.min_eigen_ratio * largest
+    {
+        let v: DVector<f64> = eig.eigenvectors.column(at).into_owned();
+        let a = owner(&v);
+        let (x, y, t) = (v[3 * a], v[3 * a + 1], v[3 * a + 2]);
+        let what = if t.abs() > x.hypot(y) {
+            "its rotation".to_string()
+        } else {
+            let len = x.hypot(y).max(1e-12);
+            format!("its position along ({:.2}, {:.2})", x / len, y / len)
+        };
+        return Err(SceneError::Unconstrained {
+            sensor: sensor_of(a),
+            detail: format!(
+                "the static scene does not fix {what} (a featureless corridor or too little \
+                 overlap; condition {:.1e})",
+                smallest.max(0.0) / largest.max(f64::MIN_POSITIVE)
+            ),
+        });
+    }
+    if let Some(c) = h.clone().try_inverse() {
+        for a in 0..free {
+            let position = (c[(3 * a, 3 * a)] + c[(3 * a + 1, 3 * a + 1)])
+                .max(0.0)
+                .sqrt();
+            let theta = c[(3 * a + 2, 3 * a + 2)].max(0.0).sqrt();
+            if position > settings.max_position_sigma_m || theta > settings.max_theta_sigma_rad {
+                return Err(SceneError::Unconstrained {
+                    sensor: sensor_of(a),
+                    detail: format!(
+                        "predicted standard deviation {:.1} mm / {:.3}° exceeds the bounds \
+                         ({:.1} mm / {:.3}°)",
+                        position * 1e3,
+                        theta.to_degrees(),
+                        settings.max_position_sigma_m * 1e3,
+                        settings.max_theta_sigma_rad.to_degrees()
+                    ),
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+fn validate(views: &[SceneView], settings: &SceneSettings) -> Result<(), SceneError> {
+    let bad = |detail: String| Err(SceneError::BadInput { detail });
+    if let Err(errors) = settings.validate() {
+        let named: Vec<String> = errors
+            .iter()
+            .map(|e| format!("setting {} {}", e.field, e.detail))
+            .collect();
+        return bad(named.join("; "));
+    }
+    if views.is_empty() {
+        return bad("no sensors".into());
+    }
+    if !views.iter().any(|v| v.fixed) {
+        return bad("no sensor is fixed: the gauge (the room frame) is undefined".into());
+    }
+    for (s, v) in views.iter().enumerate() {
+        let m = v.model;
+        let model_ok = m.angle_min.is_finite()
+            && m.angle_increment.is_finite()
+            && m.angle_increment != 0.0
+            && m.beam_count >= 3
+            && m.beam_count <= 1_000_000
+            && m.range_min.is_finite()
+            && m.range_max.is_finite()
+            && m.range_max > m.range_min;
+        if !model_ok {
+            return bad(format!("sensor {s} has an invalid model"));
+        }
+        if v.ranges.len() != m.beam_count {
+            return bad(format!(
+                "sensor {s} has {} background ranges, its model has {} beams",
+                v.ranges.len(),
+                m.beam_count
+            ));
+        }
+        let t = v.room_from_sensor.translation.vector;
+        let angle = v.room_from_sensor.rotation.angle();
+        if !(t.x.is_finite() && t.y.is_finite() && angle.is_finite() && t.norm() <= 1.0e5) {
+            return bad(format!("sensor {s} has a non-finite or absurd pose"));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sensor::{Sensor, pose};
+    use crate::sim::{Room, Scenario, Simulator, scenarios};
+
+    /// Median backgrounds of every sensor over `seconds` of the empty room.
+    fn backgrounds(room: &Room, sensors: &[Sensor], seconds: f64, seed: u64) -> Vec<Vec<f32>> {
+        let mut scenario: Scenario = scenarios::line();
+        scenario.room = room.clone();
+        scenario.sensors = sensors.to_vec();
+        scenario.walkers.clear();
+        scenario.duration_s = seconds;
+        let mut scans: Vec<Vec<Vec<f32>>> = vec![Vec::new(); sensors.len()];
+        for s in Simulator::new(scenario, seed) {
+            scans[s.scan.sensor].push(s.scan.ranges);
+        }
+        sensors
+            .iter()
+            .zip(&scans)
+            .map(|(sensor, own)| {
+                let refs: Vec<&[f32]> = own.iter().map(Vec::as_slice).collect();
+                background_from_scans(&sensor.model, &refs)
+            })
+            .collect()
+    }
+
+    /// Each sensor but the first moved by about 10 cm / 3°, in alternating directions.
+    fn perturbed(sensors: &[Sensor]) -> Vec<Isometry2<f64>> {
+        sensors
+            .iter()
+            .enumerate()
+            .map(|(s, sensor)| {
+                if s == 0 {
+                    return sensor.room_from_sensor;
+                }
+                let sign = if s % 2 == 0 { -1.0 } else { 1.0 };
+                let off = pose(0.08 * sign, -0.06, (3.0f64 * sign).to_radians());
+                let p = sensor.room_from_sensor;
+                Isometry2::new(
+                    p.translation.vector + off.translation.vector,
+                    p.rotation.angle() + off.rotation.angle(),
+                )
+            })
+            .collect()
+    }
+
+    fn assert_registers(room: &Room, sensors: &[Sensor]) {
+        let models: Vec<SensorModel> = sensors.iter().map(|s| s.model.clone()).collect();
+        let bg = backgrounds(room, sensors, 0.25, 5);
+        let result = register_room(&models, &bg, &perturbed(sensors), &SceneSettings::default())
+            .expect("the room constrains every pose");
+        for (s, (got, truth)) in result.poses.iter().zip(sensors).enumerate() {
+            let d =
+                got.room_from_sensor.translation.vector - truth.room_from_sensor.translation.vector;
+            let dtheta = (got.room_from_sensor.rotation.angle()
+                - truth.room_from_sensor.rotation.angle())
+            .abs();
+            assert!(d.norm() <= 0.01, "sensor {s}: {} m off", d.norm());
+            assert!(
+                dtheta.to_degrees() <= 0.2,
+                "sensor {s}: {}° off",
+                dtheta.to_degrees()
+            );
+            assert!(got.matches >= 100, "sensor {s}: {} pairs", got.matches);
+        }
+    }
+
+    #[test]
+    fn the_paper_room_registers_from_perturbed_poses() {
+        assert_registers(&Room::paper_room(), &crate::sim::paper_sensors());
+    }
+
+    #[test]
+    fn the_large_room_with_four_sensors_registers() {
+        assert_registers(&scenarios::large_room(), &scenarios::large_room_sensors());
+    }
+
+    #[test]
+    fn registration_is_deterministic() {
+        let sensors = crate::sim::paper_sensors();
+        let models: Vec<SensorModel> = sensors.iter().map(|s| s.model.clone()).collect();
+        let bg = backgrounds(&Room::paper_room(), &sensors, 0.1, 9);
+        let run = || {
+            register_room(
+                &models,
+                &bg,
+                &perturbed(&sensors),
+                &SceneSettings::default(),
+            )
+        };
+        assert_eq!(run(), run());
+    }
+
+    #[test]
+    fn a_featureless_corridor_is_refused() {
+        // 70 m long: both ends lie beyond the 30 m range, only two parallel walls show.
+        let room = Room::empty(70.0, 2.0);
+        let model = SensorModel::utm30lx();
+        let sensors: Vec<Sensor> = [pose(35.0, 1.0, 0.0), pose(37.0, 1.0, std::f64::consts::PI)]
+            .into_iter()
+            .enumerate()
+            .map(|(i, p)| Sensor {
+                id: format!("s{i}"),
+                model: model.clone(),
+                room_from_sensor: p,
+            })
+            .collect();
+        let models = vec![model.clone(), model];
+        let bg = backgrounds(&room, &sensors, 0.1, 3);
+        let initial = vec![
+            sensors[0].room_from_sensor,
+            pose(37.05, 1.02, std::f64::consts::PI),
+        ];
+        let err = register_room(&models, &bg, &initial, &SceneSettings::default())
+            .expect_err("the corridor leaves x free");
+        match err {
+            SceneError::Unconstrained { sensor, detail } => {
+                assert_eq!(sensor, 1);
+                assert!(
+                    detail.contains("position along (1.00, 0.00)")
+                        || detail.contains("(-1.00, 0.00)")
+                        || detail.contains("(-1.00, -0.00)")
+                        || detail.contains("(1.00, -0.00)"),
+                    "{detail}"
+                );
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn views_that_do_not_overlap_are_refused() {
+        let room = Room::paper_room();
+        let sensors = crate::sim::paper_sensors();
+        let models: Vec<SensorModel> = sensors.iter().map(|s| s.model.clone()).collect();
+        let bg = backgrounds(&room, &sensors, 0.1, 3);
+        let mut initial: Vec<Isometry2<f64>> = sensors.iter().map(|s| s.room_from_sensor).collect();
+        initial[2] = pose(60.0, 60.0, 0.0);
+        let err = register_room(&models, &bg, &initial, &SceneSettings::default())
+            .expect_err("sensor 2 is far away");
+        assert!(
+            matches!(err, SceneError::NoOverlap { sensor: 2, .. }),
+            "{err:?}"
+        );
+    }
+
+    #[test]
+    fn bad_input_is_refused() {
+        let model = SensorModel::utm30lx();
+        let ranges = vec![3.0f32; 10];
+        let view = SceneView {
+            model: &model,
+            ranges: &ranges,
+            room_from_sensor: pose(0.0, 0.0, 0.0),
+            fixed: true,
+        };
+        let err = register(&[view], &SceneSettings::default()).expect_err("beam count");
+        assert!(matches!(err, SceneError::BadInput { .. }));
+        let ranges = vec![f32::NAN; model.beam_count];
+        let free = SceneView {
+            ranges: &ranges,
+            fixed: false,
+            ..view
+        };
+        let err = register(&[free], &SceneSettings::default()).expect_err("no gauge");
+        assert!(matches!(err, SceneError::BadInput { .. }));
+        let fixed = SceneView {
+            fixed: true,
+            ..free
+        };
+        let err = register(&[fixed], &SceneSettings::default()).expect_err("no points");
+        assert!(matches!(
+            err,
+            SceneError::TooFewPoints {
+                sensor: 0,
+                points: 0,
+                ..
+            }
+        ));
+    }
+}
