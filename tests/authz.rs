@@ -239,6 +239,11 @@ const TABLE: &[(&str, &str, [Expect; 8])] = &[
     ),
     (
         "GET",
+        "/api/v1/sessions/{session_id}/sensor-bumps",
+        [U, U, U, U, F, A, F, A],
+    ),
+    (
+        "GET",
         "/api/v1/rooms/{room_id}/webhooks",
         [U, U, U, U, F, F, F, A],
     ),

@@ -69,16 +69,18 @@ async fn next_json<S>(ws: &mut S) -> Value
 where
     S: StreamExt<Item = Result<Message, tokio_tungstenite::tungstenite::Error>> + Unpin,
 {
-    loop {
-        let msg = tokio::time::timeout(Duration::from_secs(20), ws.next())
-            .await
-            .expect("a message in time")
-            .expect("open")
-            .expect("ok");
-        if let Message::Text(text) = msg {
-            return serde_json::from_str(text.as_str()).expect("JSON");
+    // One deadline for the whole wait: the server's pings (not text) come more often
+    // than any per-message timeout, so skipping them must not restart it.
+    tokio::time::timeout(Duration::from_secs(20), async {
+        loop {
+            let msg = ws.next().await.expect("open").expect("ok");
+            if let Message::Text(text) = msg {
+                return serde_json::from_str(text.as_str()).expect("JSON");
+            }
         }
-    }
+    })
+    .await
+    .expect("a text message within 20 s")
 }
 
 #[tokio::test]

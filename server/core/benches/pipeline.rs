@@ -34,6 +34,34 @@ fn bench_pipeline(c: &mut Criterion) {
         })
     });
     group.finish();
+
+    // 20 s of scans, so bump detection (a check per sensor every `bump_check_s` = 2 s
+    // once the references are taken) runs several times; with and without it.
+    let mut scenario = scenarios::three_rectangles();
+    scenario.duration_s = 20.0;
+    let sensors = scenario.sensors.clone();
+    let long: Vec<_> = Simulator::new(scenario, 1).map(|s| s.scan).collect();
+    let mut group = c.benchmark_group("pipeline_20s");
+    group.throughput(Throughput::Elements(long.len() as u64));
+    group.sample_size(10);
+    for (name, bump_check_s) in [("bump_checks_on", 2.0), ("bump_checks_off", 0.0)] {
+        let settings = Settings {
+            bump_check_s,
+            ..Settings::default()
+        };
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                let mut pipeline = RoomPipeline::new(sensors.clone(), settings.clone());
+                let mut people = 0usize;
+                for scan in &long {
+                    let out = pipeline.process(black_box(scan));
+                    people += out.frames.iter().map(|f| f.people.len()).sum::<usize>();
+                }
+                black_box(people)
+            })
+        });
+    }
+    group.finish();
 }
 
 criterion_group!(benches, bench_pipeline);

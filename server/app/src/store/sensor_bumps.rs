@@ -36,46 +36,51 @@ impl Store {
         session_id: &str,
         bump: &SensorBump,
     ) -> StoreResult<bool> {
-        let done = sqlx::query(
-            "INSERT OR IGNORE INTO sensor_bumps \
-             (session_id, stamp, sensor_id, bumped, offset_x_m, offset_y_m, offset_theta_rad) \
-             SELECT ?, ?, ?, ?, ?, ?, ? \
-             WHERE (SELECT COUNT(*) FROM sensor_bumps WHERE session_id = ?) < ?",
-        )
-        .bind(session_id)
-        .bind(bump.stamp)
-        .bind(&bump.sensor_id)
-        .bind(bump.bumped)
-        .bind(bump.offset_x_m)
-        .bind(bump.offset_y_m)
-        .bind(bump.offset_theta_rad)
-        .bind(session_id)
-        .bind(MAX_SENSOR_BUMPS)
-        .execute(&self.pool)
-        .await?;
-        Ok(done.rows_affected() == 1)
+        on_pool!(self, |pool| {
+            // The WHERE also keeps SQLite's parser from reading ON CONFLICT as a join's.
+            let done = sqlx::query(
+                "INSERT INTO sensor_bumps \
+                 (session_id, stamp, sensor_id, bumped, offset_x_m, offset_y_m, offset_theta_rad) \
+                 SELECT $1, $2, $3, $4, $5, $6, $7 \
+                 WHERE (SELECT COUNT(*) FROM sensor_bumps WHERE session_id = $1) < $8 \
+                 ON CONFLICT DO NOTHING",
+            )
+            .bind(session_id)
+            .bind(bump.stamp)
+            .bind(&bump.sensor_id)
+            .bind(bump.bumped)
+            .bind(bump.offset_x_m)
+            .bind(bump.offset_y_m)
+            .bind(bump.offset_theta_rad)
+            .bind(MAX_SENSOR_BUMPS)
+            .execute(pool)
+            .await?;
+            Ok(done.rows_affected() == 1)
+        })
     }
 
     /// A session's bump entries, oldest first.
     pub async fn list_sensor_bumps(&self, session_id: &str) -> StoreResult<Vec<SensorBump>> {
-        let rows = sqlx::query(
-            "SELECT stamp, sensor_id, bumped, offset_x_m, offset_y_m, offset_theta_rad \
-             FROM sensor_bumps WHERE session_id = ? ORDER BY stamp, sensor_id",
-        )
-        .bind(session_id)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter()
-            .map(|r| {
-                Ok(SensorBump {
-                    stamp: r.try_get(0)?,
-                    sensor_id: r.try_get(1)?,
-                    bumped: r.try_get(2)?,
-                    offset_x_m: r.try_get(3)?,
-                    offset_y_m: r.try_get(4)?,
-                    offset_theta_rad: r.try_get(5)?,
+        on_pool!(self, |pool| {
+            let rows = sqlx::query(
+                "SELECT stamp, sensor_id, bumped, offset_x_m, offset_y_m, offset_theta_rad \
+                 FROM sensor_bumps WHERE session_id = $1 ORDER BY stamp, sensor_id",
+            )
+            .bind(session_id)
+            .fetch_all(pool)
+            .await?;
+            rows.iter()
+                .map(|r| {
+                    Ok(SensorBump {
+                        stamp: r.try_get(0)?,
+                        sensor_id: r.try_get(1)?,
+                        bumped: r.try_get(2)?,
+                        offset_x_m: r.try_get(3)?,
+                        offset_y_m: r.try_get(4)?,
+                        offset_theta_rad: r.try_get(5)?,
+                    })
                 })
-            })
-            .collect()
+                .collect()
+        })
     }
 }

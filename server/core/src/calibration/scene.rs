@@ -226,8 +226,9 @@ fn surface_points(
     let mut out = Vec::new();
     for (i, p) in points.iter().enumerate() {
         let Some(p) = *p else { continue };
-        // Walk out on both sides while neighbours stay within the radius.
-        let mut near = vec![p];
+        // Walk out on both sides while neighbours stay within the radius; the
+        // line fit's moments are summed on the way, as offsets from `p`.
+        let (mut n, mut sx, mut sy, mut sxx, mut sxy, mut syy) = (1.0f64, 0.0, 0.0, 0.0, 0.0, 0.0);
         let mut sides = [0usize; 2];
         for (side, step) in [(0usize, -1isize), (1, 1)] {
             let mut j = i as isize + step;
@@ -235,7 +236,13 @@ fn surface_points(
             while j >= 0 && (j as usize) < points.len() {
                 match points[j as usize] {
                     Some(q) if (q - p).norm() <= radius => {
-                        near.push(q);
+                        let d = q - p;
+                        n += 1.0;
+                        sx += d.x;
+                        sy += d.y;
+                        sxx += d.x * d.x;
+                        sxy += d.x * d.y;
+                        syy += d.y * d.y;
                         sides[side] += 1;
                     }
                     Some(_) => break,
@@ -252,19 +259,20 @@ fn surface_points(
         if sides[0] < 2 || sides[1] < 2 {
             continue;
         }
-        let n = near.len() as f64;
-        let mean = near.iter().fold(Vector2::zeros(), |a, q| a + q.coords) / n;
-        let mut cov = nalgebra::Matrix2::zeros();
-        for q in &near {
-            let d = q.coords - mean;
-            cov += d * d.transpose();
-        }
-        cov /= n;
-        let eig = SymmetricEigen::new(cov);
-        let (small, k) = if eig.eigenvalues[0] <= eig.eigenvalues[1] {
-            (eig.eigenvalues[0], 0)
+        let (mx, my) = (sx / n, sy / n);
+        let (a, b, c) = (sxx / n - mx * mx, sxy / n - mx * my, syy / n - my * my);
+        // The 2×2 covariance's smaller eigenvalue and its eigenvector (the line's normal).
+        let half_gap = (0.5 * (a - c)).hypot(b);
+        let small = 0.5 * (a + c) - half_gap;
+        let normal = if b.abs() > 1e-18 {
+            Vector2::new(small - c, b)
+        } else if a <= c {
+            Vector2::new(1.0, 0.0)
         } else {
-            (eig.eigenvalues[1], 1)
+            Vector2::new(0.0, 1.0)
+        };
+        let Some(normal) = normal.try_normalize(1e-300) else {
+            continue;
         };
         // Straight within the model error plus the range noise (a short recording of a far wall is noisy).
         let range = p.coords.norm();
@@ -272,10 +280,11 @@ fn surface_points(
         if line_rms.is_nan() || line_rms > settings.max_line_rms_m + model.range_sigma(range) {
             continue;
         }
-        let mut normal: Vector2<f64> = eig.eigenvectors.column(k).into_owned();
-        if normal.dot(&p.coords) > 0.0 {
-            normal = -normal;
-        }
+        let normal = if normal.dot(&p.coords) > 0.0 {
+            -normal
+        } else {
+            normal
+        };
         // Grazing beams measure poorly (and drop out): keep incidence within 75°.
         if range <= 0.0 || (-normal.dot(&p.coords) / range) < 0.26 {
             continue;
@@ -360,27 +369,44 @@ fn perp(v: &Vector2<f64>) -> Vector2<f64> {
     Vector2::new(-v.y, v.x)
 }
 
-/// Every pair between views at `poses` within `gate`.
+/// Every pair between views at `poses` within `gate`, from every `stride[s]`-th
+/// point of view `s` (each point is a target). A fixed view's targets are hashed
+/// once per gate (`fixed_targets`), a free view's at every call.
 fn pairs(
     points: &[Vec<SurfacePoint>],
     views: &[SceneView],
     poses: &[Isometry2<f64>],
     gate: f64,
+    stride: &[usize],
+    fixed_targets: &mut Vec<Option<(f64, Targets)>>,
 ) -> Vec<Pair> {
-    let targets: Vec<Targets> = points
-        .iter()
-        .zip(poses)
-        .map(|(p, pose)| Targets::new(p, pose, gate))
-        .collect();
+    fixed_targets.resize_with(points.len(), || None);
+    let mut free_targets: Vec<Option<Targets>> = Vec::with_capacity(points.len());
+    for (s, (p, pose)) in points.iter().zip(poses).enumerate() {
+        if views[s].fixed {
+            if fixed_targets[s].as_ref().is_none_or(|(g, _)| *g != gate) {
+                fixed_targets[s] = Some((gate, Targets::new(p, pose, gate)));
+            }
+            free_targets.push(None);
+        } else {
+            free_targets.push(Some(Targets::new(p, pose, gate)));
+        }
+    }
     let mut out = Vec::new();
     for (s, source) in points.iter().enumerate() {
-        for (t, target) in targets.iter().enumerate() {
+        for t in 0..points.len() {
             if s == t || (views[s].fixed && views[t].fixed) {
                 continue;
             }
+            let Some(target) = free_targets[t]
+                .as_ref()
+                .or(fixed_targets[t].as_ref().map(|(_, t)| t))
+            else {
+                continue;
+            };
             let source_pose = &poses[s];
             let target_pose = &poses[t];
-            for p in source {
+            for p in source.iter().step_by(stride[s].max(1)) {
                 let at = source_pose * p.at;
                 let normal = source_pose.rotation * p.normal;
                 let Some(k) = target.nearest(&at, &normal, gate) else {
@@ -412,6 +438,17 @@ pub fn register(
     views: &[SceneView],
     settings: &SceneSettings,
 ) -> Result<SceneRegistration, SceneError> {
+    register_sampled(views, settings, usize::MAX)
+}
+
+/// [`register`] with at most about `max_sources` points of each view as pair
+/// sources (every k-th of its surface points; all remain targets): the cost of
+/// an iteration is bounded whatever the beam count, for checks that run often.
+pub fn register_sampled(
+    views: &[SceneView],
+    settings: &SceneSettings,
+    max_sources: usize,
+) -> Result<SceneRegistration, SceneError> {
     validate(views, settings)?;
     let points: Vec<Vec<SurfacePoint>> = views
         .iter()
@@ -441,6 +478,12 @@ pub fn register(
         let g = settings.initial_gate_m * 0.5f64.powi((iteration / 3) as i32);
         g.max(settings.final_gate_m)
     };
+    let max_sources = max_sources.max(1);
+    let stride: Vec<usize> = points
+        .iter()
+        .map(|p| p.len().div_ceil(max_sources))
+        .collect();
+    let mut fixed_targets = Vec::new();
     let mut iterations = 0;
     let mut last: Vec<Pair> = Vec::new();
     let mut normal_matrix = DMatrix::<f64>::zeros(3 * free, 3 * free);
@@ -448,7 +491,7 @@ pub fn register(
         let gate = gate_at(iterations);
         let knee = settings.huber_m.max(0.2 * gate);
         iterations += 1;
-        let found = pairs(&points, views, &poses, gate);
+        let found = pairs(&points, views, &poses, gate, &stride, &mut fixed_targets);
         let mut h = DMatrix::<f64>::zeros(3 * free, 3 * free);
         let mut g = DVector::<f64>::zeros(3 * free);
         for pair in &found {

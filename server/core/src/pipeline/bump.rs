@@ -25,7 +25,7 @@
 use nalgebra::Isometry2;
 use serde::{Deserialize, Serialize};
 
-use crate::calibration::scene::{SceneSettings, SceneView, register};
+use crate::calibration::scene::{SceneSettings, SceneView, register_sampled};
 use crate::sensor::{Sensor, SensorModel};
 
 /// Parameters of bump detection, from `Settings`.
@@ -96,6 +96,20 @@ fn mean_view(sum: &[f64], count: &[u32]) -> Vec<f32> {
             }
         })
         .collect()
+}
+
+/// Pair sources per view of a check: a few hundred points fix a pose to well
+/// under the bounds, and bound the check's cost whatever the beam count.
+const CHECK_SOURCES: usize = 200;
+
+/// Registration settings of a check: the guess is the registered pose, so the
+/// search starts at a gate of a bump's size and needs few iterations.
+fn check_settings() -> SceneSettings {
+    SceneSettings {
+        initial_gate_m: 0.2,
+        max_iterations: 20,
+        ..SceneSettings::default()
+    }
 }
 
 fn pose_of(p: &[f64; 3]) -> Isometry2<f64> {
@@ -269,7 +283,7 @@ impl BumpMonitor {
         sensors: &'a [Sensor],
     ) -> Option<(f64, f64, f64)> {
         let registered = sensors.get(sensor)?;
-        let settings = SceneSettings::default();
+        let settings = check_settings();
         let free = SceneView {
             model: &registered.model,
             ranges: view,
@@ -294,7 +308,7 @@ impl BumpMonitor {
             .collect();
         let solve = |mut views: Vec<SceneView<'a>>| {
             views.push(free);
-            let r = register(&views, &settings).ok()?;
+            let r = register_sampled(&views, &settings, CHECK_SOURCES).ok()?;
             let got = r.poses.last()?.room_from_sensor;
             let d = got.translation.vector - registered.room_from_sensor.translation.vector;
             let dtheta = (got.rotation * registered.room_from_sensor.rotation.inverse()).angle();

@@ -1,0 +1,13 @@
+-- Bump warnings of a session's sensors, raised or cleared (issue 21): at most
+-- MAX_SENSOR_BUMPS per session (store::sensor_bumps), deleted with the session.
+CREATE TABLE sensor_bumps (
+    session_id        TEXT NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+    -- Scan time of the check that decided, seconds.
+    stamp             DOUBLE PRECISION NOT NULL,
+    sensor_id         TEXT NOT NULL,
+    bumped            BOOLEAN NOT NULL,
+    offset_x_m        DOUBLE PRECISION NOT NULL,
+    offset_y_m        DOUBLE PRECISION NOT NULL,
+    offset_theta_rad  DOUBLE PRECISION NOT NULL,
+    PRIMARY KEY (session_id, stamp, sensor_id)
+);
