@@ -418,19 +418,38 @@ async fn a_bumped_sensor_is_announced_counted_and_stored() {
     let mut ws = connect_as_admin(&s, &format!("/api/v1/sessions/{session_id}/live")).await;
     assert_eq!(next_json(&mut ws).await["type"], "hello");
     let scans_path = format!("/api/v1/sessions/{session_id}/scans");
-    for b in &batches {
-        assert_eq!(
-            s.post(&scans_path, Some(ADMIN), b.body.clone()).await.0,
-            202
-        );
-    }
-    s.wait_processed(&session_id).await;
-    let bump = loop {
-        let msg = next_json(&mut ws).await;
-        if msg["type"] == "sensor_bump" {
-            break msg;
+    let posting = async {
+        for b in &batches {
+            assert_eq!(
+                s.post(&scans_path, Some(ADMIN), b.body.clone()).await.0,
+                202
+            );
         }
     };
+    // Read while posting: a client that falls behind skips to the newest messages
+    // (the broadcast channel is bounded), and would miss the one it waits for.
+    let mut seen = Vec::new();
+    let reading = async {
+        loop {
+            let msg = next_json(&mut ws).await;
+            if msg["type"] == "sensor_bump" {
+                return msg;
+            }
+            seen.push(msg["type"].as_str().unwrap_or("?").to_string());
+        }
+    };
+    let ((), bump) = tokio::time::timeout(Duration::from_secs(60), async {
+        tokio::join!(posting, reading)
+    })
+    .await
+    .unwrap_or_else(|_| {
+        let last = &seen[seen.len().saturating_sub(5)..];
+        panic!(
+            "no sensor_bump message within 60 s; {} other messages came, the last {last:?}",
+            seen.len()
+        );
+    });
+    s.wait_processed(&session_id).await;
     assert_eq!(bump["sensor_id"], "lrf-b", "{bump}");
     assert_eq!(bump["bumped"], true, "{bump}");
     let after = bump["stamp"].as_f64().expect("stamp") - start - 12.0;
