@@ -298,19 +298,43 @@ fn surface_points(
     out
 }
 
+/// A multiply-rotate hash of grid cells: the keys are our own coordinates, not
+/// input an attacker picks to collide, and SipHash dominated the pair search.
+#[derive(Clone, Copy, Default)]
+struct CellHasher(u64);
+
+impl std::hash::Hasher for CellHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(u64::from(b));
+        }
+    }
+    fn write_i64(&mut self, v: i64) {
+        self.write_u64(v as u64);
+    }
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(0x517c_c1b7_2722_0a95);
+    }
+}
+
+type Cells = HashMap<(i64, i64), Vec<usize>, std::hash::BuildHasherDefault<CellHasher>>;
+
 /// Target points of one view in the room frame, hashed on a grid for nearest-neighbour queries.
 struct Targets {
     at: Vec<Point2<f64>>,
     normal: Vec<Vector2<f64>>,
     cell_m: f64,
-    cells: HashMap<(i64, i64), Vec<usize>>,
+    cells: Cells,
 }
 
 impl Targets {
     fn new(points: &[SurfacePoint], pose: &Isometry2<f64>, cell_m: f64) -> Self {
         let at: Vec<Point2<f64>> = points.iter().map(|p| pose * p.at).collect();
         let normal = points.iter().map(|p| pose.rotation * p.normal).collect();
-        let mut cells: HashMap<(i64, i64), Vec<usize>> = HashMap::new();
+        let mut cells = Cells::default();
         for (k, p) in at.iter().enumerate() {
             cells.entry(Self::cell(p, cell_m)).or_default().push(k);
         }
