@@ -4,7 +4,8 @@ use crate::common;
 
 use std::time::Duration;
 
-use common::{ADMIN, Server, temp_db};
+use crate::on_both_backends;
+use common::{ADMIN, Backend, Server, TestDb, temp_db};
 use futures_util::StreamExt;
 use lidarspace::gateway;
 use lidarspace_core::sim::scenarios;
@@ -403,13 +404,16 @@ async fn a_silent_sensor_is_announced_down_then_up() {
     assert_eq!(s.metric(&gauge).await, 0.0);
 }
 
-/// A sensor knocked 3 cm / 1° mid-session (scenario `sensor_bumped`) is announced
-/// with a `sensor_bump` message carrying the offset, counted in
-/// `lidarspace_sensors_bumped`, and listed with the session.
-#[tokio::test]
-async fn a_bumped_sensor_is_announced_counted_and_stored() {
-    let (_dir, db) = temp_db();
-    let s = Server::start(&db, &[]);
+// A sensor knocked 3 cm / 1° mid-session (scenario `sensor_bumped`) is announced
+// with a `sensor_bump` message carrying the offset, counted in
+// `lidarspace_sensors_bumped`, and listed with the session (stored on both backends).
+on_both_backends!(
+    #[tokio::test]
+    a_bumped_sensor_is_announced_counted_and_stored
+);
+async fn a_bumped_sensor_is_announced_counted_and_stored(backend: Backend) {
+    let db = TestDb::new(backend);
+    let s = Server::start_on(&db, &[]);
     let (_room_id, session_id, _) = setup(&s).await;
     let mut scenario = scenarios::sensor_bumped();
     scenario.duration_s = 19.0;
