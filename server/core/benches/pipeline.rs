@@ -33,6 +33,22 @@ fn bench_pipeline(c: &mut Criterion) {
             black_box(people)
         })
     });
+    let no_bump = Settings {
+        bump_check_s: 0.0,
+        ..Settings::default()
+    };
+    group.bench_function("three_rectangles_scans_bump_checks_off", |b| {
+        b.iter(|| {
+            let mut pipeline = RoomPipeline::new(sensors.clone(), no_bump.clone());
+            let mut people = 0usize;
+            for scan in &scans {
+                let out = pipeline.process(black_box(scan));
+                people += out.frames.iter().map(|f| f.people.len()).sum::<usize>();
+            }
+            people += pipeline.finish().len();
+            black_box(people)
+        })
+    });
     group.finish();
 
     // 20 s of scans, so bump detection (a check per sensor every `bump_check_s` = 2 s

@@ -100,14 +100,14 @@ fn mean_view(sum: &[f64], count: &[u32]) -> Vec<f32> {
 
 /// Pair sources per view of a check: a few hundred points fix a pose to well
 /// under the bounds, and bound the check's cost whatever the beam count.
-const CHECK_SOURCES: usize = 200;
+const CHECK_SOURCES: usize = 150;
 
 /// Registration settings of a check: the guess is the registered pose, so the
 /// search starts at a gate of a bump's size and needs few iterations.
 fn check_settings() -> SceneSettings {
     SceneSettings {
-        initial_gate_m: 0.2,
-        max_iterations: 20,
+        initial_gate_m: 0.1,
+        max_iterations: 12,
         ..SceneSettings::default()
     }
 }
