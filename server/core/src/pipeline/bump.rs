@@ -20,7 +20,10 @@
 //! consecutive windows raises a [`BumpChange`] (`bumped`); as many consecutive
 //! windows within both clear it. A new registered pose (a calibration) drops
 //! every reference (taken again) and clears raised warnings at the next check.
-//! State per sensor: three numbers per beam; nothing grows with time.
+//! State per sensor: three numbers per beam; nothing grows with time. A check
+//! costs a bounded registration (at most `CHECK_SOURCES` sampled points per
+//! view as pair sources, a bump-sized first gate, few iterations), so replaying
+//! the journal after a restart is not held up by them.
 
 use nalgebra::Isometry2;
 use serde::{Deserialize, Serialize};
