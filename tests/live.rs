@@ -4,7 +4,8 @@ use crate::common;
 
 use std::time::Duration;
 
-use common::{ADMIN, Server, temp_db};
+use crate::on_both_backends;
+use common::{ADMIN, Backend, Server, TestDb, temp_db};
 use futures_util::StreamExt;
 use lidarspace::gateway;
 use lidarspace_core::sim::scenarios;
@@ -69,16 +70,18 @@ async fn next_json<S>(ws: &mut S) -> Value
 where
     S: StreamExt<Item = Result<Message, tokio_tungstenite::tungstenite::Error>> + Unpin,
 {
-    loop {
-        let msg = tokio::time::timeout(Duration::from_secs(20), ws.next())
-            .await
-            .expect("a message in time")
-            .expect("open")
-            .expect("ok");
-        if let Message::Text(text) = msg {
-            return serde_json::from_str(text.as_str()).expect("JSON");
+    // One deadline for the whole wait: the server's pings (not text) come more often
+    // than any per-message timeout, so skipping them must not restart it.
+    tokio::time::timeout(Duration::from_secs(20), async {
+        loop {
+            let msg = ws.next().await.expect("open").expect("ok");
+            if let Message::Text(text) = msg {
+                return serde_json::from_str(text.as_str()).expect("JSON");
+            }
         }
-    }
+    })
+    .await
+    .expect("a text message within 20 s")
 }
 
 #[tokio::test]
@@ -399,4 +402,78 @@ async fn a_silent_sensor_is_announced_down_then_up() {
     );
     assert!(up["stamp"].as_f64().expect("stamp") - start >= 4.0, "{up}");
     assert_eq!(s.metric(&gauge).await, 0.0);
+}
+
+// A sensor knocked 3 cm / 1° mid-session (scenario `sensor_bumped`) is announced
+// with a `sensor_bump` message carrying the offset, counted in
+// `lidarspace_sensors_bumped`, and listed with the session (stored on both backends).
+on_both_backends!(
+    #[tokio::test]
+    a_bumped_sensor_is_announced_counted_and_stored
+);
+async fn a_bumped_sensor_is_announced_counted_and_stored(backend: Backend) {
+    let db = TestDb::new(backend);
+    let s = Server::start_on(&db, &[]);
+    let (_room_id, session_id, _) = setup(&s).await;
+    let mut scenario = scenarios::sensor_bumped();
+    scenario.duration_s = 19.0;
+    let start = scenario.start_stamp;
+    let batches = gateway::batches(scenario, 5, 8, 0.0);
+    let mut ws = connect_as_admin(&s, &format!("/api/v1/sessions/{session_id}/live")).await;
+    assert_eq!(next_json(&mut ws).await["type"], "hello");
+    let scans_path = format!("/api/v1/sessions/{session_id}/scans");
+    let posting = async {
+        for b in &batches {
+            assert_eq!(
+                s.post(&scans_path, Some(ADMIN), b.body.clone()).await.0,
+                202
+            );
+        }
+    };
+    // Read while posting: a client that falls behind skips to the newest messages
+    // (the broadcast channel is bounded), and would miss the one it waits for.
+    let mut seen = Vec::new();
+    let reading = async {
+        loop {
+            let msg = next_json(&mut ws).await;
+            if msg["type"] == "sensor_bump" {
+                return msg;
+            }
+            seen.push(msg["type"].as_str().unwrap_or("?").to_string());
+        }
+    };
+    let ((), bump) = tokio::time::timeout(Duration::from_secs(60), async {
+        tokio::join!(posting, reading)
+    })
+    .await
+    .unwrap_or_else(|_| {
+        let last = &seen[seen.len().saturating_sub(5)..];
+        panic!(
+            "no sensor_bump message within 60 s; {} other messages came, the last {last:?}",
+            seen.len()
+        );
+    });
+    s.wait_processed(&session_id).await;
+    assert_eq!(bump["sensor_id"], "lrf-b", "{bump}");
+    assert_eq!(bump["bumped"], true, "{bump}");
+    let after = bump["stamp"].as_f64().expect("stamp") - start - 12.0;
+    assert!((0.0..=10.0).contains(&after), "{bump}");
+    let dx = bump["offset_x_m"].as_f64().unwrap_or(f64::NAN);
+    let dtheta = bump["offset_theta_rad"].as_f64().unwrap_or(f64::NAN);
+    assert!((dx + 0.0212).abs() < 0.01, "{bump}");
+    assert!((dtheta.to_degrees() - 1.0).abs() < 0.2, "{bump}");
+    let gauge = format!("lidarspace_sensors_bumped{{session_id=\"{session_id}\"}}");
+    assert_eq!(s.metric(&gauge).await, 1.0);
+    let (status, list) = s
+        .get(
+            &format!("/api/v1/sessions/{session_id}/sensor-bumps"),
+            Some(ADMIN),
+        )
+        .await;
+    assert_eq!(status, 200, "{list}");
+    let entries = list["sensor_bumps"].as_array().expect("a list");
+    assert_eq!(entries.len(), 1, "{list}");
+    assert_eq!(entries[0]["sensor_id"], "lrf-b");
+    assert_eq!(entries[0]["stamp"], bump["stamp"]);
+    assert_eq!(entries[0]["offset_x_m"], bump["offset_x_m"]);
 }
