@@ -20,33 +20,13 @@
 
 use std::time::Instant;
 
-use lidarspace_core::calibration::scene::{SceneSettings, background_from_scans, register_room};
+use lidarspace_core::calibration::scene::{SceneSettings, register_room};
 use lidarspace_core::pipeline::{RoomPipeline, Settings};
-use lidarspace_core::sensor::{Sensor, SensorModel};
-use lidarspace_core::sim::{Room, Simulator, paper_sensors, scenarios};
+use lidarspace_core::sensor::SensorModel;
+use lidarspace_core::sim::{Room, Simulator, empty_room_backgrounds, paper_sensors, scenarios};
 use nalgebra::{Isometry2, Vector2};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
-
-fn backgrounds(room: &Room, sensors: &[Sensor], seconds: f64, seed: u64) -> Vec<Vec<f32>> {
-    let mut scenario = scenarios::line();
-    scenario.room = room.clone();
-    scenario.sensors = sensors.to_vec();
-    scenario.walkers.clear();
-    scenario.duration_s = seconds;
-    let mut scans: Vec<Vec<Vec<f32>>> = vec![Vec::new(); sensors.len()];
-    for s in Simulator::new(scenario, seed) {
-        scans[s.scan.sensor].push(s.scan.ranges);
-    }
-    sensors
-        .iter()
-        .zip(&scans)
-        .map(|(sensor, own)| {
-            let refs: Vec<&[f32]> = own.iter().map(Vec::as_slice).collect();
-            background_from_scans(&sensor.model, &refs)
-        })
-        .collect()
-}
 
 fn main() {
     let smoke = !std::env::args().any(|a| a == "--bench");
@@ -69,7 +49,7 @@ fn main() {
         let models: Vec<SensorModel> = sensors.iter().map(|s| s.model.clone()).collect();
         let (mut worst_mm, mut worst_deg) = (0.0f64, 0.0f64);
         for trial in 1..=trials {
-            let bg = backgrounds(room, sensors, 1.0, trial);
+            let bg = empty_room_backgrounds(room, sensors, 1.0, trial);
             let mut rng = Pcg64::seed_from_u64(100 + trial);
             let initial: Vec<Isometry2<f64>> = sensors
                 .iter()

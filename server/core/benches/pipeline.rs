@@ -21,34 +21,27 @@ fn bench_pipeline(c: &mut Criterion) {
     let mut group = c.benchmark_group("pipeline");
     group.throughput(Throughput::Elements(scans.len() as u64));
     group.sample_size(20);
-    group.bench_function("three_rectangles_scans", |b| {
-        b.iter(|| {
-            let mut pipeline = RoomPipeline::new(sensors.clone(), Settings::default());
-            let mut people = 0usize;
-            for scan in &scans {
-                let out = pipeline.process(black_box(scan));
-                people += out.frames.iter().map(|f| f.people.len()).sum::<usize>();
-            }
-            people += pipeline.finish().len();
-            black_box(people)
-        })
-    });
     let no_bump = Settings {
         bump_check_s: 0.0,
         ..Settings::default()
     };
-    group.bench_function("three_rectangles_scans_bump_checks_off", |b| {
-        b.iter(|| {
-            let mut pipeline = RoomPipeline::new(sensors.clone(), no_bump.clone());
-            let mut people = 0usize;
-            for scan in &scans {
-                let out = pipeline.process(black_box(scan));
-                people += out.frames.iter().map(|f| f.people.len()).sum::<usize>();
-            }
-            people += pipeline.finish().len();
-            black_box(people)
-        })
-    });
+    for (name, settings) in [
+        ("three_rectangles_scans", Settings::default()),
+        ("three_rectangles_scans_bump_checks_off", no_bump),
+    ] {
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                let mut pipeline = RoomPipeline::new(sensors.clone(), settings.clone());
+                let mut people = 0usize;
+                for scan in &scans {
+                    let out = pipeline.process(black_box(scan));
+                    people += out.frames.iter().map(|f| f.people.len()).sum::<usize>();
+                }
+                people += pipeline.finish().len();
+                black_box(people)
+            })
+        });
+    }
     group.finish();
 
     // 20 s of scans, so bump detection (a check per sensor every `bump_check_s` = 2 s

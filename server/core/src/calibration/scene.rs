@@ -774,28 +774,7 @@ fn validate(views: &[SceneView], settings: &SceneSettings) -> Result<(), SceneEr
 mod tests {
     use super::*;
     use crate::sensor::{Sensor, pose};
-    use crate::sim::{Room, Scenario, Simulator, scenarios};
-
-    /// Median backgrounds of every sensor over `seconds` of the empty room.
-    fn backgrounds(room: &Room, sensors: &[Sensor], seconds: f64, seed: u64) -> Vec<Vec<f32>> {
-        let mut scenario: Scenario = scenarios::line();
-        scenario.room = room.clone();
-        scenario.sensors = sensors.to_vec();
-        scenario.walkers.clear();
-        scenario.duration_s = seconds;
-        let mut scans: Vec<Vec<Vec<f32>>> = vec![Vec::new(); sensors.len()];
-        for s in Simulator::new(scenario, seed) {
-            scans[s.scan.sensor].push(s.scan.ranges);
-        }
-        sensors
-            .iter()
-            .zip(&scans)
-            .map(|(sensor, own)| {
-                let refs: Vec<&[f32]> = own.iter().map(Vec::as_slice).collect();
-                background_from_scans(&sensor.model, &refs)
-            })
-            .collect()
-    }
+    use crate::sim::{Room, empty_room_backgrounds, scenarios};
 
     /// Each sensor but the first moved by about 10 cm / 3°, in alternating directions.
     fn perturbed(sensors: &[Sensor]) -> Vec<Isometry2<f64>> {
@@ -819,7 +798,7 @@ mod tests {
 
     fn assert_registers(room: &Room, sensors: &[Sensor]) {
         let models: Vec<SensorModel> = sensors.iter().map(|s| s.model.clone()).collect();
-        let bg = backgrounds(room, sensors, 0.25, 5);
+        let bg = empty_room_backgrounds(room, sensors, 0.25, 5);
         let result = register_room(&models, &bg, &perturbed(sensors), &SceneSettings::default())
             .expect("the room constrains every pose");
         for (s, (got, truth)) in result.poses.iter().zip(sensors).enumerate() {
@@ -852,7 +831,7 @@ mod tests {
     fn registration_is_deterministic() {
         let sensors = crate::sim::paper_sensors();
         let models: Vec<SensorModel> = sensors.iter().map(|s| s.model.clone()).collect();
-        let bg = backgrounds(&Room::paper_room(), &sensors, 0.1, 9);
+        let bg = empty_room_backgrounds(&Room::paper_room(), &sensors, 0.1, 9);
         let run = || {
             register_room(
                 &models,
@@ -879,7 +858,7 @@ mod tests {
             })
             .collect();
         let models = vec![model.clone(), model];
-        let bg = backgrounds(&room, &sensors, 0.1, 3);
+        let bg = empty_room_backgrounds(&room, &sensors, 0.1, 3);
         let initial = vec![
             sensors[0].room_from_sensor,
             pose(37.05, 1.02, std::f64::consts::PI),
@@ -906,7 +885,7 @@ mod tests {
         let room = Room::paper_room();
         let sensors = crate::sim::paper_sensors();
         let models: Vec<SensorModel> = sensors.iter().map(|s| s.model.clone()).collect();
-        let bg = backgrounds(&room, &sensors, 0.1, 3);
+        let bg = empty_room_backgrounds(&room, &sensors, 0.1, 3);
         let mut initial: Vec<Isometry2<f64>> = sensors.iter().map(|s| s.room_from_sensor).collect();
         initial[2] = pose(60.0, 60.0, 0.0);
         let err = register_room(&models, &bg, &initial, &SceneSettings::default())

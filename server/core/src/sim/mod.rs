@@ -187,6 +187,33 @@ pub fn visible_surfaces(room: &Room, sensors: &[Sensor], max_gap_m: f64) -> Vec<
     out
 }
 
+/// Every sensor's median background over `seconds` of `room` with no one in it:
+/// what scene registration ([`crate::calibration::scene`]) is given.
+pub fn empty_room_backgrounds(
+    room: &Room,
+    sensors: &[Sensor],
+    seconds: f64,
+    seed: u64,
+) -> Vec<Vec<f32>> {
+    let mut scenario = scenarios::line();
+    scenario.room = room.clone();
+    scenario.sensors = sensors.to_vec();
+    scenario.walkers.clear();
+    scenario.duration_s = seconds;
+    let mut scans: Vec<Vec<Vec<f32>>> = vec![Vec::new(); sensors.len()];
+    for s in Simulator::new(scenario, seed) {
+        scans[s.scan.sensor].push(s.scan.ranges);
+    }
+    sensors
+        .iter()
+        .zip(&scans)
+        .map(|(sensor, own)| {
+            let refs: Vec<&[f32]> = own.iter().map(Vec::as_slice).collect();
+            crate::calibration::scene::background_from_scans(&sensor.model, &refs)
+        })
+        .collect()
+}
+
 /// Radius of the slender calibration rod, metres.
 pub const ROD_RADIUS_M: f64 = 0.008;
 
