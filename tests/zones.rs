@@ -639,37 +639,41 @@ async fn an_open_session_keeps_at_most_its_cap_of_events(backend: Backend) {
     let session = s.open_session(&room).await;
     post_all(&s, &session, &gateway::batches(scenario, 3, 4, 0.0)).await;
     s.wait_processed(&session).await;
-    let mut events = Vec::new();
+    // A pruning pass counts its deletions when it ends, so the rows and the metric
+    // agree once the pass that brought the session under its cap is over.
+    let mut seen = (0, 0.0, 0.0);
     for _ in 0..100 {
-        events = stored_events(&s, &session, "", 1000).await;
-        if events.len() <= 5 {
+        let events = stored_events(&s, &session, "", 1000).await;
+        let metrics = s
+            .client
+            .get(s.url("/metrics"))
+            .send()
+            .await
+            .expect("m")
+            .text()
+            .await
+            .expect("t");
+        let value = |name: &str| {
+            metrics
+                .lines()
+                .find_map(|l| l.strip_prefix(name))
+                .and_then(|v| v.trim().parse::<f64>().ok())
+                .unwrap_or_else(|| panic!("{name} in {metrics}"))
+        };
+        let made = value("lidarspace_zone_events_total ");
+        let pruned = value("lidarspace_zone_rows_pruned_total ");
+        seen = (events.len(), made, pruned);
+        if !events.is_empty() && events.len() <= 5 && made - pruned == events.len() as f64 {
             break;
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
-    assert!(
-        !events.is_empty() && events.len() <= 5,
-        "{} events",
-        events.len()
+    let (kept, made, pruned) = seen;
+    assert!(kept > 0 && kept <= 5, "{kept} events kept, cap 5");
+    assert!(made > 5.0, "{made} events made");
+    assert_eq!(
+        made - pruned,
+        kept as f64,
+        "{made} made, {pruned} pruned, {kept} kept"
     );
-    let metrics = s
-        .client
-        .get(s.url("/metrics"))
-        .send()
-        .await
-        .expect("m")
-        .text()
-        .await
-        .expect("t");
-    let value = |name: &str| {
-        metrics
-            .lines()
-            .find_map(|l| l.strip_prefix(name))
-            .and_then(|v| v.trim().parse::<f64>().ok())
-            .unwrap_or_else(|| panic!("{name} in {metrics}"))
-    };
-    let made = value("lidarspace_zone_events_total ");
-    let pruned = value("lidarspace_zone_rows_pruned_total ");
-    assert!(made > 5.0, "{metrics}");
-    assert_eq!(made - pruned, events.len() as f64, "{metrics}");
 }
