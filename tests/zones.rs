@@ -644,24 +644,8 @@ async fn an_open_session_keeps_at_most_its_cap_of_events(backend: Backend) {
     let mut seen = (0, 0.0, 0.0);
     for _ in 0..100 {
         let events = stored_events(&s, &session, "", 1000).await;
-        let metrics = s
-            .client
-            .get(s.url("/metrics"))
-            .send()
-            .await
-            .expect("m")
-            .text()
-            .await
-            .expect("t");
-        let value = |name: &str| {
-            metrics
-                .lines()
-                .find_map(|l| l.strip_prefix(name))
-                .and_then(|v| v.trim().parse::<f64>().ok())
-                .unwrap_or_else(|| panic!("{name} in {metrics}"))
-        };
-        let made = value("lidarspace_zone_events_total ");
-        let pruned = value("lidarspace_zone_rows_pruned_total ");
+        let made = s.metric("lidarspace_zone_events_total").await;
+        let pruned = s.metric("lidarspace_zone_rows_pruned_total").await;
         seen = (events.len(), made, pruned);
         if !events.is_empty() && events.len() <= 5 && made - pruned == events.len() as f64 {
             break;

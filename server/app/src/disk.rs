@@ -100,14 +100,20 @@ fn clamp_i64(v: u64) -> i64 {
     i64::try_from(v).unwrap_or(i64::MAX)
 }
 
+/// Bytes an unprivileged process may still write on the filesystem holding `path`.
+pub fn free_bytes(path: &Path) -> std::io::Result<u64> {
+    let stat = rustix::fs::statvfs(path)?;
+    Ok(stat.f_bavail.saturating_mul(stat.f_frsize))
+}
+
 /// Free space of the filesystem holding `database` and the sizes of its files.
 pub fn look(database: &Path) -> std::io::Result<DiskLook> {
-    let stat = rustix::fs::statvfs(database)?;
+    let free_bytes = free_bytes(database)?;
     let mut wal = database.as_os_str().to_owned();
     wal.push("-wal");
     let size = |p: &Path| std::fs::metadata(p).map_or(0, |m| m.len());
     Ok(DiskLook {
-        free_bytes: stat.f_bavail.saturating_mul(stat.f_frsize),
+        free_bytes,
         main_bytes: size(database),
         wal_bytes: size(Path::new(&wal)),
     })

@@ -242,10 +242,9 @@ impl Checkpointer {
     /// The log length in frames at which it should start over: [`WAL_RESTART_BYTES`],
     /// or less when the disk has little room ([`WAL_SHARE_OF_SPACE`]).
     fn restart_frames(&self, log_frames: i64) -> i64 {
-        let restart_bytes = match rustix::fs::statvfs(&self.path) {
-            Ok(stat) => {
-                let free =
-                    i64::try_from(stat.f_bavail.saturating_mul(stat.f_frsize)).unwrap_or(i64::MAX);
+        let restart_bytes = match crate::disk::free_bytes(&self.path) {
+            Ok(free) => {
+                let free = i64::try_from(free).unwrap_or(i64::MAX);
                 let room = free.saturating_add(log_frames.max(0) * self.page_bytes);
                 (room / WAL_SHARE_OF_SPACE).clamp(WAL_RESTART_MIN_BYTES, WAL_RESTART_BYTES)
             }
