@@ -12,6 +12,7 @@ mod authz;
 mod binary;
 mod calibration;
 mod carmen;
+mod cluster;
 mod crash;
 mod disk;
 mod history;

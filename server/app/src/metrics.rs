@@ -65,6 +65,14 @@ pub struct Metrics {
     pub auth_refused_unchecked: Counter,
     /// Worker task handles held (one per open session, and finished ones until the next open).
     pub session_workers: Gauge,
+    /// Open sessions whose worker runs on this server (shared database: those it leases).
+    pub sessions_owned: Gauge,
+    /// Leases this server renewed, took over from a dead server, and lost.
+    pub lease_renewals: Counter,
+    pub lease_takeovers: Counter,
+    pub leases_lost: Counter,
+    /// Frames for other servers' live clients dropped because the relay lagged.
+    pub live_relay_dropped: Counter,
     /// K-means map requests answered from the cache, and computed.
     pub kmeans_cache_hits: Counter,
     pub kmeans_cache_misses: Counter,
@@ -232,6 +240,36 @@ impl Metrics {
             "session_workers",
             "Session worker handles held, as of the latest session opened",
             session_workers.clone(),
+        );
+        let sessions_owned = Gauge::default();
+        registry.register(
+            "sessions_owned",
+            "Open sessions whose worker runs on this server",
+            sessions_owned.clone(),
+        );
+        let lease_renewals = Counter::default();
+        registry.register(
+            "lease_renewals",
+            "Session leases renewed by this server (shared database)",
+            lease_renewals.clone(),
+        );
+        let lease_takeovers = Counter::default();
+        registry.register(
+            "lease_takeovers",
+            "Session leases this server took after another server's had expired",
+            lease_takeovers.clone(),
+        );
+        let leases_lost = Counter::default();
+        registry.register(
+            "leases_lost",
+            "Session leases this server found taken by another server; their workers stopped",
+            leases_lost.clone(),
+        );
+        let live_relay_dropped = Counter::default();
+        registry.register(
+            "live_relay_dropped",
+            "Frame batches for other servers' live clients dropped because the relay lagged",
+            live_relay_dropped.clone(),
         );
         let kmeans_cache_hits = Counter::default();
         registry.register(
@@ -438,6 +476,11 @@ impl Metrics {
             kmeans_cache_hits,
             kmeans_cache_misses,
             session_workers,
+            sessions_owned,
+            lease_renewals,
+            lease_takeovers,
+            leases_lost,
+            live_relay_dropped,
             auth_failures,
             auth_refused_unchecked,
             map_chunks_dropped,

@@ -433,7 +433,7 @@ async fn session_stream(
     };
     let hello = hello(&state, &row.room_id, Some(&row.id), &mut out).await?;
     spend_ticket(&state, &params, &viewer).await?;
-    let handle = state.sessions.handle(&session_id);
+    let handle = state.sessions.handle_or_follow(&row).await?;
     let revoked = token_revoked(state.clone(), viewer.token_id());
     let token_slot = parts.extensions.get::<TokenSlot>().cloned();
     let mut keepalive = Keepalive::new(&state);
@@ -445,8 +445,17 @@ async fn session_stream(
                 return;
             }
             match handle {
-                Some(handle) => {
-                    let _ = stream_session(&mut socket, &handle, &mut out, &mut keepalive).await;
+                Some(mut handle) => {
+                    while stream_session(&mut socket, &handle, &mut out, &mut keepalive)
+                        .await
+                        .is_ok()
+                        && handle.is_superseded()
+                    {
+                        match state.sessions.handle_or_follow(&row).await {
+                            Ok(Some(next)) => handle = next,
+                            _ => break,
+                        }
+                    }
                 }
                 None => {
                     let _ = send_all(&mut socket, out.session(&row.id, row.state)).await;
@@ -755,6 +764,9 @@ async fn stream_session(
 ) -> Result<(), Gone> {
     let mut events = handle.subscribe();
     let _watching = out.wants_scans().then(|| handle.watch_points());
+    if handle.is_superseded() {
+        return Ok(());
+    }
     if handle.is_closed() {
         let closed = out.session(handle.id(), SessionState::Closed);
         return send_all(socket, closed).await;
@@ -785,6 +797,9 @@ async fn stream_session(
                 keepalive.ping_or_close(socket).await?;
                 continue;
             }
+            // Another handle stands for the session now (several servers): the caller
+            // moves on to it.
+            () = handle.superseded() => return Ok(()),
         };
         match event {
             Ok(event) => {

@@ -43,11 +43,19 @@ async fn post_session_scans(
 ) -> ApiResult<(StatusCode, Json<IngestResult>)> {
     // The hot path needs no database read: an open session's handle knows its room.
     let active = state.sessions.handle(&session_id);
-    let room_id = match &active {
-        Some(handle) => handle.room_id().to_string(),
-        None => session_or_404(&state, &session_id).await?.room_id,
+    let (room_id, unfollowed) = match &active {
+        Some(handle) => (handle.room_id().to_string(), None),
+        None => {
+            let row = session_or_404(&state, &session_id).await?;
+            (row.room_id.clone(), Some(row))
+        }
     };
     principal.require_ingest(&room_id)?;
+    let active = match unfollowed {
+        // On a shared database its worker may run on another server.
+        Some(row) => state.sessions.handle_or_follow(&row).await?,
+        None => active,
+    };
     refuse_on_low_disk(&state)?;
     let raw = raw.read(state.config.max_body_bytes).await?;
     let batch = decode_batch(&state, &headers, &raw)?;
@@ -168,5 +176,7 @@ async fn ingest(
         }
         Err(IngestError::Unavailable(cause)) => Err(ApiError::Unavailable(cause, 5)),
         Err(IngestError::Failed(cause)) => Err(ApiError::Internal(cause)),
+        // Only a worker's results are fenced; an ingest never is.
+        Err(e @ IngestError::Fenced) => Err(ApiError::Internal(e.to_string())),
     }
 }

@@ -3,6 +3,7 @@
 //! the single journal [`writer`], one [`worker`] per open session, and [`retention`].
 //! How a scan moves through them is told in the README's Architecture section.
 
+pub mod cluster;
 pub mod deletion;
 pub mod retention;
 pub mod room_counts;
@@ -93,10 +94,22 @@ pub struct SensorSlot {
 /// A sensor's new pose, with the sensor's index in the pipeline.
 pub type PoseUpdate = (usize, Pose);
 
-/// One open session's shared state.
+/// One open session's shared state. A server sharing its database with others
+/// (PostgreSQL) holds an *owned* handle for the sessions whose worker it runs and a
+/// *followed* one for sessions it takes scans for or streams while another server
+/// runs the worker ([`cluster`]).
 pub struct SessionHandle {
     id: String,
     room_id: String,
+    /// Whether this server runs the session's worker.
+    owned: bool,
+    /// The lease token the worker runs under on a shared database (None on SQLite).
+    lease_token: Option<i64>,
+    /// The lease was lost to another server: the worker stops without storing more.
+    fenced: AtomicBool,
+    /// Another handle of this server now stands for the session (a followed one became
+    /// owned, or an owned one lost its lease): live streams move over to it.
+    superseded: watch::Sender<bool>,
     /// The room's (width_m, depth_m), for checking the poses scans carry.
     room_extent: Option<(f64, f64)>,
     /// The room's sensors when the session opened, by id.
@@ -194,6 +207,44 @@ impl SessionHandle {
 
     pub fn is_open(&self) -> bool {
         self.state.load(Ordering::Acquire) == OPEN
+    }
+
+    /// Makes the worker read the journal before the inbox again: rows were appended
+    /// that the inbox never saw (by another server, or while notifications were lost).
+    pub(crate) fn journal_has_more(&self) {
+        self.inbox.lock().unwrap_or_else(recover).incomplete = true;
+        self.wake.notify_one();
+    }
+
+    /// Whether the session's lease went to another server (see [`cluster`]).
+    pub fn is_fenced(&self) -> bool {
+        self.fenced.load(Ordering::Acquire)
+    }
+
+    pub(crate) fn fence(&self) {
+        self.fenced.store(true, Ordering::Release);
+        self.wake.notify_one();
+    }
+
+    /// Whether another handle now stands for the session ([`Sessions::handle`] has it).
+    pub fn is_superseded(&self) -> bool {
+        *self.superseded.borrow()
+    }
+
+    /// Waits until another handle stands for the session.
+    pub async fn superseded(&self) {
+        let mut superseded = self.superseded.subscribe();
+        let _ = superseded.wait_for(|s| *s).await;
+    }
+
+    /// The lease token the worker's results carry.
+    pub fn lease_token(&self) -> Option<i64> {
+        self.lease_token
+    }
+
+    /// Whether this server runs the session's worker.
+    pub fn is_owned(&self) -> bool {
+        self.owned
     }
     pub fn is_closing(&self) -> bool {
         self.state.load(Ordering::Acquire) != OPEN
@@ -329,11 +380,18 @@ pub enum IngestError {
     Unavailable(String),
     #[error("the journal write failed: {0}")]
     Failed(String),
+    /// A worker's results, refused: another server holds the session's lease now.
+    #[error("the session's lease is held by another server")]
+    Fenced,
 }
 
 impl IngestError {
     pub fn from_store(e: &StoreError) -> IngestError {
-        if e.is_unavailable() {
+        if let StoreError::SessionClosed(_) = e {
+            IngestError::Closed
+        } else if let StoreError::LeaseLost(_) = e {
+            IngestError::Fenced
+        } else if e.is_unavailable() {
             IngestError::Unavailable(e.to_string())
         } else {
             IngestError::Failed(e.to_string())
@@ -352,6 +410,13 @@ struct Inner {
     metrics: Metrics,
     writer: mpsc::Sender<writer::WriteJob>,
     active: Mutex<HashMap<String, Arc<SessionHandle>>>,
+    /// Open sessions whose worker runs on another server sharing the database, followed
+    /// here for ingest and live streams (see [`cluster`]); empty on SQLite.
+    followed: Mutex<HashMap<String, Arc<SessionHandle>>>,
+    /// Frames for the other servers' live clients (shared database only).
+    relay: Option<mpsc::Sender<cluster::Relayed>>,
+    /// Set by a graceful shutdown: the lease keeper neither renews nor takes leases.
+    shutting_down: AtomicBool,
     /// Serialises opening and closing per room, so a room never has two open sessions.
     room_locks: Mutex<HashMap<String, Arc<tokio::sync::Mutex<()>>>>,
     /// Follows each room's open session, for room-level live streams.
@@ -424,12 +489,21 @@ impl Sessions {
         durability: Durability,
     ) -> StoreResult<Sessions> {
         let tx = writer::start(&store, metrics.clone(), limits.writer_queue_jobs.max(1))?;
+        let (relay, relayed) = if store.is_shared() {
+            let (relay, relayed) = mpsc::channel(cluster::RELAY_QUEUE);
+            (Some(relay), Some(relayed))
+        } else {
+            (None, None)
+        };
         let sessions = Sessions {
             inner: Arc::new(Inner {
                 store: store.clone(),
                 metrics,
                 writer: tx,
                 active: Mutex::new(HashMap::new()),
+                followed: Mutex::new(HashMap::new()),
+                relay,
+                shutting_down: AtomicBool::new(false),
                 room_locks: Mutex::new(HashMap::new()),
                 room_sessions: Mutex::new(HashMap::new()),
                 workers: Mutex::new(Vec::new()),
@@ -438,9 +512,14 @@ impl Sessions {
                 durability,
             }),
         };
+        if let Some(relayed) = relayed {
+            // Sessions left open are resumed by whichever server takes their lease first.
+            cluster::start(sessions.clone(), relayed).await?;
+            return Ok(sessions);
+        }
         for row in store.open_sessions().await? {
             tracing::info!(session = %row.id, processed_seq = row.processed_seq, "resuming open session");
-            sessions.activate(row).await?;
+            sessions.activate(row, None).await?;
         }
         Ok(sessions)
     }
@@ -463,14 +542,38 @@ impl Sessions {
         locks.entry(room_id.to_string()).or_default().clone()
     }
 
-    /// The handle of an open session, if it is open on this server.
+    /// The handle of an open session, if it is open on this server (owned or followed).
     pub fn handle(&self, session_id: &str) -> Option<Arc<SessionHandle>> {
-        self.inner
+        let owned = self
+            .inner
             .active
             .lock()
             .unwrap_or_else(recover)
             .get(session_id)
-            .cloned()
+            .cloned();
+        owned.or_else(|| {
+            self.inner
+                .followed
+                .lock()
+                .unwrap_or_else(recover)
+                .get(session_id)
+                .cloned()
+        })
+    }
+
+    /// The handle of an open session from its row: this server's, or on a shared
+    /// database a followed one when another server runs its worker.
+    pub async fn handle_or_follow(
+        &self,
+        row: &SessionRow,
+    ) -> StoreResult<Option<Arc<SessionHandle>>> {
+        if let Some(handle) = self.handle(&row.id) {
+            return Ok(Some(handle));
+        }
+        if !self.inner.store.is_shared() || row.state != SessionState::Open {
+            return Ok(None);
+        }
+        self.follow(row.clone()).await.map(Some)
     }
 
     /// Every session open on this server.
@@ -488,6 +591,44 @@ impl Sessions {
             .subscribe()
     }
 
+    /// Clears the room's published session if it is still this one.
+    fn unpublish_room(&self, handle: &Arc<SessionHandle>) {
+        let rooms = self.inner.room_sessions.lock().unwrap_or_else(recover);
+        if let Some(sender) = rooms.get(&handle.room_id) {
+            sender.send_if_modified(|current| {
+                let same = current.as_ref().is_some_and(|c| Arc::ptr_eq(c, handle));
+                if same {
+                    *current = None;
+                }
+                same
+            });
+        }
+    }
+
+    /// Whether this server runs the session's worker now.
+    fn is_active(&self, session_id: &str) -> bool {
+        self.inner
+            .active
+            .lock()
+            .unwrap_or_else(recover)
+            .contains_key(session_id)
+    }
+
+    /// Makes every owned worker read the journal (notifications may have been lost).
+    fn every_journal_has_more(&self) {
+        let owned: Vec<_> = self
+            .inner
+            .active
+            .lock()
+            .unwrap_or_else(recover)
+            .values()
+            .cloned()
+            .collect();
+        for handle in owned {
+            handle.journal_has_more();
+        }
+    }
+
     fn publish_room(&self, room_id: &str, handle: Option<Arc<SessionHandle>>) {
         let mut rooms = self.inner.room_sessions.lock().unwrap_or_else(recover);
         let sender = rooms
@@ -496,8 +637,62 @@ impl Sessions {
         sender.send_replace(handle);
     }
 
-    /// Builds the handle of an open session and starts its worker.
-    async fn activate(&self, row: SessionRow) -> StoreResult<Arc<SessionHandle>> {
+    /// Builds the handle of an open session and starts its worker (under `lease_token`
+    /// on a shared database).
+    async fn activate(
+        &self,
+        row: SessionRow,
+        lease_token: Option<i64>,
+    ) -> StoreResult<Arc<SessionHandle>> {
+        let handle = Arc::new(self.build_handle(&row, true, lease_token).await?);
+        let followed = self
+            .inner
+            .followed
+            .lock()
+            .unwrap_or_else(recover)
+            .remove(&row.id);
+        self.inner
+            .active
+            .lock()
+            .unwrap_or_else(recover)
+            .insert(row.id.clone(), handle.clone());
+        let task = tokio::spawn(worker::run(self.clone(), handle.clone(), row));
+        {
+            let mut workers = self.inner.workers.lock().unwrap_or_else(recover);
+            // The workers of closed sessions have finished: keep one handle per open session.
+            workers.retain(|worker| !worker.is_finished());
+            workers.push(task);
+            self.inner
+                .metrics
+                .session_workers
+                .set(i64::try_from(workers.len()).unwrap_or(i64::MAX));
+        }
+        self.publish_room(&handle.room_id, Some(handle.clone()));
+        if let Some(followed) = followed {
+            followed.superseded.send_replace(true);
+        }
+        Ok(handle)
+    }
+
+    /// Follows an open session whose worker runs on another server: a handle that
+    /// takes scans (journaled here, processed there) and carries the frames that
+    /// server relays (see [`cluster`]).
+    async fn follow(&self, row: SessionRow) -> StoreResult<Arc<SessionHandle>> {
+        let handle = Arc::new(self.build_handle(&row, false, None).await?);
+        let handle = {
+            let mut followed = self.inner.followed.lock().unwrap_or_else(recover);
+            followed.entry(row.id.clone()).or_insert(handle).clone()
+        };
+        self.publish_room(&handle.room_id, Some(handle.clone()));
+        Ok(handle)
+    }
+
+    async fn build_handle(
+        &self,
+        row: &SessionRow,
+        owned: bool,
+        lease_token: Option<i64>,
+    ) -> StoreResult<SessionHandle> {
         let sensor_rows = self.inner.store.list_sensors(&row.room_id).await?;
         let mut sensors = HashMap::new();
         for (index, sensor) in sensor_rows.into_iter().enumerate() {
@@ -517,9 +712,13 @@ impl Sessions {
             .get_room(&row.room_id)
             .await?
             .map(|room| (room.width_m, room.depth_m));
-        let handle = Arc::new(SessionHandle {
+        Ok(SessionHandle {
             id: row.id.clone(),
             room_id: row.room_id.clone(),
+            owned,
+            lease_token,
+            fenced: AtomicBool::new(false),
+            superseded: watch::channel(false).0,
             room_extent,
             sensors,
             state: AtomicU8::new(OPEN),
@@ -540,25 +739,7 @@ impl Sessions {
             zones_stale: AtomicBool::new(true),
             newest_counts: Mutex::new(None),
             newest_zones: Mutex::new(None),
-        });
-        self.inner
-            .active
-            .lock()
-            .unwrap_or_else(recover)
-            .insert(row.id.clone(), handle.clone());
-        let task = tokio::spawn(worker::run(self.clone(), handle.clone(), row));
-        {
-            let mut workers = self.inner.workers.lock().unwrap_or_else(recover);
-            // The workers of closed sessions have finished: keep one handle per open session.
-            workers.retain(|worker| !worker.is_finished());
-            workers.push(task);
-            self.inner
-                .metrics
-                .session_workers
-                .set(i64::try_from(workers.len()).unwrap_or(i64::MAX));
-        }
-        self.publish_room(&handle.room_id, Some(handle.clone()));
-        Ok(handle)
+        })
     }
 
     /// Opens a new session in a room with the room's stored settings, closing the room's
@@ -577,12 +758,29 @@ impl Sessions {
             .store
             .create_session(&crate::ids::new_session_id(), room_id, &settings)
             .await?;
-        let handle = self.activate(row.clone()).await?;
+        let handle = self.start_created(row.clone()).await?;
         let _ = handle.live.send(Arc::new(LiveEvent::Session {
             session_id: row.id.clone(),
             state: SessionState::Open,
         }));
         Ok(Some(row))
+    }
+
+    /// Starts the worker of a session this server has just created (taking its lease
+    /// on a shared database, where nobody else can hold it yet).
+    async fn start_created(&self, row: SessionRow) -> StoreResult<Arc<SessionHandle>> {
+        if !self.inner.store.is_shared() {
+            return self.activate(row, None).await;
+        }
+        match self
+            .inner
+            .store
+            .acquire_lease(&row.id, cluster::LEASE_TTL_S)
+            .await?
+        {
+            Some(token) => self.activate(row, Some(token)).await,
+            None => self.follow(row).await,
+        }
     }
 
     /// The room's open session, opening one with the room's stored settings when there is
@@ -599,21 +797,40 @@ impl Sessions {
         let Some(settings) = self.inner.store.room_settings(room_id).await? else {
             return Ok(None);
         };
-        let row = self
+        if self.inner.store.is_shared()
+            && let Some(row) = self.inner.store.open_session_of(room_id).await?
+        {
+            // Opened by another server: its worker runs there (or is about to be taken over).
+            return self.follow(row).await.map(Some);
+        }
+        let created = self
             .inner
             .store
             .create_session(&crate::ids::new_session_id(), room_id, &settings)
-            .await?;
-        self.activate(row).await.map(Some)
+            .await;
+        match created {
+            Ok(row) => self.start_created(row).await.map(Some),
+            // Another server opened the room's session meanwhile (the one-open-session index).
+            Err(e) if self.inner.store.is_shared() => {
+                match self.inner.store.open_session_of(room_id).await? {
+                    Some(row) => self.follow(row).await.map(Some),
+                    None => Err(e),
+                }
+            }
+            Err(e) => Err(e),
+        }
     }
 
-    /// The room's open session on this server, if any (no database access).
+    /// The room's open session on this server, owned or followed, if any (no database access).
     pub fn open_handle_of(&self, room_id: &str) -> Option<Arc<SessionHandle>> {
-        let active = self.inner.active.lock().unwrap_or_else(recover);
-        active
-            .values()
-            .find(|h| h.room_id == room_id && h.is_open())
-            .cloned()
+        let find = |handles: &HashMap<String, Arc<SessionHandle>>| {
+            handles
+                .values()
+                .find(|h| h.room_id == room_id && h.is_open())
+                .cloned()
+        };
+        let owned = find(&self.inner.active.lock().unwrap_or_else(recover));
+        owned.or_else(|| find(&self.inner.followed.lock().unwrap_or_else(recover)))
     }
 
     /// Closes a session: refuses new scans, waits until every accepted scan is
@@ -625,6 +842,25 @@ impl Sessions {
     }
 
     async fn close_locked(&self, session_id: &str) -> StoreResult<()> {
+        if self.inner.store.is_shared() {
+            // From this commit on no server journals scans into it.
+            self.inner.store.request_close(session_id).await?;
+            let owned = self
+                .inner
+                .active
+                .lock()
+                .unwrap_or_else(recover)
+                .get(session_id)
+                .cloned();
+            return match owned {
+                Some(handle) => {
+                    self.close_owned(&handle).await;
+                    Ok(())
+                }
+                // The owner sees the request within a lease renewal and closes it.
+                None => self.closed_elsewhere(session_id).await,
+            };
+        }
         let Some(handle) = self.handle(session_id) else {
             // Not active here: closed already (or open in a database no worker serves).
             if let Some(row) = self.inner.store.get_session(session_id).await?
@@ -634,9 +870,19 @@ impl Sessions {
             }
             return Ok(());
         };
+        self.close_owned(&handle).await;
+        Ok(())
+    }
+
+    /// Closes a session whose worker runs here, once nothing more can be journaled into it.
+    pub(crate) async fn close_owned(&self, handle: &SessionHandle) {
         handle.set_state(CLOSING);
         // Everything queued before this barrier is committed (and delivered) when it answers.
         self.barrier().await;
+        if self.inner.store.is_shared() {
+            // Other servers' last rows may not have been announced yet: read the journal.
+            handle.journal_has_more();
+        }
         handle.close_committed.store(true, Ordering::Release);
         handle.wake.notify_one();
         let mut closed = handle.closed.subscribe();
@@ -645,12 +891,26 @@ impl Sessions {
                 break;
             }
         }
-        Ok(())
+    }
+
+    /// Waits until the server running the session's worker has closed it.
+    async fn closed_elsewhere(&self, session_id: &str) -> StoreResult<()> {
+        loop {
+            match self.inner.store.get_session(session_id).await? {
+                Some(row) if row.state == SessionState::Open => {}
+                _ => return Ok(()),
+            }
+            // Taken over by this server meanwhile, it is closed by this server's keeper.
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
     }
 
     /// Called by the worker once it has stored everything of a closing session.
     pub(crate) async fn finished(&self, handle: &SessionHandle) -> StoreResult<()> {
         self.inner.store.mark_session_closed(&handle.id).await?;
+        if self.inner.store.is_shared() {
+            self.inner.store.delete_lease(&handle.id).await?;
+        }
         handle.set_state(CLOSED);
         self.inner
             .active
@@ -772,6 +1032,24 @@ impl Sessions {
         &self.inner.metrics
     }
 
+    /// Hands a chunk's frames to the relay for other servers' live clients
+    /// (shared database only; dropped and counted when the relay lags).
+    pub(crate) fn relay_frames(&self, handle: &SessionHandle, frames: &[Frame]) {
+        let Some(relay) = &self.inner.relay else {
+            return;
+        };
+        if frames.is_empty() {
+            return;
+        }
+        let relayed = cluster::Relayed {
+            session_id: handle.id.clone(),
+            frames: frames.to_vec(),
+        };
+        if relay.try_send(relayed).is_err() {
+            self.inner.metrics.live_relay_dropped.inc();
+        }
+    }
+
     /// Number of sessions with a running worker.
     pub fn active_count(&self) -> usize {
         self.inner.active.lock().unwrap_or_else(recover).len()
@@ -786,6 +1064,10 @@ impl Sessions {
             .unwrap_or_else(recover)
             .values()
             .cloned()
+            .collect();
+        let held: Vec<(String, i64)> = handles
+            .iter()
+            .filter_map(|h| Some((h.id.clone(), h.lease_token?)))
             .collect();
         self.barrier().await;
         let wait = async {
@@ -803,6 +1085,15 @@ impl Sessions {
             tracing::warn!(
                 "shutdown: sessions not drained before the deadline; they resume from the journal at the next start"
             );
+        }
+        if self.inner.store.is_shared() {
+            // Handed over at once rather than after the lease's expiry.
+            self.inner.shutting_down.store(true, Ordering::Release);
+            for (session_id, token) in held {
+                if let Err(e) = self.inner.store.release_lease(&session_id, token).await {
+                    tracing::warn!(session = %session_id, error = %e, "releasing a lease failed; it expires by itself");
+                }
+            }
         }
     }
 

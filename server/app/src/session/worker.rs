@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use lidarspace_model::MapSnapshot;
 
-use super::{LiveEvent, NextRows, SessionHandle, Sessions, ZoneCounts, recover};
+use super::{IngestError, LiveEvent, NextRows, SessionHandle, Sessions, ZoneCounts, recover};
 use crate::metrics::SessionLabels;
 use crate::store::events::{add_occupancy, merge_occupancy};
 use crate::store::{Checkpoint, JournalRow, Occupancy, ResultsCommit, SessionRow, Store};
@@ -31,6 +31,9 @@ use crate::store::{Checkpoint, JournalRow, Occupancy, ResultsCommit, SessionRow,
 const CHUNK: i64 = 512;
 /// Chunks up to this many rows are processed on the worker's own task (about 15 µs a scan).
 const INLINE_ROWS: usize = 8;
+/// On a shared database, how long an idle worker waits before it looks at the journal
+/// anyway (other servers' appends are announced; this covers a lost announcement).
+const JOURNAL_POLL: Duration = Duration::from_secs(1);
 
 /// What the pipeline made of one chunk of journal rows.
 #[derive(Default)]
@@ -402,12 +405,20 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
     let (mut map_chunks_dropped, mut map_lines_dropped) = (0, 0);
     publish_newest(&handle, &pipeline);
 
+    // Other servers may append to the journal (a shared database).
+    let shared = store.is_shared();
     // Rows come from the inbox once the journal has been read up to its end.
     let mut reading_journal = true;
     // A restart's restore, rebuild and catch-up are over once that first happens.
     let mut restarted = row.processed_seq > 0;
     let mut unstored = Unstored::default();
     loop {
+        if handle.is_fenced() {
+            // Another server runs the session now; what was not stored is made there.
+            tracing::info!(session = %handle.id, "the worker stops: its lease is held elsewhere");
+            unstored.stored().await;
+            return;
+        }
         apply_pose_updates(&handle, &mut pipeline);
         refresh_zones(&store, &handle, &mut pipeline).await;
         let rows = match next_rows(&store, &handle, cursor, &mut reading_journal).await {
@@ -434,6 +445,16 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
                     let woken = tokio::time::timeout_at(due, handle.wake.notified()).await;
                     if woken.is_err() {
                         unstored.store(&sessions).await;
+                    }
+                }
+                None if shared => {
+                    // Other servers' appends are announced; this catches one whose
+                    // notification was lost, a second late at worst.
+                    if tokio::time::timeout(JOURNAL_POLL, handle.wake.notified())
+                        .await
+                        .is_err()
+                    {
+                        handle.journal_has_more();
                     }
                 }
                 None => handle.wake.notified().await,
@@ -498,6 +519,7 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             }),
             zone_events: out.zones.events,
             occupancy: out.zones.occupancy,
+            lease_token: handle.lease_token(),
         };
         let age = pipeline.newest_stamp() - pipeline.checkpointed_at;
         if age.is_finite() {
@@ -554,6 +576,7 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             .get_or_create(&labels)
             .set(i64::try_from(pipeline.pipeline.sensors_bumped()).unwrap_or(i64::MAX));
         publish_frames(&handle, &commit.frames);
+        sessions.relay_frames(&handle, &commit.frames);
         publish_zones(&sessions, &handle, &commit.zone_events, out.zones.counts);
         unstored.add(commit);
         if unstored.is_due() {
@@ -583,8 +606,13 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
         checkpoint: None,
         zone_events: zones.events,
         occupancy: zones.occupancy,
+        lease_token: handle.lease_token(),
     };
-    let commit = commit_until_stored(&sessions, commit).await;
+    let Some(commit) = commit_until_stored(&sessions, commit).await else {
+        tracing::warn!(session = %handle.id, "the lease went to another server before the close was stored; it closes there");
+        return;
+    };
+    sessions.relay_frames(&handle, &commit.frames);
     if let Some(map) = map {
         publish_map(&handle, map);
     }
@@ -611,7 +639,7 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
     metrics.sensors_bumped.remove(&labels);
 }
 
-fn publish_frames(handle: &SessionHandle, frames: &[Frame]) {
+pub(super) fn publish_frames(handle: &SessionHandle, frames: &[Frame]) {
     for frame in frames {
         let _ = handle.live.send(Arc::new(LiveEvent::Frame(frame.clone())));
     }
@@ -769,7 +797,9 @@ impl Unstored {
 async fn store_results(sessions: Sessions, commit: ResultsCommit) {
     let (processed, late) = (commit.processed, commit.late_seqs.len() as i64);
     let checkpointed = commit.checkpoint.is_some();
-    commit_until_stored(&sessions, commit).await;
+    if commit_until_stored(&sessions, commit).await.is_none() {
+        return;
+    }
     let metrics = sessions.metrics();
     if checkpointed {
         metrics.checkpoints_written.inc();
@@ -780,15 +810,24 @@ async fn store_results(sessions: Sessions, commit: ResultsCommit) {
 
 /// Stores results through the writer, retrying the very same commit until it works:
 /// the pipeline has already consumed these rows, so they must not be read again.
-async fn commit_until_stored(sessions: &Sessions, commit: ResultsCommit) -> Arc<ResultsCommit> {
+/// None when the session's lease went to another server (which makes them again).
+async fn commit_until_stored(
+    sessions: &Sessions,
+    commit: ResultsCommit,
+) -> Option<Arc<ResultsCommit>> {
     let commit = Arc::new(commit);
     let mut backoff = Duration::from_millis(50);
-    while let Err(e) = sessions.commit_results(commit.clone()).await {
-        tracing::warn!(session = %commit.session_id, error = %e, "storing results failed; retrying");
-        tokio::time::sleep(backoff).await;
-        backoff = (backoff * 2).min(Duration::from_secs(5));
+    loop {
+        match sessions.commit_results(commit.clone()).await {
+            Ok(()) => return Some(commit),
+            Err(IngestError::Fenced) => return None,
+            Err(e) => {
+                tracing::warn!(session = %commit.session_id, error = %e, "storing results failed; retrying");
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(Duration::from_secs(5));
+            }
+        }
     }
-    commit
 }
 
 /// At the start: the worker restored from the session's newest checkpoint it can

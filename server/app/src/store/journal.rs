@@ -48,7 +48,10 @@ impl JournalWriter {
                 StoreError::Corrupt("a store with neither a file nor a pool".into())
             })?;
             return Ok(JournalWriter {
-                backend: WriterBackend::Postgres(super::journal_pg::PgJournal::open(pool)?),
+                backend: WriterBackend::Postgres(super::journal_pg::PgJournal::open(
+                    pool,
+                    store.instance_id(),
+                )?),
             });
         };
         let conn = open_connection(filename)?;

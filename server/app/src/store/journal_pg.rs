@@ -27,14 +27,25 @@ use lidarspace_core::zones::{Direction, EventKind, ZoneEvent};
 pub(super) struct PgJournal {
     pool: PgPool,
     runtime: tokio::runtime::Handle,
+    /// This server's instance id: the owner its results are fenced by, and the
+    /// sender named in its journal notifications.
+    instance_id: String,
 }
+
+/// The channel on which a commit of scans names their sessions, `<instance> <session>`,
+/// so that the server running a session's worker reads rows another server appended.
+pub const JOURNAL_CHANNEL: &str = "lidarspace_journal";
 
 impl PgJournal {
     /// Must be called inside the runtime, whose handle the writer thread then uses.
-    pub(super) fn open(pool: PgPool) -> StoreResult<PgJournal> {
+    pub(super) fn open(pool: PgPool, instance_id: &str) -> StoreResult<PgJournal> {
         let runtime = tokio::runtime::Handle::try_current()
             .map_err(|e| StoreError::Thread(std::io::Error::other(e)))?;
-        Ok(PgJournal { pool, runtime })
+        Ok(PgJournal {
+            pool,
+            runtime,
+            instance_id: instance_id.to_string(),
+        })
     }
 
     pub(super) fn scan_exists(
@@ -71,14 +82,81 @@ impl PgJournal {
                     .execute(&mut *tx)
                     .await?;
             }
+            lock_sessions(&mut tx, requests, results).await?;
             let appended = append_scans(&mut tx, requests).await?;
+            notify_appended(&mut tx, &self.instance_id, requests, &appended).await?;
             for commit in results {
-                results_in(&mut tx, commit).await?;
+                results_in(&mut tx, commit, &self.instance_id).await?;
             }
             tx.commit().await?;
             Ok(appended)
         })
     }
+}
+
+/// Locks the rows of every session the group touches, in id order (so two servers'
+/// groups never deadlock), and fails for scans of a session that is closed or asked
+/// to close. Holding the row until the commit makes each session's appends commit in
+/// the order of their seqs across servers, so a worker that has read up to a seq
+/// never later finds a smaller one; and a close (which updates the row) lets no scan
+/// in after it.
+async fn lock_sessions(
+    tx: &mut Transaction<'_, Postgres>,
+    requests: &[AppendRequest<'_>],
+    results: &[&ResultsCommit],
+) -> StoreResult<()> {
+    let mut ids: Vec<&str> = requests
+        .iter()
+        .map(|r| r.session_id)
+        .chain(results.iter().map(|c| c.session_id.as_str()))
+        .collect();
+    ids.sort_unstable();
+    ids.dedup();
+    if ids.is_empty() {
+        return Ok(());
+    }
+    let rows = sqlx::query(
+        "SELECT id, state = 'open' AND NOT close_requested FROM sessions WHERE id = ANY($1) \
+         ORDER BY id FOR NO KEY UPDATE",
+    )
+    .bind(&ids)
+    .fetch_all(&mut **tx)
+    .await?;
+    let mut open = std::collections::HashSet::with_capacity(rows.len());
+    for row in &rows {
+        if row.try_get::<bool, _>(1)? {
+            open.insert(row.try_get::<String, _>(0)?);
+        }
+    }
+    match requests.iter().find(|r| !open.contains(r.session_id)) {
+        Some(closed) => Err(StoreError::SessionClosed(closed.session_id.to_string())),
+        None => Ok(()),
+    }
+}
+
+/// Tells the other servers which sessions got new rows (delivered at commit).
+async fn notify_appended(
+    tx: &mut Transaction<'_, Postgres>,
+    instance_id: &str,
+    requests: &[AppendRequest<'_>],
+    appended: &Appended,
+) -> StoreResult<()> {
+    let mut payloads: Vec<String> = requests
+        .iter()
+        .zip(appended)
+        .filter(|(_, seqs)| seqs.iter().any(Option::is_some))
+        .map(|(r, _)| format!("{instance_id} {}", r.session_id))
+        .collect();
+    payloads.sort_unstable();
+    payloads.dedup();
+    if !payloads.is_empty() {
+        sqlx::query("SELECT pg_notify($1, p) FROM UNNEST($2::text[]) AS p")
+            .bind(JOURNAL_CHANNEL)
+            .bind(&payloads)
+            .execute(&mut **tx)
+            .await?;
+    }
+    Ok(())
 }
 
 /// Inserts every scan of the requests in one statement; per request, per scan, the
@@ -179,7 +257,26 @@ async fn append_scans(
 
 /// Stores one worker's results and its journal position inside the group transaction
 /// (SQLite's `journal::results_in`, statement for statement).
-async fn results_in(tx: &mut Transaction<'_, Postgres>, commit: &ResultsCommit) -> StoreResult<()> {
+async fn results_in(
+    tx: &mut Transaction<'_, Postgres>,
+    commit: &ResultsCommit,
+    instance_id: &str,
+) -> StoreResult<()> {
+    if let Some(token) = commit.lease_token {
+        // Fencing: the lease row stays locked to the commit, so a takeover waits for
+        // it, and once one has happened this finds another token and stores nothing.
+        let held = sqlx::query(
+            "SELECT 1 FROM session_leases WHERE session_id = $1 AND owner = $2 AND token = $3 FOR SHARE",
+        )
+        .bind(&commit.session_id)
+        .bind(instance_id)
+        .bind(token)
+        .fetch_optional(&mut **tx)
+        .await?;
+        if held.is_none() {
+            return Err(StoreError::LeaseLost(commit.session_id.clone()));
+        }
+    }
     if !commit.late_seqs.is_empty() {
         sqlx::query("UPDATE scans SET late = 1 WHERE seq = ANY($1)")
             .bind(&commit.late_seqs)

@@ -31,6 +31,7 @@ pub mod checkpoints;
 pub mod events;
 pub mod journal;
 mod journal_pg;
+pub mod leases;
 pub mod maps;
 pub mod results;
 pub mod rooms;
@@ -71,6 +72,12 @@ pub enum StoreError {
     Thread(std::io::Error),
     #[error("stored data is corrupt: {0}")]
     Corrupt(String),
+    /// Scans for a session that is closed or closing (checked under its row lock).
+    #[error("session `{0}` is closed")]
+    SessionClosed(String),
+    /// This server no longer holds the session's lease: another runs its worker.
+    #[error("the lease of session `{0}` is held by another server")]
+    LeaseLost(String),
 }
 
 impl StoreError {
@@ -115,6 +122,9 @@ pub fn now_rfc3339() -> String {
 #[derive(Clone)]
 pub struct Store {
     backend: Backend,
+    /// This process's id among the servers that may share the database (random per
+    /// start): the owner named in the leases it holds (`leases`).
+    instance_id: std::sync::Arc<str>,
 }
 
 #[derive(Clone)]
@@ -275,6 +285,7 @@ impl Store {
         sqlx::migrate!("../../migrations").run(&pool).await?;
         Ok(Store {
             backend: Backend::Sqlite { pool, filename },
+            instance_id: new_instance_id(),
         })
     }
 
@@ -294,6 +305,7 @@ impl Store {
             .await?;
         Ok(Store {
             backend: Backend::Postgres { pool },
+            instance_id: new_instance_id(),
         })
     }
 
@@ -311,6 +323,18 @@ impl Store {
             Backend::Sqlite { filename, .. } => Some(filename),
             Backend::Postgres { .. } => None,
         }
+    }
+
+    /// Whether other servers may share this database (PostgreSQL): then each open
+    /// session's worker runs under a lease (`leases`) and ingest checks the session
+    /// row; a SQLite file belongs to this server alone.
+    pub fn is_shared(&self) -> bool {
+        matches!(self.backend, Backend::Postgres { .. })
+    }
+
+    /// This process's instance id (see the field).
+    pub fn instance_id(&self) -> &str {
+        &self.instance_id
     }
 
     /// Which backend this is, for logs and metrics: `sqlite` or `postgres`.
@@ -352,6 +376,19 @@ impl Store {
             }
         }
     }
+}
+
+/// A new instance id: `srv_`, the host name's first part and 8 hex digits, so that
+/// logs and the leases table say which machine holds what.
+fn new_instance_id() -> std::sync::Arc<str> {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .and_then(|h| h.trim().split('.').next().map(str::to_string))
+        .filter(|h| !h.is_empty() && h.chars().all(|c| c.is_ascii_alphanumeric() || c == '-'))
+        .unwrap_or_else(|| "host".into());
+    let suffix =
+        crate::ids::random_hex(4).unwrap_or_else(|_| format!("{:08x}", std::process::id()));
+    format!("srv_{host}_{suffix}").into()
 }
 
 /// Encodes ranges as little-endian f32 (NaN = no return), the journal's compact form.

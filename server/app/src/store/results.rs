@@ -33,6 +33,9 @@ pub struct ResultsCommit {
     pub zone_events: Vec<ZoneEvent>,
     /// Polygon occupancy of these frames by zone and minute.
     pub occupancy: Occupancy,
+    /// The lease token the worker runs under on a shared database (`leases`):
+    /// stored only while the lease still has it. None on SQLite.
+    pub lease_token: Option<i64>,
 }
 
 /// One stored track point, with the session it belongs to.

@@ -244,7 +244,11 @@ impl Store {
 const SESSION_SELECT: &str = "SELECT id, room_id, state, opened_at, closed_at, settings, scans_accepted, \
     scans_processed, scans_duplicate, scans_late, processed_seq, last_frame FROM sessions";
 
-fn session_from_row(r: &impl StoreRow) -> StoreResult<SessionRow> {
+/// [`SESSION_SELECT`] with the table named `s`, for joins.
+pub(super) const SESSION_SELECT_S: &str = "SELECT s.id, s.room_id, s.state, s.opened_at, s.closed_at, s.settings, \
+    s.scans_accepted, s.scans_processed, s.scans_duplicate, s.scans_late, s.processed_seq, s.last_frame FROM sessions s";
+
+pub(super) fn session_from_row(r: &impl StoreRow) -> StoreResult<SessionRow> {
     Ok(SessionRow {
         id: r.col(0)?,
         room_id: r.col(1)?,
