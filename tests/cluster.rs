@@ -117,25 +117,16 @@ async fn metric_or_zero(server: &Server, name: &str) -> f64 {
         .unwrap_or(0.0)
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn three_instances_share_rooms_and_take_over_a_killed_ones_sessions() {
-    let mut scenario = scenarios::face_to_face();
-    scenario.duration_s = 20.0;
-    let batches: Vec<Value> = gateway::batches(scenario.clone(), 7, 3, 0.0)
-        .into_iter()
-        .map(|b| b.body)
-        .collect();
-    let total: u64 = batches
-        .iter()
-        .map(|b| b["scans"].as_array().map_or(0, Vec::len) as u64)
-        .sum();
-
-    // One instance on its own database: the reference.
-    let db_reference = TestDb::new(Backend::Postgres);
-    let reference = Server::start_on(&db_reference, &[]);
-    let room = reference.scenario_room(&scenario).await;
+/// The tracks one instance alone makes of these batches, on a database of its own.
+async fn reference_tracks(
+    scenario: &lidarspace_core::sim::Scenario,
+    batches: &[Value],
+) -> Vec<(u64, f64, f64, f64)> {
+    let db = TestDb::new(Backend::Postgres);
+    let reference = Server::start_on(&db, &[]);
+    let room = reference.scenario_room(scenario).await;
     let session = reference.open_session(&room).await;
-    for body in &batches {
+    for body in batches {
         let (status, ack) = reference
             .post(
                 &format!("/api/v1/sessions/{session}/scans"),
@@ -155,7 +146,133 @@ async fn three_instances_share_rooms_and_take_over_a_killed_ones_sessions() {
     assert_eq!(status, 200, "{closed}");
     let expected = reference.track_points(&session, 10_000).await;
     assert!(!expected.is_empty());
-    drop(reference);
+    expected
+}
+
+/// Posts one batch, which must be acknowledged.
+async fn post(server: &Server, session: &str, body: Value) {
+    let (status, ack) = server
+        .post(
+            &format!("/api/v1/sessions/{session}/scans"),
+            Some(ADMIN),
+            body,
+        )
+        .await;
+    assert_eq!(status, 202, "{ack}");
+}
+
+/// Stops (SIGSTOP) or resumes (SIGCONT) a server process, as a long pause would.
+fn signal(server: &Server, name: &str) {
+    let status = std::process::Command::new("kill")
+        .args([name, &server.child.id().to_string()])
+        .status()
+        .expect("kill runs");
+    assert!(status.success(), "kill {name}");
+}
+
+/// Polls a metric of a server until it reaches `at_least`; the seconds it took.
+async fn wait_metric(server: &Server, name: &str, at_least: f64, within: Duration) -> f64 {
+    let started = Instant::now();
+    while metric_or_zero(server, name).await < at_least {
+        assert!(
+            started.elapsed() < within,
+            "{name} never reached {at_least}"
+        );
+        tokio::time::sleep(Duration::from_millis(25)).await;
+    }
+    started.elapsed().as_secs_f64()
+}
+
+/// An instance paused past its lease's expiry stores nothing once another has taken
+/// over: its results are fenced, its worker stops, and the tracks are still exactly
+/// the single instance's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_paused_instance_is_fenced_once_its_lease_is_taken() {
+    let mut scenario = scenarios::face_to_face();
+    scenario.duration_s = 12.0;
+    let batches: Vec<Value> = gateway::batches(scenario.clone(), 3, 3, 0.0)
+        .into_iter()
+        .map(|b| b.body)
+        .collect();
+    let expected = reference_tracks(&scenario, &batches).await;
+
+    let db = TestDb::new(Backend::Postgres);
+    let paused = Server::start_on(&db, &CHECKPOINTS);
+    let other = Server::start_on(&db, &CHECKPOINTS);
+    let room = paused.scenario_room(&scenario).await;
+    let session = paused.open_session(&room).await;
+    let third = batches.len() / 3;
+    for body in &batches[..third] {
+        post(&paused, &session, body.clone()).await;
+    }
+    // Paused with its worker's last results unstored, past the lease's expiry.
+    signal(&paused, "-STOP");
+    let takeover_s = wait_metric(
+        &other,
+        "lidarspace_lease_takeovers_total",
+        1.0,
+        Duration::from_secs(20),
+    )
+    .await;
+    for body in &batches[third..2 * third] {
+        post(&other, &session, body.clone()).await;
+    }
+    signal(&paused, "-CONT");
+    wait_metric(
+        &paused,
+        "lidarspace_leases_lost_total",
+        1.0,
+        Duration::from_secs(20),
+    )
+    .await;
+    assert_eq!(
+        metric_or_zero(&paused, "lidarspace_sessions_owned").await,
+        0.0
+    );
+    // Both still take scans; only the new owner processes them.
+    for (i, body) in batches[2 * third..].iter().enumerate() {
+        post(
+            if i % 2 == 0 { &paused } else { &other },
+            &session,
+            body.clone(),
+        )
+        .await;
+    }
+    let (status, closed) = paused
+        .post(
+            &format!("/api/v1/sessions/{session}/close"),
+            Some(ADMIN),
+            json!({}),
+        )
+        .await;
+    assert_eq!(status, 200, "{closed}");
+    let total: u64 = batches
+        .iter()
+        .map(|b| b["scans"].as_array().map_or(0, Vec::len) as u64)
+        .sum();
+    assert_eq!(closed["scans_processed"], json!(total), "{closed}");
+    let got = other.track_points(&session, 10_000).await;
+    assert_eq!(got.len(), expected.len());
+    assert!(got == expected, "tracks differ after the fenced pause");
+    eprintln!(
+        "fencing: the other instance took the paused one's session {takeover_s:.2} s after the SIGSTOP"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn three_instances_share_rooms_and_take_over_a_killed_ones_sessions() {
+    let mut scenario = scenarios::face_to_face();
+    scenario.duration_s = 20.0;
+    let batches: Vec<Value> = gateway::batches(scenario.clone(), 7, 3, 0.0)
+        .into_iter()
+        .map(|b| b.body)
+        .collect();
+    let total: u64 = batches
+        .iter()
+        .map(|b| b["scans"].as_array().map_or(0, Vec::len) as u64)
+        .sum();
+
+    let expected = reference_tracks(&scenario, &batches).await;
 
     // Three instances on one database; two rooms, opened on instances 0 and 1.
     let db = TestDb::new(Backend::Postgres);

@@ -14,3 +14,7 @@ CREATE TABLE session_leases (
 -- A close asked on any server: ingest into the session stops at once (the journal
 -- append checks it under the session row's lock), the owner's worker drains and closes.
 ALTER TABLE sessions ADD COLUMN close_requested BOOLEAN NOT NULL DEFAULT false;
+-- Session numbers ("newest first" order) from a sequence: servers opening sessions at
+-- once would read the same MAX(seq).
+CREATE SEQUENCE session_numbers;
+SELECT setval('session_numbers', COALESCE((SELECT MAX(seq) FROM sessions), 0) + 1, false);

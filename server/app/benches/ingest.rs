@@ -19,6 +19,11 @@
 //! instead of SQLite: a fresh database on that server per run (created with `psql`,
 //! dropped after it).
 //!
+//! `--watch-elsewhere` (realtime on PostgreSQL only) starts a second server on the same
+//! database and connects the live clients to it: the sessions' workers run on the first
+//! (which opened them), so every frame crosses servers (relayed through PostgreSQL's
+//! `LISTEN/NOTIFY`, issue #23) and the latency includes the hop.
+//!
 //! Modes:
 //! - `full`: every sensor posts its 4-scan batches (1081 beams) back to back, as fast
 //!   as the server answers (3 concurrent posters per room). The clock stops when every
@@ -102,6 +107,7 @@ fn parse_floats(s: &str) -> anyhow::Result<Floats> {
 struct Options {
     runs: usize,
     floats: Floats,
+    watch_elsewhere: bool,
     plans: Vec<(Mode, Format, usize, usize)>,
 }
 
@@ -138,6 +144,7 @@ fn options() -> anyhow::Result<Options> {
         .map(|f| parse_floats(&f))
         .transpose()?
         .unwrap_or(Floats::Digits17);
+    let mut watch_elsewhere = false;
     let mut it = args.iter();
     while let Some(arg) = it.next() {
         let mut value = || {
@@ -152,6 +159,7 @@ fn options() -> anyhow::Result<Options> {
             "--seconds" => seconds = Some(value()?.parse()?),
             "--runs" => runs = value()?.parse()?,
             "--floats" => floats = parse_floats(value()?)?,
+            "--watch-elsewhere" => watch_elsewhere = true,
             other => anyhow::bail!("unknown argument `{other}` (see the bench's doc)"),
         }
     }
@@ -167,9 +175,14 @@ fn options() -> anyhow::Result<Options> {
             plan(Mode::Realtime, format.unwrap_or(Format::Json)),
         ],
     };
+    anyhow::ensure!(
+        !watch_elsewhere || bench_postgres().is_some(),
+        "--watch-elsewhere needs LIDARSPACE_BENCH_POSTGRES (servers share only a PostgreSQL database)"
+    );
     Ok(Options {
         runs: runs.max(1),
         floats,
+        watch_elsewhere,
         plans,
     })
 }
@@ -193,8 +206,11 @@ struct Figures {
 struct Server {
     child: Child,
     base: String,
+    /// Its `--database`.
+    url: String,
     _dir: tempfile::TempDir,
-    /// The PostgreSQL server and database of this run, dropped with it.
+    /// The PostgreSQL server and database of this run, dropped with it (None for a
+    /// second server on another's database).
     postgres: Option<(String, String)>,
 }
 
@@ -241,10 +257,23 @@ impl Server {
             Some((base, name)) => format!("{base}/{name}"),
             None => format!("sqlite://{}", db.display()),
         };
+        Server::spawn(url, dir, postgres)
+    }
+
+    /// Another server on this one's (PostgreSQL) database.
+    fn start_beside(&self) -> anyhow::Result<Server> {
+        Server::spawn(self.url.clone(), tempfile::tempdir()?, None)
+    }
+
+    fn spawn(
+        url: String,
+        dir: tempfile::TempDir,
+        postgres: Option<(String, String)>,
+    ) -> anyhow::Result<Server> {
         let mut child = Command::new(env!("CARGO_BIN_EXE_lidarspace"))
             .args(["serve", "--bind", "127.0.0.1:0", "--admin-token", ADMIN])
             .arg("--database")
-            .arg(url)
+            .arg(&url)
             .env("RUST_LOG", "warn")
             .stdout(Stdio::piped())
             .spawn()?;
@@ -265,6 +294,7 @@ impl Server {
         Ok(Server {
             child,
             base,
+            url,
             _dir: dir,
             postgres,
         })
@@ -447,9 +477,16 @@ async fn run_once(
     floats: Floats,
     n_rooms: usize,
     seconds: usize,
+    watch_elsewhere: bool,
 ) -> anyhow::Result<Figures> {
     let server = Server::start()?;
     let base = server.base.clone();
+    let watcher = if watch_elsewhere {
+        Some(server.start_beside()?)
+    } else {
+        None
+    };
+    let live_base = watcher.as_ref().map_or(base.clone(), |w| w.base.clone());
     let client = reqwest::Client::builder()
         .pool_max_idle_per_host(512)
         .build()?;
@@ -483,7 +520,7 @@ async fn run_once(
         for (room_id, timeline) in room_ids.iter().zip(&timelines) {
             let url = format!(
                 "{}/api/v1/rooms/{room_id}/live",
-                base.replacen("http", "ws", 1)
+                live_base.replacen("http", "ws", 1)
             );
             let mut request = url.into_client_request()?;
             request
@@ -591,6 +628,7 @@ async fn run_once(
     }
     let total = started.elapsed().as_secs_f64();
     let cpu = server.cpu_seconds() - cpu_before;
+    drop(watcher);
     drop(server);
     for c in clients {
         c.abort();
@@ -684,7 +722,8 @@ async fn main() -> anyhow::Result<()> {
             (Format::Binary, _) => "",
         };
         let name = format!(
-            "{} {}{floats} {}x3",
+            "{}{} {}{floats} {}x3",
+            if options.watch_elsewhere { "x-" } else { "" },
             if mode == Mode::Full {
                 "full"
             } else {
@@ -695,7 +734,15 @@ async fn main() -> anyhow::Result<()> {
         );
         let mut runs = Vec::new();
         for i in 0..options.runs {
-            let f = run_once(mode, format, options.floats, n_rooms, seconds).await?;
+            let f = run_once(
+                mode,
+                format,
+                options.floats,
+                n_rooms,
+                seconds,
+                options.watch_elsewhere,
+            )
+            .await?;
             row(&format!("{name} #{}", i + 1), &f);
             runs.push(f);
         }

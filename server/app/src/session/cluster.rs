@@ -41,8 +41,11 @@ pub const LEASE_TTL_S: f64 = 4.0;
 /// How often the keeper renews, takes expired leases and looks for closes.
 const RENEW_EVERY: Duration = Duration::from_secs(1);
 /// Expired leases one server takes per round, so a dead server's sessions spread
-/// over the survivors instead of all going to the first to look.
-const TAKE_PER_TICK: i64 = 8;
+/// over the survivors instead of all going to the first to look. (At its start a
+/// server takes every session nobody runs: after a restart of a lone server they
+/// are all its own.)
+const TAKE_PER_TICK: i64 = 32;
+const TAKE_AT_START: i64 = 100_000;
 /// Chunks of frames waiting for the relay; beyond it they are dropped and counted.
 pub const RELAY_QUEUE: usize = 1024;
 /// The channel on which owners relay frames: `{"i": instance, "s": session, "f": [frames]}`.
@@ -67,7 +70,7 @@ struct LivePayload {
 /// Takes the leases nobody holds (sessions left open by a previous run) at once,
 /// then keeps leases, relays and listens in the background.
 pub async fn start(sessions: Sessions, relayed: mpsc::Receiver<Relayed>) -> StoreResult<()> {
-    round(&sessions).await;
+    round(&sessions, TAKE_AT_START).await;
     tokio::spawn(keep_leases(sessions.clone()));
     tokio::spawn(relay(sessions.clone(), relayed));
     tokio::spawn(listen(sessions));
@@ -80,13 +83,13 @@ async fn keep_leases(sessions: Sessions) {
     every.tick().await;
     loop {
         every.tick().await;
-        round(&sessions).await;
+        round(&sessions, TAKE_PER_TICK).await;
     }
 }
 
 /// One round of the keeper: renew, stop what was lost, close what was asked,
 /// retire followed sessions that closed, take expired leases, follow watched rooms.
-async fn round(sessions: &Sessions) {
+async fn round(sessions: &Sessions, take: i64) {
     let inner = &sessions.inner;
     if inner.shutting_down.load(Ordering::Acquire) {
         return;
@@ -160,7 +163,7 @@ async fn round(sessions: &Sessions) {
         Err(e) => tracing::warn!(error = %e, "reading session states failed; retrying next round"),
     }
 
-    match store.unleased_open_sessions(TAKE_PER_TICK).await {
+    match store.unleased_open_sessions(take).await {
         Ok(rows) => {
             for row in rows {
                 // One of ours whose renewal failed a while: renewing keeps its token.

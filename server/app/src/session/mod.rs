@@ -107,6 +107,9 @@ pub struct SessionHandle {
     lease_token: Option<i64>,
     /// The lease was lost to another server: the worker stops without storing more.
     fenced: AtomicBool,
+    /// Whether this server's commits are all there is (SQLite): then the inbox holds
+    /// every new row in order. On a shared database it only wakes the worker.
+    inbox_complete: bool,
     /// Another handle of this server now stands for the session (a followed one became
     /// owned, or an owned one lost its lease): live streams move over to it.
     superseded: watch::Sender<bool>,
@@ -181,7 +184,12 @@ impl SessionHandle {
             .fetch_add(rows.len(), std::sync::atomic::Ordering::Relaxed);
         {
             let mut inbox = self.inbox.lock().unwrap_or_else(recover);
-            if inbox.incomplete || inbox.rows.len() + rows.len() > INBOX_ROWS {
+            // On a shared database another server may have appended rows with smaller
+            // seqs that are not here: the worker reads the journal, which has them all.
+            if !self.inbox_complete
+                || inbox.incomplete
+                || inbox.rows.len() + rows.len() > INBOX_ROWS
+            {
                 inbox.incomplete = true;
                 inbox.rows = Vec::new();
             } else {
@@ -718,6 +726,7 @@ impl Sessions {
             owned,
             lease_token,
             fenced: AtomicBool::new(false),
+            inbox_complete: !self.inner.store.is_shared(),
             superseded: watch::channel(false).0,
             room_extent,
             sensors,

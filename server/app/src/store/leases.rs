@@ -3,7 +3,8 @@
 //!
 //! A lease names its owner (an instance id) and a token raised by every acquisition;
 //! it expires `ttl` after its last renewal by the database's own clock, so servers'
-//! clocks never matter. Any server may take an expired lease. The owner's results go
+//! clocks never matter. Any server may take an expired lease, or at once one whose
+//! owner has no connection left (`pg_stat_activity`: a crashed server's are closed). The owner's results go
 //! in only while the lease still has the token they were made under
 //! (`journal_pg::results_in`), so a server that paused or lost its connection past
 //! the expiry cannot store anything once another has taken over. On SQLite (one
@@ -20,19 +21,26 @@ use super::{Backend, SessionRow, Store, StoreResult};
 /// The database clock, seconds since the epoch.
 const NOW: &str = "EXTRACT(EPOCH FROM clock_timestamp())::float8";
 
+/// Whether the owner of lease `l` has no connection to the database: its process is
+/// gone (a crash closes its connections at once), so its lease need not run out.
+/// A paused or cut-off owner keeps them until the server notices, and its lease
+/// runs its course.
+const OWNER_GONE: &str =
+    "NOT EXISTS (SELECT 1 FROM pg_stat_activity a WHERE a.application_name = l.owner)";
+
 impl Store {
-    /// Takes the session's lease for this server when nobody holds it or it has
-    /// expired; the new token, or None when another server holds it.
+    /// Takes the session's lease for this server when nobody holds it, it has
+    /// expired or its owner is gone; the new token, or None when another server holds it.
     pub async fn acquire_lease(&self, session_id: &str, ttl_s: f64) -> StoreResult<Option<i64>> {
         let Backend::Postgres { pool } = &self.backend else {
             return Ok(Some(1));
         };
         let row = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "INSERT INTO session_leases (session_id, owner, token, expires_at) \
+            "INSERT INTO session_leases AS l (session_id, owner, token, expires_at) \
              SELECT id, $2, 1, {NOW} + $3 FROM sessions WHERE id = $1 AND state = 'open' \
              ON CONFLICT (session_id) DO UPDATE SET owner = excluded.owner, \
-             token = session_leases.token + 1, expires_at = excluded.expires_at \
-             WHERE session_leases.expires_at < {NOW} RETURNING token"
+             token = l.token + 1, expires_at = excluded.expires_at \
+             WHERE l.expires_at < {NOW} OR {OWNER_GONE} RETURNING token"
         )))
         .bind(session_id)
         .bind(self.instance_id())
@@ -88,14 +96,14 @@ impl Store {
     }
 
     /// Up to `limit` open sessions, oldest first, whose worker runs nowhere: no lease,
-    /// or one that has expired.
+    /// one that has expired, or one whose owner is gone.
     pub async fn unleased_open_sessions(&self, limit: i64) -> StoreResult<Vec<SessionRow>> {
         let Backend::Postgres { pool } = &self.backend else {
             return Ok(Vec::new());
         };
         let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
             "{SESSION_SELECT_S} LEFT JOIN session_leases l ON l.session_id = s.id \
-             WHERE s.state = 'open' AND (l.session_id IS NULL OR l.expires_at < {NOW}) \
+             WHERE s.state = 'open' AND (l.session_id IS NULL OR l.expires_at < {NOW} OR {OWNER_GONE}) \
              ORDER BY s.seq LIMIT $1"
         )))
         .bind(limit)

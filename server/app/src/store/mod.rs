@@ -149,6 +149,9 @@ pub(crate) trait Dialect {
     fn session_id_unindexed(&self) -> &'static str;
     /// `LIMIT` with no bound, before an `OFFSET`.
     fn no_limit(&self) -> &'static str;
+    /// The next session's number (PostgreSQL: a sequence, since several servers may
+    /// open sessions at once; SQLite's one writer may take the largest plus one).
+    fn next_session_number(&self) -> &'static str;
     /// The number at `key` of the JSON text in `column`.
     fn json_number(&self, column: &str, key: &str) -> String;
     /// `expr` truncated towards zero to a 64-bit integer (PostgreSQL's cast rounds).
@@ -168,6 +171,9 @@ impl Dialect for SqlitePool {
     }
     fn no_limit(&self) -> &'static str {
         "LIMIT -1"
+    }
+    fn next_session_number(&self) -> &'static str {
+        "(SELECT COALESCE(MAX(seq), 0) + 1 FROM sessions)"
     }
     fn json_number(&self, column: &str, key: &str) -> String {
         format!("json_extract({column}, '$.{key}')")
@@ -190,6 +196,9 @@ impl Dialect for PgPool {
     }
     fn no_limit(&self) -> &'static str {
         "LIMIT ALL"
+    }
+    fn next_session_number(&self) -> &'static str {
+        "nextval('session_numbers')"
     }
     fn json_number(&self, column: &str, key: &str) -> String {
         format!("CAST({column}::jsonb ->> '{key}' AS DOUBLE PRECISION)")
@@ -290,7 +299,10 @@ impl Store {
     }
 
     async fn open_postgres(url: &str) -> StoreResult<Store> {
-        let options = PgConnectOptions::from_str(url)?;
+        let instance_id = new_instance_id();
+        // Its connections name the instance, so that the others see in
+        // `pg_stat_activity` whether it is still there (`leases`).
+        let options = PgConnectOptions::from_str(url)?.application_name(&instance_id);
         let pool = PgPoolOptions::new()
             // Kept open: a PostgreSQL connection costs a backend process, which a
             // restarted server's first requests would otherwise wait for.
@@ -305,7 +317,7 @@ impl Store {
             .await?;
         Ok(Store {
             backend: Backend::Postgres { pool },
-            instance_id: new_instance_id(),
+            instance_id,
         })
     }
 
@@ -378,13 +390,15 @@ impl Store {
     }
 }
 
-/// A new instance id: `srv_`, the host name's first part and 8 hex digits, so that
-/// logs and the leases table say which machine holds what.
+/// A new instance id: `srv_`, the host name's first part (at most 40 characters) and 8
+/// hex digits, so that logs and the leases table say which machine holds what; within
+/// PostgreSQL's 63 characters of `application_name`.
 fn new_instance_id() -> std::sync::Arc<str> {
     let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
         .ok()
         .and_then(|h| h.trim().split('.').next().map(str::to_string))
         .filter(|h| !h.is_empty() && h.chars().all(|c| c.is_ascii_alphanumeric() || c == '-'))
+        .map(|h| h.chars().take(40).collect::<String>())
         .unwrap_or_else(|| "host".into());
     let suffix =
         crate::ids::random_hex(4).unwrap_or_else(|_| format!("{:08x}", std::process::id()));

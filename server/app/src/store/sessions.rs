@@ -5,7 +5,7 @@ use lidarspace_model::SessionState;
 use sqlx::{AssertSqlSafe, Row};
 
 use super::rooms::{settings_json, stored_settings};
-use super::{Column, Param, Store, StoreError, StoreResult, StoreRow, now_rfc3339};
+use super::{Column, Dialect, Param, Store, StoreError, StoreResult, StoreRow, now_rfc3339};
 
 /// A session as stored.
 #[derive(Clone, Debug)]
@@ -35,10 +35,11 @@ impl Store {
     ) -> StoreResult<SessionRow> {
         on_pool!(self, |pool| {
             let opened_at = now_rfc3339();
-            sqlx::query(
+            sqlx::query(AssertSqlSafe(format!(
                 "INSERT INTO sessions (id, room_id, seq, state, opened_at, settings) \
-             VALUES ($1, $2, (SELECT COALESCE(MAX(seq), 0) + 1 FROM sessions), 'open', $3, $4)",
-            )
+             VALUES ($1, $2, {}, 'open', $3, $4)",
+                pool.next_session_number()
+            )))
             .bind(id)
             .bind(room_id)
             .bind(&opened_at)
