@@ -24,6 +24,12 @@
 //! (which opened them), so every frame crosses servers (relayed through PostgreSQL's
 //! `LISTEN/NOTIFY`, issue #23) and the latency includes the hop.
 //!
+//! `takeover` (PostgreSQL only): three servers on one database; every session is opened
+//! on the first, the sensors post in real time to the other two, and halfway through the
+//! first is SIGKILLed. Figures per run: seconds from the kill until the survivors own
+//! every session (`lidarspace_sessions_owned`), and until every session has processed
+//! a scan more than at the kill (the slowest room).
+//!
 //! Modes:
 //! - `full`: every sensor posts its 4-scan batches (1081 beams) back to back, as fast
 //!   as the server answers (3 concurrent posters per room). The clock stops when every
@@ -66,6 +72,7 @@ const SCAN_PERIOD_S: f64 = 0.025;
 enum Mode {
     Full,
     Realtime,
+    Takeover,
 }
 
 #[derive(Clone, Copy, PartialEq)]
@@ -154,6 +161,7 @@ fn options() -> anyhow::Result<Options> {
         match arg.as_str() {
             "full" => mode = Some(Mode::Full),
             "realtime" => mode = Some(Mode::Realtime),
+            "takeover" => mode = Some(Mode::Takeover),
             "--format" => format = Some(parse_format(value()?)?),
             "--rooms" => rooms = Some(value()?.parse()?),
             "--seconds" => seconds = Some(value()?.parse()?),
@@ -166,6 +174,7 @@ fn options() -> anyhow::Result<Options> {
     let plan = |mode: Mode, format: Format| match mode {
         Mode::Full => (mode, format, rooms.unwrap_or(6), seconds.unwrap_or(20)),
         Mode::Realtime => (mode, format, rooms.unwrap_or(30), seconds.unwrap_or(30)),
+        Mode::Takeover => (mode, format, rooms.unwrap_or(10), seconds.unwrap_or(20)),
     };
     let plans = match mode {
         Some(m) => vec![plan(m, format.unwrap_or(Format::Json))],
@@ -175,6 +184,10 @@ fn options() -> anyhow::Result<Options> {
             plan(Mode::Realtime, format.unwrap_or(Format::Json)),
         ],
     };
+    anyhow::ensure!(
+        mode != Some(Mode::Takeover) || bench_postgres().is_some(),
+        "takeover needs LIDARSPACE_BENCH_POSTGRES (servers share only a PostgreSQL database)"
+    );
     anyhow::ensure!(
         !watch_elsewhere || bench_postgres().is_some(),
         "--watch-elsewhere needs LIDARSPACE_BENCH_POSTGRES (servers share only a PostgreSQL database)"
@@ -667,6 +680,130 @@ async fn run_once(
     })
 }
 
+/// A counter or gauge of a server's `/metrics` (0 when absent or unreachable).
+async fn metric(client: &reqwest::Client, base: &str, name: &str) -> f64 {
+    let Ok(resp) = client.get(format!("{base}/metrics")).send().await else {
+        return 0.0;
+    };
+    let text = resp.text().await.unwrap_or_default();
+    text.lines()
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.trim().parse().ok())
+        .unwrap_or(0.0)
+}
+
+/// Scans a session has processed, as the API says.
+async fn processed(client: &reqwest::Client, base: &str, session_id: &str) -> i64 {
+    let Ok(resp) = client
+        .get(format!("{base}/api/v1/sessions/{session_id}"))
+        .bearer_auth(ADMIN)
+        .send()
+        .await
+    else {
+        return -1;
+    };
+    let session: Value = resp.json().await.unwrap_or_default();
+    session["scans_processed"].as_i64().unwrap_or(-1)
+}
+
+/// One takeover run (see the module doc): (all owned again, every room processing), seconds.
+async fn takeover_once(
+    format: Format,
+    floats: Floats,
+    n_rooms: usize,
+    seconds: usize,
+) -> anyhow::Result<(f64, f64)> {
+    // The survivors: the first holds the database (dropped with it).
+    let survivor = Server::start()?;
+    let other = survivor.start_beside()?;
+    let victim = survivor.start_beside()?;
+    let client = reqwest::Client::builder()
+        .pool_max_idle_per_host(512)
+        .build()?;
+    let mut scenario = scenarios::three_rectangles();
+    scenario.duration_s = seconds as f64;
+    let posts = Arc::new(bodies(&scenario, 1, format, floats)?);
+    let room_ids = rooms(&client, &victim.base, &scenario, n_rooms).await?;
+    let mut sessions = Vec::new();
+    for room_id in &room_ids {
+        sessions.push(open_session(&client, &victim.base, room_id).await?);
+    }
+    let bases = [survivor.base.clone(), other.base.clone()];
+    let started = Instant::now();
+    let first_stamp = posts
+        .iter()
+        .filter_map(|p| p.first().map(|(s, _)| *s))
+        .fold(f64::INFINITY, f64::min);
+    let mut tasks = Vec::new();
+    for (room, session_id) in sessions.iter().enumerate() {
+        for sensor in 0..posts.len() {
+            let (client, posts) = (client.clone(), posts.clone());
+            let url = format!(
+                "{}/api/v1/sessions/{session_id}/scans",
+                bases[(room + sensor) % 2]
+            );
+            tasks.push(tokio::spawn(async move {
+                for (stamp, body) in &posts[sensor] {
+                    let due = started + Duration::from_secs_f64((stamp - first_stamp).max(0.0));
+                    tokio::time::sleep_until(due.into()).await;
+                    let _ = client
+                        .post(&url)
+                        .bearer_auth(ADMIN)
+                        .header("content-type", format.content_type())
+                        .body(body.clone())
+                        .send()
+                        .await;
+                }
+            }));
+        }
+    }
+    tokio::time::sleep(Duration::from_secs_f64(seconds as f64 / 2.0)).await;
+    let mut at_kill = Vec::new();
+    for session_id in &sessions {
+        at_kill.push(processed(&client, &survivor.base, session_id).await);
+    }
+    let killed = Instant::now();
+    drop(victim);
+    let mut owned_s = None;
+    let mut processing_s = None;
+    while owned_s.is_none() || processing_s.is_none() {
+        anyhow::ensure!(
+            killed.elapsed() < Duration::from_secs(60),
+            "no takeover within 60 s"
+        );
+        if owned_s.is_none() {
+            let mut owned = 0.0;
+            for base in &bases {
+                owned += metric(&client, base, "lidarspace_sessions_owned").await;
+            }
+            if owned >= n_rooms as f64 {
+                owned_s = Some(killed.elapsed().as_secs_f64());
+            }
+        }
+        if processing_s.is_none() {
+            let mut all = true;
+            for (session_id, before) in sessions.iter().zip(&at_kill) {
+                all &= processed(&client, &survivor.base, session_id).await > *before;
+            }
+            if all {
+                processing_s = Some(killed.elapsed().as_secs_f64());
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    for t in tasks {
+        t.await?;
+    }
+    for session_id in &sessions {
+        close_session(&client, &survivor.base, session_id).await?;
+    }
+    drop(other);
+    drop(survivor);
+    Ok((
+        owned_s.unwrap_or(f64::NAN),
+        processing_s.unwrap_or(f64::NAN),
+    ))
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
@@ -716,6 +853,25 @@ async fn main() -> anyhow::Result<()> {
         "refused"
     );
     for (mode, format, n_rooms, seconds) in options.plans {
+        if mode == Mode::Takeover {
+            let mut owned = Vec::new();
+            let mut processing = Vec::new();
+            for i in 0..options.runs {
+                let (o, p) = takeover_once(format, options.floats, n_rooms, seconds).await?;
+                println!(
+                    "takeover {n_rooms} rooms #{}: all owned again {o:.3} s after the kill, every room processing {p:.3} s",
+                    i + 1
+                );
+                owned.push(o);
+                processing.push(p);
+            }
+            println!(
+                "takeover {n_rooms} rooms median: all owned {:.3} s, every room processing {:.3} s",
+                median(owned),
+                median(processing)
+            );
+            continue;
+        }
         let floats = match (format, options.floats) {
             (Format::Json, Floats::Shortest) => " shortest",
             (Format::Json, Floats::Digits17) => " 17-digit",
@@ -724,10 +880,10 @@ async fn main() -> anyhow::Result<()> {
         let name = format!(
             "{}{} {}{floats} {}x3",
             if options.watch_elsewhere { "x-" } else { "" },
-            if mode == Mode::Full {
-                "full"
-            } else {
-                "realtime"
+            match mode {
+                Mode::Full => "full",
+                Mode::Realtime => "realtime",
+                Mode::Takeover => "takeover",
             },
             format.name(),
             n_rooms

@@ -263,10 +263,11 @@ async fn results_in(
     instance_id: &str,
 ) -> StoreResult<()> {
     if let Some(token) = commit.lease_token {
-        // Fencing: the lease row stays locked to the commit, so a takeover waits for
-        // it, and once one has happened this finds another token and stores nothing.
+        // Fencing: this transaction holds the session's row (`lock_sessions`), which a
+        // takeover locks before it raises the token (`leases::acquire_lease`); so either
+        // the takeover waits for this commit, or this finds the new token and stores nothing.
         let held = sqlx::query(
-            "SELECT 1 FROM session_leases WHERE session_id = $1 AND owner = $2 AND token = $3 FOR SHARE",
+            "SELECT 1 FROM session_leases WHERE session_id = $1 AND owner = $2 AND token = $3",
         )
         .bind(&commit.session_id)
         .bind(instance_id)

@@ -35,9 +35,23 @@ impl Store {
         let Backend::Postgres { pool } = &self.backend else {
             return Ok(Some(1));
         };
+        let mut tx = pool.begin().await?;
+        // The session's row first, as every journal append and results commit takes it:
+        // a results commit under the old token either finishes before this takeover or
+        // finds the new token (`journal_pg::results_in`). Lease rows themselves are only
+        // ever locked one statement at a time, so renewals never deadlock with commits.
+        let open = sqlx::query(
+            "SELECT 1 FROM sessions WHERE id = $1 AND state = 'open' FOR NO KEY UPDATE",
+        )
+        .bind(session_id)
+        .fetch_optional(&mut *tx)
+        .await?;
+        if open.is_none() {
+            return Ok(None);
+        }
         let row = sqlx::query(sqlx::AssertSqlSafe(format!(
             "INSERT INTO session_leases AS l (session_id, owner, token, expires_at) \
-             SELECT id, $2, 1, {NOW} + $3 FROM sessions WHERE id = $1 AND state = 'open' \
+             VALUES ($1, $2, 1, {NOW} + $3) \
              ON CONFLICT (session_id) DO UPDATE SET owner = excluded.owner, \
              token = l.token + 1, expires_at = excluded.expires_at \
              WHERE l.expires_at < {NOW} OR {OWNER_GONE} RETURNING token"
@@ -45,8 +59,9 @@ impl Store {
         .bind(session_id)
         .bind(self.instance_id())
         .bind(ttl_s)
-        .fetch_optional(pool)
+        .fetch_optional(&mut *tx)
         .await?;
+        tx.commit().await?;
         Ok(row.map(|r| r.try_get(0)).transpose()?)
     }
 
