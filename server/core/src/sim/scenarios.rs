@@ -7,11 +7,12 @@
 //! two people side by side, and people present before any background is known.
 //!
 //! Paths keep every torso at least ~0.6 m (centre to centre) from every other
-//! (except `side_by_side`, by design) and clear of the furniture.
+//! (except `side_by_side` and `arm_in_arm`, by design) and clear of the furniture.
 //!
 //! [`harder`] lists the real-room scenarios of issue #21, kept apart so the
 //! benches that score [`all`] keep their figures: twelve people, two runners,
-//! a person standing from the first scan, a child, a sensor that goes silent.
+//! a person standing from the first scan, a child, a sensor that goes silent,
+//! two people arm in arm (one merged blob that splits).
 
 use nalgebra::Point2;
 
@@ -71,6 +72,7 @@ pub fn harder() -> Vec<Scenario> {
         standing_from_start(),
         child(),
         sensor_goes_silent(),
+        arm_in_arm(),
     ]
 }
 
@@ -558,6 +560,38 @@ pub fn sensor_goes_silent() -> Scenario {
     s
 }
 
+/// Gap between the two torso ellipses of [`arm_in_arm`] while they walk together, metres.
+pub const ARM_IN_ARM_GAP_M: f64 = 0.02;
+
+/// Harder: two people walking arm in arm, shoulders touching (torso ellipses
+/// 2 cm apart, in step, so every sensor sees one merged blob) along 2.6 m, then
+/// splitting 1.5 m apart over 1.44 m and back together, back and forth at
+/// 0.9 m/s (9 s a round trip): together 2.9 s at first and 5.8 s through each
+/// west turn, apart 3.2 s round each east end; three splits and three joins; 2 s + 25 s.
+pub fn arm_in_arm() -> Scenario {
+    let (wa, wb) = (0.42, 0.40);
+    let ya = 2.0;
+    let yb = ya + 0.5 * (wa + wb) + ARM_IN_ARM_GAP_M;
+    let walker = |y: f64, spread: f64, width: f64, depth: f64| {
+        let mut w = Walker::new(Path::Polyline {
+            points: vec![p(1.0, y), p(3.6, y), p(4.8, y + spread)],
+            closed: false,
+            speed: 0.9,
+        })
+        .with_torso(width, depth);
+        // Linked arms hardly swing.
+        w.arm_swing_m = 0.05;
+        w
+    };
+    scenario(
+        "arm_in_arm",
+        "Two people walk arm in arm (one merged blob), split apart and join again, back and forth.",
+        vec![walker(ya, -0.75, wa, 0.25), walker(yb, 0.75, wb, 0.23)],
+        PAPER_EMPTY_LEAD_S,
+        25.0,
+    )
+}
+
 /// Extra (bumped-sensor detection, issue #21): `three_rectangles` with `lrf-b`
 /// knocked 3 cm (towards the room, along its view) and turned 1° at 12 s (its registered pose stays); 2 s + 28 s.
 pub fn sensor_bumped() -> Scenario {
@@ -657,13 +691,58 @@ mod tests {
     #[test]
     fn names_are_unique_and_found() {
         assert_eq!(super::all().len(), 10);
-        assert_eq!(harder().len(), 5);
+        assert_eq!(harder().len(), 6);
         let all: Vec<Scenario> = super::all().into_iter().chain(harder()).collect();
         for (i, s) in all.iter().enumerate() {
             assert!(all[i + 1..].iter().all(|o| o.name != s.name));
             assert_eq!(by_name(s.name).as_ref(), Some(s));
         }
         assert!(by_name("nope").is_none());
+    }
+
+    /// Arm in arm: while together the torso ellipses are parallel and 0–3 cm
+    /// apart (one blob), they never overlap, and they split 1.5 m apart and join
+    /// again several times.
+    #[test]
+    fn arm_in_arm_touches_then_splits_and_joins() {
+        let s = arm_in_arm();
+        let (a, b) = (&s.walkers[0], &s.walkers[1]);
+        let (mut together, mut splits, mut was_together) = (0usize, 0usize, true);
+        let mut widest: f64 = 0.0;
+        let steps = ((s.duration_s - s.empty_lead_s) / 0.01) as usize;
+        for k in 0..steps {
+            let t = k as f64 * 0.01;
+            let (ba, bb) = (a.body_at(t), b.body_at(t));
+            let d = (bb.centre - ba.centre).norm();
+            widest = widest.max(d);
+            // Torso outlines: no point of one inside the other.
+            for j in 0..72 {
+                let phi = j as f64 * std::f64::consts::TAU / 72.0;
+                let left = nalgebra::Vector2::new(-ba.forward.y, ba.forward.x);
+                let q = ba.centre
+                    + ba.forward * (0.5 * a.torso_depth_m * phi.cos())
+                    + left * (0.5 * a.torso_width_m * phi.sin());
+                let r = q - bb.centre;
+                let left_b = nalgebra::Vector2::new(-bb.forward.y, bb.forward.x);
+                let u = r.dot(&bb.forward) / (0.5 * b.torso_depth_m);
+                let v = r.dot(&left_b) / (0.5 * b.torso_width_m);
+                assert!(u * u + v * v > 1.0, "torsos overlap at {t}");
+            }
+            let gap = d - 0.5 * (a.torso_width_m + b.torso_width_m);
+            let parallel = ba.forward.dot(&bb.forward) > 1.0 - 1e-9;
+            let is_together = parallel && gap < 0.03;
+            if is_together {
+                assert!(gap >= 0.0, "{gap} at {t}");
+                together += 1;
+            }
+            if was_together && !is_together {
+                splits += 1;
+            }
+            was_together = is_together;
+        }
+        assert!(together * 2 > steps, "together {together} of {steps}");
+        assert!(widest > 1.5, "{widest}");
+        assert_eq!(splits, 3);
     }
 
     #[test]
@@ -742,7 +821,12 @@ mod tests {
                 }
             }
             if s.walkers.len() > 1 {
-                let bar = if s.name == "side_by_side" { 0.49 } else { 0.6 };
+                let bar = match s.name {
+                    "side_by_side" => 0.49,
+                    // Shoulders touching: the torsos' half widths plus the gap.
+                    "arm_in_arm" => 0.41 + ARM_IN_ARM_GAP_M - 0.001,
+                    _ => 0.6,
+                };
                 assert!(min_gap >= bar, "{}: people come {min_gap} m close", s.name);
             }
             for w in &s.walkers {
