@@ -9,6 +9,11 @@
 //! learns its person's torso size from fits that saw the torso from several
 //! sensors, and its orientation from its heading; both are handed back to the
 //! fit as a [`ShapeHint`], which keeps single-arc fits unbiased.
+//!
+//! Two reported tracks on one person (closer than 0.75 `merge_m`) are one too
+//! many: the one seen less recently or less often goes, unless both are
+//! established (a second old) and were just updated from separate fits whose
+//! torsos overlap by less than half: two people in contact, arm in arm.
 
 use nalgebra::{Matrix2, Matrix4, Vector2, Vector4};
 use serde::{Deserialize, Serialize};
@@ -16,6 +21,10 @@ use serde::{Deserialize, Serialize};
 use super::Person;
 use super::assignment::Assigner;
 use super::ellipse::{EllipseFit, ShapeHint};
+
+/// Age from which a track counts as established (two established tracks in
+/// contact are two people), seconds.
+const ESTABLISHED_S: f64 = 1.0;
 
 /// Tracking parameters, from `Settings`.
 #[derive(Clone, Copy, Debug)]
@@ -268,17 +277,25 @@ impl Tracker {
                     .iter()
                     .any(|c| (c.0 - t.state[0]).powi(2) + (c.1 - t.state[1]).powi(2) < merge2)
         });
-        // Two reported tracks on one person: the one seen less often goes.
+        // Two reported tracks on one person: the one seen less often goes. Two
+        // established tracks both just updated from separate segments whose
+        // torsos overlap by less than half are two people in contact (arm in
+        // arm), not one (a young fragment still goes).
         let duplicate2 = 0.5625 * merge2;
         let mut k = 0;
         while k < self.tracks.len() {
             let t = &self.tracks[k];
             let dominated = t.status != TrackStatus::Tentative
                 && self.tracks.iter().enumerate().any(|(j, o)| {
+                    let d2 = (o.state[0] - t.state[0]).powi(2) + (o.state[1] - t.state[1]).powi(2);
+                    let both_seen = t.last_update == stamp
+                        && o.last_update == stamp
+                        && stamp - t.born >= ESTABLISHED_S
+                        && stamp - o.born >= ESTABLISHED_S;
                     j != k
                         && o.status != TrackStatus::Tentative
-                        && (o.state[0] - t.state[0]).powi(2) + (o.state[1] - t.state[1]).powi(2)
-                            < duplicate2
+                        && d2 < duplicate2
+                        && !(both_seen && touching_not_overlapping(t, o, d2))
                         && (o.last_update > t.last_update
                             || (o.last_update == t.last_update && (o.hits, j) > (t.hits, k)))
                 });
@@ -357,6 +374,24 @@ impl Tracker {
         }
         out.sort_by_key(|p| p.track_id);
     }
+}
+
+/// Whether the torsos of tracks `a` and `b` (learned sizes and orientations),
+/// `d2` apart squared, overlap by less than half their extents along the line
+/// between their centres.
+fn touching_not_overlapping(a: &Track, b: &Track, d2: f64) -> bool {
+    let d = d2.sqrt();
+    if d <= 1e-9 {
+        return false;
+    }
+    let (ux, uy) = ((b.state[0] - a.state[0]) / d, (b.state[1] - a.state[1]) / d);
+    // Half-extent of a torso in direction u (shoulder line at `theta`).
+    let extent = |t: &Track| {
+        let (s, c) = t.theta.sin_cos();
+        let (along, across) = (ux * c + uy * s, -ux * s + uy * c);
+        (t.half_width_m.powi(2) * along * along + t.half_depth_m.powi(2) * across * across).sqrt()
+    };
+    d > 0.5 * (extent(a) + extent(b))
 }
 
 /// Kalman update of a constant-velocity track with a position measurement.
@@ -482,6 +517,43 @@ mod tests {
             // Same lane (y) as at the start: no swap.
             assert!((a.y - b.y).abs() < 0.05);
         }
+    }
+
+    /// Two people walking +y side by side (shoulder lines along x) whose tracks
+    /// come `gap_m` apart (centre to centre) at `close_at_s`; the ids reported after 3.5 s.
+    fn side_by_side_ids(second_from_s: f64, close_at_s: f64, gap_m: f64) -> Vec<u64> {
+        let params = TrackerParams {
+            merge_m: 0.4,
+            ..params()
+        };
+        let mut tracker = Tracker::new();
+        let mut people = Vec::new();
+        let mut t = 0.0;
+        while t < 3.5 {
+            let y = 1.0 + 0.9 * t;
+            // Approach over 0.3 s from 0.6 m apart.
+            let f = ((t - close_at_s) / 0.3 + 1.0).clamp(0.0, 1.0);
+            let apart = 0.6 + (gap_m - 0.6) * f;
+            let mut dets = vec![det(2.0, y)];
+            if t >= second_from_s {
+                dets.push(det(2.0 + apart, y));
+            }
+            tracker.predict(t, &params);
+            tracker.update(t, &dets, &params);
+            tracker.people(t, &params, &mut people);
+            t += 0.025;
+        }
+        people.iter().map(|p| p.track_id).collect()
+    }
+
+    #[test]
+    fn two_established_people_in_contact_keep_both_tracks() {
+        // 0.28 m apart with 0.2 m half-widths: touching, overlapping by less than half.
+        assert_eq!(side_by_side_ids(0.0, 2.0, 0.28), vec![1, 2]);
+        // 0.15 m apart the torsos overlap by more than half: one person, one track.
+        assert_eq!(side_by_side_ids(0.0, 2.0, 0.15).len(), 1);
+        // A track younger than a second that closes in on another is a fragment.
+        assert_eq!(side_by_side_ids(2.0, 2.5, 0.28).len(), 1);
     }
 
     #[test]
