@@ -18,7 +18,9 @@
 //! positive (ghost) once their track's report coast (`track_report_coast_s`, the
 //! same for anyone who vanishes) after they left is over, MOTA ≥ 0.98; `child` and `sensor_goes_silent` the
 //! others' ≤ 3.5 cm and MOTA ≥ 0.98; `arm_in_arm` both ≤ 3.5 cm, MOTA ≥ 0.98 and
-//! no identity switch when they split. `-- <name>` runs one scenario;
+//! no identity switch when they split; `carrying_box` MOTA ≥ 0.98, no false
+//! positive (a ghost track for the box) and the free walker ≤ 3.5 cm (the
+//! carrier's error is reported). `-- <name>` runs one scenario;
 //! `LIDARSPACE_SETTINGS='{...}'` (JSON) overrides settings and `LIDARSPACE_SEED=n`
 //! the simulator seed (default 1), for tuning; `LIDARSPACE_DIAG=1` prints where
 //! errors come from, `LIDARSPACE_NO_ARMS=1` / `LIDARSPACE_NO_SWAY=1` simplify the walkers.
@@ -215,6 +217,16 @@ fn harder_bars_met(
         "crowd_of_twelve" => e.mota >= 0.97 && errors_within(3.0),
         "running" => e.id_switches == 0 && shares.iter().all(|&s| s >= 0.99) && errors_within(3.0),
         "arm_in_arm" => e.mota >= 0.98 && e.id_switches == 0 && errors_within(3.5),
+        // The carrier's error is reported, not barred (the box shifts the blob
+        // ahead of the torso); the other walker ≤ 3.5 cm and no ghost for the box.
+        "carrying_box" => {
+            e.mota >= 0.98
+                && e.false_positives == 0
+                && e.mean_error_cm
+                    .iter()
+                    .skip(1)
+                    .all(|m| m.is_some_and(|m| m <= 3.5))
+        }
         "standing_from_start" => {
             shares.first().is_some_and(|&s| s >= 0.98)
                 && e.mean_error_cm

@@ -244,6 +244,7 @@ impl SensorCaster {
                 }
                 *hit = w
                     .shapes_at(t)
+                    .as_slice()
                     .iter()
                     .filter(|s| s.is_finite())
                     .fold(*hit, |best, s| nearer(best, s.intersect(&self.origin, d)));

@@ -2,7 +2,7 @@
 //!
 //! The world is a closed rectangular [`Room`] with furniture ([`Obstacle`]s),
 //! a few fixed [`Sensor`]s, and scripted [`Walker`]s, each a torso ellipse with
-//! two swinging arms following a [`Path`]. [`Simulator`] turns a [`Scenario`]
+//! two swinging arms (or holding a [`CarriedBox`]) following a [`Path`]. [`Simulator`] turns a [`Scenario`]
 //! into the scans the sensors would send, in stamp order, each with the ground
 //! truth torso centres at its stamp.
 //!
@@ -48,7 +48,7 @@ use rand_pcg::Pcg64;
 
 pub use geometry::{Hit, Obstacle, Room, ray_circle, ray_ellipse, ray_segment};
 pub use lidar::{NoiseModel, SensorCaster, apply_sensor_effects, cast_scan, cast_scan_with};
-pub use people::{Body, Path, Walker};
+pub use people::{Body, CarriedBox, Path, Walker};
 
 use crate::sensor::{Scan, Sensor, SensorModel, pose};
 

@@ -1,5 +1,6 @@
 //! Scripted walking people: a path (a deterministic function of time) and a
-//! body made of a torso ellipse and two swinging arms.
+//! body made of a torso ellipse and two swinging arms, optionally holding a box
+//! ([`CarriedBox`]) in front of the torso.
 //!
 //! Times here are *walker time*: seconds since the walker entered the room
 //! (the scenario adds its start stamp and empty lead).
@@ -327,6 +328,37 @@ pub struct Walker {
     pub appears_after_s: f64,
     /// Walker time at which this walker leaves (vanishes from the room); infinite = stays.
     pub stays_for_s: f64,
+    /// A box held in front of the torso for part of the walk, if any.
+    pub carrying: Option<CarriedBox>,
+}
+
+/// A rigid box a walker holds in front of the torso at torso height (in the
+/// scan plane), both hands at its sides; it turns with the walker.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CarriedBox {
+    /// Full width across the walking direction, metres.
+    pub width_m: f64,
+    /// Full depth along the walking direction, metres.
+    pub depth_m: f64,
+    /// Distance from the torso centre ahead to the box's centre, metres.
+    pub ahead_m: f64,
+    /// Walker time at which the box is picked up, seconds.
+    pub from_s: f64,
+    /// Walker time at which it is put down (vanishes), seconds.
+    pub until_s: f64,
+}
+
+impl CarriedBox {
+    /// Whether the box is carried at walker time `t`.
+    pub fn is_carried(&self, t: f64) -> bool {
+        t >= self.from_s && t < self.until_s
+    }
+
+    /// Distance from the torso centre to the box's farthest corner, metres.
+    fn reach_m(&self) -> f64 {
+        let ahead = self.ahead_m.abs() + 0.5 * self.depth_m;
+        (ahead * ahead + 0.25 * self.width_m * self.width_m).sqrt()
+    }
 }
 
 /// A walker's body at one instant.
@@ -338,6 +370,8 @@ pub struct Body {
     pub forward: Vector2<f64>,
     /// Left and right arm centres, room frame, metres.
     pub arms: [Point2<f64>; 2],
+    /// Corners of the carried box (counter-clockwise), if one is carried now.
+    pub carried: Option<[Point2<f64>; 4]>,
 }
 
 impl Body {
@@ -361,7 +395,14 @@ impl Walker {
             gait_cycle_m: 1.4,
             appears_after_s: 0.0,
             stays_for_s: f64::INFINITY,
+            carrying: None,
         }
+    }
+
+    /// Carries `carried` in front of the torso over its walker-time span.
+    pub fn with_box(mut self, carried: CarriedBox) -> Walker {
+        self.carrying = Some(carried);
+        self
     }
 
     /// Appears `after_s` seconds after the scenario's people enter and stays `for_s` seconds.
@@ -412,6 +453,24 @@ impl Walker {
             (0.005 * (PI * 0.5 * tp).sin(), 0.0)
         };
         let centre = on_path + left * sway;
+        if let Some(b) = self.carrying.filter(|b| b.is_carried(t)) {
+            // Both hands hold the box's sides just ahead of the chest; no swing.
+            let side = 0.5 * b.width_m + self.arm_radius_m;
+            let ahead = 0.5 * self.torso_depth_m + self.arm_radius_m;
+            let (half_w, half_d) = (0.5 * b.width_m, 0.5 * b.depth_m);
+            let at = |along: f64, across: f64| centre + forward * along + left * across;
+            return Body {
+                centre,
+                forward,
+                arms: [at(ahead, side), at(ahead, -side)],
+                carried: Some([
+                    at(b.ahead_m - half_d, -half_w),
+                    at(b.ahead_m + half_d, -half_w),
+                    at(b.ahead_m + half_d, half_w),
+                    at(b.ahead_m - half_d, half_w),
+                ]),
+            };
+        }
         let arm_side = 0.5 * self.torso_width_m + self.arm_radius_m + 0.005;
         // The arms hang beside the shoulders and swing forward and back in opposite phase.
         let arms = [
@@ -422,6 +481,7 @@ impl Walker {
             centre,
             forward,
             arms,
+            carried: None,
         }
     }
 
@@ -429,7 +489,13 @@ impl Walker {
     pub fn body_radius(&self) -> f64 {
         let side = 0.5 * self.torso_width_m + self.arm_radius_m + 0.005;
         let arm = (side * side + self.arm_swing_m * self.arm_swing_m).sqrt() + self.arm_radius_m;
-        arm.max(0.5 * self.torso_depth_m)
+        let carried = self.carrying.map_or(0.0, |b| {
+            let side = 0.5 * b.width_m + self.arm_radius_m;
+            let ahead = 0.5 * self.torso_depth_m + self.arm_radius_m;
+            b.reach_m()
+                .max((side * side + ahead * ahead).sqrt() + self.arm_radius_m)
+        });
+        arm.max(0.5 * self.torso_depth_m).max(carried)
     }
 
     /// Upper bound of the torso centre's speed (walking plus sway), metres per second.
@@ -444,10 +510,10 @@ impl Walker {
         v * (1.0 + sway_rate) + 0.005 * PI * 0.5
     }
 
-    /// The body at walker time `t` as obstacles (torso ellipse, then the two arms).
+    /// The body at walker time `t` as obstacles (torso ellipse, the two arms, then any carried box).
     pub fn obstacles_at(&self, t: f64) -> Vec<Obstacle> {
         let b = self.body_at(t);
-        vec![
+        let mut out = vec![
             Obstacle::Ellipse {
                 centre: b.centre,
                 radius_along: 0.5 * self.torso_depth_m,
@@ -462,13 +528,18 @@ impl Walker {
                 centre: b.arms[1],
                 radius: self.arm_radius_m,
             },
-        ]
+        ];
+        if let Some(corners) = b.carried {
+            out.push(Obstacle::Polygon(corners.to_vec()));
+        }
+        out
     }
 
-    /// The body at walker time `t` as primitive shapes (no allocation).
-    pub(crate) fn shapes_at(&self, t: f64) -> [Shape; 3] {
+    /// The body at walker time `t` as primitive shapes (no allocation): torso,
+    /// arms, then the carried box's four sides if one is carried.
+    pub(crate) fn shapes_at(&self, t: f64) -> BodyShapes {
         let b = self.body_at(t);
-        [
+        let body = [
             Shape::ellipse_facing(
                 b.centre,
                 0.5 * self.torso_depth_m,
@@ -483,7 +554,35 @@ impl Walker {
                 centre: b.arms[1],
                 radius: self.arm_radius_m,
             },
-        ]
+        ];
+        let mut shapes = [body[0]; 7];
+        shapes[..3].copy_from_slice(&body);
+        let mut len = 3;
+        if let Some(c) = b.carried {
+            for k in 0..4 {
+                shapes[len] = Shape::Segment {
+                    a: c[k],
+                    b: c[(k + 1) % 4],
+                };
+                len += 1;
+            }
+        }
+        BodyShapes { shapes, len }
+    }
+}
+
+/// A body's primitive shapes at one instant (at most torso, two arms and a box's four sides).
+pub(crate) struct BodyShapes {
+    /// The shapes; only the first `len` are used.
+    shapes: [Shape; 7],
+    /// How many are used.
+    len: usize,
+}
+
+impl BodyShapes {
+    /// The shapes in use.
+    pub(crate) fn as_slice(&self) -> &[Shape] {
+        &self.shapes[..self.len]
     }
 }
 

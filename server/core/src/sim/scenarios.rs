@@ -12,12 +12,12 @@
 //! [`harder`] lists the real-room scenarios of issue #21, kept apart so the
 //! benches that score [`all`] keep their figures: twelve people, two runners,
 //! a person standing from the first scan, a child, a sensor that goes silent,
-//! two people arm in arm (one merged blob that splits).
+//! two people arm in arm (one merged blob that splits), a person carrying a box.
 
 use nalgebra::Point2;
 
 use super::geometry::Room;
-use super::people::{Path, Walker};
+use super::people::{CarriedBox, Path, Walker};
 use super::{DEFAULT_START_STAMP, Scenario, SensorOutage, paper_sensors};
 
 /// Empty-room lead of the paper scenarios, seconds.
@@ -73,6 +73,7 @@ pub fn harder() -> Vec<Scenario> {
         child(),
         sensor_goes_silent(),
         arm_in_arm(),
+        carrying_box(),
     ]
 }
 
@@ -592,6 +593,47 @@ pub fn arm_in_arm() -> Scenario {
     )
 }
 
+/// The box of [`carrying_box`]: 0.40 m across, 0.30 m deep, its back 3 cm
+/// ahead of the 0.26 m deep torso, carried from 4 s to 18 s of walker time.
+pub fn carried_box() -> CarriedBox {
+    CarriedBox {
+        width_m: 0.40,
+        depth_m: 0.30,
+        ahead_m: 0.13 + 0.03 + 0.15,
+        from_s: 4.0,
+        until_s: 18.0,
+    }
+}
+
+/// Harder: one person walks a 2.7 × 1.8 m rectangle at 0.8 m/s, carrying a box
+/// in front of the torso ([`carried_box`], from 4 s to 18 s) that hides their
+/// chest from the sensors ahead and merges with the torso in every scan, while
+/// another walks a line freely; 2 s + 25 s.
+pub fn carrying_box() -> Scenario {
+    scenario(
+        "carrying_box",
+        "A person walks a rectangle carrying a 40 x 30 cm box for 14 s; another walks a line.",
+        vec![
+            Walker::new(Path::Rectangle {
+                min: p(1.3, 1.2),
+                max: p(4.0, 3.0),
+                speed: 0.8,
+                clockwise: false,
+            })
+            .with_torso(0.45, 0.26)
+            .with_box(carried_box()),
+            Walker::new(Path::Line {
+                a: p(1.6, 4.0),
+                b: p(3.9, 4.0),
+                speed: 1.0,
+            })
+            .with_torso(0.42, 0.24),
+        ],
+        PAPER_EMPTY_LEAD_S,
+        25.0,
+    )
+}
+
 /// Extra (bumped-sensor detection, issue #21): `three_rectangles` with `lrf-b`
 /// knocked 3 cm (towards the room, along its view) and turned 1° at 12 s (its registered pose stays); 2 s + 28 s.
 pub fn sensor_bumped() -> Scenario {
@@ -691,7 +733,7 @@ mod tests {
     #[test]
     fn names_are_unique_and_found() {
         assert_eq!(super::all().len(), 10);
-        assert_eq!(harder().len(), 6);
+        assert_eq!(harder().len(), 7);
         let all: Vec<Scenario> = super::all().into_iter().chain(harder()).collect();
         for (i, s) in all.iter().enumerate() {
             assert!(all[i + 1..].iter().all(|o| o.name != s.name));

@@ -269,7 +269,11 @@ fn each_beam_sees_the_world_at_its_own_time() {
 
 #[test]
 fn fast_walker_casting_matches_the_generic_path() {
-    for scenario in [scenarios::crowd_of_six(), scenarios::enter_and_leave()] {
+    for scenario in [
+        scenarios::crowd_of_six(),
+        scenarios::enter_and_leave(),
+        scenarios::carrying_box(),
+    ] {
         let entered = scenario.entered_stamp();
         for s in &scenario.sensors {
             let caster = SensorCaster::new(&scenario.room, &s.model, &s.room_from_sensor);
@@ -627,4 +631,44 @@ fn a_moving_sensor_maps_the_same_walls() {
         "{on_surface} of {returns}"
     );
     assert!(moving_sensor_scans(&room, &[], &model, &path, 0.0, f64::NAN, 1).is_empty());
+}
+
+/// The carried box is cast: while it is carried, exact sweeps differ from
+/// those of the same walker without a box (the box hides the chest and shows
+/// its own outline); before it is picked up and after it is put down, not at all.
+#[test]
+fn a_carried_box_is_seen_while_carried_only() {
+    let scenario = scenarios::carrying_box();
+    let entered = scenario.entered_stamp();
+    let held = scenarios::carried_box();
+    let mut bare = scenario.walkers.clone();
+    bare[0].carrying = None;
+    let (mut changed_held, mut changed_free) = (0usize, 0usize);
+    for s in &scenario.sensors {
+        let caster = SensorCaster::new(&scenario.room, &s.model, &s.room_from_sensor);
+        for k in 0..250 {
+            let t = k as f64 * 0.1;
+            let with_box = caster.true_hits_walkers(entered + t, &scenario.walkers, entered);
+            let without = caster.true_hits_walkers(entered + t, &bare, entered);
+            let changed = with_box
+                .iter()
+                .zip(&without)
+                .filter(|(a, b)| a.map(|h| h.range) != b.map(|h| h.range))
+                .count();
+            // A sweep lasts 27 ms: skip the ones that straddle a pick-up or put-down.
+            let straddles = [held.from_s, held.until_s]
+                .iter()
+                .any(|e| (e - 0.03..e + 0.001).contains(&t));
+            if straddles {
+                continue;
+            }
+            if held.is_carried(t) {
+                changed_held += changed;
+            } else {
+                changed_free += changed;
+            }
+        }
+    }
+    assert!(changed_held > 3000, "{changed_held} beams see the box");
+    assert_eq!(changed_free, 0);
 }
