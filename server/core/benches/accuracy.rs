@@ -138,6 +138,9 @@ fn main() {
             "{:<18} misses {} false positives {} of {} truths over {} frames, MOTP {:.3} cm",
             "", e.misses, e.false_positives, e.truths, e.frames, e.motp_cm
         );
+        if scenario.name == "carrying_box" {
+            print_carrier_error(&scenario, &frames, &truth);
+        }
         if is_harder {
             let shares: Vec<String> = tracked_shares(&e)
                 .iter()
@@ -236,6 +239,58 @@ fn harder_bars_met(
                 && e.mota >= 0.98
         }
         _ => e.mota >= 0.98 && errors_within(3.5),
+    }
+}
+
+/// Where the box carrier's error comes from: the nearest report's mean error
+/// (within the 0.3 m gate) while the box is carried and while it is not, and
+/// its mean offset along and across the walker's facing direction.
+fn print_carrier_error(scenario: &Scenario, frames: &[Frame], truth: &[Truth]) {
+    let Some((carrier, held)) = scenario
+        .walkers
+        .iter()
+        .enumerate()
+        .find_map(|(i, w)| w.carrying.map(|b| (i, b)))
+    else {
+        return;
+    };
+    let w = &scenario.walkers[carrier];
+    // (count, |error|, along, across) while carried and while not.
+    let mut sums = [(0usize, 0.0, 0.0, 0.0); 2];
+    for (f, t) in frames.iter().zip(truth) {
+        let Some((_, q)) = t.iter().find(|(id, _)| *id == carrier) else {
+            continue;
+        };
+        let Some((d, dx, dy)) = f
+            .people
+            .iter()
+            .map(|p| {
+                let (dx, dy) = (p.x - q.x, p.y - q.y);
+                ((dx * dx + dy * dy).sqrt(), dx, dy)
+            })
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .filter(|m| m.0 < 0.3)
+        else {
+            continue;
+        };
+        let walker_time = f.stamp - scenario.entered_stamp() - w.appears_after_s;
+        let forward = w.body_at(walker_time).forward;
+        let s = &mut sums[usize::from(!held.is_carried(walker_time))];
+        s.0 += 1;
+        s.1 += d;
+        s.2 += dx * forward.x + dy * forward.y;
+        s.3 += -dx * forward.y + dy * forward.x;
+    }
+    for (label, (n, abs, along, across)) in ["carrying", "not carrying"].iter().zip(sums) {
+        let n = n.max(1) as f64;
+        println!(
+            "{:<18} P{} {label}: error {:.2} cm, offset along its facing {:+.2} cm, across {:+.2} cm",
+            "",
+            carrier + 1,
+            100.0 * abs / n,
+            100.0 * along / n,
+            100.0 * across / n
+        );
     }
 }
 
