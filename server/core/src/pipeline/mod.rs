@@ -46,6 +46,13 @@
 //! a consistent offset beyond `bump_offset_m` / `bump_angle_rad` raises a
 //! [`bump::BumpChange`] in [`ScanOutput::sensor_bumps`].
 //!
+//! Carried objects: a moving track whose segment reaches farther along its
+//! walking direction than a torso can (a box held ahead) gathers evidence
+//! ([`tracker::Track::carry_evidence_s`]); once it has shown for
+//! [`tracker::CARRY_EVIDENCE_S`], only the segment's rear part, a torso deep
+//! from its back, enters the torso fit. (Something carried behind, or a box
+//! seen only from ahead, still biases the fit.)
+//!
 //! Reported people: confirmed tracks; a confirmed track that is momentarily
 //! unseen is reported at its predicted position for `track_report_coast_s`,
 //! and keeps its id for `track_delete_s`.
@@ -421,6 +428,8 @@ struct FrameScratch {
     shapes: Vec<(f64, f64, f64, f64, bool)>,
     /// Torso detections.
     detections: Vec<Detection>,
+    /// The torso's part of a segment with something carried ahead of it.
+    torso_members: Vec<usize>,
     /// Grid clustering buffers.
     grid: GridClusterer,
     /// Segmentation buffers.
@@ -883,17 +892,27 @@ impl RoomPipeline {
         let torso = settings.torso_model();
         scratch.detections.clear();
         for seg in &scratch.segments {
-            let hint = seg
-                .track
-                .and_then(|k| self.tracker.tracks().get(k))
-                .map(|t| t.shape_hint(&params));
-            if let Some(fit) = ellipse::fit(
-                &scratch.reps,
-                &scratch.members[seg.start..seg.end],
-                &torso,
-                hint.as_ref(),
-            ) {
-                scratch.detections.push(Detection { fit });
+            let track = seg.track.and_then(|k| self.tracker.tracks().get(k));
+            let hint = track.map(|t| t.shape_hint(&params));
+            let mut members = &scratch.members[seg.start..seg.end];
+            let mut carried = false;
+            if let (Some(t), Some(h)) = (track, hint.as_ref()) {
+                carried = carried_ahead(
+                    &scratch.reps,
+                    members,
+                    (t.state[2], t.state[3]),
+                    2.0 * h.half_depth_m + CARRIED_MARGIN_M,
+                    &mut scratch.torso_members,
+                );
+                if t.carries() && scratch.torso_members.len() >= 3 {
+                    members = &scratch.torso_members;
+                }
+            }
+            if let Some(fit) = ellipse::fit(&scratch.reps, members, &torso, hint.as_ref()) {
+                scratch.detections.push(Detection {
+                    fit,
+                    carried_ahead: carried,
+                });
             }
         }
         self.tracker.update(stamp, &scratch.detections, &params);
@@ -922,6 +941,62 @@ impl RoomPipeline {
         Frame { stamp, people }
     }
 }
+
+/// Whether a moving track's segment reaches farther along its walking
+/// direction `velocity` than a torso can: between the 5th and 95th weight
+/// percentile of its points along that direction more than `CARRIED_SPAN_M`,
+/// with at least `CARRIED_SHARE` of the weight beyond `torso_depth_m` from the
+/// rear (5th percentile): something is carried ahead of it. `torso` gets the
+/// members within `torso_depth_m` of the rear (the back, seen by a sensor
+/// behind), or is left empty for a track too slow to tell ahead from behind.
+fn carried_ahead(
+    reps: &[cluster::Representative],
+    members: &[usize],
+    velocity: (f64, f64),
+    torso_depth_m: f64,
+    torso: &mut Vec<usize>,
+) -> bool {
+    torso.clear();
+    let speed = (velocity.0 * velocity.0 + velocity.1 * velocity.1).sqrt();
+    if !(speed > 0.3 && speed.is_finite()) || members.len() < 6 {
+        return false;
+    }
+    let (ux, uy) = (velocity.0 / speed, velocity.1 / speed);
+    let along = |i: usize| reps.get(i).map_or(0.0, |r| r.x * ux + r.y * uy);
+    let weight = |i: usize| reps.get(i).map_or(0.0, |r| r.weight);
+    torso.extend_from_slice(members);
+    torso.sort_by(|&a, &b| along(a).total_cmp(&along(b)));
+    let total: f64 = torso.iter().map(|&i| weight(i)).sum();
+    let percentile = |q: f64| {
+        let mut seen = 0.0;
+        for &i in torso.iter() {
+            seen += weight(i);
+            if seen >= q * total {
+                return along(i);
+            }
+        }
+        torso.last().map_or(0.0, |&i| along(i))
+    };
+    let (rear, front) = (percentile(0.05), percentile(0.95));
+    let ahead: f64 = torso
+        .iter()
+        .filter(|&&i| along(i) > rear + torso_depth_m)
+        .map(|&i| weight(i))
+        .sum();
+    torso.retain(|&i| along(i) <= rear + torso_depth_m);
+    front - rear > CARRIED_SPAN_M && ahead >= CARRIED_SHARE * total
+}
+
+/// A segment deeper than this along its track's walking direction may carry
+/// something ahead of the torso (a torso and swinging arms span ~0.35 m), metres.
+const CARRIED_SPAN_M: f64 = 0.45;
+
+/// Share of a segment's weight ahead of the torso that makes it a carried object.
+const CARRIED_SHARE: f64 = 0.3;
+
+/// The torso part reaches this much farther than twice the track's half-depth
+/// from the rear (the hands on the object), metres.
+const CARRIED_MARGIN_M: f64 = 0.05;
 
 /// A pipeline never runs on nonsense: settings that fail `validate` are
 /// replaced by the defaults as a whole (the service validates before storing).
@@ -972,6 +1047,85 @@ mod tests {
         assert!(serde_json::from_str::<Settings>(r#"{"no_such_field": 1}"#).is_err());
         let json = serde_json::to_value(Settings::default()).unwrap();
         assert_eq!(json["cluster_method"], "grid");
+    }
+
+    /// A walker's segment with a box ahead is found deeper than a torso and cut
+    /// to its rear part; a bare torso (with arms) is not, nor a slow track.
+    #[test]
+    fn something_carried_ahead_is_cut_from_the_torso() {
+        let rep = |x: f64, y: f64| cluster::Representative {
+            x,
+            y,
+            weight: 4.0,
+            ray_x: 0.0,
+            ray_y: 1.0,
+            sensors: 1,
+            track: None,
+        };
+        // Walking +x: the back arc at x -0.13 … 0, arms beside the shoulders.
+        let mut reps: Vec<_> = (0..7)
+            .map(|k| {
+                let a = std::f64::consts::PI * (0.5 + k as f64 / 6.0);
+                rep(0.13 * a.cos(), 0.225 * a.sin())
+            })
+            .collect();
+        reps.push(rep(0.1, 0.28));
+        reps.push(rep(-0.1, -0.28));
+        let torso_only: Vec<usize> = (0..reps.len()).collect();
+        let mut kept = Vec::new();
+        assert!(!carried_ahead(
+            &reps,
+            &torso_only,
+            (0.9, 0.0),
+            0.31,
+            &mut kept
+        ));
+        // A 0.4 m wide box face at x 0.46 and its sides from x 0.16.
+        for k in 0..5 {
+            reps.push(rep(0.46, -0.2 + 0.1 * k as f64));
+            reps.push(rep(0.16 + 0.075 * k as f64, 0.2));
+        }
+        let all: Vec<usize> = (0..reps.len()).collect();
+        assert!(carried_ahead(&reps, &all, (0.9, 0.0), 0.31, &mut kept));
+        assert!(kept.iter().all(|&i| reps[i].x <= 0.19), "{kept:?}");
+        assert!(kept.len() >= torso_only.len());
+        // Too slow to tell ahead from behind.
+        assert!(!carried_ahead(&reps, &all, (0.1, 0.0), 0.31, &mut kept));
+        assert!(kept.is_empty());
+    }
+
+    /// Carrying a box ahead: once the carry is recognised, the carrier's
+    /// torso is tracked within 4 cm (2.8 measured; the whole blob's fit sits
+    /// ~17 cm ahead), and the box gets no track of its own.
+    #[test]
+    fn a_box_carried_ahead_does_not_drag_the_torso_fit() {
+        let mut scenario = crate::sim::scenarios::carrying_box();
+        scenario.duration_s = scenario.empty_lead_s + 12.0;
+        let (frames, truth) = crate::eval::run_scenario(&scenario, 2, &Settings::default());
+        let e = crate::eval::evaluate(&frames, &truth, 0.3);
+        assert_eq!(e.false_positives, 0, "{e:?}");
+        let entered = scenario.entered_stamp();
+        let (mut sum, mut n) = (0.0, 0.0);
+        for (f, t) in frames.iter().zip(&truth) {
+            // Carried from 4 s of walker time and recognised within 2 s; from
+            // 10 s only one distant sensor (lrf-c) is behind the carrier.
+            if !(6.0..10.0).contains(&(f.stamp - entered)) {
+                continue;
+            }
+            let Some((_, q)) = t.iter().find(|(id, _)| *id == 0) else {
+                continue;
+            };
+            let d = f
+                .people
+                .iter()
+                .map(|p| ((p.x - q.x).powi(2) + (p.y - q.y).powi(2)).sqrt())
+                .fold(f64::INFINITY, f64::min);
+            sum += d;
+            n += 1.0;
+        }
+        assert!(n > 150.0);
+        let mean_cm = 100.0 * sum / n;
+        assert!(mean_cm < 4.0, "carrier off by {mean_cm} cm");
     }
 
     #[test]

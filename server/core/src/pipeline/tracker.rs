@@ -102,6 +102,11 @@ pub struct Track {
     /// Whether it ever moved farther than `still_m` from its birth place (a
     /// person walking; an object put down and left has not).
     pub travelled: bool,
+    /// Seconds of evidence, 0 to [`CARRY_EVIDENCE_MAX_S`], that the person
+    /// carries something ahead of the torso: grows while its detections show
+    /// it, shrinks while they do not; from [`CARRY_EVIDENCE_S`] on, only the
+    /// torso part of its segment is fitted.
+    pub carry_evidence_s: f64,
 }
 
 impl Track {
@@ -131,6 +136,22 @@ impl Track {
 pub struct Detection {
     /// The fit.
     pub fit: EllipseFit,
+    /// Whether its segment reached farther ahead than a torso (something carried).
+    pub carried_ahead: bool,
+}
+
+/// Evidence from which a track counts as carrying something ahead, seconds
+/// (turning walkers and runners show it for up to ~0.25 s at a time).
+pub const CARRY_EVIDENCE_S: f64 = 0.5;
+
+/// Most evidence a track keeps, seconds: a put-down box is forgotten within this.
+pub const CARRY_EVIDENCE_MAX_S: f64 = 1.0;
+
+impl Track {
+    /// Whether the track counts as carrying something ahead of the torso.
+    pub fn carries(&self) -> bool {
+        self.carry_evidence_s >= CARRY_EVIDENCE_S
+    }
 }
 
 /// All tracks of a room.
@@ -220,6 +241,13 @@ impl Tracker {
             self.used[c] = true;
             let track = &mut self.tracks[k];
             let fit = &detections[c].fit;
+            let dt = (stamp - track.last_update).clamp(0.0, CARRY_EVIDENCE_MAX_S);
+            track.carry_evidence_s = if detections[c].carried_ahead {
+                track.carry_evidence_s + dt
+            } else {
+                track.carry_evidence_s - dt
+            }
+            .clamp(0.0, CARRY_EVIDENCE_MAX_S);
             let sigma = if fit.sensor_count >= 2 {
                 params.measurement_sigma_m
             } else {
@@ -342,6 +370,7 @@ impl Tracker {
                 born: stamp,
                 birth: (f.x, f.y),
                 travelled: false,
+                carry_evidence_s: 0.0,
             };
             if params.confirm_hits <= 1 {
                 track.status = TrackStatus::Confirmed;
@@ -436,6 +465,7 @@ mod tests {
 
     fn det(x: f64, y: f64) -> Detection {
         Detection {
+            carried_ahead: false,
             fit: EllipseFit {
                 x,
                 y,
