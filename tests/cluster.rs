@@ -12,7 +12,6 @@ use std::time::{Duration, Instant};
 
 use common::{ADMIN, Backend, Server, TestDb};
 use futures_util::StreamExt;
-use lidarspace::gateway;
 use lidarspace_core::sim::scenarios;
 use serde_json::{Value, json};
 use tokio_tungstenite::tungstenite::Message;
@@ -126,24 +125,7 @@ async fn reference_tracks(
     let reference = Server::start_on(&db, &[]);
     let room = reference.scenario_room(scenario).await;
     let session = reference.open_session(&room).await;
-    for body in batches {
-        let (status, ack) = reference
-            .post(
-                &format!("/api/v1/sessions/{session}/scans"),
-                Some(ADMIN),
-                body.clone(),
-            )
-            .await;
-        assert_eq!(status, 202, "{ack}");
-    }
-    let (status, closed) = reference
-        .post(
-            &format!("/api/v1/sessions/{session}/close"),
-            Some(ADMIN),
-            json!({}),
-        )
-        .await;
-    assert_eq!(status, 200, "{closed}");
+    reference.post_all_and_close(&session, batches).await;
     let expected = reference.track_points(&session, 10_000).await;
     assert!(!expected.is_empty());
     expected
@@ -190,10 +172,7 @@ async fn wait_metric(server: &Server, name: &str, at_least: f64, within: Duratio
 async fn a_paused_instance_is_fenced_once_its_lease_is_taken() {
     let mut scenario = scenarios::face_to_face();
     scenario.duration_s = 12.0;
-    let batches: Vec<Value> = gateway::batches(scenario.clone(), 3, 3, 0.0)
-        .into_iter()
-        .map(|b| b.body)
-        .collect();
+    let (batches, total) = common::batch_bodies(&scenario, 3, 3);
     let expected = reference_tracks(&scenario, &batches).await;
 
     let db = TestDb::new(Backend::Postgres);
@@ -246,10 +225,6 @@ async fn a_paused_instance_is_fenced_once_its_lease_is_taken() {
         )
         .await;
     assert_eq!(status, 200, "{closed}");
-    let total: u64 = batches
-        .iter()
-        .map(|b| b["scans"].as_array().map_or(0, Vec::len) as u64)
-        .sum();
     assert_eq!(closed["scans_processed"], json!(total), "{closed}");
     let got = other.track_points(&session, 10_000).await;
     assert_eq!(got.len(), expected.len());
@@ -263,14 +238,7 @@ async fn a_paused_instance_is_fenced_once_its_lease_is_taken() {
 async fn three_instances_share_rooms_and_take_over_a_killed_ones_sessions() {
     let mut scenario = scenarios::face_to_face();
     scenario.duration_s = 20.0;
-    let batches: Vec<Value> = gateway::batches(scenario.clone(), 7, 3, 0.0)
-        .into_iter()
-        .map(|b| b.body)
-        .collect();
-    let total: u64 = batches
-        .iter()
-        .map(|b| b["scans"].as_array().map_or(0, Vec::len) as u64)
-        .sum();
+    let (batches, total) = common::batch_bodies(&scenario, 7, 3);
 
     let expected = reference_tracks(&scenario, &batches).await;
 

@@ -119,23 +119,7 @@ async fn acknowledged_scans_survive_many_sigkills_exactly_once(backend: Backend)
     let a = Server::start_on(&db_a, &[]);
     let room_a = a.scenario_room(&scenario).await;
     let session_a = a.open_session(&room_a).await;
-    for body in &batches {
-        let (status, ack) = a
-            .post(
-                &format!("/api/v1/sessions/{session_a}/scans"),
-                Some(ADMIN),
-                body.clone(),
-            )
-            .await;
-        assert_eq!(status, 202, "{ack}");
-    }
-    let (_, closed_a) = a
-        .post(
-            &format!("/api/v1/sessions/{session_a}/close"),
-            Some(ADMIN),
-            json!({}),
-        )
-        .await;
+    let closed_a = a.post_all_and_close(&session_a, &batches).await;
     assert_eq!(closed_a["scans_processed"], json!(total));
     let expected = a.track_points(&session_a, 10_000).await;
     assert!(!expected.is_empty());

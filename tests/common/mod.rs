@@ -203,6 +203,30 @@ impl Server {
         (session, events)
     }
 
+    /// Posts every batch into the session, each acknowledged, then closes it; the
+    /// closed session as the close answers it.
+    pub async fn post_all_and_close(&self, session: &str, batches: &[Value]) -> Value {
+        for body in batches {
+            let (status, ack) = self
+                .post(
+                    &format!("/api/v1/sessions/{session}/scans"),
+                    Some(ADMIN),
+                    body.clone(),
+                )
+                .await;
+            assert_eq!(status, 202, "{ack}");
+        }
+        let (status, closed) = self
+            .post(
+                &format!("/api/v1/sessions/{session}/close"),
+                Some(ADMIN),
+                json!({}),
+            )
+            .await;
+        assert_eq!(status, 200, "{closed}");
+        closed
+    }
+
     /// A room with the sensors of a simulated scenario, returning its id.
     pub async fn scenario_room(&self, scenario: &lidarspace_core::sim::Scenario) -> String {
         let (status, room) = self
@@ -395,6 +419,23 @@ macro_rules! on_both_backends {
             }
         }
     };
+}
+
+/// A scenario's scans as gateway batch bodies (`per_batch` scans each), and how many scans they hold.
+pub fn batch_bodies(
+    scenario: &lidarspace_core::sim::Scenario,
+    seed: u64,
+    per_batch: usize,
+) -> (Vec<Value>, u64) {
+    let batches: Vec<Value> = lidarspace::gateway::batches(scenario.clone(), seed, per_batch, 0.0)
+        .into_iter()
+        .map(|b| b.body)
+        .collect();
+    let total = batches
+        .iter()
+        .map(|b| b["scans"].as_array().map_or(0, Vec::len) as u64)
+        .sum();
+    (batches, total)
 }
 
 /// A database path in a fresh temporary directory (kept alive by the returned guard).

@@ -96,13 +96,7 @@ async fn round(sessions: &Sessions, take: i64) {
     }
     let store = &inner.store;
     let metrics = &inner.metrics;
-    let owned: Vec<Arc<SessionHandle>> = inner
-        .active
-        .lock()
-        .unwrap_or_else(recover)
-        .values()
-        .cloned()
-        .collect();
+    let owned = sessions.owned_handles();
     let held: Vec<(String, i64)> = owned
         .iter()
         .filter(|h| !h.is_fenced())

@@ -622,17 +622,15 @@ impl Sessions {
             .contains_key(session_id)
     }
 
+    /// The handles of the sessions whose worker runs here.
+    fn owned_handles(&self) -> Vec<Arc<SessionHandle>> {
+        let active = self.inner.active.lock().unwrap_or_else(recover);
+        active.values().cloned().collect()
+    }
+
     /// Makes every owned worker read the journal (notifications may have been lost).
     fn every_journal_has_more(&self) {
-        let owned: Vec<_> = self
-            .inner
-            .active
-            .lock()
-            .unwrap_or_else(recover)
-            .values()
-            .cloned()
-            .collect();
-        for handle in owned {
+        for handle in self.owned_handles() {
             handle.journal_has_more();
         }
     }
@@ -1066,14 +1064,7 @@ impl Sessions {
 
     /// Stops accepting scans and waits (up to `deadline`) until every worker has drained its journal.
     pub async fn drain(&self, deadline: std::time::Duration) {
-        let handles: Vec<_> = self
-            .inner
-            .active
-            .lock()
-            .unwrap_or_else(recover)
-            .values()
-            .cloned()
-            .collect();
+        let handles = self.owned_handles();
         let held: Vec<(String, i64)> = handles
             .iter()
             .filter_map(|h| Some((h.id.clone(), h.lease_token?)))
