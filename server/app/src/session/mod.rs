@@ -1,6 +1,8 @@
 //! Sessions at run time: the registry of open sessions ([`Sessions`]), each one's
 //! shared state ([`SessionHandle`]: its sensors, inbox, live channel and newest map),
 //! the single journal [`writer`], one [`worker`] per open session, and [`retention`].
+//! On a database several servers share, [`cluster`] decides which of them runs each
+//! session's worker and carries scans and frames between them.
 //! How a scan moves through them is told in the README's Architecture section.
 
 pub mod cluster;
