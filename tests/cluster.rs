@@ -204,10 +204,15 @@ async fn a_paused_instance_is_fenced_once_its_lease_is_taken() {
         Duration::from_secs(20),
     )
     .await;
-    assert_eq!(
-        metric_or_zero(&paused, "lidarspace_sessions_owned").await,
-        0.0
-    );
+    // The gauge is set at the end of the keeper's round that stopped the worker.
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while metric_or_zero(&paused, "lidarspace_sessions_owned").await > 0.0 {
+        assert!(
+            Instant::now() < deadline,
+            "the paused instance still counts the session as owned"
+        );
+        tokio::time::sleep(Duration::from_millis(25)).await;
+    }
     // Both still take scans; only the new owner processes them.
     for (i, body) in batches[2 * third..].iter().enumerate() {
         post(
