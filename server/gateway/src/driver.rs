@@ -222,6 +222,12 @@ impl ScipLink {
     }
 }
 
+/// `TM1` exchanges at connect: at least this many.
+const SYNC_EXCHANGES_MIN: usize = 10;
+/// ... and more, up to this many, until one round trip is at most [`SYNC_ROUND_TRIP_GOOD_S`].
+const SYNC_EXCHANGES_MAX: usize = 200;
+const SYNC_ROUND_TRIP_GOOD_S: f64 = 0.4e-3;
+
 async fn scip_session(
     stream: Box<dyn DeviceStream>,
     config: &DriverConfig,
@@ -252,13 +258,24 @@ async fn scip_session(
         DeviceClock::SCIP,
         specs.scan_time(),
     );
+    // The offset is known to half the best round trip, and SCIP cannot sync again while
+    // streaming: on a busy host, keep asking until one exchange came back fast.
     link.command("TM0").await?;
-    for _ in 0..10 {
+    let mut best_round_trip = f64::INFINITY;
+    for exchange in 0..SYNC_EXCHANGES_MAX {
+        if exchange >= SYNC_EXCHANGES_MIN && best_round_trip <= SYNC_ROUND_TRIP_GOOD_S {
+            break;
+        }
         let sent = host_now();
         let block = link.command("TM1").await?;
         let received = host_now();
         let raw = scip::decode_time(&scip::parse_block(&block)?)?;
-        clock.sync(sent, raw as u64, received);
+        best_round_trip = best_round_trip.min(clock.sync(sent, raw as u64, received));
+    }
+    if best_round_trip > SYNC_ROUND_TRIP_GOOD_S {
+        tracing::warn!(sensor = %config.sensor_id,
+            "clock sync: best TM1 round trip {:.2} ms, so stamps may be off by half of it",
+            best_round_trip * 1e3);
     }
     link.command("TM2").await?;
     let bm = link.command("BM").await?;
