@@ -342,6 +342,27 @@ async fn three_instances_share_rooms_and_take_over_a_killed_ones_sessions() {
             .expect("a gateway does not panic");
         acknowledged.push(accepted.iter().sum::<u64>());
     }
+    // The ingest limits count what waits for each instance's own workers: with every
+    // scan processed nothing waits anywhere, though most were posted to instances that
+    // do not run the session's worker (which used to count them for good, and shed
+    // every scan once that count passed the backlog limit).
+    for session in &sessions {
+        survivors[0].wait_processed(session).await;
+    }
+    for (i, s) in survivors.iter().enumerate() {
+        let deadline = Instant::now() + Duration::from_secs(5);
+        loop {
+            let depth = metric_or_zero(s, "lidarspace_journal_depth").await;
+            if depth == 0.0 {
+                break;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "survivor {i}: journal_depth {depth} with every scan processed"
+            );
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
     // Closed on an instance that may not run the worker; every scan is processed once.
     for (i, session) in sessions.iter().enumerate() {
         let s = survivors[i % survivors.len()];

@@ -7,10 +7,11 @@
 //! restart to the first new scan processed.
 //!
 //! `cargo bench -p lidarspace --bench longrun -- --hours 3 --kill-at 1,3
-//! [--loop-seconds 60] [--retention 1h] [--checkpoint-interval 60s] [--dbstat]`
+//! [--loop-seconds 60] [--retention 1h] [--checkpoint-interval 20s] [--dbstat]`
 //! [--rooms 1]` (`--dbstat`: bytes per table and index after each hour, from SQLite's
 //! `dbstat`; `--hour-seconds 600`: a shorter "hour" of scan time, for a quick look;
-//! `--rooms N`: N rooms fed at once, each its own session, with per-room lines).
+//! `--rooms N`: N rooms fed at once, each its own session, with per-room lines;
+//! `--keep-db PATH`: the database at PATH, kept afterwards).
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -37,6 +38,8 @@ struct Options {
     hour_seconds: usize,
     /// Rooms fed at once, each its own open session.
     rooms: usize,
+    /// Write the database here and keep it (to profile restarts on it afterwards).
+    keep_db: Option<PathBuf>,
 }
 
 fn options() -> anyhow::Result<Options> {
@@ -45,10 +48,11 @@ fn options() -> anyhow::Result<Options> {
         kill_at: vec![1, 2],
         loop_seconds: 60,
         retention: "1h".into(),
-        checkpoint_interval: "60s".into(),
+        checkpoint_interval: "20s".into(),
         dbstat: false,
         hour_seconds: 3600,
         rooms: 1,
+        keep_db: None,
     };
     let mut args = std::env::args().skip(1);
     while let Some(arg) = args.next() {
@@ -70,6 +74,7 @@ fn options() -> anyhow::Result<Options> {
             "--dbstat" => o.dbstat = true,
             "--hour-seconds" => o.hour_seconds = value()?.parse()?,
             "--rooms" => o.rooms = value()?.parse::<usize>()?.max(1),
+            "--keep-db" => o.keep_db = Some(PathBuf::from(value()?)),
             // cargo bench passes --bench.
             _ => {}
         }
@@ -298,7 +303,10 @@ async fn post(client: &reqwest::Client, url: &str, body: Bytes) -> anyhow::Resul
 async fn main() -> anyhow::Result<()> {
     let o = options()?;
     let dir = tempfile::tempdir()?;
-    let db = dir.path().join("longrun.db");
+    let db = match &o.keep_db {
+        Some(path) => path.clone(),
+        None => dir.path().join("longrun.db"),
+    };
     let mut server = Server::start(&db, &o)?;
     let client = reqwest::Client::builder().build()?;
 

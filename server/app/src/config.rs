@@ -141,9 +141,9 @@ pub struct Config {
     #[arg(long, env = "LIDARSPACE_MAX_MAP_LINES", default_value_t = 50_000, value_parser = RangedU64ValueParser::<usize>::new().range(1..=u64::from(u32::MAX)))]
     pub max_map_lines: usize,
     // --- Round-the-clock rooms (issue 16) ---
-    /// Scan time between checkpoints of an open session's whole state (e.g. 60s); a restart
-    /// replays only the journal after the newest one.
-    #[arg(long, env = "LIDARSPACE_CHECKPOINT_INTERVAL", default_value = "60s", value_parser = positive_duration)]
+    /// Scan time between checkpoints of an open session's whole state (e.g. 20s); a restart
+    /// replays only the journal after the newest one, so this bounds restart time.
+    #[arg(long, env = "LIDARSPACE_CHECKPOINT_INTERVAL", default_value = "20s", value_parser = positive_duration)]
     pub checkpoint_interval: Duration,
     /// How long zone events and occupancy of closed sessions are kept (e.g. 30d).
     #[arg(long, env = "LIDARSPACE_ZONE_EVENT_RETENTION", default_value = "30d", value_parser = humantime::parse_duration)]

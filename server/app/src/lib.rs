@@ -61,8 +61,7 @@ use store::Store;
 pub async fn build(mut config: Config) -> anyhow::Result<(axum::Router, AppState)> {
     let store = Store::open(&config.database.url).await?;
     let metrics = Metrics::new();
-    // The workers about to resume count down from what the last run left unprocessed.
-    metrics.journal_depth.set(store.journal_backlog().await?);
+    // `journal_depth` starts at 0: each resumed worker adds what its session left unprocessed.
     let durability = session::Durability {
         checkpoint_interval_s: config.checkpoint_interval.as_secs_f64(),
     };

@@ -10,9 +10,12 @@
 //!   once another has taken over; the keeper stops that worker when its renewal fails.
 //! - **Ingest anywhere**: a server that gets scans for a session whose worker runs
 //!   elsewhere follows it (a handle without a worker) and journals them; the commit
-//!   notifies [`JOURNAL_CHANNEL`] and the owner's listener makes its worker read
-//!   the journal. The append locks the session's row, so per session the commits
-//!   come in the order of their seqs whichever server made them.
+//!   notifies [`JOURNAL_CHANNEL`] (`instance session count`) and the owner's
+//!   listener makes its worker read the journal and counts the scans in its
+//!   backlog: the ingest limits (`journal_depth`, a room's share) count the scans
+//!   waiting for a server's own workers, wherever they were posted. The append
+//!   locks the session's row, so per session the commits come in the order of
+//!   their seqs whichever server made them.
 //! - **Closing anywhere**: a close sets the session's `close_requested` (no scan
 //!   gets in after it); the owner's keeper sees it within a round and closes.
 //! - **Live streams anywhere**: the owner relays each chunk's frames on
@@ -30,7 +33,7 @@ use lidarspace_model::SessionState;
 use serde::Deserialize;
 use tokio::sync::mpsc;
 
-use super::{CLOSED, CLOSING, LiveEvent, SessionHandle, Sessions, recover};
+use super::{CLOSED, CLOSING, SessionHandle, Sessions, recover};
 use crate::store::StoreResult;
 use crate::store::leases::JOURNAL_CHANNEL;
 
@@ -252,19 +255,7 @@ fn lose(sessions: &Sessions, handle: &Arc<SessionHandle>) {
 
 /// A followed session closed (or went): its live clients are told, the handle goes.
 fn retire(sessions: &Sessions, handle: &Arc<SessionHandle>) {
-    handle.set_state(CLOSED);
-    sessions
-        .inner
-        .followed
-        .lock()
-        .unwrap_or_else(recover)
-        .remove(&handle.id);
-    let _ = handle.live.send(Arc::new(LiveEvent::Session {
-        session_id: handle.id.clone(),
-        state: SessionState::Closed,
-    }));
-    sessions.unpublish_room(handle);
-    handle.closed.send_replace(true);
+    sessions.closed_here(handle, &sessions.inner.followed);
 }
 
 /// Sends owned sessions' frames to the other servers, batching what has queued up.
@@ -348,9 +339,11 @@ async fn listen(sessions: Sessions) {
 fn on_notification(sessions: &Sessions, channel: &str, payload: &str) {
     let me = sessions.inner.store.instance_id();
     if channel == JOURNAL_CHANNEL {
-        let Some((sender, session_id)) = payload.split_once(' ') else {
+        let mut fields = payload.split(' ');
+        let (Some(sender), Some(session_id)) = (fields.next(), fields.next()) else {
             return;
         };
+        let count = fields.next().and_then(|c| c.parse().ok()).unwrap_or(0);
         if sender == me {
             return;
         }
@@ -362,7 +355,7 @@ fn on_notification(sessions: &Sessions, channel: &str, payload: &str) {
             .get(session_id)
             .cloned();
         if let Some(handle) = owned {
-            handle.journal_has_more();
+            handle.appended_elsewhere(count);
         }
     } else if channel == LIVE_CHANNEL {
         let Ok(live) = serde_json::from_str::<LivePayload>(payload) else {

@@ -142,9 +142,12 @@ pub struct SessionHandle {
     map: Mutex<Option<Arc<MapSnapshot>>>,
     /// The newest frame sent to live clients (it may not be stored yet).
     newest_frame: Mutex<Option<Frame>>,
-    /// Scans delivered to the worker and not yet processed: the room's share of the
-    /// server's ingest backlog (`api::room_shares`).
+    /// Scans waiting for this server's worker (0 on a followed handle): the room's share
+    /// of the server's ingest backlog (`api::room_shares`). Changed under the inbox's
+    /// lock, and always together with `depth`.
     backlog: std::sync::atomic::AtomicUsize,
+    /// The server's `journal_depth` gauge: the sum of its owned handles' backlogs.
+    depth: prometheus_client::metrics::gauge::Gauge,
     /// The room's zones changed since the worker last read them (true at first).
     zones_stale: AtomicBool,
     /// The newest zone counts sent to live clients, for clients that join later.
@@ -182,10 +185,13 @@ impl SessionHandle {
         if rows.is_empty() {
             return;
         }
-        self.backlog
-            .fetch_add(rows.len(), std::sync::atomic::Ordering::Relaxed);
         {
             let mut inbox = self.inbox.lock().unwrap_or_else(recover);
+            // A followed handle's scans wait for another server's worker, which counts
+            // them when it is told of them.
+            if self.owned {
+                self.add_backlog(rows.len());
+            }
             // On a shared database another server may have appended rows with smaller
             // seqs that are not here: the worker reads the journal, which has them all.
             if !self.inbox_complete
@@ -224,6 +230,40 @@ impl SessionHandle {
     pub(crate) fn journal_has_more(&self) {
         self.inbox.lock().unwrap_or_else(recover).incomplete = true;
         self.wake.notify_one();
+    }
+
+    /// Another server appended `count` scans for this server's worker.
+    pub(crate) fn appended_elsewhere(&self, count: usize) {
+        let mut inbox = self.inbox.lock().unwrap_or_else(recover);
+        inbox.incomplete = true;
+        if self.owned {
+            self.add_backlog(count);
+        }
+        drop(inbox);
+        self.wake.notify_one();
+    }
+
+    /// `count` more scans wait for this server's worker.
+    pub(crate) fn add_backlog(&self, count: usize) {
+        self.backlog
+            .fetch_add(count, std::sync::atomic::Ordering::Relaxed);
+        self.depth.inc_by(count as i64);
+    }
+
+    /// The worker found nothing to read: unless rows came in since (the inbox has
+    /// them, or says to read the journal), nothing waits for it. This heals what
+    /// counting misses or repeats (a notification lost, or racing a takeover's read).
+    pub(crate) fn caught_up(&self) {
+        let inbox = self.inbox.lock().unwrap_or_else(recover);
+        if inbox.rows.is_empty() && !inbox.incomplete {
+            self.clear_backlog();
+        }
+    }
+
+    /// The worker stops here: what waited for it is no longer this server's.
+    pub(crate) fn clear_backlog(&self) {
+        let before = self.backlog.swap(0, std::sync::atomic::Ordering::Relaxed);
+        self.depth.dec_by(before as i64);
     }
 
     /// Whether the session's lease went to another server (see [`cluster`]).
@@ -280,18 +320,22 @@ impl SessionHandle {
     }
 
     /// The room the session records.
-    /// Scans accepted and not yet processed (since this run started).
+    /// Scans waiting for this server's worker (0 when another server runs it).
     pub fn backlog(&self) -> usize {
         self.backlog.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// The worker processed (or found late) `count` scans.
     pub(crate) fn processed(&self, count: usize) {
-        let _ = self.backlog.fetch_update(
-            std::sync::atomic::Ordering::Relaxed,
-            std::sync::atomic::Ordering::Relaxed,
-            |n| Some(n.saturating_sub(count)),
-        );
+        let before = self
+            .backlog
+            .fetch_update(
+                std::sync::atomic::Ordering::Relaxed,
+                std::sync::atomic::Ordering::Relaxed,
+                |n| Some(n.saturating_sub(count)),
+            )
+            .unwrap_or(0);
+        self.depth.dec_by(before.min(count) as i64);
     }
 
     pub fn room_extent(&self) -> Option<(f64, f64)> {
@@ -474,7 +518,7 @@ pub struct Durability {
 impl Default for Durability {
     fn default() -> Self {
         Durability {
-            checkpoint_interval_s: 60.0,
+            checkpoint_interval_s: 20.0,
         }
     }
 }
@@ -745,6 +789,7 @@ impl Sessions {
             map: Mutex::new(None),
             newest_frame: Mutex::new(None),
             backlog: std::sync::atomic::AtomicUsize::new(0),
+            depth: self.inner.metrics.journal_depth.clone(),
             zones_stale: AtomicBool::new(true),
             newest_counts: Mutex::new(None),
             newest_zones: Mutex::new(None),
@@ -915,24 +960,30 @@ impl Sessions {
     }
 
     /// Called by the worker once it has stored everything of a closing session.
-    pub(crate) async fn finished(&self, handle: &SessionHandle) -> StoreResult<()> {
+    pub(crate) async fn finished(&self, handle: &Arc<SessionHandle>) -> StoreResult<()> {
         self.inner.store.mark_session_closed(&handle.id).await?;
         if self.inner.store.is_shared() {
             self.inner.store.delete_lease(&handle.id).await?;
         }
+        self.closed_here(handle, &self.inner.active);
+        Ok(())
+    }
+
+    /// The session is closed: `handle` leaves `handles` (owned or followed) and its
+    /// room, and its live clients and whoever waits for the close are told.
+    pub(crate) fn closed_here(
+        &self,
+        handle: &Arc<SessionHandle>,
+        handles: &Mutex<HashMap<String, Arc<SessionHandle>>>,
+    ) {
         handle.set_state(CLOSED);
-        self.inner
-            .active
-            .lock()
-            .unwrap_or_else(recover)
-            .remove(&handle.id);
+        handles.lock().unwrap_or_else(recover).remove(&handle.id);
         let _ = handle.live.send(Arc::new(LiveEvent::Session {
             session_id: handle.id.clone(),
             state: SessionState::Closed,
         }));
-        self.publish_room(&handle.room_id, None);
+        self.unpublish_room(handle);
         handle.closed.send_replace(true);
-        Ok(())
     }
 
     /// Waits until every write queued before now is committed.

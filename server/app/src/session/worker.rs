@@ -366,6 +366,15 @@ impl Pipeline {
     }
 }
 
+/// However the worker ends, what waited for it no longer counts on this server.
+struct BacklogGuard(Arc<SessionHandle>);
+
+impl Drop for BacklogGuard {
+    fn drop(&mut self) {
+        self.0.clear_backlog();
+    }
+}
+
 /// Adds to `counter` what a running total gained since it was `counted`.
 fn count_since(
     counter: &prometheus_client::metrics::counter::Counter,
@@ -387,6 +396,10 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
     let max_map_bytes = sessions.limits().max_map_bytes;
     let max_map_lines = sessions.limits().max_map_lines;
     let mut cursor = row.processed_seq;
+    // What the last run (here or on another server) left unprocessed waits for this worker.
+    let left = row.scans_accepted - row.scans_processed - row.scans_late;
+    handle.add_backlog(usize::try_from(left).unwrap_or(0));
+    let _backlog = BacklogGuard(handle.clone());
     // Wall-clock time, for the metric only: processing never looks at it.
     let restore_started = std::time::Instant::now();
     let (mut pipeline, checkpoint_seq) = restore_newest(&sessions, &handle, &row).await;
@@ -435,6 +448,7 @@ pub async fn run(sessions: Sessions, handle: Arc<SessionHandle>, row: SessionRow
             crate::memory::release_freed_heap();
         }
         if rows.is_empty() {
+            handle.caught_up();
             // Not merely closing: a group commit of this session's scans may still
             // be under way then, and its rows would arrive after the worker left.
             if handle.close_committed() {
@@ -795,7 +809,7 @@ impl Unstored {
 
 /// Stores one chunk's results and then counts its scans as processed.
 async fn store_results(sessions: Sessions, commit: ResultsCommit) {
-    let (processed, late) = (commit.processed, commit.late_seqs.len() as i64);
+    let processed = commit.processed;
     let checkpointed = commit.checkpoint.is_some();
     if commit_until_stored(&sessions, commit).await.is_none() {
         return;
@@ -804,7 +818,6 @@ async fn store_results(sessions: Sessions, commit: ResultsCommit) {
     if checkpointed {
         metrics.checkpoints_written.inc();
     }
-    metrics.journal_depth.dec_by(processed + late);
     metrics.scans_processed.inc_by(processed as u64);
 }
 

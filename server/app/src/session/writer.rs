@@ -366,7 +366,6 @@ fn answer_scans(
                 metrics.scans_accepted.inc_by(counts.accepted as u64);
                 metrics.scans_duplicate.inc_by(counts.duplicates as u64);
                 metrics.scans_late.inc_by(counts.late as u64);
-                metrics.journal_depth.inc_by(counts.accepted as i64);
                 p.session.deliver(rows);
                 answers.scans.push(Answer::new(p.reply, Ok(counts)));
             }

@@ -141,14 +141,18 @@ async fn notify_appended(
     requests: &[AppendRequest<'_>],
     appended: &Appended,
 ) -> StoreResult<()> {
-    let mut payloads: Vec<String> = requests
+    // "instance session count": the owner counts the scans as waiting for its worker.
+    let mut counts: std::collections::BTreeMap<&str, usize> = Default::default();
+    for (r, seqs) in requests.iter().zip(appended) {
+        let count = seqs.iter().filter(|s| s.is_some()).count();
+        if count > 0 {
+            *counts.entry(r.session_id).or_default() += count;
+        }
+    }
+    let payloads: Vec<String> = counts
         .iter()
-        .zip(appended)
-        .filter(|(_, seqs)| seqs.iter().any(Option::is_some))
-        .map(|(r, _)| format!("{instance_id} {}", r.session_id))
+        .map(|(session_id, count)| format!("{instance_id} {session_id} {count}"))
         .collect();
-    payloads.sort_unstable();
-    payloads.dedup();
     if !payloads.is_empty() {
         sqlx::query("SELECT pg_notify($1, p) FROM UNNEST($2::text[]) AS p")
             .bind(JOURNAL_CHANNEL)

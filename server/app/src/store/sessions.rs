@@ -109,19 +109,6 @@ impl Store {
         })
     }
 
-    /// Journal rows of open sessions not yet handed to the pipeline (the journal depth at start).
-    pub async fn journal_backlog(&self) -> StoreResult<i64> {
-        on_pool!(self, |pool| {
-            let row = sqlx::query(
-                "SELECT COUNT(*) FROM scans JOIN sessions ON scans.session_id = sessions.id \
-             WHERE sessions.state = 'open' AND scans.seq > sessions.processed_seq",
-            )
-            .fetch_one(pool)
-            .await?;
-            Ok(row.try_get::<i64, _>(0)?)
-        })
-    }
-
     pub async fn mark_session_closed(&self, session_id: &str) -> StoreResult<()> {
         on_pool!(self, |pool| {
             sqlx::query("UPDATE sessions SET state = 'closed', closed_at = $1 WHERE id = $2")
