@@ -347,14 +347,7 @@ fn on_notification(sessions: &Sessions, channel: &str, payload: &str) {
         if sender == me {
             return;
         }
-        let owned = sessions
-            .inner
-            .active
-            .lock()
-            .unwrap_or_else(recover)
-            .get(session_id)
-            .cloned();
-        if let Some(handle) = owned {
+        if let Some(handle) = sessions.owned_handle(session_id) {
             handle.appended_elsewhere(count);
         }
     } else if channel == LIVE_CHANNEL {

@@ -596,16 +596,19 @@ impl Sessions {
         locks.entry(room_id.to_string()).or_default().clone()
     }
 
-    /// The handle of an open session, if it is open on this server (owned or followed).
-    pub fn handle(&self, session_id: &str) -> Option<Arc<SessionHandle>> {
-        let owned = self
-            .inner
+    /// The handle of a session whose worker runs on this server.
+    pub(crate) fn owned_handle(&self, session_id: &str) -> Option<Arc<SessionHandle>> {
+        self.inner
             .active
             .lock()
             .unwrap_or_else(recover)
             .get(session_id)
-            .cloned();
-        owned.or_else(|| {
+            .cloned()
+    }
+
+    /// The handle of an open session, if it is open on this server (owned or followed).
+    pub fn handle(&self, session_id: &str) -> Option<Arc<SessionHandle>> {
+        self.owned_handle(session_id).or_else(|| {
             self.inner
                 .followed
                 .lock()
