@@ -438,10 +438,37 @@ async fn zone_events_and_counts_reach_a_real_broker_also_after_an_outage() {
     let waiting = second_events.len() as f64;
     assert!(metric_when(&s, "lidarspace_mqtt_backlog", |v| v >= waiting).await >= waiting);
     let _broker = Broker::start(broker_dir.path(), port);
-    wait_for("the second session's events", || {
-        received(&inbox.lock().unwrap(), &room, &second).len() >= second_events.len()
-    })
-    .await;
+    let mut got_all = false;
+    for _ in 0..300 {
+        if received(&inbox.lock().unwrap(), &room, &second).len() >= second_events.len() {
+            got_all = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    if !got_all {
+        // What each side saw, so that a rare stall says where it was.
+        let mut figures = Vec::new();
+        for name in [
+            "lidarspace_mqtt_connected",
+            "lidarspace_mqtt_backlog",
+            "lidarspace_mqtt_published_total",
+            "lidarspace_mqtt_acked_total",
+            "lidarspace_mqtt_reconnects_total",
+        ] {
+            figures.push(format!("{name} {}", s.metric(name).await));
+        }
+        let inbox = inbox.lock().unwrap();
+        panic!(
+            "timed out waiting for the second session's events: {} of {} received; the \
+             subscriber subscribed {} times and got {} messages; server: {}",
+            received(&inbox, &room, &second).len(),
+            second_events.len(),
+            inbox.subscribed,
+            inbox.messages.len(),
+            figures.join(", ")
+        );
+    }
     assert_every_event_once(&inbox.lock().unwrap(), &room, &second, &second_events);
     assert!(s.metric("lidarspace_mqtt_reconnects_total").await >= 1.0);
     assert_eq!(
