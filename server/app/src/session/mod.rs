@@ -143,8 +143,8 @@ pub struct SessionHandle {
     /// The newest frame sent to live clients (it may not be stored yet).
     newest_frame: Mutex<Option<Frame>>,
     /// Scans waiting for this server's worker (0 on a followed handle): the room's share
-    /// of the server's ingest backlog (`api::room_shares`). Changed under the inbox's
-    /// lock, and always together with `depth`.
+    /// of the server's ingest backlog (`api::room_shares`). Always changed together with
+    /// `depth`; deliveries and the idle reset take the inbox's lock, so neither loses the other.
     backlog: std::sync::atomic::AtomicUsize,
     /// The server's `journal_depth` gauge: the sum of its owned handles' backlogs.
     depth: prometheus_client::metrics::gauge::Gauge,
@@ -319,7 +319,6 @@ impl SessionHandle {
         &self.id
     }
 
-    /// The room the session records.
     /// Scans waiting for this server's worker (0 when another server runs it).
     pub fn backlog(&self) -> usize {
         self.backlog.load(std::sync::atomic::Ordering::Relaxed)
