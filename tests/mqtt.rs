@@ -30,13 +30,17 @@ impl Broker {
     }
 
     /// `extra` is appended to the configuration (e.g. another listener).
+    /// `user root`: started as root (as in CI), mosquitto otherwise drops to the
+    /// `mosquitto` user, cannot write its state into the test's private directory,
+    /// and forgets the watcher's session over a restart, so the events published
+    /// before the watcher is back are lost.
     fn start_with(dir: &Path, port: u16, extra: &str) -> Broker {
         let conf = dir.join("mosquitto.conf");
         std::fs::write(
             &conf,
             format!(
                 "listener {port} 127.0.0.1\nallow_anonymous false\npassword_file {pw}\n\
-                 persistence true\npersistence_location {dir}/\n{extra}",
+                 persistence true\npersistence_location {dir}/\nuser root\n{extra}",
                 pw = dir.join("passwd").display(),
                 dir = dir.display()
             ),
@@ -95,6 +99,8 @@ fn free_port() -> u16 {
 struct Inbox {
     messages: Vec<(String, Value, bool)>,
     subscribed: usize,
+    /// While set, the subscriber stays away (does not reconnect).
+    away: bool,
 }
 
 /// A real subscriber to `lidarspace/#` (QoS 1, persistent session) that
@@ -110,6 +116,10 @@ fn subscriber(port: u16) -> Arc<Mutex<Inbox>> {
     let seen = inbox.clone();
     tokio::spawn(async move {
         loop {
+            if seen.lock().unwrap().away {
+                tokio::time::sleep(Duration::from_millis(50)).await;
+                continue;
+            }
             match eventloop.poll().await {
                 Ok(Event::Incoming(Packet::ConnAck(_))) => {
                     let _ = client.subscribe("lidarspace/#", QoS::AtLeastOnce).await;
@@ -437,7 +447,29 @@ async fn zone_events_and_counts_reach_a_real_broker_also_after_an_outage() {
     // They wait in the table, not in memory: the backlog gauge counts them.
     let waiting = second_events.len() as f64;
     assert!(metric_when(&s, "lidarspace_mqtt_backlog", |v| v >= waiting).await >= waiting);
+    // The broker comes back before the watcher does: the server's backlog drains
+    // into the broker, which keeps the events for the watcher's session.
+    inbox.lock().unwrap().away = true;
+    tokio::time::sleep(Duration::from_millis(300)).await;
     let _broker = Broker::start(broker_dir.path(), port);
+    // Every stored event handed to the client, then every message it sent acked
+    // (read in this order, so the events are among the acknowledged).
+    let mut delivered = false;
+    for _ in 0..100 {
+        if s.metric("lidarspace_mqtt_backlog").await == 0.0 {
+            let published = s.metric("lidarspace_mqtt_published_total").await;
+            if s.metric("lidarspace_mqtt_acked_total").await >= published {
+                delivered = true;
+                break;
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert!(
+        delivered,
+        "the broker acknowledged every event while the watcher was away"
+    );
+    inbox.lock().unwrap().away = false;
     let mut got_all = false;
     for _ in 0..300 {
         if received(&inbox.lock().unwrap(), &room, &second).len() >= second_events.len() {
@@ -476,6 +508,4 @@ async fn zone_events_and_counts_reach_a_real_broker_also_after_an_outage() {
         0.0
     );
     assert_eq!(s.metric("lidarspace_mqtt_connected").await, 1.0);
-    let events = (first_events.len() + second_events.len()) as f64;
-    assert!(metric_when(&s, "lidarspace_mqtt_acked_total", |v| v >= events).await >= events);
 }
