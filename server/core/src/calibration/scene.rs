@@ -30,8 +30,6 @@
 //! predicted standard deviation of a pose (from the point noise
 //! [`SensorModel::range_sigma`]) exceeds the settings' bounds.
 
-use std::collections::HashMap;
-
 use nalgebra::{DMatrix, DVector, Isometry2, Point2, SymmetricEigen, Vector2};
 
 use crate::sensor::{SensorModel, point_in_sensor};
@@ -198,13 +196,28 @@ pub fn register_room(
     register(&views, settings)
 }
 
-/// A surface point with its line normal, in the sensor frame.
+/// A surface point with its line normal, in the sensor frame. Stored in `f32`
+/// (micrometres at 30 m): a bump check keeps every sensor's reference surface.
 #[derive(Clone, Copy, Debug)]
 struct SurfacePoint {
-    at: Point2<f64>,
-    normal: Vector2<f64>,
+    /// The beam it was measured by (points are in beam order).
+    beam: u32,
+    at: [f32; 2],
+    normal: [f32; 2],
     /// Standard deviation of the range, metres.
-    sigma: f64,
+    sigma: f32,
+}
+
+impl SurfacePoint {
+    fn at(&self) -> Point2<f64> {
+        Point2::new(f64::from(self.at[0]), f64::from(self.at[1]))
+    }
+    fn normal(&self) -> Vector2<f64> {
+        Vector2::new(f64::from(self.normal[0]), f64::from(self.normal[1]))
+    }
+    fn sigma(&self) -> f64 {
+        f64::from(self.sigma)
+    }
 }
 
 /// The straight-surface points of a background (see the module doc).
@@ -222,7 +235,7 @@ fn surface_points(
                 .then(|| point_in_sensor(model, i, f64::from(r)))
         })
         .collect();
-    let radius = settings.normal_radius_m;
+    let radius_squared = settings.normal_radius_m * settings.normal_radius_m;
     let mut out = Vec::new();
     for (i, p) in points.iter().enumerate() {
         let Some(p) = *p else { continue };
@@ -235,7 +248,7 @@ fn surface_points(
             let mut gaps = 0;
             while j >= 0 && (j as usize) < points.len() {
                 match points[j as usize] {
-                    Some(q) if (q - p).norm() <= radius => {
+                    Some(q) if (q - p).norm_squared() <= radius_squared => {
                         let d = q - p;
                         n += 1.0;
                         sx += d.x;
@@ -290,90 +303,64 @@ fn surface_points(
             continue;
         }
         out.push(SurfacePoint {
-            at: p,
-            normal,
-            sigma: model.range_sigma(range),
+            beam: i as u32,
+            at: [p.x as f32, p.y as f32],
+            normal: [normal.x as f32, normal.y as f32],
+            sigma: model.range_sigma(range) as f32,
         });
     }
     out
 }
 
-/// A multiply-rotate hash of grid cells: the keys are our own coordinates, not
-/// input an attacker picks to collide, and SipHash dominated the pair search.
-#[derive(Clone, Copy, Default)]
-struct CellHasher(u64);
-
-impl std::hash::Hasher for CellHasher {
-    fn finish(&self) -> u64 {
-        self.0
-    }
-    fn write(&mut self, bytes: &[u8]) {
-        for &b in bytes {
-            self.write_u64(u64::from(b));
-        }
-    }
-    fn write_i64(&mut self, v: i64) {
-        self.write_u64(v as u64);
-    }
-    fn write_u64(&mut self, v: u64) {
-        self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(0x517c_c1b7_2722_0a95);
-    }
-}
-
-type Cells = HashMap<(i64, i64), Vec<usize>, std::hash::BuildHasherDefault<CellHasher>>;
-
-/// Target points of one view in the room frame, hashed on a grid for nearest-neighbour queries.
-struct Targets {
-    at: Vec<Point2<f64>>,
-    normal: Vec<Vector2<f64>>,
-    cell_m: f64,
-    cells: Cells,
-}
-
-impl Targets {
-    fn new(points: &[SurfacePoint], pose: &Isometry2<f64>, cell_m: f64) -> Self {
-        let at: Vec<Point2<f64>> = points.iter().map(|p| pose * p.at).collect();
-        let normal = points.iter().map(|p| pose.rotation * p.normal).collect();
-        let mut cells = Cells::default();
-        for (k, p) in at.iter().enumerate() {
-            cells.entry(Self::cell(p, cell_m)).or_default().push(k);
-        }
-        Self {
-            at,
-            normal,
-            cell_m,
-            cells,
-        }
-    }
-
-    fn cell(p: &Point2<f64>, cell_m: f64) -> (i64, i64) {
-        // Clamped so an absurd coordinate cannot overflow; such points find no neighbours.
-        let c = |v: f64| (v / cell_m).floor().clamp(-1.0e12, 1.0e12) as i64;
-        (c(p.x), c(p.y))
-    }
-
-    /// The nearest point within `gate` whose normal is within 45° of `normal` (ties: lower index).
-    fn nearest(&self, p: &Point2<f64>, normal: &Vector2<f64>, gate: f64) -> Option<usize> {
-        let (cx, cy) = Self::cell(p, self.cell_m);
-        let mut best: Option<(f64, usize)> = None;
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                let Some(list) = self.cells.get(&(cx + dx, cy + dy)) else {
-                    continue;
-                };
-                for &k in list {
-                    let d = (self.at[k] - p).norm();
-                    if d > gate || self.normal[k].dot(normal) < std::f64::consts::FRAC_1_SQRT_2 {
-                        continue;
-                    }
-                    if best.is_none_or(|(bd, bk)| d < bd || (d == bd && k < bk)) {
-                        best = Some((d, k));
-                    }
-                }
+/// The surface point of one view nearest to `p` (in that view's sensor frame)
+/// within `gate` whose normal is within 45° of `normal` (ties: lower index).
+/// Points within `gate` of `p` lie within `asin(gate / |p|)` of its bearing, so
+/// only the beams of that angular window are searched: the points are in beam
+/// order and no lookup structure is built, whatever the pose.
+fn nearest(
+    points: &[SurfacePoint],
+    model: &SensorModel,
+    p: &Point2<f64>,
+    normal: &Vector2<f64>,
+    gate: f64,
+) -> Option<usize> {
+    let mut best: Option<(f64, usize)> = None;
+    let mut consider = |range: std::ops::Range<usize>| {
+        for (k, q) in points.iter().enumerate().take(range.end).skip(range.start) {
+            let d = (q.at() - p).norm();
+            if d > gate || q.normal().dot(normal) < std::f64::consts::FRAC_1_SQRT_2 {
+                continue;
+            }
+            if best.is_none_or(|(bd, bk)| d < bd || (d == bd && k < bk)) {
+                best = Some((d, k));
             }
         }
-        best.map(|(_, k)| k)
+    };
+    let distance = p.coords.norm();
+    let increment = model.angle_increment;
+    if !(distance > gate && increment.is_finite() && increment != 0.0 && distance.is_finite()) {
+        // Within the gate of the sensor itself (or odd geometry): every point.
+        consider(0..points.len());
+        return best.map(|(_, k)| k);
     }
+    let half = (gate / distance).asin();
+    let bearing = p.y.atan2(p.x);
+    // The window in beam units, a beam wider on each side for rounding; the
+    // bearing is tried a turn either way, for models whose angles pass ±π.
+    for turn in [-1.0, 0.0, 1.0] {
+        let centre = bearing + turn * std::f64::consts::TAU;
+        let a = (centre - half - model.angle_min) / increment;
+        let b = (centre + half - model.angle_min) / increment;
+        let (lo, hi) = (a.min(b).floor() - 1.0, a.max(b).ceil() + 1.0);
+        if hi < 0.0 || lo > (model.beam_count as f64) {
+            continue;
+        }
+        let (lo, hi) = (lo.max(0.0) as usize, hi as usize);
+        let start = points.partition_point(|q| (q.beam as usize) < lo);
+        let end = points.partition_point(|q| (q.beam as usize) <= hi);
+        consider(start..end);
+    }
+    best.map(|(_, k)| k)
 }
 
 /// One point pair at the current poses: residual, Jacobian blocks and weight.
@@ -394,62 +381,49 @@ fn perp(v: &Vector2<f64>) -> Vector2<f64> {
 }
 
 /// Every pair between views at `poses` within `gate`, from every `stride[s]`-th
-/// point of view `s` (each point is a target). A fixed view's targets are hashed
-/// once per gate (`fixed_targets`), a free view's at every call.
+/// point of view `s` (each point is a target, looked up in its view's frame).
 fn pairs(
-    points: &[Vec<SurfacePoint>],
+    points: &[&[SurfacePoint]],
     views: &[SceneView],
     poses: &[Isometry2<f64>],
     gate: f64,
     stride: &[usize],
-    fixed_targets: &mut Vec<Option<(f64, Targets)>>,
 ) -> Vec<Pair> {
-    fixed_targets.resize_with(points.len(), || None);
-    let mut free_targets: Vec<Option<Targets>> = Vec::with_capacity(points.len());
-    for (s, (p, pose)) in points.iter().zip(poses).enumerate() {
-        if views[s].fixed {
-            if fixed_targets[s].as_ref().is_none_or(|(g, _)| *g != gate) {
-                fixed_targets[s] = Some((gate, Targets::new(p, pose, gate)));
-            }
-            free_targets.push(None);
-        } else {
-            free_targets.push(Some(Targets::new(p, pose, gate)));
-        }
-    }
     let mut out = Vec::new();
     for (s, source) in points.iter().enumerate() {
-        for t in 0..points.len() {
+        for (t, target) in points.iter().enumerate() {
             if s == t || (views[s].fixed && views[t].fixed) {
                 continue;
             }
-            let Some(target) = free_targets[t]
-                .as_ref()
-                .or(fixed_targets[t].as_ref().map(|(_, t)| t))
-            else {
-                continue;
-            };
             let source_pose = &poses[s];
             let target_pose = &poses[t];
+            let target_from_room = target_pose.inverse();
             for p in source.iter().step_by(stride[s].max(1)) {
-                let at = source_pose * p.at;
-                let normal = source_pose.rotation * p.normal;
-                let Some(k) = target.nearest(&at, &normal, gate) else {
+                let at = source_pose * p.at();
+                let normal = source_pose.rotation * p.normal();
+                let Some(k) = nearest(
+                    target,
+                    views[t].model,
+                    &(target_from_room * at),
+                    &(target_from_room.rotation * normal),
+                    gate,
+                ) else {
                     continue;
                 };
-                let q = target.at[k];
-                let n = target.normal[k];
+                let q = target_pose * target[k].at();
+                let n = target_pose.rotation * target[k].normal();
                 let residual = n.dot(&(at - q));
                 let source_arm = at - source_pose.translation.vector;
                 let target_arm = q - target_pose.translation.vector;
                 let d_theta_target = perp(&n).dot(&(at - q)) - n.dot(&perp(&target_arm.coords));
-                let sigma_target = points[t][k].sigma;
+                let sigma_target = target[k].sigma();
                 out.push(Pair {
                     source: s,
                     target: t,
                     residual,
                     d_source: [n.x, n.y, n.dot(&perp(&source_arm.coords))],
                     d_target: [-n.x, -n.y, d_theta_target],
-                    information: 1.0 / (p.sigma * p.sigma + sigma_target * sigma_target),
+                    information: 1.0 / (p.sigma() * p.sigma() + sigma_target * sigma_target),
                 });
             }
         }
@@ -474,10 +448,46 @@ pub fn register_sampled(
     max_sources: usize,
 ) -> Result<SceneRegistration, SceneError> {
     validate(views, settings)?;
-    let points: Vec<Vec<SurfacePoint>> = views
+    let surfaces: Vec<SceneSurface> = views
         .iter()
-        .map(|v| surface_points(v.model, v.ranges, settings))
+        .map(|v| SceneSurface::new(v.model, v.ranges, settings))
         .collect();
+    let surfaces: Vec<&SceneSurface> = surfaces.iter().collect();
+    register_surfaces(views, &surfaces, settings, max_sources)
+}
+
+/// The straight-surface points of one view's ranges, in its sensor frame. They
+/// do not depend on the pose, so a view registered again and again (a bump
+/// check's references) is prepared once.
+#[derive(Clone, Debug)]
+pub struct SceneSurface {
+    points: Vec<SurfacePoint>,
+}
+
+impl SceneSurface {
+    /// The surface of `ranges` seen by `model`, for registrations with `settings`.
+    pub fn new(model: &SensorModel, ranges: &[f32], settings: &SceneSettings) -> Self {
+        Self {
+            points: surface_points(model, ranges, settings),
+        }
+    }
+}
+
+/// [`register_sampled`] with each view's surface prepared by [`SceneSurface::new`]
+/// (with the same `settings` and that view's model and ranges).
+pub fn register_surfaces(
+    views: &[SceneView],
+    surfaces: &[&SceneSurface],
+    settings: &SceneSettings,
+    max_sources: usize,
+) -> Result<SceneRegistration, SceneError> {
+    validate(views, settings)?;
+    if surfaces.len() != views.len() {
+        return Err(SceneError::BadInput {
+            detail: format!("{} surfaces for {} views", surfaces.len(), views.len()),
+        });
+    }
+    let points: Vec<&[SurfacePoint]> = surfaces.iter().map(|s| s.points.as_slice()).collect();
     for (s, p) in points.iter().enumerate() {
         if p.len() < settings.min_matches {
             return Err(SceneError::TooFewPoints {
@@ -507,7 +517,6 @@ pub fn register_sampled(
         .iter()
         .map(|p| p.len().div_ceil(max_sources))
         .collect();
-    let mut fixed_targets = Vec::new();
     let mut iterations = 0;
     let mut last: Vec<Pair> = Vec::new();
     let mut normal_matrix = DMatrix::<f64>::zeros(3 * free, 3 * free);
@@ -515,7 +524,7 @@ pub fn register_sampled(
         let gate = gate_at(iterations);
         let knee = settings.huber_m.max(0.2 * gate);
         iterations += 1;
-        let found = pairs(&points, views, &poses, gate, &stride, &mut fixed_targets);
+        let found = pairs(&points, views, &poses, gate, &stride);
         let mut h = DMatrix::<f64>::zeros(3 * free, 3 * free);
         let mut g = DVector::<f64>::zeros(3 * free);
         for pair in &found {

@@ -22,13 +22,14 @@
 //! every reference (taken again) and clears raised warnings at the next check.
 //! State per sensor: three numbers per beam; nothing grows with time. A check
 //! costs a bounded registration (at most `CHECK_SOURCES` sampled points per
-//! view as pair sources, a bump-sized first gate, few iterations), so replaying
+//! view as pair sources, a bump-sized first gate, few iterations; each
+//! reference's surface points are made once, not at every check), so replaying
 //! the journal after a restart is not held up by them.
 
 use nalgebra::Isometry2;
 use serde::{Deserialize, Serialize};
 
-use crate::calibration::scene::{SceneSettings, SceneView, register_sampled};
+use crate::calibration::scene::{SceneSettings, SceneSurface, SceneView, register_surfaces};
 use crate::sensor::{Sensor, SensorModel};
 
 /// Parameters of bump detection, from `Settings`.
@@ -69,6 +70,10 @@ struct SensorBump {
     count: Vec<u32>,
     /// The reference view (per-beam mean ranges), its window and its registered pose (x, y, θ).
     reference: Option<(Vec<f32>, i64, [f64; 3])>,
+    /// The reference's surface, made from it at the first check that uses it
+    /// (not in snapshots: a restored monitor makes it again, identically).
+    #[serde(skip)]
+    surface: Option<SceneSurface>,
     /// Consecutive windows over / within the bounds.
     over: u32,
     within: u32,
@@ -130,6 +135,7 @@ impl BumpMonitor {
                     sum: vec![0.0; n],
                     count: vec![0; n],
                     reference: None,
+                    surface: None,
                     over: 0,
                     within: 0,
                     bumped: false,
@@ -155,6 +161,7 @@ impl BumpMonitor {
     pub fn reset(&mut self) {
         for s in &mut self.sensors {
             s.reference = None;
+            s.surface = None;
             s.last = None;
             s.over = 0;
             s.within = 0;
@@ -235,6 +242,7 @@ impl BumpMonitor {
             if learned {
                 let state = &mut self.sensors[sensor];
                 state.reference = Some((view, window, pose));
+                state.surface = None;
                 if state.clear_pending {
                     state.clear_pending = false;
                     changes.push(BumpChange {
@@ -248,7 +256,15 @@ impl BumpMonitor {
             }
             return;
         }
-        let Some(offset) = self.offset(sensor, &view, window, sensors) else {
+        let settings = check_settings();
+        for (state, s) in self.sensors.iter_mut().zip(sensors) {
+            if let Some((ranges, _, _)) = &state.reference
+                && state.surface.is_none()
+            {
+                state.surface = Some(SceneSurface::new(&s.model, ranges, &settings));
+            }
+        }
+        let Some(offset) = self.offset(sensor, &view, window, sensors, &settings) else {
             return;
         };
         let state = &mut self.sensors[sensor];
@@ -278,60 +294,72 @@ impl BumpMonitor {
 
     /// The registered offset of `sensor`'s view of `window`: against the other
     /// sensors' references two or more windows old, else against its own.
-    fn offset<'a>(
-        &'a self,
+    fn offset(
+        &self,
         sensor: usize,
-        view: &'a [f32],
+        view: &[f32],
         window: i64,
-        sensors: &'a [Sensor],
+        sensors: &[Sensor],
+        settings: &SceneSettings,
     ) -> Option<(f64, f64, f64)> {
         let registered = sensors.get(sensor)?;
-        let settings = check_settings();
         let free = SceneView {
             model: &registered.model,
             ranges: view,
             room_from_sensor: registered.room_from_sensor,
             fixed: false,
         };
-        let others: Vec<SceneView> = self
+        let free_surface = SceneSurface::new(&registered.model, view, settings);
+        let others: Vec<(SceneView, &SceneSurface)> = self
             .sensors
             .iter()
             .zip(sensors)
             .enumerate()
-            .filter(|(t, _)| *t != sensor)
-            .filter_map(|(_, (state, s))| {
-                let (ranges, at, pose) = state.reference.as_ref()?;
-                (*at <= window - 2).then(|| SceneView {
-                    model: &s.model,
-                    ranges,
-                    room_from_sensor: pose_of(pose),
-                    fixed: true,
-                })
+            .filter(|(t, (state, _))| {
+                *t != sensor && state.reference.as_ref().is_some_and(|r| r.1 <= window - 2)
             })
+            .filter_map(|(_, (state, s))| reference_view(state, s))
             .collect();
-        let solve = |mut views: Vec<SceneView<'a>>| {
-            views.push(free);
-            let r = register_sampled(&views, &settings, CHECK_SOURCES).ok()?;
-            let got = r.poses.last()?.room_from_sensor;
-            let d = got.translation.vector - registered.room_from_sensor.translation.vector;
-            let dtheta = (got.rotation * registered.room_from_sensor.rotation.inverse()).angle();
-            Some((d.x, d.y, dtheta))
-        };
         if !others.is_empty()
-            && let Some(offset) = solve(others)
+            && let Some(offset) = solve(others, (free, &free_surface), registered, settings)
         {
             return Some(offset);
         }
-        let (ranges, _, pose) = self.sensors.get(sensor)?.reference.as_ref()?;
         // Against its own reference, in the room frame at the reference pose.
-        let own = SceneView {
-            model: &registered.model,
-            ranges,
-            room_from_sensor: pose_of(pose),
-            fixed: true,
-        };
-        solve(vec![own])
+        let own = reference_view(self.sensors.get(sensor)?, registered)?;
+        solve(vec![own], (free, &free_surface), registered, settings)
     }
+}
+
+/// A sensor's reference as a fixed view, with its surface (once made).
+fn reference_view<'a>(
+    state: &'a SensorBump,
+    sensor: &'a Sensor,
+) -> Option<(SceneView<'a>, &'a SceneSurface)> {
+    let (ranges, _, pose) = state.reference.as_ref()?;
+    let view = SceneView {
+        model: &sensor.model,
+        ranges,
+        room_from_sensor: pose_of(pose),
+        fixed: true,
+    };
+    Some((view, state.surface.as_ref()?))
+}
+
+/// The free view registered against `fixed`: its pose minus the registered one.
+fn solve<'a>(
+    mut fixed: Vec<(SceneView<'a>, &'a SceneSurface)>,
+    free: (SceneView<'a>, &'a SceneSurface),
+    registered: &Sensor,
+    settings: &SceneSettings,
+) -> Option<(f64, f64, f64)> {
+    fixed.push(free);
+    let (views, surfaces): (Vec<SceneView>, Vec<&SceneSurface>) = fixed.into_iter().unzip();
+    let r = register_surfaces(&views, &surfaces, settings, CHECK_SOURCES).ok()?;
+    let got = r.poses.last()?.room_from_sensor;
+    let d = got.translation.vector - registered.room_from_sensor.translation.vector;
+    let dtheta = (got.rotation * registered.room_from_sensor.rotation.inverse()).angle();
+    Some((d.x, d.y, dtheta))
 }
 
 #[cfg(test)]
