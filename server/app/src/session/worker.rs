@@ -14,7 +14,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use lidarspace_core::mapping::{MapBuilder, MapSettings};
-use lidarspace_core::pipeline::{Frame, RoomPipeline, Settings};
+use lidarspace_core::pipeline::{Frame, RoomPipeline, Settings, bump};
 use lidarspace_core::sensor::{Scan, Sensor, SensorModel};
 use lidarspace_core::snapshot::{self, Kind, SnapshotError};
 use lidarspace_core::zones::{ZoneDefinition, ZoneEvaluator, ZoneEvent, ZoneKind, ZoneSettings};
@@ -136,6 +136,14 @@ fn session_sensors(handle: &SessionHandle) -> Vec<Sensor> {
         .collect()
 }
 
+/// The session's pipeline with its room's configuration: bump checks shifted by
+/// a phase of the room's id, the same on every server and restart, so that the
+/// rooms of a server spread their checks over the window.
+fn room_pipeline(handle: &SessionHandle, mut pipeline: RoomPipeline) -> RoomPipeline {
+    pipeline.set_bump_phase(bump::phase_of(&handle.room_id));
+    pipeline
+}
+
 impl Pipeline {
     fn new(handle: &SessionHandle, settings: Settings) -> Pipeline {
         let sensors = session_sensors(handle);
@@ -151,7 +159,7 @@ impl Pipeline {
             map_published: (0, f64::NEG_INFINITY),
             checkpointed_at: f64::NEG_INFINITY,
             checkpoint_every_s: f64::INFINITY,
-            pipeline: RoomPipeline::new(sensors, settings),
+            pipeline: room_pipeline(handle, RoomPipeline::new(sensors, settings)),
             zones: ZoneEvaluator::new(ZoneSettings::default(), Vec::new()),
             polygons: Vec::new(),
             counts_reported: None,
@@ -211,7 +219,7 @@ impl Pipeline {
             });
         }
         let mut restored = Pipeline::new(handle, settings);
-        restored.pipeline = pipeline;
+        restored.pipeline = room_pipeline(handle, pipeline);
         restored.map = map;
         restored.newest = worker.newest;
         restored.background_sent = worker.background_sent;

@@ -1,8 +1,11 @@
 //! Bumped-sensor detection: scene registration ([`crate::calibration::scene`])
 //! of each sensor's recent static view against the others', in scan time.
 //!
-//! Scan time is cut into windows of `bump_check_s` on the absolute grid
-//! (`floor(stamp / bump_check_s)`). Per sensor, each window averages, beam by
+//! Scan time is cut into windows of `bump_check_s` on an absolute grid shifted
+//! per sensor (`floor((stamp - offset) / bump_check_s)`, the offset a fraction
+//! of the window: the room's phase plus the sensor's share), so that a room's
+//! sensors, and the rooms of a server, do not all run their checks at the same
+//! instant and hold up every frame together. Per sensor, each window averages, beam by
 //! beam, the returns that are not foreground to the learned background (people
 //! and what moves take no part). A sensor's first complete window after its
 //! background is learned is its *reference*, with the pose it was registered
@@ -11,7 +14,8 @@
 //! references (fixed, at their reference poses): a sensor that moved shows the
 //! move, one that did not shows nothing, whoever else moved since, because the
 //! references are of before. Only references at least two windows old are used
-//! (they exist by then whatever the interleaving of the sensors' scans, as long
+//! (they ended more than a window before the check, whatever the offsets, so
+//! they exist by then whatever the interleaving of the sensors' scans, as long
 //! as no sensor lags by more than a window), so the result depends on the scans
 //! and their stamps only. When the others cannot constrain the pose (no
 //! overlap, a corridor) the sensor's own reference is the target.
@@ -37,6 +41,8 @@ use crate::sensor::{Sensor, SensorModel};
 pub struct BumpParams {
     /// Window (and check interval) in scan time, seconds; 0 = off.
     pub check_s: f64,
+    /// Shift of this sensor's windows, seconds, in `[0, check_s)`.
+    pub offset_s: f64,
     /// A position offset beyond this is a bump, metres.
     pub offset_m: f64,
     /// An angle offset beyond this is a bump, radians.
@@ -120,6 +126,16 @@ fn check_settings() -> SceneSettings {
     }
 }
 
+/// A phase in `[0, 1)` for [`crate::pipeline::RoomPipeline::set_bump_phase`]
+/// from a stable key (a room's id): FNV-1a, the same on every build and server.
+pub fn phase_of(key: &str) -> f64 {
+    let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
+    for &byte in key.as_bytes() {
+        hash = (hash ^ u64::from(byte)).wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    (hash >> 11) as f64 / (1u64 << 53) as f64
+}
+
 fn pose_of(p: &[f64; 3]) -> Isometry2<f64> {
     crate::sensor::pose(p[0], p[1], p[2])
 }
@@ -189,7 +205,9 @@ impl BumpMonitor {
         if params.check_s.is_nan() || params.check_s <= 0.0 || !stamp.is_finite() {
             return;
         }
-        let window = (stamp / params.check_s).floor().clamp(-1.0e15, 1.0e15) as i64;
+        let window = ((stamp - params.offset_s) / params.check_s)
+            .floor()
+            .clamp(-1.0e15, 1.0e15) as i64;
         let Some(state) = self.sensors.get(sensor) else {
             return;
         };
@@ -230,7 +248,7 @@ impl BumpMonitor {
             return;
         };
         let window = state.window;
-        let stamp = (window + 1) as f64 * params.check_s;
+        let stamp = (window + 1) as f64 * params.check_s + params.offset_s;
         let view = mean_view(&state.sum, &state.count);
         let p = &registered.room_from_sensor;
         let pose = [
@@ -397,6 +415,34 @@ mod tests {
         assert!((c.offset_m[1] - 0.0212).abs() < 0.01, "{c:?}");
         assert!((c.offset_rad.to_degrees() - 1.0).abs() < 0.2, "{c:?}");
         assert!(pipeline.is_sensor_bumped(1) && pipeline.sensors_bumped() == 1);
+    }
+
+    #[test]
+    fn checks_are_spread_over_the_window_by_sensor_and_room_phase() {
+        let check_s = Settings::default().bump_check_s;
+        for phase in [0.0, 0.3] {
+            let mut scenario = scenarios::sensor_bumped();
+            scenario.duration_s = 21.0;
+            let mut pipeline = RoomPipeline::new(scenario.sensors.clone(), Settings::default());
+            pipeline.set_bump_phase(phase);
+            let mut changes = Vec::new();
+            for s in Simulator::new(scenario, 4) {
+                changes.extend(pipeline.process(&s.scan).sensor_bumps);
+            }
+            assert_eq!(changes.len(), 1, "phase {phase}: {changes:?}");
+            // Sensor 1 of 3 checks a third of a window after the room's phase.
+            let offset = (phase + 1.0 / 3.0) * check_s;
+            let windows = (changes[0].stamp - offset) / check_s;
+            assert!(
+                (windows - windows.round()).abs() < 1e-6,
+                "phase {phase}: decided at {} (offset {offset})",
+                changes[0].stamp
+            );
+        }
+        // A room's phase is a stable function of its id, and rooms differ.
+        assert_eq!(phase_of("room-1"), phase_of("room-1"));
+        assert_ne!(phase_of("room-1"), phase_of("room-2"));
+        assert!((0.0..1.0).contains(&phase_of("")));
     }
 
     #[test]

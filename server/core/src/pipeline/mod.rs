@@ -454,6 +454,9 @@ pub struct RoomPipeline {
     standing: standing::StandingSearch,
     /// Bumped-sensor detection.
     bump: bump::BumpMonitor,
+    /// Shift of this room's bump-check windows, a fraction of `bump_check_s`
+    /// (configuration, like the settings: set by the owner, not snapshotted).
+    bump_phase: f64,
     /// Per-frame buffers.
     scratch: FrameScratch,
 }
@@ -492,8 +495,21 @@ impl RoomPipeline {
             snapshots: VecDeque::new(),
             standing,
             bump: bump::BumpMonitor::new(&beam_counts),
+            bump_phase: 0.0,
             scratch: FrameScratch::default(),
         }
+    }
+
+    /// Shifts this room's bump-check windows by `phase` (a fraction of
+    /// `bump_check_s`, e.g. [`bump::phase_of`] the room's id), so that the
+    /// rooms of one server do not all check at the same instant of scan time.
+    /// Set it before the first scan, and again (the same) on a restored pipeline.
+    pub fn set_bump_phase(&mut self, phase: f64) {
+        self.bump_phase = if phase.is_finite() {
+            phase.rem_euclid(1.0)
+        } else {
+            0.0
+        };
     }
 
     /// The room's sensors (with their current registered poses).
@@ -532,9 +548,14 @@ impl RoomPipeline {
             .count()
     }
 
-    fn bump_params(&self) -> bump::BumpParams {
+    /// Bump detection's parameters for sensor `sensor`: its windows are shifted
+    /// by the room's phase plus its share of the window, so a room's sensors
+    /// check one after another.
+    fn bump_params(&self, sensor: usize) -> bump::BumpParams {
+        let share = sensor as f64 / self.sensors.len().max(1) as f64;
         bump::BumpParams {
             check_s: self.settings.bump_check_s,
+            offset_s: (self.bump_phase + share).rem_euclid(1.0) * self.settings.bump_check_s,
             offset_m: self.settings.bump_offset_m,
             angle_rad: self.settings.bump_angle_rad,
             checks: self.settings.bump_checks,
@@ -656,7 +677,7 @@ impl RoomPipeline {
         self.fusion.add(stamp, &state.foreground);
         // A moving sensor (a pose per scan) has no fixed view to compare.
         if scan.room_from_sensor.is_none() {
-            let bump_params = self.bump_params();
+            let bump_params = self.bump_params(s);
             let background = &self.states[s].background;
             self.bump.note(
                 s,

@@ -168,6 +168,7 @@ impl RoomPipeline {
             snapshots: state.recent_tracks,
             standing: state.standing,
             bump: state.bump,
+            bump_phase: 0.0,
             scratch: FrameScratch::default(),
         })
     }
