@@ -342,13 +342,25 @@ impl<S: Send + Sync> FromRequestParts<S> for RequestParts {
     }
 }
 
-/// The upgrade, with the incoming message size limited to `max_bytes`.
+/// A live socket's read buffer, bytes: clients send little (a subscription, a
+/// ping), and tungstenite's default of 128 KiB per socket was a tenth of a live
+/// room's memory. Larger messages are read in several pieces.
+const LIVE_READ_BUFFER_BYTES: usize = 4 * 1024;
+/// Outgoing messages are written once this much is buffered (each send flushes anyway).
+const LIVE_WRITE_BUFFER_BYTES: usize = 16 * 1024;
+
+/// The upgrade, with the incoming message size limited to `max_bytes` and small buffers.
 fn upgrade_or_problem(
     upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
     max_bytes: usize,
 ) -> ApiResult<WebSocketUpgrade> {
     upgrade
-        .map(|u| u.max_message_size(max_bytes).max_frame_size(max_bytes))
+        .map(|u| {
+            u.max_message_size(max_bytes)
+                .max_frame_size(max_bytes)
+                .read_buffer_size(LIVE_READ_BUFFER_BYTES)
+                .write_buffer_size(LIVE_WRITE_BUFFER_BYTES)
+        })
         .map_err(|r| {
             ApiError::Malformed(format!("expected a WebSocket upgrade: {}", r.body_text()))
         })
