@@ -125,6 +125,11 @@ async fn wait_accepted(server: &Server, room: &str, expected: i64, seconds: u64)
     session_of(server, room).await
 }
 
+/// Held by each test of this file for its whole run: each runs a server, a gateway and
+/// emulators, and two at once on 2 cores delay deliveries for seconds, while the stamp
+/// tests check stamps to a millisecond (a CoLa run beside another test saw 1.12 ms).
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 /// The room's three devices streaming 8 s of walking through the gateway: stamps are the
 /// emulator's true beam-0 host times to well under a millisecond; bad lines are counted
 /// and never posted; the first device's counter (which `options[0]` starts just below its
@@ -136,6 +141,7 @@ async fn scans_match_direct_posts(
     label: &str,
     link: Link,
 ) {
+    let _alone = ONE_AT_A_TIME.lock().await;
     let (_db_dir, db) = temp_db();
     let server = Server::start(&db, &[]);
     let scenario = scenario(8.0);
@@ -403,6 +409,7 @@ async fn cola_scans_match_direct_posts_within_the_stamp_mapping() {
 /// recovered from.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_outage_and_a_gateway_sigkill_lose_nothing_spooled() {
+    let _alone = ONE_AT_A_TIME.lock().await;
     let (_db_dir, db) = temp_db();
     let server = Server::start(&db, &[]);
     let proxy = Proxy::start(server.base.clone()).await;
@@ -505,6 +512,7 @@ async fn an_outage_and_a_gateway_sigkill_lose_nothing_spooled() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_demo_runs_through_the_scip_gateway() {
     use std::io::BufRead;
+    let _alone = ONE_AT_A_TIME.lock().await;
     let (_db_dir, db) = temp_db();
     let mut demo = std::process::Command::new(env!("CARGO_BIN_EXE_lidarspace"))
         .args([
