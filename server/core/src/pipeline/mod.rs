@@ -55,7 +55,9 @@
 //!
 //! Reported people: confirmed tracks; a confirmed track that is momentarily
 //! unseen is reported at its predicted position for `track_report_coast_s`,
-//! and keeps its id for `track_delete_s`.
+//! or for up to `track_occluded_coast_s` while other reported people hide it
+//! from every sensor that delivers scans (a person walking behind others in a
+//! crowd, who has not left), and keeps its id for `track_delete_s`.
 
 pub mod assignment;
 pub mod background;
@@ -185,7 +187,7 @@ declare_settings! {
         /// Typical torso half-depth (chest to back), metres.
         torso_half_depth_m: f64 = 0.13, closed(0.03, 1.0), "m";
         /// Standard deviation of the torso size prior, metres.
-        torso_size_sigma_m: f64 = 0.02, closed(0.001, 1.0), "m";
+        torso_size_sigma_m: f64 = 0.03, closed(0.001, 1.0), "m";
         /// Smallest torso half-width the fit accepts, metres.
         torso_half_width_min_m: f64 = 0.15, closed(0.01, 1.0), "m";
         /// Largest torso half-width the fit accepts, metres.
@@ -228,6 +230,8 @@ declare_settings! {
         track_delete_s: f64 = 2.0, closed(0.0, 600.0), "s";
         /// An unseen confirmed track is still reported, at its predicted position, for this long, seconds.
         track_report_coast_s: f64 = 0.2, closed(0.0, 600.0), "s";
+        /// An unseen confirmed track that other reported people hide from every sensor is reported for up to this long, seconds (a person walking behind others in a crowd); at most `track_delete_s`.
+        track_occluded_coast_s: f64 = 1.0, closed(0.0, 600.0), "s";
         /// A tentative track this close to another track is a duplicate and is dropped, metres; of two reported tracks closer than 0.75 × this, the one seen less recently is dropped.
         track_merge_m: f64 = 0.4, closed(0.0, 5.0), "m";
         /// Learning rate of a person's torso size from multi-sensor fits (0 to 1).
@@ -343,6 +347,7 @@ impl Settings {
             tentative_miss_s: self.track_tentative_miss_s,
             delete_s: self.track_delete_s,
             report_coast_s: self.track_report_coast_s,
+            occluded_coast_s: self.track_occluded_coast_s,
             merge_m: self.track_merge_m,
             shape_rate: self.track_shape_rate,
             torso_half_width_m: self.torso_half_width_m,
@@ -424,6 +429,8 @@ struct FrameScratch {
     segments: Vec<Segment>,
     /// Predicted track centres.
     predicted: Vec<(f64, f64)>,
+    /// Room positions of the sensors that deliver scans.
+    origins: Vec<(f64, f64)>,
     /// Per track: cos and sin of the shoulder line, half-width, half-depth, established.
     shapes: Vec<(f64, f64, f64, f64, bool)>,
     /// Torso detections.
@@ -938,7 +945,17 @@ impl RoomPipeline {
         }
         self.tracker.update(stamp, &scratch.detections, &params);
         let mut people = Vec::new();
-        self.tracker.people(stamp, &params, &mut people);
+        scratch.origins.clear();
+        scratch.origins.extend(
+            (0..self.sensors.len())
+                .filter(|&i| !self.fusion.is_down(i))
+                .map(|i| {
+                    let t = self.sensors[i].room_from_sensor.translation.vector;
+                    (t.x, t.y)
+                }),
+        );
+        self.tracker
+            .people(stamp, &params, &scratch.origins, &mut people);
         // Remember where reported people are, for background protection.
         let keep_after = self.fusion.newest() - 2.0 * settings.fusion_lag_s - 2.0;
         let mut centres = Vec::new();

@@ -45,6 +45,8 @@ pub struct TrackerParams {
     pub delete_s: f64,
     /// Coasting confirmed tracks are reported (at their prediction) up to this, seconds.
     pub report_coast_s: f64,
+    /// ... and up to this while another reported person hides them from every sensor, seconds.
+    pub occluded_coast_s: f64,
     /// A tentative track this close to a confirmed one is a duplicate, metres.
     pub merge_m: f64,
     /// Learning rate of the torso size from multi-sensor fits (0–1).
@@ -381,16 +383,29 @@ impl Tracker {
         }
     }
 
-    /// The people to report at `stamp`: confirmed tracks, and coasting ones up
-    /// to `report_coast_s` at their predicted position; ordered by id.
-    pub fn people(&self, stamp: f64, params: &TrackerParams, out: &mut Vec<Person>) {
+    /// The people to report at `stamp`: confirmed tracks, and coasting ones at
+    /// their predicted position up to `report_coast_s`, or up to
+    /// `occluded_coast_s` while [`hidden`] from every sensor in `origins`
+    /// (the room positions of the sensors that deliver scans); ordered by id.
+    pub fn people(
+        &self,
+        stamp: f64,
+        params: &TrackerParams,
+        origins: &[(f64, f64)],
+        out: &mut Vec<Person>,
+    ) {
         out.clear();
+        let seen = |t: &Track| {
+            t.status == TrackStatus::Confirmed
+                || (t.status == TrackStatus::Coasting
+                    && stamp - t.last_update <= params.report_coast_s)
+        };
         for t in &self.tracks {
-            let report = match t.status {
-                TrackStatus::Confirmed => true,
-                TrackStatus::Coasting => stamp - t.last_update <= params.report_coast_s,
-                TrackStatus::Tentative => false,
-            };
+            let unseen = stamp - t.last_update;
+            let report = seen(t)
+                || (t.status == TrackStatus::Coasting
+                    && unseen <= params.occluded_coast_s
+                    && hidden(t, self.tracks.iter().filter(|u| seen(u)), origins));
             if report {
                 out.push(Person {
                     track_id: t.id,
@@ -403,6 +418,62 @@ impl Tracker {
         }
         out.sort_by_key(|p| p.track_id);
     }
+}
+
+/// Share of a track's angular extent, seen from a sensor, that nearer people
+/// must cover for it to count as hidden from that sensor.
+const HIDDEN_SHARE: f64 = 0.5;
+
+/// Whether track `t` is hidden from every sensor at `origins` by the torsos of
+/// `others` (learned half-widths, as discs): from each sensor, people nearer
+/// than it cover at least [`HIDDEN_SHARE`] of the angle its torso spans. A
+/// person walking behind others in a crowd stays reported while unseen; one who
+/// vanished in plain view (left the room) is not. No sensor: not hidden.
+fn hidden<'a>(
+    t: &Track,
+    others: impl Iterator<Item = &'a Track> + Clone,
+    origins: &[(f64, f64)],
+) -> bool {
+    let mut covered: Vec<(f64, f64)> = Vec::new();
+    !origins.is_empty()
+        && origins.iter().all(|&(ox, oy)| {
+            let (dx, dy) = (t.state[0] - ox, t.state[1] - oy);
+            let range = dx.hypot(dy);
+            if range <= t.half_width_m {
+                return false;
+            }
+            let bearing = dy.atan2(dx);
+            let half = (t.half_width_m / range).asin();
+            covered.clear();
+            for u in others.clone() {
+                if std::ptr::eq(u, t) {
+                    continue;
+                }
+                let (ux, uy) = (u.state[0] - ox, u.state[1] - oy);
+                let u_range = ux.hypot(uy);
+                if u_range >= range || u_range <= u.half_width_m {
+                    continue;
+                }
+                // Bearing of u relative to t's, wrapped into (-π, π].
+                let mut rel = uy.atan2(ux) - bearing;
+                rel = (rel + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                    - std::f64::consts::PI;
+                let u_half = (u.half_width_m / u_range).asin();
+                let (lo, hi) = ((rel - u_half).max(-half), (rel + u_half).min(half));
+                if lo < hi {
+                    covered.push((lo, hi));
+                }
+            }
+            covered.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let (mut total, mut end) = (0.0, -half);
+            for &(lo, hi) in &covered {
+                if hi > end {
+                    total += hi - lo.max(end);
+                    end = hi;
+                }
+            }
+            total >= HIDDEN_SHARE * 2.0 * half
+        })
 }
 
 /// Whether the torsos of tracks `a` and `b` (learned sizes and orientations),
@@ -454,6 +525,7 @@ mod tests {
             tentative_miss_s: 0.1,
             delete_s: 2.0,
             report_coast_s: 0.2,
+            occluded_coast_s: 1.0,
             merge_m: 0.25,
             shape_rate: 0.05,
             torso_half_width_m: 0.2,
@@ -482,7 +554,7 @@ mod tests {
         tracker.predict(t, &params());
         tracker.update(t, dets, &params());
         let mut people = Vec::new();
-        tracker.people(t, &params(), &mut people);
+        tracker.people(t, &params(), &[], &mut people);
         people
     }
 
@@ -522,6 +594,45 @@ mod tests {
         }
         assert_eq!(people.len(), 1);
         assert_eq!(people[0].track_id, 1);
+    }
+
+    /// Two people walking at y = 2 (x 2.0 and 3.0, 1 m/s); after 1 s the far
+    /// one is no longer detected. With the sensor at `origin`, how many are
+    /// reported at each of 0.1 s, 0.5 s, 0.9 s and 1.2 s after that.
+    fn reported_after_one_vanishes(origin: (f64, f64)) -> Vec<usize> {
+        let mut tracker = Tracker::new();
+        let mut t = 0.0;
+        let mut counts = Vec::new();
+        while t < 2.3 {
+            let dets = if t < 1.0 {
+                vec![det(2.0 + t, 2.0), det(3.0 + t, 2.0)]
+            } else {
+                vec![det(2.0 + t, 2.0)]
+            };
+            tracker.predict(t, &params());
+            tracker.update(t, &dets, &params());
+            let mut people = Vec::new();
+            tracker.people(t, &params(), &[origin], &mut people);
+            for at in [1.1, 1.5, 1.9, 2.2] {
+                if (t - at).abs() < 0.012 {
+                    counts.push(people.len());
+                }
+            }
+            t += 0.025;
+        }
+        counts
+    }
+
+    #[test]
+    fn an_unseen_person_hidden_behind_another_stays_reported_up_to_the_occluded_coast() {
+        // The sensor looks along the line of walking: the near person hides the far one.
+        assert_eq!(reported_after_one_vanishes((0.0, 2.0)), vec![2, 2, 2, 1]);
+    }
+
+    #[test]
+    fn an_unseen_person_in_plain_view_is_dropped_after_the_report_coast() {
+        // The sensor looks across the line of walking: nobody hides the far one, who left.
+        assert_eq!(reported_after_one_vanishes((2.5, 0.0)), vec![2, 1, 1, 1]);
     }
 
     #[test]
@@ -570,7 +681,7 @@ mod tests {
             }
             tracker.predict(t, &params);
             tracker.update(t, &dets, &params);
-            tracker.people(t, &params, &mut people);
+            tracker.people(t, &params, &[], &mut people);
             t += 0.025;
         }
         people.iter().map(|p| p.track_id).collect()
