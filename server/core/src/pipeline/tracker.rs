@@ -4,8 +4,9 @@
 //!
 //! A track gets its public `track_id` (1, 2, …) when it is confirmed, so ids
 //! are never spent on clutter. A confirmed track that misses its person coasts
-//! on its prediction, its gate widening with the time since its last update,
-//! and keeps its id through occlusions up to `track_delete_s`. Each track also
+//! on its prediction (its velocity decaying, [`COAST_VELOCITY_TAU_S`]), its
+//! gate widening with the time since its last update, and keeps its id through
+//! occlusions up to `track_delete_s`. Each track also
 //! learns its person's torso size from fits that saw the torso from several
 //! sensors, and its orientation from its heading; both are handed back to the
 //! fit as a [`ShapeHint`], which keeps single-arc fits unbiased.
@@ -25,6 +26,12 @@ use super::ellipse::{EllipseFit, ShapeHint};
 /// Age from which a track counts as established (two established tracks in
 /// contact are two people), seconds.
 const ESTABLISHED_S: f64 = 1.0;
+
+/// Time constant of the velocity of an unseen (coasting) track, seconds: after
+/// 0.3 s unseen its prediction has slowed to 37 % of its last speed, and it has
+/// moved at most 0.3 s × that speed on. The assignment gate grows with the time
+/// unseen, so a person who walked on is found again.
+pub const COAST_VELOCITY_TAU_S: f64 = 0.3;
 
 /// Tracking parameters, from `Settings`.
 #[derive(Clone, Copy, Debug)]
@@ -210,6 +217,16 @@ impl Tracker {
             qm[(3, 1)] = d3;
             qm[(2, 2)] = d2;
             qm[(3, 3)] = d2;
+            if t.status == TrackStatus::Coasting {
+                // Unseen, its velocity decays: the prediction of a person who turned
+                // or stopped behind others does not run on across lines and zones.
+                // The position moves by the integral of the decaying velocity.
+                let decay = (-dt / COAST_VELOCITY_TAU_S).exp();
+                f[(0, 2)] = COAST_VELOCITY_TAU_S * (1.0 - decay);
+                f[(1, 3)] = COAST_VELOCITY_TAU_S * (1.0 - decay);
+                f[(2, 2)] = decay;
+                f[(3, 3)] = decay;
+            }
             t.state = f * t.state;
             t.covariance = f * t.covariance * f.transpose() + qm * q;
             t.stamp = stamp;
@@ -633,6 +650,29 @@ mod tests {
     fn an_unseen_person_in_plain_view_is_dropped_after_the_report_coast() {
         // The sensor looks across the line of walking: nobody hides the far one, who left.
         assert_eq!(reported_after_one_vanishes((2.5, 0.0)), vec![2, 1, 1, 1]);
+    }
+
+    #[test]
+    fn an_unseen_track_slows_down_instead_of_running_on() {
+        let mut tracker = Tracker::new();
+        let mut t = 0.0;
+        while t < 1.0 {
+            step(&mut tracker, t, &[det(1.0 + t, 2.0)]);
+            t += 0.025;
+        }
+        let last_x = tracker.tracks()[0].state[0];
+        while t < 2.0 {
+            step(&mut tracker, t, &[]);
+            t += 0.025;
+        }
+        let track = &tracker.tracks()[0];
+        // At 1 m/s, constant velocity would have gone on 1 m; the decaying one about τ.
+        let on = track.state[0] - last_x;
+        assert!(
+            on > 0.5 * COAST_VELOCITY_TAU_S && on < 1.2 * COAST_VELOCITY_TAU_S,
+            "{on}"
+        );
+        assert!(track.state[2].abs() < 0.1, "{}", track.state[2]);
     }
 
     #[test]
