@@ -230,7 +230,7 @@ declare_settings! {
         track_delete_s: f64 = 2.0, closed(0.0, 600.0), "s";
         /// An unseen confirmed track is still reported, at its predicted position, for this long, seconds.
         track_report_coast_s: f64 = 0.2, closed(0.0, 600.0), "s";
-        /// An unseen confirmed track that other reported people hide from every sensor is reported for up to this long, seconds (a person walking behind others in a crowd); at most `track_delete_s`.
+        /// An unseen confirmed track that other reported people hide from every sensor is reported for up to this long, seconds (a person walking behind others in a crowd); the track ends at `track_delete_s` in any case.
         track_occluded_coast_s: f64 = 1.0, closed(0.0, 600.0), "s";
         /// A tentative track this close to another track is a duplicate and is dropped, metres; of two reported tracks closer than 0.75 × this, the one seen less recently is dropped.
         track_merge_m: f64 = 0.4, closed(0.0, 5.0), "m";

@@ -471,7 +471,7 @@ fn hidden<'a>(
                 if u_range >= range || u_range <= u.half_width_m {
                     continue;
                 }
-                // Bearing of u relative to t's, wrapped into (-π, π].
+                // Bearing of u relative to t's, wrapped into [-π, π).
                 let mut rel = uy.atan2(ux) - bearing;
                 rel = (rel + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
                     - std::f64::consts::PI;
