@@ -439,8 +439,9 @@ mod tests {
                 changes[0].stamp
             );
         }
-        // A room's phase is a stable function of its id, and rooms differ.
-        assert_eq!(phase_of("room-1"), phase_of("room-1"));
+        // A room's phase is FNV-1a of its id (worked out independently from the
+        // published offset basis and prime), so every build and server agrees; rooms differ.
+        assert!((phase_of("room-1") - 0.748_346_694_970_839_9).abs() < 1e-15);
         assert_ne!(phase_of("room-1"), phase_of("room-2"));
         assert!((0.0..1.0).contains(&phase_of("")));
     }
