@@ -324,11 +324,13 @@ fn nearest(
     normal: &Vector2<f64>,
     gate: f64,
 ) -> Option<usize> {
+    // Squared distances: the search is the registration's inner loop.
+    let gate_squared = gate * gate;
     let mut best: Option<(f64, usize)> = None;
     let mut consider = |range: std::ops::Range<usize>| {
         for (k, q) in points.iter().enumerate().take(range.end).skip(range.start) {
-            let d = (q.at() - p).norm();
-            if d > gate || q.normal().dot(normal) < std::f64::consts::FRAC_1_SQRT_2 {
+            let d = (q.at() - p).norm_squared();
+            if d > gate_squared || q.normal().dot(normal) < std::f64::consts::FRAC_1_SQRT_2 {
                 continue;
             }
             if best.is_none_or(|(bd, bk)| d < bd || (d == bd && k < bk)) {
@@ -357,7 +359,13 @@ fn nearest(
         }
         let (lo, hi) = (lo.max(0.0) as usize, hi as usize);
         let start = points.partition_point(|q| (q.beam as usize) < lo);
-        let end = points.partition_point(|q| (q.beam as usize) <= hi);
+        let end = start
+            + points
+                .get(start..)
+                .unwrap_or_default()
+                .iter()
+                .take_while(|q| (q.beam as usize) <= hi)
+                .count();
         consider(start..end);
     }
     best.map(|(_, k)| k)

@@ -5,11 +5,12 @@
 //! per sensor (`floor((stamp - offset) / bump_check_s)`, the offset a fraction
 //! of the window: the room's phase plus the sensor's share), so that a room's
 //! sensors, and the rooms of a server, do not all run their checks at the same
-//! instant and hold up every frame together. Per sensor, each window averages, beam by
-//! beam, the returns that are not foreground to the learned background (people
-//! and what moves take no part). A sensor's first complete window after its
-//! background is learned is its *reference*, with the pose it was registered
-//! at. At the end of every later window the sensor's average is registered
+//! instant and hold up every frame together. Per sensor, each window averages,
+//! beam by beam, the returns that are not foreground to the learned background
+//! (people and what moves take no part) of one scan in each twentieth of the
+//! window. A sensor's first complete window after its background is learned is
+//! its *reference*, with the pose it was registered at. At the end of every
+//! later window the sensor's average is registered
 //! (its pose free, from the registered pose) against the other sensors'
 //! references (fixed, at their reference poses): a sensor that moved shows the
 //! move, one that did not shows nothing, whoever else moved since, because the
@@ -71,6 +72,8 @@ pub struct BumpChange {
 struct SensorBump {
     /// Index of the window being accumulated (i64::MIN before the first scan).
     window: i64,
+    /// Index of the last sample slot averaged (see [`SAMPLES_PER_WINDOW`]).
+    slot: i64,
     /// Per beam: sum and count of the window's static returns.
     sum: Vec<f64>,
     count: Vec<u32>,
@@ -112,6 +115,12 @@ fn mean_view(sum: &[f64], count: &[u32]) -> Vec<f32> {
         .collect()
 }
 
+/// Scans averaged per window at most: the first of each of this many equal
+/// slots of scan time. A static view's mean needs no more (the range noise of
+/// the mean is already well under the bounds), and the per-beam background
+/// test of every scan was a tenth of the pipeline's time.
+const SAMPLES_PER_WINDOW: i64 = 20;
+
 /// Pair sources per view of a check: a few hundred points fix a pose to well
 /// under the bounds, and bound the check's cost whatever the beam count.
 const CHECK_SOURCES: usize = 150;
@@ -148,6 +157,7 @@ impl BumpMonitor {
                 .iter()
                 .map(|&n| SensorBump {
                     window: i64::MIN,
+                    slot: i64::MIN,
                     sum: vec![0.0; n],
                     count: vec![0; n],
                     reference: None,
@@ -205,9 +215,11 @@ impl BumpMonitor {
         if params.check_s.is_nan() || params.check_s <= 0.0 || !stamp.is_finite() {
             return;
         }
-        let window = ((stamp - params.offset_s) / params.check_s)
+        // Windows are whole numbers of slots, so both come from one rounding.
+        let slot = ((stamp - params.offset_s) * (SAMPLES_PER_WINDOW as f64) / params.check_s)
             .floor()
             .clamp(-1.0e15, 1.0e15) as i64;
+        let window = slot.div_euclid(SAMPLES_PER_WINDOW);
         let Some(state) = self.sensors.get(sensor) else {
             return;
         };
@@ -224,6 +236,10 @@ impl BumpMonitor {
         let Some(state) = self.sensors.get_mut(sensor) else {
             return;
         };
+        if slot == state.slot {
+            return;
+        }
+        state.slot = slot;
         for (i, &r) in ranges.iter().enumerate().take(state.sum.len()) {
             if model.is_return(r) && is_static(i, r) {
                 state.sum[i] += f64::from(r);

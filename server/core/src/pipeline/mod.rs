@@ -431,7 +431,7 @@ struct FrameScratch {
     predicted: Vec<(f64, f64)>,
     /// Room positions of the sensors that deliver scans.
     origins: Vec<(f64, f64)>,
-    /// Per track: cos and sin of the shoulder line, half-width, half-depth, established.
+    /// Per track: cos and sin of the shoulder line, 1 / half-width, 1 / half-depth, established.
     shapes: Vec<(f64, f64, f64, f64, bool)>,
     /// Torso detections.
     detections: Vec<Detection>,
@@ -835,11 +835,12 @@ impl RoomPipeline {
         scratch.shapes.extend(self.tracker.tracks().iter().map(|t| {
             let hint = t.shape_hint(&params);
             let (s, c) = hint.theta.sin_cos();
+            // Reciprocals once per track: the outline test runs per point and track.
             (
                 c,
                 s,
-                hint.half_width_m,
-                hint.half_depth_m,
+                hint.half_width_m.recip(),
+                hint.half_depth_m.recip(),
                 t.hits >= params.confirm_hits,
             )
         }));
@@ -848,13 +849,14 @@ impl RoomPipeline {
         let tracks = self.tracker.tracks();
         // (|u| / half-width along the shoulders, distance outside the outline) to track j.
         let outline = |j: usize, x: f64, y: f64| {
-            let (c, s, a, b, _) = scratch.shapes[j];
+            let (c, s, inv_a, inv_b, _) = scratch.shapes[j];
             let (dx, dy) = (x - tracks[j].state[0], y - tracks[j].state[1]);
             let (u, v) = (c * dx + s * dy, -s * dx + c * dy);
             let rho = (u * u + v * v).sqrt();
-            let q = (u * u / (a * a) + v * v / (b * b)).sqrt();
+            let (ua, vb) = (u * inv_a, v * inv_b);
+            let q = (ua * ua + vb * vb).sqrt();
             let outside = if q > 0.0 { rho * (1.0 - 1.0 / q) } else { 0.0 };
-            (u.abs() / a, outside)
+            (ua.abs(), outside)
         };
         scratch.points.clear();
         for p in &pending.points {

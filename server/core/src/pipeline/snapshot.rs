@@ -30,7 +30,7 @@ const KIND: Kind = Kind {
     name: "room pipeline",
     magic: *b"LSRP",
     // Bump when any serialised state type changes its fields or their order.
-    version: 4,
+    version: 5,
 };
 
 /// What the state was computed for, as postcard bytes: the settings, and each
