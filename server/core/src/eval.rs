@@ -264,7 +264,9 @@ pub struct ZoneAgreement {
     /// at one next to it: what is left of the errors when one frame of timing at
     /// a border (2.5 cm at 1 m/s and 40 frames/s) is forgiven.
     pub occupancy_within_a_frame: usize,
-    /// Per line, ascending id: its counts at the end.
+    /// Per line, ascending id: its counts at the end, with every track ended
+    /// after the last frame on both sides, so that a crossing still waiting for
+    /// its confirmation when the recording stops counts for whichever side made it.
     pub crossings: Vec<LineAgreement>,
 }
 
@@ -356,6 +358,16 @@ pub fn zone_agreement(
             .enumerate()
             .filter(|(i, occupancy)| polygons[*i] && near.iter().any(|r| r[*i] == **occupancy))
             .count();
+    }
+    // The room empties one frame after the last: pending crossings of tracks
+    // ending beyond the band count (the evaluator's loss rule).
+    if let Some(last) = frames.last() {
+        let empty = Frame {
+            stamp: last.stamp + 0.025,
+            people: Vec::new(),
+        };
+        last_tracked = tracked.evaluate(&empty).counts;
+        last_real = real.evaluate(&empty).counts;
     }
     let ids: Vec<u64> = tracked.definitions().map(|d| d.id).collect();
     ZoneAgreement {

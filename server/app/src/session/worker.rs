@@ -66,8 +66,8 @@ const WORKER_KIND: Kind = Kind {
     name: "worker",
     magic: *b"LSWK",
     // Bump when the fields of WorkerState (the zone evaluator's included) change;
-    // 3: counting lines remember unseen tracks.
-    version: 3,
+    // 3: counting lines remember unseen tracks; 4: they confirm crossings.
+    version: 4,
 };
 
 /// What [`Pipeline`] holds besides the pipeline and the map builder.

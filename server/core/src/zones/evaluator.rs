@@ -15,13 +15,24 @@
 //!   segment itself; walking round an end of the line changes the side without
 //!   counting. Direction `in` is towards the left of the line walking from its
 //!   first point to its second.
+//! - **Confirmation.** A crossing counts (and its event is raised, at that
+//!   frame's stamp) once the track has stayed beyond the band on its new side
+//!   for `crossing_confirm_s`. A track that swings over and comes back sooner
+//!   is not counted: a tracked position can jump several centimetres for a few
+//!   frames when an arm is fitted for the torso, and a band wide enough to hide
+//!   that would also hide a person stopping near the line. A track that ends
+//!   (is missing from a frame) while beyond the band on its new side is counted
+//!   at that frame: its last position is beyond the line.
 //! - **Births.** A track id not in the previous frame is born. Born inside a
 //!   polygon (beyond the band), it enters with cause `born`. Born on a line's
 //!   band, it takes the side it came from — where its velocity puts it
 //!   [`BIRTH_LOOKBACK_S`] earlier, if that is beyond the band (a track is
 //!   confirmed a few frames after its person appears, by then often inside the
 //!   band) — and otherwise has no side until it leaves the band, which is then
-//!   not a crossing.
+//!   not a crossing. A side taken from the velocity is a guess from the track's
+//!   first three detections: the crossing it completes counts only if the track
+//!   still moves away from the line (at [`MIN_AWAY_SPEED_MPS`] or more) when the
+//!   crossing is confirmed, and not if the track ends before.
 //! - **Losses.** A track id that was in the previous frame and is not in this
 //!   one has ended (the tracker already reports an unseen track for a while
 //!   before dropping it): each visit it had exits with cause `lost` at this
@@ -61,6 +72,12 @@ pub const BIRTH_LOOKBACK_S: f64 = 0.2;
 /// the same person.
 pub const UNSEEN_LINE_MEMORY_S: f64 = 2.0;
 
+/// The default [`ZoneSettings::crossing_confirm_s`], seconds: twice the longest
+/// swing over a line and back seen from arm-for-torso fits in the crowd
+/// simulations, and short beside the time a walker (at 0.5–1.5 m/s) takes to
+/// get a step past the band.
+pub const CROSSING_CONFIRM_S: f64 = 0.3;
+
 /// Tunables of the evaluation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -69,28 +86,43 @@ pub struct ZoneSettings {
     /// Width of the band around a border or line inside which a track keeps its
     /// previous state, metres (half of it on each side).
     pub hysteresis_m: f64,
+    /// How long a track must stay beyond a line's band on its new side before
+    /// the crossing counts, seconds (0: at once).
+    pub crossing_confirm_s: f64,
 }
 
 impl Default for ZoneSettings {
     fn default() -> Self {
-        Self { hysteresis_m: 0.10 }
+        Self {
+            hysteresis_m: 0.10,
+            crossing_confirm_s: CROSSING_CONFIRM_S,
+        }
     }
 }
 
 impl ZoneSettings {
-    /// Checks the band: finite, in [0, 2] m.
+    /// Checks the band (finite, in [0, 2] m) and the confirmation time (finite, in [0, 10] s).
     pub fn validate(&self) -> Result<(), super::DefinitionError> {
-        if self.hysteresis_m.is_finite() && (0.0..=2.0).contains(&self.hysteresis_m) {
-            Ok(())
-        } else {
-            Err(super::DefinitionError {
+        if !(self.hysteresis_m.is_finite() && (0.0..=2.0).contains(&self.hysteresis_m)) {
+            return Err(super::DefinitionError {
                 pointer: "/hysteresis_m".into(),
                 detail: format!(
                     "must be a finite number of metres in [0, 2], got {}",
                     self.hysteresis_m
                 ),
-            })
+            });
         }
+        if !(self.crossing_confirm_s.is_finite() && (0.0..=10.0).contains(&self.crossing_confirm_s))
+        {
+            return Err(super::DefinitionError {
+                pointer: "/crossing_confirm_s".into(),
+                detail: format!(
+                    "must be a finite number of seconds in [0, 10], got {}",
+                    self.crossing_confirm_s
+                ),
+            });
+        }
+        Ok(())
     }
 }
 
@@ -281,8 +313,31 @@ struct LineTrack {
     along: f64,
     /// Whether its last pass over the line went through the segment.
     passed_through: bool,
+    /// Whether `side` came from its birth velocity (born on the band) and no
+    /// crossing has been counted since.
+    side_from_velocity: bool,
+    /// A crossing through the segment not yet counted (see the module doc's confirmation).
+    pending: Option<PendingCrossing>,
     /// Stamp of the first frame it was missing from, while it is unseen.
     unseen_since: Option<f64>,
+}
+
+/// How fast a track whose side came from its birth velocity must still move
+/// away from the line when its crossing is confirmed, m/s: a slow stroll's
+/// worth, well below a walker's 0.5–1.5 m/s even at 45° to the line.
+pub const MIN_AWAY_SPEED_MPS: f64 = 0.2;
+
+/// Rounding allowed when comparing differences of epoch stamps, seconds.
+const STAMP_TOLERANCE_S: f64 = 1e-6;
+
+/// A crossing waiting for its track to stay beyond the band.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct PendingCrossing {
+    /// The side it crossed to.
+    side: Side,
+    /// Stamp of the first frame of its current stay beyond the band on that side;
+    /// None while it is back on the band.
+    beyond_since: Option<f64>,
 }
 
 /// The per-zone state that lives from frame to frame.
@@ -396,9 +451,8 @@ impl ZoneEvaluator {
         if in_order {
             let current: BTreeSet<u64> = frame.people.iter().map(|p| p.track_id).collect();
             let lost: Vec<u64> = self.tracks.difference(&current).copied().collect();
-            let half_band = self.settings.hysteresis_m / 2.0;
             for zone in &mut self.zones {
-                zone.step(frame, &self.tracks, &lost, half_band, &mut events);
+                zone.step(frame, &self.tracks, &lost, &self.settings, &mut events);
             }
             self.tracks = current;
             self.last_stamp = Some(stamp);
@@ -428,9 +482,10 @@ impl ZoneState {
         frame: &Frame,
         previous: &BTreeSet<u64>,
         lost: &[u64],
-        half_band: f64,
+        settings: &ZoneSettings,
         events: &mut Vec<ZoneEvent>,
     ) {
+        let half_band = settings.hysteresis_m / 2.0;
         let stamp = frame.stamp;
         let zone_id = self.definition.id;
         let fresh = std::mem::take(&mut self.fresh);
@@ -533,6 +588,11 @@ impl ZoneState {
                 for track_id in lost {
                     if let Some(track) = tracks.get_mut(track_id) {
                         track.unseen_since.get_or_insert(stamp);
+                        // Ended beyond the band on its new side: counted (module doc).
+                        if let Some(side) = track.confirm_on_loss() {
+                            self.totals.count_crossing(side);
+                            events.push(crossing_event(stamp, zone_id, *track_id, side));
+                        }
                     }
                 }
                 tracks.retain(|_, track| {
@@ -562,6 +622,8 @@ impl ZoneState {
                                 distance_m,
                                 along,
                                 passed_through: false,
+                                side_from_velocity: false,
+                                pending: None,
                                 unseen_since: None,
                             };
                         }
@@ -582,6 +644,8 @@ impl ZoneState {
                                 along
                             },
                             passed_through: false,
+                            side_from_velocity: side.is_some(),
+                            pending: None,
                             unseen_since: None,
                         }
                     });
@@ -594,30 +658,113 @@ impl ZoneState {
                     }
                     track.distance_m = distance_m;
                     track.along = along;
-                    if let Some(side) = now {
-                        if track.side.is_some_and(|old| old != side) && track.passed_through {
-                            let direction = match side {
-                                Side::In => Direction::In,
-                                Side::Out => Direction::Out,
-                            };
-                            match direction {
-                                Direction::In => self.totals.crossings_in += 1,
-                                Direction::Out => self.totals.crossings_out += 1,
-                            }
-                            events.push(ZoneEvent::new(
-                                stamp,
-                                zone_id,
-                                Some(person.track_id),
-                                EventKind::Crossing { direction },
-                            ));
-                        }
-                        track.side = Some(side);
-                        track.passed_through = false;
+                    // Speed away from the line towards its left, m/s.
+                    let leftward_mps = (ex * person.vy - ey * person.vx) / length;
+                    if let Some(side) =
+                        track.step_side(now, stamp, leftward_mps, settings.crossing_confirm_s)
+                    {
+                        self.totals.count_crossing(side);
+                        events.push(crossing_event(stamp, zone_id, person.track_id, side));
                     }
                 }
             }
         }
     }
+}
+
+impl LineTrack {
+    /// Takes this frame's side (`now`, None on the band) and the track's velocity
+    /// towards the line's left, and gives the side of a crossing that counts at this frame.
+    fn step_side(
+        &mut self,
+        now: Option<Side>,
+        stamp: f64,
+        leftward_mps: f64,
+        confirm_s: f64,
+    ) -> Option<Side> {
+        let Some(side) = now else {
+            // Back on the band: a pending crossing must stay beyond it afresh.
+            if let Some(pending) = &mut self.pending {
+                pending.beyond_since = None;
+            }
+            return None;
+        };
+        let passed_through = std::mem::take(&mut self.passed_through);
+        match self.side {
+            // Back beyond the band on its own side: a swing over and back, not a crossing.
+            Some(old) if old == side => {
+                self.pending = None;
+                self.side_from_velocity = false;
+                None
+            }
+            Some(_) => {
+                if !passed_through && self.pending.as_ref().is_none_or(|p| p.side != side) {
+                    // Round an end of the line: the side changes without counting.
+                    self.side = Some(side);
+                    self.side_from_velocity = false;
+                    self.pending = None;
+                    return None;
+                }
+                let pending = self.pending.get_or_insert(PendingCrossing {
+                    side,
+                    beyond_since: None,
+                });
+                let since = *pending.beyond_since.get_or_insert(stamp);
+                // Epoch stamps carry ~0.2 µs of rounding: a stay of exactly
+                // confirm_s frames' worth must count.
+                if stamp - since < confirm_s - STAMP_TOLERANCE_S {
+                    return None;
+                }
+                self.side = Some(side);
+                self.pending = None;
+                // A side taken from a birth velocity (three detections, sometimes
+                // wild) stands only if the track is still walking on, away from the line.
+                let away_mps = match side {
+                    Side::In => leftward_mps,
+                    Side::Out => -leftward_mps,
+                };
+                let walking_on = away_mps >= MIN_AWAY_SPEED_MPS; // false for NaN
+                let doubtful = std::mem::take(&mut self.side_from_velocity) && !walking_on;
+                (!doubtful).then_some(side)
+            }
+            None => {
+                self.side = Some(side);
+                None
+            }
+        }
+    }
+
+    /// The side of a pending crossing whose track ended beyond the band on it, now counted.
+    fn confirm_on_loss(&mut self) -> Option<Side> {
+        let pending = self.pending.take()?;
+        pending.beyond_since?;
+        self.side = Some(pending.side);
+        // A side from a birth velocity is not evidence enough without the walk on.
+        (!std::mem::take(&mut self.side_from_velocity)).then_some(pending.side)
+    }
+}
+
+impl ZoneCount {
+    fn count_crossing(&mut self, side: Side) {
+        match side {
+            Side::In => self.crossings_in += 1,
+            Side::Out => self.crossings_out += 1,
+        }
+    }
+}
+
+/// The event of a crossing to `side`.
+fn crossing_event(stamp: f64, zone_id: u64, track_id: u64, side: Side) -> ZoneEvent {
+    let direction = match side {
+        Side::In => Direction::In,
+        Side::Out => Direction::Out,
+    };
+    ZoneEvent::new(
+        stamp,
+        zone_id,
+        Some(track_id),
+        EventKind::Crossing { direction },
+    )
 }
 
 /// The side of a line a signed distance (left positive) is on, once it is at

@@ -50,6 +50,14 @@ fn walk(evaluator: &mut ZoneEvaluator, positions: &[(f64, f64)]) -> Vec<ZoneEven
         .collect()
 }
 
+/// Frames enough to stay beyond a line's band for the default confirmation time.
+const CONFIRM_FRAMES: usize = (evaluator::CROSSING_CONFIRM_S / 0.025).round() as usize + 1;
+
+/// `position` held for [`CONFIRM_FRAMES`] frames.
+fn hold(position: (f64, f64)) -> impl Iterator<Item = (f64, f64)> {
+    std::iter::repeat_n(position, CONFIRM_FRAMES)
+}
+
 fn types(events: &[ZoneEvent]) -> Vec<&'static str> {
     events.iter().map(|e| e.kind.type_name()).collect()
 }
@@ -141,13 +149,22 @@ fn invalid_definitions_name_the_field() {
         pointers(line_with_capacity.validate()),
         ["/capacity", "/loitering_s"]
     );
-    assert!(
-        ZoneSettings {
-            hysteresis_m: f64::NAN
-        }
-        .validate()
-        .is_err()
+    let pointer = |settings: ZoneSettings| settings.validate().err().map(|e| e.pointer);
+    assert_eq!(
+        pointer(ZoneSettings {
+            hysteresis_m: f64::NAN,
+            ..ZoneSettings::default()
+        }),
+        Some("/hysteresis_m".to_string())
     );
+    assert_eq!(
+        pointer(ZoneSettings {
+            crossing_confirm_s: -0.1,
+            ..ZoneSettings::default()
+        }),
+        Some("/crossing_confirm_s".to_string())
+    );
+    assert_eq!(pointer(ZoneSettings::default()), None);
 }
 
 #[test]
@@ -249,8 +266,9 @@ fn line_crossings_have_a_direction_and_are_counted_once() {
     let mut path = vec![(1.0, 1.0), (0.3, 1.0), (0.01, 1.0)];
     // Dithering over the line inside the band is not a crossing.
     path.extend((0..30).map(|k| (if k % 2 == 0 { 0.03 } else { -0.03 }, 1.0)));
-    path.extend([(-0.3, 1.0), (-1.0, 1.0)]); // crossed in
-    path.extend([(0.5, 0.5), (1.0, 0.5)]); // in one long step straight back out
+    path.push((-0.3, 1.0)); // crossed in
+    path.extend(hold((-1.0, 1.0)));
+    path.extend(hold((1.0, 0.5))); // in one long step straight back out
     let events = walk(&mut evaluator, &path);
     let directions: Vec<_> = events
         .iter()
@@ -270,12 +288,13 @@ fn line_crossings_have_a_direction_and_are_counted_once() {
 fn a_track_born_on_a_line_band_takes_the_side_it_came_from() {
     // From (0, 0) to (0, 2): its left ("in") is −x; the band is ±0.05 m.
     let lines = vec![line(2, [0.0, 0.0], [0.0, 2.0])];
-    let run = |vx: f64, xs: &[f64]| {
+    // vx at birth, then vx_after on the frames after it.
+    let run_with = |vx: f64, vx_after: f64, xs: &[f64]| {
         let mut evaluator = ZoneEvaluator::new(ZoneSettings::default(), lines.clone());
         let mut directions = Vec::new();
         for (k, &x) in xs.iter().enumerate() {
             let mut f = frame(k, &[(1, x, 1.0)]);
-            f.people[0].vx = vx;
+            f.people[0].vx = if k == 0 { vx } else { vx_after };
             for e in evaluator.evaluate(&f).events {
                 if let EventKind::Crossing { direction } = e.kind {
                     directions.push(direction);
@@ -284,12 +303,25 @@ fn a_track_born_on_a_line_band_takes_the_side_it_came_from() {
         }
         directions
     };
+    let run = |vx: f64, xs: &[f64]| run_with(vx, vx, xs);
     // Walking in (−x) at 1 m/s, first seen 3 cm right of the line: it came from "out".
-    assert_eq!(run(-1.0, &[0.03, 0.0, -0.03, -0.06, -0.2]), [Direction::In]);
+    let beyond = [-0.2; CONFIRM_FRAMES];
+    let path = |start: &[f64]| [start, &beyond].concat();
+    assert_eq!(
+        run(-1.0, &path(&[0.03, 0.0, -0.03, -0.06])),
+        [Direction::In]
+    );
     // Standing on the band and then stepping out is not a crossing.
-    assert!(run(0.0, &[0.03, 0.03, -0.06, -0.2]).is_empty());
+    assert!(run(0.0, &path(&[0.03, 0.03, -0.06])).is_empty());
     // Born beyond the band, the rule does not apply: an ordinary crossing.
-    assert_eq!(run(-1.0, &[0.2, 0.1, -0.1]), [Direction::In]);
+    assert_eq!(run(-1.0, &path(&[0.2, 0.1])), [Direction::In]);
+    // A wild birth velocity (−2.8 m/s from three detections) of a person who then
+    // walks along the line, not away from it: the side it gave is not trusted.
+    assert!(run_with(-2.8, 0.0, &path(&[0.045, -0.06])).is_empty());
+    assert_eq!(
+        run_with(-2.8, -0.5, &path(&[0.045, -0.06])),
+        [Direction::In]
+    );
 }
 
 /// A person hidden behind another while crossing keeps their id (the tracker
@@ -306,8 +338,7 @@ fn a_crossing_made_while_unseen_counts_when_the_track_is_seen_again() {
             .map(|&x| vec![(1, x, 1.0), (2, 1.0, 1.5)])
             .collect();
         frames.extend((0..unseen_frames).map(|_| vec![(2, 1.0, 1.5)]));
-        frames.push(vec![(1, -0.2, 1.0), (2, 1.0, 1.5)]);
-        frames.push(vec![(1, -0.4, 1.0), (2, 1.0, 1.5)]);
+        frames.extend(hold((-0.2, 1.0)).map(|(x, y)| vec![(1, x, y), (2, 1.0, 1.5)]));
         let mut crossings = Vec::new();
         for (k, people) in frames.iter().enumerate() {
             for e in evaluator.evaluate(&frame(k, people)).events {
@@ -326,6 +357,66 @@ fn a_crossing_made_while_unseen_counts_when_the_track_is_seen_again() {
     assert!(run(frames_forgotten).is_empty());
 }
 
+/// A track that swings over a line and back within the confirmation time (an
+/// arm fitted for the torso for a few frames) is not counted; one that stays
+/// beyond is, at the frame its stay reaches the confirmation time, and one whose
+/// track ends beyond the band is counted at its end.
+#[test]
+fn a_crossing_counts_once_the_track_has_stayed_beyond_the_band() {
+    // From (0, 0) to (0, 2): its left ("in") is −x; the band is ±0.05 m.
+    let lines = vec![line(2, [0.0, 0.0], [0.0, 2.0])];
+    let crossings = |xs: &[f64]| {
+        let mut evaluator = ZoneEvaluator::new(ZoneSettings::default(), lines.clone());
+        let mut out = Vec::new();
+        for (k, &x) in xs.iter().enumerate() {
+            let people: &[(u64, f64, f64)] = if x.is_nan() { &[] } else { &[(1, x, 1.0)] };
+            for e in evaluator.evaluate(&frame(k, people)).events {
+                if let EventKind::Crossing { direction } = e.kind {
+                    out.push((k, direction));
+                }
+            }
+        }
+        out
+    };
+    let frames_short = CONFIRM_FRAMES - 2;
+    let swing: Vec<f64> = [0.3, 0.1]
+        .into_iter()
+        .chain(std::iter::repeat_n(-0.08, frames_short))
+        .chain([0.1, 0.3, 0.3])
+        .collect();
+    assert!(crossings(&swing).is_empty());
+    // A stay broken by the band starts afresh: two short stays are no crossing.
+    let broken: Vec<f64> = [0.3, 0.1]
+        .into_iter()
+        .chain(std::iter::repeat_n(-0.08, frames_short))
+        .chain([-0.02])
+        .chain(std::iter::repeat_n(-0.08, frames_short))
+        .chain([0.3])
+        .collect();
+    assert!(crossings(&broken).is_empty());
+    // Stays: counted at the frame its stay (from frame 2) lasts the confirmation time.
+    let stay: Vec<f64> = [0.3, 0.1]
+        .into_iter()
+        .chain(std::iter::repeat_n(-0.08, CONFIRM_FRAMES + 5))
+        .collect();
+    let confirmed_at = 2 + (evaluator::CROSSING_CONFIRM_S / 0.025).round() as usize;
+    assert_eq!(crossings(&stay), [(confirmed_at, Direction::In)]);
+    // Its track ends beyond the band: counted at the first frame without it.
+    let ended: Vec<f64> = [0.3, 0.1, -0.08, -0.1, f64::NAN, f64::NAN].into();
+    assert_eq!(crossings(&ended), [(4, Direction::In)]);
+    // Confirmation 0 counts at the first frame beyond the band.
+    let mut at_once = ZoneEvaluator::new(
+        ZoneSettings {
+            crossing_confirm_s: 0.0,
+            ..ZoneSettings::default()
+        },
+        lines.clone(),
+    );
+    let events = walk(&mut at_once, &[(0.3, 1.0), (0.1, 1.0), (-0.08, 1.0)]);
+    assert_eq!(types(&events), ["crossing"]);
+    assert_eq!(events[0].stamp, frame(2, &[]).stamp);
+}
+
 #[test]
 fn walking_round_the_end_of_a_line_is_not_a_crossing() {
     let mut evaluator = ZoneEvaluator::new(
@@ -335,14 +426,10 @@ fn walking_round_the_end_of_a_line_is_not_a_crossing() {
     // Round the far end (y > 2) from +x to −x, then back through the segment.
     let events = walk(
         &mut evaluator,
-        &[
-            (1.0, 1.0),
-            (1.0, 2.5),
-            (0.0, 2.6),
-            (-1.0, 2.5),
-            (-1.0, 1.0),
-            (1.0, 1.0),
-        ],
+        &[(1.0, 1.0), (1.0, 2.5), (0.0, 2.6), (-1.0, 2.5), (-1.0, 1.0)]
+            .into_iter()
+            .chain(hold((1.0, 1.0)))
+            .collect::<Vec<_>>(),
     );
     assert_eq!(types(&events), ["crossing"]);
     assert_eq!(
